@@ -1,0 +1,958 @@
+"""Rigid-body model of the redundantly actuated 4-RRR planar parallel robot.
+
+The robot has four drives at the corners of the frame; drive ``i`` turns a
+proximal arm (A_i -> B_i), a distal arm joins the elbow B_i to the platform
+joint C_i, and the platform (centre E, angle psi) has three degrees of freedom.
+The model is written in the platform coordinates ``y = (x_E, y_E, psi)`` as in
+the paper, eq. (1):
+
+.. math::
+
+    R^T M R \\ddot y + R^T M \\dot R \\dot y - R^T g = R^T T u
+
+with
+
+* ``s(y)`` the coordinates of all bodies, 27 of them: for each leg ``i``
+  ``[P_x, P_y, q_i, D_x, D_y, phi_i]`` (centre of mass P of the proximal arm and
+  its angle, which is the drive angle; centre of mass D of the distal arm and its
+  angle), then the platform ``[x_E, y_E, psi]``;
+* ``R = ds/dy`` (27, 3) and ``Rdot ydot`` (27,) the convective acceleration;
+* ``M`` (27, 27) the diagonal mass matrix (the rotor inertia turns with q_i and
+  is lumped into the proximal arm's rotational inertia);
+* ``T`` (27, 4) maps the drive torques onto the drive angles, so
+  ``R^T T = (dq/dy)^T`` is the (3, 4) input matrix;
+* ``g`` (27,) the gravity forces on the bodies' centres of mass.
+
+The state form, eq. (2) and (8): ``X = (y, ydot)``,
+``Xdot = f(X) + g(X) u`` with ``f(X) = (ydot, f(y, ydot))``,
+``g(X) = (0, B(y))``, ``B = (R^T M R)^{-1} R^T T`` and
+``f(y, ydot) = (R^T M R)^{-1} (R^T g - R^T M Rdot ydot)``.
+
+All legs are evaluated together on (4, ...) arrays. The Jacobians of
+``f(X) + g(X) u`` with respect to X (:meth:`RobotModel.linearize`) are
+analytic: the second and third derivatives of s(y) are obtained from the
+acceleration- and jerk-level kinematics by polarisation identities, which are
+exact for quadratic and cubic forms (no finite differences).
+
+Units: m, rad, kg, kg m^2, N m, s.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from math import acos, atan2, cos, sin, sqrt
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+__all__ = ["RobotModel", "ModelError", "SingularPoseError", "Geometry"]
+
+
+class ModelError(ValueError):
+    """A pose, state or model parameter the model cannot handle."""
+
+
+class SingularPoseError(ModelError):
+    """A pose outside the reachable set or at a kinematic singularity."""
+
+
+# Sine of the angle between proximal and distal arm below which a leg counts as
+# stretched or folded (a type-1 singularity): 0.5 degree.
+_LEG_SINGULAR_SIN = np.sin(np.deg2rad(0.5))
+
+
+def _as_vector(value, n, name):
+    """Return ``value`` as a finite float array of shape (n,), or raise."""
+    arr = np.asarray(value, dtype=float)
+    if arr.shape != (n,):
+        raise ModelError(f"{name} must have shape ({n},), got {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        raise ModelError(f"{name} must be finite, got {arr.tolist()}")
+    return arr
+
+
+@dataclass
+class Geometry:
+    """Position-level kinematics of all legs at one pose (arrays over legs).
+
+    Attributes
+    ----------
+    pose : (3,) ndarray [m, m, rad]
+    r : (4, 2) ndarray [m]  platform joint offsets Rot(psi) c_i
+    rp : (4, 2) ndarray [m]  r rotated by +90 degrees
+    C : (4, 2) ndarray [m]  platform joints in the frame
+    q : (4,) ndarray [rad]  drive angles
+    u, up : (4, 2) ndarray  (cos q, sin q) and (-sin q, cos q)
+    w : (4, 2) ndarray [m]  distal arm vector C_i - B_i
+    e, ep : (4, 2) ndarray  unit distal direction and its +90 degree rotation
+    phi : (4,) ndarray [rad]  distal arm angles
+    den : (4,) ndarray [m^2]  l1 * w . up, the leg's velocity-ratio denominator
+    """
+
+    pose: np.ndarray
+    r: np.ndarray
+    rp: np.ndarray
+    C: np.ndarray
+    q: np.ndarray
+    u: np.ndarray
+    up: np.ndarray
+    w: np.ndarray
+    e: np.ndarray
+    ep: np.ndarray
+    phi: np.ndarray
+    den: np.ndarray
+
+
+class RobotModel:
+    """Dynamics of the 4-RRR redundant planar parallel robot, eq. (1), (2), (8).
+
+    Parameters
+    ----------
+    drive_axes : (4, 2) array_like [m]
+        Drive axes A_i in the frame.
+    platform_joints : (4, 2) array_like [m]
+        Platform joints c_i in the platform frame.
+    proximal_length, distal_length : float [m]
+        Arm lengths l1 and l2.
+    proximal_mass, proximal_inertia : float [kg], [kg m^2]
+        Mass of each proximal arm and its inertia about its centre of mass
+        (at mid-length).
+    distal_mass, distal_inertia : float [kg], [kg m^2]
+        The same for each distal arm.
+    platform_mass, platform_inertia : float [kg], [kg m^2]
+        Platform mass and inertia about E (its centre of mass).
+    rotor_inertia : float [kg m^2]
+        Rotor and gearbox inertia reflected to each drive axis.
+    torque_limit : float or (4,) array_like [N m]
+        Symmetric torque limit of each drive.
+    gravity : (2,) array_like [m/s^2]
+        In-plane gravity.
+    assembly_mode : (4,) array_like of +1/-1
+        Sign of the elbow angle in the inverse kinematics.
+    """
+
+    dof = 3
+    n_drives = 4
+
+    def __init__(self, drive_axes, platform_joints, proximal_length, distal_length,
+                 proximal_mass, proximal_inertia, distal_mass, distal_inertia,
+                 platform_mass, platform_inertia, rotor_inertia=0.0,
+                 torque_limit=20.0, gravity=(0.0, 0.0), assembly_mode=(1, 1, 1, 1),
+                 drive_names=("drive_1", "drive_2", "drive_3", "drive_4"),
+                 coordinate_names=("x_E", "y_E", "psi"), home_pose=(0.0, 0.0, 0.0),
+                 max_radius=0.10, max_abs_psi=0.20, sampling_period=0.001,
+                 controller_defaults=None, name="robot"):
+        self.A = np.array(drive_axes, dtype=float).reshape(4, 2)
+        self.c = np.array(platform_joints, dtype=float).reshape(4, 2)
+        self.l1 = float(proximal_length)
+        self.l2 = float(distal_length)
+        scalars = dict(proximal_length=self.l1, distal_length=self.l2,
+                       proximal_mass=proximal_mass, distal_mass=distal_mass,
+                       platform_mass=platform_mass, platform_inertia=platform_inertia,
+                       proximal_inertia=proximal_inertia, distal_inertia=distal_inertia)
+        for key, val in scalars.items():
+            if not np.isfinite(val) or val <= 0.0:
+                raise ModelError(f"{key} must be a positive finite number, got {val}")
+        if not np.isfinite(rotor_inertia) or rotor_inertia < 0.0:
+            raise ModelError(f"rotor_inertia must be >= 0, got {rotor_inertia}")
+        self.m_p = float(proximal_mass)
+        self.I_p = float(proximal_inertia)
+        self.m_d = float(distal_mass)
+        self.I_d = float(distal_inertia)
+        self.m_E = float(platform_mass)
+        self.I_E = float(platform_inertia)
+        self.J_r = float(rotor_inertia)
+        self.torque_limit = np.broadcast_to(np.asarray(torque_limit, float), (4,)).copy()
+        if np.any(~np.isfinite(self.torque_limit)) or np.any(self.torque_limit <= 0):
+            raise ModelError(f"torque_limit must be positive, got {self.torque_limit}")
+        self.gravity = _as_vector(gravity, 2, "gravity")
+        self.mode = np.asarray(assembly_mode, dtype=float).reshape(4)
+        if not np.all(np.abs(self.mode) == 1.0):
+            raise ModelError(f"assembly_mode entries must be +1 or -1, got {self.mode}")
+        self.drive_names = tuple(drive_names)
+        self.coordinate_names = tuple(coordinate_names)
+        self.home_pose = _as_vector(home_pose, 3, "home_pose")
+        self.max_radius = float(max_radius)
+        self.max_abs_psi = float(max_abs_psi)
+        self.dt_default = float(sampling_period)
+        self.controller_defaults = dict(controller_defaults or {})
+        self.name = name
+        # Body weights, per leg [P_x, P_y, q, D_x, D_y, phi] and platform [x, y, psi].
+        self.leg_weights = np.array([self.m_p, self.m_p, self.I_p + self.J_r,
+                                     self.m_d, self.m_d, self.I_d])
+        self.platform_weights = np.array([self.m_E, self.m_E, self.I_E])
+        # Inertia of proximal arm plus rotor about the drive axis.
+        self._I_axis = self.m_p * self.l1 ** 2 / 4.0 + self.I_p + self.J_r
+        self._Mplat = np.diag(self.platform_weights)
+        # Weights of the stacked leg Jacobian rows [q (4), D_x (4), D_y (4), phi (4)].
+        self._stack_weights = np.concatenate([
+            np.full(4, self._I_axis), np.full(8, self.m_d), np.full(4, self.I_d)])
+        self._eye3 = np.eye(3)
+        # Per-leg constants of the scalar hot path.
+        self._legs = [(float(self.A[i, 0]), float(self.A[i, 1]), float(self.c[i, 0]),
+                       float(self.c[i, 1]), float(self.mode[i]), i) for i in range(4)]
+        self._gravity_xy = (float(self.gravity[0]), float(self.gravity[1]))
+        self._den_min = self.l1 * self.l2 * _LEG_SINGULAR_SIN
+
+    # ------------------------------------------------------------------ loading
+    @classmethod
+    def from_yaml(cls, path):
+        """Load a robot from a YAML file in the format of ``config/robot.yaml``.
+
+        Raises
+        ------
+        ModelError
+            When the file is missing keys or holds invalid values.
+        """
+        path = Path(path)
+        try:
+            data = yaml.safe_load(path.read_text())
+        except (OSError, yaml.YAMLError) as exc:
+            raise ModelError(f"cannot read robot file {path}: {exc}") from exc
+        if not isinstance(data, dict):
+            raise ModelError(f"robot file {path} must hold a mapping")
+        return cls.from_dict(data, source=str(path))
+
+    @classmethod
+    def from_dict(cls, data, source="<dict>"):
+        """Build a robot from a mapping in the format of ``config/robot.yaml``."""
+        try:
+            geo = data["geometry"]
+            ine = data["inertia"]
+            angles = np.deg2rad(np.asarray(geo["platform_joint_angles_deg"], float))
+            radius = float(geo["platform_joint_radius"])
+            joints = radius * np.stack([np.cos(angles), np.sin(angles)], axis=1)
+            region = data.get("working_region", {})
+            return cls(
+                drive_axes=geo["drive_axes"], platform_joints=joints,
+                proximal_length=geo["proximal_length"], distal_length=geo["distal_length"],
+                proximal_mass=ine["proximal_mass"], proximal_inertia=ine["proximal_inertia"],
+                distal_mass=ine["distal_mass"], distal_inertia=ine["distal_inertia"],
+                platform_mass=ine["platform_mass"], platform_inertia=ine["platform_inertia"],
+                rotor_inertia=ine.get("rotor_inertia", 0.0),
+                torque_limit=data.get("torque_limit", 20.0),
+                gravity=data.get("gravity", [0.0, 0.0]),
+                assembly_mode=geo.get("assembly_mode", [1, 1, 1, 1]),
+                drive_names=data.get("drive_names", ("drive_1", "drive_2", "drive_3", "drive_4")),
+                coordinate_names=data.get("coordinate_names", ("x_E", "y_E", "psi")),
+                home_pose=data.get("home_pose", [0.0, 0.0, 0.0]),
+                max_radius=region.get("max_radius", 0.10),
+                max_abs_psi=region.get("max_abs_psi", 0.20),
+                sampling_period=data.get("sampling_period", 0.001),
+                controller_defaults=data.get("controllers", {}),
+                name=data.get("name", "robot"),
+            )
+        except KeyError as exc:
+            raise ModelError(f"robot description {source} lacks key {exc}") from exc
+        except (TypeError, ValueError) as exc:
+            if isinstance(exc, ModelError):
+                raise
+            raise ModelError(f"robot description {source} is invalid: {exc}") from exc
+
+    @classmethod
+    def default(cls):
+        """Load the reference robot, ``config/robot.yaml`` of the package."""
+        from redpar_ros import config_path
+        return cls.from_yaml(config_path("robot.yaml"))
+
+    def with_payload(self, extra_mass=0.0, extra_inertia=0.0):
+        """Return a copy with extra payload mass [kg] and inertia [kg m^2] at E."""
+        return RobotModel(self.A, self.c, self.l1, self.l2, self.m_p, self.I_p, self.m_d,
+                       self.I_d, self.m_E + extra_mass, self.I_E + extra_inertia, self.J_r,
+                       self.torque_limit, self.gravity, self.mode, self.drive_names,
+                       self.coordinate_names, self.home_pose, self.max_radius,
+                          self.max_abs_psi, self.dt_default, self.controller_defaults,
+                          self.name)
+
+    def with_gravity(self, gravity):
+        """Return a copy with another in-plane gravity vector [m/s^2]."""
+        other = self.with_payload()
+        other.gravity = _as_vector(gravity, 2, "gravity")
+        other._gravity_xy = (float(other.gravity[0]), float(other.gravity[1]))
+        return other
+
+    def in_working_region(self, pose):
+        """True when ``pose`` (3,) lies in the working region."""
+        pose = np.asarray(pose, float)
+        return bool(np.hypot(pose[0], pose[1]) <= self.max_radius + 1e-12
+                    and abs(pose[2]) <= self.max_abs_psi + 1e-12)
+
+    # ------------------------------------------------------------ kinematics
+    def geometry(self, pose, check=True):
+        """Position-level kinematics of all legs at ``pose`` (3,) [m, m, rad].
+
+        Raises
+        ------
+        SingularPoseError
+            When a leg cannot reach the pose or is stretched/folded (singular).
+        """
+        x, y, psi = pose[0], pose[1], pose[2]
+        cs, sn = np.cos(psi), np.sin(psi)
+        c = self.c
+        r = np.empty((4, 2))
+        r[:, 0] = cs * c[:, 0] - sn * c[:, 1]
+        r[:, 1] = sn * c[:, 0] + cs * c[:, 1]
+        rp = np.empty((4, 2))
+        rp[:, 0] = -r[:, 1]
+        rp[:, 1] = r[:, 0]
+        C = r.copy()
+        C[:, 0] += x
+        C[:, 1] += y
+        d = C - self.A
+        D = np.hypot(d[:, 0], d[:, 1])
+        l1, l2 = self.l1, self.l2
+        cosarg = (l1 * l1 + D * D - l2 * l2) / (2.0 * l1 * D)
+        if check and not np.all(np.abs(cosarg) < 1.0):
+            leg = int(np.argmax(np.abs(cosarg))) + 1
+            raise SingularPoseError(
+                f"pose {np.asarray(pose).tolist()} is outside the reachable set: "
+                f"leg {leg} ({self.drive_names[leg - 1]}) would need a distance of "
+                f"{D[leg - 1]:.4f} m between drive axis and platform joint")
+        q = np.arctan2(d[:, 1], d[:, 0]) + self.mode * np.arccos(np.clip(cosarg, -1.0, 1.0))
+        cq, sq = np.cos(q), np.sin(q)
+        u = np.stack([cq, sq], axis=1)
+        up = np.stack([-sq, cq], axis=1)
+        w = C - self.A - l1 * u
+        e = w / l2
+        ep = np.stack([-e[:, 1], e[:, 0]], axis=1)
+        phi = np.arctan2(w[:, 1], w[:, 0])
+        den = l1 * (w[:, 0] * up[:, 0] + w[:, 1] * up[:, 1])
+        if check:
+            sin_rel = den / (l1 * l2)
+            if not np.all(np.abs(sin_rel) > _LEG_SINGULAR_SIN):
+                leg = int(np.argmin(np.abs(sin_rel))) + 1
+                raise SingularPoseError(
+                    f"pose {np.asarray(pose).tolist()} is singular: leg {leg} "
+                    f"({self.drive_names[leg - 1]}) is stretched or folded")
+        return Geometry(np.asarray(pose, float), r, rp, C, q, u, up, w, e, ep, phi, den)
+
+    def drive_angles(self, pose):
+        """Inverse kinematics: drive angles (4,) [rad] at ``pose`` (3,) [m, m, rad].
+
+        Raises
+        ------
+        SingularPoseError
+            For a pose outside the reachable set or a singular one; the message
+            names the pose and the leg.
+        """
+        pose = _as_vector(pose, 3, "pose")
+        geo = self.geometry(pose)
+        Jq = self._drive_jacobian(geo)
+        # Type-2 (platform) singularity: the four legs no longer span the 3 DOF.
+        sv = np.linalg.svd(Jq, compute_uv=False)
+        if sv[-1] < 1e-6 * sv[0]:
+            raise SingularPoseError(
+                f"pose {pose.tolist()} is singular: legs 1-4 cannot control all of "
+                f"x_E, y_E, psi (smallest singular value {sv[-1]:.3g})")
+        return geo.q.copy()
+
+    def _drive_jacobian(self, geo):
+        """dq/dy (4, 3): q_i' = w_i . C_i' / (l1 w_i . up_i)."""
+        w = geo.w
+        J = np.empty((4, 3))
+        J[:, 0] = w[:, 0]
+        J[:, 1] = w[:, 1]
+        J[:, 2] = w[:, 0] * geo.rp[:, 0] + w[:, 1] * geo.rp[:, 1]
+        J /= geo.den[:, None]
+        return J
+
+    def drive_jacobian(self, pose):
+        """The drive Jacobian dq/dy (4, 3) [rad/m, rad/m, rad/rad] at ``pose``."""
+        return self._drive_jacobian(self.geometry(_as_vector(pose, 3, "pose")))
+
+    def drive_velocities(self, pose, velocity):
+        """Drive velocities (4,) [rad/s] for platform velocity (3,) at ``pose``."""
+        return self.drive_jacobian(pose) @ _as_vector(velocity, 3, "velocity")
+
+    def platform_pose(self, drive_angles, guess=None, tol=1e-13, max_iter=30):
+        """Forward kinematics from the four drive angles (4,) [rad].
+
+        A Gauss-Newton least-squares fit of the pose over the redundant
+        measurement: it minimises ``sum_i wrap(q_i(y) - q_meas_i)^2``.
+
+        Parameters
+        ----------
+        drive_angles : (4,) array_like [rad]
+        guess : (3,) array_like, optional
+            Starting pose [m, m, rad]; the home pose by default.
+
+        Returns
+        -------
+        (3,) ndarray [m, m, rad]
+
+        Raises
+        ------
+        ModelError
+            When the fit does not converge, or the residual shows that the
+            angles belong to no pose (inconsistent by more than 1e-3 rad RMS).
+        """
+        qm = _as_vector(drive_angles, 4, "drive_angles")
+        y = self.home_pose.copy() if guess is None else _as_vector(guess, 3, "guess").copy()
+        for _ in range(max_iter):
+            try:
+                geo = self.geometry(y)
+            except SingularPoseError as exc:
+                raise ModelError(
+                    f"forward kinematics of drive angles {qm.tolist()} did not converge: "
+                    f"the iteration left the workspace ({exc})") from exc
+            res = np.remainder(geo.q - qm + np.pi, 2.0 * np.pi) - np.pi
+            J = self._drive_jacobian(geo)
+            step = np.linalg.solve(J.T @ J, J.T @ res)
+            y = y - step
+            if np.max(np.abs(step)) < tol:
+                break
+        else:
+            if np.max(np.abs(step)) > 1e-9:
+                raise ModelError(
+                    f"forward kinematics of drive angles {qm.tolist()} did not converge "
+                    f"in {max_iter} iterations")
+        rms = np.sqrt(np.mean(res ** 2))
+        if rms > 1e-3:
+            raise ModelError(
+                f"drive angles {qm.tolist()} are inconsistent: no pose matches them "
+                f"(RMS residual {rms:.3g} rad)")
+        return y
+
+    def platform_velocity(self, pose, drive_velocities):
+        """Least-squares platform velocity (3,) from drive velocities (4,) [rad/s]."""
+        J = self.drive_jacobian(pose)
+        qd = _as_vector(drive_velocities, 4, "drive_velocities")
+        return np.linalg.solve(J.T @ J, J.T @ qd)
+
+    # ------------------------------------------------------ body derivatives
+    def _vel(self, geo, V):
+        """Velocity-level kinematics for a batch of platform velocities V (n, 3).
+
+        Returns the batch (n, 4, 6) of leg body velocities
+        [P_x, P_y, q, D_x, D_y, phi] and the intermediates needed by the
+        higher derivatives.
+        """
+        Cd = V[:, None, :2] + V[:, None, 2:3] * geo.rp[None]
+        qd = np.einsum("nlk,lk->nl", Cd, geo.w) / geo.den
+        wd = Cd - self.l1 * geo.up[None] * qd[..., None]
+        phid = np.einsum("nlk,lk->nl", wd, geo.ep) / self.l2
+        return Cd, qd, wd, phid
+
+    def _acc(self, geo, V, Acc, vel):
+        """Acceleration-level kinematics for velocity and acceleration batches."""
+        Cd, qd, wd, phid = vel
+        psid = V[:, 2][:, None, None]
+        Cdd = (Acc[:, None, :2] + Acc[:, None, 2:3] * geo.rp[None]
+               - psid ** 2 * geo.r[None])
+        l1 = self.l1
+        qd2 = (qd ** 2)[..., None]
+        num = (np.einsum("nlk,lk->nl", Cdd + l1 * geo.u[None] * qd2, geo.w)
+               + np.einsum("nlk,nlk->nl", wd, wd))
+        qdd = num / geo.den
+        Bdd = l1 * (geo.up[None] * qdd[..., None] - geo.u[None] * qd2)
+        wdd = Cdd - Bdd
+        phidd = np.einsum("nlk,lk->nl", wdd, geo.ep) / self.l2
+        return Cdd, qdd, Bdd, wdd, phidd
+
+    def _jerk(self, geo, V, Acc, vel, acc):
+        """Jerk-level kinematics with zero platform jerk (y''' = 0)."""
+        Cd, qd, wd, phid = vel
+        Cdd, qdd, Bdd, wdd, phidd = acc
+        psid = V[:, 2][:, None, None]
+        psidd = Acc[:, 2][:, None, None]
+        Cddd = -3.0 * psid * psidd * geo.r[None] - psid ** 3 * geo.rp[None]
+        l1 = self.l1
+        qdv, qddv = qd[..., None], qdd[..., None]
+        extra = l1 * (3.0 * geo.u[None] * qdv * qddv + geo.up[None] * qdv ** 3)
+        num = (np.einsum("nlk,lk->nl", Cddd + extra, geo.w)
+               + 3.0 * np.einsum("nlk,nlk->nl", wd, wdd))
+        qddd = num / geo.den
+        Bddd = l1 * (geo.up[None] * qddd[..., None]
+                     - 3.0 * geo.u[None] * qdv * qddv - geo.up[None] * qdv ** 3)
+        wddd = Cddd - Bddd
+        phiddd = np.einsum("nlk,lk->nl", wddd, geo.ep) / self.l2 + phid ** 3
+        return Cddd, qddd, Bddd, phiddd
+
+    @staticmethod
+    def _leg_bodies(qx, Bx, Cx, phix):
+        """Stack leg body derivatives (n, 4, 6): [P, q, D, phi] from B, C, q, phi."""
+        n = qx.shape[0]
+        out = np.empty((n, 4, 6))
+        out[..., 0:2] = 0.5 * Bx           # proximal CoM P = A + B_rel / 2
+        out[..., 2] = qx
+        out[..., 3:5] = 0.5 * (Bx + Cx)    # distal CoM D = (B + C) / 2
+        out[..., 5] = phix
+        return out
+
+    def _body_derivatives(self, geo, V, Acc=None, order=2):
+        """Body-coordinate derivatives for batches of (ydot, yddot), y''' = 0.
+
+        Returns a list [sdot, sddot(, sdddot)] of leg arrays (n, 4, 6); the
+        platform part is (ydot, yddot, 0) and is added by the caller.
+        """
+        n = V.shape[0]
+        if Acc is None:
+            Acc = np.zeros((n, 3))
+        vel = self._vel(geo, V)
+        Cd, qd, wd, phid = vel
+        Bd = self.l1 * geo.up[None] * qd[..., None]
+        out = [self._leg_bodies(qd, Bd, Cd, phid)]
+        if order >= 2:
+            acc = self._acc(geo, V, Acc, vel)
+            Cdd, qdd, Bdd, wdd, phidd = acc
+            out.append(self._leg_bodies(qdd, Bdd, Cdd, phidd))
+        if order >= 3:
+            Cddd, qddd, Bddd, phiddd = self._jerk(geo, V, Acc, vel, acc)
+            out.append(self._leg_bodies(qddd, Bddd, Cddd, phiddd))
+        return out
+
+    # ------------------------------------------------- the paper's pieces
+    def s(self, pose):
+        """Coordinates of all bodies s(y) (27,) from inverse kinematics.
+
+        Per leg i: [P_x, P_y, q_i, D_x, D_y, phi_i] [m, m, rad, m, m, rad],
+        then the platform [x_E, y_E, psi].
+        """
+        pose = _as_vector(pose, 3, "pose")
+        geo = self.geometry(pose)
+        B = self.A + self.l1 * geo.u
+        legs = np.empty((4, 6))
+        legs[:, 0:2] = 0.5 * (self.A + B)
+        legs[:, 2] = geo.q
+        legs[:, 3:5] = 0.5 * (B + geo.C)
+        legs[:, 5] = geo.phi
+        return np.concatenate([legs.ravel(), pose])
+
+    def R(self, pose):
+        """R = ds/dy (27, 3) at ``pose``."""
+        geo = self.geometry(_as_vector(pose, 3, "pose"))
+        (sd,) = self._body_derivatives(geo, self._eye3, order=1)
+        return np.vstack([sd.reshape(3, 24).T, self._eye3])
+
+    def Rdot_ydot(self, pose, velocity):
+        """The convective acceleration Rdot ydot (27,) [m/s^2, rad/s^2]."""
+        geo = self.geometry(_as_vector(pose, 3, "pose"))
+        V = _as_vector(velocity, 3, "velocity")[None]
+        _, sdd = self._body_derivatives(geo, V, order=2)
+        return np.concatenate([sdd[0].ravel(), np.zeros(3)])
+
+    @property
+    def M(self):
+        """Diagonal mass matrix (27, 27) [kg, kg m^2] of the body coordinates s."""
+        return np.diag(np.concatenate([np.tile(self.leg_weights, 4), self.platform_weights]))
+
+    @property
+    def T(self):
+        """Input map (27, 4): drive torque i acts on the drive angle q_i."""
+        T = np.zeros((27, 4))
+        for i in range(4):
+            T[6 * i + 2, i] = 1.0
+        return T
+
+    @property
+    def g(self):
+        """Gravity forces on the body coordinates (27,) [N, N m]."""
+        gx, gy = self.gravity
+        legs = np.tile([self.m_p * gx, self.m_p * gy, 0.0, self.m_d * gx, self.m_d * gy, 0.0], 4)
+        return np.concatenate([legs, [self.m_E * gx, self.m_E * gy, 0.0]])
+
+
+    # ------------------------------------------------------------ hot path
+    def _fast_terms(self, pose, velocity):
+        """Scalar hot path of eq. (1): Jq, mass matrix, convective and gravity terms.
+
+        Written leg by leg on Python floats: with arrays of only four legs,
+        numpy's per-call overhead (about 0.4 us a call) costs more than the
+        arithmetic, so this path is about five times faster than the batched
+        numpy formulation (:meth:`_terms`), against which the tests check it.
+
+        Parameters
+        ----------
+        pose, velocity : sequences of 3 floats [m, m, rad], [m/s, m/s, rad/s]
+
+        Returns
+        -------
+        Jq : list of 4 tuples (3 floats) -- rows of dq/dy
+        Mv : tuple (m00, m01, m02, m11, m12, m22) of the mass matrix R^T M R
+        h : list of 3 floats -- R^T M Rdot ydot
+        G : list of 3 floats -- R^T g
+        """
+        x, y, psi = pose[0], pose[1], pose[2]
+        xd, yd, psid = velocity[0], velocity[1], velocity[2]
+        cs, sn = cos(psi), sin(psi)
+        l1, l2 = self.l1, self.l2
+        l1sq_m_l2sq = l1 * l1 - l2 * l2
+        Ia, md, Id = self._I_axis, self.m_d, self.I_d
+        gx, gy = self._gravity_xy
+        grav = gx != 0.0 or gy != 0.0
+        half_l1_mp = 0.5 * l1 * self.m_p
+        p2 = psid * psid
+        m00 = self.m_E; m11 = self.m_E; m22 = self.I_E
+        m01 = m02 = m12 = 0.0
+        h0 = h1 = h2 = 0.0
+        G0 = self.m_E * gx; G1 = self.m_E * gy; G2 = 0.0
+        Jq = []
+        for (Ax, Ay, cx, cy, mode, leg) in self._legs:
+            rx = cs * cx - sn * cy
+            ry = sn * cx + cs * cy
+            dx = x + rx - Ax
+            dy = y + ry - Ay
+            D = sqrt(dx * dx + dy * dy)
+            ca = (l1sq_m_l2sq + D * D) / (2.0 * l1 * D)
+            if not -1.0 < ca < 1.0:
+                self.geometry(np.array([x, y, psi], float))  # raises the named error
+            q = atan2(dy, dx) + mode * acos(ca)
+            cq, sq = cos(q), sin(q)
+            wx = dx - l1 * cq
+            wy = dy - l1 * sq
+            den = l1 * (wy * cq - wx * sq)
+            if abs(den) <= self._den_min:
+                self.geometry(np.array([x, y, psi], float))
+            # rp = (-ry, rx)
+            j0 = wx / den
+            j1 = wy / den
+            j2 = (wy * rx - wx * ry) / den
+            Jq.append((j0, j1, j2))
+            epx = -wy / l2
+            epy = wx / l2
+            epup = -epx * sq + epy * cq
+            k = l1 * epup
+            f0 = (epx - k * j0) / l2
+            f1 = (epy - k * j1) / l2
+            f2 = (epy * rx - epx * ry - k * j2) / l2
+            a = -0.5 * l1 * sq
+            b = 0.5 * l1 * cq
+            dx0 = a * j0 + 0.5
+            dx1 = a * j1
+            dx2 = a * j2 - 0.5 * ry
+            dy0 = b * j0
+            dy1 = b * j1 + 0.5
+            dy2 = b * j2 + 0.5 * rx
+            m00 += Ia * j0 * j0 + md * (dx0 * dx0 + dy0 * dy0) + Id * f0 * f0
+            m01 += Ia * j0 * j1 + md * (dx0 * dx1 + dy0 * dy1) + Id * f0 * f1
+            m02 += Ia * j0 * j2 + md * (dx0 * dx2 + dy0 * dy2) + Id * f0 * f2
+            m11 += Ia * j1 * j1 + md * (dx1 * dx1 + dy1 * dy1) + Id * f1 * f1
+            m12 += Ia * j1 * j2 + md * (dx1 * dx2 + dy1 * dy2) + Id * f1 * f2
+            m22 += Ia * j2 * j2 + md * (dx2 * dx2 + dy2 * dy2) + Id * f2 * f2
+            # Convective accelerations (yddot = 0).
+            qd = j0 * xd + j1 * yd + j2 * psid
+            q2 = qd * qd
+            wdx = xd - psid * ry + l1 * sq * qd
+            wdy = yd + psid * rx - l1 * cq * qd
+            Cddx = -p2 * rx
+            Cddy = -p2 * ry
+            qdd = (wx * (Cddx + l1 * cq * q2) + wy * (Cddy + l1 * sq * q2)
+                   + wdx * wdx + wdy * wdy) / den
+            Bddx = l1 * (-sq * qdd - cq * q2)
+            Bddy = l1 * (cq * qdd - sq * q2)
+            phidd = (epx * (Cddx - Bddx) + epy * (Cddy - Bddy)) / l2
+            Ddx = 0.5 * md * (Bddx + Cddx)
+            Ddy = 0.5 * md * (Bddy + Cddy)
+            Iq = Ia * qdd
+            Ip = Id * phidd
+            h0 += Iq * j0 + Ddx * dx0 + Ddy * dy0 + Ip * f0
+            h1 += Iq * j1 + Ddx * dx1 + Ddy * dy1 + Ip * f1
+            h2 += Iq * j2 + Ddx * dx2 + Ddy * dy2 + Ip * f2
+            if grav:
+                gq = half_l1_mp * (-sq * gx + cq * gy)
+                G0 += gq * j0 + md * (dx0 * gx + dy0 * gy)
+                G1 += gq * j1 + md * (dx1 * gx + dy1 * gy)
+                G2 += gq * j2 + md * (dx2 * gx + dy2 * gy)
+        return Jq, (m00, m01, m02, m11, m12, m22), (h0, h1, h2), (G0, G1, G2)
+
+    def _fast_accel(self, pose, velocity, torque):
+        """Forward dynamics on floats: yddot as a tuple of 3 floats."""
+        Jq, Mv, h, G = self._fast_terms(pose, velocity)
+        u0, u1, u2, u3 = torque[0], torque[1], torque[2], torque[3]
+        a, b, c = Jq[0], Jq[1], Jq[2]
+        d = Jq[3]
+        r0 = a[0] * u0 + b[0] * u1 + c[0] * u2 + d[0] * u3 + G[0] - h[0]
+        r1 = a[1] * u0 + b[1] * u1 + c[1] * u2 + d[1] * u3 + G[1] - h[1]
+        r2 = a[2] * u0 + b[2] * u1 + c[2] * u2 + d[2] * u3 + G[2] - h[2]
+        return _solve_sym3(Mv, r0, r1, r2)
+
+    # --------------------------------------------------------- dynamics core
+    def _terms(self, pose, velocity):
+        """Jq (4,3), mass matrix (3,3), R^T M Rdot ydot (3,), R^T g (3,).
+
+        The hot path of the dynamics: leg Jacobians and the convective terms
+        written out on (4,) arrays without batching.
+        """
+        geo = self.geometry(pose)
+        l1, l2 = self.l1, self.l2
+        w, rp, r, up, u, ep = geo.w, geo.rp, geo.r, geo.up, geo.u, geo.ep
+        den = geo.den
+        # dC/dy = [[1, 0, rp_x], [0, 1, rp_y]]; dq/dy; dphi/dy.
+        Jq = np.empty((4, 3))
+        Jq[:, 0] = w[:, 0]
+        Jq[:, 1] = w[:, 1]
+        Jq[:, 2] = w[:, 0] * rp[:, 0] + w[:, 1] * rp[:, 1]
+        Jq /= den[:, None]
+        epup = ep[:, 0] * up[:, 0] + ep[:, 1] * up[:, 1]
+        Jphi = np.empty((4, 3))
+        Jphi[:, 0] = ep[:, 0]
+        Jphi[:, 1] = ep[:, 1]
+        Jphi[:, 2] = ep[:, 0] * rp[:, 0] + ep[:, 1] * rp[:, 1]
+        Jphi -= l1 * epup[:, None] * Jq
+        Jphi /= l2
+        # Distal CoM D = (B + C)/2: dD/dy = (l1 up Jq + dC/dy) / 2, per component.
+        JDx = 0.5 * l1 * up[:, 0:1] * Jq
+        JDx[:, 0] += 0.5
+        JDx[:, 2] += 0.5 * rp[:, 0]
+        JDy = 0.5 * l1 * up[:, 1:2] * Jq
+        JDy[:, 1] += 0.5
+        JDy[:, 2] += 0.5 * rp[:, 1]
+        # Weighted stack: mass matrix = W^T W + platform.
+        W = np.concatenate([Jq, JDx, JDy, Jphi])  # (16, 3)
+        wts = self._stack_weights
+        Mbar = (W.T * wts) @ W + self._Mplat
+        # Convective accelerations with yddot = 0.
+        xd, yd, psid = velocity[0], velocity[1], velocity[2]
+        Cdx = xd + psid * rp[:, 0]
+        Cdy = yd + psid * rp[:, 1]
+        qd = Jq @ velocity
+        wdx = Cdx - l1 * up[:, 0] * qd
+        wdy = Cdy - l1 * up[:, 1] * qd
+        p2 = psid * psid
+        q2 = qd * qd
+        Cddx = -p2 * r[:, 0]
+        Cddy = -p2 * r[:, 1]
+        qdd = (w[:, 0] * (Cddx + l1 * u[:, 0] * q2) + w[:, 1] * (Cddy + l1 * u[:, 1] * q2)
+               + wdx * wdx + wdy * wdy) / den
+        Bddx = l1 * (up[:, 0] * qdd - u[:, 0] * q2)
+        Bddy = l1 * (up[:, 1] * qdd - u[:, 1] * q2)
+        phidd = (ep[:, 0] * (Cddx - Bddx) + ep[:, 1] * (Cddy - Bddy)) / l2
+        Ddd_x = 0.5 * (Bddx + Cddx)
+        Ddd_y = 0.5 * (Bddy + Cddy)
+        acc = np.concatenate([qdd, Ddd_x, Ddd_y, phidd])  # matches W's rows
+        h = W.T @ (wts * acc)
+        # Gravity, R^T g: proximal CoM moves with (l1/2) up qdot, distal with dD/dy.
+        gx, gy = self.gravity
+        if gx != 0.0 or gy != 0.0:
+            upg = up[:, 0] * gx + up[:, 1] * gy
+            G = (0.5 * l1 * self.m_p * upg) @ Jq + self.m_d * (gx * JDx.sum(0) + gy * JDy.sum(0))
+            G[0] += self.m_E * gx
+            G[1] += self.m_E * gy
+        else:
+            G = np.zeros(3)
+        return Jq, Mbar, h, G
+
+    def mass_matrix(self, pose):
+        """The mass matrix R^T M R (3, 3) [kg, kg m, kg m^2] at ``pose``."""
+        return self._terms(_as_vector(pose, 3, "pose"), np.zeros(3))[1]
+
+    def input_matrix(self, pose):
+        """The input matrix R^T T = (dq/dy)^T (3, 4) at ``pose``."""
+        return self.drive_jacobian(pose).T
+
+    def forward_dynamics(self, pose, velocity, torque):
+        """Platform acceleration (3,) [m/s^2, m/s^2, rad/s^2], eq. (1) solved.
+
+        Parameters
+        ----------
+        pose : (3,) [m, m, rad]; velocity : (3,) [m/s, m/s, rad/s];
+        torque : (4,) [N m] drive torques.
+        """
+        return np.array(self._fast_accel(pose, velocity, torque))
+
+    def inverse_dynamics(self, pose, velocity, acceleration):
+        """Minimum-norm drive torques (4,) [N m] that give ``acceleration`` (3,).
+
+        Solves the rank-deficient R^T T u = R^T M R yddot + R^T M Rdot ydot - R^T g
+        by orthogonal-triangular decomposition (minimum norm, Lawson & Hanson).
+        """
+        Jq, Mv, h, G = self._fast_terms(pose, velocity)
+        a0, a1, a2 = acceleration[0], acceleration[1], acceleration[2]
+        m00, m01, m02, m11, m12, m22 = Mv
+        rhs = np.array([m00 * a0 + m01 * a1 + m02 * a2 + h[0] - G[0],
+                        m01 * a0 + m11 * a1 + m12 * a2 + h[1] - G[1],
+                        m02 * a0 + m12 * a1 + m22 * a2 + h[2] - G[2]])
+        return min_norm_solve(np.array(Jq).T, rhs)
+
+    def null_space(self, pose):
+        """Unit torque vector (4,) in the null space of R^T T (moves nothing).
+
+        The sign is fixed so that its largest-magnitude entry is positive.
+        """
+        n = null_vector(self.drive_jacobian(pose).T)
+        return n
+
+    def B(self, pose):
+        """B(y) = (R^T M R)^{-1} R^T T (3, 4), eq. (8)."""
+        Jq, Mbar, _, _ = self._terms(_as_vector(pose, 3, "pose"), np.zeros(3))
+        return np.linalg.solve(Mbar, Jq.T)
+
+    def f(self, pose, velocity):
+        """f(y, ydot) = (R^T M R)^{-1} (R^T g - R^T M Rdot ydot) (3,), eq. (8)."""
+        Jq, Mbar, h, G = self._terms(_as_vector(pose, 3, "pose"),
+                                     _as_vector(velocity, 3, "velocity"))
+        return np.linalg.solve(Mbar, G - h)
+
+    def f_X(self, X):
+        """f(X) (6,) of eq. (2): (ydot, f(y, ydot))."""
+        X = _as_vector(X, 6, "X")
+        return np.concatenate([X[3:], self.f(X[:3], X[3:])])
+
+    def g_X(self, X):
+        """g(X) (6, 4) of eq. (2): (0, B(y))."""
+        X = _as_vector(X, 6, "X")
+        return np.vstack([np.zeros((3, 4)), self.B(X[:3])])
+
+    def linearize(self, X, u):
+        """Analytic linearisation of eq. (2) at the state X (6,) and input u (4,).
+
+        Returns
+        -------
+        A_c : (6, 6) ndarray
+            d(f(X) + g(X) u)/dX.
+        B_c : (6, 4) ndarray
+            g(X).
+        xdot : (6,) ndarray
+            f(X) + g(X) u, so that
+            ``Xdot ~= xdot + A_c (X' - X) + B_c (u' - u)``.
+
+        Notes
+        -----
+        With a = yddot, F_s = T u + g - M (R a + Rdot ydot) the residual body
+        forces (R^T F_s = 0), and H, T3 the second and third derivative forms of
+        s(y):
+
+        * (R^T M R) da/dy_k = (dR/dy_k)^T F_s - R^T M (T3(e_k, ydot, ydot) + H(e_k, a)),
+        * (R^T M R) da/dydot_j = -2 R^T M H(ydot, e_j).
+
+        H and T3 come from the acceleration and jerk kinematics by the exact
+        polarisation identities H(a, b) = (Q(a+b) - Q(a-b))/4 and
+        T3(a, b, b) = (P(b+a) - P(b-a) - 2 P(a))/6, Q(v) and P(v) being s'' and
+        s''' along y(t) with y' = v, y'' = y''' = 0.
+        """
+        X = _as_vector(X, 6, "X")
+        u = _as_vector(u, 4, "u")
+        y, yd = X[:3], X[3:]
+        geo = self.geometry(y)
+        Jq, Mbar, h, G = self._terms(y, yd)
+        rhs = Jq.T @ u + G - h
+        a = np.linalg.solve(Mbar, rhs)
+        E = self._eye3
+        # Batch of velocity directions for the polarisation identities.
+        pairs_kj = [(0, 1), (0, 2), (1, 2)]
+        V_q = np.concatenate([
+            E,                                     # 0:3   R columns, Q(e_k)
+            yd + E, yd - E,                        # 3:9   Q(yd +- e_j)
+            np.array([E[k] + E[j] for k, j in pairs_kj]),   # 9:12
+            np.array([E[k] - E[j] for k, j in pairs_kj]),   # 12:15
+            E + a, E - a,                          # 15:21 Q(e_k +- a)
+        ])
+        sd, sdd, sddd = self._body_derivatives(geo, V_q, order=3)
+        # Third-order forms P(v) for v = yd +- e_k; P(e_k) is in the batch above.
+        V_p = np.concatenate([yd + E, yd - E])
+        _, _, sddd_p = self._body_derivatives(geo, V_p, order=3)
+        lw = self.leg_weights
+        Rl = sd[0:3]                              # (3, 4, 6) leg part of R columns
+        # H(e_k, e_j) leg parts (3, 3, 4, 6).
+        H = np.empty((3, 3, 4, 6))
+        for k in range(3):
+            H[k, k] = sdd[k]
+        for idx, (k, j) in enumerate(pairs_kj):
+            H[k, j] = H[j, k] = 0.25 * (sdd[9 + idx] - sdd[12 + idx])
+        dQ_dyd = 0.5 * (sdd[3:6] - sdd[6:9])      # (3, 4, 6): 2 H(yd, e_j)
+        H_ea = 0.25 * (sdd[15:18] - sdd[18:21])   # (3, 4, 6): H(e_k, a)
+        T3 = (sddd_p[0:3] - sddd_p[3:6] - 2.0 * sddd[0:3]) / 6.0
+        # Residual body forces on the legs, F_s = T u + g - M sdd (platform: separate).
+        acc_batch = self._body_derivatives(geo, yd[None], a[None], order=2)[1][0]
+        gx, gy = self.gravity
+        F = -lw * acc_batch
+        F[:, 2] += u
+        F[:, 0] += self.m_p * gx
+        F[:, 1] += self.m_p * gy
+        F[:, 3] += self.m_d * gx
+        F[:, 4] += self.m_d * gy
+        # Platform body: s_E = y is linear in y, so its H and T3 vanish.
+        term_dR = np.einsum("kjlc,lc->kj", H, F)            # (dR/dy_k)^T F_s, row k
+        RtM = lambda Z: np.einsum("jlc,c,klc->kj", Rl, lw, Z)  # noqa: E731
+        dM_y = term_dR - RtM(T3 + H_ea)                     # row k: Mbar da/dy_k
+        dM_yd = -RtM(dQ_dyd)                                 # row j: Mbar da/dyd_j
+        da_dy = np.linalg.solve(Mbar, dM_y.T)
+        da_dyd = np.linalg.solve(Mbar, dM_yd.T)
+        A_c = np.zeros((6, 6))
+        A_c[0:3, 3:6] = E
+        A_c[3:6, 0:3] = da_dy
+        A_c[3:6, 3:6] = da_dyd
+        B_c = np.zeros((6, 4))
+        B_c[3:6] = np.linalg.solve(Mbar, Jq.T)
+        xdot = np.concatenate([yd, a])
+        return A_c, B_c, xdot
+
+    def df_dX(self, X):
+        """Analytic Jacobian of f(X) (6, 6) of eq. (2) with respect to X."""
+        return self.linearize(X, np.zeros(4))[0]
+
+    def dgu_dX(self, X, u):
+        """Analytic Jacobian of g(X) u (6, 6) with respect to X, for torques u (4,)."""
+        return self.linearize(X, u)[0] - self.df_dX(X)
+
+    def kinetic_energy(self, pose, velocity):
+        """Kinetic energy [J] of all bodies, 1/2 ydot^T R^T M R ydot."""
+        v = _as_vector(velocity, 3, "velocity")
+        return 0.5 * v @ self.mass_matrix(pose) @ v
+
+    def potential_energy(self, pose):
+        """Gravitational potential energy [J], -g . sum(m_i * r_i) (zero at origin)."""
+        s = self.s(pose)
+        legs = s[:24].reshape(4, 6)
+        mr = (self.m_p * legs[:, 0:2].sum(0) + self.m_d * legs[:, 3:5].sum(0)
+              + self.m_E * s[24:26])
+        return -float(self.gravity @ mr)
+
+
+def min_norm_solve(Bm, b):
+    """Minimum-norm solution u (n,) of the underdetermined B u = b, B (m, n), m < n.
+
+    Orthogonal-triangular decomposition (Lawson & Hanson, ch. 13): B^T = Q R,
+    so B = R^T Q^T, u = Q z with R^T z = b. Raises ModelError when B is rank
+    deficient.
+    """
+    Q, Rt = np.linalg.qr(Bm.T)
+    diag = np.abs(np.diag(Rt))
+    if diag.min() <= 1e-12 * max(diag.max(), 1e-300):
+        raise ModelError("the input matrix is rank deficient: the pose is singular")
+    z = _solve_lower(Rt.T, b)
+    return Q @ z
+
+
+def _solve_lower(L, b):
+    """Forward substitution for a small lower-triangular L (m, m)."""
+    m = L.shape[0]
+    z = np.empty(m)
+    for i in range(m):
+        z[i] = (b[i] - L[i, :i] @ z[:i]) / L[i, i]
+    return z
+
+
+def null_vector(Bm):
+    """Unit vector (n,) spanning the null space of a full-rank B (n-1, n).
+
+    Taken from the complete QR decomposition of B^T (its last column of Q);
+    the sign makes the largest-magnitude entry positive.
+    """
+    Q, _ = np.linalg.qr(Bm.T, mode="complete")
+    n = Q[:, -1]
+    if n[np.argmax(np.abs(n))] < 0:
+        n = -n
+    return n
+
+
+def _solve_sym3(Mv, r0, r1, r2):
+    """Solve the symmetric positive definite 3x3 system M x = r by Cholesky.
+
+    ``Mv`` = (m00, m01, m02, m11, m12, m22); returns a tuple of 3 floats.
+    """
+    m00, m01, m02, m11, m12, m22 = Mv
+    L00 = sqrt(m00)
+    L10 = m01 / L00
+    L20 = m02 / L00
+    L11 = sqrt(m11 - L10 * L10)
+    L21 = (m12 - L20 * L10) / L11
+    L22 = sqrt(m22 - L20 * L20 - L21 * L21)
+    z0 = r0 / L00
+    z1 = (r1 - L10 * z0) / L11
+    z2 = (r2 - L20 * z0 - L21 * z1) / L22
+    x2 = z2 / L22
+    x1 = (z1 - L21 * x2) / L11
+    x0 = (z0 - L10 * x1 - L20 * x2) / L00
+    return (x0, x1, x2)
