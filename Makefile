@@ -1,0 +1,86 @@
+# redpar_ros developer commands.  `make test` and `make demo` are all you need:
+# both create the virtual environment .venv first (pinned dependencies from
+# requirements.txt, plus this package installed in editable mode).
+
+SHELL := /bin/bash
+.DEFAULT_GOAL := help
+
+PYTHON ?= python3
+VENV ?= .venv
+VPY := $(VENV)/bin/python
+STAMP := $(VENV)/.stamp
+
+# Build tools of the venv, pinned like everything else.  setuptools and wheel
+# are needed by colcon's ament_python build and by the editable install
+# (Python 3.12's venv ships no setuptools; setuptools < 70.1 needs wheel for
+# editable wheels).  68.1.2 / 0.42.0 are the versions of Ubuntu 24.04, the
+# platform of ROS 2 Jazzy.
+PIP_VERSION ?= 25.3
+SETUPTOOLS_VERSION ?= 68.1.2
+WHEEL_VERSION ?= 0.42.0
+
+# Environment of every target (and of the commands they run).
+# The ROS message packages live in .venv/share; ament_index finds them there.
+export AMENT_PREFIX_PATH := $(CURDIR)/$(VENV)
+# Keep DDS discovery on this machine.
+export ROS_AUTOMATIC_DISCOVERY_RANGE := LOCALHOST
+# Deterministic hashing (set iteration order) for reproducible runs.
+export PYTHONHASHSEED := 0
+
+.PHONY: help venv test demo bench clean distclean
+
+help:
+	@echo "make test       create .venv if needed, run the test suite"
+	@echo "make demo       create .venv if needed, run a short simulation (output in out/demo)"
+	@echo "make bench      run the benchmarks (redpar-bench)"
+	@echo "make venv       create/update .venv (pinned requirements + editable install)"
+	@echo "make clean      remove build, install, log, out and caches (keeps .venv)"
+	@echo "make distclean  clean, and remove .venv too"
+
+venv: $(STAMP)
+
+# Re-run only when the requirements or the package metadata change.
+# The last step is an editable install of this package: it puts the console
+# scripts (redpar-sim, controller, ...) into $(VENV)/bin.  It is a PEP 660
+# editable wheel, which ignores setup.cfg's [develop]/[install] script dirs
+# (those are for colcon); --no-build-isolation builds it with the pinned
+# setuptools instead of downloading the latest one.
+$(STAMP): requirements.txt setup.py setup.cfg
+	@if [ ! -x "$(VPY)" ]; then \
+	  if ! command -v "$(PYTHON)" >/dev/null 2>&1; then \
+	    echo "error: '$(PYTHON)' not found; install Python 3.10-3.12 or run 'make PYTHON=/path/to/python3.x ...'" >&2; \
+	    exit 1; \
+	  fi; \
+	  if ! "$(PYTHON)" -c 'import sys; sys.exit(0 if (3, 10) <= sys.version_info[:2] <= (3, 12) else 1)'; then \
+	    echo "error: redpar_ros needs Python 3.10-3.12 (the ROS 2 Jazzy wheels), but '$(PYTHON)' is" \
+	      "$$("$(PYTHON)" -c 'import platform; print(platform.python_version())')." >&2; \
+	    echo "       Run 'make PYTHON=python3.12 ...' (or 3.10/3.11)." >&2; \
+	    exit 1; \
+	  fi; \
+	  echo "Creating $(VENV) with $$("$(PYTHON)" -c 'import sys; print(sys.executable)')"; \
+	  "$(PYTHON)" -m venv "$(VENV)"; \
+	fi
+	@"$(VPY)" -c 'import sys; sys.exit(0 if (3, 10) <= sys.version_info[:2] <= (3, 12) else 1)' || { \
+	  echo "error: $(VENV) uses Python $$("$(VPY)" -c 'import platform; print(platform.python_version())');" \
+	    "redpar_ros needs 3.10-3.12. Remove it ('make distclean') and retry." >&2; exit 1; }
+	"$(VPY)" -m pip install --upgrade "pip==$(PIP_VERSION)" "setuptools==$(SETUPTOOLS_VERSION)" "wheel==$(WHEEL_VERSION)"
+	"$(VPY)" -m pip install -r requirements.txt
+	"$(VPY)" -m pip install --no-deps --no-build-isolation -e .
+	@touch "$@"
+
+test: $(STAMP)
+	"$(VPY)" -m pytest -q test
+
+demo: $(STAMP)
+	"$(VENV)/bin/redpar-sim" --strategy idc --out out/demo
+	@echo "Demo output written to $(CURDIR)/out/demo"
+
+bench: $(STAMP)
+	"$(VENV)/bin/redpar-bench"
+
+clean:
+	rm -rf build install log out .pytest_cache *.egg-info
+	find . -path ./$(VENV) -prune -o -name __pycache__ -type d -prune -exec rm -rf {} +
+
+distclean: clean
+	rm -rf "$(VENV)"
