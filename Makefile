@@ -10,6 +10,14 @@ VENV ?= .venv
 VPY := $(VENV)/bin/python
 STAMP := $(VENV)/.stamp
 
+# Supported interpreters: Python 3.11 and 3.12.  3.10 is excluded by the pins
+# of requirements.txt (numpy==2.4.6 requires Python >= 3.11); 3.13+ is newer
+# than ROS 2 Jazzy targets (Python 3.12 of Ubuntu 24.04).
+PY_MINOR_MIN := 11
+PY_MINOR_MAX := 12
+PY_CHECK := import sys; sys.exit(0 if sys.version_info[0] == 3 and $(PY_MINOR_MIN) <= sys.version_info[1] <= $(PY_MINOR_MAX) else 1)
+PY_RANGE := 3.$(PY_MINOR_MIN)-3.$(PY_MINOR_MAX)
+
 # Build tools of the venv, pinned like everything else.  setuptools and wheel
 # are needed by colcon's ament_python build and by the editable install
 # (Python 3.12's venv ships no setuptools; setuptools < 70.1 needs wheel for
@@ -48,21 +56,21 @@ venv: $(STAMP)
 $(STAMP): requirements.txt setup.py setup.cfg
 	@if [ ! -x "$(VPY)" ]; then \
 	  if ! command -v "$(PYTHON)" >/dev/null 2>&1; then \
-	    echo "error: '$(PYTHON)' not found; install Python 3.10-3.12 or run 'make PYTHON=/path/to/python3.x ...'" >&2; \
+	    echo "error: '$(PYTHON)' not found; install Python $(PY_RANGE) or run 'make PYTHON=/path/to/python3.x ...'" >&2; \
 	    exit 1; \
 	  fi; \
-	  if ! "$(PYTHON)" -c 'import sys; sys.exit(0 if (3, 10) <= sys.version_info[:2] <= (3, 12) else 1)'; then \
-	    echo "error: redpar_ros needs Python 3.10-3.12 (the ROS 2 Jazzy wheels), but '$(PYTHON)' is" \
+	  if ! "$(PYTHON)" -c '$(PY_CHECK)'; then \
+	    echo "error: redpar_ros needs Python $(PY_RANGE) (pinned ROS 2 Jazzy wheels and numpy), but '$(PYTHON)' is" \
 	      "$$("$(PYTHON)" -c 'import platform; print(platform.python_version())')." >&2; \
-	    echo "       Run 'make PYTHON=python3.12 ...' (or 3.10/3.11)." >&2; \
+	    echo "       Run 'make PYTHON=python3.12 ...' (or python3.11)." >&2; \
 	    exit 1; \
 	  fi; \
 	  echo "Creating $(VENV) with $$("$(PYTHON)" -c 'import sys; print(sys.executable)')"; \
 	  "$(PYTHON)" -m venv "$(VENV)"; \
 	fi
-	@"$(VPY)" -c 'import sys; sys.exit(0 if (3, 10) <= sys.version_info[:2] <= (3, 12) else 1)' || { \
+	@"$(VPY)" -c '$(PY_CHECK)' || { \
 	  echo "error: $(VENV) uses Python $$("$(VPY)" -c 'import platform; print(platform.python_version())');" \
-	    "redpar_ros needs 3.10-3.12. Remove it ('make distclean') and retry." >&2; exit 1; }
+	    "redpar_ros needs $(PY_RANGE). Remove it ('make distclean') and retry." >&2; exit 1; }
 	"$(VPY)" -m pip install --upgrade "pip==$(PIP_VERSION)" "setuptools==$(SETUPTOOLS_VERSION)" "wheel==$(WHEEL_VERSION)"
 	"$(VPY)" -m pip install -r requirements.txt
 	"$(VPY)" -m pip install --no-deps --no-build-isolation -e .
