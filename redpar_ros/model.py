@@ -359,7 +359,7 @@ class RobotModel:
 
     def drive_jacobian(self, pose):
         """The drive Jacobian dq/dy (4, 3) [rad/m, rad/m, rad/rad] at ``pose``."""
-        return self._drive_jacobian(self.geometry(_as_vector(pose, 3, "pose")))
+        return np.array(self._fast_kin(_as_vector(pose, 3, "pose"))[1])
 
     def drive_velocities(self, pose, velocity):
         """Drive velocities (4,) [rad/s] for platform velocity (3,) at ``pose``."""
@@ -387,38 +387,51 @@ class RobotModel:
             When the fit does not converge, or the residual shows that the
             angles belong to no pose (inconsistent by more than 1e-3 rad RMS).
         """
-        qm = _as_vector(drive_angles, 4, "drive_angles")
-        y = self.home_pose.copy() if guess is None else _as_vector(guess, 3, "guess").copy()
+        qm = _as_vector(drive_angles, 4, "drive_angles").tolist()
+        y = list(self.home_pose) if guess is None else _as_vector(guess, 3, "guess").tolist()
+        two_pi = 2.0 * np.pi
+        step_max = np.inf
         for _ in range(max_iter):
             try:
-                geo = self.geometry(y)
+                q, J = self._fast_kin(y)
             except SingularPoseError as exc:
                 raise ModelError(
-                    f"forward kinematics of drive angles {qm.tolist()} did not converge: "
+                    f"forward kinematics of drive angles {qm} did not converge: "
                     f"the iteration left the workspace ({exc})") from exc
-            res = np.remainder(geo.q - qm + np.pi, 2.0 * np.pi) - np.pi
-            J = self._drive_jacobian(geo)
-            step = np.linalg.solve(J.T @ J, J.T @ res)
-            y = y - step
-            if np.max(np.abs(step)) < tol:
+            res = [((q[i] - qm[i] + np.pi) % two_pi) - np.pi for i in range(4)]
+            # Gauss-Newton step: (J^T J) step = J^T res.
+            n00 = n01 = n02 = n11 = n12 = n22 = g0 = g1 = g2 = 0.0
+            for (a, b, c), r in zip(J, res):
+                n00 += a * a; n01 += a * b; n02 += a * c  # noqa: E702
+                n11 += b * b; n12 += b * c; n22 += c * c  # noqa: E702
+                g0 += a * r; g1 += b * r; g2 += c * r  # noqa: E702
+            d0, d1, d2 = _solve_sym3((n00, n01, n02, n11, n12, n22), g0, g1, g2)
+            y = [y[0] - d0, y[1] - d1, y[2] - d2]
+            step_max = max(abs(d0), abs(d1), abs(d2))
+            if step_max < tol:
                 break
         else:
-            if np.max(np.abs(step)) > 1e-9:
+            if step_max > 1e-9:
                 raise ModelError(
-                    f"forward kinematics of drive angles {qm.tolist()} did not converge "
+                    f"forward kinematics of drive angles {qm} did not converge "
                     f"in {max_iter} iterations")
-        rms = np.sqrt(np.mean(res ** 2))
+        rms = sqrt(sum(r * r for r in res) / 4.0)
         if rms > 1e-3:
             raise ModelError(
-                f"drive angles {qm.tolist()} are inconsistent: no pose matches them "
+                f"drive angles {qm} are inconsistent: no pose matches them "
                 f"(RMS residual {rms:.3g} rad)")
-        return y
+        return np.array(y)
 
     def platform_velocity(self, pose, drive_velocities):
         """Least-squares platform velocity (3,) from drive velocities (4,) [rad/s]."""
-        J = self.drive_jacobian(pose)
-        qd = _as_vector(drive_velocities, 4, "drive_velocities")
-        return np.linalg.solve(J.T @ J, J.T @ qd)
+        qd = _as_vector(drive_velocities, 4, "drive_velocities").tolist()
+        _, J = self._fast_kin(_as_vector(pose, 3, "pose"))
+        n00 = n01 = n02 = n11 = n12 = n22 = g0 = g1 = g2 = 0.0
+        for (a, b, c), r in zip(J, qd):
+            n00 += a * a; n01 += a * b; n02 += a * c  # noqa: E702
+            n11 += b * b; n12 += b * c; n22 += c * c  # noqa: E702
+            g0 += a * r; g1 += b * r; g2 += c * r  # noqa: E702
+        return np.array(_solve_sym3((n00, n01, n02, n11, n12, n22), g0, g1, g2))
 
     # ------------------------------------------------------ body derivatives
     def _vel(self, geo, V):
@@ -655,6 +668,40 @@ class RobotModel:
                 G1 += gq * j1 + md * (dx1 * gx + dy1 * gy)
                 G2 += gq * j2 + md * (dx2 * gx + dy2 * gy)
         return Jq, (m00, m01, m02, m11, m12, m22), (h0, h1, h2), (G0, G1, G2)
+
+    def _fast_kin(self, pose):
+        """Scalar inverse kinematics: drive angles and dq/dy rows at ``pose``.
+
+        Returns
+        -------
+        q : list of 4 floats [rad]
+        Jq : list of 4 tuples of 3 floats
+        """
+        x, y, psi = pose[0], pose[1], pose[2]
+        cs, sn = cos(psi), sin(psi)
+        l1 = self.l1
+        l1sq_m_l2sq = l1 * l1 - self.l2 * self.l2
+        qs = []
+        Jq = []
+        for (Ax, Ay, cx, cy, mode, leg) in self._legs:
+            rx = cs * cx - sn * cy
+            ry = sn * cx + cs * cy
+            dx = x + rx - Ax
+            dy = y + ry - Ay
+            D = sqrt(dx * dx + dy * dy)
+            ca = (l1sq_m_l2sq + D * D) / (2.0 * l1 * D)
+            if not -1.0 < ca < 1.0:
+                self.geometry(np.array([x, y, psi], float))  # raises the named error
+            q = atan2(dy, dx) + mode * acos(ca)
+            cq, sq = cos(q), sin(q)
+            wx = dx - l1 * cq
+            wy = dy - l1 * sq
+            den = l1 * (wy * cq - wx * sq)
+            if abs(den) <= self._den_min:
+                self.geometry(np.array([x, y, psi], float))
+            qs.append(q)
+            Jq.append((wx / den, wy / den, (wy * rx - wx * ry) / den))
+        return qs, Jq
 
     def _fast_accel(self, pose, velocity, torque):
         """Forward dynamics on floats: yddot as a tuple of 3 floats."""

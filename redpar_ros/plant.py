@@ -1,0 +1,250 @@
+"""The plant: the robot's true dynamics integrated over one sampling period.
+
+:class:`Plant` stands in for the four drives and the mechanism. It advances the
+state X = (y, ydot) by one sampling period with the drive torques held
+constant (zero-order hold), integrating eq. (1) with the classical fourth-order
+Runge-Kutta method on ``substeps`` equal sub-steps (one by default).
+
+Accuracy: at a 1 ms period one RK4 step per period stays within 1e-11 m of a
+reference integration (scipy's DOP853 at rtol 1e-13, atol 1e-15) over the
+default trajectory under its feedforward torques; ``test/test_plant.py`` checks
+the bound of 1e-9 m per second of motion.
+
+The plant may differ from the controller's model:
+
+* ``payload_fraction``: extra payload on the platform, as a fraction of the
+  platform's mass and inertia (0.2 is a +20 % payload);
+* ``joint_friction``: viscous friction at the four drive joints [N m s/rad],
+  a torque ``-joint_friction * qdot_i`` at each drive.
+
+It saturates torques at the drive limits and reports which drives saturated,
+rejects non-finite or wrongly sized torques without applying anything, and
+gives what the encoders would read: drive angles and velocities with seeded
+Gaussian noise.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from math import sqrt
+
+import numpy as np
+
+from redpar_ros.model import ModelError, RobotModel, _solve_sym3
+
+__all__ = ["Plant", "StepResult", "PlantError"]
+
+
+class PlantError(ValueError):
+    """An input the plant refuses (nothing is applied)."""
+
+
+@dataclass
+class StepResult:
+    """What one plant step applied.
+
+    Attributes
+    ----------
+    applied : (4,) ndarray [N m]
+        Torques applied after saturation.
+    saturated : (4,) ndarray of bool
+        Drives whose command exceeded the limit.
+    """
+
+    applied: np.ndarray
+    saturated: np.ndarray
+
+
+class Plant:
+    """The simulated robot: true dynamics, saturation, encoders with noise.
+
+    Parameters
+    ----------
+    model : RobotModel
+        The nominal robot; the plant's own dynamics add the payload below.
+    dt : float [s]
+        Sampling period (zero-order hold of the torques).
+    noise_std_m : float [m]
+        Measurement noise expressed at the arm tips: the drive angles get noise
+        of standard deviation ``noise_std_m / l1`` [rad].
+    noise_std_rad : float [rad], optional
+        Drive angle noise; overrides ``noise_std_m``.
+    noise_std_rad_s : float [rad/s], optional
+        Drive velocity noise; by default ``sqrt(2) * noise_std_rad / dt``, the
+        noise of a velocity differenced from the noisy angles.
+    seed : int
+        Seed of the noise generator (runs are reproducible).
+    payload_fraction : float
+        Extra platform mass and inertia as a fraction of the nominal ones.
+    joint_friction : float [N m s/rad]
+        Viscous friction coefficient at each drive joint.
+    substeps : int
+        RK4 sub-steps per sampling period.
+    """
+
+    def __init__(self, model: RobotModel, dt=0.001, noise_std_m=0.0, noise_std_rad=None,
+                 noise_std_rad_s=None, seed=0, payload_fraction=0.0, joint_friction=0.0,
+                 substeps=1):
+        if not (np.isfinite(dt) and dt > 0):
+            raise PlantError(f"dt must be a positive period in s, got {dt}")
+        if not (np.isfinite(payload_fraction) and payload_fraction > -1.0):
+            raise PlantError(f"payload_fraction must be > -1, got {payload_fraction}")
+        if not (np.isfinite(joint_friction) and joint_friction >= 0.0):
+            raise PlantError(f"joint_friction must be >= 0 N m s/rad, got {joint_friction}")
+        if int(substeps) < 1:
+            raise PlantError(f"substeps must be >= 1, got {substeps}")
+        for name, val in (("noise_std_m", noise_std_m), ("noise_std_rad", noise_std_rad),
+                          ("noise_std_rad_s", noise_std_rad_s)):
+            if val is not None and not (np.isfinite(val) and val >= 0.0):
+                raise PlantError(f"{name} must be >= 0, got {val}")
+        self.nominal = model
+        self.model = model.with_payload(payload_fraction * model.m_E,
+                                        payload_fraction * model.I_E)
+        self.dt = float(dt)
+        self.substeps = int(substeps)
+        self.payload_fraction = float(payload_fraction)
+        self.joint_friction = float(joint_friction)
+        self.torque_limit = model.torque_limit.copy()
+        self.noise_std_rad = (float(noise_std_rad) if noise_std_rad is not None
+                              else float(noise_std_m) / model.l1)
+        self.noise_std_rad_s = (float(noise_std_rad_s) if noise_std_rad_s is not None
+                                else sqrt(2.0) * self.noise_std_rad / self.dt)
+        self.seed = seed
+        self._rng = np.random.default_rng(seed)
+        self._t0 = 0.0
+        self.time = 0.0
+        self.steps = 0
+        self._y = list(model.home_pose)
+        self._yd = [0.0, 0.0, 0.0]
+        self.last_applied = np.zeros(4)
+
+    # ----------------------------------------------------------------- state
+    def reset(self, pose, velocity=(0.0, 0.0, 0.0), time=0.0):
+        """Put the platform at ``pose`` (3,) [m, m, rad] with ``velocity`` (3,)."""
+        pose = np.asarray(pose, float)
+        velocity = np.asarray(velocity, float)
+        if pose.shape != (3,) or velocity.shape != (3,):
+            raise PlantError("pose and velocity must have shape (3,)")
+        if not (np.all(np.isfinite(pose)) and np.all(np.isfinite(velocity))):
+            raise PlantError("pose and velocity must be finite")
+        self.model.drive_angles(pose)  # raises for an unreachable pose
+        self._y = [float(v) for v in pose]
+        self._yd = [float(v) for v in velocity]
+        self._t0 = float(time)
+        self.time = self._t0
+        self.steps = 0
+        self._rng = np.random.default_rng(self.seed)
+        self.last_applied = np.zeros(4)
+
+    @property
+    def pose(self):
+        """True platform pose (3,) [m, m, rad]."""
+        return np.array(self._y)
+
+    @property
+    def velocity(self):
+        """True platform velocity (3,) [m/s, m/s, rad/s]."""
+        return np.array(self._yd)
+
+    @property
+    def state(self):
+        """True state X = (y, ydot) (6,)."""
+        return np.array(self._y + self._yd)
+
+    # ------------------------------------------------------------- dynamics
+    def _accel(self, y, yd, u):
+        """Platform acceleration under torques u, with drive friction."""
+        model = self.model
+        if self.joint_friction == 0.0:
+            return model._fast_accel(y, yd, u)
+        Jq, Mv, h, G = model._fast_terms(y, yd)
+        b = self.joint_friction
+        r = [G[0] - h[0], G[1] - h[1], G[2] - h[2]]
+        for i in range(4):
+            j = Jq[i]
+            ui = u[i] - b * (j[0] * yd[0] + j[1] * yd[1] + j[2] * yd[2])
+            r[0] += j[0] * ui
+            r[1] += j[1] * ui
+            r[2] += j[2] * ui
+        return _solve_sym3(Mv, r[0], r[1], r[2])
+
+    def saturate(self, torque):
+        """Validate and clip a torque command (4,) [N m] to the drive limits.
+
+        Returns
+        -------
+        StepResult
+            The torques that would be applied and the saturated drives.
+
+        Raises
+        ------
+        PlantError
+            For a non-finite or wrongly sized command.
+        """
+        u = np.asarray(torque, dtype=float)
+        if u.shape != (4,):
+            raise PlantError(f"torque must have shape (4,), got {u.shape}")
+        if not np.all(np.isfinite(u)):
+            raise PlantError(f"torque must be finite, got {u.tolist()}")
+        lim = self.torque_limit
+        applied = np.clip(u, -lim, lim)
+        return StepResult(applied, np.abs(u) > lim)
+
+    def step(self, torque):
+        """Advance one sampling period with ``torque`` (4,) [N m] held constant.
+
+        Non-finite or wrongly sized torques raise :class:`PlantError` and leave
+        the state untouched. Torques beyond the limit are clipped and reported
+        in the result.
+        """
+        res = self.saturate(torque)
+        u = res.applied.tolist()
+        h = self.dt / self.substeps
+        y, yd = self._y, self._yd
+        acc = self._accel
+        try:
+            for _ in range(self.substeps):
+                # Classical RK4 on X = (y, ydot), torques held (zero-order hold).
+                a1 = acc(y, yd, u)
+                y2 = [y[i] + 0.5 * h * yd[i] for i in range(3)]
+                v2 = [yd[i] + 0.5 * h * a1[i] for i in range(3)]
+                a2 = acc(y2, v2, u)
+                y3 = [y[i] + 0.5 * h * v2[i] for i in range(3)]
+                v3 = [yd[i] + 0.5 * h * a2[i] for i in range(3)]
+                a3 = acc(y3, v3, u)
+                y4 = [y[i] + h * v3[i] for i in range(3)]
+                v4 = [yd[i] + h * a3[i] for i in range(3)]
+                a4 = acc(y4, v4, u)
+                y = [y[i] + h / 6.0 * (yd[i] + 2.0 * v2[i] + 2.0 * v3[i] + v4[i])
+                     for i in range(3)]
+                yd = [yd[i] + h / 6.0 * (a1[i] + 2.0 * a2[i] + 2.0 * a3[i] + a4[i])
+                      for i in range(3)]
+        except ModelError as exc:
+            raise PlantError(f"the plant left the workspace at t = {self.time:.4f} s: {exc}") \
+                from exc
+        self._y, self._yd = y, yd
+        self.steps += 1
+        self.time = self._t0 + self.steps * self.dt
+        self.last_applied = res.applied
+        return res
+
+    # ------------------------------------------------------------- encoders
+    def encoders(self):
+        """What the four drive encoders read now.
+
+        Returns
+        -------
+        q : (4,) ndarray [rad]
+            Drive angles, with noise of std ``noise_std_rad``.
+        qdot : (4,) ndarray [rad/s]
+            Drive velocities, with noise of std ``noise_std_rad_s``.
+        """
+        qs, J = self.model._fast_kin(self._y)
+        q = np.array(qs)
+        yd = self._yd
+        qd = np.array([j[0] * yd[0] + j[1] * yd[1] + j[2] * yd[2] for j in J])
+        if self.noise_std_rad > 0.0:
+            q = q + self._rng.normal(0.0, self.noise_std_rad, 4)
+        if self.noise_std_rad_s > 0.0:
+            qd = qd + self._rng.normal(0.0, self.noise_std_rad_s, 4)
+        return q, qd

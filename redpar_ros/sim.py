@@ -1,0 +1,308 @@
+"""The offline closed loop, ``redpar-sim``: trajectory, controller and plant in lockstep.
+
+No ROS: the same objects the nodes use run at the sampling period, one step
+after another, faster than real time. The controller sees the state the way
+the controller node does: estimated from the four drive encoders by
+least-squares forward kinematics, not copied from the plant.
+
+Each period k (time t_k = k dt):
+
+1. the plant's encoders are read (with the seeded noise) and the state X(k) is
+   estimated;
+2. the controller gets X(k) and the reference window (samples k .. k+N) and
+   returns u(k);
+3. the plant applies u(k) (saturated) for one period, zero-order hold.
+
+The aberration at t_k compares the true pose at t_k with the desired one.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from redpar_ros.controllers import CONTROLLERS, ParameterError, make_controller
+from redpar_ros.estimation import EncoderStateEstimator
+from redpar_ros.metrics import run_metrics
+from redpar_ros.model import ModelError, RobotModel
+from redpar_ros.plant import Plant, PlantError
+from redpar_ros.trajectory import Trajectory, TrajectoryError
+
+__all__ = ["SimConfig", "SimResult", "run", "main"]
+
+
+@dataclass
+class SimConfig:
+    """What an offline run does (the options of ``redpar-sim``).
+
+    Attributes
+    ----------
+    strategy : {"gpc", "idc", "smc"}
+    redundancy : {"min_energy", "anti_backlash"}
+    preload : float [N m]
+    noise : float [m]
+        Measurement noise at the arm tips (drive angle noise noise / l1 [rad]).
+    mismatch : float
+        Extra payload as a fraction of the platform's mass and inertia.
+    friction : float [N m s/rad]
+        Viscous friction at the drive joints of the plant.
+    seed : int
+    params : dict
+        Extra controller parameters.
+    ground_truth : bool
+        Give the controller the plant's true state instead of the estimate.
+    """
+
+    strategy: str = "idc"
+    redundancy: str = "min_energy"
+    preload: float = 1.0
+    noise: float = 0.0
+    mismatch: float = 0.0
+    friction: float = 0.0
+    seed: int = 0
+    params: dict = field(default_factory=dict)
+    ground_truth: bool = False
+
+
+@dataclass
+class SimResult:
+    """Arrays of one run, sampled at t_k = k dt (n samples).
+
+    Attributes
+    ----------
+    t : (n,) [s]
+    ref : (n, 3), ref_vel : (n, 3), ref_acc : (n, 3)
+        Desired pose, velocity, acceleration.
+    pose, velocity : (n, 3)
+        True platform state at t_k.
+    estimate : (n, 6)
+        The state the controller saw.
+    q, qdot : (n, 4)
+        Encoder readings.
+    command, applied : (n, 4) [N m]
+        Controller output and the torque the plant applied over [t_k, t_k+1).
+    step_time : (n,) [s]
+        Controller compute time.
+    saturated : (n,) bool
+    metrics : dict
+    """
+
+    config: SimConfig
+    dt: float
+    t: np.ndarray
+    ref: np.ndarray
+    ref_vel: np.ndarray
+    ref_acc: np.ndarray
+    pose: np.ndarray
+    velocity: np.ndarray
+    estimate: np.ndarray
+    q: np.ndarray
+    qdot: np.ndarray
+    command: np.ndarray
+    applied: np.ndarray
+    step_time: np.ndarray
+    saturated: np.ndarray
+    wall_time: float
+    metrics: dict
+
+
+class _Progress:
+    """A plain progress bar on stderr, shown when a run takes more than 2 s."""
+
+    def __init__(self, total, label, stream=sys.stderr, after=2.0):
+        self.total, self.label, self.stream = total, label, stream
+        self.start = time.perf_counter()
+        self.after = after
+        self.shown = False
+        self.last = 0.0
+
+    def update(self, k):
+        now = time.perf_counter()
+        if now - self.start < self.after or now - self.last < 0.2:
+            return
+        self.last = now
+        self.shown = True
+        frac = (k + 1) / self.total
+        bar = "#" * int(30 * frac)
+        self.stream.write(f"\r{self.label} [{bar:<30}] {100 * frac:5.1f} %")
+        self.stream.flush()
+
+    def close(self):
+        if self.shown:
+            self.stream.write(f"\r{self.label} [{'#' * 30}] 100.0 %\n")
+            self.stream.flush()
+
+
+def run(config: SimConfig, model: RobotModel | None = None,
+        trajectory: Trajectory | None = None, progress=False, recorder=None):
+    """Run the offline closed loop and return a :class:`SimResult`.
+
+    Parameters
+    ----------
+    config : SimConfig
+    model : RobotModel, optional
+        The controller's model (and the plant's, plus the mismatch); the
+        reference robot by default.
+    trajectory : Trajectory, optional
+        The default trajectory by default.
+    progress : bool
+        Show a progress bar on runs longer than a few seconds.
+    recorder : callable, optional
+        Called as ``recorder(k, t, fields)`` each period with the data the ROS
+        nodes would publish (used to write the run to MCAP).
+    """
+    model = model or RobotModel.default()
+    dt = model.dt_default
+    traj = trajectory or Trajectory.default(dt=dt)
+    dt = traj.dt
+    params = dict(config.params)
+    params.update(redundancy=config.redundancy, preload=config.preload)
+    ctrl = make_controller(config.strategy, model, dt, **params)
+    horizon = int(ctrl.params.get("horizon", 1))
+    plant = Plant(model, dt=dt, noise_std_m=config.noise, seed=config.seed,
+                  payload_fraction=config.mismatch, joint_friction=config.friction)
+    y0 = traj.initial_pose
+    plant.reset(y0)
+    est = EncoderStateEstimator(model, initial_pose=y0)
+    n = traj.n_samples
+    t = np.arange(n) * dt
+    pose = np.empty((n, 3))
+    vel = np.empty((n, 3))
+    estimate = np.empty((n, 6))
+    qs = np.empty((n, 4))
+    qds = np.empty((n, 4))
+    cmd = np.empty((n, 4))
+    applied = np.empty((n, 4))
+    step_time = np.empty(n)
+    sat = np.zeros(n, bool)
+    bar = _Progress(n, f"{config.strategy}/{config.redundancy}") if progress else None
+    first = True
+    wall0 = time.perf_counter()
+    for k in range(n):
+        q, qd = plant.encoders()
+        X = plant.state if config.ground_truth else est.update(q, qd)
+        ref = traj.window(k, horizon)
+        t0 = time.perf_counter()
+        if first:
+            ctrl.reset(X)
+            first = False
+        u = ctrl.step(X, ref)
+        step_time[k] = time.perf_counter() - t0
+        pose[k] = plant.pose
+        vel[k] = plant.velocity
+        res = plant.step(u)
+        estimate[k], qs[k], qds[k], cmd[k], applied[k] = X, q, qd, u, res.applied
+        sat[k] = bool(res.saturated.any() or ctrl.last_info.get("saturated", False))
+        if recorder is not None:
+            recorder(k, t[k], dict(ref=ref, pose=pose[k], velocity=vel[k], q=q, qdot=qd,
+                                   command=u, applied=res.applied))
+        if bar is not None:
+            bar.update(k)
+    wall = time.perf_counter() - wall0
+    if bar is not None:
+        bar.close()
+    ref_y = traj.positions[:n]
+    metrics = run_metrics(pose, ref_y, applied, dt, config.strategy, config.redundancy,
+                          step_time)
+    metrics["saturated_steps"] = int(sat.sum())
+    metrics["realtime_factor"] = float(n * dt / wall)
+    metrics.update(noise_m=config.noise, mismatch=config.mismatch, preload_nm=config.preload)
+    return SimResult(config, dt, t, ref_y, traj.velocities[:n], traj.accelerations[:n],
+                     pose, vel, estimate, qs, qds, cmd, applied, step_time, sat, wall, metrics)
+
+
+def build_parser():
+    """The command-line options of ``redpar-sim``."""
+    p = argparse.ArgumentParser(
+        prog="redpar-sim",
+        description="Offline closed loop (no ROS): trajectory, controller and plant in "
+                    "lockstep at the sampling period. Writes DIR/metrics.json and "
+                    "DIR/run.mcap.")
+    p.add_argument("--strategy", choices=sorted(CONTROLLERS), default="idc")
+    p.add_argument("--redundancy", choices=("min_energy", "anti_backlash"),
+                   default="min_energy")
+    p.add_argument("--preload", type=float, default=1.0, metavar="NM",
+                   help="anti-backlash preload [N m] (default 1.0)")
+    p.add_argument("--noise", type=float, default=0.0, metavar="STD",
+                   help="measurement noise std at the arm tips [m] (default 0)")
+    p.add_argument("--mismatch", type=float, default=0.0, metavar="FRACTION",
+                   help="extra payload as a fraction of the platform's mass and inertia")
+    p.add_argument("--friction", type=float, default=0.0, metavar="B",
+                   help="viscous drive friction of the plant [N m s/rad] (default 0)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--trajectory", type=Path, default=None, metavar="FILE",
+                   help="path YAML (default: config/trajectory.yaml)")
+    p.add_argument("--robot", type=Path, default=None, metavar="FILE",
+                   help="robot YAML (default: config/robot.yaml)")
+    p.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
+                   help="controller parameter, e.g. kp=18000 or horizon=20 (repeatable)")
+    p.add_argument("--ground-truth", action="store_true",
+                   help="feed the controller the true state instead of the encoder estimate")
+    p.add_argument("--no-record", action="store_true", help="do not write run.mcap")
+    p.add_argument("--out", type=Path, default=Path("out/sim"), metavar="DIR")
+    return p
+
+
+def _parse_params(items):
+    out = {}
+    for item in items:
+        if "=" not in item:
+            raise ParameterError(f"--param takes NAME=VALUE, got {item!r}")
+        key, val = item.split("=", 1)
+        try:
+            import yaml
+            out[key.strip()] = yaml.safe_load(val)
+        except Exception as exc:  # noqa: BLE001 - reported as a parameter error
+            raise ParameterError(f"--param {key}: cannot parse {val!r}: {exc}") from exc
+    return out
+
+
+def main(argv=None):
+    """Entry point of ``redpar-sim``."""
+    args = build_parser().parse_args(argv)
+    try:
+        model = RobotModel.from_yaml(args.robot) if args.robot else RobotModel.default()
+        traj = (Trajectory.from_yaml(args.trajectory, dt=model.dt_default) if args.trajectory
+                else Trajectory.default(dt=model.dt_default))
+        traj.validate(model)
+        config = SimConfig(args.strategy, args.redundancy, args.preload, args.noise,
+                           args.mismatch, args.friction, args.seed,
+                           _parse_params(args.param), args.ground_truth)
+        args.out.mkdir(parents=True, exist_ok=True)
+        recorder = None
+        writer = None
+        if not args.no_record:
+            try:
+                from redpar_ros.simrecord import SimRecorder
+            except ImportError:
+                SimRecorder = None
+            if SimRecorder is not None:
+                writer = SimRecorder(args.out / "run.mcap", config, traj)
+                recorder = writer.record
+        try:
+            result = run(config, model, traj, progress=True, recorder=recorder)
+        finally:
+            if writer is not None:
+                writer.close()
+    except (ModelError, TrajectoryError, ParameterError, PlantError, OSError) as exc:
+        print(f"redpar-sim: error: {exc}", file=sys.stderr)
+        return 2
+    with open(args.out / "metrics.json", "w") as fh:
+        json.dump(result.metrics, fh, indent=2)
+    m = result.metrics
+    print(f"{m['strategy']}/{m['redundancy']}: {m['steps']} steps, "
+          f"RMS {m['rms_position_error_m'] * 1e6:.4f} um, "
+          f"max {m['max_position_error_m'] * 1e6:.4f} um, "
+          f"effort {m['torque_effort']:.4f} N^2 m^2 s, "
+          f"{m['realtime_factor']:.1f}x real time -> {args.out}/metrics.json")
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
