@@ -194,6 +194,21 @@ class RobotModel:
                        float(self.c[i, 1]), float(self.mode[i]), i) for i in range(4)]
         self._gravity_xy = (float(self.gravity[0]), float(self.gravity[1]))
         self._den_min = self.l1 * self.l2 * _LEG_SINGULAR_SIN
+        self._init_linearize_buffers()
+
+    def _init_linearize_buffers(self):
+        """Constant parts of the direction batch and forces used by linearize()."""
+        E = np.eye(3)
+        V = np.zeros((22, 3))
+        V[0:3] = E
+        V[9:12] = [E[0] + E[1], E[0] + E[2], E[1] + E[2]]
+        V[12:15] = [E[0] - E[1], E[0] - E[2], E[1] - E[2]]
+        self._lin_V = V
+        self._lin_Acc = np.zeros((22, 3))
+        self._lw24 = np.tile(self.leg_weights, 4)
+        gx, gy = self.gravity
+        self._F_const = np.tile([self.m_p * gx, self.m_p * gy, 0.0,
+                                 self.m_d * gx, self.m_d * gy, 0.0], 4)
 
     # ------------------------------------------------------------------ loading
     @classmethod
@@ -270,6 +285,7 @@ class RobotModel:
         other = self.with_payload()
         other.gravity = _as_vector(gravity, 2, "gravity")
         other._gravity_xy = (float(other.gravity[0]), float(other.gravity[1]))
+        other._init_linearize_buffers()
         return other
 
     def in_working_region(self, pose):
@@ -303,29 +319,36 @@ class RobotModel:
         D = np.hypot(d[:, 0], d[:, 1])
         l1, l2 = self.l1, self.l2
         cosarg = (l1 * l1 + D * D - l2 * l2) / (2.0 * l1 * D)
-        if check and not np.all(np.abs(cosarg) < 1.0):
+        if check and not abs(cosarg).max() < 1.0:
             leg = int(np.argmax(np.abs(cosarg))) + 1
             raise SingularPoseError(
                 f"pose {np.asarray(pose).tolist()} is outside the reachable set: "
                 f"leg {leg} ({self.drive_names[leg - 1]}) would need a distance of "
                 f"{D[leg - 1]:.4f} m between drive axis and platform joint")
-        q = np.arctan2(d[:, 1], d[:, 0]) + self.mode * np.arccos(np.clip(cosarg, -1.0, 1.0))
-        cq, sq = np.cos(q), np.sin(q)
-        u = np.stack([cq, sq], axis=1)
-        up = np.stack([-sq, cq], axis=1)
-        w = C - self.A - l1 * u
-        e = w / l2
-        ep = np.stack([-e[:, 1], e[:, 0]], axis=1)
+        if not check:
+            cosarg = np.minimum(np.maximum(cosarg, -1.0), 1.0)
+        q = np.arctan2(d[:, 1], d[:, 0]) + self.mode * np.arccos(cosarg)
+        u = np.empty((4, 2))
+        u[:, 0] = np.cos(q)
+        u[:, 1] = np.sin(q)
+        up = np.empty((4, 2))
+        up[:, 0] = -u[:, 1]
+        up[:, 1] = u[:, 0]
+        w = d - l1 * u
+        e = w * (1.0 / l2)
+        ep = np.empty((4, 2))
+        ep[:, 0] = -e[:, 1]
+        ep[:, 1] = e[:, 0]
         phi = np.arctan2(w[:, 1], w[:, 0])
         den = l1 * (w[:, 0] * up[:, 0] + w[:, 1] * up[:, 1])
         if check:
             sin_rel = den / (l1 * l2)
-            if not np.all(np.abs(sin_rel) > _LEG_SINGULAR_SIN):
+            if not abs(sin_rel).min() > _LEG_SINGULAR_SIN:
                 leg = int(np.argmin(np.abs(sin_rel))) + 1
                 raise SingularPoseError(
                     f"pose {np.asarray(pose).tolist()} is singular: leg {leg} "
                     f"({self.drive_names[leg - 1]}) is stretched or folded")
-        return Geometry(np.asarray(pose, float), r, rp, C, q, u, up, w, e, ep, phi, den)
+        return Geometry(pose, r, rp, C, q, u, up, w, e, ep, phi, den)
 
     def drive_angles(self, pose):
         """Inverse kinematics: drive angles (4,) [rad] at ``pose`` (3,) [m, m, rad].
@@ -434,85 +457,102 @@ class RobotModel:
         return np.array(_solve_sym3((n00, n01, n02, n11, n12, n22), g0, g1, g2))
 
     # ------------------------------------------------------ body derivatives
-    def _vel(self, geo, V):
-        """Velocity-level kinematics for a batch of platform velocities V (n, 3).
-
-        Returns the batch (n, 4, 6) of leg body velocities
-        [P_x, P_y, q, D_x, D_y, phi] and the intermediates needed by the
-        higher derivatives.
-        """
-        Cd = V[:, None, :2] + V[:, None, 2:3] * geo.rp[None]
-        qd = np.einsum("nlk,lk->nl", Cd, geo.w) / geo.den
-        wd = Cd - self.l1 * geo.up[None] * qd[..., None]
-        phid = np.einsum("nlk,lk->nl", wd, geo.ep) / self.l2
-        return Cd, qd, wd, phid
-
-    def _acc(self, geo, V, Acc, vel):
-        """Acceleration-level kinematics for velocity and acceleration batches."""
-        Cd, qd, wd, phid = vel
-        psid = V[:, 2][:, None, None]
-        Cdd = (Acc[:, None, :2] + Acc[:, None, 2:3] * geo.rp[None]
-               - psid ** 2 * geo.r[None])
-        l1 = self.l1
-        qd2 = (qd ** 2)[..., None]
-        num = (np.einsum("nlk,lk->nl", Cdd + l1 * geo.u[None] * qd2, geo.w)
-               + np.einsum("nlk,nlk->nl", wd, wd))
-        qdd = num / geo.den
-        Bdd = l1 * (geo.up[None] * qdd[..., None] - geo.u[None] * qd2)
-        wdd = Cdd - Bdd
-        phidd = np.einsum("nlk,lk->nl", wdd, geo.ep) / self.l2
-        return Cdd, qdd, Bdd, wdd, phidd
-
-    def _jerk(self, geo, V, Acc, vel, acc):
-        """Jerk-level kinematics with zero platform jerk (y''' = 0)."""
-        Cd, qd, wd, phid = vel
-        Cdd, qdd, Bdd, wdd, phidd = acc
-        psid = V[:, 2][:, None, None]
-        psidd = Acc[:, 2][:, None, None]
-        Cddd = -3.0 * psid * psidd * geo.r[None] - psid ** 3 * geo.rp[None]
-        l1 = self.l1
-        qdv, qddv = qd[..., None], qdd[..., None]
-        extra = l1 * (3.0 * geo.u[None] * qdv * qddv + geo.up[None] * qdv ** 3)
-        num = (np.einsum("nlk,lk->nl", Cddd + extra, geo.w)
-               + 3.0 * np.einsum("nlk,nlk->nl", wd, wdd))
-        qddd = num / geo.den
-        Bddd = l1 * (geo.up[None] * qddd[..., None]
-                     - 3.0 * geo.u[None] * qdv * qddv - geo.up[None] * qdv ** 3)
-        wddd = Cddd - Bddd
-        phiddd = np.einsum("nlk,lk->nl", wddd, geo.ep) / self.l2 + phid ** 3
-        return Cddd, qddd, Bddd, phiddd
-
-    @staticmethod
-    def _leg_bodies(qx, Bx, Cx, phix):
-        """Stack leg body derivatives (n, 4, 6): [P, q, D, phi] from B, C, q, phi."""
-        n = qx.shape[0]
-        out = np.empty((n, 4, 6))
-        out[..., 0:2] = 0.5 * Bx           # proximal CoM P = A + B_rel / 2
-        out[..., 2] = qx
-        out[..., 3:5] = 0.5 * (Bx + Cx)    # distal CoM D = (B + C) / 2
-        out[..., 5] = phix
-        return out
-
     def _body_derivatives(self, geo, V, Acc=None, order=2):
-        """Body-coordinate derivatives for batches of (ydot, yddot), y''' = 0.
+        """Leg body-coordinate derivatives for batches of (ydot, yddot), zero jerk.
 
-        Returns a list [sdot, sddot(, sdddot)] of leg arrays (n, 4, 6); the
-        platform part is (ydot, yddot, 0) and is added by the caller.
+        Parameters
+        ----------
+        geo : Geometry
+        V, Acc : (n, 3) ndarray
+            Platform velocities and accelerations (Acc = 0 when None); the
+            platform jerk is zero.
+        order : 1, 2 or 3
+
+        Returns
+        -------
+        list of (n, 4, 6) ndarrays
+            The first ``order`` time derivatives of each leg's
+            [P_x, P_y, q, D_x, D_y, phi]; the platform part is (ydot, yddot, 0).
+
+        Notes
+        -----
+        Per leg, with w = C - B (|w| = l2), u = (cos q, sin q), u_p = (-sin q, cos q)
+        and den = l1 w . u_p (the constraint w . w = l2^2 differentiated once,
+        twice and three times); dots are time derivatives, d3 the third:
+
+        * Cdot = Edot + psidot r_p, Cddot = Eddot + psiddot r_p - psidot^2 r,
+          C_d3 = -3 psidot psiddot r - psidot^3 r_p;
+        * qdot = w . Cdot / den, qddot = (w . (Cddot + l1 u qdot^2) + |wdot|^2) / den,
+          q_d3 = (w . (C_d3 + l1 (3 u qdot qddot + u_p qdot^3)) + 3 wdot . wddot) / den;
+        * Bdot = l1 u_p qdot, Bddot = l1 (u_p qddot - u qdot^2),
+          B_d3 = l1 (u_p q_d3 - 3 u qdot qddot - u_p qdot^3); w derivatives = C's - B's;
+        * phi derivatives from e_p . w_dk / l2 (plus phidot^3 for the third);
+        * P = A + (B - A)/2, D = (B + C)/2.
         """
         n = V.shape[0]
+        l1, l2 = self.l1, self.l2
+        rx, ry = geo.r[:, 0], geo.r[:, 1]
+        wx, wy = geo.w[:, 0], geo.w[:, 1]
+        ux, uy = geo.u[:, 0], geo.u[:, 1]
+        epx, epy = geo.ep[:, 0], geo.ep[:, 1]
+        iden = 1.0 / geo.den
+        il2 = 1.0 / l2
+        vx, vy, vp = V[:, 0:1], V[:, 1:2], V[:, 2:3]
+        # Velocity level; r_p = (-ry, rx), u_p = (-uy, ux).
+        Cdx = vx - vp * ry
+        Cdy = vy + vp * rx
+        qd = (Cdx * wx + Cdy * wy) * iden
+        Bdx = -l1 * uy * qd
+        Bdy = l1 * ux * qd
+        wdx = Cdx - Bdx
+        wdy = Cdy - Bdy
+        phid = (wdx * epx + wdy * epy) * il2
+        out = [self._leg_bodies(n, qd, Bdx, Bdy, Cdx, Cdy, phid)]
+        if order < 2:
+            return out
         if Acc is None:
             Acc = np.zeros((n, 3))
-        vel = self._vel(geo, V)
-        Cd, qd, wd, phid = vel
-        Bd = self.l1 * geo.up[None] * qd[..., None]
-        out = [self._leg_bodies(qd, Bd, Cd, phid)]
-        if order >= 2:
-            acc = self._acc(geo, V, Acc, vel)
-            Cdd, qdd, Bdd, wdd, phidd = acc
-            out.append(self._leg_bodies(qdd, Bdd, Cdd, phidd))
-        if order >= 3:
-            Cddd, qddd, Bddd, phiddd = self._jerk(geo, V, Acc, vel, acc)
-            out.append(self._leg_bodies(qddd, Bddd, Cddd, phiddd))
+        ax, ay, ap = Acc[:, 0:1], Acc[:, 1:2], Acc[:, 2:3]
+        p2 = vp * vp
+        Cddx = ax - ap * ry - p2 * rx
+        Cddy = ay + ap * rx - p2 * ry
+        q2 = qd * qd
+        qdd = ((Cddx + l1 * ux * q2) * wx + (Cddy + l1 * uy * q2) * wy
+               + wdx * wdx + wdy * wdy) * iden
+        Bddx = l1 * (-uy * qdd - ux * q2)
+        Bddy = l1 * (ux * qdd - uy * q2)
+        wddx = Cddx - Bddx
+        wddy = Cddy - Bddy
+        phidd = (wddx * epx + wddy * epy) * il2
+        out.append(self._leg_bodies(n, qdd, Bddx, Bddy, Cddx, Cddy, phidd))
+        if order < 3:
+            return out
+        k3 = -3.0 * vp * ap
+        p3 = p2 * vp
+        Cdddx = k3 * rx + p3 * ry
+        Cdddy = k3 * ry - p3 * rx
+        q3 = q2 * qd
+        qqq = 3.0 * qd * qdd
+        ex_x = l1 * (qqq * ux - q3 * uy)
+        ex_y = l1 * (qqq * uy + q3 * ux)
+        qddd = ((Cdddx + ex_x) * wx + (Cdddy + ex_y) * wy
+                + 3.0 * (wdx * wddx + wdy * wddy)) * iden
+        Bdddx = -l1 * uy * qddd - ex_x
+        Bdddy = l1 * ux * qddd - ex_y
+        phiddd = ((Cdddx - Bdddx) * epx + (Cdddy - Bdddy) * epy) * il2 + phid ** 3
+        out.append(self._leg_bodies(n, qddd, Bdddx, Bdddy, Cdddx, Cdddy, phiddd))
+        return out
+
+    @staticmethod
+    def _leg_bodies(n, qx, Bx, By, Cx, Cy, phix):
+        """Stack leg body derivatives (n, 4, 6): [P, q, D, phi] from B, C, q, phi."""
+        out = np.empty((n, 4, 6))
+        out[..., 0] = 0.5 * Bx            # proximal CoM P = A + (B - A) / 2
+        out[..., 1] = 0.5 * By
+        out[..., 2] = qx
+        out[..., 3] = 0.5 * (Bx + Cx)     # distal CoM D = (B + C) / 2
+        out[..., 4] = 0.5 * (By + Cy)
+        out[..., 5] = phix
         return out
 
     # ------------------------------------------------- the paper's pieces
@@ -567,7 +607,7 @@ class RobotModel:
 
 
     # ------------------------------------------------------------ hot path
-    def _fast_terms(self, pose, velocity):
+    def _fast_terms(self, pose, velocity, legs_out=None):
         """Scalar hot path of eq. (1): Jq, mass matrix, convective and gravity terms.
 
         Written leg by leg on Python floats: with arrays of only four legs,
@@ -585,6 +625,9 @@ class RobotModel:
         Mv : tuple (m00, m01, m02, m11, m12, m22) of the mass matrix R^T M R
         h : list of 3 floats -- R^T M Rdot ydot
         G : list of 3 floats -- R^T g
+
+        When ``legs_out`` is a list, each leg's (rx, ry, wx, wy, cos q, sin q, den)
+        is appended to it (the position-level geometry, for linearize()).
         """
         x, y, psi = pose[0], pose[1], pose[2]
         xd, yd, psid = velocity[0], velocity[1], velocity[2]
@@ -617,6 +660,8 @@ class RobotModel:
             den = l1 * (wy * cq - wx * sq)
             if abs(den) <= self._den_min:
                 self.geometry(np.array([x, y, psi], float))
+            if legs_out is not None:
+                legs_out.append((rx, ry, wx, wy, cq, sq, den))
             # rp = (-ry, rx)
             j0 = wx / den
             j1 = wy / den
@@ -871,57 +916,53 @@ class RobotModel:
         X = _as_vector(X, 6, "X")
         u = _as_vector(u, 4, "u")
         y, yd = X[:3], X[3:]
-        geo = self.geometry(y)
-        Jq, Mbar, h, G = self._terms(y, yd)
-        rhs = Jq.T @ u + G - h
-        a = np.linalg.solve(Mbar, rhs)
-        E = self._eye3
-        # Batch of velocity directions for the polarisation identities.
-        pairs_kj = [(0, 1), (0, 2), (1, 2)]
-        V_q = np.concatenate([
-            E,                                     # 0:3   R columns, Q(e_k)
-            yd + E, yd - E,                        # 3:9   Q(yd +- e_j)
-            np.array([E[k] + E[j] for k, j in pairs_kj]),   # 9:12
-            np.array([E[k] - E[j] for k, j in pairs_kj]),   # 12:15
-            E + a, E - a,                          # 15:21 Q(e_k +- a)
-        ])
-        sd, sdd, sddd = self._body_derivatives(geo, V_q, order=3)
-        # Third-order forms P(v) for v = yd +- e_k; P(e_k) is in the batch above.
-        V_p = np.concatenate([yd + E, yd - E])
-        _, _, sddd_p = self._body_derivatives(geo, V_p, order=3)
-        lw = self.leg_weights
-        Rl = sd[0:3]                              # (3, 4, 6) leg part of R columns
-        # H(e_k, e_j) leg parts (3, 3, 4, 6).
-        H = np.empty((3, 3, 4, 6))
-        for k in range(3):
-            H[k, k] = sdd[k]
-        for idx, (k, j) in enumerate(pairs_kj):
-            H[k, j] = H[j, k] = 0.25 * (sdd[9 + idx] - sdd[12 + idx])
-        dQ_dyd = 0.5 * (sdd[3:6] - sdd[6:9])      # (3, 4, 6): 2 H(yd, e_j)
-        H_ea = 0.25 * (sdd[15:18] - sdd[18:21])   # (3, 4, 6): H(e_k, a)
-        T3 = (sddd_p[0:3] - sddd_p[3:6] - 2.0 * sddd[0:3]) / 6.0
-        # Residual body forces on the legs, F_s = T u + g - M sdd (platform: separate).
-        acc_batch = self._body_derivatives(geo, yd[None], a[None], order=2)[1][0]
-        gx, gy = self.gravity
-        F = -lw * acc_batch
-        F[:, 2] += u
-        F[:, 0] += self.m_p * gx
-        F[:, 1] += self.m_p * gy
-        F[:, 3] += self.m_d * gx
-        F[:, 4] += self.m_d * gy
-        # Platform body: s_E = y is linear in y, so its H and T3 vanish.
-        term_dR = np.einsum("kjlc,lc->kj", H, F)            # (dR/dy_k)^T F_s, row k
-        RtM = lambda Z: np.einsum("jlc,c,klc->kj", Rl, lw, Z)  # noqa: E731
-        dM_y = term_dR - RtM(T3 + H_ea)                     # row k: Mbar da/dy_k
-        dM_yd = -RtM(dQ_dyd)                                 # row j: Mbar da/dyd_j
-        da_dy = np.linalg.solve(Mbar, dM_y.T)
-        da_dyd = np.linalg.solve(Mbar, dM_yd.T)
+        legs = []
+        Jq_l, Mv, h, G = self._fast_terms(y, yd, legs)
+        Jq = np.array(Jq_l)
+        geo = _LegArrays(np.array(legs), self.l2)
+        m00, m01, m02, m11, m12, m22 = Mv
+        Mbar = np.array([[m00, m01, m02], [m01, m11, m12], [m02, m12, m22]])
+        a = np.linalg.solve(Mbar, Jq.T @ u + np.subtract(G, h))
+        # One batch of (ydot, yddot) directions for the polarisation identities;
+        # the last row is the actual motion (ydot, a) for the residual forces.
+        V = self._lin_V
+        V[3:6] = yd + self._eye3
+        V[6:9] = yd - self._eye3
+        V[15:18] = self._eye3 + a
+        V[18:21] = self._eye3 - a
+        V[21] = yd
+        Acc = self._lin_Acc
+        Acc[21] = a
+        sd, sdd, sddd = self._body_derivatives(geo, V, Acc, order=3)
+        n = V.shape[0]
+        sd = sd.reshape(n, 24)
+        sdd = sdd.reshape(n, 24)
+        sddd = sddd.reshape(n, 24)
+        lw = self._lw24
+        Rw = sd[0:3] * lw                            # (3, 24): rows of R^T M (legs)
+        # H(e_k, e_j), (3, 3, 24); symmetric.
+        H = np.empty((3, 3, 24))
+        H[0, 0], H[1, 1], H[2, 2] = sdd[0], sdd[1], sdd[2]
+        Hoff = 0.25 * (sdd[9:12] - sdd[12:15])       # pairs (0,1), (0,2), (1,2)
+        H[0, 1] = H[1, 0] = Hoff[0]
+        H[0, 2] = H[2, 0] = Hoff[1]
+        H[1, 2] = H[2, 1] = Hoff[2]
+        dQ_dyd = 0.5 * (sdd[3:6] - sdd[6:9])         # 2 H(ydot, e_j)
+        H_ea = 0.25 * (sdd[15:18] - sdd[18:21])      # H(e_k, a)
+        T3 = (sddd[3:6] - sddd[6:9] - 2.0 * sddd[0:3]) * (1.0 / 6.0)   # T3(e_k, yd, yd)
+        # Residual body forces on the legs, F_s = T u + g - M sdd (the platform
+        # coordinates are y itself: their H and T3 vanish).
+        F = self._F_const - lw * sdd[21]
+        F[2::6] += u
+        dM_y = H @ F - (T3 + H_ea) @ Rw.T          # row k: Mbar da/dy_k
+        dM_yd = -(dQ_dyd @ Rw.T)                     # row j: Mbar da/dydot_j
+        sol = np.linalg.solve(Mbar, np.hstack([dM_y.T, dM_yd.T, Jq.T]))
         A_c = np.zeros((6, 6))
-        A_c[0:3, 3:6] = E
-        A_c[3:6, 0:3] = da_dy
-        A_c[3:6, 3:6] = da_dyd
+        A_c[0:3, 3:6] = self._eye3
+        A_c[3:6, 0:3] = sol[:, 0:3]
+        A_c[3:6, 3:6] = sol[:, 3:6]
         B_c = np.zeros((6, 4))
-        B_c[3:6] = np.linalg.solve(Mbar, Jq.T)
+        B_c[3:6] = sol[:, 6:10]
         xdot = np.concatenate([yd, a])
         return A_c, B_c, xdot
 
@@ -945,6 +986,23 @@ class RobotModel:
         mr = (self.m_p * legs[:, 0:2].sum(0) + self.m_d * legs[:, 3:5].sum(0)
               + self.m_E * s[24:26])
         return -float(self.gravity @ mr)
+
+
+class _LegArrays:
+    """The parts of :class:`Geometry` that _body_derivatives reads, from scalars."""
+
+    __slots__ = ("r", "w", "u", "ep", "den")
+
+    def __init__(self, legs, l2):
+        # legs: (4, 7) rows (rx, ry, wx, wy, cos q, sin q, den)
+        self.r = legs[:, 0:2]
+        self.w = legs[:, 2:4]
+        self.u = legs[:, 4:6]
+        ep = np.empty((4, 2))
+        ep[:, 0] = -legs[:, 3] / l2
+        ep[:, 1] = legs[:, 2] / l2
+        self.ep = ep
+        self.den = legs[:, 6]
 
 
 def min_norm_solve(Bm, b):
