@@ -26,8 +26,6 @@ Gaussian noise.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from math import sqrt
-
 import numpy as np
 
 from redpar_ros.model import ModelError, RobotModel, _solve_sym3
@@ -70,8 +68,11 @@ class Plant:
     noise_std_rad : float [rad], optional
         Drive angle noise; overrides ``noise_std_m``.
     noise_std_rad_s : float [rad/s], optional
-        Drive velocity noise; by default ``sqrt(2) * noise_std_rad / dt``, the
-        noise of a velocity differenced from the noisy angles.
+        Extra white noise on the drive velocities. By default (None) the
+        velocity reading carries the noise a drive that differences its noisy
+        angle readings would see: ``(n_k - n_{k-1}) / dt`` with ``n_k`` the
+        angle noise of reading k (std ``sqrt(2) noise_std_rad / dt``,
+        correlated with the angle noise).
     seed : int
         Seed of the noise generator (runs are reproducible).
     payload_fraction : float
@@ -107,10 +108,10 @@ class Plant:
         self.torque_limit = model.torque_limit.copy()
         self.noise_std_rad = (float(noise_std_rad) if noise_std_rad is not None
                               else float(noise_std_m) / model.l1)
-        self.noise_std_rad_s = (float(noise_std_rad_s) if noise_std_rad_s is not None
-                                else sqrt(2.0) * self.noise_std_rad / self.dt)
+        self.noise_std_rad_s = None if noise_std_rad_s is None else float(noise_std_rad_s)
         self.seed = seed
         self._rng = np.random.default_rng(seed)
+        self._last_noise = None
         self._t0 = 0.0
         self.time = 0.0
         self.steps = 0
@@ -134,6 +135,7 @@ class Plant:
         self.time = self._t0
         self.steps = 0
         self._rng = np.random.default_rng(self.seed)
+        self._last_noise = None
         self.last_applied = np.zeros(4)
 
     @property
@@ -237,14 +239,20 @@ class Plant:
         q : (4,) ndarray [rad]
             Drive angles, with noise of std ``noise_std_rad``.
         qdot : (4,) ndarray [rad/s]
-            Drive velocities, with noise of std ``noise_std_rad_s``.
+            Drive velocities: the difference of the angle noise over one
+            period, or white noise of std ``noise_std_rad_s`` when given.
         """
         qs, J = self.model._fast_kin(self._y)
         q = np.array(qs)
         yd = self._yd
         qd = np.array([j[0] * yd[0] + j[1] * yd[1] + j[2] * yd[2] for j in J])
         if self.noise_std_rad > 0.0:
-            q = q + self._rng.normal(0.0, self.noise_std_rad, 4)
-        if self.noise_std_rad_s > 0.0:
+            noise = self._rng.normal(0.0, self.noise_std_rad, 4)
+            q = q + noise
+            if self.noise_std_rad_s is None:
+                if self._last_noise is not None:
+                    qd = qd + (noise - self._last_noise) / self.dt
+                self._last_noise = noise
+        if self.noise_std_rad_s is not None and self.noise_std_rad_s > 0.0:
             qd = qd + self._rng.normal(0.0, self.noise_std_rad_s, 4)
         return q, qd

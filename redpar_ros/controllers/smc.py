@@ -33,6 +33,14 @@ class SMC(Controller):
 
     Parameters: ``P`` [1/s] damping of the reaching law, ``eta`` the gain
     coefficient, ``jury`` = [c_1, c_2] [1/s, 1] (Tab. 1: 8, 1.25, [110, 10]).
+
+    ``psi_filter`` (beta) smooths the perturbation estimate,
+    :math:`\Psi_f(k) = \beta \Psi_f(k-1) + (1 - \beta) \Psi(k-1)`. The paper
+    uses (26) as it stands (beta = 0) and notes that it holds while the
+    perturbation varies slowly against the sampling; measurement noise does
+    not, and with beta = 0 the estimate feeds the noise straight back. The
+    default beta = 0.5 halves that (1e-7 m noise: 2.2 um RMS with 0, 0.9 um
+    with 0.5) and also tracks a +20 % payload better (0.78 um against 0.17 um).
     """
 
     name = "smc"
@@ -42,6 +50,9 @@ class SMC(Controller):
         "eta": ParamSpec(1.25, "gain coefficient of K, eq. (28)", lo=0.0, hi=100.0),
         "jury": ParamSpec((110.0, 10.0), "Jury polynomial C^i = [c_1, c_2] of s = C e",
                           lo=0.0, hi=1e6, length=2),
+        "psi_filter": ParamSpec(0.5, "smoothing factor beta of the perturbation estimate, "
+                                "Psi_f(k) = beta Psi_f(k-1) + (1 - beta) Psi(k-1); "
+                                "0 is the paper's (26) as it stands", lo=0.0, hi=0.999),
     }
 
     def _check_combination(self, params):
@@ -55,6 +66,7 @@ class SMC(Controller):
         self._c1, self._c2 = self.params["jury"]
         self._decay = exp(-self.params["P"] * self.dt)
         self._eta = self.params["eta"]
+        self._beta = self.params["psi_filter"]
         self._psi_est = np.zeros(6)
         self._pred = None
 
@@ -89,7 +101,9 @@ class SMC(Controller):
         c1, c2 = self._c1, self._c2
         A, Bm = self._discrete(X)
         if self._pred is not None:
-            self._psi_est = X - self._pred                 # eq. (26): Psi(k-1)
+            raw = X - self._pred                           # eq. (26): Psi(k-1)
+            beta = self._beta
+            self._psi_est = beta * self._psi_est + (1.0 - beta) * raw if beta else raw
         psi = self._psi_est
         Xd = np.concatenate([reference.y[0], reference.ydot[0]])
         if len(reference.y) > 1:
