@@ -280,6 +280,15 @@ class RobotModel:
                           self.max_abs_psi, self.dt_default, self.controller_defaults,
                           self.name)
 
+    def with_rotor_inertia(self, rotor_inertia):
+        """Return a copy with another rotor inertia [kg m^2] on each drive axis."""
+        return RobotModel(self.A, self.c, self.l1, self.l2, self.m_p, self.I_p, self.m_d,
+                          self.I_d, self.m_E, self.I_E, rotor_inertia,
+                          self.torque_limit, self.gravity, self.mode, self.drive_names,
+                          self.coordinate_names, self.home_pose, self.max_radius,
+                          self.max_abs_psi, self.dt_default, self.controller_defaults,
+                          self.name)
+
     def with_gravity(self, gravity):
         """Return a copy with another in-plane gravity vector [m/s^2]."""
         other = self.with_payload()

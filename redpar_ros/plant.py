@@ -17,6 +17,15 @@ The plant may differ from the controller's model:
 * ``joint_friction``: viscous friction at the four drive joints [N m s/rad],
   a torque ``-joint_friction * qdot_i`` at each drive.
 
+* ``backlash``: gear backlash [rad], a dead band between the motor side
+  (rotor and gearbox, inertia ``rotor_inertia``, angle theta_i) and the arm
+  side (angle q_i): the gear transmits
+  ``k_g dz(theta_i - q_i) + c_g (thetadot_i - qdot_i)`` only while the gap is
+  closed (``dz`` is the dead zone of width ``backlash``), so torque is not
+  transmitted while it is open. The rotor inertia then moves from the arm to
+  the motor side; the state grows by theta and thetadot (4 each), and the
+  stiff gear is integrated with ``backlash_substeps`` RK4 sub-steps.
+
 It saturates torques at the drive limits and reports which drives saturated,
 rejects non-finite or wrongly sized torques without applying anything, and
 gives what the encoders would read: drive angles and velocities with seeded
@@ -81,11 +90,20 @@ class Plant:
         Viscous friction coefficient at each drive joint.
     substeps : int
         RK4 sub-steps per sampling period.
+    backlash : float [rad]
+        Total gear backlash (dead band width) of each drive; 0 disables it.
+    gear_stiffness : float [N m/rad]
+        Gear mesh stiffness once the gap is closed.
+    gear_damping : float [N m s/rad]
+        Gear mesh damping once the gap is closed.
+    backlash_substeps : int
+        RK4 sub-steps per period when backlash is on.
     """
 
     def __init__(self, model: RobotModel, dt=0.001, noise_std_m=0.0, noise_std_rad=None,
                  noise_std_rad_s=None, seed=0, payload_fraction=0.0, joint_friction=0.0,
-                 substeps=1):
+                 substeps=1, backlash=0.0, gear_stiffness=20000.0, gear_damping=5.0,
+                 backlash_substeps=8):
         if not (np.isfinite(dt) and dt > 0):
             raise PlantError(f"dt must be a positive period in s, got {dt}")
         if not (np.isfinite(payload_fraction) and payload_fraction > -1.0):
@@ -98,9 +116,23 @@ class Plant:
                           ("noise_std_rad_s", noise_std_rad_s)):
             if val is not None and not (np.isfinite(val) and val >= 0.0):
                 raise PlantError(f"{name} must be >= 0, got {val}")
+        for name, val in (("backlash", backlash), ("gear_stiffness", gear_stiffness),
+                          ("gear_damping", gear_damping)):
+            if not (np.isfinite(val) and val >= 0.0):
+                raise PlantError(f"{name} must be >= 0, got {val}")
+        self.backlash = float(backlash)
+        self.gear_stiffness = float(gear_stiffness)
+        self.gear_damping = float(gear_damping)
+        self.backlash_substeps = int(backlash_substeps)
         self.nominal = model
         self.model = model.with_payload(payload_fraction * model.m_E,
                                         payload_fraction * model.I_E)
+        if self.backlash > 0.0:
+            # The rotor is on the motor side of the gear: take it off the arm.
+            self.motor_inertia = model.J_r
+            if self.motor_inertia <= 0.0:
+                raise PlantError("backlash needs a rotor_inertia > 0 on the motor side")
+            self.arm_model = self.model.with_rotor_inertia(0.0)
         self.dt = float(dt)
         self.substeps = int(substeps)
         self.payload_fraction = float(payload_fraction)
@@ -131,6 +163,12 @@ class Plant:
         self.model.drive_angles(pose)  # raises for an unreachable pose
         self._y = [float(v) for v in pose]
         self._yd = [float(v) for v in velocity]
+        if self.backlash > 0.0:
+            # Motors centred in the gap, turning with the arms.
+            q, J = self.model._fast_kin(self._y)
+            self._th = list(q)
+            self._thd = [j[0] * velocity[0] + j[1] * velocity[1] + j[2] * velocity[2]
+                         for j in J]
         self._t0 = float(time)
         self.time = self._t0
         self.steps = 0
@@ -201,6 +239,12 @@ class Plant:
         """
         res = self.saturate(torque)
         u = res.applied.tolist()
+        if self.backlash > 0.0:
+            self._step_backlash(u)
+            self.steps += 1
+            self.time = self._t0 + self.steps * self.dt
+            self.last_applied = res.applied
+            return res
         h = self.dt / self.substeps
         y, yd = self._y, self._yd
         acc = self._accel
@@ -229,6 +273,56 @@ class Plant:
         self.time = self._t0 + self.steps * self.dt
         self.last_applied = res.applied
         return res
+
+    def _backlash_rates(self, x, u):
+        """Time derivative of (y, ydot, theta, thetadot) (20,) with the gear dead band."""
+        y, yd, th, thd = x[0:3], x[3:6], x[6:10], x[10:14]
+        q, J = self.arm_model._fast_kin(y)
+        half = 0.5 * self.backlash
+        k, c = self.gear_stiffness, self.gear_damping
+        tau = [0.0, 0.0, 0.0, 0.0]
+        for i in range(4):
+            qd = J[i][0] * yd[0] + J[i][1] * yd[1] + J[i][2] * yd[2]
+            gap = th[i] - q[i]
+            if gap > half:
+                tau[i] = k * (gap - half) + c * (thd[i] - qd)
+            elif gap < -half:
+                tau[i] = k * (gap + half) + c * (thd[i] - qd)
+        acc = self._accel_model(self.arm_model, y, yd, tau)
+        Jm = self.motor_inertia
+        b = self.joint_friction
+        thdd = [(u[i] - tau[i] - b * thd[i]) / Jm for i in range(4)]
+        return list(yd) + list(acc) + list(thd) + thdd
+
+    def _accel_model(self, model, y, yd, u):
+        """Arm-side acceleration of ``model`` under gear torques u (no drive friction)."""
+        return model._fast_accel(y, yd, u)
+
+    def _step_backlash(self, u):
+        """One period of the two-inertia drives with backlash, RK4 sub-steps."""
+        x = self._y + self._yd + self._th + self._thd
+        n = self.backlash_substeps
+        h = self.dt / n
+        f = self._backlash_rates
+        try:
+            for _ in range(n):
+                k1 = f(x, u)
+                k2 = f([a + 0.5 * h * b for a, b in zip(x, k1)], u)
+                k3 = f([a + 0.5 * h * b for a, b in zip(x, k2)], u)
+                k4 = f([a + h * b for a, b in zip(x, k3)], u)
+                x = [a + h / 6.0 * (b1 + 2.0 * b2 + 2.0 * b3 + b4)
+                     for a, b1, b2, b3, b4 in zip(x, k1, k2, k3, k4)]
+        except ModelError as exc:
+            raise PlantError(f"the plant left the workspace at t = {self.time:.4f} s: {exc}") \
+                from exc
+        self._y, self._yd, self._th, self._thd = x[0:3], x[3:6], x[6:10], x[10:14]
+
+    def gear_gap(self):
+        """Motor minus arm angle (4,) [rad] of each drive (zero without backlash)."""
+        if self.backlash <= 0.0:
+            return np.zeros(4)
+        q, _ = self.arm_model._fast_kin(self._y)
+        return np.array(self._th) - np.array(q)
 
     # ------------------------------------------------------------- encoders
     def encoders(self):

@@ -52,6 +52,8 @@ class SimConfig:
         Extra payload as a fraction of the platform's mass and inertia.
     friction : float [N m s/rad]
         Viscous friction at the drive joints of the plant.
+    backlash : float [rad]
+        Gear backlash of the plant's drives (0: none).
     seed : int
     params : dict
         Extra controller parameters.
@@ -66,6 +68,7 @@ class SimConfig:
     mismatch: float = 0.0
     friction: float = 0.0
     seed: int = 0
+    backlash: float = 0.0
     params: dict = field(default_factory=dict)
     ground_truth: bool = False
 
@@ -166,7 +169,8 @@ def run(config: SimConfig, model: RobotModel | None = None,
     ctrl = make_controller(config.strategy, model, dt, **params)
     horizon = int(ctrl.params.get("horizon", 1))
     plant = Plant(model, dt=dt, noise_std_m=config.noise, seed=config.seed,
-                  payload_fraction=config.mismatch, joint_friction=config.friction)
+                  payload_fraction=config.mismatch, joint_friction=config.friction,
+                  backlash=config.backlash)
     y0 = traj.initial_pose
     plant.reset(y0)
     est = EncoderStateEstimator(model, initial_pose=y0)
@@ -212,7 +216,8 @@ def run(config: SimConfig, model: RobotModel | None = None,
                           step_time)
     metrics["saturated_steps"] = int(sat.sum())
     metrics["realtime_factor"] = float(n * dt / wall)
-    metrics.update(noise_m=config.noise, mismatch=config.mismatch, preload_nm=config.preload)
+    metrics.update(noise_m=config.noise, mismatch=config.mismatch, preload_nm=config.preload,
+                   backlash_rad=config.backlash, friction=config.friction)
     return SimResult(config, dt, t, ref_y, traj.velocities[:n], traj.accelerations[:n],
                      pose, vel, estimate, qs, qds, cmd, applied, step_time, sat, wall, metrics)
 
@@ -235,6 +240,8 @@ def build_parser():
                    help="extra payload as a fraction of the platform's mass and inertia")
     p.add_argument("--friction", type=float, default=0.0, metavar="B",
                    help="viscous drive friction of the plant [N m s/rad] (default 0)")
+    p.add_argument("--backlash", type=float, default=0.0, metavar="RAD",
+                   help="gear backlash of the plant's drives [rad] (default 0)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--trajectory", type=Path, default=None, metavar="FILE",
                    help="path YAML (default: config/trajectory.yaml)")
@@ -271,9 +278,10 @@ def main(argv=None):
         traj = (Trajectory.from_yaml(args.trajectory, dt=model.dt_default) if args.trajectory
                 else Trajectory.default(dt=model.dt_default))
         traj.validate(model)
-        config = SimConfig(args.strategy, args.redundancy, args.preload, args.noise,
-                           args.mismatch, args.friction, args.seed,
-                           _parse_params(args.param), args.ground_truth)
+        config = SimConfig(strategy=args.strategy, redundancy=args.redundancy,
+                           preload=args.preload, noise=args.noise, mismatch=args.mismatch,
+                           friction=args.friction, seed=args.seed, backlash=args.backlash,
+                           params=_parse_params(args.param), ground_truth=args.ground_truth)
         args.out.mkdir(parents=True, exist_ok=True)
         recorder = None
         writer = None
