@@ -1,0 +1,66 @@
+"""The plant's gear backlash, and what anti-backlash control buys against it."""
+
+import numpy as np
+import pytest
+
+from redpar_ros.model import RobotModel
+from redpar_ros.plant import Plant, PlantError
+from redpar_ros.sim import SimConfig, run
+
+UM = 1e-6
+
+
+@pytest.fixture(scope="module")
+def model():
+    return RobotModel.default()
+
+
+def test_open_gap_transmits_no_torque(model):
+    """From the centre of the gap, a torque turns the motor but not the arm."""
+    plant = Plant(model, backlash=2e-3)
+    plant.reset(model.home_pose)
+    plant.step([5.0, 0.0, 0.0, 0.0])            # 1 ms: the motor turns 0.5 mrad
+    assert np.all(np.abs(plant.velocity) == 0.0)
+    assert plant.gear_gap()[0] > 0.0 and abs(plant.gear_gap()[0]) < 1e-3
+    for _ in range(5):                           # the gap (1 mrad each side) closes
+        plant.step([5.0, 0.0, 0.0, 0.0])
+    assert np.linalg.norm(plant.velocity) > 0.0
+
+
+def test_closed_gap_behaves_like_the_rigid_drive(model):
+    """Preloaded into contact, the two-inertia plant follows the rigid model."""
+    rigid = Plant(model)
+    geared = Plant(model, backlash=1e-9)
+    y0 = np.array([0.01, -0.02, 0.05])
+    rigid.reset(y0)
+    geared.reset(y0)
+    u = np.array([0.3, -0.2, 0.25, -0.1])
+    for _ in range(200):
+        rigid.step(u)
+        geared.step(u)
+    # The gear's compliance (20000 N m/rad) shows as a tiny lag only.
+    assert np.max(np.abs(rigid.pose[:2] - geared.pose[:2])) < 2e-6
+
+
+def test_backlash_parameters_are_validated(model):
+    with pytest.raises(PlantError, match="backlash must be >= 0"):
+        Plant(model, backlash=-1e-3)
+    with pytest.raises(PlantError, match="gear_stiffness"):
+        Plant(model, backlash=1e-3, gear_stiffness=float("nan"))
+
+
+def test_anti_backlash_removes_the_error_spikes_of_min_energy():
+    """With 0.5 mrad of backlash, min_energy's torque sign changes open the gaps."""
+    me = run(SimConfig(strategy="idc", redundancy="min_energy", backlash=5e-4))
+    ab = run(SimConfig(strategy="idc", redundancy="anti_backlash", backlash=5e-4))
+    assert sum(me.metrics["torque_sign_changes"]) > 0
+    assert ab.metrics["torque_sign_changes"] == [0, 0, 0, 0]
+    assert ab.metrics["rms_position_error_m"] <= 1.0 * UM
+    assert me.metrics["max_position_error_m"] > 2.0 * ab.metrics["max_position_error_m"]
+    assert me.metrics["rms_position_error_m"] > 5.0 * ab.metrics["rms_position_error_m"]
+    # The spikes sit at the sign changes: the worst error of min_energy is
+    # within 50 ms after a drive's torque changed sign.
+    err = np.hypot(*(me.pose[:, :2] - me.ref[:, :2]).T)
+    flips = np.nonzero(np.any(np.diff(np.sign(me.applied), axis=0) != 0, axis=1))[0]
+    k = int(np.argmax(err))
+    assert np.any((k - flips >= 0) & (k - flips <= 50))
