@@ -64,3 +64,32 @@ def test_anti_backlash_removes_the_error_spikes_of_min_energy():
     flips = np.nonzero(np.any(np.diff(np.sign(me.applied), axis=0) != 0, axis=1))[0]
     k = int(np.argmax(err))
     assert np.any((k - flips >= 0) & (k - flips <= 50))
+
+
+def test_torque_limits_use_the_null_space_before_saturating():
+    """Below the min-norm peak (1.42 N m) the spare drive keeps every drive in its limit.
+
+    With a 1.3 N m limit the redundancy resolution moves along the null space
+    and tracking is unchanged; at 1.1 N m no torque vector can give the
+    acceleration, the drives saturate and the run says so.
+    """
+    free = run(SimConfig(strategy="idc"))
+    tight_model = RobotModel.default()
+    tight_model.torque_limit[:] = 1.3
+    tight = run(SimConfig(strategy="idc"), model=tight_model)
+    assert free.metrics["max_abs_torque_nm"] > 1.3
+    assert tight.metrics["max_abs_torque_nm"] <= 1.3 + 1e-12
+    assert tight.metrics["saturated_steps"] == 0
+    assert tight.metrics["rms_position_error_m"] == pytest.approx(
+        free.metrics["rms_position_error_m"], rel=1e-3)
+    too_tight = RobotModel.default()
+    too_tight.torque_limit[:] = 1.1
+    sat = run(SimConfig(strategy="idc", preload=0.5), model=too_tight)
+    assert sat.metrics["saturated_steps"] > 0
+    assert np.all(np.abs(sat.applied) <= 1.1 + 1e-12)
+
+
+def test_unmodelled_friction_is_rejected_best_by_smc():
+    idc = run(SimConfig(strategy="idc", friction=0.05)).metrics
+    smc = run(SimConfig(strategy="smc", friction=0.05)).metrics
+    assert smc["rms_position_error_m"] < idc["rms_position_error_m"]
