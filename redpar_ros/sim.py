@@ -291,7 +291,9 @@ def main(argv=None):
             except ImportError:
                 SimRecorder = None
             if SimRecorder is not None:
-                writer = SimRecorder(args.out / "run.mcap", config, traj)
+                writer = SimRecorder(args.out / "run.mcap", config, traj,
+                                     robot_file=args.robot, trajectory_file=args.trajectory,
+                                     robot_name=model.name)
                 recorder = writer.record
         try:
             result = run(config, model, traj, progress=True, recorder=recorder)
