@@ -10,10 +10,11 @@ VENV ?= .venv
 VPY := $(VENV)/bin/python
 STAMP := $(VENV)/.stamp
 
-# Supported interpreters: Python 3.11 and 3.12.  3.10 is excluded by the pins
-# of requirements.txt (numpy==2.4.6 requires Python >= 3.11); 3.13+ is newer
-# than ROS 2 Jazzy targets (Python 3.12 of Ubuntu 24.04).
-PY_MINOR_MIN := 11
+# Supported interpreters: Python 3.10, 3.11 and 3.12.  On 3.10,
+# requirements.txt's environment markers select the newest numpy, scipy and
+# matplotlib releases that still support it; 3.13+ is newer than ROS 2 Jazzy
+# targets (Python 3.12 of Ubuntu 24.04).
+PY_MINOR_MIN := 10
 PY_MINOR_MAX := 12
 PY_CHECK := import sys; sys.exit(0 if sys.version_info[0] == 3 and $(PY_MINOR_MIN) <= sys.version_info[1] <= $(PY_MINOR_MAX) else 1)
 PY_RANGE := 3.$(PY_MINOR_MIN)-3.$(PY_MINOR_MAX)
@@ -62,7 +63,7 @@ $(STAMP): requirements.txt setup.py setup.cfg
 	  if ! "$(PYTHON)" -c '$(PY_CHECK)'; then \
 	    echo "error: redpar_ros needs Python $(PY_RANGE) (pinned ROS 2 Jazzy wheels and numpy), but '$(PYTHON)' is" \
 	      "$$("$(PYTHON)" -c 'import platform; print(platform.python_version())')." >&2; \
-	    echo "       Run 'make PYTHON=python3.12 ...' (or python3.11)." >&2; \
+	    echo "       Run 'make PYTHON=python3.12 ...' (or python3.11, python3.10)." >&2; \
 	    exit 1; \
 	  fi; \
 	  echo "Creating $(VENV) with $$("$(PYTHON)" -c 'import sys; print(sys.executable)')"; \
