@@ -232,38 +232,83 @@ class RobotModel:
     @classmethod
     def from_dict(cls, data, source="<dict>"):
         """Build a robot from a mapping in the format of ``config/robot.yaml``."""
-        try:
-            geo = data["geometry"]
-            ine = data["inertia"]
-            angles = np.deg2rad(np.asarray(geo["platform_joint_angles_deg"], float))
-            radius = float(geo["platform_joint_radius"])
-            joints = radius * np.stack([np.cos(angles), np.sin(angles)], axis=1)
-            region = data.get("working_region", {})
-            return cls(
-                drive_axes=geo["drive_axes"], platform_joints=joints,
-                proximal_length=geo["proximal_length"], distal_length=geo["distal_length"],
-                proximal_mass=ine["proximal_mass"], proximal_inertia=ine["proximal_inertia"],
-                distal_mass=ine["distal_mass"], distal_inertia=ine["distal_inertia"],
-                platform_mass=ine["platform_mass"], platform_inertia=ine["platform_inertia"],
-                rotor_inertia=ine.get("rotor_inertia", 0.0),
-                torque_limit=data.get("torque_limit", 20.0),
-                gravity=data.get("gravity", [0.0, 0.0]),
-                assembly_mode=geo.get("assembly_mode", [1, 1, 1, 1]),
-                drive_names=data.get("drive_names", ("drive_1", "drive_2", "drive_3", "drive_4")),
-                coordinate_names=data.get("coordinate_names", ("x_E", "y_E", "psi")),
-                home_pose=data.get("home_pose", [0.0, 0.0, 0.0]),
-                max_radius=region.get("max_radius", 0.10),
-                max_abs_psi=region.get("max_abs_psi", 0.20),
-                sampling_period=data.get("sampling_period", 0.001),
-                controller_defaults=data.get("controllers", {}),
-                name=data.get("name", "robot"),
-            )
-        except KeyError as exc:
-            raise ModelError(f"robot description {source} lacks key {exc}") from exc
-        except (TypeError, ValueError) as exc:
-            if isinstance(exc, ModelError):
-                raise
-            raise ModelError(f"robot description {source} is invalid: {exc}") from exc
+        def section(name):
+            sec = data.get(name)
+            if not isinstance(sec, dict):
+                raise ModelError(f"robot description {source} lacks the mapping '{name}'")
+            return sec
+
+        def number(sec, where, key, default=None, minimum=0.0, strict=True):
+            value = sec.get(key, default)
+            name = f"{where}.{key}" if where else key
+            if value is None:
+                raise ModelError(f"robot description {source} lacks key '{name}'")
+            try:
+                v = float(value)
+            except (TypeError, ValueError):
+                raise ModelError(f"robot description {source}: {name} must be a number, "
+                                 f"got {value!r}") from None
+            if not np.isfinite(v) or v < minimum or (strict and v == minimum):
+                bound = ">" if strict else ">="
+                raise ModelError(f"robot description {source}: {name} must be finite and "
+                                 f"{bound} {minimum:g}, got {value!r}")
+            return v
+
+        def array(sec, where, key, shape, default=None):
+            value = sec.get(key, default)
+            name = f"{where}.{key}" if where else key
+            if value is None:
+                raise ModelError(f"robot description {source} lacks key '{name}'")
+            try:
+                arr = np.asarray(value, dtype=float)
+            except (TypeError, ValueError):
+                raise ModelError(f"robot description {source}: {name} must be numbers, "
+                                 f"got {value!r}") from None
+            if arr.shape != shape:
+                raise ModelError(f"robot description {source}: {name} must have shape "
+                                 f"{shape}, got {arr.shape}")
+            if not np.all(np.isfinite(arr)):
+                raise ModelError(f"robot description {source}: {name} must be finite, "
+                                 f"got {value!r}")
+            return arr
+
+        geo = section("geometry")
+        ine = section("inertia")
+        region = data.get("working_region") or {}
+        angles = np.deg2rad(array(geo, "geometry", "platform_joint_angles_deg", (4,)))
+        radius = number(geo, "geometry", "platform_joint_radius")
+        joints = radius * np.stack([np.cos(angles), np.sin(angles)], axis=1)
+        mode = array(geo, "geometry", "assembly_mode", (4,), [1, 1, 1, 1])
+        if not np.all(np.abs(mode) == 1.0):
+            raise ModelError(f"robot description {source}: geometry.assembly_mode entries "
+                             f"must be +1 or -1, got {mode.tolist()}")
+        limit = data.get("torque_limit", 20.0)
+        limit = (array(data, "", "torque_limit", (4,)) if isinstance(limit, (list, tuple))
+                 else number(data, "", "torque_limit", 20.0))
+        return cls(
+            drive_axes=array(geo, "geometry", "drive_axes", (4, 2)), platform_joints=joints,
+            proximal_length=number(geo, "geometry", "proximal_length"),
+            distal_length=number(geo, "geometry", "distal_length"),
+            proximal_mass=number(ine, "inertia", "proximal_mass"),
+            proximal_inertia=number(ine, "inertia", "proximal_inertia"),
+            distal_mass=number(ine, "inertia", "distal_mass"),
+            distal_inertia=number(ine, "inertia", "distal_inertia"),
+            platform_mass=number(ine, "inertia", "platform_mass"),
+            platform_inertia=number(ine, "inertia", "platform_inertia"),
+            rotor_inertia=number(ine, "inertia", "rotor_inertia", 0.0, strict=False),
+            torque_limit=limit,
+            gravity=array(data, "", "gravity", (2,), [0.0, 0.0]),
+            assembly_mode=mode,
+            drive_names=tuple(data.get("drive_names", ("drive_1", "drive_2", "drive_3",
+                                                       "drive_4"))),
+            coordinate_names=tuple(data.get("coordinate_names", ("x_E", "y_E", "psi"))),
+            home_pose=array(data, "", "home_pose", (3,), [0.0, 0.0, 0.0]),
+            max_radius=number(region, "working_region", "max_radius", 0.10),
+            max_abs_psi=number(region, "working_region", "max_abs_psi", 0.20),
+            sampling_period=number(data, "", "sampling_period", 0.001),
+            controller_defaults=data.get("controllers") or {},
+            name=str(data.get("name", "robot")),
+        )
 
     @classmethod
     def default(cls):
