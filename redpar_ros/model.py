@@ -40,7 +40,7 @@ Units: m, rad, kg, kg m^2, N m, s.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from math import acos, atan2, cos, sin, sqrt
+from math import acos, atan2, cos, isfinite, sin, sqrt
 from pathlib import Path
 
 import numpy as np
@@ -70,6 +70,20 @@ def _as_vector(value, n, name):
     if not np.all(np.isfinite(arr)):
         raise ModelError(f"{name} must be finite, got {arr.tolist()}")
     return arr
+
+
+def _floats(value, n, name):
+    """``value`` as a list of n finite floats (fast for lists and arrays), or raise."""
+    try:
+        out = value.tolist() if isinstance(value, np.ndarray) else [float(v) for v in value]
+    except (TypeError, ValueError):
+        raise ModelError(f"{name} must be {n} numbers, got {value!r}") from None
+    if len(out) != n or (isinstance(value, np.ndarray) and value.ndim != 1):
+        raise ModelError(f"{name} must have shape ({n},), got {np.shape(value)}")
+    for v in out:
+        if not isfinite(v):
+            raise ModelError(f"{name} must be finite, got {out}")
+    return out
 
 
 @dataclass
@@ -204,7 +218,6 @@ class RobotModel:
         V[9:12] = [E[0] + E[1], E[0] + E[2], E[1] + E[2]]
         V[12:15] = [E[0] - E[1], E[0] - E[2], E[1] - E[2]]
         self._lin_V = V
-        self._lin_Acc = np.zeros((22, 3))
         self._lw24 = np.tile(self.leg_weights, 4)
         gx, gy = self.gravity
         self._F_const = np.tile([self.m_p * gx, self.m_p * gy, 0.0,
@@ -895,7 +908,9 @@ class RobotModel:
         pose : (3,) [m, m, rad]; velocity : (3,) [m/s, m/s, rad/s];
         torque : (4,) [N m] drive torques.
         """
-        return np.array(self._fast_accel(pose, velocity, torque))
+        return np.array(self._fast_accel(_floats(pose, 3, "pose"),
+                                         _floats(velocity, 3, "velocity"),
+                                         _floats(torque, 4, "torque")))
 
     def inverse_dynamics(self, pose, velocity, acceleration):
         """Minimum-norm drive torques (4,) [N m] that give ``acceleration`` (3,).
@@ -903,8 +918,9 @@ class RobotModel:
         Solves the rank-deficient R^T T u = R^T M R yddot + R^T M Rdot ydot - R^T g
         by orthogonal-triangular decomposition (minimum norm, Lawson & Hanson).
         """
-        Jq, Mv, h, G = self._fast_terms(pose, velocity)
-        a0, a1, a2 = acceleration[0], acceleration[1], acceleration[2]
+        Jq, Mv, h, G = self._fast_terms(_floats(pose, 3, "pose"),
+                                        _floats(velocity, 3, "velocity"))
+        a0, a1, a2 = _floats(acceleration, 3, "acceleration")
         m00, m01, m02, m11, m12, m22 = Mv
         rhs = np.array([m00 * a0 + m01 * a1 + m02 * a2 + h[0] - G[0],
                         m01 * a0 + m11 * a1 + m12 * a2 + h[1] - G[1],
@@ -914,10 +930,12 @@ class RobotModel:
     def null_space(self, pose):
         """Unit torque vector (4,) in the null space of R^T T (moves nothing).
 
-        The sign is fixed so that its largest-magnitude entry is positive.
+        The sign is fixed so that drive_1's entry is positive; the sign pattern
+        over the four drives is what anti-backlash control keeps (it holds over
+        the working region: no entry crosses zero there).
         """
         n = null_vector(self.drive_jacobian(pose).T)
-        return n
+        return -n if n[0] < 0 else n
 
     def B(self, pose):
         """B(y) = (R^T M R)^{-1} R^T T (3, 4), eq. (8)."""
@@ -971,7 +989,7 @@ class RobotModel:
         u = _as_vector(u, 4, "u")
         y, yd = X[:3], X[3:]
         legs = []
-        Jq_l, Mv, h, G = self._fast_terms(y, yd, legs)
+        Jq_l, Mv, h, G = self._fast_terms(y.tolist(), yd.tolist(), legs)
         Jq = np.array(Jq_l)
         geo = _LegArrays(np.array(legs), self.l2)
         m00, m01, m02, m11, m12, m22 = Mv
@@ -979,13 +997,13 @@ class RobotModel:
         a = np.linalg.solve(Mbar, Jq.T @ u + np.subtract(G, h))
         # One batch of (ydot, yddot) directions for the polarisation identities;
         # the last row is the actual motion (ydot, a) for the residual forces.
-        V = self._lin_V
+        V = self._lin_V.copy()          # copies: linearize() is thread safe
         V[3:6] = yd + self._eye3
         V[6:9] = yd - self._eye3
         V[15:18] = self._eye3 + a
         V[18:21] = self._eye3 - a
         V[21] = yd
-        Acc = self._lin_Acc
+        Acc = np.zeros((22, 3))
         Acc[21] = a
         sd, sdd, sddd = self._body_derivatives(geo, V, Acc, order=3)
         n = V.shape[0]

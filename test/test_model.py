@@ -311,10 +311,33 @@ def test_null_space(any_model, state):
 
 @state_params
 def test_null_space_sign_convention(reference_model, state):
-    """Documented: the largest-magnitude entry is positive (so the sign may flip
-    between nearby poses where two entries have nearly equal magnitude)."""
+    """Documented: drive_1's entry is positive."""
     n = reference_model.null_space(state[0])
-    assert n[np.argmax(np.abs(n))] > 0
+    assert n[0] > 0
+
+
+def test_null_space_sign_pattern_holds_along_the_default_trajectory(reference_model):
+    """No entry crosses zero: anti-backlash can keep one sign per drive throughout."""
+    from redpar_ros.trajectory import Trajectory
+    traj = Trajectory.default()
+    signs = {tuple(np.sign(reference_model.null_space(y))) for y in traj.positions[::25]}
+    assert len(signs) == 1
+
+
+@pytest.mark.parametrize("args,match", [
+    (([0.0, 0.0, 0.0], [0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 0.0, 1.0]), "torque must have shape"),
+    (([0.0, 0.0, 0.0], [0.0, 0.0, 0.0], [0.0, 0.0]), "torque must have shape"),
+    (([0.0, 0.0, 0.0], [np.nan, 0.0, 0.0], [0.0] * 4), "velocity must be finite"),
+    (([0.0, 0.0], [0.0, 0.0, 0.0], [0.0] * 4), "pose must have shape"),
+])
+def test_forward_dynamics_rejects_bad_input(reference_model, args, match):
+    with pytest.raises(ValueError, match=match):
+        reference_model.forward_dynamics(*args)
+
+
+def test_inverse_dynamics_rejects_bad_input(reference_model):
+    with pytest.raises(ValueError, match="acceleration must be finite"):
+        reference_model.inverse_dynamics([0.0, 0.0, 0.0], [0.0] * 3, [0.0, np.inf, 0.0])
 
 
 @state_params

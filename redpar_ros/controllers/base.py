@@ -213,6 +213,16 @@ class Controller:
         raise NotImplementedError
 
     # -------------------------------------------------------------- helpers
+    @staticmethod
+    def _check_state(state):
+        """The state as a float array (6,); ValueError for a wrong size or non-finite."""
+        X = np.asarray(state, dtype=float)
+        if X.shape != (6,):
+            raise ValueError(f"state must have shape (6,), got {X.shape}")
+        if not np.isfinite(X).all():
+            raise ValueError(f"state must be finite, got {X.tolist()}")
+        return X
+
     def _finish(self, u, info):
         """Guard: a non-finite torque is never returned."""
         if not np.all(np.isfinite(u)):

@@ -51,13 +51,13 @@ class IDC(Controller):
 
     def step(self, state, reference):
         """Torques (4,) [N m]: eq. (10), (11) in tracking form, redundancy resolved."""
-        X = state
+        X = self._check_state(state)
         y, yd = X[:3], X[3:]
         yref, vref, aref = reference.y[0], reference.ydot[0], reference.yddot[0]
         if self._zoh and len(reference.yddot) > 1:
             aref = 0.5 * (aref + reference.yddot[1])
         q = aref + self._kd * (vref - yd) + self._kp * (yref - y)       # eq. (11), (13)
-        Jq, Mv, h, G = self.model._fast_terms(y, yd)
+        Jq, Mv, h, G = self.model._fast_terms(y.tolist(), yd.tolist())
         # B u = q - f  <=>  R^T T u = M q + R^T M Rdot ydot - R^T g   (eq. (8), (10))
         m00, m01, m02, m11, m12, m22 = Mv
         b = np.array([m00 * q[0] + m01 * q[1] + m02 * q[2] + h[0] - G[0],

@@ -86,7 +86,7 @@ class SMC(Controller):
         """A(X) (6,) and B(X) (6, 4) of eq. (16)-(17)."""
         d = self.dt
         y, yd = X[:3], X[3:]
-        Jq, Mv, h, G = self.model._fast_terms(y, yd)
+        Jq, Mv, h, G = self.model._fast_terms(y.tolist(), yd.tolist())
         M = np.array([[Mv[0], Mv[1], Mv[2]], [Mv[1], Mv[3], Mv[4]], [Mv[2], Mv[4], Mv[5]]])
         Jt = np.array(Jq).T
         sol = np.linalg.solve(M, np.column_stack([np.array(G) - np.array(h), Jt]))
@@ -97,7 +97,7 @@ class SMC(Controller):
 
     def step(self, state, reference):
         """Torques (4,) [N m] by the law (25) with Psi from (26) and K from (28)."""
-        X = np.asarray(state, float)
+        X = self._check_state(state)
         c1, c2 = self._c1, self._c2
         A, Bm = self._discrete(X)
         if self._pred is not None:
