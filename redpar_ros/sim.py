@@ -27,8 +27,8 @@ from pathlib import Path
 
 import numpy as np
 
-from redpar_ros.controllers import CONTROLLERS, ParameterError, make_controller
-from redpar_ros.estimation import EncoderStateEstimator
+from redpar_ros.controllers import CONTROLLERS, ParameterError
+from redpar_ros.loop import ControlLoop
 from redpar_ros.metrics import run_metrics
 from redpar_ros.model import ModelError, RobotModel
 from redpar_ros.plant import Plant, PlantError
@@ -164,16 +164,13 @@ def run(config: SimConfig, model: RobotModel | None = None,
     dt = model.dt_default
     traj = trajectory or Trajectory.default(dt=dt)
     dt = traj.dt
-    params = dict(config.params)
-    params.update(redundancy=config.redundancy, preload=config.preload)
-    ctrl = make_controller(config.strategy, model, dt, **params)
-    horizon = int(ctrl.params.get("horizon", 1))
+    loop = ControlLoop(model, dt, config.strategy, config.params, redundancy=config.redundancy,
+                       preload=config.preload, initial_pose=traj.initial_pose)
     plant = Plant(model, dt=dt, noise_std_m=config.noise, seed=config.seed,
                   payload_fraction=config.mismatch, joint_friction=config.friction,
                   backlash=config.backlash)
     y0 = traj.initial_pose
     plant.reset(y0)
-    est = EncoderStateEstimator(model, initial_pose=y0)
     n = traj.n_samples
     t = np.arange(n) * dt
     pose = np.empty((n, 3))
@@ -186,23 +183,19 @@ def run(config: SimConfig, model: RobotModel | None = None,
     step_time = np.empty(n)
     sat = np.zeros(n, bool)
     bar = _Progress(n, f"{config.strategy}/{config.redundancy}") if progress else None
-    first = True
     wall0 = time.perf_counter()
     for k in range(n):
         q, qd = plant.encoders()
-        X = plant.state if config.ground_truth else est.update(q, qd)
-        ref = traj.window(k, horizon)
+        X = plant.state if config.ground_truth else loop.estimate(q, qd)
+        ref = traj.window(k, loop.horizon)
         t0 = time.perf_counter()
-        if first:
-            ctrl.reset(X)
-            first = False
-        u = ctrl.step(X, ref)
+        u = loop.step(X, ref)   # the first step resets the law with X
         step_time[k] = time.perf_counter() - t0
         pose[k] = plant.pose
         vel[k] = plant.velocity
         res = plant.step(u)
         estimate[k], qs[k], qds[k], cmd[k], applied[k] = X, q, qd, u, res.applied
-        sat[k] = bool(res.saturated.any() or ctrl.last_info.get("saturated", False))
+        sat[k] = bool(res.saturated.any() or loop.last_info.get("saturated", False))
         if recorder is not None:
             recorder(k, t[k], dict(ref=ref, pose=pose[k], velocity=vel[k], q=q, qdot=qd,
                                    command=u, applied=res.applied))

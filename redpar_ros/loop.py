@@ -1,0 +1,541 @@
+"""The per-cycle logic of the control loop, shared by ``sim.run`` and the ROS nodes.
+
+No ROS here: plain floats and numpy arrays, times in seconds. The offline loop
+(:func:`redpar_ros.sim.run`) and the controller node both run a
+:class:`ControlLoop`, so a lockstep run over ROS does exactly what the offline
+run does: same estimator, same controller, same reference window, same order.
+
+* :class:`ControlLoop` -- state estimate from the encoders, the active control
+  law, strategy and gain changes staged to the next cycle boundary (bumpless:
+  the new law starts from the current state and the torque applied last),
+  restart after stale feedback, and the torque jump at every switch.
+* :class:`CommandHold` -- the plant's zero-order hold of the last valid command
+  with its timeout (zero torque once the command is older than the timeout).
+* :class:`Watchdog`, :class:`CycleStats` -- ages and rate / compute-time
+  statistics of a periodic loop, for diagnostics.
+* :func:`reference_window`, :func:`shift_window` -- the reference window of
+  sample ``k`` (with a hold before the start, and forward/backward looping),
+  and a window re-sampled at a time offset (used when the feedback and the
+  reference are not on the same sample grid, i.e. in real-time mode).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from redpar_ros.controllers import CONTROLLERS, COMMON_PARAMS, ParameterError, make_controller
+from redpar_ros.estimation import EncoderStateEstimator
+from redpar_ros.trajectory import ReferenceWindow
+
+__all__ = ["ControlLoop", "CommandHold", "CycleStats", "SwitchRecord", "Watchdog",
+           "reference_window", "shift_window"]
+
+#: Cycles after a switch before the new law counts as tracking steadily.
+SWITCH_SETTLE = 50
+#: Cycles over which the steady torque step of the new law is measured.
+SWITCH_WINDOW = 200
+
+
+# --------------------------------------------------------------------------- reference
+def reference_window(traj, k, n, loop=False):
+    """Reference window of sample ``k`` with ``n`` preview samples (``n + 1`` rows).
+
+    Parameters
+    ----------
+    traj : Trajectory
+    k : int
+        Sample index; negative before the start (the start pose is held, the
+        trajectory starts at rest), past the end the final pose is held.
+    n : int
+        Preview length, >= 0.
+    loop : bool
+        Repeat: play the trajectory forward, then backward (time reversed,
+        velocities negated), and so on. It starts and ends at rest, so the
+        repeated motion stays smooth even when the path is open.
+
+    Returns
+    -------
+    ReferenceWindow
+        ``traj.window(k, n)`` itself for ``k >= 0`` without looping.
+    """
+    if k >= 0 and not loop:
+        return traj.window(k, n)
+    rows = np.arange(k, k + n + 1)
+    m = np.maximum(rows, 0)
+    N = traj.n_samples
+    sign = np.ones(len(m))
+    if loop and N > 1:
+        period = 2 * (N - 1)
+        r = m % period
+        back = r >= N
+        idx = np.where(back, period - r, r)
+        sign[back] = -1.0
+    else:
+        idx = np.minimum(m, N - 1)
+    return ReferenceWindow(rows * traj.dt, traj.positions[idx],
+                           traj.velocities[idx] * sign[:, None], traj.accelerations[idx])
+
+
+def shift_window(window, offset, dt):
+    """The window re-sampled at ``offset`` [s] after its row 0, rows ``dt`` apart.
+
+    Whole periods of ``offset`` drop leading rows; the remaining fraction
+    ``tau`` is applied with a second-order Taylor step on each row,
+    ``y + tau ydot + tau^2/2 yddot``, ``ydot + tau yddot`` and the acceleration
+    interpolated linearly towards the next row. An offset of 0 returns the
+    window unchanged (bit for bit), so lockstep runs are not touched.
+
+    Parameters
+    ----------
+    window : ReferenceWindow
+        Rows ``dt`` apart.
+    offset : float [s]
+        Time of the wanted row 0 minus the time of ``window``'s row 0; a
+        negative offset (the reference is newer) is extrapolated backwards.
+    dt : float [s]
+
+    Returns
+    -------
+    ReferenceWindow or None
+        The remaining rows, or None when ``offset`` is past the last row (the
+        reference is stale).
+    """
+    if offset == 0.0:
+        return window
+    n = len(window.t)
+    j = max(int(math.floor(offset / dt + 1e-6)), 0)
+    if j >= n:
+        return None
+    tau = offset - j * dt
+    y, yd, ydd = window.y[j:], window.ydot[j:], window.yddot[j:]
+    slope = np.zeros_like(ydd)
+    slope[:-1] = np.diff(ydd, axis=0) / dt
+    return ReferenceWindow(window.t[j:] + tau, y + tau * yd + 0.5 * tau * tau * ydd,
+                           yd + tau * ydd, ydd + tau * slope)
+
+
+def _fit_window(window, rows):
+    """The first ``rows`` rows of ``window``; a short one is padded with its last row."""
+    n = len(window.t)
+    if n == rows:
+        return window, False
+    if n > rows:
+        return ReferenceWindow(window.t[:rows], window.y[:rows], window.ydot[:rows],
+                               window.yddot[:rows]), False
+    idx = np.minimum(np.arange(rows), n - 1)
+    return ReferenceWindow(window.t[idx], window.y[idx], window.ydot[idx],
+                           window.yddot[idx]), True
+
+
+# --------------------------------------------------------------------------- timing
+class Watchdog:
+    """Age of the last event on a monotonic clock, against a timeout [s]."""
+
+    def __init__(self, timeout):
+        self.timeout = float(timeout)
+        self.last = None
+
+    def feed(self, now):
+        """An event happened at ``now`` [s]."""
+        self.last = float(now)
+
+    def age(self, now):
+        """Seconds since the last event (inf before the first)."""
+        return math.inf if self.last is None else float(now) - self.last
+
+    def expired(self, now):
+        """True when no event came within the timeout (or none ever)."""
+        return self.age(now) > self.timeout
+
+
+class CycleStats:
+    """Rate, compute time and late cycles of a periodic loop over a window.
+
+    Parameters
+    ----------
+    period : float [s]
+        Nominal period.
+    late_factor : float
+        A cycle is late when it starts more than ``late_factor`` periods after
+        the previous one, or its work takes longer than one period.
+    """
+
+    def __init__(self, period, late_factor=1.5):
+        self.period = float(period)
+        self.late_factor = float(late_factor)
+        self.cycles = 0
+        self.late = 0
+        self._window_start = None
+        self._window_cycles = 0
+        self._window_late = 0
+        self._work = []
+        self._last = None
+
+    def start(self, now):
+        """A cycle starts at ``now`` [s]."""
+        if self._last is not None and now - self._last > self.late_factor * self.period:
+            self._late()
+        if self._window_start is None:
+            self._window_start = now
+        self._last = now
+        self.cycles += 1
+        self._window_cycles += 1
+
+    def work(self, seconds):
+        """The cycle's work took ``seconds``."""
+        self._work.append(seconds)
+        if seconds > self.period:
+            self._late()
+
+    def _late(self):
+        self.late += 1
+        self._window_late += 1
+
+    def snapshot(self, now):
+        """Statistics since the last snapshot (and totals); starts a new window.
+
+        Returns
+        -------
+        dict
+            ``rate_hz``, ``compute_median_s``, ``compute_max_s``, ``late``
+            (in the window), ``late_total``, ``cycles_total``.
+        """
+        span = None if self._window_start is None else now - self._window_start
+        work = np.array(self._work) if self._work else np.zeros(1)
+        out = dict(rate_hz=(self._window_cycles / span) if span else 0.0,
+                   compute_median_s=float(np.median(work)), compute_max_s=float(work.max()),
+                   late=self._window_late, late_total=self.late, cycles_total=self.cycles)
+        self._window_start = now
+        self._window_cycles = self._window_late = 0
+        self._work = []
+        return out
+
+
+class CommandHold:
+    """Zero-order hold of the last valid torque command, with a timeout.
+
+    Parameters
+    ----------
+    timeout : float [s]
+        A command older than this is no longer applied: zero torque.
+    size : int
+        Number of drives.
+    """
+
+    def __init__(self, timeout, size=4):
+        self.watchdog = Watchdog(timeout)
+        self.size = int(size)
+        self.u = np.zeros(self.size)
+        self.timeouts = 0
+        self._state = "waiting"
+
+    @property
+    def timeout(self):
+        """Timeout [s]."""
+        return self.watchdog.timeout
+
+    @timeout.setter
+    def timeout(self, value):
+        self.watchdog.timeout = float(value)
+
+    def accept(self, torque, now):
+        """Hold ``torque`` (4,) [N m], valid from ``now`` [s]."""
+        self.u = np.asarray(torque, float)
+        self.watchdog.feed(now)
+
+    def torque(self, now):
+        """Torque to apply at ``now`` and the state: ``ok``, ``waiting`` or ``timeout``.
+
+        ``waiting``: no command yet; ``timeout``: the last one is older than
+        the timeout. In both cases the torque is zero.
+        """
+        if self.watchdog.last is None:
+            state = "waiting"
+        elif self.watchdog.expired(now):
+            state = "timeout"
+        else:
+            state = "ok"
+        if state == "timeout" and self._state != "timeout":
+            self.timeouts += 1
+        self._state = state
+        return (self.u if state == "ok" else np.zeros(self.size)), state
+
+
+# --------------------------------------------------------------------------- control
+@dataclass
+class SwitchRecord:
+    """One strategy switch and the torque jump it caused.
+
+    Attributes
+    ----------
+    cycle : int
+        Cycle of the first step of the new law.
+    source, target : str
+    jump : float [N m]
+        max_i |u_i(k) - u_i(k-1)| at the switch: new law against old law.
+    steady : float [N m] or None
+        Largest per-cycle torque step of the new law in steady tracking
+        (cycles ``SWITCH_SETTLE`` .. ``SWITCH_SETTLE + SWITCH_WINDOW`` after the
+        switch); None until measured.
+    """
+
+    cycle: int
+    source: str
+    target: str
+    jump: float
+    steady: float | None = None
+
+    @property
+    def ratio(self):
+        """jump / steady (None until measured)."""
+        if self.steady is None:
+            return None
+        return self.jump / self.steady if self.steady > 0 else math.inf
+
+
+class ControlLoop:
+    """Estimator, control law and switching of one control loop, per cycle.
+
+    Each cycle: ``X = estimate(q, qdot)`` (or the true state), then
+    ``u = step(X, window)``. The first step calls ``ctrl.reset(X)``; staged
+    changes (:meth:`request`) are applied at the start of a step, i.e. at a
+    cycle boundary: a new strategy starts bumpless with
+    ``reset(X, u_prev=torque applied last)``, changed gains of the running
+    law are followed by the same reset.
+
+    Parameters
+    ----------
+    model : RobotModel
+    dt : float [s]
+        Sampling period.
+    strategy : str
+        One of :data:`redpar_ros.controllers.CONTROLLERS`.
+    params : dict, optional
+        Gains of ``strategy`` (its ``PARAMS``).
+    redundancy : {"min_energy", "anti_backlash"}
+    preload : float [N m]
+    initial_pose : (3,) array_like, optional
+        First guess of the estimator's forward kinematics; by default the
+        ``guess`` given to the first :meth:`estimate`.
+    feedback_timeout : float [s]
+        Feedback older than this is stale (:meth:`feedback_stale`).
+
+    Raises
+    ------
+    ParameterError
+        For an unknown strategy or a bad parameter.
+    """
+
+    def __init__(self, model, dt, strategy="idc", params=None, redundancy="min_energy",
+                 preload=1.0, initial_pose=None, feedback_timeout=math.inf):
+        self.model = model
+        self.dt = float(dt)
+        self._common = {"redundancy": redundancy, "preload": preload}
+        self._gains = {name: {} for name in CONTROLLERS}
+        if strategy in self._gains:
+            self._gains[strategy].update(params or {})
+        self._ctrls = {}
+        self.strategy = strategy
+        self.ctrl = self.controller(strategy)
+        self.estimator = EncoderStateEstimator(model, initial_pose=initial_pose)
+        self._has_guess = initial_pose is not None
+        self.feedback = Watchdog(feedback_timeout)
+        self.max_horizon = None
+        self.cycles = 0
+        self.last_u = None
+        self.switches = []
+        self.padded = 0
+        self._pending = {}
+        self._started = False
+        self._restart = False
+        self._was_stale = False
+        self._steady = 0.0
+
+    # ------------------------------------------------------------ controllers
+    def controller(self, name):
+        """The controller ``name``, built on first use with the current parameters."""
+        if name not in self._ctrls:
+            self._ctrls[name] = make_controller(name, self.model, self.dt,
+                                                **self._common, **self._gains.get(name, {}))
+        return self._ctrls[name]
+
+    @property
+    def horizon(self):
+        """Preview the active law uses (rows of its reference window minus one)."""
+        return int(self.ctrl.params.get("horizon", 1))
+
+    @property
+    def last_info(self):
+        """``last_info`` of the active law."""
+        return self.ctrl.last_info
+
+    def params(self, name=None):
+        """Current (applied) parameters of the controller ``name`` (default: active)."""
+        return dict(self.controller(name or self.strategy).params)
+
+    # ------------------------------------------------------------ changes
+    def validate(self, changes):
+        """Check ``changes`` together with those already staged; apply nothing.
+
+        Parameters
+        ----------
+        changes : dict
+            ``"strategy"``, ``"redundancy"``, ``"preload"`` and
+            ``(strategy, name)`` -> value for the gains.
+
+        Returns
+        -------
+        dict
+            The converted values, same keys.
+
+        Raises
+        ------
+        ParameterError
+            Naming the parameter, its range and the value.
+        """
+        merged = {**self._pending, **changes}
+        out = {}
+        strategy = merged.get("strategy", self.strategy)
+        if "strategy" in changes:
+            if strategy not in CONTROLLERS:
+                raise ParameterError(f"unknown strategy {strategy!r}; known: "
+                                     f"{', '.join(sorted(CONTROLLERS))}")
+            out["strategy"] = strategy
+        common = {k: merged[k] for k in COMMON_PARAMS if k in merged}
+        for name in CONTROLLERS:
+            gains = {k[1]: v for k, v in merged.items() if isinstance(k, tuple) and k[0] == name}
+            if not gains and not common:
+                continue
+            try:
+                checked = self.controller(name).validate_params(**common, **gains)
+            except ParameterError as exc:
+                raise ParameterError(f"{name}: {exc}") from None
+            for key in gains:
+                if (name, key) in changes:
+                    out[(name, key)] = checked[key]
+            out.update({k: checked[k] for k in common if k in changes})
+        horizon = {**self._pending, **out}.get(
+            (strategy, "horizon"), self.controller(strategy).params.get("horizon", 1))
+        if self.max_horizon is not None and horizon > self.max_horizon:
+            raise ParameterError(f"{strategy}: horizon {horizon} needs {horizon + 1} reference "
+                                 f"points, the reference carries {self.max_horizon + 1}")
+        return out
+
+    def request(self, changes):
+        """Validate ``changes`` (see :meth:`validate`) and stage them for the next cycle."""
+        self._pending.update(self.validate(changes))
+
+    @property
+    def pending(self):
+        """Staged changes not applied yet."""
+        return dict(self._pending)
+
+    def _apply_pending(self, X, u_prev):
+        changes, self._pending = self._pending, {}
+        common = {k: changes[k] for k in COMMON_PARAMS if k in changes}
+        self._common.update(common)
+        for name in CONTROLLERS:
+            gains = {k[1]: v for k, v in changes.items() if isinstance(k, tuple) and k[0] == name}
+            self._gains[name].update(gains)
+            if name in self._ctrls and (gains or common):
+                self._ctrls[name].set_params(**common, **gains)
+                if name == self.strategy and self._started:
+                    self._ctrls[name].reset(X, u_prev)
+        target = changes.get("strategy", self.strategy)
+        if target != self.strategy:
+            self.switches.append(SwitchRecord(self.cycles, self.strategy, target, math.nan))
+            self.strategy = target
+            self.ctrl = self.controller(target)
+            if self._started:
+                self.ctrl.reset(X, u_prev)
+
+    def request_restart(self):
+        """Restart the active law at the next step (bumpless), e.g. after stale feedback."""
+        self._restart = True
+
+    # ------------------------------------------------------------ feedback
+    def note_feedback(self, now):
+        """Valid feedback arrived at ``now`` [s] (monotonic clock)."""
+        self.feedback.feed(now)
+
+    def feedback_stale(self, now):
+        """True when the last feedback is older than the timeout.
+
+        The first stale check of a stale period schedules a bumpless restart,
+        so the law restarts from the state it finds when feedback resumes.
+        """
+        stale = self._started and self.feedback.expired(now)
+        if stale and not self._was_stale:
+            self.request_restart()
+        self._was_stale = stale
+        return stale
+
+    # ------------------------------------------------------------ cycle
+    def estimate(self, q, qdot, guess=None):
+        """State X (6,) from drive angles q (4,) [rad] and velocities qdot (4,) [rad/s].
+
+        ``guess`` (3,) seeds the forward kinematics when no estimate exists yet.
+        Raises :class:`redpar_ros.model.ModelError` for readings that fit no pose.
+        """
+        if not self._has_guess and guess is not None:
+            self.estimator.reset(guess)
+        X = self.estimator.update(q, qdot)
+        self._has_guess = True
+        return X
+
+    def step(self, X, window, u_applied=None):
+        """Torques u (4,) [N m] for the state X (6,) and the reference window.
+
+        Parameters
+        ----------
+        X : (6,) ndarray
+        window : ReferenceWindow
+            Row 0 = the sample of X; trimmed to the active law's horizon + 1
+            rows, or padded with its last row when shorter (counted in
+            :attr:`padded`).
+        u_applied : (4,) array_like, optional
+            Torque applied over the last period (the plant's report), the
+            starting torque of a bumpless switch; by default the last output
+            clipped to the torque limits.
+        """
+        if self.last_u is None:
+            u_prev = np.zeros(4)
+        elif u_applied is not None:
+            u_prev = np.asarray(u_applied, float)
+        else:
+            lim = self.model.torque_limit
+            u_prev = np.clip(self.last_u, -lim, lim)
+        if self._pending:
+            self._apply_pending(X, u_prev)
+        if not self._started:
+            self.ctrl.reset(X)
+            self._started = True
+            self._restart = False
+        elif self._restart:
+            self.ctrl.reset(X, u_prev)
+            self._restart = False
+        window, padded = _fit_window(window, self.horizon + 1)
+        self.padded += padded
+        u = self.ctrl.step(X, window)
+        self._track_jump(u)
+        self.last_u = u
+        self.cycles += 1
+        return u
+
+    def _track_jump(self, u):
+        if self.last_u is None:
+            return
+        du = float(np.max(np.abs(u - self.last_u)))
+        if self.switches:
+            rec = self.switches[-1]
+            since = self.cycles - rec.cycle
+            if since == 0:
+                rec.jump = du
+                self._steady = 0.0
+            elif SWITCH_SETTLE <= since < SWITCH_SETTLE + SWITCH_WINDOW:
+                self._steady = max(self._steady, du)
+                if since == SWITCH_SETTLE + SWITCH_WINDOW - 1:
+                    rec.steady = self._steady
