@@ -1,0 +1,262 @@
+"""Tests of the ``recorder`` node (redpar_ros/nodes/recorder.py).
+
+The recorder runs as a subprocess in its own DDS domain; this process publishes
+the package's topics (synthetic messages, 1 kHz, stamps k ms) once the recorder
+has subscribed, then stops it with SIGINT, SIGTERM or SIGKILL. The files are
+checked with rosbags (every message decodes), ``pymcap-cli doctor`` (no error)
+and against what was published (nothing lost on a clean stop); a killed
+recording is recovered with ``redpar-replay --recover``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from redpar_ros import recording as R
+
+rclpy = pytest.importorskip("rclpy")
+
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy  # noqa: E402
+from rosgraph_msgs.msg import Clock  # noqa: E402
+from sensor_msgs.msg import JointState  # noqa: E402
+from std_msgs.msg import String  # noqa: E402
+from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint  # noqa: E402
+
+DOMAIN_ID = 87
+MS = 1_000_000
+N_PERIODS = 800  # ~1 s at 1 kHz
+PACKAGE_TOPICS = (R.TOPIC_CLOCK, R.TOPIC_REFERENCE, R.TOPIC_JOINT_STATES,
+                  R.TOPIC_PLATFORM_STATE, R.TOPIC_COMMAND)
+LATCHED = "/redpar/test_latched"
+
+
+def ros_env():
+    return dict(os.environ, ROS_DOMAIN_ID=str(DOMAIN_ID),
+                ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST",
+                AMENT_PREFIX_PATH=os.environ.get("AMENT_PREFIX_PATH", sys.prefix))
+
+
+@pytest.fixture(scope="module")
+def ros():
+    os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx, domain_id=DOMAIN_ID)
+    yield ctx
+    ctx.try_shutdown()
+
+
+class Synthetic:
+    """Publishers of the package topics (the QoS the nodes offer; /clock best effort)."""
+
+    def __init__(self, ctx, name):
+        self.node = rclpy.create_node(name, context=ctx)
+        be = QoSProfile(depth=10, reliability=ReliabilityPolicy.BEST_EFFORT)
+        self.pubs = {
+            R.TOPIC_CLOCK: self.node.create_publisher(Clock, R.TOPIC_CLOCK, be),
+            R.TOPIC_REFERENCE: self.node.create_publisher(JointTrajectory, R.TOPIC_REFERENCE, 10),
+            R.TOPIC_JOINT_STATES: self.node.create_publisher(JointState, R.TOPIC_JOINT_STATES, 10),
+            R.TOPIC_PLATFORM_STATE: self.node.create_publisher(
+                JointState, R.TOPIC_PLATFORM_STATE, 10),
+            R.TOPIC_COMMAND: self.node.create_publisher(JointState, R.TOPIC_COMMAND, 10),
+        }
+
+    def wait_matched(self, timeout=30.0):
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            if all(p.get_subscription_count() for p in self.pubs.values()):
+                return
+            time.sleep(0.05)
+        raise AssertionError("the recorder did not subscribe to every topic")
+
+    def publish(self, k):
+        stamp = rclpy.time.Time(nanoseconds=k * MS).to_msg()
+        self.pubs[R.TOPIC_CLOCK].publish(Clock(clock=stamp))
+        ref = JointTrajectory(joint_names=list(R.COORDINATE_NAMES), points=[
+            JointTrajectoryPoint(positions=[0.001 * k, 0.0, 0.0], velocities=[1.0, 0.0, 0.0],
+                                 accelerations=[0.0, 0.0, 0.0])])
+        ref.header.stamp = stamp
+        self.pubs[R.TOPIC_REFERENCE].publish(ref)
+        for topic, names in ((R.TOPIC_JOINT_STATES, R.DRIVE_NAMES),
+                             (R.TOPIC_PLATFORM_STATE, R.COORDINATE_NAMES)):
+            msg = JointState(name=list(names), position=[float(k)] * len(names),
+                             velocity=[0.5] * len(names))
+            msg.header.stamp = stamp
+            self.pubs[topic].publish(msg)
+        cmd = JointState(name=list(R.DRIVE_NAMES), effort=[0.1 * k] * 4)
+        cmd.header.stamp = stamp
+        self.pubs[R.TOPIC_COMMAND].publish(cmd)
+
+    def run(self, n, period=0.001):
+        start = time.monotonic()
+        for k in range(n):
+            self.publish(k)
+            delay = start + (k + 1) * period - time.monotonic()
+            if delay > 0:
+                time.sleep(delay)
+
+    def close(self):
+        self.node.destroy_node()
+
+
+def start_recorder(path, *params):
+    args = [sys.executable, "-m", "redpar_ros.nodes.recorder", "--ros-args",
+            "-p", f"output:={path}", "-p", "flush_interval:=0.2"]
+    for p in params:
+        args += ["-p", p]
+    return subprocess.Popen(args, env=ros_env(), stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True)
+
+
+def stop(proc, sig, timeout=30):
+    proc.send_signal(sig)
+    try:
+        out = proc.communicate(timeout=timeout)[0]
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        out = proc.communicate()[0]
+        raise AssertionError(f"recorder did not stop on {sig!r}:\n{out}")
+    return proc.returncode, out
+
+
+def cli(name):
+    exe = Path(sys.executable).parent / name
+    return str(exe) if exe.exists() else shutil.which(name)
+
+
+def doctor_errors(path):
+    exe = cli("pymcap-cli")
+    if exe is None:
+        pytest.skip("pymcap-cli not installed")
+    proc = subprocess.run([exe, "doctor", str(path), "--format", "jsonl"],
+                          capture_output=True, text=True, timeout=120)
+    lines = [json.loads(x) for x in proc.stdout.splitlines() if x.startswith("{")]
+    return proc.returncode, [x for x in lines if x.get("severity") == "error"]
+
+
+def rosbags_messages(path):
+    """(topic, log time, decoded message) of every message, by rosbags."""
+    from rosbags.highlevel import AnyReader
+
+    out = []
+    with AnyReader([Path(path)]) as reader:
+        for conn, t, raw in reader.messages():
+            out.append((conn.topic, t, reader.deserialize(raw, conn.msgtype)))
+        assert len(out) == reader.message_count
+    return out
+
+
+def stamp_of(topic, msg):
+    s = msg.clock if topic == R.TOPIC_CLOCK else msg.header.stamp
+    return s.sec * 1_000_000_000 + s.nanosec
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
+def test_clean_stop_loses_nothing(ros, tmp_path, sig):
+    path = tmp_path / "run.mcap"
+    # a latched message published before the recorder exists: recorded only if the
+    # recorder subscribes transient_local, as the (only) publisher offers
+    latched = rclpy.create_node("latched_source", context=ros)
+    pub = latched.create_publisher(String, LATCHED, QoSProfile(
+        depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL))
+    pub.publish(String(data="hello"))
+    topics = "topics:=[" + ", ".join(f"'{t}'" for t in list(R.TOPIC_TYPES) + [LATCHED]) + "]"
+    proc = start_recorder(path, topics)
+    source = Synthetic(ros, "synthetic_source")
+    try:
+        source.wait_matched()
+        source.run(N_PERIODS)
+        rc, out = stop(proc, sig)  # at once: what is queued must still be written
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        source.close()
+        latched.destroy_node()
+    assert rc == 0, out
+    msgs = rosbags_messages(path)  # every message decodes
+    by_topic = {}
+    for topic, _t, msg in msgs:
+        by_topic.setdefault(topic, []).append(msg)
+    for topic in PACKAGE_TOPICS:  # nothing lost, in order
+        assert [stamp_of(topic, m) for m in by_topic[topic]] == \
+            [k * MS for k in range(N_PERIODS)], topic
+    assert [m.data for m in by_topic[LATCHED]] == ["hello"]
+    # publish time = header stamp; log time = receive time (system clock here)
+    from mcap.reader import make_reader
+
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        js = [(m.publish_time, m.log_time) for _, c, m in reader.iter_messages(
+            topics=[R.TOPIC_JOINT_STATES])]
+    assert [p for p, _ in js] == [k * MS for k in range(N_PERIODS)]
+    assert all(log > 1_600_000_000 * 10**9 for _, log in js)
+    channels = {c.topic: c for c in summary.channels.values()}
+    qos = {t: R.parse_qos_profiles_yaml(c.metadata["offered_qos_profiles"])
+           for t, c in channels.items()}
+    assert [q["reliability"] for q in qos[R.TOPIC_CLOCK]] == ["best_effort"]
+    assert [q["durability"] for q in qos[LATCHED]] == ["transient_local"]
+    assert qos[R.TOPIC_JOINT_STATES][0]["reliability"] == "reliable"
+    for t, c in channels.items():
+        assert c.metadata["topic_type_hash"].startswith("RIHS01_")
+        assert summary.schemas[c.schema_id].encoding == "ros2msg"
+    # the recorder reports what it wrote in /diagnostics
+    diag = [s for m in by_topic[R.TOPIC_DIAGNOSTICS] for s in m.status
+            if s.name == "redpar: recorder"]
+    assert diag, out
+    values = {kv.key: kv.value for kv in diag[-1].values}
+    assert int(values["messages_dropped"]) == 0 and int(values["messages_written"]) > 0
+    rc, errors = doctor_errors(path)
+    assert rc == 0 and errors == []
+
+
+@pytest.mark.skipif(not hasattr(signal, "SIGKILL"), reason="needs SIGKILL")
+def test_sigkill_then_recover_keeps_the_complete_chunks(ros, tmp_path):
+    from mcap.records import Message
+    from mcap.stream_reader import StreamReader
+
+    path = tmp_path / "killed.mcap"
+    proc = start_recorder(path)
+    source = Synthetic(ros, "synthetic_killed")
+    try:
+        source.wait_matched()
+        source.run(N_PERIODS)  # chunks are written every 0.2 s
+        proc.kill()  # mid-run: the source keeps publishing
+        source.run(100)
+        proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        source.close()
+    with pytest.raises(R.RecordingError, match="recover"):
+        R.read_run(path)
+    # messages of the complete chunks, counted by mcap's own stream reader
+    complete = 0
+    with open(path, "rb") as f:
+        try:
+            for record in StreamReader(f).records:
+                complete += isinstance(record, Message)
+        except Exception:  # noqa: BLE001 - the cut chunk (or footer) ends the file
+            pass
+    assert complete > 0
+    out = tmp_path / "recovered.mcap"
+    exe = cli("redpar-replay")
+    cmd = [exe] if exe else [sys.executable, "-m", "redpar_ros.replay"]
+    rec = subprocess.run(cmd + ["--recover", str(path), str(out)], capture_output=True,
+                         text=True, timeout=60)
+    assert rec.returncode == 0, rec.stderr
+    assert f"{complete} messages" in rec.stdout
+    msgs = rosbags_messages(out)
+    assert len(msgs) == complete
+    js = [stamp_of(t, m) for t, _, m in msgs if t == R.TOPIC_JOINT_STATES]
+    assert js == [k * MS for k in range(len(js))] and len(js) > 0
+    rc, errors = doctor_errors(out)
+    assert rc == 0 and errors == []
