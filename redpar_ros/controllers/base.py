@@ -109,6 +109,9 @@ COMMON_PARAMS = {
                             choices=("min_energy", "anti_backlash")),
     "preload": ParamSpec(1.0, "anti-backlash preload: least |torque| of every drive [N m]",
                          lo=0.0, hi=1e3),
+    "preload_pattern": ParamSpec("null_space", "anti-backlash sign pattern: that of the "
+                                 "null vector (drive_1 positive) or its opposite",
+                                 choices=("null_space", "opposite")),
 }
 
 
@@ -187,10 +190,13 @@ class Controller:
         """Validate all of ``params``, then apply them together (all or nothing)."""
         checked = self.validate_params(**params)
         self.params.update(checked)
+        orientation = -1 if self.params["preload_pattern"] == "opposite" else 1
+        old = getattr(self, "resolver", None)
+        keep = old is not None and old.orientation == orientation
         self.resolver = RedundancyResolver(self.params["redundancy"], self.params["preload"],
                                            self.model.torque_limit,
-                                           signs=getattr(self, "resolver", None)
-                                           and self.resolver.signs)
+                                           signs=old.signs if keep else None,
+                                           orientation=orientation)
         self._configure()
 
     def _configure(self):

@@ -86,22 +86,26 @@ class RedundancyResolver:
     signs : (4,) array_like of +1/-1, optional
         The drive torque signs for anti_backlash; fixed from the null space at
         the first pose by :meth:`fix_signs` when not given.
+    orientation : +1 or -1
+        Which of the two sign patterns the null space allows: that of the null
+        vector (drive_1 positive, :meth:`RobotModel.null_space`) or its opposite.
     """
 
-    def __init__(self, mode, preload, torque_limit, signs=None):
+    def __init__(self, mode, preload, torque_limit, signs=None, orientation=1):
         if mode not in ("min_energy", "anti_backlash"):
             raise ValueError(f"redundancy must be min_energy or anti_backlash, got {mode!r}")
         self.mode = mode
         self.preload = float(preload)
         self.limit = np.asarray(torque_limit, float).reshape(4)
         self.signs = None if signs is None else np.sign(np.asarray(signs, float))
+        self.orientation = 1.0 if orientation >= 0 else -1.0
 
     def fix_signs(self, null_vector):
         """Fix each drive's anti-backlash sign from a null vector (4,)."""
         n = np.asarray(null_vector, float)
         if np.any(np.abs(n) < 1e-9):
             raise ValueError(f"null vector {n} has a zero entry: a drive cannot be preloaded")
-        self.signs = np.sign(n)
+        self.signs = self.orientation * np.sign(n)
 
     def resolve(self, A, b):
         """Torques (4,) [N m] with ``A u = b`` as the mode asks, and a report.
