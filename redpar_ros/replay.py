@@ -14,10 +14,9 @@ Three modes:
 
 ``redpar-replay FILE.mcap --controller STRATEGY [--param k=v ...] --out OUT.mcap``
     What-if, offline and without ROS (:func:`what_if`): the recorded feedback
-    (``/redpar/joint_states`` through the
-    :class:`~redpar_ros.estimation.EncoderStateEstimator`, as the controller
-    node does) and reference (``/redpar/reference``) are fed to
-    :func:`~redpar_ros.controllers.make_controller`; OUT holds the recorded
+    (``/redpar/joint_states``) and reference (``/redpar/reference``) go through
+    a :class:`~redpar_ros.loop.ControlLoop` (the encoder state estimator and the
+    control law, as the controller node runs them); OUT holds the recorded
     topics with the commands it would have produced on ``/redpar/command``
     (the recorded commands move to :data:`TOPIC_RECORDED_COMMAND`) and a
     ``redpar`` metadata record with ``whatif = true`` and the strategy. It is
@@ -47,8 +46,8 @@ import yaml
 from mcap.reader import make_reader
 
 from redpar_ros import recording as R
-from redpar_ros.controllers import CONTROLLERS, ParameterError, make_controller
-from redpar_ros.estimation import EncoderStateEstimator
+from redpar_ros.controllers import COMMON_PARAMS, CONTROLLERS, ParameterError
+from redpar_ros.loop import ControlLoop
 from redpar_ros.model import ModelError, RobotModel
 from redpar_ros.recording import (
     COORDINATE_NAMES,
@@ -483,28 +482,26 @@ def what_if(path: str | Path, strategy: str, out: str | Path, *,
         if key in meta:
             chosen[key] = meta[key] if key == "redundancy" else float(meta[key])
     chosen.update(params or {})
-    ctrl = make_controller(strategy, model, dt, **chosen)
-    horizon = int(ctrl.params.get("horizon", 1))
-    est = EncoderStateEstimator(model, initial_pose=rec.refs[rec.ref_stamps[0]][1][0])
+    gains = {k: v for k, v in chosen.items() if k not in COMMON_PARAMS}
+    common = {k: v for k, v in chosen.items() if k in COMMON_PARAMS}
+    loop = ControlLoop(model, dt, strategy, gains, **common,
+                       initial_pose=rec.refs[rec.ref_stamps[0]][1][0])
 
     commands: dict[int, tuple[int, np.ndarray]] = {}  # joint-state index -> (stamp, u)
     skipped = 0
-    first = True
     for i, (stamp, q, qd) in enumerate(rec.js):
         j = bisect.bisect_right(rec.ref_stamps, stamp) - 1
         if j < 0:
             skipped += 1
             continue
         try:
-            X = rec.truth[stamp] if rec.truth else est.update(q, qd)
+            X = rec.truth[stamp] if rec.truth else loop.estimate(q, qd)
         except (ModelError, KeyError):
             skipped += 1
             continue
-        if first:
-            ctrl.reset(X)
-            first = False
-        u = ctrl.step(X, _window(rec, rec.ref_stamps[j], horizon, dt_ns))
+        u = loop.step(X, _window(rec, rec.ref_stamps[j], loop.horizon, dt_ns))
         commands[i] = (stamp, np.array(u, dtype=float))
+    ctrl = loop.ctrl
 
     _write_what_if(src, dst, summary, rec, commands, {
         "source": "redpar-replay --controller",

@@ -71,6 +71,7 @@ from redpar_ros.recording import (
 __all__ = [
     "DIAGNOSTICS_PERIOD",
     "JointStateEncoder",
+    "LOOP_DEADLINE_NS",
     "OFFERED_QOS",
     "ReferenceEncoder",
     "SIM_TOPICS",
@@ -95,21 +96,29 @@ DIAGNOSTICS_PERIOD = 0.5
 """Period of the ``/diagnostics`` summary [s of simulated time] (2 Hz)."""
 
 
-def _offered(reliability: str = "reliable", durability: str = "volatile") -> dict[str, Any]:
+def _offered(reliability: str, deadline_ns: int | None = None) -> dict[str, Any]:
     # What rmw_fastrtps reports for a discovered publisher (and so what the
     # recorder node stores): history and depth are not part of DDS discovery
     # (history "unknown", depth 0), unset durations are RMW_DURATION_INFINITE.
-    return qos_profile(
-        history="unknown", depth=0, reliability=reliability, durability=durability
-    )
+    return qos_profile(history="unknown", depth=0, reliability=reliability,
+                       durability="volatile", deadline=deadline_ns)
 
+
+LOOP_DEADLINE_NS = 100_000_000
+"""Deadline the nodes offer on the loop topics [ns] (``nodes/common.py``: 0.1 s)."""
 
 OFFERED_QOS: dict[str, list[dict[str, Any]]] = {
-    topic: [_offered()] for topic in SIM_TOPICS
+    TOPIC_CLOCK: [_offered("reliable")],
+    TOPIC_REFERENCE: [_offered("best_effort", LOOP_DEADLINE_NS)],
+    TOPIC_JOINT_STATES: [_offered("best_effort", LOOP_DEADLINE_NS)],
+    TOPIC_PLATFORM_STATE: [_offered("best_effort", LOOP_DEADLINE_NS)],
+    TOPIC_COMMAND: [_offered("best_effort", LOOP_DEADLINE_NS)],
+    TOPIC_DIAGNOSTICS: [_offered("reliable")],
 }
-"""Offered QoS stored per topic: one publisher each (the node that publishes it
-in the ROS run), reliable and volatile, as the recorder node reads it from the
-graph."""
+"""Offered QoS stored per topic, as the recorder node reads it from the graph of
+a ROS run: one publisher per topic, with the profiles of ``nodes/common.py``
+(loop topics best effort with a 0.1 s deadline; ``/clock`` and
+``/diagnostics`` reliable; all volatile)."""
 
 _ENCAPSULATION = b"\x00\x01\x00\x00"  # CDR little endian, options 0
 

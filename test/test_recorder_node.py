@@ -22,6 +22,7 @@ from pathlib import Path
 import pytest
 
 from redpar_ros import recording as R
+from redpar_ros.simrecord import OFFERED_QOS
 
 rclpy = pytest.importorskip("rclpy")
 
@@ -54,19 +55,37 @@ def ros():
     ctx.try_shutdown()
 
 
+try:  # the nodes' QoS, chosen in one place
+    from redpar_ros.nodes import common
+except ImportError:  # pragma: no cover - nodes not there yet: the same profiles
+    common = None
+
+
+def loop_publisher(node, msg_type, topic):
+    """Best effort, keep last 1, volatile, 0.1 s deadline (nodes/common.py)."""
+    if common is not None:
+        return common.loop_publisher(node, msg_type, topic, lambda _topic: None)
+    from rclpy.duration import Duration
+
+    return node.create_publisher(msg_type, topic, QoSProfile(
+        depth=1, reliability=ReliabilityPolicy.BEST_EFFORT, deadline=Duration(seconds=0.1)))
+
+
+def clock_qos():
+    return common.CLOCK_QOS if common is not None else QoSProfile(depth=1)
+
+
 class Synthetic:
-    """Publishers of the package topics (the QoS the nodes offer; /clock best effort)."""
+    """Publishers of the package topics, with the QoS the nodes offer."""
 
     def __init__(self, ctx, name):
-        self.node = rclpy.create_node(name, context=ctx)
-        be = QoSProfile(depth=10, reliability=ReliabilityPolicy.BEST_EFFORT)
+        self.node = node = rclpy.create_node(name, context=ctx)
         self.pubs = {
-            R.TOPIC_CLOCK: self.node.create_publisher(Clock, R.TOPIC_CLOCK, be),
-            R.TOPIC_REFERENCE: self.node.create_publisher(JointTrajectory, R.TOPIC_REFERENCE, 10),
-            R.TOPIC_JOINT_STATES: self.node.create_publisher(JointState, R.TOPIC_JOINT_STATES, 10),
-            R.TOPIC_PLATFORM_STATE: self.node.create_publisher(
-                JointState, R.TOPIC_PLATFORM_STATE, 10),
-            R.TOPIC_COMMAND: self.node.create_publisher(JointState, R.TOPIC_COMMAND, 10),
+            R.TOPIC_CLOCK: node.create_publisher(Clock, R.TOPIC_CLOCK, clock_qos()),
+            R.TOPIC_REFERENCE: loop_publisher(node, JointTrajectory, R.TOPIC_REFERENCE),
+            R.TOPIC_JOINT_STATES: loop_publisher(node, JointState, R.TOPIC_JOINT_STATES),
+            R.TOPIC_PLATFORM_STATE: loop_publisher(node, JointState, R.TOPIC_PLATFORM_STATE),
+            R.TOPIC_COMMAND: loop_publisher(node, JointState, R.TOPIC_COMMAND),
         }
 
     def wait_matched(self, timeout=30.0):
@@ -202,9 +221,10 @@ def test_clean_stop_loses_nothing(ros, tmp_path, sig):
     channels = {c.topic: c for c in summary.channels.values()}
     qos = {t: R.parse_qos_profiles_yaml(c.metadata["offered_qos_profiles"])
            for t, c in channels.items()}
-    assert [q["reliability"] for q in qos[R.TOPIC_CLOCK]] == ["best_effort"]
+    # as the nodes offer them, and as redpar-sim's recordings store them
+    assert {t: qos[t] for t in PACKAGE_TOPICS} == {t: OFFERED_QOS[t] for t in PACKAGE_TOPICS}
+    assert [q["reliability"] for q in qos[R.TOPIC_JOINT_STATES]] == ["best_effort"]
     assert [q["durability"] for q in qos[LATCHED]] == ["transient_local"]
-    assert qos[R.TOPIC_JOINT_STATES][0]["reliability"] == "reliable"
     for t, c in channels.items():
         assert c.metadata["topic_type_hash"].startswith("RIHS01_")
         assert summary.schemas[c.schema_id].encoding == "ros2msg"

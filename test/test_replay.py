@@ -107,9 +107,12 @@ def test_play_channels_and_qos(short):
     assert {c.topic: c.type_name for c in chans} == {t: R.TOPIC_TYPES[t] for t in SIM_TOPICS}
     assert [c.topic for c in play_channels(path, [R.TOPIC_COMMAND, R.TOPIC_CLOCK])] == \
         [R.TOPIC_COMMAND, R.TOPIC_CLOCK]
-    q = playback_qos(chans[0].qos)
-    assert q == {"reliability": "reliable", "durability": "volatile", "depth": 1000,
-                 "lifespan_ns": None, "deadline_ns": None}
+    qos = {c.topic: playback_qos(c.qos) for c in chans}
+    assert qos[R.TOPIC_CLOCK] == {"reliability": "reliable", "durability": "volatile",
+                                  "depth": 1000, "lifespan_ns": None, "deadline_ns": None}
+    assert qos[R.TOPIC_JOINT_STATES] == {"reliability": "best_effort", "durability": "volatile",
+                                         "depth": 1000, "lifespan_ns": None,
+                                         "deadline_ns": 100_000_000}
     rosout = R.TOPIC_QOS[R.TOPIC_ROSOUT] + [R.qos_profile(reliability="best_effort")]
     q = playback_qos(rosout)
     assert q["reliability"] == "best_effort" and q["durability"] == "volatile"
@@ -246,7 +249,7 @@ def ros_context(monkeypatch):
 
 def test_replay_publishes_in_order_at_rate_10(short, ros_context):
     from rclpy.executors import SingleThreadedExecutor
-    from rclpy.qos import QoSProfile
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
     from rosgraph_msgs.msg import Clock
     from sensor_msgs.msg import JointState
 
@@ -255,7 +258,8 @@ def test_replay_publishes_in_order_at_rate_10(short, ros_context):
     n = len(res.t)
     node = rclpy.create_node("replay_test_listener", context=ctx)
     received = []
-    qos = QoSProfile(depth=5000)
+    # best effort, as the loop topics are offered (a reliable one would not match)
+    qos = QoSProfile(depth=5000, reliability=ReliabilityPolicy.BEST_EFFORT)
     for topic, typ in ((R.TOPIC_JOINT_STATES, JointState), (R.TOPIC_COMMAND, JointState),
                        (R.TOPIC_CLOCK, Clock)):
         node.create_subscription(typ, topic, lambda m, t=topic: received.append((t, m)), qos)
