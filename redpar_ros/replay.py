@@ -36,6 +36,7 @@ import argparse
 import bisect
 import dataclasses
 import json
+import math
 import sys
 from collections.abc import Iterable, Iterator, Mapping, Sequence
 from pathlib import Path
@@ -47,7 +48,7 @@ from mcap.reader import make_reader
 
 from redpar_ros import recording as R
 from redpar_ros.controllers import COMMON_PARAMS, CONTROLLERS, ParameterError
-from redpar_ros.loop import ControlLoop
+from redpar_ros.loop import ControlLoop, shift_window
 from redpar_ros.model import ModelError, RobotModel
 from redpar_ros.recording import (
     COORDINATE_NAMES,
@@ -338,11 +339,11 @@ class _Matcher:
 @dataclasses.dataclass
 class _Recorded:
     meta: dict
-    js: list  # (stamp, q (4,), qdot (4,))
-    ref_stamps: list  # sorted
-    refs: dict  # stamp -> (offsets_ns (m,), y (m,3), ydot, yddot)
-    cmd: dict  # stamp -> (4,)
-    truth: dict  # stamp -> X (6,)
+    js: list  # (stamp, log time, q (4,), qdot (4,), effort (4,) or None), log-time order
+    refs: dict  # stamp -> (y (m,3), ydot, yddot), the points of the message
+    ref_log: list  # (log time, stamp) of the references, log-time order
+    cmd: dict  # stamp -> recorded command (4,), the first one of a stamp
+    truth: dict  # stamp -> X (6,) ground truth (runs made with ground_truth only)
 
 
 def _load(path: Path, summary: Any) -> _Recorded:
@@ -364,22 +365,23 @@ def _load(path: Path, summary: Any) -> _Recorded:
     cmd_m = _Matcher(DRIVE_NAMES, TOPIC_COMMAND, path)
     ref_m = _Matcher(COORDINATE_NAMES, TOPIC_REFERENCE, path)
     ps_m = _Matcher(COORDINATE_NAMES, TOPIC_PLATFORM_STATE, path)
-    rec = _Recorded(meta, [], [], {}, {}, {})
-    for topic, type_name, _log, msg in R.iter_messages(path, topics=topics):
+    rec = _Recorded(meta, [], {}, [], {}, {})
+    for topic, type_name, log, msg in R.iter_messages(path, topics=topics):
         if type_name != TOPIC_TYPES[topic]:
             raise RecordingError(f"{path}: {topic} has type {type_name}, "
                                  f"expected {TOPIC_TYPES[topic]}")
         stamp = R.stamp_to_ns(msg.header.stamp)
         if topic == TOPIC_JOINT_STATES:
-            rec.js.append((stamp, js_m(msg.name, msg.position, "position"),
-                           js_m(msg.name, msg.velocity, "velocity")))
+            effort = js_m(msg.name, msg.effort, "effort") if len(msg.effort) else None
+            rec.js.append((stamp, log, js_m(msg.name, msg.position, "position"),
+                           js_m(msg.name, msg.velocity, "velocity"), effort))
         elif topic == TOPIC_REFERENCE:
             if not msg.points:
                 continue
-            rows = [[ref_m(msg.joint_names, getattr(p, f), f) for p in msg.points]
-                    for f in ("positions", "velocities", "accelerations")]
-            offsets = np.array([R.stamp_to_ns(p.time_from_start) for p in msg.points])
-            rec.refs[stamp] = (offsets, *(np.array(r) for r in rows))
+            rec.refs[stamp] = tuple(
+                np.array([ref_m(msg.joint_names, getattr(p, f), f) for p in msg.points])
+                for f in ("positions", "velocities", "accelerations"))
+            rec.ref_log.append((log, stamp))
         elif topic == TOPIC_COMMAND:
             rec.cmd.setdefault(stamp, cmd_m(msg.name, msg.effort, "effort"))
         elif ground_truth:
@@ -387,24 +389,35 @@ def _load(path: Path, summary: Any) -> _Recorded:
                                                ps_m(msg.name, msg.velocity, "velocity")])
     if not rec.js or not rec.refs:
         raise RecordingError(f"{path}: no messages on {TOPIC_JOINT_STATES} or {TOPIC_REFERENCE}")
-    rec.ref_stamps = sorted(rec.refs)
     return rec
 
 
-def _window(rec: _Recorded, stamp: int, horizon: int, dt_ns: int) -> ReferenceWindow:
-    """Rows stamp, stamp + dt, ... (horizon + 1): from the message's preview, then from
-    later samples, holding the last row available."""
-    offsets, y, yd, ydd = rec.refs[stamp]
-    n = horizon + 1
-    if len(offsets) >= n:
-        t = (stamp + offsets[:n]) * 1e-9
-        return ReferenceWindow(t, y[:n], yd[:n], ydd[:n])
-    rows = [(y[j], yd[j], ydd[j]) for j in range(len(offsets))]
-    for j in range(len(offsets), n):
+def _latest_reference(rec: _Recorded, stamp: int, log: int) -> int | None:
+    """Stamp of the reference the controller node would use for feedback ``stamp``:
+    the one of the same stamp, else the latest one logged before the feedback."""
+    if stamp in rec.refs:
+        return stamp
+    i = bisect.bisect_right(rec.ref_log, (log, math.inf)) - 1
+    return rec.ref_log[i][1] if i >= 0 else None
+
+
+def _window(rec: _Recorded, stamp: int, rows: int, dt: float) -> ReferenceWindow:
+    """``rows`` rows ``dt`` apart from the reference stamped ``stamp``: its points, then
+    the current samples of the later references, holding the last row available.
+
+    Times as the controller node computes them (``stamp + i dt``).
+    """
+    y, yd, ydd = rec.refs[stamp]
+    t = stamp * 1e-9 + dt * np.arange(rows)
+    if len(y) >= rows:
+        return ReferenceWindow(t, y[:rows], yd[:rows], ydd[:rows])
+    dt_ns = int(round(dt * 1e9))
+    parts = [(y, yd, ydd)]
+    for j in range(len(y), rows):
         later = rec.refs.get(stamp + j * dt_ns)
-        rows.append((later[1][0], later[2][0], later[3][0]) if later is not None else rows[-1])
-    t = (stamp + np.arange(n) * dt_ns) * 1e-9
-    return ReferenceWindow(t, *(np.array([r[i] for r in rows]) for i in range(3)))
+        parts.append(tuple(a[:1] for a in later) if later is not None else
+                     tuple(a[-1:] for a in parts[-1]))
+    return ReferenceWindow(t, *(np.concatenate([part[i] for part in parts]) for i in range(3)))
 
 
 def _robot(path: Path, meta: Mapping[str, str], robot: str | Path | None) -> RobotModel:
@@ -456,12 +469,17 @@ def what_if(path: str | Path, strategy: str, out: str | Path, *,
 
     Notes
     -----
-    Each joint state at ``t_k`` is paired with the reference stamped ``t_k`` (or
-    the latest earlier one); the state is estimated from the encoders as the
-    controller node does (the recorded ground truth instead if the run was made
-    with ``ground_truth``); the window has the controller's ``horizon + 1`` rows,
-    from the message's preview, extended from later samples when shorter. The
-    command is stamped ``t_k`` and logged with its joint state.
+    It does what the controller node does with each ``/redpar/joint_states``
+    message (:class:`~redpar_ros.loop.ControlLoop`): the reference is the one
+    of the same stamp, else the latest one logged before, re-sampled at the
+    feedback's stamp (:func:`~redpar_ros.loop.shift_window`); the state is
+    estimated from the encoders, the first forward kinematics seeded with the
+    reference pose (the recorded ground truth instead for a ``redpar-sim --ground-truth``
+    run); the joint state's effort is the applied torque of a bumpless start;
+    a re-sent state (same stamp) gets the same command again. One difference:
+    a law whose horizon needs more points than a message has gets them from
+    the later messages' current samples (the node would repeat the last point).
+    The command is stamped with its joint state and logged at its log time.
     """
     src, dst = Path(path), Path(out)
     if dst.exists() and dst.resolve() == src.resolve():
@@ -484,23 +502,30 @@ def what_if(path: str | Path, strategy: str, out: str | Path, *,
     chosen.update(params or {})
     gains = {k: v for k, v in chosen.items() if k not in COMMON_PARAMS}
     common = {k: v for k, v in chosen.items() if k in COMMON_PARAMS}
-    loop = ControlLoop(model, dt, strategy, gains, **common,
-                       initial_pose=rec.refs[rec.ref_stamps[0]][1][0])
+    loop = ControlLoop(model, dt, strategy, gains, **common)
 
     commands: dict[int, tuple[int, np.ndarray]] = {}  # joint-state index -> (stamp, u)
     skipped = 0
-    for i, (stamp, q, qd) in enumerate(rec.js):
-        j = bisect.bisect_right(rec.ref_stamps, stamp) - 1
-        if j < 0:
+    answered = last = None
+    for i, (stamp, log, q, qd, effort) in enumerate(rec.js):
+        if stamp == answered:  # a state the plant re-sent: answered with the same command
+            commands[i] = (stamp, last)
+            continue
+        ref_stamp = _latest_reference(rec, stamp, log)
+        if ref_stamp is None:
             skipped += 1
             continue
+        offset = (stamp - ref_stamp) * 1e-9
+        lead = max(int(math.floor(offset / dt + 1e-6)), 0)  # rows shift_window drops
+        window = shift_window(_window(rec, ref_stamp, loop.horizon + 1 + lead, dt), offset, dt)
         try:
-            X = rec.truth[stamp] if rec.truth else loop.estimate(q, qd)
+            X = rec.truth[stamp] if rec.truth else loop.estimate(q, qd, guess=window.y[0])
         except (ModelError, KeyError):
             skipped += 1
             continue
-        u = loop.step(X, _window(rec, rec.ref_stamps[j], loop.horizon, dt_ns))
-        commands[i] = (stamp, np.array(u, dtype=float))
+        u = np.array(loop.step(X, window, u_applied=effort), dtype=float)
+        commands[i] = (stamp, u)
+        answered, last = stamp, u
     ctrl = loop.ctrl
 
     _write_what_if(src, dst, summary, rec, commands, {

@@ -17,8 +17,10 @@ in this order:
 
 =========================  ===================================================
 ``/clock``                 ``clock = t_k``
-``/redpar/reference``      ``points[0]`` = sample k, then the preview window the
-                           controller used (``time_from_start = j * dt``)
+``/redpar/reference``      ``points[0]`` = sample k, then the next
+                           :data:`PREVIEW` samples (or the controller's horizon
+                           if longer), ``time_from_start = j * dt``, as the
+                           trajectory publisher sends them
 ``/redpar/joint_states``   ``drive_1..4``: encoder angles [rad], velocities
                            [rad/s]; effort = the torque being applied when the
                            encoders are read, i.e. the (saturated) torque held
@@ -29,8 +31,10 @@ in this order:
                            ``header.stamp = t_k``, the stamp of the feedback it
                            answers
 ``/diagnostics``           every 0.5 s of simulated time (k = 0, 500, ... at
-                           1 kHz): strategy, redundancy, steps and saturated
-                           steps so far
+                           1 kHz), statuses named like the nodes':
+                           ``redpar/controller`` (strategy, redundancy,
+                           cycles) and ``redpar/plant_simulator`` (steps,
+                           saturated steps so far)
 =========================  ===================================================
 
 plus a Metadata record ``redpar`` (:data:`redpar_ros.recording.METADATA_NAME`)
@@ -70,6 +74,7 @@ from redpar_ros.recording import (
 
 __all__ = [
     "DIAGNOSTICS_PERIOD",
+    "PREVIEW",
     "JointStateEncoder",
     "LOOP_DEADLINE_NS",
     "OFFERED_QOS",
@@ -93,7 +98,10 @@ SIM_TOPICS = (
 """Topics of an offline recording, in the order they are written each period."""
 
 DIAGNOSTICS_PERIOD = 0.5
-"""Period of the ``/diagnostics`` summary [s of simulated time] (2 Hz)."""
+"""Period of the ``/diagnostics`` summary [s of simulated time] (2 Hz, as the nodes)."""
+PREVIEW = 10
+"""Samples after the current one in each reference message (the trajectory
+publisher's default ``preview``; more if the controller's horizon is longer)."""
 
 
 def _offered(reliability: str, deadline_ns: int | None = None) -> dict[str, Any]:
@@ -393,6 +401,9 @@ class SimRecorder:
     robot_file, trajectory_file : path, optional
         Recorded in the metadata (see :func:`run_metadata`).
     robot_name : str, optional
+    preview : int, optional
+        Samples after the current one in each reference message (default
+        :data:`PREVIEW`; the controller's window is used if it is longer).
     chunk_size : int, optional
         Chunk size [bytes] (:class:`redpar_ros.recording.McapRecorder`).
 
@@ -410,14 +421,18 @@ class SimRecorder:
 
     def __init__(self, path: str | os.PathLike, config: Any, trajectory: Any, *,
                  robot_file: Any = None, trajectory_file: Any = None,
-                 robot_name: str | None = None,
+                 robot_name: str | None = None, preview: int = PREVIEW,
                  chunk_size: int = DEFAULT_CHUNK_SIZE) -> None:
         dt = float(trajectory.dt)
         if not (np.isfinite(dt) and dt > 0):
             raise RecordingError(f"trajectory.dt must be a positive period in s, got {dt}")
+        if int(preview) != preview or preview < 0:
+            raise RecordingError(f"preview must be an integer >= 0, got {preview!r}")
         self.dt = dt
+        self.preview = int(preview)
         self.strategy = str(config.strategy)
         self.redundancy = str(config.redundancy)
+        self._traj = trajectory
         self._diag_every = max(1, int(round(DIAGNOSTICS_PERIOD / dt)))
         self._js = JointStateEncoder(DRIVE_NAMES)
         self._pose = JointStateEncoder(COORDINATE_NAMES)
@@ -465,6 +480,8 @@ class SimRecorder:
         stamp = stamp_ns(k, self.dt)
         rec, cid = self._rec, self._cid
         ref = fields["ref"]
+        if len(ref.t) < self.preview + 1:  # the trajectory publisher's longer preview
+            ref = self._traj.window(k, self.preview)
         command = np.asarray(fields["command"], dtype=float)
         applied = np.asarray(fields["applied"], dtype=float)
         rec.write(cid[TOPIC_CLOCK], clock_bytes(stamp), stamp, stamp)
@@ -483,22 +500,17 @@ class SimRecorder:
             rec.write(cid[TOPIC_DIAGNOSTICS], self._diagnostics(stamp), stamp, stamp)
 
     def _diagnostics(self, stamp: int) -> bytes:
-        level = 1 if self._saturated else 0  # WARN once a torque has saturated
-        values = {
-            "strategy": self.strategy,
-            "redundancy": self.redundancy,
-            "steps": str(self._steps),
-            "saturated_steps": str(self._saturated),
-        }
-        status = {
-            "level": level,
-            "name": "redpar-sim: controller",
-            "message": f"{self._saturated} saturated steps" if self._saturated else "ok",
-            "hardware_id": "redpar-sim",
-            "values": [{"key": key, "value": value} for key, value in values.items()],
-        }
+        controller = {"strategy": self.strategy, "redundancy": self.redundancy,
+                      "cycles": self._steps}
+        plant = {"mode": "redpar-sim", "sim time [s]": stamp * 1e-9, "steps": self._steps,
+                 "saturated steps": self._saturated}
+        status = [
+            {"level": 0, "name": f"redpar/{name}", "message": "ok", "hardware_id": "redpar",
+             "values": [{"key": key, "value": f"{v:.6g}" if isinstance(v, float) else str(v)}
+                        for key, v in values.items()]}
+            for name, values in (("controller", controller), ("plant_simulator", plant))]
         return encode(TOPIC_TYPES[TOPIC_DIAGNOSTICS],
-                      {"header": {"stamp": stamp, "frame_id": ""}, "status": [status]})
+                      {"header": {"stamp": stamp, "frame_id": ""}, "status": status})
 
     def close(self) -> None:
         """Finish the file (last chunk, summary, index). Idempotent."""

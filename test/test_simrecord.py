@@ -22,6 +22,7 @@ from redpar_ros.metrics import METRIC_KEYS, run_metrics
 from redpar_ros.model import RobotModel
 from redpar_ros.simrecord import (
     OFFERED_QOS,
+    PREVIEW,
     SIM_TOPICS,
     JointStateEncoder,
     ReferenceEncoder,
@@ -135,9 +136,12 @@ def test_metrics_recomputed_from_the_file_equal_metrics_json(sim_run, recorded):
     # the last /diagnostics summary counts the saturated steps
     diags = [m for _, _, _, m in R.iter_messages(out / "run.mcap", R.TOPIC_DIAGNOSTICS)]
     assert len(diags) == int(np.ceil(len(res.t) / 500))
-    values = {kv.key: kv.value for kv in diags[-1].status[0].values}
-    assert values["strategy"] == "idc" and values["redundancy"] == "min_energy"
-    assert int(values["saturated_steps"]) == saved["saturated_steps"] == 0
+    status = {s.name: {kv.key: kv.value for kv in s.values} for s in diags[-1].status}
+    assert status["redpar/controller"]["strategy"] == "idc"
+    assert status["redpar/controller"]["redundancy"] == "min_energy"
+    assert int(status["redpar/plant_simulator"]["steps"]) == 500 * (len(diags) - 1) + 1
+    assert int(status["redpar/plant_simulator"]["saturated steps"]) == \
+        saved["saturated_steps"] == 0
 
 
 def test_metadata_and_channels(sim_run, recorded):
@@ -171,11 +175,13 @@ def test_metadata_and_channels(sim_run, recorded):
     counts = summary.statistics.channel_message_counts
     assert {channels[t].id: counts[channels[t].id] for t in SIM_TOPICS[:5]} == \
         {channels[t].id: n for t in SIM_TOPICS[:5]}
-    # the reference carries the window the controller used: sample k and k+1 (IDC)
+    # the reference carries the trajectory publisher's preview: samples k .. k+10
     first = next(R.iter_messages(out / "run.mcap", R.TOPIC_REFERENCE))[3]
-    assert len(first.points) == 2
-    assert [R.stamp_to_ns(p.time_from_start) for p in first.points] == [0, 1_000_000]
-    np.testing.assert_array_equal(first.points[1].positions, res.ref[1])
+    assert len(first.points) == PREVIEW + 1 == 11
+    assert [R.stamp_to_ns(p.time_from_start) for p in first.points] == \
+        [j * 1_000_000 for j in range(11)]
+    np.testing.assert_array_equal([p.positions for p in first.points], res.ref[:11])
+    np.testing.assert_array_equal([p.accelerations for p in first.points], res.ref_acc[:11])
 
 
 def test_rosbags_decodes_every_message(sim_run):
