@@ -16,6 +16,7 @@ import shutil
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -126,24 +127,67 @@ class Synthetic:
         self.node.destroy_node()
 
 
-def start_recorder(path, *params):
-    args = [sys.executable, "-m", "redpar_ros.nodes.recorder", "--ros-args",
-            "-p", f"output:={path}", "-p", "flush_interval:=0.2"]
-    for p in params:
-        args += ["-p", p]
-    return subprocess.Popen(args, env=ros_env(), stdout=subprocess.PIPE,
-                            stderr=subprocess.STDOUT, text=True)
+class NodeProcess:
+    """A node as a subprocess (``python -m MODULE --ros-args -p ...``), its log lines
+    collected by a thread."""
+
+    def __init__(self, module, *params):
+        args = [sys.executable, "-m", module, "--ros-args"]
+        for p in params:
+            args += ["-p", p]
+        self.proc = subprocess.Popen(args, env=ros_env(), stdout=subprocess.PIPE,
+                                     stderr=subprocess.STDOUT, text=True)
+        self.lines = []
+        self.reader = threading.Thread(target=self._read, daemon=True)
+        self.reader.start()
+
+    def _read(self):
+        for line in self.proc.stdout:
+            self.lines.append(line)
+
+    @property
+    def output(self):
+        return "".join(self.lines)
+
+    def wait_for(self, texts, timeout=30.0):
+        """Until every one of ``texts`` is in the log."""
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            if all(t in self.output for t in texts):
+                return
+            if self.proc.poll() is not None:
+                break
+            time.sleep(0.05)
+        raise AssertionError(f"no {texts} in the log:\n{self.output}")
+
+    def wait_matched(self, topics, timeout=30.0):
+        """Until the recorder's subscriptions have matched the publishers of ``topics``
+        (the publisher side matching first is not enough: DDS discovery is two-way)."""
+        self.wait_for([f"{t}: 1 publisher(s) matched" for t in topics], timeout)
+
+    def wait(self, timeout=60):
+        try:
+            self.proc.wait(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            self.kill()
+            raise AssertionError(f"the node did not stop:\n{self.output}") from None
+        self.reader.join(timeout=10)
+        return self.proc.returncode, self.output
+
+    def stop(self, sig, timeout=30):
+        self.proc.send_signal(sig)
+        return self.wait(timeout)
+
+    def kill(self):
+        if self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.wait()
 
 
-def stop(proc, sig, timeout=30):
-    proc.send_signal(sig)
-    try:
-        out = proc.communicate(timeout=timeout)[0]
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        out = proc.communicate()[0]
-        raise AssertionError(f"recorder did not stop on {sig!r}:\n{out}")
-    return proc.returncode, out
+def Recorder(path, *params):
+    """The recorder node writing ``path``, chunks every 0.2 s."""
+    return NodeProcess("redpar_ros.nodes.recorder", f"output:={path}", "flush_interval:=0.2",
+                       *params)
 
 
 def cli(name):
@@ -188,15 +232,15 @@ def test_clean_stop_loses_nothing(ros, tmp_path, sig):
         depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL))
     pub.publish(String(data="hello"))
     topics = "topics:=[" + ", ".join(f"'{t}'" for t in list(R.TOPIC_TYPES) + [LATCHED]) + "]"
-    proc = start_recorder(path, topics)
+    recorder = Recorder(path, topics)
     source = Synthetic(ros, "synthetic_source")
     try:
         source.wait_matched()
+        recorder.wait_matched(PACKAGE_TOPICS)
         source.run(N_PERIODS)
-        rc, out = stop(proc, sig)  # at once: what is queued must still be written
+        rc, out = recorder.stop(sig)  # at once: what is queued must still be written
     finally:
-        if proc.poll() is None:
-            proc.kill()
+        recorder.kill()
         source.close()
         latched.destroy_node()
     assert rc == 0, out
@@ -230,10 +274,10 @@ def test_clean_stop_loses_nothing(ros, tmp_path, sig):
         assert summary.schemas[c.schema_id].encoding == "ros2msg"
     # the recorder reports what it wrote in /diagnostics
     diag = [s for m in by_topic[R.TOPIC_DIAGNOSTICS] for s in m.status
-            if s.name == "redpar: recorder"]
+            if s.name == "redpar/recorder"]
     assert diag, out
     values = {kv.key: kv.value for kv in diag[-1].values}
-    assert int(values["messages_dropped"]) == 0 and int(values["messages_written"]) > 0
+    assert int(values["messages dropped"]) == 0 and int(values["messages written"]) > 0
     rc, errors = doctor_errors(path)
     assert rc == 0 and errors == []
 
@@ -244,17 +288,17 @@ def test_sigkill_then_recover_keeps_the_complete_chunks(ros, tmp_path):
     from mcap.stream_reader import StreamReader
 
     path = tmp_path / "killed.mcap"
-    proc = start_recorder(path)
+    recorder = Recorder(path)
     source = Synthetic(ros, "synthetic_killed")
     try:
         source.wait_matched()
+        recorder.wait_matched(PACKAGE_TOPICS)
         source.run(N_PERIODS)  # chunks are written every 0.2 s
-        proc.kill()  # mid-run: the source keeps publishing
+        recorder.proc.send_signal(signal.SIGKILL)  # mid-run: the source keeps publishing
         source.run(100)
-        proc.communicate(timeout=30)
+        recorder.proc.wait(timeout=30)
     finally:
-        if proc.poll() is None:
-            proc.kill()
+        recorder.kill()
         source.close()
     with pytest.raises(R.RecordingError, match="recover"):
         R.read_run(path)
@@ -279,4 +323,106 @@ def test_sigkill_then_recover_keeps_the_complete_chunks(ros, tmp_path):
     js = [stamp_of(t, m) for t, _, m in msgs if t == R.TOPIC_JOINT_STATES]
     assert js == [k * MS for k in range(len(js))] and len(js) > 0
     rc, errors = doctor_errors(out)
+    assert rc == 0 and errors == []
+
+
+SHORT_LINE_YAML = """\
+start: {position: [0.0, 0.0], heading: 0.0}
+speed: 0.05
+ramp_time: 0.1
+segments:
+  - {type: line, length: 0.005}
+"""
+NODES = ("redpar_ros.nodes.plant_simulator", "redpar_ros.nodes.controller",
+         "redpar_ros.nodes.trajectory_publisher")
+
+
+def nodes_exist():
+    import importlib.util
+
+    return all(importlib.util.find_spec(m) is not None for m in NODES)
+
+
+@pytest.mark.skipif(not nodes_exist(), reason="the nodes are not there yet")
+def test_lockstep_nodes_recording_equals_redpar_sim(tmp_path):
+    """The three nodes in lockstep on a 0.2 s trajectory, recorded with sim time and
+    stopped with SIGINT: every period 0..200 ms of every loop topic is there, and the
+    file holds the data, stamps and channel metadata SimRecorder writes offline."""
+    from mcap.reader import make_reader
+
+    from redpar_ros.sim import SimConfig, run
+    from redpar_ros.simrecord import SIM_TOPICS, SimRecorder
+    from redpar_ros.trajectory import Trajectory
+
+    traj_file = tmp_path / "short.yaml"
+    traj_file.write_text(SHORT_LINE_YAML)
+    path = tmp_path / "lockstep.mcap"
+    sim_time = "use_sim_time:=true"
+    recorder = Recorder(path, sim_time)
+    procs = [recorder]
+    try:
+        recorder.wait_for(["recording 8 topics"])
+        # idle until the plant publishes: matched by the recorder first, so it misses
+        # nothing of the run
+        procs.append(NodeProcess(NODES[2], sim_time, "start_delay:=0.0",
+                                 f"trajectory_file:={traj_file}"))
+        procs.append(NodeProcess(NODES[1], sim_time))
+        recorder.wait_matched([R.TOPIC_REFERENCE, R.TOPIC_COMMAND])
+        plant = NodeProcess(NODES[0], "mode:=lockstep", "duration:=0.2",
+                            f"trajectory_file:={traj_file}")
+        procs.append(plant)
+        rc, out = plant.wait(timeout=60)  # exits after 200 steps
+        assert rc == 0, out
+        for proc in procs[1:3]:
+            proc.stop(signal.SIGINT)
+        rc, out = recorder.stop(signal.SIGINT)
+        assert rc == 0, out
+    finally:
+        for proc in procs:
+            proc.kill()
+    expected = [k * MS for k in range(201)]
+    first = {}  # topic -> stamp -> first message (a lockstep plant re-sends unanswered states)
+    for topic, _t, msg in rosbags_messages(path):
+        if topic in PACKAGE_TOPICS:
+            stamps = first.setdefault(topic, {})
+            stamp = stamp_of(topic, msg)
+            assert not stamps or stamp >= max(stamps), (topic, stamp)
+            stamps.setdefault(stamp, msg)
+    for topic in PACKAGE_TOPICS:
+        assert sorted(first[topic]) == expected, topic
+    # the same run offline
+    traj = Trajectory.from_yaml(traj_file)
+    config = SimConfig()
+    offline = tmp_path / "offline.mcap"
+    with SimRecorder(offline, config, traj) as rec:
+        run(config, trajectory=traj, recorder=rec.record)
+    sim_msgs = {}
+    for topic, _t, msg in rosbags_messages(offline):
+        sim_msgs.setdefault(topic, {})[stamp_of(topic, msg)] = msg
+    fields = {R.TOPIC_JOINT_STATES: ("position", "velocity", "effort"),
+              R.TOPIC_PLATFORM_STATE: ("position", "velocity"),
+              R.TOPIC_COMMAND: ("effort",)}
+    for topic, names in fields.items():
+        for stamp in expected:
+            a, b = first[topic][stamp], sim_msgs[topic][stamp]
+            assert list(a.name) == list(b.name)
+            for f in names:  # bit for bit
+                assert getattr(a, f).tolist() == getattr(b, f).tolist(), (topic, stamp, f)
+    for stamp in expected:
+        a, b = first[R.TOPIC_REFERENCE][stamp], sim_msgs[R.TOPIC_REFERENCE][stamp]
+        assert len(a.points) == len(b.points) == 11
+        for pa, pb in zip(a.points, b.points):
+            assert pa.positions.tolist() == pb.positions.tolist()
+            assert pa.accelerations.tolist() == pb.accelerations.tolist()
+            assert pa.time_from_start == pb.time_from_start
+
+    def channel_metadata(p):
+        with open(p, "rb") as f:
+            return {c.topic: c.metadata for c in make_reader(f).get_summary().channels.values()}
+
+    ros_meta, sim_meta = channel_metadata(path), channel_metadata(offline)
+    for topic in SIM_TOPICS:  # /diagnostics: one publisher offline, one per node here
+        if topic != R.TOPIC_DIAGNOSTICS:
+            assert ros_meta[topic] == sim_meta[topic], topic
+    rc, errors = doctor_errors(path)
     assert rc == 0 and errors == []

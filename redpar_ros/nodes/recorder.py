@@ -2,18 +2,25 @@
 
 Like ``ros2 bag record`` with the MCAP storage plugin: it subscribes raw (no
 deserialization) to the package's topics plus ``/diagnostics``,
-``/parameter_events``, ``/rosout`` and ``/clock``, with a QoS adapted to what the
-publishers offer, and writes them through
+``/parameter_events``, ``/rosout`` and ``/clock``, and writes them through
 :class:`redpar_ros.recording.McapRecorder` (profile ``ros2``, ``ros2msg``
 schemas, ``cdr``, ``offered_qos_profiles`` and ``topic_type_hash`` channel
 metadata, zstd chunks, indexes). Log time = receive time on the node's clock
 (simulated time with ``use_sim_time``); publish time = the message's stamp when
 its first field is a ``Header`` or a ``Time``.
 
-Topics that appear later are picked up by a graph check every 0.5 s. A stop by
-SIGINT or SIGTERM takes what is still queued and finishes the file; chunks are
-written every ``flush_interval`` seconds, so after SIGKILL everything up to the
-last one is recoverable (``redpar-replay --recover IN OUT``).
+QoS: the topics of :data:`~redpar_ros.recording.TOPIC_TYPES` are subscribed at
+start, before their publishers exist (so the first messages of a run started
+after the recorder are not missed), with what the nodes offer: best effort for
+the loop topics, reliable for the others. Other topics are subscribed when a
+graph check (every 0.5 s) finds publishers, reliable (transient local) only if
+every publisher offers it. A subscription a publisher's QoS cannot match is
+re-made that way. A channel's ``offered_qos_profiles`` are read from the graph
+at its first message.
+
+A stop by SIGINT or SIGTERM takes what is still queued and finishes the file;
+chunks are written every ``flush_interval`` seconds, so after SIGKILL
+everything up to the last one is recoverable (``redpar-replay --recover IN OUT``).
 
 ``ros2 run redpar_ros recorder --ros-args -p output:=run.mcap``
 """
@@ -36,19 +43,15 @@ from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.signals import SignalHandlerOptions
 
-from redpar_ros.recording import (
-    DEFAULT_CHUNK_SIZE,
-    TOPIC_DIAGNOSTICS,
-    TOPIC_TYPES,
-    McapRecorder,
-    RecordingError,
-    message_definition,
-    qos_profile,
-)
+from redpar_ros.recording import (DEFAULT_CHUNK_SIZE, TOPIC_DIAGNOSTICS, TOPIC_QOS,
+                                  TOPIC_TYPES, McapRecorder, RecordingError,
+                                  message_definition, qos_profile)
+from redpar_ros.simrecord import OFFERED_QOS
 
 SUBSCRIPTION_DEPTH = 1000  # keep_last depth of the subscriptions: > 1 s of a 1 kHz topic
 DISCOVERY_PERIOD = 0.5  # [s] graph check for new topics
 DIAGNOSTICS_PERIOD = 1.0  # [s]
+EXPECTED_QOS = {**TOPIC_QOS, **OFFERED_QOS}  # what the nodes (and rcl) offer, per topic
 _STAMP_TYPES = ("std_msgs/Header", "Header", "std_msgs/msg/Header", "builtin_interfaces/Time",
                 "builtin_interfaces/msg/Time")
 
@@ -64,10 +67,10 @@ def offered_qos(info) -> dict:
         avoid_ros_namespace_conventions=bool(q.avoid_ros_namespace_conventions))
 
 
-def subscription_qos(infos) -> QoSProfile:
-    """Reliable / transient_local only when every publisher offers it (nothing refused)."""
-    reliable = all(i.qos_profile.reliability == ReliabilityPolicy.RELIABLE for i in infos)
-    latched = all(i.qos_profile.durability == DurabilityPolicy.TRANSIENT_LOCAL for i in infos)
+def subscription_qos(profiles) -> QoSProfile:
+    """Reliable / transient local only if every offered profile is (nothing refused)."""
+    reliable = all(p["reliability"] == "reliable" for p in profiles)
+    latched = all(p["durability"] == "transient_local" for p in profiles)
     return QoSProfile(
         depth=SUBSCRIPTION_DEPTH,
         reliability=ReliabilityPolicy.RELIABLE if reliable else ReliabilityPolicy.BEST_EFFORT,
@@ -116,53 +119,80 @@ class Recorder(Node):
             raise ValueError(f"chunk_size and flush_interval must be > 0, got {chunk}, {flush}")
         self.path = Path(out or time.strftime("runs/redpar_%Y%m%d_%H%M%S.mcap"))
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self.wanted = ["/" + t.lstrip("/") for t in (topics or TOPIC_TYPES)]
+        self.wanted = list(dict.fromkeys("/" + t.lstrip("/") for t in topics or TOPIC_TYPES))
         self.rec = McapRecorder(self.path, chunk_size=chunk, flush_interval_ns=None)
         self.rec.add_metadata("redpar", {"source": "redpar-recorder"})
-        self.subs, self.n_pubs, self.last_seq, self.skipped = {}, {}, {}, set()
+        self.subs, self.types, self.cids, self.last_seq = {}, {}, {}, {}
+        self.skipped, self.remake, self.matched = set(), set(), {}
         self.received = self.dropped = self.flushed_at = 0
         steady = Clock(clock_type=ClockType.STEADY_TIME)
         self.diag_pub = self.create_publisher(DiagnosticArray, TOPIC_DIAGNOSTICS, 10)
+        for topic in self.wanted:
+            if topic in TOPIC_TYPES:
+                self.subscribe(topic, TOPIC_TYPES[topic], EXPECTED_QOS[topic])
         self.create_timer(DISCOVERY_PERIOD, self.discover, clock=steady)
         self.create_timer(flush, self.flush, clock=steady)
         self.create_timer(DIAGNOSTICS_PERIOD, self.publish_diagnostics, clock=steady)
         self.discover()
         self.get_logger().info(f"recording {len(self.wanted)} topics to {self.path}")
 
+    def subscribe(self, topic, type_name, profiles):
+        """(Re)create the raw subscription of ``topic`` for the offered ``profiles``."""
+        try:
+            msg_type = message_class(type_name)
+            stamped = has_leading_stamp(type_name)
+        except (RecordingError, ImportError, AttributeError, ValueError) as exc:
+            self.skipped.add(topic)
+            return self.get_logger().error(f"cannot record {topic} ({type_name}): {exc}")
+        if topic in self.subs:
+            self.destroy_subscription(self.subs.pop(topic))
+        events = SubscriptionEventCallbacks(
+            message_lost=self.on_lost, incompatible_qos=lambda _s: self.remake.add(topic))
+        self.types[topic] = type_name
+        self.subs[topic] = self.create_subscription(
+            msg_type, topic, self.make_callback(topic, stamped), subscription_qos(profiles),
+            raw=True, event_callbacks=events)
+
     def discover(self):
-        """Subscribe to the wanted topics that have publishers now."""
+        """Subscribe to new topics, re-make subscriptions a publisher cannot match."""
         for topic in self.wanted:
             infos = self.get_publishers_info_by_topic(topic)
-            self.n_pubs[topic] = len(infos)
-            if topic in self.subs or topic in self.skipped or not infos:
+            matched = self.subs[topic].get_publisher_count() if topic in self.subs else 0
+            if matched != self.matched.get(topic, 0):
+                self.get_logger().info(f"{topic}: {matched} publisher(s) matched")
+                self.matched[topic] = matched
+            if topic in self.skipped or not infos or (topic in self.subs
+                                                      and topic not in self.remake):
                 continue
             type_name = infos[0].topic_type
-            try:
-                if any(i.topic_type != type_name for i in infos):
-                    raise RecordingError(f"publishers of several types on {topic}")
-                msg_type = message_class(type_name)
-                cid = self.rec.add_channel(topic, type_name, [offered_qos(i) for i in infos])
-                stamped = has_leading_stamp(type_name)
-            except (RecordingError, ImportError, AttributeError, ValueError) as exc:
-                self.skipped.add(topic)
-                self.get_logger().error(f"cannot record {topic} ({type_name}): {exc}")
+            if any(i.topic_type != type_name for i in infos):
+                self.get_logger().error(f"{topic}: publishers of several types, not recorded",
+                                        throttle_duration_sec=10.0)
                 continue
-            events = SubscriptionEventCallbacks(message_lost=self.on_lost)
-            self.subs[topic] = self.create_subscription(
-                msg_type, topic, self.make_callback(topic, cid, stamped),
-                subscription_qos(infos), raw=True, event_callbacks=events)
+            self.remake.discard(topic)
+            self.subscribe(topic, type_name, [offered_qos(i) for i in infos])
             self.get_logger().info(f"recording {topic} [{type_name}]")
 
-    def make_callback(self, topic, cid, stamped):
+    def channel(self, topic):
+        """Channel of ``topic``, added at its first message with the offered QoS."""
+        infos = self.get_publishers_info_by_topic(topic)
+        profiles = [offered_qos(i) for i in infos] or EXPECTED_QOS.get(topic)
+        self.cids[topic] = cid = self.rec.add_channel(topic, self.types[topic], profiles)
+        return cid
+
+    def make_callback(self, topic, stamped):
         def callback(data, info):
             self.received += 1
             log_ns = self.get_clock().now().nanoseconds
             pub_ns = leading_stamp_ns(data) if stamped else None
             seq, last = info.get("publication_sequence_number"), self.last_seq.get(topic)
-            if seq and last and seq > last + 1 and self.n_pubs.get(topic) == 1:
+            single = self.subs[topic].get_publisher_count() == 1
+            if single and seq and last and seq > last + 1:
                 self.dropped += seq - last - 1  # a gap from the only publisher
-            self.last_seq[topic] = seq
+            self.last_seq[topic] = seq if single else None
             try:
+                cid = self.cids.get(topic)
+                cid = self.channel(topic) if cid is None else cid
                 self.rec.write(cid, data, log_ns, log_ns if pub_ns is None else pub_ns)
             except RecordingError as exc:
                 self.dropped += 1
@@ -182,11 +212,11 @@ class Recorder(Node):
         written = self.rec.message_count
         status = DiagnosticStatus(
             level=DiagnosticStatus.WARN if self.dropped else DiagnosticStatus.OK,
-            name="redpar: recorder", hardware_id=str(self.path),
+            name="redpar/recorder", hardware_id="redpar",
             message=f"{written} messages written, {self.dropped} dropped",
             values=[KeyValue(key=k, value=str(v)) for k, v in (
-                ("messages_written", written), ("messages_dropped", self.dropped),
-                ("topics", " ".join(sorted(self.subs))), ("file", self.path))])
+                ("messages written", written), ("messages dropped", self.dropped),
+                ("topics", " ".join(sorted(self.cids))), ("file", self.path))])
         msg = DiagnosticArray(status=[status])
         msg.header.stamp = self.get_clock().now().to_msg()
         self.diag_pub.publish(msg)
