@@ -152,6 +152,7 @@ class _Layout:
     def __init__(self) -> None:
         self.parts = ["<4s"]
         self.offset = 0
+        self.double_offsets: list[int] = []  # body offset of every double, in order
 
     def _align(self, size: int) -> None:
         pad = -self.offset % size
@@ -177,6 +178,7 @@ class _Layout:
         if n:
             self._align(8)
             self.parts.append(f"{n}d")
+            self.double_offsets.extend(range(self.offset, self.offset + 8 * n, 8))
             self.offset += 8 * n
 
     def header(self, frame_id: str, names: Sequence[str]) -> tuple:
@@ -275,21 +277,26 @@ class ReferenceEncoder:
         self.dt_ns = int(dt_ns)
         self.joint_names = tuple(joint_names)
         self.frame_id = frame_id
-        self._layouts: dict[int, tuple[struct.Struct, tuple, list]] = {}
+        self._layouts: dict[int, tuple[bytes, np.ndarray]] = {}
 
-    def _layout(self, n: int) -> tuple[struct.Struct, tuple, list]:
+    def _layout(self, n: int) -> tuple[bytes, np.ndarray]:
+        # The whole message is packed once with zero values; encode() then only
+        # writes the stamp and the doubles (all 8-aligned in the body) into a copy.
         m = len(self.joint_names)
         layout = _Layout()
         mid = layout.header(self.frame_id, self.joint_names) + (n,)
         layout.prim("I")  # number of points
-        for _ in range(n):
+        args: list = []
+        for j in range(n):
             for width in (m, m, m, 0):
                 layout.doubles(width)
+                args += [width] + [0.0] * width
             layout.prim("i")  # time_from_start.sec
             layout.prim("I")  # time_from_start.nanosec
-        tfs = [_split_stamp(j * self.dt_ns) for j in range(n)]
-        entry = (layout.compile(), mid, tfs)
-        self._layouts[n] = entry
+            args += _split_stamp(j * self.dt_ns)
+        template = layout.compile().pack(_ENCAPSULATION, 0, 0, *mid, *args)
+        index = np.array(layout.double_offsets, dtype=np.intp) // 8
+        entry = self._layouts[n] = (template, index)
         return entry
 
     def encode(self, stamp: int, y: Any, ydot: Any, yddot: Any) -> bytes:
@@ -310,14 +317,15 @@ class ReferenceEncoder:
                 f"reference: y, ydot, yddot must have {m} columns each, got {rows.shape[1]} in all"
             )
         n = rows.shape[0]
-        s, mid, tfs = self._layouts.get(n) or self._layout(n)
-        args: list = []
-        for r, (tsec, tnsec) in zip(rows.tolist(), tfs):
-            args += (m, *r[:m], m, *r[m:2 * m], m, *r[2 * m:], 0, tsec, tnsec)
-        sec, nanosec = _split_stamp(stamp)
-        return s.pack(_ENCAPSULATION, sec, nanosec, *mid, *args)
+        template, index = self._layouts.get(n) or self._layout(n)
+        buf = bytearray(template)
+        body = np.frombuffer(buf, dtype="<f8", offset=4, count=(len(buf) - 4) // 8)
+        body[index] = rows.ravel()  # rows: y, ydot, yddot of each point, in field order
+        _STAMP.pack_into(buf, 4, *_split_stamp(stamp))
+        return bytes(buf)
 
 
+_STAMP = struct.Struct("<iI")
 _CLOCK = struct.Struct("<4siI")
 
 
