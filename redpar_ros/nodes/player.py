@@ -8,6 +8,7 @@ it is due.
 
 from __future__ import annotations
 
+import signal
 import time
 
 import rclpy
@@ -15,6 +16,7 @@ from rclpy.duration import Duration
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.signals import SignalHandlerOptions
 from rosgraph_msgs.msg import Clock
 
 from redpar_ros.nodes.recorder import message_class
@@ -79,8 +81,15 @@ class Player(Node):
 
 def play(channels, events, *, loop=False, delay=0.0, wait_for_subscribers=None, clock=False,
          args=None):
-    """Publish the recording; ``events()`` makes a fresh schedule for each pass."""
-    rclpy.init(args=args)
+    """Publish the recording; ``events()`` makes a fresh schedule for each pass.
+
+    SIGINT and SIGTERM stop it between two messages (also during a wait).
+    """
+    def interrupt(signum, frame):
+        raise KeyboardInterrupt
+
+    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+    previous = {sig: signal.signal(sig, interrupt) for sig in (signal.SIGINT, signal.SIGTERM)}
     node = None
     try:
         node = Player(channels, clock)
@@ -97,6 +106,8 @@ def play(channels, events, *, loop=False, delay=0.0, wait_for_subscribers=None, 
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
         if node is not None:
             node.destroy_node()
         if rclpy.ok():
