@@ -146,6 +146,16 @@ def test_what_if_same_law_reproduces_the_recorded_commands(short, tmp_path, caps
     assert res2.max_difference <= COMMAND_TOL
 
 
+@pytest.mark.parametrize("strategy", sorted(set(CONTROLLERS) - {"idc"}))
+def test_what_if_reproduces_every_strategy(tmp_path, strategy):
+    """GPC (10-sample preview, QP warm starts) and SMC (internal state) too."""
+    path = tmp_path / f"short_{strategy}.mcap"
+    res = record_short(path, strategy, noise=1e-7, redundancy="anti_backlash")
+    r = what_if(path, strategy, tmp_path / "again.mcap")
+    assert r.compared == len(res.t) and r.max_difference <= COMMAND_TOL
+    assert r.params["redundancy"] == "anti_backlash"
+
+
 def test_what_if_other_strategies(short, tmp_path):
     from rosbags.highlevel import AnyReader
 
