@@ -206,13 +206,24 @@ def doctor_errors(path):
 
 
 def rosbags_messages(path):
-    """(topic, log time, decoded message) of every message, by rosbags."""
+    """(topic, log time, decoded message) of every message, by rosbags (which refuses
+    data longer than the CDR encoding of the message)."""
     from rosbags.highlevel import AnyReader
+    from rosbags.highlevel.anyreader import AnyReaderError
 
-    out = []
+    out, bad = [], {}
     with AnyReader([Path(path)]) as reader:
         for conn, t, raw in reader.messages():
-            out.append((conn.topic, t, reader.deserialize(raw, conn.msgtype)))
+            try:
+                out.append((conn.topic, t, reader.deserialize(raw, conn.msgtype)))
+            except AnyReaderError as exc:
+                exact = len(R.encode(conn.msgtype, R.decode(conn.msgtype, raw)))
+                entry = bad.setdefault(conn.topic, [0, len(raw) - exact, str(exc)])
+                entry[0] += 1
+        assert not bad, "rosbags cannot decode " + "; ".join(
+            f"{n} messages of {topic} ({extra} bytes after the CDR data, e.g. slack of "
+            f"serialize_message published raw: {err})"
+            for topic, (n, extra, err) in sorted(bad.items()))
         assert len(out) == reader.message_count
     return out
 
@@ -343,20 +354,20 @@ def nodes_exist():
     return all(importlib.util.find_spec(m) is not None for m in NODES)
 
 
-@pytest.mark.skipif(not nodes_exist(), reason="the nodes are not there yet")
-def test_lockstep_nodes_recording_equals_redpar_sim(tmp_path):
+@pytest.fixture(scope="module")
+def lockstep(tmp_path_factory):
     """The three nodes in lockstep on a 0.2 s trajectory, recorded with sim time and
-    stopped with SIGINT: every period 0..200 ms of every loop topic is there, and the
-    file holds the data, stamps and channel metadata SimRecorder writes offline."""
-    from mcap.reader import make_reader
-
+    stopped with SIGINT; and the same run offline. Returns (ROS file, offline file)."""
+    if not nodes_exist():
+        pytest.skip("the nodes are not there yet")
     from redpar_ros.sim import SimConfig, run
-    from redpar_ros.simrecord import SIM_TOPICS, SimRecorder
+    from redpar_ros.simrecord import SimRecorder
     from redpar_ros.trajectory import Trajectory
 
-    traj_file = tmp_path / "short.yaml"
+    tmp = tmp_path_factory.mktemp("lockstep")
+    traj_file = tmp / "short.yaml"
     traj_file.write_text(SHORT_LINE_YAML)
-    path = tmp_path / "lockstep.mcap"
+    path = tmp / "lockstep.mcap"
     sim_time = "use_sim_time:=true"
     recorder = Recorder(path, sim_time)
     procs = [recorder]
@@ -380,25 +391,37 @@ def test_lockstep_nodes_recording_equals_redpar_sim(tmp_path):
     finally:
         for proc in procs:
             proc.kill()
-    expected = [k * MS for k in range(201)]
-    first = {}  # topic -> stamp -> first message (a lockstep plant re-sends unanswered states)
-    for topic, _t, msg in rosbags_messages(path):
-        if topic in PACKAGE_TOPICS:
-            stamps = first.setdefault(topic, {})
-            stamp = stamp_of(topic, msg)
-            assert not stamps or stamp >= max(stamps), (topic, stamp)
-            stamps.setdefault(stamp, msg)
-    for topic in PACKAGE_TOPICS:
-        assert sorted(first[topic]) == expected, topic
-    # the same run offline
     traj = Trajectory.from_yaml(traj_file)
     config = SimConfig()
-    offline = tmp_path / "offline.mcap"
+    offline = tmp / "offline.mcap"
     with SimRecorder(offline, config, traj) as rec:
         run(config, trajectory=traj, recorder=rec.record)
-    sim_msgs = {}
-    for topic, _t, msg in rosbags_messages(offline):
-        sim_msgs.setdefault(topic, {})[stamp_of(topic, msg)] = msg
+    return path, offline
+
+
+def first_by_stamp(path):
+    """topic -> stamp -> first message (mcap_ros2's decoder), checking the order."""
+    first = {}
+    for topic, _type, _log, msg in R.iter_messages(path, topics=PACKAGE_TOPICS):
+        stamps = first.setdefault(topic, {})
+        stamp = stamp_of(topic, msg)
+        assert not stamps or stamp >= max(stamps), (topic, stamp)
+        stamps.setdefault(stamp, msg)  # a lockstep plant re-sends unanswered states
+    return first
+
+
+def test_lockstep_nodes_recording_equals_redpar_sim(lockstep):
+    """Every period 0..200 ms of every loop topic is there, and the file holds the data,
+    stamps and channel metadata SimRecorder writes offline."""
+    from mcap.reader import make_reader
+
+    from redpar_ros.simrecord import SIM_TOPICS
+
+    path, offline = lockstep
+    expected = [k * MS for k in range(201)]
+    first, sim_msgs = first_by_stamp(path), first_by_stamp(offline)
+    for topic in PACKAGE_TOPICS:
+        assert sorted(first[topic]) == expected, topic
     fields = {R.TOPIC_JOINT_STATES: ("position", "velocity", "effort"),
               R.TOPIC_PLATFORM_STATE: ("position", "velocity"),
               R.TOPIC_COMMAND: ("effort",)}
@@ -407,14 +430,14 @@ def test_lockstep_nodes_recording_equals_redpar_sim(tmp_path):
             a, b = first[topic][stamp], sim_msgs[topic][stamp]
             assert list(a.name) == list(b.name)
             for f in names:  # bit for bit
-                assert getattr(a, f).tolist() == getattr(b, f).tolist(), (topic, stamp, f)
+                assert list(getattr(a, f)) == list(getattr(b, f)), (topic, stamp, f)
     for stamp in expected:
         a, b = first[R.TOPIC_REFERENCE][stamp], sim_msgs[R.TOPIC_REFERENCE][stamp]
         assert len(a.points) == len(b.points) == 11
         for pa, pb in zip(a.points, b.points):
-            assert pa.positions.tolist() == pb.positions.tolist()
-            assert pa.accelerations.tolist() == pb.accelerations.tolist()
-            assert pa.time_from_start == pb.time_from_start
+            assert list(pa.positions) == list(pb.positions)
+            assert list(pa.accelerations) == list(pb.accelerations)
+            assert R.stamp_to_ns(pa.time_from_start) == R.stamp_to_ns(pb.time_from_start)
 
     def channel_metadata(p):
         with open(p, "rb") as f:
@@ -426,3 +449,10 @@ def test_lockstep_nodes_recording_equals_redpar_sim(tmp_path):
             assert ros_meta[topic] == sim_meta[topic], topic
     rc, errors = doctor_errors(path)
     assert rc == 0 and errors == []
+
+
+def test_lockstep_nodes_messages_decode_with_rosbags(lockstep):
+    """rosbags reads the nodes' recording as it reads SimRecorder's (exact CDR sizes)."""
+    path, offline = lockstep
+    assert len(rosbags_messages(offline)) > 0
+    assert len(rosbags_messages(path)) > 0
