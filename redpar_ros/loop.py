@@ -10,7 +10,8 @@ run does: same estimator, same controller, same reference window, same order.
   the new law starts from the current state and the torque applied last),
   restart after stale feedback, and the torque jump at every switch.
 * :class:`CommandHold` -- the plant's zero-order hold of the last valid command
-  with its timeout (zero torque once the command is older than the timeout).
+  with its timeout (zero torque once the command is older than the timeout);
+  :class:`StepSchedule` -- the periods a real-time plant owes at a late tick.
 * :class:`Watchdog`, :class:`CycleStats` -- ages and rate / compute-time
   statistics of a periodic loop, for diagnostics.
 * :func:`reference_window`, :func:`shift_window` -- the reference window of
@@ -30,8 +31,8 @@ from redpar_ros.controllers import CONTROLLERS, COMMON_PARAMS, ParameterError, m
 from redpar_ros.estimation import EncoderStateEstimator
 from redpar_ros.trajectory import ReferenceWindow
 
-__all__ = ["ControlLoop", "CommandHold", "CycleStats", "SwitchRecord", "Watchdog",
-           "reference_window", "shift_window"]
+__all__ = ["ControlLoop", "CommandHold", "CycleStats", "StepSchedule", "SwitchRecord",
+           "Watchdog", "reference_window", "shift_window"]
 
 #: Cycles after a switch before the new law counts as tracking steadily.
 SWITCH_SETTLE = 50
@@ -214,6 +215,47 @@ class CycleStats:
         return out
 
 
+class StepSchedule:
+    """How many periods a real-time plant owes at each tick of its timer.
+
+    The plant's physics must keep pace with the wall clock: when a tick comes
+    late it takes the periods it owes (with the held command), up to
+    ``max_catch_up``; beyond that it skips the rest (counted in
+    :attr:`skipped`) and its time line moves on.
+
+    Parameters
+    ----------
+    dt : float [s]
+    max_catch_up : int
+    """
+
+    def __init__(self, dt, max_catch_up=10):
+        self.dt = float(dt)
+        self.max_catch_up = int(max_catch_up)
+        self.start = None
+        self.steps = 0
+        self.skipped = 0
+
+    def due(self, now):
+        """Steps to take at ``now`` [s] (monotonic); 0 at the first call, which starts."""
+        if self.start is None:
+            self.start = float(now)
+            return 0
+        owed = int(math.floor((now - self.start) / self.dt + 1e-6)) - self.steps
+        if owed > self.max_catch_up:
+            self.skipped += owed - self.max_catch_up
+            self.start += (owed - self.max_catch_up) * self.dt
+            owed = self.max_catch_up
+        n = max(owed, 0)
+        self.steps += n
+        return n
+
+    @property
+    def offset(self):
+        """Skipped time [s]: the plant's time line lags the first tick by this."""
+        return self.skipped * self.dt
+
+
 class CommandHold:
     """Zero-order hold of the last valid torque command, with a timeout.
 
@@ -322,6 +364,8 @@ class ControlLoop:
         ``guess`` given to the first :meth:`estimate`.
     feedback_timeout : float [s]
         Feedback older than this is stale (:meth:`feedback_stale`).
+    **common
+        Further parameters every strategy shares (``COMMON_PARAMS``).
 
     Raises
     ------
@@ -330,10 +374,14 @@ class ControlLoop:
     """
 
     def __init__(self, model, dt, strategy="idc", params=None, redundancy="min_energy",
-                 preload=1.0, initial_pose=None, feedback_timeout=math.inf):
+                 preload=1.0, initial_pose=None, feedback_timeout=math.inf, **common):
+        unknown = sorted(set(common) - set(COMMON_PARAMS))
+        if unknown:
+            raise ParameterError(f"unknown parameter(s) {unknown}; known: "
+                                 f"{', '.join(sorted(COMMON_PARAMS))} and the strategy's")
         self.model = model
         self.dt = float(dt)
-        self._common = {"redundancy": redundancy, "preload": preload}
+        self._common = {"redundancy": redundancy, "preload": preload, **common}
         self._gains = {name: {} for name in CONTROLLERS}
         if strategy in self._gains:
             self._gains[strategy].update(params or {})
@@ -366,6 +414,13 @@ class ControlLoop:
     def horizon(self):
         """Preview the active law uses (rows of its reference window minus one)."""
         return int(self.ctrl.params.get("horizon", 1))
+
+    @property
+    def next_horizon(self):
+        """Preview the law will use after the staged changes (>= 1)."""
+        name = self._pending.get("strategy", self.strategy)
+        default = self.controller(name).params.get("horizon", 1)
+        return int(self._pending.get((name, "horizon"), default))
 
     @property
     def last_info(self):

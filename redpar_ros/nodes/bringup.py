@@ -1,0 +1,154 @@
+"""``redpar-bringup``: start the plant, the controller and the trajectory publisher.
+
+Each node runs as its own process (``python -m redpar_ros.nodes.<node>``) with
+its params file from the package's ``config/``, then the ``--params-file``
+files given, then the options below as ``-p`` overrides. SIGINT and SIGTERM are
+forwarded to every node; the run ends when the plant exits (``--duration``)
+or on a signal, and the exit code is 0 when every node stopped cleanly.
+``--composed`` runs the three nodes in this process on one executor instead
+(cheaper at 1 kHz: one interpreter, one wait set). ``--record FILE`` also
+starts the ``recorder`` (always as a process) when it is installed.
+
+Examples::
+
+    redpar-bringup --mode lockstep --strategy smc --duration 3.4 --record run.mcap
+    redpar-bringup --composed --strategy gpc
+"""
+
+import argparse
+import importlib.util
+import os
+import signal
+import subprocess
+import sys
+import time
+
+from redpar_ros import config_path
+
+NODES = ("plant_simulator", "controller", "trajectory_publisher")
+
+
+def build_parser():
+    """The command-line options of ``redpar-bringup``."""
+    p = argparse.ArgumentParser(prog="redpar-bringup", description=__doc__.split("\n")[0])
+    p.add_argument("--mode", choices=("realtime", "lockstep"), default="realtime",
+                   help="plant mode; lockstep runs every node on the plant's /clock")
+    p.add_argument("--strategy", default=None, help="control law (gpc, idc, smc)")
+    p.add_argument("--duration", type=float, default=None, metavar="S",
+                   help="simulated seconds, then stop (default: until SIGINT)")
+    p.add_argument("--params-file", action="append", default=[], metavar="FILE",
+                   help="extra ROS params file for every node (repeatable)")
+    p.add_argument("--record", default=None, metavar="FILE", help="record to this MCAP file")
+    p.add_argument("--composed", action="store_true",
+                   help="run the nodes in this process on one executor")
+    return p
+
+
+def node_arguments(name, args):
+    """ROS arguments of node ``name`` for the options ``args``."""
+    ros = ["--ros-args", "--params-file", str(config_path(f"{name}.yaml"))]
+    for extra in args.params_file:
+        ros += ["--params-file", str(extra)]
+    params = []
+    if args.mode == "lockstep":
+        params.append("use_sim_time:=true")
+    if name == "plant_simulator":
+        params.append(f"mode:={args.mode}")
+        if args.duration is not None:
+            params.append(f"duration:={float(args.duration)}")
+    elif name == "controller" and args.strategy:
+        params.append(f"strategy:={args.strategy}")
+    elif name == "trajectory_publisher" and args.mode == "lockstep":
+        params.append("start_delay:=0.0")  # lockstep runs equal redpar-sim's
+    for p in params:
+        ros += ["-p", p]
+    return ros
+
+
+def _recorder(args):
+    if not args.record:
+        return None
+    if importlib.util.find_spec("redpar_ros.nodes.recorder") is None:
+        print("redpar-bringup: no recorder installed, not recording", file=sys.stderr)
+        return None
+    ros = ["--ros-args", "-p", f"output:={os.path.abspath(args.record)}"]
+    if args.mode == "lockstep":
+        ros += ["-p", "use_sim_time:=true"]
+    return subprocess.Popen([sys.executable, "-m", "redpar_ros.nodes.recorder", *ros],
+                            start_new_session=True)
+
+
+def _stop(procs, sig=signal.SIGINT, timeout=10.0):
+    """Signal every running child, wait, SIGKILL the stubborn ones; return exit codes."""
+    for proc in procs:
+        if proc.poll() is None:
+            proc.send_signal(sig)
+    end = time.monotonic() + timeout
+    for proc in procs:
+        try:
+            proc.wait(max(0.1, end - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+    return [proc.returncode for proc in procs]
+
+
+def run_processes(args):
+    """Start every node as a process; forward signals; return the exit code."""
+    got = []
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda s, _f: got.append(s))
+    recorder = _recorder(args)
+    procs = [subprocess.Popen([sys.executable, "-m", f"redpar_ros.nodes.{n}",
+                               *node_arguments(n, args)], start_new_session=True)
+             for n in NODES]
+    while not got and all(p.poll() is None for p in procs):
+        time.sleep(0.05)  # until a signal, the end of the plant's duration, or a failure
+    codes = _stop(procs, got[0] if got else signal.SIGINT)
+    if recorder is not None:
+        codes += _stop([recorder], got[0] if got else signal.SIGINT)
+    for name, code in zip(NODES, codes):
+        if code != 0:
+            print(f"redpar-bringup: {name} exited with {code}", file=sys.stderr)
+    return 0 if all(c == 0 for c in codes) else 1
+
+
+def run_composed(args):
+    """The three nodes in this process, on one SingleThreadedExecutor."""
+    import rclpy
+    from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+
+    from redpar_ros.nodes.controller import ControllerNode
+    from redpar_ros.nodes.plant_simulator import PlantSimulator
+    from redpar_ros.nodes.trajectory_publisher import TrajectoryPublisher
+
+    recorder = _recorder(args)
+    rclpy.init()
+    executor, nodes = SingleThreadedExecutor(), []
+    try:
+        for cls, name in zip((PlantSimulator, ControllerNode, TrajectoryPublisher), NODES):
+            nodes.append(cls(cli_args=node_arguments(name, args)))
+            executor.add_node(nodes[-1])
+        executor.spin_until_future_complete(nodes[0].finished)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except ValueError as exc:
+        print(f"redpar-bringup: cannot start: {exc}", file=sys.stderr)
+        return 1
+    finally:
+        for node in nodes:
+            node.destroy_node()
+        rclpy.try_shutdown()
+        if recorder is not None:
+            _stop([recorder])
+    return 0
+
+
+def main(argv=None):
+    """Entry point of ``redpar-bringup``."""
+    args = build_parser().parse_args(argv)
+    return run_composed(args) if args.composed else run_processes(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
