@@ -84,10 +84,11 @@ def shift_window(window, offset, dt):
     """The window re-sampled at ``offset`` [s] after its row 0, rows ``dt`` apart.
 
     Whole periods of ``offset`` drop leading rows; the remaining fraction
-    ``tau`` is applied with a second-order Taylor step on each row,
-    ``y + tau ydot + tau^2/2 yddot``, ``ydot + tau yddot`` and the acceleration
-    interpolated linearly towards the next row. An offset of 0 returns the
-    window unchanged (bit for bit), so lockstep runs are not touched.
+    ``tau`` is a Taylor step on each row with the jerk ``j`` estimated from
+    the next row's acceleration: ``y + tau ydot + tau^2/2 yddot + tau^3/6 j``,
+    ``ydot + tau yddot + tau^2/2 j``, ``yddot + tau j`` (the last row: j = 0).
+    An offset of 0 returns the window unchanged (bit for bit), so lockstep runs
+    are not touched.
 
     Parameters
     ----------
@@ -114,8 +115,9 @@ def shift_window(window, offset, dt):
     y, yd, ydd = window.y[j:], window.ydot[j:], window.yddot[j:]
     slope = np.zeros_like(ydd)
     slope[:-1] = np.diff(ydd, axis=0) / dt
-    return ReferenceWindow(window.t[j:] + tau, y + tau * yd + 0.5 * tau * tau * ydd,
-                           yd + tau * ydd, ydd + tau * slope)
+    t2, t3 = 0.5 * tau * tau, tau * tau * tau / 6.0
+    return ReferenceWindow(window.t[j:] + tau, y + tau * yd + t2 * ydd + t3 * slope,
+                           yd + tau * ydd + t2 * slope, ydd + tau * slope)
 
 
 def _fit_window(window, rows):
@@ -309,33 +311,40 @@ class CommandHold:
 # --------------------------------------------------------------------------- control
 @dataclass
 class SwitchRecord:
-    """One strategy switch and the torque jump it caused.
+    """One strategy switch and the torque discontinuity it caused.
 
     Attributes
     ----------
     cycle : int
         Cycle of the first step of the new law.
     source, target : str
+    bump : float [N m]
+        max_i |u_new,i(k) - u_old,i(k)|: what the new law commands at the switch
+        cycle against what the old one would have commanded in the same cycle
+        (the old law is stepped once more for this), i.e. the step the switch
+        itself adds; nan for a switch before the first cycle.
     jump : float [N m]
-        max_i |u_i(k) - u_i(k-1)| at the switch: new law against old law.
+        max_i |u_i(k) - u_i(k-1)| across the switch (includes the torque's own
+        change along the path).
     steady : float [N m] or None
         Largest per-cycle torque step of the new law in steady tracking
         (cycles ``SWITCH_SETTLE`` .. ``SWITCH_SETTLE + SWITCH_WINDOW`` after the
-        switch); None until measured.
+        switch), the scale to judge the bump by; None until measured.
     """
 
     cycle: int
     source: str
     target: str
-    jump: float
+    bump: float = math.nan
+    jump: float = math.nan
     steady: float | None = None
 
     @property
     def ratio(self):
-        """jump / steady (None until measured)."""
+        """bump / steady (None until measured)."""
         if self.steady is None:
             return None
-        return self.jump / self.steady if self.steady > 0 else math.inf
+        return self.bump / self.steady if self.steady > 0 else math.inf
 
 
 class ControlLoop:
@@ -344,9 +353,13 @@ class ControlLoop:
     Each cycle: ``X = estimate(q, qdot)`` (or the true state), then
     ``u = step(X, window)``. The first step calls ``ctrl.reset(X)``; staged
     changes (:meth:`request`) are applied at the start of a step, i.e. at a
-    cycle boundary: a new strategy starts bumpless with
-    ``reset(X, u_prev=torque applied last)``, changed gains of the running
-    law are followed by the same reset.
+    cycle boundary. A new strategy starts bumpless, from where the old one
+    leaves the loop: ``reset(X(k-1), u(k-1))``, the state of the previous cycle
+    and the torque applied since (so that a law with memory, SMC's
+    perturbation estimate or GPC's last input, predicts the current cycle
+    right), then ``step(X(k))``; changed gains of the running law are followed
+    by the same reset. After stale feedback the law restarts cold from the
+    state it finds, ``reset(X(k))``, as at the first cycle.
 
     Parameters
     ----------
@@ -401,6 +414,7 @@ class ControlLoop:
         self._restart = False
         self._was_stale = False
         self._steady = 0.0
+        self._last_X = None
 
     # ------------------------------------------------------------ controllers
     def controller(self, name):
@@ -421,6 +435,11 @@ class ControlLoop:
         name = self._pending.get("strategy", self.strategy)
         default = self.controller(name).params.get("horizon", 1)
         return int(self._pending.get((name, "horizon"), default))
+
+    @property
+    def rows_needed(self):
+        """Reference rows the next step needs: both laws' horizons at a switch, plus one."""
+        return max(self.horizon, self.next_horizon) + 1
 
     @property
     def last_info(self):
@@ -472,11 +491,15 @@ class ControlLoop:
                 if (name, key) in changes:
                     out[(name, key)] = checked[key]
             out.update({k: checked[k] for k in common if k in changes})
-        horizon = {**self._pending, **out}.get(
-            (strategy, "horizon"), self.controller(strategy).params.get("horizon", 1))
-        if self.max_horizon is not None and horizon > self.max_horizon:
-            raise ParameterError(f"{strategy}: horizon {horizon} needs {horizon + 1} reference "
-                                 f"points, the reference carries {self.max_horizon + 1}")
+        staged = {**self._pending, **out}
+        for name in CONTROLLERS:
+            if name != strategy and (name, "horizon") not in changes:
+                continue
+            horizon = staged.get((name, "horizon"),
+                                 self.controller(name).params.get("horizon", 1))
+            if self.max_horizon is not None and horizon > self.max_horizon:
+                raise ParameterError(f"{name}: horizon {horizon} needs {horizon + 1} reference "
+                                     f"points, the reference carries {self.max_horizon + 1}")
         return out
 
     def request(self, changes):
@@ -498,17 +521,17 @@ class ControlLoop:
             if name in self._ctrls and (gains or common):
                 self._ctrls[name].set_params(**common, **gains)
                 if name == self.strategy and self._started:
-                    self._ctrls[name].reset(X, u_prev)
+                    self._ctrls[name].reset(self._last_X, u_prev)
         target = changes.get("strategy", self.strategy)
         if target != self.strategy:
-            self.switches.append(SwitchRecord(self.cycles, self.strategy, target, math.nan))
+            self.switches.append(SwitchRecord(self.cycles, self.strategy, target))
             self.strategy = target
             self.ctrl = self.controller(target)
             if self._started:
-                self.ctrl.reset(X, u_prev)
+                self.ctrl.reset(self._last_X, u_prev)
 
     def request_restart(self):
-        """Restart the active law at the next step (bumpless), e.g. after stale feedback."""
+        """Restart the active law at the next step from its state, e.g. after stale feedback."""
         self._restart = True
 
     # ------------------------------------------------------------ feedback
@@ -519,8 +542,8 @@ class ControlLoop:
     def feedback_stale(self, now):
         """True when the last feedback is older than the timeout.
 
-        The first stale check of a stale period schedules a bumpless restart,
-        so the law restarts from the state it finds when feedback resumes.
+        The first stale check of a stale period schedules a restart, so the
+        law restarts from the state it finds when feedback resumes.
         """
         stale = self._started and self.feedback.expired(now)
         if stale and not self._was_stale:
@@ -563,20 +586,25 @@ class ControlLoop:
         else:
             lim = self.model.torque_limit
             u_prev = np.clip(self.last_u, -lim, lim)
+        u_old = None
         if self._pending:
+            if self._started and self._pending.get("strategy", self.strategy) != self.strategy:
+                u_old = self.ctrl.step(X, _fit_window(window, self.horizon + 1)[0])
             self._apply_pending(X, u_prev)
         if not self._started:
             self.ctrl.reset(X)
             self._started = True
             self._restart = False
         elif self._restart:
-            self.ctrl.reset(X, u_prev)
+            self.ctrl.reset(X)
             self._restart = False
         window, padded = _fit_window(window, self.horizon + 1)
         self.padded += padded
         u = self.ctrl.step(X, window)
+        if u_old is not None:
+            self.switches[-1].bump = float(np.max(np.abs(u - u_old)))
         self._track_jump(u)
-        self.last_u = u
+        self.last_u, self._last_X = u, X
         self.cycles += 1
         return u
 

@@ -370,19 +370,19 @@ def cycle_values(s):
 
 
 def switch_values(switches):
-    """Diagnostic key/values of the strategy switches (the last one and the worst jump)."""
+    """Diagnostic key/values of the strategy switches (the last one and the worst bump)."""
     if not switches:
         return {"switches": 0}
     last = switches[-1]
-    measured = [r for r in switches if r.ratio is not None]
     out = {"switches": len(switches),
            "last switch": f"{last.source}->{last.target} at cycle {last.cycle}",
-           "switch jump [N m]": last.jump, "steady step of new law [N m]": last.steady,
-           "switch jump / steady step": last.ratio}
+           "switch bump [N m]": last.bump, "switch jump [N m]": last.jump,
+           "steady step of new law [N m]": last.steady, "bump / steady step": last.ratio}
+    measured = [r for r in switches if r.ratio is not None]
     if measured:
-        w = max(measured, key=lambda r: r.jump)
-        out.update({"worst switch jump [N m]": w.jump,
-                    "worst switch": f"{w.source}->{w.target}, {w.ratio:.3g} x steady step"})
+        w = max(measured, key=lambda r: r.bump)
+        out.update({"worst switch bump [N m]": w.bump, "worst switch": f"{w.source}->"
+                    f"{w.target} at cycle {w.cycle}", "worst bump / steady step": w.ratio})
     return out
 
 

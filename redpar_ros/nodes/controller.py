@@ -134,7 +134,7 @@ class ControllerNode(Node):
 
     def _window(self, stamp):
         """Reference window at ``stamp`` [ns], or None (none yet, or stale)."""
-        rows = self.loop.next_horizon + 1
+        rows = self.loop.rows_needed
         if self.ref is not None and not self.strict:
             window = shift_window(self.ref[1], (stamp - self.ref[0]) * 1e-9, self.dt)
             if window is not None and len(window.t) >= rows:

@@ -1,0 +1,241 @@
+"""The per-cycle core of the nodes (redpar_ros.loop) and their conversions (nodes.common).
+
+No node is started here: ControlLoop, the reference windows, the command hold
+and the step schedule are plain classes; the conversions are checked on
+messages built in the test.
+"""
+
+import math
+
+import numpy as np
+import pytest
+
+from redpar_ros.controllers import CONTROLLERS, ParameterError, make_controller
+from redpar_ros.estimation import EncoderStateEstimator
+from redpar_ros.loop import (CommandHold, ControlLoop, CycleStats, StepSchedule, Watchdog,
+                             reference_window, shift_window)
+from redpar_ros.model import RobotModel
+from redpar_ros.plant import Plant
+from redpar_ros.trajectory import Trajectory
+
+DT = 0.001
+STRATEGIES = sorted(CONTROLLERS)
+
+
+@pytest.fixture(scope="module")
+def model():
+    return RobotModel.default()
+
+
+@pytest.fixture(scope="module")
+def traj():
+    return Trajectory.default(dt=DT)
+
+
+def closed_loop(model, traj, strategy, n, switch=None, noise=0.0):
+    """The offline loop through ControlLoop; ``switch`` = (cycle, strategy)."""
+    plant = Plant(model, dt=DT, noise_std_m=noise)
+    plant.reset(traj.initial_pose)
+    loop = ControlLoop(model, DT, strategy, initial_pose=traj.initial_pose)
+    pose, u_all = [], []
+    for k in range(n):
+        if switch and k == switch[0]:
+            loop.request({"strategy": switch[1]})
+        q, qd = plant.encoders()
+        X = loop.estimate(q, qd)
+        u = loop.step(X, traj.window(k, loop.rows_needed - 1), u_applied=plant.last_applied)
+        pose.append(plant.pose)
+        u_all.append(u)
+        plant.step(u)
+    return loop, np.array(pose), np.array(u_all)
+
+
+# --------------------------------------------------------------- ControlLoop
+@pytest.mark.parametrize("strategy", ["idc", "smc"])
+def test_control_loop_is_the_plain_controller(model, traj, strategy):
+    """Without changes ControlLoop does exactly what make_controller + reset + step do."""
+    loop = ControlLoop(model, DT, strategy, initial_pose=traj.initial_pose)
+    ctrl = make_controller(strategy, model, DT)
+    est = EncoderStateEstimator(model, initial_pose=traj.initial_pose)
+    plant = Plant(model, dt=DT)
+    plant.reset(traj.initial_pose)
+    for k in range(200):
+        q, qd = plant.encoders()
+        X = est.update(q, qd)
+        assert np.array_equal(loop.estimate(q, qd), X)
+        if k == 0:
+            ctrl.reset(X)
+        u = ctrl.step(X, traj.window(k, loop.horizon))
+        assert np.array_equal(loop.step(X, traj.window(k, loop.horizon)), u)
+        plant.step(u)
+
+
+@pytest.mark.parametrize("changes, match", [
+    ({"strategy": "pid"}, "unknown strategy 'pid'"),
+    ({("idc", "kp"): -1.0}, r"idc: kp must be in .*\[0, 1e\+08\], got -1"),
+    ({"preload": 100.0}, "preload must be below the torque limit 20 N m, got 100"),
+    ({("smc", "P"): 0.0}, "smc: P must be in"),
+    ({("idc", "feedforward"): "none"}, "feedforward must be one of sample, zoh"),
+])
+def test_bad_changes_are_rejected_and_change_nothing(model, changes, match):
+    loop = ControlLoop(model, DT, "idc")
+    before = {name: loop.params(name) for name in ("idc", "smc")}
+    with pytest.raises(ParameterError, match=match):
+        loop.request(changes)
+    assert loop.pending == {}
+    assert {name: loop.params(name) for name in ("idc", "smc")} == before
+    assert loop.strategy == "idc"
+
+
+@pytest.mark.skipif("gpc" not in CONTROLLERS, reason="gpc not registered")
+def test_horizon_longer_than_the_preview_is_rejected(model):
+    loop = ControlLoop(model, DT, "idc")
+    loop.max_horizon = 10
+    loop.request({("gpc", "horizon"): 10})
+    with pytest.raises(ParameterError, match="horizon 20 needs 21 reference points, "
+                                             "the reference carries 11"):
+        loop.request({("gpc", "horizon"): 20})
+
+
+def test_changes_wait_for_the_cycle_boundary(model, traj):
+    loop = ControlLoop(model, DT, "idc", initial_pose=traj.initial_pose)
+    X = np.concatenate([traj.initial_pose, np.zeros(3)])
+    loop.step(X, traj.window(0, 1))
+    loop.request({"strategy": "smc", ("idc", "kp"): 20000.0})
+    assert loop.strategy == "idc" and loop.params("idc")["kp"] == (18000.0,) * 3
+    loop.step(X, traj.window(1, 1))
+    assert loop.strategy == "smc" and loop.params("idc")["kp"] == (20000.0,) * 3
+    assert [(s.source, s.target, s.cycle) for s in loop.switches] == [("idc", "smc", 1)]
+
+
+@pytest.mark.parametrize("source, target", [(a, b) for a in STRATEGIES for b in STRATEGIES
+                                            if a != b])
+@pytest.mark.parametrize("at", [700, 1300])  # on the lead-in line; on the first arc
+def test_switching_is_bumpless(model, traj, source, target, at):
+    """The torque step a switch adds is below the new law's own step in tracking.
+
+    The bump left is the laws' own difference at the same state (GPC and IDC
+    differ by ~2 mN m on the arc), not a transient of the switch.
+    """
+    loop, pose, u = closed_loop(model, traj, source, at + 300, switch=(at, target))
+    rec = loop.switches[0]
+    print(f"{source}->{target} at {at}: bump {rec.bump:.3g} N m, jump {rec.jump:.3g} N m, "
+          f"steady step {rec.steady:.3g} N m, bump/steady {rec.ratio:.3g}")
+    assert rec.steady is not None and rec.steady > 0
+    assert rec.bump < rec.steady and rec.bump < 5e-3
+    assert rec.jump == pytest.approx(np.abs(u[at] - u[at - 1]).max())
+    err = np.linalg.norm(pose[:, :2] - traj.positions[:len(pose), :2], axis=1)
+    assert err.max() < 2e-6
+
+
+def test_restart_after_stale_feedback(model):
+    loop = ControlLoop(model, DT, "smc", feedback_timeout=0.01)
+    assert not loop.feedback_stale(0.0)  # not started: waiting, not stale
+    X = np.zeros(6)
+    traj = Trajectory.default(dt=DT)
+    X[:3] = traj.initial_pose
+    loop.note_feedback(0.0)
+    loop.step(X, traj.window(0, 1))
+    loop.note_feedback(0.001)
+    assert not loop.feedback_stale(0.005)
+    assert loop.feedback_stale(0.5)
+    assert loop._restart
+    loop.note_feedback(0.5)
+    assert not loop.feedback_stale(0.5005)
+    loop.step(X, traj.window(1, 1))
+    assert not loop._restart
+
+
+def test_short_window_is_padded_and_counted(model, traj):
+    loop = ControlLoop(model, DT, "idc", initial_pose=traj.initial_pose)
+    X = np.concatenate([traj.initial_pose, np.zeros(3)])
+    loop.step(X, traj.window(0, 0))
+    assert loop.padded == 1
+    loop.step(X, traj.window(1, 5))
+    assert loop.padded == 1
+
+
+# --------------------------------------------------------------- reference windows
+def test_reference_window_is_the_trajectory_window(traj):
+    for k in (0, 500, traj.n_samples + 3):
+        a, b = reference_window(traj, k, 10), traj.window(k, 10)
+        assert np.array_equal(a.y, b.y) and np.array_equal(a.ydot, b.ydot)
+
+
+def test_reference_window_before_the_start_holds_the_start(traj):
+    w = reference_window(traj, -3, 10)
+    assert np.array_equal(w.y[:4], np.repeat(traj.positions[:1], 4, axis=0))
+    assert np.array_equal(w.y[4:], traj.positions[1:8])
+    assert np.allclose(w.t, np.arange(-3, 8) * DT)
+
+
+def test_looping_plays_back_and_forth(traj):
+    N = traj.n_samples
+    w = reference_window(traj, N - 3, 5, loop=True)
+    idx = [N - 3, N - 2, N - 1, N - 2, N - 3, N - 4]
+    assert np.array_equal(w.y, traj.positions[idx])
+    assert np.array_equal(w.ydot[3:], -traj.velocities[idx[3:]])
+    w = reference_window(traj, 2 * (N - 1) + 7, 0, loop=True)
+    assert np.array_equal(w.y[0], traj.positions[7])
+
+
+def test_shift_window(traj):
+    w = traj.window(100, 10)
+    assert shift_window(w, 0.0, DT) is w
+    s = shift_window(w, 3 * DT, DT)
+    assert np.allclose(s.y, w.y[3:], atol=1e-15, rtol=0) and len(s.t) == 8
+    s = shift_window(w, 2.4e-3, DT)  # 2 rows and 0.4 ms, against the analytic sample
+    for i in range(len(s.t) - 1):  # third-order Taylor: ~ tau^4 x snap
+        y, yd, ydd = traj.sample(0.1 + 2.4e-3 + i * DT)
+        assert np.allclose(s.y[i], y, atol=1e-12, rtol=0)
+        assert np.allclose(s.ydot[i], yd, atol=1e-8, rtol=0)
+        assert np.allclose(s.yddot[i], ydd, atol=1e-5, rtol=0)
+    assert shift_window(w, 11 * DT, DT) is None
+    s = shift_window(w, -0.5e-3, DT)  # a newer reference: extrapolated back
+    y, _, _ = traj.sample(0.1 - 0.5e-3)
+    assert np.allclose(s.y[0], y, atol=1e-11, rtol=0)
+
+
+# --------------------------------------------------------------- timing helpers
+def test_command_hold():
+    hold = CommandHold(0.01)
+    u, state = hold.torque(0.0)
+    assert state == "waiting" and not u.any()
+    hold.accept([1.0, 2.0, 3.0, 4.0], 1.0)
+    u, state = hold.torque(1.005)
+    assert state == "ok" and u.tolist() == [1.0, 2.0, 3.0, 4.0]
+    u, state = hold.torque(1.0101)
+    assert state == "timeout" and not u.any() and hold.timeouts == 1
+    hold.torque(1.02)
+    assert hold.timeouts == 1
+    hold.accept(np.ones(4), 1.03)
+    assert hold.torque(1.031)[1] == "ok"
+
+
+def test_step_schedule_catches_up_and_skips():
+    s = StepSchedule(0.001, max_catch_up=5)
+    assert s.due(10.0) == 0
+    assert s.due(10.0011) == 1
+    assert s.due(10.0031) == 2  # a late tick takes what it owes
+    assert s.due(10.0031) == 0
+    assert s.due(10.1031) == 5 and s.skipped == 95
+    assert s.due(10.1041) == 1
+    assert math.isclose(s.offset, 0.095)
+
+
+def test_watchdog_and_cycle_stats():
+    w = Watchdog(0.1)
+    assert w.expired(0.0) and w.age(0.0) == math.inf
+    w.feed(1.0)
+    assert not w.expired(1.05) and w.expired(1.2)
+    c = CycleStats(0.001)
+    for i in range(10):
+        c.start(i * 0.001)
+        c.work(0.0002)
+    c.start(0.0125)  # 3.5 periods after the last one: late
+    c.work(0.002)  # longer than a period: late
+    snap = c.snapshot(0.013)
+    assert snap["late"] == 2 and snap["cycles_total"] == 11
+    assert math.isclose(snap["compute_median_s"], 0.0002)
+    assert math.isclose(snap["compute_max_s"], 0.002)
+    assert math.isclose(snap["rate_hz"], 11 / 0.013)

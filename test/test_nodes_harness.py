@@ -1,0 +1,206 @@
+"""Helpers of the node tests: isolated child processes and an in-process probe node.
+
+Every test that starts nodes gets its own ``ROS_DOMAIN_ID`` and
+``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST``; the fixture kills every child it
+started, whatever happens. (This module holds no tests.)
+"""
+
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+REPO = Path(__file__).resolve().parent.parent
+CONFIG = REPO / "config"
+PARAMS_FILES = {"trajectory_publisher": CONFIG / "trajectory_publisher.yaml",
+                "controller": CONFIG / "controller.yaml",
+                "plant_simulator": CONFIG / "plant_simulator.yaml"}
+
+
+def ros_env(domain):
+    """Environment of an isolated ROS graph on ``domain``."""
+    env = dict(os.environ)
+    env.update(ROS_DOMAIN_ID=str(domain), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST",
+               AMENT_PREFIX_PATH=str(Path(sys.prefix)), PYTHONUNBUFFERED="1")
+    env.pop("ROS_LOCALHOST_ONLY", None)
+    return env
+
+
+class Processes:
+    """Nodes started as child processes (``python -m redpar_ros.nodes.<name>``)."""
+
+    def __init__(self, domain, logdir):
+        self.domain, self.logdir, self.env = domain, Path(logdir), ros_env(domain)
+        self.procs = {}
+
+    def start(self, name, *params, module=None, args=()):
+        """Start node ``name`` with its params file and ``-p`` overrides ``params``."""
+        cmd = [sys.executable, "-m", f"redpar_ros.nodes.{module or name}", *args]
+        if name in PARAMS_FILES:
+            cmd += ["--ros-args", "--params-file", str(PARAMS_FILES[name])]
+            for p in params:
+                cmd += ["-p", p]
+        out = open(self.logdir / f"{name}.out", "w")
+        err = open(self.logdir / f"{name}.err", "w")
+        self.procs[name] = subprocess.Popen(cmd, env=self.env, stdout=out, stderr=err,
+                                            start_new_session=True)
+        return self.procs[name]
+
+    def stderr(self, name):
+        return (self.logdir / f"{name}.err").read_text()
+
+    def stop(self, name, sig=signal.SIGINT, timeout=10.0):
+        """Signal one node and return its exit code (SIGKILL after ``timeout``)."""
+        proc = self.procs[name]
+        if proc.poll() is None:
+            proc.send_signal(sig)
+            try:
+                proc.wait(timeout)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+        return proc.returncode
+
+    def stop_all(self):
+        for name in list(self.procs):
+            self.stop(name, timeout=5.0)
+
+
+@pytest.fixture
+def ros(tmp_path):
+    """Factory ``ros(domain) -> (Processes, Probe)``; all children killed at teardown."""
+    made = []
+
+    def make(domain):
+        logdir = tmp_path / f"domain{domain}"
+        logdir.mkdir()
+        procs = Processes(domain, logdir)
+        made.append(procs)
+        probe = Probe(domain)
+        made.append(probe)
+        return procs, probe
+    try:
+        yield make
+    finally:
+        for item in reversed(made):
+            item.stop_all() if isinstance(item, Processes) else item.close()
+
+
+class Probe:
+    """An rclpy node in the test process, spun in a thread, on its own context."""
+
+    def __init__(self, domain):
+        import rclpy
+        from rclpy.executors import SingleThreadedExecutor
+        os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+        self.context = rclpy.Context()
+        rclpy.init(context=self.context, domain_id=domain)
+        self.node = rclpy.create_node("probe", context=self.context)
+        self.executor = SingleThreadedExecutor(context=self.context)
+        self.executor.add_node(self.node)
+        self.lock = threading.Lock()
+        self._stop = False
+        self.thread = threading.Thread(target=self._spin, daemon=True)
+        self.thread.start()
+
+    def _spin(self):
+        while not self._stop and self.context.ok():
+            try:
+                self.executor.spin_once(timeout_sec=0.05)
+            except Exception:  # noqa: BLE001 - shutting down
+                break
+
+    def record(self, msg_type, topic, qos=None, raw=False):
+        """Collect every message of ``topic`` into a list of (monotonic time, msg).
+
+        ``raw``: keep the serialized bytes (cheap at 1 kHz); :func:`decoded` decodes.
+        """
+        from rclpy.qos import QoSProfile, ReliabilityPolicy
+        box = []
+        qos = qos or QoSProfile(depth=1000, reliability=ReliabilityPolicy.BEST_EFFORT)
+
+        def cb(msg):
+            with self.lock:
+                box.append((time.monotonic(), msg))
+        self.node.create_subscription(msg_type, topic, cb, qos, raw=raw)
+        return box
+
+    def publisher(self, msg_type, topic):
+        """A publisher with the nodes' loop QoS (best effort, keep last 1)."""
+        from redpar_ros.nodes.common import LOOP_QOS
+        return self.node.create_publisher(msg_type, topic, LOOP_QOS)
+
+    def set_parameters(self, node_name, values, timeout=10.0):
+        """Set parameters ``values`` (dict) of ``node_name`` with the set_parameters service.
+
+        Returns the list of SetParametersResult (successful, reason).
+        """
+        from rclpy.parameter import Parameter
+        from rclpy.parameter_client import AsyncParameterClient
+        client = AsyncParameterClient(self.node, node_name)
+        assert client.wait_for_services(timeout_sec=timeout), f"{node_name}: no services"
+        future = client.set_parameters([Parameter(k, value=v) for k, v in values.items()])
+        assert wait_for(future.done, timeout), f"{node_name}: set_parameters timed out"
+        return future.result().results
+
+    def get_parameters(self, node_name, names, timeout=10.0):
+        from rclpy.parameter import parameter_value_to_python
+        from rclpy.parameter_client import AsyncParameterClient
+        client = AsyncParameterClient(self.node, node_name)
+        assert client.wait_for_services(timeout_sec=timeout)
+        future = client.get_parameters(list(names))
+        assert wait_for(future.done, timeout)
+        return [parameter_value_to_python(v) for v in future.result().values]
+
+    def close(self):
+        self._stop = True
+        self.thread.join(2.0)
+        self.executor.shutdown(0.5)
+        self.node.destroy_node()
+        self.context.try_shutdown()
+
+
+def wait_for(predicate, timeout, period=0.05):
+    """Poll ``predicate`` until true or ``timeout`` s; returns its last value."""
+    end = time.monotonic() + timeout
+    value = predicate()
+    while not value and time.monotonic() < end:
+        time.sleep(period)
+        value = predicate()
+    return value
+
+
+def decoded(box, msg_type):
+    """Messages of a box recorded with ``raw=True``, deserialized."""
+    from rclpy.serialization import deserialize_message
+    return [(t, deserialize_message(m, msg_type) if isinstance(m, bytes) else m)
+            for t, m in list(box)]
+
+
+def platform_states(box):
+    """Sorted unique (stamp [ns], pose (3,), velocity (3,)) of recorded platform states."""
+    from sensor_msgs.msg import JointState
+    seen = {}
+    for _, msg in decoded(box, JointState):
+        stamp = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
+        order = [list(msg.name).index(n) for n in ("x_E", "y_E", "psi")]
+        seen[stamp] = (np.array(msg.position)[order], np.array(msg.velocity)[order])
+    stamps = np.array(sorted(seen), dtype=np.int64)
+    pose = np.array([seen[s][0] for s in stamps]).reshape(-1, 3)
+    vel = np.array([seen[s][1] for s in stamps]).reshape(-1, 3)
+    return stamps, pose, vel
+
+
+def diagnostics_values(box, node_name):
+    """Key/values of the last /diagnostics status of ``node_name``, and its level/message."""
+    for _, arr in reversed(list(box)):
+        for st in arr.status:
+            if st.name == f"redpar/{node_name}":
+                return {kv.key: kv.value for kv in st.values}, st.level, st.message
+    return None, None, None

@@ -1,0 +1,122 @@
+"""Lockstep over ROS equals the offline loop; strategy switching while it runs.
+
+The three nodes run as separate processes on an isolated domain; the test
+process records the ground truth /redpar/platform_state. In lockstep the plant
+steps only on the command answering its last state, so the recorded motion
+must equal ``sim.run`` with the same configuration (to 1e-9 m; it is in fact
+bit for bit the same). A short trajectory (0.64 s: ramps, a line and an arc)
+keeps the runs short.
+"""
+
+import time
+
+import numpy as np
+import pytest
+from diagnostic_msgs.msg import DiagnosticArray
+from rclpy.qos import QoSProfile
+from sensor_msgs.msg import JointState
+
+from redpar_ros.controllers import CONTROLLERS
+from redpar_ros.sim import SimConfig, run
+from redpar_ros.trajectory import Trajectory
+from test_nodes_harness import diagnostics_values, platform_states, ros, wait_for  # noqa: F401
+
+SHORT_TRAJECTORY = """
+start: {position: [0.07, 0.042], heading_deg: 180.0}
+speed: 0.2
+ramp_time: 0.25
+sampling_period: 0.001
+psi: {type: sine, amplitude: 0.02, cycles: 1.0, offset: 0.0}
+segments:
+  - {type: line, length: 0.03}
+  - {type: arc, radius: 0.03, angle_deg: 90.0}
+"""
+EQUAL = 1e-9  # [m], the brief's bound; the runs agree exactly
+STRATEGIES = [s if s in CONTROLLERS else pytest.param(s, marks=pytest.mark.skip(
+    reason=f"{s} is not registered")) for s in ("idc", "smc", "gpc")]
+
+
+@pytest.fixture(scope="module")
+def short_trajectory(tmp_path_factory):
+    path = tmp_path_factory.mktemp("traj") / "short.yaml"
+    path.write_text(SHORT_TRAJECTORY)
+    return path
+
+
+def lockstep(procs, probe, strategy, steps, trajectory=None, timeout=120.0):
+    """Run the nodes in lockstep for ``steps`` periods; return the recorded boxes."""
+    states = probe.record(JointState, "/redpar/platform_state", raw=True)
+    diag = probe.record(DiagnosticArray, "/diagnostics", QoSProfile(depth=200))
+    traj = [f"trajectory_file:={trajectory}"] if trajectory else []
+    procs.start("plant_simulator", "mode:=lockstep", "use_sim_time:=true",
+                f"duration:={steps / 1000}", *traj)
+    # The plant re-publishes state 0 until it is answered: once the probe has it,
+    # the probe is connected before anything moves.
+    assert wait_for(lambda: len(states) > 0, 30), "no state from the plant"
+    procs.start("controller", f"strategy:={strategy}", "use_sim_time:=true")
+    procs.start("trajectory_publisher", "use_sim_time:=true", "start_delay:=0.0", *traj)
+    t0 = time.monotonic()
+    assert procs.procs["plant_simulator"].wait(timeout) == 0
+    wall = time.monotonic() - t0
+    time.sleep(0.7)  # a last diagnostics report of the controller
+    return states, diag, wall
+
+
+@pytest.mark.parametrize("strategy, domain", list(zip(STRATEGIES, (50, 51, 52))))
+def test_lockstep_equals_the_offline_loop(ros, short_trajectory, strategy, domain):
+    traj = Trajectory.from_yaml(short_trajectory, dt=0.001)
+    n = traj.n_samples
+    offline = run(SimConfig(strategy=strategy), trajectory=traj)
+    procs, probe = ros(domain)
+    states, diag, wall = lockstep(procs, probe, strategy, n - 1, short_trajectory)
+    stamps, pose, _ = platform_states(states)
+    k = stamps // 1_000_000
+    assert np.array_equal(stamps, k * 1_000_000) and k[-1] == n - 1
+    assert len(k) >= 0.9 * n, f"only {len(k)} of {n} states received"
+    err = np.abs(pose - offline.pose[k]).max()
+    print(f"\n{strategy}: {n} lockstep steps in {wall:.1f} s ({1e3 * wall / n:.2f} ms/step), "
+          f"{len(k)} states received, max |ROS - sim.run| = {err:.3g} m")
+    assert err <= EQUAL
+    values, level, message = diagnostics_values(diag, "controller")
+    assert values["strategy"] == strategy and int(values["rejected total"]) == 0
+    for name in ("plant_simulator", "controller", "trajectory_publisher"):
+        assert "Traceback" not in procs.stderr(name)
+
+
+@pytest.mark.skipif("gpc" not in CONTROLLERS, reason="gpc is not registered")
+def test_switching_gpc_idc_smc_keeps_tracking(ros):
+    """Switch GPC -> IDC -> SMC with the parameter service while the loop runs."""
+    procs, probe = ros(53)
+    traj = Trajectory.default(dt=0.001)
+    steps = 1200
+    states = probe.record(JointState, "/redpar/platform_state", raw=True)
+    diag = probe.record(DiagnosticArray, "/diagnostics", QoSProfile(depth=200))
+    procs.start("plant_simulator", "mode:=lockstep", "use_sim_time:=true",
+                f"duration:={steps / 1000}")
+    assert wait_for(lambda: len(states) > 0, 30)
+    procs.start("controller", "strategy:=gpc", "use_sim_time:=true")
+    procs.start("trajectory_publisher", "use_sim_time:=true", "start_delay:=0.0")
+    switched = []
+    for at, target in ((400, "idc"), (800, "smc")):  # switch at these sim times [ms]
+        assert wait_for(lambda: platform_states(states)[0][-1] >= at * 1_000_000, 90)
+        result, = probe.set_parameters("controller", {"strategy": target})
+        assert result.successful, result.reason
+        switched.append(platform_states(states)[0][-1] // 1_000_000)
+    assert procs.procs["plant_simulator"].wait(120) == 0
+    time.sleep(0.7)
+    assert probe.get_parameters("controller", ["strategy"]) == ["smc"]
+    stamps, pose, _ = platform_states(states)
+    k = stamps // 1_000_000
+    err = np.linalg.norm(pose[:, :2] - traj.positions[k, :2], axis=1)
+    values, level, message = diagnostics_values(diag, "controller")
+    bump, ratio = float(values["worst switch bump [N m]"]), float(
+        values["worst bump / steady step"])
+    print(f"\nswitched near k = {switched}: {values['switches']} switches, last "
+          f"{values['last switch']}; worst bump {bump:.3g} N m ({values['worst switch']}), "
+          f"{ratio:.3g} x the new law's steady step; tracking error RMS "
+          f"{np.sqrt(np.mean(err**2)) * 1e6:.3f} um, max {err.max() * 1e6:.3f} um")
+    assert values["strategy"] == "smc" and values["switches"] == "2"
+    assert values["last switch"].startswith("idc->smc")
+    assert bump < 0.01  # N m: bumpless, < 0.05 % of the torque limit
+    assert ratio < 1.0  # smaller than the new law's own step in steady tracking
+    assert err.max() < 2e-6 and np.sqrt(np.mean(err**2)) < 1e-6
