@@ -401,6 +401,38 @@ def _diagnostic_step_times(path: str) -> tuple[np.ndarray | None, dict | None]:
     return None, None
 
 
+def _reference_at(run: Run, ref_t: np.ndarray, ref_i: np.ndarray, st_t: np.ndarray):
+    """The reference at the stamps ``st_t`` [ns] by cubic Hermite interpolation.
+
+    Positions from positions and velocities, velocities from velocities and
+    accelerations, accelerations linearly; the error is O(dt^4) in position
+    (below 1e-12 m at 1 ms on the default trajectory away from the junctions).
+    Returns (inside mask, y, ydot, yddot) or None with fewer than 2 references.
+    """
+    if len(ref_t) < 2:
+        return None
+    inside = (st_t >= ref_t[0]) & (st_t <= ref_t[-1])
+    t = st_t[inside]
+    j = np.clip(np.searchsorted(ref_t, t, side="right") - 1, 0, len(ref_t) - 2)
+    t0, t1 = ref_t[j], ref_t[j + 1]
+    h = (t1 - t0).astype(float) / 1e9
+    s = ((t - t0).astype(float) / 1e9 / h)[:, None]
+    h = h[:, None]
+    r0, r1 = ref_i[j], ref_i[j + 1]
+
+    def hermite(p0, p1, m0, m1):
+        h00 = 2 * s ** 3 - 3 * s ** 2 + 1
+        h10 = s ** 3 - 2 * s ** 2 + s
+        h01 = -2 * s ** 3 + 3 * s ** 2
+        h11 = s ** 3 - s ** 2
+        return h00 * p0 + h10 * h * m0 + h01 * p1 + h11 * h * m1
+
+    y = hermite(run.ref_y[r0], run.ref_y[r1], run.ref_ydot[r0], run.ref_ydot[r1])
+    v = hermite(run.ref_ydot[r0], run.ref_ydot[r1], run.ref_yddot[r0], run.ref_yddot[r1])
+    a = (1 - s) * run.ref_yddot[r0] + s * run.ref_yddot[r1]
+    return inside, y, v, a
+
+
 def load_run(path: str | Path, name: str | None = None) -> AnalyzedRun:
     """Read a recording, align it and compute its metrics.
 
@@ -429,12 +461,26 @@ def load_run(path: str | Path, name: str | None = None) -> AnalyzedRun:
     ref_t, ref_i = _first_unique(run.t_ref_ns)
     st_t, st_i = _first_unique(run.t_state_ns)
     common, ri, si = np.intersect1d(ref_t, st_t, assume_unique=True, return_indices=True)
+    interpolated = None
+    if len(common) < 0.5 * len(st_t):
+        # A realtime run: the plant's and the trajectory publisher's timers are not
+        # in step, so the reference is interpolated at the platform-state stamps.
+        interpolated = _reference_at(run, ref_t, ref_i, st_t)
+        if interpolated is not None:
+            inside, ref_y_i, ref_v_i, ref_a_i = interpolated
+            common, st_rows = st_t[inside], st_i[inside]
+            notes.append(f"{TOPIC_REFERENCE} and {TOPIC_PLATFORM_STATE} are not stamped "
+                         "alike (a realtime run): the reference is interpolated "
+                         "(cubic Hermite) at the platform-state stamps")
     if len(common) < 2:
         raise RecordingError(
             f"{path}: {len(common)} sample(s) stamped alike in {TOPIC_REFERENCE} and "
             f"{TOPIC_PLATFORM_STATE}; need at least 2 to analyze")
     dt_ns = int(np.median(np.diff(common)))
-    ref_rows, st_rows = ref_i[ri], st_i[si]
+    if interpolated is None:
+        ref_rows, st_rows = ref_i[ri], st_i[si]
+        ref_y_i, ref_v_i, ref_a_i = (run.ref_y[ref_rows], run.ref_ydot[ref_rows],
+                                     run.ref_yddot[ref_rows])
     torque, lag = _applied_torque(run, common, dt_ns, md, notes)
     keep = np.isfinite(torque).all(axis=1)
     if keep.sum() < 2:
@@ -444,18 +490,18 @@ def load_run(path: str | Path, name: str | None = None) -> AnalyzedRun:
             f"{TOPIC_PLATFORM_STATE}; need at least 2")
     if not keep.all():
         notes.append(f"{int((~keep).sum())} sample(s) without an applied torque were dropped")
-        common, ref_rows, st_rows, torque = (common[keep], ref_rows[keep], st_rows[keep],
-                                             torque[keep])
+        common, st_rows, torque = common[keep], st_rows[keep], torque[keep]
+        ref_y_i, ref_v_i, ref_a_i = ref_y_i[keep], ref_v_i[keep], ref_a_i[keep]
     step_s, step_summary = _diagnostic_step_times(path)
     strategy = md.get("strategy", "")
     redundancy = md.get("redundancy", "")
     dt = dt_ns / 1e9
-    pose, ref = run.pose[st_rows], run.ref_y[ref_rows]
+    pose, ref = run.pose[st_rows], ref_y_i
     metrics = run_metrics(pose, ref, torque, dt, strategy, redundancy, step_s)
     if step_summary is not None:
         metrics["step_time_us"] = dict(step_summary)
     t = (common - ref_t[0]) / 1e9  # from the first reference sample
-    ref_vel, ref_acc = run.ref_ydot[ref_rows], run.ref_yddot[ref_rows]
+    ref_vel, ref_acc = ref_v_i, ref_a_i
     junctions = find_junctions(t, ref_vel, ref_acc)
     if name is None:
         name = Path(path).name

@@ -410,3 +410,39 @@ def test_one_bad_file_among_good_ones_fails_before_writing(recorded, tmp_path, c
     shutil.copy(recorded["idc"][1], good)
     _fails(capsys, [str(good), str(bad), "--out", str(tmp_path / "o")], "bad.mcap")
     assert not (tmp_path / "o").exists()
+
+
+def test_realtime_run_reference_is_interpolated_at_the_state_stamps(sim_results, tmp_path):
+    """A realtime run's reference and plant timers are not in step: the analysis
+    interpolates the (analytic) reference at the platform-state stamps."""
+    from redpar_ros.trajectory import Trajectory
+
+    result = sim_results["idc"]
+    traj = Trajectory.default(dt=result.dt)
+    dt_ns = int(round(result.dt * 1e9))
+    off_ns = dt_ns // 2 + 37_000                    # reference 0.537 ms after the state
+    path = tmp_path / "realtime.mcap"
+    with R.McapRecorder(path) as rec:
+        ids = {t: rec.add_channel(t, R.TOPIC_TYPES[t]) for t in R.RUN_TOPICS}
+        for k in range(len(result.t)):
+            t_ns = k * dt_ns
+            y, v, a = traj.sample((t_ns + off_ns) / 1e9)
+            rec.write(ids[R.TOPIC_REFERENCE], R.encode(R.TOPIC_TYPES[R.TOPIC_REFERENCE],
+                      R.reference_msg(t_ns + off_ns, y, v, a)), t_ns + off_ns)
+            for topic, msg in (
+                    (R.TOPIC_PLATFORM_STATE, R.joint_state_msg(
+                        t_ns, R.COORDINATE_NAMES, result.pose[k], result.velocity[k])),
+                    (R.TOPIC_COMMAND, R.joint_state_msg(t_ns, R.DRIVE_NAMES,
+                                                        effort=result.command[k])),
+                    (R.TOPIC_JOINT_STATES, R.joint_state_msg(
+                        t_ns, R.DRIVE_NAMES, result.q[k], result.qdot[k],
+                        result.applied[k]))):
+                rec.write(ids[topic], R.encode(R.TOPIC_TYPES[topic], msg), t_ns)
+    got = analysis.load_run(path)
+    assert any("interpolated" in note for note in got.notes)
+    # Interpolation leaves the aberration figures unchanged (the sample before the
+    # first reference is dropped).
+    want = result.metrics["rms_position_error_m"]
+    assert got.metrics["rms_position_error_m"] == pytest.approx(want, rel=1e-3)
+    assert got.metrics["max_position_error_m"] == pytest.approx(
+        result.metrics["max_position_error_m"], rel=1e-2)
