@@ -1,0 +1,951 @@
+"""Generalized predictive control (GPC), the paper's eq. (3)-(7), with constraints by QP.
+
+See :class:`GPC` for the control law. The module also holds the pieces it is
+built from, public so that the tests can check them one by one:
+:func:`taylor_order` and :func:`discretize` / :func:`discretize_affine` (the
+exact discretisation, eq. (3)), :func:`predict` (eq. (4)-(5)) and
+:func:`min_norm_and_null_3x4` (the feedforward's minimum-norm torque and null
+vector).
+
+QP formulation and step times
+-----------------------------
+Two formulations of the same QP are implemented; ``GPC.qp_formulation =
+"auto"`` (the default) takes the dense one for N <= ``GPC.DENSE_MAX_N`` = 24
+and the sparse one beyond.
+
+* dense (condensed): the 4N inputs are the variables; ``P = (G^T G + lambda
+  I)/s`` is dense (its upper triangle, 8N^2 + 2N entries, updated in place
+  every step with q), the constraint matrix is the constant identity (a box).
+  OSQP's KKT matrix holds the dense 4N x 4N block: its factorisation grows
+  like N^3.
+* sparse: the 6N predicted state errors and the 4N input deviations are the
+  variables, the dynamics are 6N banded equality constraints whose Phi and
+  Gamma blocks (~70N entries) are updated in place, P is constant (diagonal).
+  The KKT matrix is banded: its factorisation grows like N, but each ADMM
+  iteration costs more and OSQP needs about twice the iterations (40-50
+  against 20-25).
+
+Measured step times [us] of GPC's own work (the linearisation ``model.linearize``
+excluded: it is the model's, 170-190 us median on the same machine), with
+OSQP at every step (``solver="qp"``), anti_backlash, on the 3394 states of a
+closed-loop run of the default trajectory replayed through both
+formulations interleaved in blocks of 25 steps (so that both see the same
+machine load; 2 vCPUs with a load average of ~3.4 from other jobs, so the
+absolute figures are pessimistic and the p99 noisy):
+
+=====  ===================  ===================
+N      dense median / p99   sparse median / p99
+=====  ===================  ===================
+5      217 / 512            275 / 652
+10     251 / 603            364 / 845
+20     547 / 1116           576 / 1203
+30     1054 / 1850          909 / 1629
+40     1727 / 3020          1246 / 2197
+=====  ===================  ===================
+
+Dense wins up to N = 20, sparse from N = 30 (at N = 40 by 30 %), hence the
+switch at 24. Both agree with the closed form (7) on inactive constraints to
+<= 2e-8 N m (eps_abs = eps_rel = 1e-8). In the closed loop the QP is rarely
+needed (``solver="auto"``): with the default ``preload_margin`` it runs at
+2 % of the steps of the anti_backlash run (65 of 3394 at N = 10), and the
+step's own work is then ~130 us median at N = 10 (closed form every step:
+~100 us in min_energy).
+
+OSQP settings (:data:`OSQP_SETTINGS`): no polishing; warm start from the
+previous solution shifted by one period; termination checked every 5
+iterations; no Ruiz equilibration (``scaling=0``), because both problems are
+scaled by hand (cost J/(2s), torques in N m, states in um): this halves the
+update-plus-solve time (dense, N = 10: 86 -> 58 us) at the same accuracy.
+
+Where the time of a step goes (N = 10, anti_backlash, ``solver="auto"``,
+shares of the step measured in the closed loop): the linearisation
+``model.linearize`` 52-57 %; the feedforward 10-17 % (one new reference sample
+per step: the model's terms, the minimum-norm torque and null vector, and in
+anti_backlash ``resolve_family``, ~20 of its ~45 us); the prediction G, f
+7-8 %; the discretisation 6 %; the closed form (G^T G and ``dposv``) 5 %; the
+rest (windowing, bounds, checks) ~10 %. Scalar model code runs ~3 times faster
+on Python floats than on numpy scalars (``_fast_terms``: 9 against 31 us), so
+the feedforward passes ``.tolist()`` values.
+"""
+
+from __future__ import annotations
+
+from bisect import bisect_left
+from math import factorial, sqrt
+
+import numpy as np
+import osqp
+import scipy.linalg
+import scipy.sparse
+from scipy.linalg.lapack import dposv
+
+from redpar_ros.controllers.base import Controller, ParameterError, ParamSpec
+from redpar_ros.controllers.redundancy import RedundancyResolver
+from redpar_ros.model import ModelError, _solve_sym3
+
+__all__ = ["GPC", "taylor_order", "discretize", "discretize_affine", "predict",
+           "min_norm_and_null_3x4"]
+
+_EPS = np.finfo(float).eps / 2.0          # unit round-off, 2^-53
+_TAYLOR_MAX_THETA = 0.5                   # beyond ||A dt||_1 = 0.5: scipy.linalg.expm
+_FACT = [float(factorial(j)) for j in range(48)]
+
+# Units of the sparse QP's state variables: positions in um, velocities in um
+# per sampling period, so that the scaled transition matrix has entries ~1.
+_POS_UNIT = 1e6
+
+# A closed-form input counts as violating a bound only beyond this [N m]; a
+# violation below it is round-off and is clipped away.
+_BOUND_TOL = 1e-9
+
+_QP_OK = ("solved", "solved inaccurate")
+
+
+# ----------------------------------------------------------------- discretisation
+def _taylor_bound(theta, p):
+    """The bound of :func:`taylor_order` on the remainder of the order-p series."""
+    return theta ** (p + 1) / _FACT[p + 2] / (1.0 - theta / (p + 3))
+
+
+def _theta_limits(p_max=20):
+    """Largest theta each order p = 1..p_max covers (bisection on the bound)."""
+    out = []
+    for p in range(1, p_max + 1):
+        lo, hi = 0.0, 1.0
+        for _ in range(60):
+            mid = 0.5 * (lo + hi)
+            lo, hi = (mid, hi) if _taylor_bound(mid, p) <= _EPS else (lo, mid)
+        out.append(lo)
+    return out
+
+
+_THETA_LIMITS = _theta_limits()
+
+
+def taylor_order(theta):
+    r"""Least order p with a Taylor remainder of the exponential below round-off.
+
+    With :math:`X = A\,dt` and :math:`\theta = \|X\|_1`, the series
+    :math:`S = \sum_{j=0}^{p} X^j/(j+1)!` gives :math:`e^{X} = I + X S` and
+    :math:`\int_0^{dt} e^{A\tau}\,d\tau = dt\,S`. Its remainder is bounded by
+
+    .. math::
+
+        \Big\|\sum_{j>p} \frac{X^j}{(j+1)!}\Big\|_1
+        \le \frac{\theta^{p+1}}{(p+2)!}\;\frac{1}{1 - \theta/(p+3)}
+
+    (a geometric majorant of the tail), and the one of :math:`e^X` by
+    :math:`\theta` times that. ``p`` is the least order that makes the bound
+    <= 2^-53, the unit round-off; since :math:`\|S\|_1 \ge 1 - \theta/2` it is a
+    relative bound. At the reference robot's 1 ms period theta is 0.005-0.03,
+    which gives p = 5-7 (p = 6 covers theta <= 0.0239, p = 7 theta <= 0.0502).
+
+    Raises
+    ------
+    ValueError
+        When theta > 0.5 (no order up to 20 is tabulated for it).
+    """
+    theta = float(theta)
+    p = bisect_left(_THETA_LIMITS, theta) + 1
+    if p > len(_THETA_LIMITS) or theta > _TAYLOR_MAX_THETA:
+        raise ValueError(f"||A dt||_1 = {theta:g} is too large for the Taylor series")
+    return p
+
+
+def discretize(A_c, E, dt):
+    r"""Exact zero-order-hold discretisation: :math:`\Phi = e^{A_c dt}` and :math:`\Psi E`.
+
+    Parameters
+    ----------
+    A_c : (n, n) ndarray
+    E : (n, m) ndarray
+        Columns held constant over the period (input matrix, drift).
+    dt : float [s]
+
+    Returns
+    -------
+    Phi : (n, n) ndarray
+        :math:`e^{A_c dt}`.
+    PsiE : (n, m) ndarray
+        :math:`\int_0^{dt} e^{A_c \tau}\,d\tau\;E`.
+
+    Notes
+    -----
+    The truncated Taylor series of :func:`taylor_order` is summed by Horner's
+    rule (p products of n x n matrices), its remainder below round-off. When
+    :math:`\|A_c dt\|_1 > 0.5` (not at the robot's periods) it takes
+    ``scipy.linalg.expm`` of the augmented matrix ``[[A_c, E], [0, 0]] dt``.
+    Measured on the reference robot (6 x 6, p = 6): 12-17 us, against
+    14-30 us for ``expm`` of the 11 x 11 augmented matrix.
+    """
+    n = A_c.shape[0]
+    X = A_c * dt
+    theta = float(np.abs(X).sum(axis=0).max())
+    if theta > _TAYLOR_MAX_THETA:
+        m = E.shape[1]
+        aug = np.zeros((n + m, n + m))
+        aug[:n, :n] = X
+        aug[:n, n:] = E * dt
+        ex = scipy.linalg.expm(aug)
+        return ex[:n, :n], ex[:n, n:]
+    p = bisect_left(_THETA_LIMITS, theta) + 1
+    coef = _eye_coefficients(n)
+    # Horner: S = I/1! + X (I/2! + X (I/3! + ... + X I/(p+1)!)).
+    S = X * (1.0 / _FACT[p + 1]) + coef[p]
+    for j in range(p - 2, -1, -1):
+        S = X @ S
+        S += coef[j + 1]
+    Phi = X @ S
+    Phi += coef[0]
+    return Phi, dt * (S @ E)
+
+
+_EYE_COEF = {}
+
+
+def _eye_coefficients(n):
+    """The matrices I/j! (n x n) for j = 0..len(_FACT)-1, cached per n."""
+    out = _EYE_COEF.get(n)
+    if out is None:
+        eye = np.eye(n)
+        out = _EYE_COEF[n] = [eye * (1.0 / f) for f in _FACT]
+    return out
+
+
+def discretize_affine(A_c, B_c, d, dt):
+    r"""Discretise :math:`\dot X = A_c X + B_c u + d` exactly at the period dt (ZOH).
+
+    Returns ``Phi`` (n, n), ``Gamma`` (n, m) and ``c`` (n,) with
+    :math:`X(j+1) = \Phi X(j) + \Gamma u(j) + c`, :math:`\Phi = e^{A_c dt}`,
+    :math:`\Gamma = \int_0^{dt} e^{A_c\tau}d\tau\,B_c`,
+    :math:`c = \int_0^{dt} e^{A_c\tau}d\tau\,d`; equal to the blocks of
+    ``expm([[A_c, B_c, d], [0, 0, 0]] dt)``.
+    """
+    E = np.column_stack([B_c, d])
+    Phi, PsiE = discretize(A_c, E, dt)
+    return Phi, PsiE[:, :-1], PsiE[:, -1]
+
+
+class _Predictor:
+    """Workspace of :func:`predict` for one horizon N (index arrays and buffers)."""
+
+    def __init__(self, N, n=6, m=4, n_out=3):
+        self.N, self.n, self.m, self.n_out = N, n, m, n_out
+        i = np.arange(N)
+        blk = i[:, None] - i[None, :]               # block (i, j) of G is H_{i-j} ...
+        blk[blk < 0] = N                            # ... or the zero block N
+        a = np.arange(n_out)[None, :, None, None]
+        b = np.arange(m)[None, None, None, :]
+        # Flat index into Hpad (N+1, n_out, m) of every entry of G (n_out N, m N).
+        self.flat = (blk[:, None, :, None] * (n_out * m) + a * m + b).reshape(n_out * N, m * N)
+        self.Hpad = np.zeros((N + 1, n_out, m))     # the last block stays zero
+        self.T = np.empty((N, n, m + 2))
+
+    def __call__(self, Phi, Gamma, c, X0=None):
+        N, m, n_out = self.N, self.m, self.n_out
+        cols = m + 1 if X0 is None else m + 2
+        T = self.T[:, :, :cols]
+        T[0, :, :m] = Gamma
+        T[0, :, m] = c
+        if X0 is not None:
+            T[0, :, m + 1] = Phi @ X0
+        # Doubling: T[j] = Phi^j W for j = 0..N-1 in log2(N) batched products.
+        done, Q = 1, Phi
+        while done < N:
+            k = min(done, N - done)
+            np.matmul(Q, T[:k], out=T[done:done + k])
+            done += k
+            if done < N:
+                Q = Q @ Q
+        H = T[:, :n_out]                            # C Phi^j W
+        self.Hpad[:N] = H[:, :, :m]
+        G = np.take(self.Hpad, self.flat)
+        f = np.cumsum(H[:, :, m], axis=0)
+        if X0 is not None:
+            f += H[:, :, m + 1]
+        return G, f.reshape(-1)
+
+
+def predict(Phi, Gamma, c, N, X0=None, n_out=3):
+    r"""Prediction matrices of eq. (4)-(5): :math:`\hat y = G U + f` over k+1..k+N.
+
+    For :math:`X(j+1) = \Phi X(j) + \Gamma u(j) + c`, :math:`y = C X` with C
+    selecting the first ``n_out`` states (the positions) and
+    :math:`U = (u(k), \dots, u(k+N-1))`:
+
+    .. math::
+
+        \hat y(k+i) = C\Phi^i X(k)
+        + \sum_{j=0}^{i-1} C\Phi^{i-1-j}\Gamma\,u(k+j)
+        + \sum_{m=0}^{i-1} C\Phi^m c, \qquad i = 1..N.
+
+    G is block lower-triangular Toeplitz in the Markov parameters
+    :math:`H_m = C\Phi^m\Gamma`, m = 0..N-1. The N products
+    :math:`\Phi^m [\Gamma, c, \Phi X(k)]` are formed by doubling (log2 N
+    batched matrix products), G is gathered from them with one precomputed
+    flat index (``np.take``) and f is a cumulative sum: no Python loop over N
+    or N^2.
+
+    Parameters
+    ----------
+    Phi : (n, n); Gamma : (n, m); c : (n,); N : int
+    X0 : (n,) optional
+        The state X(k); zero when not given (deviation coordinates).
+
+    Returns
+    -------
+    G : (n_out N, m N) ndarray
+    f : (n_out N,) ndarray
+    """
+    n, m = Gamma.shape
+    return _Predictor(N, n, m, n_out)(Phi, Gamma, c, X0)
+
+
+def _null_3x4(Jq):
+    """Unit null vector (list of 4 floats) of the 3 x 4 A = Jq^T, drive_1's entry positive."""
+    (a0, a1, a2), (b0, b1, b2), (c0, c1, c2), (d0, d1, d2) = Jq
+    m0 = b0 * (c1 * d2 - c2 * d1) - c0 * (b1 * d2 - b2 * d1) + d0 * (b1 * c2 - b2 * c1)
+    m1 = a0 * (c1 * d2 - c2 * d1) - c0 * (a1 * d2 - a2 * d1) + d0 * (a1 * c2 - a2 * c1)
+    m2 = a0 * (b1 * d2 - b2 * d1) - b0 * (a1 * d2 - a2 * d1) + d0 * (a1 * b2 - a2 * b1)
+    m3 = a0 * (b1 * c2 - b2 * c1) - b0 * (a1 * c2 - a2 * c1) + c0 * (a1 * b2 - a2 * b1)
+    norm = sqrt(m0 * m0 + m1 * m1 + m2 * m2 + m3 * m3)
+    if not (norm > 0.0 and norm < float("inf")):
+        raise ModelError("the input matrix is rank deficient: the pose is singular")
+    scale = (1.0 if m0 > 0 else -1.0) / norm          # drive_1 positive, as null_space
+    return [m0 * scale, -m1 * scale, m2 * scale, -m3 * scale]
+
+
+def min_norm_and_null_3x4(Jq, b):
+    r"""Minimum-norm u (4,) with :math:`J_q^T u = b` and the unit null vector of :math:`J_q^T`.
+
+    ``Jq`` holds the four rows dq_i/dy (4 x 3, as ``model._fast_terms`` gives
+    them). The same result as :func:`redpar_ros.controllers.redundancy.min_norm_and_null`
+    on floats, without a QR: the null vector from the four signed 3 x 3 minors
+    (:math:`n_i = (-1)^i \det A_{\setminus i}`, A = J_q^T, normalised, drive_1's
+    entry positive like ``model.null_space``), the minimum-norm solution
+    :math:`u = A^T (A A^T)^{-1} b` by Cholesky of the 3 x 3 :math:`A A^T`. In
+    the working region cond(A) is 17-33 (psi is in rad, x and y in m), so the
+    normal equations, with cond^2 ~ 1e3, stay within ~1e-13 relative of the QR
+    (measured: 1e-15). 3-4 times faster than the QR (~6 against ~21 us).
+
+    Raises
+    ------
+    ModelError
+        When A A^T is not positive definite (a singular pose).
+    """
+    (a0, a1, a2), (b0, b1, b2), (c0, c1, c2), (d0, d1, d2) = Jq
+    n = _null_3x4(Jq)
+    # A A^T (3 x 3, symmetric): sum over drives of the outer products of the rows.
+    g00 = a0 * a0 + b0 * b0 + c0 * c0 + d0 * d0
+    g01 = a0 * a1 + b0 * b1 + c0 * c1 + d0 * d1
+    g02 = a0 * a2 + b0 * b2 + c0 * c2 + d0 * d2
+    g11 = a1 * a1 + b1 * b1 + c1 * c1 + d1 * d1
+    g12 = a1 * a2 + b1 * b2 + c1 * c2 + d1 * d2
+    g22 = a2 * a2 + b2 * b2 + c2 * c2 + d2 * d2
+    try:
+        z0, z1, z2 = _solve_sym3((g00, g01, g02, g11, g12, g22), b[0], b[1], b[2])
+    except ValueError as exc:                 # math domain error: not positive definite
+        raise ModelError("the input matrix is rank deficient: the pose is singular") from exc
+    u = [a0 * z0 + a1 * z1 + a2 * z2, b0 * z0 + b1 * z1 + b2 * z2,
+         c0 * z0 + c1 * z1 + c2 * z2, d0 * z0 + d1 * z1 + d2 * z2]
+    return np.array(u), np.array(n)
+
+
+# ----------------------------------------------------------------------- QPs
+#: OSQP settings besides the tolerances (see the module docstring): no
+#: polishing, warm starts, termination checked every 5 iterations, and no Ruiz
+#: equilibration, because both formulations are scaled by hand.
+OSQP_SETTINGS = dict(polishing=False, verbose=False, warm_starting=True, scaling=0,
+                     check_termination=5)
+
+
+def _box(v, lo, hi):
+    """v clipped to [lo, hi] elementwise (np.clip without its overhead)."""
+    return np.minimum(np.maximum(v, lo), hi)
+
+
+def _shift(v, block):
+    """Shift a stacked vector forward by one block, repeating the last block."""
+    out = np.empty_like(v)
+    out[:-block] = v[block:]
+    out[-block:] = v[-block:]
+    return out
+
+
+class _Step:
+    """What one GPC step hands to a QP backend (all in SI units, U in N m).
+
+    Phi (6, 6), Gamma (6, 4), c (6,): the discrete model in deviation
+    coordinates; R (N+1, 6): the reference states of samples k..k+N minus
+    X(k); U_ref, U_cf, lb, ub (4N,); P (4N, 4N) and r (4N,) of eq. (7):
+    P U = r (with the null-space weight applied); scale: the cost scale s;
+    null (4,) and null_w: the null vector and the weight lambda (1 - rho)
+    taken off its component of U - U_ref (null_w = 0: lambda I).
+    """
+
+    __slots__ = ("Phi", "Gamma", "c", "R", "U_ref", "U_cf", "P", "r", "scale", "lb", "ub",
+                 "null", "null_w")
+
+
+class _DenseQP:
+    r"""Condensed QP on the 4N inputs: min 1/2 U^T P U + q^T U, lb <= U <= ub.
+
+    ``P = (G^T G + lambda I) / s`` (dense, its upper triangle in CSC order) and
+    ``q = -r / s`` change every step; the constraint matrix is the constant
+    identity (a box), so only Px, q (and l, u when the bounds change) are updated.
+    """
+
+    def __init__(self, N, settings):
+        n = 4 * N
+        self.n = n
+        r, cidx = np.tril_indices(n)          # row-major lower = CSC order of the upper
+        self._flat = cidx * n + r             # P[i, j] with i = cidx <= j = r
+        self._indices = cidx.astype(np.int64)
+        self._indptr = np.concatenate([[0], np.cumsum(np.arange(1, n + 1))]).astype(np.int64)
+        self.settings = settings
+        self.prob = None
+        self._lb = self._ub = None
+        self.prev = None                      # (x, y) of the last solve, for the shift
+
+    def solve(self, ctx):
+        """Solve; returns U (4N,) [N m], the OSQP status and its iteration count."""
+        n = self.n
+        inv_s = 1.0 / ctx.scale
+        Px = ctx.P.ravel()[self._flat] * inv_s
+        q = ctx.r * -inv_s
+        lb, ub = ctx.lb, ctx.ub
+        if self.prob is None:
+            P = scipy.sparse.csc_matrix((Px, self._indices, self._indptr), shape=(n, n))
+            self.prob = osqp.OSQP()
+            self.prob.setup(P, q, scipy.sparse.identity(n, format="csc"), lb, ub,
+                            **self.settings)
+            self._lb, self._ub = lb, ub
+        elif lb is self._lb and ub is self._ub:
+            self.prob.update(Px=Px, q=q)
+        else:
+            self.prob.update(Px=Px, q=q, l=lb, u=ub)
+            self._lb, self._ub = lb, ub
+        if self.prev is not None:
+            x, y = self.prev
+            self.prob.warm_start(x=_shift(x, 4), y=_shift(y, 4))
+        else:
+            self.prob.warm_start(x=_box(ctx.U_cf, lb, ub), y=np.zeros(n))
+        res = self.prob.solve(raise_error=False)
+        status = res.info.status
+        self.prev = (res.x.copy(), res.y.copy()) if status in _QP_OK else None
+        return res.x, status, int(res.info.iter)
+
+
+class _SparseQP:
+    r"""Sparse QP: states and inputs as variables, banded equality constraints.
+
+    Variables ``x = (E_1..E_N, V_0..V_{N-1})``, 10N of them: the predicted
+    state errors :math:`E_i = D\,(X(k+i) - X_d(k+i))` (positions in um,
+    velocities in um per period: ``D = diag(1e6, 1e6, 1e6, 1e6 dt, 1e6 dt,
+    1e6 dt)``) and the input deviations :math:`V_j = u(k+j) - U_{ref}(j)`
+    [N m]. Constraints, from :math:`X(j+1) = \Phi X(j) + \Gamma u(j) + c`:
+
+    .. math::
+
+        E_{j+1} - \tilde\Phi E_j - \tilde\Gamma V_j
+        = D\,(\Phi R_j + \Gamma U_{ref}(j) + c - R_{j+1}),
+        \qquad lb - U_{ref} \le V \le ub - U_{ref}
+
+    (6N + 4N rows; :math:`\tilde\Phi = D\Phi D^{-1}`, :math:`\tilde\Gamma = D\Gamma`;
+    R_j the reference state of sample k+j relative to X(k); :math:`E_0` is the
+    current error, moved to the right-hand side). The right-hand side is the
+    model's one-step miss along the reference under the feedforward, so every
+    variable and datum is small and OSQP's relative tolerances stay tight.
+    The cost is J/(2s) as in the dense form, ``1e-12/s`` per um^2 of position
+    error and ``lambda/s`` per (N m)^2, so q = 0 and P is constant (unless
+    ``null_penalty`` < 1: then its 4 x 4 input blocks change with n). Each
+    step updates the Phi~ and Gamma~ entries of the constraint matrix in place
+    (same pattern, ~70N entries), l and u. The previous solution, shifted by
+    one block, is a consistent warm start (errors do not depend on X(k)).
+    """
+
+    def __init__(self, N, dt, cost_scale, lam, settings):
+        self.N = N
+        nz, nv = 6 * N, 4 * N
+        self.nz, self.nv = nz, nv
+        self.D = np.array([_POS_UNIT] * 3 + [_POS_UNIT * dt] * 3)
+        self.Dinv = 1.0 / self.D
+        # P: the position errors on the diagonal; each V_j a 4 x 4 block
+        # lambda/s (I - (1 - rho) n n^T), its upper triangle in CSC order.
+        wpos = 1.0 / (cost_scale * _POS_UNIT ** 2)
+        self._lam_s = lam / cost_scale
+        prow, pcol = [], []
+        for i in range(N):
+            for a in range(3):
+                prow.append(6 * i + a)
+                pcol.append(6 * i + a)
+        bcol, brow = np.triu_indices(4)[::-1]           # CSC order: column-major upper
+        order = np.lexsort((brow, bcol))
+        self._brow, self._bcol = brow[order], bcol[order]
+        for i in range(N):
+            prow.extend(nz + 4 * i + self._brow)
+            pcol.extend(nz + 4 * i + self._bcol)
+        self._pvals = np.empty(len(prow))
+        self._pvals[:3 * N] = wpos
+        self._pvals[3 * N:] = np.tile(np.where(self._brow == self._bcol, self._lam_s, 0.0), N)
+        self.P = scipy.sparse.csc_matrix((self._pvals, (np.array(prow), np.array(pcol))),
+                                         shape=(nz + nv,) * 2)
+        # Every block entry is explicit and _pvals is in CSC order (the pattern never changes).
+        assert self.P.nnz == len(prow) and np.array_equal(self.P.data, self._pvals)
+        self._P_identity = True
+        self.q = np.zeros(nz + nv)
+        # Pattern of the constraint matrix, column by column, and the source of
+        # each entry in self._vals: 0 -> +1, 1 + 6b + a -> -Phi~[b, a],
+        # 37 + 4b + a -> -Gamma~[b, a]. Built once; explicit entries even where
+        # a value happens to be zero, so the pattern never changes.
+        rows, src, indptr = [], [], [0]
+        for i in range(N):                     # columns of E_{i+1}
+            for a in range(6):
+                rows.append(6 * i + a)
+                src.append(0)
+                if i + 1 < N:
+                    rows.extend(6 * (i + 1) + b for b in range(6))
+                    src.extend(1 + 6 * b + a for b in range(6))
+                indptr.append(len(rows))
+        for i in range(N):                     # columns of V_i
+            for a in range(4):
+                rows.extend(6 * i + b for b in range(6))
+                src.extend(37 + 4 * b + a for b in range(6))
+                rows.append(nz + 4 * i + a)
+                src.append(0)
+                indptr.append(len(rows))
+        self._rows = np.array(rows, np.int64)
+        self._src = np.array(src, np.int64)
+        self._indptr = np.array(indptr, np.int64)
+        self._vals = np.empty(61)
+        self._vals[0] = 1.0
+        self.settings = settings
+        self.prob = None
+        self.prev = None
+
+    def solve(self, ctx):
+        """Solve; returns U (4N,) [N m], the OSQP status and its iteration count."""
+        N, nz, nv = self.N, self.nz, self.nv
+        D = self.D
+        Phi, Gamma, R = ctx.Phi, ctx.Gamma, ctx.R
+        Phit = (D[:, None] * Phi) * self.Dinv
+        Gamt = D[:, None] * Gamma
+        vals = self._vals
+        vals[1:37] = Phit.ravel()
+        vals[37:61] = Gamt.ravel()
+        vals[1:61] *= -1.0
+        Ax = vals[self._src]
+        Uref = ctx.U_ref
+        beq = (R[:-1] @ Phi.T + Uref.reshape(N, 4) @ Gamma.T + ctx.c - R[1:]) * D
+        beq[0] -= Phit @ (R[0] * D)            # E_0 = -D R_0
+        beq = beq.ravel()
+        lo = np.concatenate([beq, ctx.lb - Uref])
+        hi = np.concatenate([beq, ctx.ub - Uref])
+        Px = None
+        if ctx.null_w > 0.0 or not self._P_identity:
+            # The input blocks lambda/s (I - (1 - rho) n n^T) with this step's n.
+            blk = np.eye(4) * self._lam_s
+            if ctx.null_w > 0.0:
+                blk -= (ctx.null_w / ctx.scale) * np.outer(ctx.null, ctx.null)
+            self._pvals[3 * N:] = np.tile(blk[self._brow, self._bcol], N)
+            Px = self._pvals
+            self._P_identity = ctx.null_w == 0.0
+        if self.prob is None:
+            A = scipy.sparse.csc_matrix((Ax, self._rows, self._indptr), shape=(nz + nv,) * 2)
+            self.prob = osqp.OSQP()
+            self.prob.setup(self.P, self.q, A, lo, hi, **self.settings)
+            if Px is not None:
+                self.prob.update(Px=Px)
+        elif Px is not None:
+            self.prob.update(Px=Px, Ax=Ax, l=lo, u=hi)
+        else:
+            self.prob.update(Ax=Ax, l=lo, u=hi)
+        if self.prev is not None:
+            x, y = self.prev
+            self.prob.warm_start(x=np.concatenate([_shift(x[:nz], 6), _shift(x[nz:], 4)]),
+                                 y=np.concatenate([_shift(y[:nz], 6), _shift(y[nz:], 4)]))
+        else:
+            # From the clipped closed form and the errors it predicts.
+            U = _box(ctx.U_cf, ctx.lb, ctx.ub)
+            G6, f6 = predict(Phi, Gamma, ctx.c, N, n_out=6)
+            Z = ((G6 @ U + f6).reshape(N, 6) - R[1:]) * D
+            self.prob.warm_start(x=np.concatenate([Z.ravel(), U - Uref]),
+                                 y=np.zeros(nz + nv))
+        res = self.prob.solve(raise_error=False)
+        status = res.info.status
+        self.prev = (res.x.copy(), res.y.copy()) if status in _QP_OK else None
+        return res.x[nz:] + Uref, status, int(res.info.iter)
+
+
+# ------------------------------------------------------------------ controller
+class GPC(Controller):
+    r"""Generalized predictive control on the linearised robot, eq. (3)-(7).
+
+    Every period k:
+
+    1. **Linearisation** of eq. (2) at the estimated state X(k) and the torque
+       applied last, u(k-1) (``last_u``; seeded by ``reset(state, u_prev)``):
+       ``A_c, B_c, xdot = model.linearize(X(k), u(k-1))``, so that
+       :math:`\dot X \approx A_c X + B_c u + d` with the drift
+       :math:`d = \dot x - A_c X(k) - B_c u(k-1)`.
+    2. **Discretisation**, eq. (3), exact for the zero-order hold at the period
+       dt, drift included: :math:`X(j+1) = \Phi X(j) + \Gamma u(j) + c` with
+       :math:`\Phi = e^{A_c dt}`, :math:`\Gamma = \int_0^{dt} e^{A_c\tau}d\tau\,B_c`,
+       :math:`c = \int_0^{dt} e^{A_c\tau}d\tau\,d` (:func:`discretize`: a
+       Taylor series with its remainder below round-off). It is written in the
+       deviation :math:`z = X - X(k)`, where the constant is
+       :math:`\int_0^{dt} e^{A_c\tau}d\tau\,(\dot x - B_c u(k-1))` and
+       :math:`z(0) = 0`: the same model (:math:`\Phi - I = A_c\Psi`), without
+       the cancellation of the large X(k). The drift carries the exact
+       one-step motion of the nonlinear robot under u(k-1) into the
+       prediction; without it the prediction would start from the wrong
+       acceleration.
+    3. **Prediction**, eq. (4)-(5), over k+1..k+N: :math:`\hat y = G U + f`,
+       :math:`y = C X` the three positions, :math:`U = (u(k), ..., u(k+N-1))`
+       (4N) (:func:`predict`).
+    4. **Criterion**, eq. (6):
+       :math:`J = (\hat y - w)^T(\hat y - w) + \lambda (U - U_{ref})^T(U - U_{ref})`
+       with w the reference positions of samples k+1..k+N.
+    5. **Closed form**, eq. (7):
+       :math:`U = (G^T G + \lambda I)^{-1}(G^T(w - f) + \lambda U_{ref})` by
+       Cholesky (LAPACK ``dposv``); only the first input u(k) is applied.
+
+    What lambda penalises (``input_penalty``):
+
+    * ``"absolute"``: :math:`U_{ref} = 0`, the paper's (6) literally. In SI
+      units lambda = 1e-10 (Tab. 1) is *not* negligible: the entries of G are
+      1e-7 to 1e-5 m per N m (m = 0: :math:`C\Gamma \approx dt^2 B/2`), so
+      :math:`G^T G` has eigenvalues from ~1e-16 to ~5e-8 and lambda outweighs
+      most of them. The penalty then pulls the whole torque towards zero and
+      biases the tracking by ~10 um on the default trajectory (measured: RMS
+      2.0 um, max 9.2 um).
+    * ``"feedforward"`` (default): :math:`U_{ref}` is the inverse-dynamics
+      torque of the reference, resolved like every torque of the redundancy
+      mode (minimum norm, ``model.inverse_dynamics``; anti_backlash:
+      ``self.resolver.resolve_family`` of the minimum-norm torque and the null
+      vector at the reference pose), for the held periods k..k+N-1 (the mean
+      of samples k+j and k+j+1). This is the paper's "combination of
+      feedback~feedforward parts": lambda acts only on the feedback
+      deviation, which is small, so it no longer biases the tracking (RMS
+      ~0.03 um), and lambda still regularises the redundant direction (the
+      null space of the drives, where G has no gain) and the smoothness of
+      the correction. In anti_backlash mode U_ref is resolved with the
+      preload plus ``preload_margin`` (1e-3 N m): U_ref then keeps a drive
+      just above the preload rather than on it, so that the feedback
+      correction (median 1e-5 N m on the default trajectory) does not push
+      it below, and (7) itself meets the constraints at ~98 % of the steps
+      instead of ~10 % (the QP solves the rest; the extra effort is 0.1 %).
+
+    Constraints: torque limits :math:`|u_i| \le` ``model.torque_limit``, and in
+    anti_backlash mode the preload :math:`\sigma_i u_i \ge` ``preload`` with the
+    signs :math:`\sigma` = ``self.resolver.signs`` fixed at reset, on every
+    input of the horizon. ``solver``:
+
+    * ``"auto"``: the closed form; when it violates a constraint anywhere in
+      the horizon (beyond 1e-9 N m), the QP. (If the closed form is feasible
+      it is the QP's optimum, so both give the same u(k).)
+    * ``"qp"``: always the QP.
+    * ``"closed_form"``: never the QP; u(k) is clipped to the constraints and
+      ``saturated`` reported.
+
+    The QP is solved by OSQP, set up once at first use (again after a
+    parameter change) and then updated in place every step with the same
+    sparsity pattern, warm-started from the previous solution shifted by one
+    period (or from the clipped closed form after a step without QP, or after
+    ``reset``). The cost is normalised to J/(2 s) with
+    s = lambda + 1e-12 m^2/(N m)^2, torques in N m (positions in um in the sparse
+    form), so that OSQP's tolerances (``eps_abs``, ``eps_rel``, 1e-8) mean
+    something: on inactive constraints the QP agrees with (7) to ~1e-8 N m.
+    Dense or sparse formulation: see the module docstring. If OSQP fails
+    (status other than "solved"/"solved inaccurate"), u(k) is the closed form
+    clipped to the constraints, ``saturated`` is set and ``qp_status`` tells
+    why. A non-finite torque is never returned.
+
+    ``null_penalty`` (rho, default 1: the criterion (6) as it stands) weighs
+    the component of each u(k+j) - U_ref(j) along the null vector n of the
+    drives at X(k) with rho lambda instead of lambda. Because G (I x n) = 0
+    this leaves the unconstrained optimum (7) unchanged (only the QP sees
+    it), but with rho << 1 the QP meets the preload by moving along n, which
+    moves nothing, instead of giving up tracking: with 1e-7 m noise the
+    anti_backlash RMS error drops from 1.25 um to 0.06 um (rho = 1e-3), with
+    a 20 % payload mismatch from 2.31 to 1.43 um, both as in min_energy.
+    The null component is then solved to ~1e-5 N m only (its curvature is
+    rho lambda), which moves nothing.
+
+    ``lambda_ = 0`` is allowed: (7) is then singular (the null space), and its
+    limit lambda -> 0+ is taken, U_ref plus the minimum-norm least-squares
+    correction; the QP is then not strictly convex, and with active
+    constraints OSQP may stop at ``max_iter`` (the fallback above applies).
+
+    ``last_info``: ``saturated`` (a torque at its limit, a clipped closed form
+    or a failed QP), ``preload_ok``, ``solver`` ("closed_form" or "qp"),
+    ``qp_status`` (None without QP), ``qp_iter``.
+
+    Parameters (``PARAMS``): ``lambda_`` [m^2/(N m)^2], ``horizon`` N,
+    ``input_penalty``, ``solver``, ``preload_margin`` [N m], ``null_penalty``,
+    ``eps_abs``, ``eps_rel``, ``max_iter``.
+    """
+
+    name = "gpc"
+    PARAMS = {
+        "lambda_": ParamSpec(1e-10, "penalisation lambda of the inputs in (6) "
+                             "[m^2/(N m)^2] (Tab. 1: 1e-10)", lo=0.0, hi=1e3),
+        "horizon": ParamSpec(10, "prediction horizon N [samples] (Tab. 1: 10)",
+                             lo=1, hi=200, integer=True),
+        "input_penalty": ParamSpec("feedforward", "what lambda penalises: the deviation "
+                                   "from the feedforward torque, or the torque itself "
+                                   "(the paper's (6) literally)",
+                                   choices=("feedforward", "absolute")),
+        "solver": ParamSpec("auto", "closed form (7) unless it violates a constraint, "
+                            "then the QP (auto); always the QP; never the QP "
+                            "(closed form, clipped)", choices=("auto", "closed_form", "qp")),
+        "preload_margin": ParamSpec(1e-3, "anti_backlash: extra preload of the feedforward "
+                                    "torque U_ref, so that the feedback correction rarely "
+                                    "meets the preload and (7) needs no QP [N m]",
+                                    lo=0.0, hi=1e3),
+        "null_penalty": ParamSpec(1.0, "weight of lambda on the null-space component of "
+                                  "U - U_ref in the QP, relative (1: lambda I as in (6)); "
+                                  "below 1 the QP meets the preload along the null space "
+                                  "instead of by the tracking", lo=1e-6, hi=1.0),
+        "eps_abs": ParamSpec(1e-8, "OSQP absolute tolerance (scaled problem)",
+                             lo=1e-12, hi=1e-3),
+        "eps_rel": ParamSpec(1e-8, "OSQP relative tolerance", lo=0.0, hi=1e-3),
+        "max_iter": ParamSpec(4000, "OSQP iteration limit", lo=10, hi=1e6, integer=True),
+    }
+
+    #: QP formulation: "dense" (condensed), "sparse" (states as variables) or
+    #: "auto": dense up to DENSE_MAX_N, sparse beyond (see the module docstring).
+    #: Read when the QP is set up (first use after a parameter change).
+    qp_formulation = "auto"
+    DENSE_MAX_N = 24
+
+    def _check_combination(self, params):
+        super()._check_combination(params)
+        lim = float(np.min(self.model.torque_limit))
+        total = params.get("preload", 0.0) + params.get("preload_margin", 0.0)
+        if params.get("redundancy") == "anti_backlash" and total >= lim:
+            raise ParameterError(f"preload + preload_margin must be below the torque limit "
+                                 f"{lim:g} N m, got {total:g}")
+
+    def _configure(self):
+        p = self.params
+        N = int(p["horizon"])
+        self._N = N
+        self._lam = float(p["lambda_"])
+        self._ff = p["input_penalty"] == "feedforward"
+        self._solver = p["solver"]
+        # Cost scale of the QP, J / (2 s) with s = lambda + 1e-12 m^2/(N m)^2:
+        # the tracking error weighs 1e-12/s per um^2, the inputs lambda/s per (N m)^2.
+        self._cost_scale = self._lam + 1e-12
+        self._settings = dict(OSQP_SETTINGS, eps_abs=p["eps_abs"], eps_rel=p["eps_rel"],
+                              max_iter=int(p["max_iter"]))
+        self._predict = _Predictor(N)
+        self._block_index = np.arange(N)
+        self._qp = None                       # set up at first use
+        self._ff_rows = None
+        self._ff_tau = None
+        self._bounds_key = None
+        self._ff_resolver = None
+        self._ff_signs = None
+        self._lim_tol = self.model.torque_limit - _BOUND_TOL
+        self._anti = p["redundancy"] == "anti_backlash"
+
+    def reset(self, state, u_prev=None):
+        """Start from ``state`` (6,); ``u_prev`` (4,) seeds u(k-1) (bumpless switching).
+
+        Forgets the QP's warm start and the feedforward cache.
+        """
+        super().reset(state, u_prev)
+        if self._qp is not None:
+            self._qp.prev = None
+        self._ff_rows = None
+        self._ff_tau = None
+
+    @property
+    def formulation(self):
+        """The QP formulation in use: "dense" or "sparse"."""
+        form = self.qp_formulation
+        if form == "auto":
+            form = "dense" if self._N <= self.DENSE_MAX_N else "sparse"
+        return form
+
+    # ------------------------------------------------------------ pieces
+    def _bounds(self):
+        """Box lb, ub (4N,) [N m]: torque limits, and the preload in anti_backlash."""
+        signs = self.resolver.signs
+        key = (None if signs is None else tuple(signs), self.params["redundancy"],
+               self.params["preload"])
+        if key != self._bounds_key:
+            lim = self.model.torque_limit
+            lo, hi = -lim, lim
+            if self.params["redundancy"] == "anti_backlash":
+                pre = self.params["preload"]
+                lo = np.where(signs > 0, pre, -lim)
+                hi = np.where(signs > 0, lim, -pre)
+            self._lb = np.tile(lo, self._N)
+            self._ub = np.tile(hi, self._N)
+            self._lb_tol = self._lb - _BOUND_TOL
+            self._ub_tol = self._ub + _BOUND_TOL
+            self._bounds_key = key
+        return self._lb, self._ub
+
+    def _tau(self, y, yd, ydd):
+        """Feedforward torque (4,) [N m] of one reference sample, redundancy resolved.
+
+        The minimum-norm inverse-dynamics torque (what ``model.inverse_dynamics``
+        returns) and the null vector at the reference pose (``model.null_space``)
+        from the model's terms and :func:`min_norm_and_null_3x4`, in one pass;
+        in anti_backlash mode then resolved by ``resolve_family`` of a resolver
+        with the drive signs of ``self.resolver`` and the preload
+        ``preload + preload_margin``.
+        """
+        # Python floats: the model's scalar code runs ~3 times slower on numpy scalars.
+        y, yd = y.tolist(), yd.tolist()
+        a0, a1, a2 = ydd.tolist()
+        Jq, Mv, h, G = self.model._fast_terms(y, yd)
+        m00, m01, m02, m11, m12, m22 = Mv
+        b = (m00 * a0 + m01 * a1 + m02 * a2 + h[0] - G[0],
+             m01 * a0 + m11 * a1 + m12 * a2 + h[1] - G[1],
+             m02 * a0 + m12 * a1 + m22 * a2 + h[2] - G[2])
+        u0, n = min_norm_and_null_3x4(Jq, b)
+        if not self._anti:
+            return u0
+        signs = self.resolver.signs
+        if self._ff_resolver is None or self._ff_signs is not signs:
+            self._ff_resolver = RedundancyResolver(
+                "anti_backlash", self.params["preload"] + self.params["preload_margin"],
+                self.model.torque_limit, signs=signs)
+            self._ff_signs = signs
+        return self._ff_resolver.resolve_family(u0, n)[0]
+
+    def _feedforward(self, ry, rv, ra):
+        """U_ref (4N,) [N m]: the mean feedforward torque over each held period.
+
+        ``tau_j`` is the torque of reference sample k+j (:meth:`_tau`); the
+        torque held over [t_{k+j}, t_{k+j+1}) is taken as (tau_j + tau_{j+1})/2.
+        The tau of the window are cached: when the window moved on by one
+        sample (compared row by row) only the new last sample is computed.
+        """
+        N = self._N
+        rows = np.concatenate((ry, rv, ra), axis=1)             # (N+1, 9)
+        old = self._ff_rows
+        if old is not None and (rows[:N] == old[1:]).all():
+            tau = np.empty((N + 1, 4))
+            tau[:N] = self._ff_tau[1:]
+            tau[N] = self._tau(ry[N], rv[N], ra[N])
+        elif old is not None and (rows == old).all():
+            tau = self._ff_tau
+        else:
+            tau = np.array([self._tau(ry[j], rv[j], ra[j]) for j in range(N + 1)])
+        self._ff_rows, self._ff_tau = rows, tau
+        return (0.5 * (tau[:N] + tau[1:])).reshape(-1)
+
+    def _window(self, reference):
+        """Reference rows 0..N (positions, velocities, accelerations), the end held."""
+        N = self._N
+        ry = np.asarray(reference.y, float)
+        rv = np.asarray(reference.ydot, float)
+        ra = np.asarray(reference.yddot, float)
+        if ry.shape[0] < N + 1:
+            pad = N + 1 - ry.shape[0]
+            ry = np.vstack([ry, np.repeat(ry[-1:], pad, axis=0)])
+            rv = np.vstack([rv, np.zeros((pad, 3))])
+            ra = np.vstack([ra, np.zeros((pad, 3))])
+        return ry[:N + 1], rv[:N + 1], ra[:N + 1]
+
+    def _make_qp(self):
+        if self.formulation == "dense":
+            return _DenseQP(self._N, self._settings)
+        return _SparseQP(self._N, self.dt, self._cost_scale, self._lam, self._settings)
+
+    def _closed_form(self, P, r, G, res, U_ref):
+        """Eq. (7): P U = r by Cholesky (LAPACK dposv); lambda = 0 by least squares.
+
+        With lambda = 0, G^T G is singular (G (I x n) = 0 for the null vector n
+        of the drives), and the limit lambda -> 0+ of (7) is taken: U_ref plus
+        the minimum-norm least-squares correction.
+        """
+        if self._lam > 0.0:
+            _, U, fail = dposv(P.T, r)             # P is symmetric; P.T is Fortran-ordered
+            if fail == 0:
+                return U
+        return U_ref + scipy.linalg.lstsq(G, res - G @ U_ref, check_finite=False)[0]
+
+    # ------------------------------------------------------------ the law
+    def step(self, state, reference):
+        """Torques u(k) (4,) [N m]: the first input of the optimum of (6)."""
+        X = np.asarray(state, float)
+        N = self._N
+        lam = self._lam
+        if self._anti and self.resolver.signs is None:
+            self.resolver.fix_signs(self.model.null_space(X[:3]))
+        u_lin = self.last_u
+        # Eq. (2) linearised at X(k), u(k-1): Xdot ~ xdot + A_c (X - X(k)) + B_c (u - u(k-1)).
+        A_c, B_c, xdot = self.model.linearize(X, u_lin)
+        # Eq. (3), exact at dt, in the deviation z = X - X(k) (z(0) = 0):
+        # z(j+1) = Phi z(j) + Gamma u(j) + c,  c = Psi (xdot - B_c u(k-1)).
+        E = np.concatenate((B_c, (xdot - B_c @ u_lin)[:, None]), axis=1)
+        Phi, PsiE = discretize(A_c, E, self.dt)
+        Gamma, c = PsiE[:, :4], PsiE[:, 4]
+        # Eq. (4)-(5): y_hat - C X(k) = G U + f over k+1..k+N.
+        G, f = self._predict(Phi, Gamma, c)
+        ry, rv, ra = self._window(reference)
+        e = (ry[1:] - X[:3]).reshape(-1)                 # w - C X(k)
+        res = e - f                                      # w - y_hat(U = 0)
+        U_ref = self._feedforward(ry, rv, ra) if self._ff else np.zeros(4 * N)
+        lb, ub = self._bounds()
+        # Eq. (6)-(7): (G^T G + lambda I) U = G^T (w - f) + lambda U_ref.
+        P = G.T @ G
+        r = G.T @ res
+        if lam > 0.0:
+            P.flat[::4 * N + 1] += lam
+            r += lam * U_ref
+        U_cf = self._closed_form(P, r, G, res, U_ref)
+        viol = bool((U_cf < self._lb_tol).any() or (U_cf > self._ub_tol).any())
+        info = {"saturated": False, "preload_ok": True, "solver": "closed_form",
+                "qp_status": None, "qp_iter": 0}
+        if self._solver == "qp" or (self._solver == "auto" and viol):
+            ctx = _Step()
+            ctx.Phi, ctx.Gamma, ctx.c = Phi, Gamma, c
+            ctx.R = np.concatenate((ry - X[:3], rv - X[3:]), axis=1)
+            ctx.U_ref, ctx.U_cf, ctx.P, ctx.r = U_ref, U_cf, P, r
+            ctx.scale, ctx.lb, ctx.ub = self._cost_scale, lb, ub
+            ctx.null_w = 0.0
+            rho = self.params["null_penalty"]
+            if rho < 1.0 and lam > 0.0:
+                # lambda (I - (1 - rho) n n^T) on each block: G (I x n) = 0, so the
+                # unconstrained optimum (7) is the same, only the QP changes.
+                n = np.array(_null_3x4(B_c[3:].T.tolist()))
+                w_n = lam * (1.0 - rho)
+                idx = self._block_index
+                P.reshape(N, 4, N, 4)[idx, :, idx, :] -= w_n * np.outer(n, n)
+                r -= w_n * ((U_ref.reshape(N, 4) @ n)[:, None] * n).reshape(-1)
+                ctx.null, ctx.null_w = n, w_n
+            if self._qp is None:
+                self._qp = self._make_qp()
+            try:
+                U, status, iters = self._qp.solve(ctx)
+            except (ValueError, RuntimeError) as exc:   # OSQP refused the data
+                U, status, iters = U_cf, f"error: {exc}", 0
+                self._qp = None                          # set up afresh next time
+            info.update(solver="qp", qp_status=status, qp_iter=iters)
+            if status in _QP_OK and np.all(np.isfinite(U[:4])):
+                # The box holds to OSQP's primal tolerance; project onto it.
+                u = _box(U[:4], lb[:4], ub[:4])
+            else:
+                u = _box(U_cf[:4], lb[:4], ub[:4])
+                info["saturated"] = True
+        else:
+            u = _box(U_cf[:4], lb[:4], ub[:4])
+            info["saturated"] = viol
+            if self._qp is not None:
+                self._qp.prev = None        # its last solution is stale now
+        if not np.isfinite(u).all():
+            fallback = U_ref[:4] if np.isfinite(U_ref[:4]).all() else self.last_u
+            u = _box(np.nan_to_num(fallback), lb[:4], ub[:4])
+            info["saturated"] = True
+        if (np.abs(u) >= self._lim_tol).any():
+            info["saturated"] = True
+        # u lies in the box [lb, ub], which holds the preload in anti_backlash
+        # mode: preload_ok is True by construction (kept for the interface).
+        return self._finish(u, info)

@@ -1,0 +1,390 @@
+"""Tests of redpar_ros.controllers.gpc: parameters, the exact discretisation, the
+predictions (4)-(5), closed form (7) against OSQP, constraints, the drift term
+against the plant, and the closed-loop accuracy on the default trajectory."""
+
+import math
+
+import numpy as np
+import pytest
+import scipy.linalg
+
+from redpar_ros.controllers import CONTROLLERS, ParameterError, make_controller
+from redpar_ros.controllers.gpc import (GPC, discretize, discretize_affine,
+                                        min_norm_and_null_3x4, predict, taylor_order)
+from redpar_ros.controllers.redundancy import min_norm_and_null
+from redpar_ros.plant import Plant
+from redpar_ros.sim import SimConfig, run
+from redpar_ros.trajectory import Trajectory
+
+DT = 0.001
+
+
+@pytest.fixture(scope="module")
+def traj():
+    return Trajectory.default(dt=DT)
+
+
+def _ref_state(traj, k, dy=(0.0, 0.0, 0.0), dv=(0.0, 0.0, 0.0)):
+    w = traj.window(k, 0)
+    return np.concatenate([w.y[0] + dy, w.ydot[0] + dv])
+
+
+def _linearisation(model, traj, k=900):
+    """A_c, B_c, xdot, X0, u0 at a moving reference sample under its feedforward."""
+    w = traj.window(k, 0)
+    X0 = np.concatenate([w.y[0], w.ydot[0]])
+    u0 = model.inverse_dynamics(w.y[0], w.ydot[0], w.yddot[0])
+    A_c, B_c, xdot = model.linearize(X0, u0)
+    return A_c, B_c, xdot, X0, u0
+
+
+# ------------------------------------------------------------- parameters
+def test_registered_and_defaults(reference_model):
+    assert CONTROLLERS["gpc"] is GPC
+    c = make_controller("gpc", reference_model, DT)
+    assert c.name == "gpc"
+    assert c.params["lambda_"] == 1e-10 and c.params["horizon"] == 10
+    assert c.params["input_penalty"] == "feedforward" and c.params["solver"] == "auto"
+
+
+@pytest.mark.parametrize("params, match", [
+    (dict(lambda_=-1e-10), "lambda_"),
+    (dict(lambda_=1e4), "lambda_"),
+    (dict(lambda_=float("nan")), "lambda_ must be finite"),
+    (dict(horizon=0), "horizon"),
+    (dict(horizon=201), "horizon"),
+    (dict(horizon=2.5), "horizon must be an integer"),
+    (dict(horizon="10"), "horizon"),
+    (dict(input_penalty="none"), "input_penalty must be one of feedforward, absolute"),
+    (dict(solver="cvxpy"), "solver must be one of auto, closed_form, qp"),
+    (dict(eps_abs=0.0), "eps_abs"),
+    (dict(eps_rel=-1.0), "eps_rel"),
+    (dict(max_iter=5), "max_iter"),
+    (dict(preload_margin=-1e-3), "preload_margin"),
+    (dict(null_penalty=0.0), "null_penalty"),
+    (dict(null_penalty=2.0), "null_penalty"),
+    (dict(redundancy="anti_backlash", preload=19.0, preload_margin=1.5),
+     "preload \\+ preload_margin must be below the torque limit"),
+    (dict(horizont=10), "no parameter 'horizont'"),
+])
+def test_parameter_validation(reference_model, params, match):
+    with pytest.raises(ParameterError, match=match):
+        make_controller("gpc", reference_model, DT, **params)
+
+
+def test_set_params_all_or_nothing(reference_model):
+    c = make_controller("gpc", reference_model, DT)
+    with pytest.raises(ParameterError, match="horizon"):
+        c.set_params(lambda_=1e-8, horizon=-3)
+    assert c.params["lambda_"] == 1e-10 and c.params["horizon"] == 10
+    c.set_params(horizon=5)
+    assert c._N == 5
+
+
+# ---------------------------------------------------------- discretisation
+def _taylor_bound(theta, q):
+    return theta ** (q + 1) / math.factorial(q + 2) / (1 - theta / (q + 3))
+
+
+def test_taylor_order_bound():
+    """The order is the least one whose remainder bound is below 2^-53."""
+    for theta in (1e-4, 0.005, 0.012, 0.03, 0.2, 0.45):
+        p = taylor_order(theta)
+        assert _taylor_bound(theta, p) <= 2.0 ** -53 < _taylor_bound(theta, p - 1)
+    with pytest.raises(ValueError, match="too large"):
+        taylor_order(0.6)
+
+
+@pytest.mark.parametrize("variant", ["reference", "gravity"])
+def test_discretisation_matches_expm_of_augmented_matrix(reference_model, gravity_model, traj,
+                                                         variant):
+    model = reference_model if variant == "reference" else gravity_model
+    A_c, B_c, xdot, X0, u0 = _linearisation(model, traj)
+    d = xdot - A_c @ X0 - B_c @ u0
+    Phi, Gamma, c = discretize_affine(A_c, B_c, d, DT)
+    aug = np.zeros((11, 11))
+    aug[:6, :6], aug[:6, 6:10], aug[:6, 10] = A_c, B_c, d
+    ex = scipy.linalg.expm(aug * DT)
+    np.testing.assert_allclose(Phi, ex[:6, :6], rtol=0, atol=1e-15)
+    np.testing.assert_allclose(Gamma, ex[:6, 6:10], rtol=0, atol=1e-14 * np.abs(Gamma).max())
+    np.testing.assert_allclose(c, ex[:6, 10], rtol=0, atol=1e-14 * np.abs(c).max())
+
+
+def test_discretisation_large_step_uses_expm():
+    rng = np.random.default_rng(3)
+    A = rng.standard_normal((6, 6))
+    E = rng.standard_normal((6, 5))
+    for dt in (1e-3, 0.2, 2.0):                  # Taylor, Taylor (p ~ 12), expm fallback
+        Phi, PsiE = discretize(A, E, dt)
+        aug = np.zeros((11, 11))
+        aug[:6, :6], aug[:6, 6:] = A, E
+        ex = scipy.linalg.expm(aug * dt)
+        scale = max(1.0, np.abs(ex).max())
+        np.testing.assert_allclose(Phi, ex[:6, :6], rtol=0, atol=1e-13 * scale)
+        np.testing.assert_allclose(PsiE, ex[:6, 6:], rtol=0, atol=1e-13 * scale)
+
+
+@pytest.mark.parametrize("N", [1, 3, 10, 17])
+def test_prediction_matches_stepwise_simulation(reference_model, traj, N):
+    A_c, B_c, xdot, X0, u0 = _linearisation(reference_model, traj)
+    Phi, Gamma, c = discretize_affine(A_c, B_c, xdot - A_c @ X0 - B_c @ u0, DT)
+    U = np.random.default_rng(N).uniform(-2.0, 2.0, 4 * N)
+    G, f = predict(Phi, Gamma, c, N, X0=X0)
+    assert G.shape == (3 * N, 4 * N) and f.shape == (3 * N,)
+    X = X0.copy()
+    y = []
+    for j in range(N):
+        X = Phi @ X + Gamma @ U[4 * j:4 * j + 4] + c
+        y.append(X[:3])
+    np.testing.assert_allclose(G @ U + f, np.concatenate(y), rtol=0, atol=1e-15)
+    # Causality: u(k+j) does not act on y(k+1..k+j).
+    for i in range(N):
+        assert not np.any(G[3 * i:3 * i + 3, 4 * (i + 1):])
+
+
+def test_min_norm_and_null_3x4_matches_qr(reference_model):
+    rng = np.random.default_rng(7)
+    for _ in range(50):
+        r, a = 0.1 * np.sqrt(rng.uniform()), rng.uniform(-np.pi, np.pi)
+        y = np.array([r * np.cos(a), r * np.sin(a), rng.uniform(-0.2, 0.2)])
+        Jq = reference_model._fast_terms(y.tolist(), [0.0, 0.0, 0.0])[0]
+        b = rng.uniform(-3.0, 3.0, 3)
+        u, n = min_norm_and_null_3x4(Jq, tuple(b))
+        u_qr, _ = min_norm_and_null(np.array(Jq).T, b)
+        np.testing.assert_allclose(u, u_qr, rtol=0, atol=1e-13 * np.abs(u_qr).max())
+        np.testing.assert_allclose(n, reference_model.null_space(y), rtol=0, atol=1e-14)
+
+
+@pytest.mark.parametrize("variant", ["reference", "gravity"])
+@pytest.mark.parametrize("du, bound", [(0.0, 1e-12), (0.01, 1e-11)])
+def test_drift_term_one_step_prediction_against_plant(reference_model, gravity_model, traj,
+                                                      variant, du, bound):
+    """With the exact model, X(k+1) = Phi X(k) + Gamma u(k) + c misses the plant by < 1e-12 m.
+
+    The model is linearised at (X(k), u0) and the plant driven by u = u0 + du.
+    With du = 0 what is left (~5e-13 m) are the second-order terms in the
+    motion over one period; a torque change du adds the term (dB/dX) du dX
+    the linearisation leaves out, ~4e-10 m per N m (0.01 N m: a large
+    change from one period to the next along the trajectory).
+    """
+    model = reference_model if variant == "reference" else gravity_model
+    plant = Plant(model, dt=DT)
+    worst, worst_no_drift = 0.0, 0.0
+    for k in (300, 900, 1700, 2600):
+        A_c, B_c, xdot, X0, u0 = _linearisation(model, traj, k)
+        u = u0 + du * np.array([1.0, -0.5, 0.3, 0.8])
+        d = xdot - A_c @ X0 - B_c @ u0
+        Phi, Gamma, c = discretize_affine(A_c, B_c, d, DT)
+        plant.reset(X0[:3], X0[3:])
+        plant.step(u)
+        pred = Phi @ X0 + Gamma @ u + c
+        worst = max(worst, np.abs(pred[:3] - plant.pose).max())
+        no_drift = Phi @ X0 + Gamma @ u
+        worst_no_drift = max(worst_no_drift, np.abs(no_drift[:3] - plant.pose).max())
+    assert worst < bound
+    assert worst_no_drift > 1e-9          # the drift is what makes it exact
+
+
+# ------------------------------------------------------- closed form and QP
+@pytest.mark.parametrize("formulation", ["dense", "sparse"])
+@pytest.mark.parametrize("N, lam", [(5, 1e-10), (10, 1e-10), (10, 1e-7), (30, 1e-10)])
+def test_closed_form_equals_qp_when_constraints_inactive(reference_model, traj, formulation,
+                                                         N, lam):
+    cf = make_controller("gpc", reference_model, DT, horizon=N, lambda_=lam,
+                         solver="closed_form")
+    qp = make_controller("gpc", reference_model, DT, horizon=N, lambda_=lam, solver="qp")
+    qp.qp_formulation = formulation
+    rng = np.random.default_rng(N)
+    worst = 0.0
+    for i, k in enumerate(range(600, 640)):
+        X = _ref_state(traj, k, rng.normal(0, 2e-6, 3), rng.normal(0, 1e-4, 3))
+        ref = traj.window(k, N)
+        if i == 0:
+            cf.reset(X)
+            qp.reset(X)
+        u_cf = cf.step(X, ref)
+        u_qp = qp.step(X, ref)
+        qp.last_u = u_cf.copy()           # the same linearisation point next step
+        assert cf.last_info["solver"] == "closed_form" and not cf.last_info["saturated"]
+        assert qp.last_info["solver"] == "qp" and qp.last_info["qp_status"] == "solved"
+        if i > 0:                         # warm-started from the shifted solution
+            worst = max(worst, np.abs(u_cf - u_qp).max())
+    assert qp.formulation == formulation
+    assert worst < 1e-6
+
+
+def test_auto_uses_closed_form_when_feasible(reference_model, traj):
+    c = make_controller("gpc", reference_model, DT)
+    X = _ref_state(traj, 700)
+    c.reset(X)
+    c.step(X, traj.window(700, 10))
+    assert c.last_info == {"saturated": False, "preload_ok": True, "solver": "closed_form",
+                           "qp_status": None, "qp_iter": 0}
+
+
+@pytest.mark.parametrize("formulation", ["dense", "sparse"])
+def test_qp_meets_active_constraints(reference_model, traj, formulation):
+    """A large preload (anti_backlash) and a tight torque limit are both active."""
+    model = reference_model.with_payload()
+    model.torque_limit = np.full(4, 7.5)
+    preload = 4.0
+    c = make_controller("gpc", model, DT, redundancy="anti_backlash", preload=preload)
+    c.qp_formulation = formulation
+    free = make_controller("gpc", model, DT, solver="closed_form")
+    k = 520                               # accelerating: the preload pushes drives to the limit
+    X = _ref_state(traj, k, (3e-5, -2e-5, 1e-4))
+    ref = traj.window(k, 10)
+    c.reset(X)
+    free.reset(X)
+    u = c.step(X, ref)
+    info = c.last_info
+    assert info["solver"] == "qp" and info["qp_status"] == "solved"
+    sig = c.resolver.signs
+    assert np.all(sig * u >= preload - 1e-9) and info["preload_ok"]
+    assert np.all(np.abs(u) <= 7.5 + 1e-9)
+    # The constraints are active: the unconstrained optimum violates them.
+    u_free = free.step(X, ref)
+    assert np.any(sig * u_free < preload) or np.any(np.abs(u_free) > 7.5)
+    # The whole horizon of the QP solution holds them too.
+    x = c._qp.prev[0]
+    U = x if formulation == "dense" else x[60:] + c._feedforward(*c._window(ref))
+    lb, ub = c._bounds()
+    assert np.all(U >= lb - 1e-6) and np.all(U <= ub + 1e-6)
+
+
+def test_closed_form_solver_clips_and_reports(reference_model, traj):
+    c = make_controller("gpc", reference_model, DT, redundancy="anti_backlash", preload=4.0,
+                        solver="closed_form")
+    X = _ref_state(traj, 520, (3e-5, -2e-5, 1e-4))
+    c.reset(X)
+    u = c.step(X, traj.window(520, 10))
+    assert c.last_info["solver"] == "closed_form" and c.last_info["saturated"]
+    assert np.all(c.resolver.signs * u >= 4.0 - 1e-12)
+
+
+def test_qp_failure_falls_back_to_clipped_closed_form(reference_model, traj):
+    c = make_controller("gpc", reference_model, DT, redundancy="anti_backlash", preload=4.0,
+                        solver="qp", max_iter=10, eps_abs=1e-12, eps_rel=0.0)
+    X = _ref_state(traj, 520, (3e-5, -2e-5, 1e-4))
+    c.reset(X)
+    u = c.step(X, traj.window(520, 10))
+    info = c.last_info
+    assert info["qp_status"] not in ("solved", "solved inaccurate")
+    assert info["saturated"] and np.all(np.isfinite(u))
+    assert np.all(c.resolver.signs * u >= 4.0 - 1e-12)
+
+
+def test_lambda_zero_is_the_minimum_norm_limit(reference_model, traj):
+    X = _ref_state(traj, 800, (1e-6, 0.0, 0.0))
+    ref = traj.window(800, 10)
+    u = {}
+    for lam in (0.0, 1e-19):
+        c = make_controller("gpc", reference_model, DT, lambda_=lam, solver="closed_form")
+        c.reset(X)
+        u[lam] = c.step(X, ref)
+    assert np.all(np.isfinite(u[0.0]))
+    # lambda = 1e-19 is well below the smallest relevant eigenvalue of G^T G
+    # (~2e-16), and still well conditioned for Cholesky.
+    np.testing.assert_allclose(u[0.0], u[1e-19], rtol=0, atol=1e-3)
+
+
+def test_reset_seeds_last_u_and_clears_warm_start(reference_model, traj):
+    c = make_controller("gpc", reference_model, DT, solver="qp")
+    X = _ref_state(traj, 700)
+    c.reset(X)
+    c.step(X, traj.window(700, 10))
+    assert c._qp.prev is not None
+    u_prev = np.array([0.1, -0.2, 0.3, -0.4])
+    c.reset(X, u_prev=u_prev)
+    assert c._qp.prev is None
+    np.testing.assert_array_equal(c.last_u, u_prev)
+    assert c.last_u is not u_prev
+
+
+def test_short_window_is_held(reference_model, traj):
+    """A window with fewer than N + 1 rows holds its last pose."""
+    c = make_controller("gpc", reference_model, DT, horizon=10)
+    k = traj.n_samples - 1
+    X = _ref_state(traj, k)
+    c.reset(X)
+    u = c.step(X, traj.window(k, 3))
+    assert np.all(np.isfinite(u)) and np.abs(u).max() < 1e-3
+
+
+def test_null_penalty_keeps_the_unconstrained_optimum(reference_model, traj):
+    """G (I x n) = 0: a smaller weight on the null-space part changes only the QP."""
+    cf = make_controller("gpc", reference_model, DT, solver="closed_form")
+    qp = make_controller("gpc", reference_model, DT, solver="qp", null_penalty=1e-3)
+    X = _ref_state(traj, 640, (2e-6, -1e-6, 3e-6))
+    cf.reset(X)
+    qp.reset(X)
+    for k in range(640, 650):
+        ref = traj.window(k, 10)
+        u_cf = cf.step(X, ref)
+        u_qp = qp.step(X, ref)
+        qp.last_u = u_cf.copy()
+        X = _ref_state(traj, k + 1, (2e-6, -1e-6, 3e-6))
+    assert qp.last_info["qp_status"] == "solved"
+    # The part that moves the robot agrees to OSQP's accuracy; along the null
+    # vector the curvature is only 1e-3 lambda, so the tolerance is ~1e3 looser.
+    n = reference_model.null_space(X[:3])
+    d = u_qp - u_cf
+    np.testing.assert_allclose(d - (d @ n) * n, 0.0, rtol=0, atol=1e-6)
+    assert abs(d @ n) < 1e-4
+
+
+def test_preload_margin_spares_the_qp(reference_model, traj):
+    """U_ref with preload + margin: the closed form meets the preload by itself.
+
+    On the reference states along the trajectory (u(k-1) seeded with the
+    feedforward, as in the closed loop), without the margin the closed form
+    leaves the preload at most samples (U_ref sits on it), with 1e-3 N m never.
+    """
+    used = {0.0: 0, 1e-3: 0}
+    for k in range(100, 3300, 200):
+        X = _ref_state(traj, k)
+        ref = traj.window(k, 10)
+        for margin in used:
+            c = make_controller("gpc", reference_model, DT, redundancy="anti_backlash",
+                                preload_margin=margin)
+            c.reset(X)
+            u_prev = c._feedforward(*c._window(ref))[:4]
+            c.reset(X, u_prev=u_prev)
+            u = c.step(X, ref)
+            used[margin] += c.last_info["solver"] == "qp"
+            assert np.all(c.resolver.signs * u >= 1.0 - 1e-9)
+    assert used[0.0] >= 8 and used[1e-3] == 0, used
+
+
+# ------------------------------------------------------------- closed loop
+def _check_accuracy(m, rms, peak):
+    assert m["rms_position_error_m"] <= rms, m["rms_position_error_m"]
+    assert m["max_position_error_m"] <= peak, m["max_position_error_m"]
+    assert m["saturated_steps"] == 0
+
+
+def test_closed_loop_exact_model_min_energy():
+    r = run(SimConfig(strategy="gpc", redundancy="min_energy"))
+    _check_accuracy(r.metrics, 1e-6, 5e-6)
+
+
+def test_closed_loop_exact_model_anti_backlash():
+    preload = 1.0
+    r = run(SimConfig(strategy="gpc", redundancy="anti_backlash", preload=preload))
+    m = r.metrics
+    _check_accuracy(m, 1e-6, 5e-6)
+    assert m["torque_sign_changes"] == [0, 0, 0, 0]
+    assert min(m["min_abs_torque_nm"]) >= preload - 1e-6
+
+
+@pytest.mark.parametrize("redundancy, params, rms", [
+    ("min_energy", {}, 2e-6),
+    ("anti_backlash", {}, 2e-6),
+    ("anti_backlash", {"null_penalty": 1e-3}, 0.2e-6),
+])
+def test_closed_loop_noise(redundancy, params, rms):
+    r = run(SimConfig(strategy="gpc", redundancy=redundancy, noise=1e-7, params=params))
+    assert r.metrics["rms_position_error_m"] <= rms, r.metrics["rms_position_error_m"]
+    assert np.all(np.isfinite(r.command))
+    if redundancy == "anti_backlash":
+        assert r.metrics["torque_sign_changes"] == [0, 0, 0, 0]
