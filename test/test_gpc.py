@@ -302,13 +302,26 @@ def test_reset_seeds_last_u_and_clears_warm_start(reference_model, traj):
 
 
 def test_short_window_is_held(reference_model, traj):
-    """A window with fewer than N + 1 rows holds its last pose."""
+    """A window with fewer than N + 1 rows at the end of the trajectory holds its pose."""
     c = make_controller("gpc", reference_model, DT, horizon=10)
     k = traj.n_samples - 1
     X = _ref_state(traj, k)
     c.reset(X)
     u = c.step(X, traj.window(k, 3))
     assert np.all(np.isfinite(u)) and np.abs(u).max() < 1e-3
+
+
+def test_short_preview_is_extrapolated(reference_model, traj):
+    """Mid-trajectory, a preview of 5 samples for N = 10 is extended at constant
+    acceleration: the torque stays close to the one with the full preview."""
+    k = 1200
+    X = _ref_state(traj, k, (1e-7, 0.0, 0.0))
+    u = {}
+    for n in (10, 5):
+        c = make_controller("gpc", reference_model, DT, horizon=10)
+        c.reset(X)
+        u[n] = c.step(X, traj.window(k, n))
+    np.testing.assert_allclose(u[5], u[10], rtol=0, atol=1e-2 * np.abs(u[10]).max())
 
 
 def test_null_penalty_keeps_the_unconstrained_optimum(reference_model, traj):

@@ -818,40 +818,53 @@ class GPC(Controller):
             self._ff_signs = signs
         return self._ff_resolver.resolve_family(u0, n)[0]
 
-    def _feedforward(self, ry, rv, ra):
+    def _feedforward(self, ry, rv, ra, n_real=None):
         """U_ref (4N,) [N m]: the mean feedforward torque over each held period.
 
         ``tau_j`` is the torque of reference sample k+j (:meth:`_tau`); the
         torque held over [t_{k+j}, t_{k+j+1}) is taken as (tau_j + tau_{j+1})/2.
         The tau of the window are cached: when the window moved on by one
         sample (compared row by row) only the new last sample is computed.
+        Rows from ``n_real`` on are extrapolated (:meth:`_window`); they get the
+        tau of the last given sample.
         """
         N = self._N
-        rows = np.concatenate((ry, rv, ra), axis=1)             # (N+1, 9)
+        m = N + 1 if n_real is None else n_real
+        rows = np.concatenate((ry[:m], rv[:m], ra[:m]), axis=1)      # (m, 9)
         old = self._ff_rows
-        if old is not None and (rows[:N] == old[1:]).all():
-            tau = np.empty((N + 1, 4))
-            tau[:N] = self._ff_tau[1:]
-            tau[N] = self._tau(ry[N], rv[N], ra[N])
-        elif old is not None and (rows == old).all():
+        if old is not None and old.shape[0] == m and (rows[:m - 1] == old[1:]).all():
+            tau = np.empty((m, 4))
+            tau[:m - 1] = self._ff_tau[1:]
+            tau[m - 1] = self._tau(ry[m - 1], rv[m - 1], ra[m - 1])
+        elif old is not None and old.shape == rows.shape and (rows == old).all():
             tau = self._ff_tau
         else:
-            tau = np.array([self._tau(ry[j], rv[j], ra[j]) for j in range(N + 1)])
+            tau = np.array([self._tau(ry[j], rv[j], ra[j]) for j in range(m)])
         self._ff_rows, self._ff_tau = rows, tau
+        if m < N + 1:
+            tau = np.concatenate([tau, np.repeat(tau[-1:], N + 1 - m, axis=0)])
         return (0.5 * (tau[:N] + tau[1:])).reshape(-1)
 
     def _window(self, reference):
-        """Reference rows 0..N (positions, velocities, accelerations), the end held."""
+        """Reference rows 0..N: positions, velocities, accelerations, and how many are given.
+
+        A window with fewer than N + 1 rows (a shorter preview than the horizon)
+        is extended from its last row at constant acceleration; at the end of a
+        trajectory (at rest) that holds the final pose.
+        """
         N = self._N
         ry = np.asarray(reference.y, float)
         rv = np.asarray(reference.ydot, float)
         ra = np.asarray(reference.yddot, float)
-        if ry.shape[0] < N + 1:
-            pad = N + 1 - ry.shape[0]
-            ry = np.vstack([ry, np.repeat(ry[-1:], pad, axis=0)])
-            rv = np.vstack([rv, np.zeros((pad, 3))])
-            ra = np.vstack([ra, np.zeros((pad, 3))])
-        return ry[:N + 1], rv[:N + 1], ra[:N + 1]
+        m = ry.shape[0]
+        if m >= N + 1:
+            return ry[:N + 1], rv[:N + 1], ra[:N + 1], N + 1
+        tau = (np.arange(1, N + 2 - m) * self.dt)[:, None]
+        y1, v1, a1 = ry[-1], rv[-1], ra[-1]
+        ry = np.vstack([ry, y1 + v1 * tau + 0.5 * a1 * tau ** 2])
+        rv = np.vstack([rv, v1 + a1 * tau])
+        ra = np.vstack([ra, np.repeat(a1[None], N + 1 - m, axis=0)])
+        return ry, rv, ra, m
 
     def _make_qp(self):
         if self.formulation == "dense":
@@ -889,10 +902,10 @@ class GPC(Controller):
         Gamma, c = PsiE[:, :4], PsiE[:, 4]
         # Eq. (4)-(5): y_hat - C X(k) = G U + f over k+1..k+N.
         G, f = self._predict(Phi, Gamma, c)
-        ry, rv, ra = self._window(reference)
+        ry, rv, ra, n_real = self._window(reference)
         e = (ry[1:] - X[:3]).reshape(-1)                 # w - C X(k)
         res = e - f                                      # w - y_hat(U = 0)
-        U_ref = self._feedforward(ry, rv, ra) if self._ff else np.zeros(4 * N)
+        U_ref = self._feedforward(ry, rv, ra, n_real) if self._ff else np.zeros(4 * N)
         lb, ub = self._bounds()
         # Eq. (6)-(7): (G^T G + lambda I) U = G^T (w - f) + lambda U_ref.
         P = G.T @ G
