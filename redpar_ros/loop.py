@@ -412,7 +412,6 @@ class ControlLoop:
         self._pending = {}
         self._started = False
         self._restart = False
-        self._was_stale = False
         self._steady = 0.0
         self._last_X = None
 
@@ -485,8 +484,8 @@ class ControlLoop:
                 continue
             try:
                 checked = self.controller(name).validate_params(**common, **gains)
-            except ParameterError as exc:
-                raise ParameterError(f"{name}: {exc}") from None
+            except ParameterError as exc:  # named by strategy when it is about its gains
+                raise ParameterError(f"{name}: {exc}" if gains else str(exc)) from None
             for key in gains:
                 if (name, key) in changes:
                     out[(name, key)] = checked[key]
@@ -535,21 +534,21 @@ class ControlLoop:
         self._restart = True
 
     # ------------------------------------------------------------ feedback
-    def note_feedback(self, now):
-        """Valid feedback arrived at ``now`` [s] (monotonic clock)."""
+    def note_feedback(self, now, restart=True):
+        """Valid feedback arrived at ``now`` [s] (monotonic clock).
+
+        With ``restart``, a gap longer than the timeout since the previous
+        feedback (the feedback went stale) restarts the law at the next step,
+        cold, from the state it then finds. (Lockstep passes False: simulated
+        time stands still while the plant waits.)
+        """
+        if restart and self._started and self.feedback.expired(now):
+            self.request_restart()
         self.feedback.feed(now)
 
     def feedback_stale(self, now):
-        """True when the last feedback is older than the timeout.
-
-        The first stale check of a stale period schedules a restart, so the
-        law restarts from the state it finds when feedback resumes.
-        """
-        stale = self._started and self.feedback.expired(now)
-        if stale and not self._was_stale:
-            self.request_restart()
-        self._was_stale = stale
-        return stale
+        """True when the loop has run and its last feedback is older than the timeout."""
+        return self._started and self.feedback.expired(now)
 
     # ------------------------------------------------------------ cycle
     def estimate(self, q, qdot, guess=None):

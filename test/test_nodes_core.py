@@ -128,20 +128,19 @@ def test_switching_is_bumpless(model, traj, source, target, at):
     assert err.max() < 2e-6
 
 
-def test_restart_after_stale_feedback(model):
+def test_restart_after_stale_feedback(model, traj):
     loop = ControlLoop(model, DT, "smc", feedback_timeout=0.01)
     assert not loop.feedback_stale(0.0)  # not started: waiting, not stale
-    X = np.zeros(6)
-    traj = Trajectory.default(dt=DT)
-    X[:3] = traj.initial_pose
+    X = np.concatenate([traj.initial_pose, np.zeros(3)])
     loop.note_feedback(0.0)
     loop.step(X, traj.window(0, 1))
     loop.note_feedback(0.001)
-    assert not loop.feedback_stale(0.005)
+    assert not loop.feedback_stale(0.005) and not loop._restart
     assert loop.feedback_stale(0.5)
-    assert loop._restart
-    loop.note_feedback(0.5)
-    assert not loop.feedback_stale(0.5005)
+    loop.note_feedback(0.5, restart=False)  # lockstep: no restart
+    assert not loop._restart
+    loop.note_feedback(0.6)  # real time: a gap of 100 ms
+    assert loop._restart and not loop.feedback_stale(0.6005)
     loop.step(X, traj.window(1, 1))
     assert not loop._restart
 

@@ -1,14 +1,17 @@
 """Helpers of the node tests: isolated child processes and an in-process probe node.
 
-Every test that starts nodes gets its own ``ROS_DOMAIN_ID`` and
+Every test that starts nodes gets its own ``ROS_DOMAIN_ID`` (locked against
+other test processes, :func:`claim_domain`) and
 ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST``; the fixture kills every child it
 started, whatever happens. (This module holds no tests.)
 """
 
+import fcntl
 import os
 import signal
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 from pathlib import Path
@@ -72,12 +75,43 @@ class Processes:
             self.stop(name, timeout=5.0)
 
 
+_LOCKS = {}
+
+
+def claim_domain(preferred, ids=range(50, 80)):
+    """A ROS_DOMAIN_ID no other test process holds, ``preferred`` first.
+
+    Held with an exclusive lock on ``<tmp>/redpar_ros_test_domain_<id>.lock``
+    (the convention of the package's other node tests) until released.
+    """
+    for domain in [preferred] + [d for d in ids if d != preferred]:
+        lock = open(Path(tempfile.gettempdir()) / f"redpar_ros_test_domain_{domain}.lock", "w")
+        try:
+            fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            lock.close()
+            continue
+        _LOCKS[domain] = lock
+        return domain
+    raise RuntimeError(f"no free ROS domain in {list(ids)}")
+
+
+def release_domain(domain):
+    lock = _LOCKS.pop(domain, None)
+    if lock is not None:
+        fcntl.flock(lock, fcntl.LOCK_UN)
+        lock.close()
+
+
 @pytest.fixture
 def ros(tmp_path):
-    """Factory ``ros(domain) -> (Processes, Probe)``; all children killed at teardown."""
-    made = []
+    """Factory ``ros(domain) -> (Processes, Probe)`` on ``domain`` (or a free one if another
+    test process holds it); all children killed and the domain released at teardown."""
+    made, domains = [], []
 
     def make(domain):
+        domain = claim_domain(domain)
+        domains.append(domain)
         logdir = tmp_path / f"domain{domain}"
         logdir.mkdir()
         procs = Processes(domain, logdir)
@@ -90,6 +124,8 @@ def ros(tmp_path):
     finally:
         for item in reversed(made):
             item.stop_all() if isinstance(item, Processes) else item.close()
+        for domain in domains:
+            release_domain(domain)
 
 
 class Probe:
@@ -105,6 +141,7 @@ class Probe:
         self.executor = SingleThreadedExecutor(context=self.context)
         self.executor.add_node(self.node)
         self.lock = threading.Lock()
+        self.deferred = []
         self._stop = False
         self.thread = threading.Thread(target=self._spin, daemon=True)
         self.thread.start()
@@ -116,20 +153,43 @@ class Probe:
             except Exception:  # noqa: BLE001 - shutting down
                 break
 
-    def record(self, msg_type, topic, qos=None, raw=False):
+    def record(self, msg_type, topic, qos=None, raw=False, deferred=False):
         """Collect every message of ``topic`` into a list of (monotonic time, msg).
 
-        ``raw``: keep the serialized bytes (cheap at 1 kHz); :func:`decoded` decodes.
+        ``raw``: keep the serialized bytes; :func:`decoded` decodes.
+        ``deferred``: the messages wait in a deep DDS history of a node that is
+        not spun, so that recording a 1 kHz stream costs the test process
+        (nearly) nothing while the nodes run; :meth:`collect` takes them.
         """
         from rclpy.qos import QoSProfile, ReliabilityPolicy
         box = []
-        qos = qos or QoSProfile(depth=1000, reliability=ReliabilityPolicy.BEST_EFFORT)
+        depth = 20000 if deferred else 1000
+        qos = qos or QoSProfile(depth=depth, reliability=ReliabilityPolicy.BEST_EFFORT)
 
         def cb(msg):
             with self.lock:
                 box.append((time.monotonic(), msg))
-        self.node.create_subscription(msg_type, topic, cb, qos, raw=raw)
+        node = self.node
+        if deferred:
+            import rclpy
+            node = rclpy.create_node(f"probe_deferred_{len(self.deferred)}",
+                                     context=self.context, start_parameter_services=False)
+            self.deferred.append((node, box))
+        node.create_subscription(msg_type, topic, cb, qos, raw=raw)
         return box
+
+    def collect(self, timeout=10.0):
+        """Take what the deferred recordings hold (until nothing comes for 0.2 s)."""
+        from rclpy.executors import SingleThreadedExecutor
+        for node, box in self.deferred:
+            executor = SingleThreadedExecutor(context=self.context)
+            executor.add_node(node)
+            end, last, n = time.monotonic() + timeout, time.monotonic(), -1
+            while time.monotonic() < end and time.monotonic() - last < 0.2:
+                executor.spin_once(timeout_sec=0.05)
+                if len(box) != n:
+                    n, last = len(box), time.monotonic()
+            executor.shutdown(0.5)
 
     def publisher(self, msg_type, topic):
         """A publisher with the nodes' loop QoS (best effort, keep last 1)."""
@@ -162,6 +222,8 @@ class Probe:
         self._stop = True
         self.thread.join(2.0)
         self.executor.shutdown(0.5)
+        for node, _ in self.deferred:
+            node.destroy_node()
         self.node.destroy_node()
         self.context.try_shutdown()
 

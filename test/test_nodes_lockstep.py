@@ -88,7 +88,7 @@ def test_switching_gpc_idc_smc_keeps_tracking(ros):
     """Switch GPC -> IDC -> SMC with the parameter service while the loop runs."""
     procs, probe = ros(53)
     traj = Trajectory.default(dt=0.001)
-    steps = 1200
+    steps = 1500
     states = probe.record(JointState, "/redpar/platform_state", raw=True)
     diag = probe.record(DiagnosticArray, "/diagnostics", QoSProfile(depth=200))
     procs.start("plant_simulator", "mode:=lockstep", "use_sim_time:=true",
@@ -97,7 +97,9 @@ def test_switching_gpc_idc_smc_keeps_tracking(ros):
     procs.start("controller", "strategy:=gpc", "use_sim_time:=true")
     procs.start("trajectory_publisher", "use_sim_time:=true", "start_delay:=0.0")
     switched = []
-    for at, target in ((400, "idc"), (800, "smc")):  # switch at these sim times [ms]
+    # Switch at these sim times [ms], away from the path junctions (0.81 s, 1.80 s) where
+    # the laws' feedforward of the acceleration step differs (see docs/nodes.md).
+    for at, target in ((600, "idc"), (1200, "smc")):
         assert wait_for(lambda: platform_states(states)[0][-1] >= at * 1_000_000, 90)
         result, = probe.set_parameters("controller", {"strategy": target})
         assert result.successful, result.reason
@@ -109,6 +111,9 @@ def test_switching_gpc_idc_smc_keeps_tracking(ros):
     k = stamps // 1_000_000
     err = np.linalg.norm(pose[:, :2] - traj.positions[k, :2], axis=1)
     values, level, message = diagnostics_values(diag, "controller")
+    worst_k = k[np.argmax(err)]
+    print(f"\nworst error at k = {worst_k}; errors at k = 0, 200, ..: "
+          f"{[round(float(e) * 1e6, 3) for e in err[::200]]} um; diagnostics {values}")
     bump, ratio = float(values["worst switch bump [N m]"]), float(
         values["worst bump / steady step"])
     print(f"\nswitched near k = {switched}: {values['switches']} switches, last "

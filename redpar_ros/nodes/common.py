@@ -29,8 +29,10 @@ missing or repeated name, a wrong length or a non-finite value raises
 from __future__ import annotations
 
 import array
+import collections
 import math
 import struct
+from types import SimpleNamespace
 
 import numpy as np
 from builtin_interfaces.msg import Duration as DurationMsg
@@ -41,10 +43,12 @@ from rclpy.clock import Clock, ClockType
 from rclpy.duration import Duration
 from rclpy.event_handler import PublisherEventCallbacks, SubscriptionEventCallbacks
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.serialization import deserialize_message, serialize_message
 from sensor_msgs.msg import JointState
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
 from redpar_ros.controllers import CONTROLLERS
+from redpar_ros.loop import shift_window
 from redpar_ros.recording import (COORDINATE_NAMES, DRIVE_NAMES, TOPIC_CLOCK, TOPIC_COMMAND,
                                   TOPIC_DIAGNOSTICS, TOPIC_JOINT_STATES, TOPIC_PLATFORM_STATE,
                                   TOPIC_REFERENCE)
@@ -56,7 +60,11 @@ __all__ = ["LOOP_QOS", "CLOCK_QOS", "DIAGNOSTICS_QOS", "LOOP_DEADLINE", "DIAGNOS
            "OK", "WARN", "ERROR", "steady_clock", "loop_publisher", "loop_subscription",
            "stamp_ns", "time_msg", "joint_values", "joint_state", "reference_msg",
            "reference_window_from_msg", "diagnostic_status", "worst", "declare",
-           "descriptor", "strategy_parameters", "to_ros", "Rejections"]
+           "descriptor", "strategy_parameters", "declare_strategy_parameters", "to_ros",
+           "Rejections", "ReferenceInput", "FixedEncoder", "joint_state_encoder",
+           "reference_encoder", "feedback_from_msg", "cycle_values", "switch_values",
+           "spec_descriptor", "diagnostic_array", "diagnostics_publisher", "declare_all",
+           "DEADLINES_MISSED", "create"]
 
 LOOP_DEADLINE = 0.1
 """Offered deadline of the loop topics [s]: 100 periods at 1 kHz, a stall."""
@@ -84,16 +92,43 @@ class MessageError(ValueError):
     """A message the node refuses (nothing of it is applied); the text says why."""
 
 
+def create(cls, name, **kwargs):
+    """Build the node ``cls(**kwargs)`` for a ``main()``.
+
+    Returns ``(node, None)``, or ``(None, exit code)``: 1 with a one-line
+    fatal log for a bad parameter or file (ValueError, OSError), 0 when
+    SIGINT/SIGTERM came while it was starting. Other errors propagate.
+    """
+    import rclpy
+    from rclpy.executors import ExternalShutdownException
+    try:
+        return cls(**kwargs), None
+    except (KeyboardInterrupt, ExternalShutdownException):
+        code = 0
+    except Exception as exc:  # noqa: BLE001 - sorted below
+        if rclpy.ok() and not isinstance(exc, (ValueError, OSError)):
+            raise
+        code = 1 if rclpy.ok() else 0
+        if code:
+            rclpy.logging.get_logger(name).fatal(f"cannot start: {exc}")
+    rclpy.try_shutdown()
+    return None, code
+
+
 def steady_clock():
     """A steady (monotonic) clock for the real-time timers."""
     return Clock(clock_type=ClockType.STEADY_TIME)
 
 
 # ------------------------------------------------------------------------- QoS
-def loop_publisher(node, msg_type, topic, on_deadline):
-    """Publisher of a loop topic; ``on_deadline(topic)`` is called on a missed deadline."""
+DEADLINES_MISSED = collections.Counter()
+"""Offered deadlines missed, by topic (this process's loop publishers)."""
+
+
+def loop_publisher(node, msg_type, topic):
+    """Publisher of a loop topic; missed deadlines are counted in :data:`DEADLINES_MISSED`."""
     events = PublisherEventCallbacks(
-        deadline=lambda _info: on_deadline(topic),
+        deadline=lambda info: DEADLINES_MISSED.update({topic: info.total_count_change}),
         incompatible_qos=lambda info: node.get_logger().warn(
             f"{topic}: a subscription requests an incompatible QoS "
             f"(policy {info.last_policy_kind})", throttle_duration_sec=5.0))
@@ -230,7 +265,6 @@ class FixedEncoder:
     _SEC, _NSEC = 0x5A5A5A5A, 0x3A5A5A5A  # stamp sentinel (nanosec < 1e9)
 
     def __init__(self, build, n):
-        from rclpy.serialization import serialize_message
         sentinels = (np.arange(n, dtype=np.uint64) + np.uint64(0x7FE5A5A5A5A50000)).view("<f8")
         data = serialize_message(build(self._SEC * 1_000_000_000 + self._NSEC, sentinels))
         self._stamp = self._find(data, struct.pack("<iI", self._SEC, self._NSEC))
@@ -332,6 +366,57 @@ def reference_window_from_msg(msg, dt, tolerance=1e-6):
     return t0, ReferenceWindow(t0 * 1e-9 + t, *out)
 
 
+class ReferenceInput:
+    """The /redpar/reference stream of a controller, deserialized only when needed.
+
+    Messages come in raw (``raw=True`` subscription). :meth:`window` returns the
+    reference re-sampled at a feedback stamp: from the message parsed last while
+    its preview still covers the rows needed, else from the newest message (a
+    1 kHz reference with a 10-sample preview is parsed about once in nine).
+    With ``strict`` (lockstep) only a message of exactly that stamp is used.
+
+    Parameters
+    ----------
+    dt : float [s]
+    reject : callable
+        ``reject(topic, reason)`` for a message that does not convert.
+    """
+
+    def __init__(self, dt, reject):
+        self.dt, self.reject = dt, reject
+        self.raw = self.parsed = None
+        self.stale = self.unread = 0
+
+    def put(self, raw):
+        """A new message (serialized bytes) arrived."""
+        self.unread += self.raw is not None
+        self.raw = raw
+
+    @property
+    def rows(self):
+        """Points of the last message parsed (0 before the first)."""
+        return 0 if self.parsed is None else len(self.parsed[1].t)
+
+    def window(self, stamp, rows, strict=False):
+        """ReferenceWindow at ``stamp`` [ns] with >= 1 row, or None (none yet, or stale)."""
+        if self.parsed is not None and not strict:
+            w = shift_window(self.parsed[1], (stamp - self.parsed[0]) * 1e-9, self.dt)
+            if w is not None and len(w.t) >= rows:
+                return w  # the preview still covers the horizon
+        if self.raw is not None:
+            raw, self.raw = self.raw, None
+            try:
+                self.parsed = reference_window_from_msg(
+                    deserialize_message(raw, JointTrajectory), self.dt)
+            except MessageError as exc:
+                self.reject(TOPIC_REFERENCE, str(exc))
+        if self.parsed is None or (strict and self.parsed[0] != stamp):
+            return None
+        w = shift_window(self.parsed[1], (stamp - self.parsed[0]) * 1e-9, self.dt)
+        self.stale += w is None
+        return w
+
+
 # ------------------------------------------------------------------------- diagnostics
 def _fmt(value):
     if isinstance(value, float):
@@ -351,6 +436,15 @@ def diagnostic_array(node, statuses):
     arr = DiagnosticArray(status=list(statuses))
     arr.header.stamp = node.get_clock().now().to_msg()
     return arr
+
+
+def diagnostics_publisher(node):
+    """``publish(level, message, values)`` of the node's status on /diagnostics."""
+    pub = node.create_publisher(DiagnosticArray, TOPIC_DIAGNOSTICS, DIAGNOSTICS_QOS)
+
+    def publish(level, message, values):
+        pub.publish(diagnostic_array(node, [diagnostic_status(node, level, message, values)]))
+    return publish
 
 
 def worst(conditions):
@@ -435,11 +529,40 @@ def declare(node, name, default, description, **kw):
     return node.declare_parameter(name, default, descriptor(description, **kw)).value
 
 
+def declare_all(node, table):
+    """Declare the parameters of ``table`` and return their values by name.
+
+    ``table`` rows: ``(name, default, description, options)`` with the
+    options of :func:`descriptor`; a default may be a ``Parameter.Type`` (no
+    default value, e.g. an optional array).
+    """
+    return SimpleNamespace(**{name: declare(node, name, default, text, **options)
+                              for name, default, text, options in table})
+
+
 def to_ros(value):
     """A core parameter value as a ROS parameter value (tuples -> lists of float)."""
     if isinstance(value, (tuple, list, array.array)):
         return [float(v) for v in value]
     return value
+
+
+def declare_strategy_parameters(node, loop):
+    """Declare every strategy's gains (:func:`strategy_parameters`) on ``node``.
+
+    Defaults are the live controllers' values (robot file, then ``PARAMS``);
+    values from a params file that differ are staged on ``loop`` (validated:
+    ParameterError for a bad one). Returns the ROS name -> (strategy, key) map.
+    """
+    names, changed = {}, {}
+    for name, (strategy, key, spec) in strategy_parameters().items():
+        default = to_ros(loop.params(strategy)[key])
+        value = node.declare_parameter(name, default, spec_descriptor(spec)).value
+        if to_ros(value) != default:
+            changed[(strategy, key)] = value
+        names[name] = (strategy, key)
+    loop.request(changed)
+    return names
 
 
 def strategy_parameters():

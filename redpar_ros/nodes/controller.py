@@ -14,28 +14,26 @@ import sys
 import time
 
 import rclpy
-from diagnostic_msgs.msg import DiagnosticArray
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
-from rclpy.serialization import deserialize_message
 from sensor_msgs.msg import JointState
 from trajectory_msgs.msg import JointTrajectory
 
-from redpar_ros.controllers import COMMON_PARAMS, CONTROLLERS, ParameterError
-from redpar_ros.loop import ControlLoop, CycleStats, shift_window
+from redpar_ros.controllers import COMMON_PARAMS, ParameterError
+from redpar_ros.loop import ControlLoop, CycleStats
 from redpar_ros.model import RobotModel
-from redpar_ros.nodes.common import (DIAGNOSTICS_PERIOD, DIAGNOSTICS_QOS, DRIVE_NAMES, ERROR,
-                                     TOPIC_COMMAND, TOPIC_DIAGNOSTICS, TOPIC_JOINT_STATES,
-                                     TOPIC_PLATFORM_STATE, TOPIC_REFERENCE, WARN, MessageError,
-                                     Rejections, cycle_values, declare, diagnostic_array,
-                                     diagnostic_status, feedback_from_msg, joint_state_encoder,
-                                     loop_publisher, loop_subscription,
-                                     reference_window_from_msg, spec_descriptor, stamp_ns,
-                                     steady_clock, strategy_parameters, switch_values, to_ros,
+from redpar_ros.nodes.common import (DEADLINES_MISSED, DIAGNOSTICS_PERIOD, DRIVE_NAMES, ERROR,
+                                     TOPIC_COMMAND, TOPIC_JOINT_STATES, TOPIC_PLATFORM_STATE,
+                                     TOPIC_REFERENCE, WARN, MessageError, ReferenceInput,
+                                     Rejections, create, cycle_values, declare, declare_all,
+                                     declare_strategy_parameters, diagnostics_publisher,
+                                     feedback_from_msg, joint_state_encoder, loop_publisher,
+                                     loop_subscription, stamp_ns, steady_clock, switch_values,
                                      worst)
+from redpar_ros.nodes.parameters import CONTROLLER, SOURCES
 
-SOURCES = {"encoders": TOPIC_JOINT_STATES, "ground_truth": TOPIC_PLATFORM_STATE}
+STATE_TOPIC = dict(zip(SOURCES, (TOPIC_JOINT_STATES, TOPIC_PLATFORM_STATE)))
 
 
 class ControllerNode(Node):
@@ -43,55 +41,41 @@ class ControllerNode(Node):
 
     def __init__(self, **kwargs):
         super().__init__("controller", **kwargs)
-        rate = declare(self, "rate_hz", 1000.0, "control rate [Hz]; the law's period is 1/rate",
-                       lo=1.0, hi=10000.0, read_only=True)
-        self.source = declare(self, "state_source", "encoders", "state from the 4 drive "
-                              "encoders (estimated) or the plant's ground truth",
-                              choices=tuple(SOURCES), read_only=True)
-        timeout = declare(self, "feedback_timeout", 0.01, "feedback older than this [s] is "
-                          "stale: the controller stops commanding", lo=1e-4, hi=10.0)
-        strategy = declare(self, "strategy", "idc", "control law",
-                           choices=tuple(sorted(CONTROLLERS)))
+        p = declare_all(self, CONTROLLER)
+        self.source = p.state_source
         common = {k: declare(self, k, s.default, s.description, lo=s.lo, hi=s.hi,
                              choices=s.choices) for k, s in COMMON_PARAMS.items()}
         if self.source not in SOURCES:
             raise ValueError(f"state_source must be one of {list(SOURCES)}, got {self.source!r}")
-        self.dt = 1.0 / rate
-        self.loop = ControlLoop(RobotModel.default(), self.dt, strategy, **common,
-                                feedback_timeout=timeout)
-        self.gains, changed = strategy_parameters(), {}
-        for name, (s, key, spec) in self.gains.items():  # defaults: the live controllers'
-            default = to_ros(self.loop.params(s)[key])
-            value = self.declare_parameter(name, default, spec_descriptor(spec)).value
-            if to_ros(value) != default:
-                changed[(s, key)] = value
-        self.loop.request(changed)  # from the params file; raises ParameterError
+        self.dt = 1.0 / p.rate_hz
+        self.loop = ControlLoop(RobotModel.default(), self.dt, p.strategy, **common,
+                                feedback_timeout=p.feedback_timeout)
+        self.gains = declare_strategy_parameters(self, self.loop)  # idc.kp, gpc.lambda, ...
         self.add_on_set_parameters_callback(self._on_set)
         self.strict = bool(self.get_parameter("use_sim_time").value)
-        self.clock, self.stats, self.rejected = steady_clock(), CycleStats(self.dt), Rejections(self)
-        self.fb = self.ref = self.ref_raw = self.last_cmd = self.answered = None
-        self.fault, self.saturated, self.ref_stale, self.ref_unread, self.missed = "", 0, 0, 0, 0
+        self.clock, self.stats = steady_clock(), CycleStats(self.dt)
+        self.rejected = Rejections(self)
+        self.ref = ReferenceInput(self.dt, self.rejected)
+        self.fb = self.last_cmd = self.answered = None
+        self.fault, self.saturated = "", 0
         self.encode = joint_state_encoder(DRIVE_NAMES, ("effort",))
-        self.pub = loop_publisher(self, JointState, TOPIC_COMMAND, self._on_deadline)
-        self.diag_pub = self.create_publisher(DiagnosticArray, TOPIC_DIAGNOSTICS,
-                                              DIAGNOSTICS_QOS)
-        loop_subscription(self, JointState, SOURCES[self.source], self._on_feedback)
+        self.pub = loop_publisher(self, JointState, TOPIC_COMMAND)
+        self.diagnose = diagnostics_publisher(self)
+        loop_subscription(self, JointState, STATE_TOPIC[self.source], self._on_feedback)
         loop_subscription(self, JointTrajectory, TOPIC_REFERENCE, self._on_reference, raw=True)
         self.create_timer(DIAGNOSTICS_PERIOD, self._publish_diagnostics, clock=self.clock)
-        self.get_logger().info(f"{strategy} at {rate:g} Hz, state from {self.source}, "
+        self.get_logger().info(f"{p.strategy} at {p.rate_hz:g} Hz, state from {self.source}, "
                                f"{'lockstep (sim time)' if self.strict else 'real time'}")
 
     def _now(self):
         return self.clock.now().nanoseconds * 1e-9
 
-    def _on_deadline(self, topic):
-        self.missed += 1
 
     def _on_set(self, params):
         changes = {}
         for p in params:
             if p.name in self.gains:
-                changes[self.gains[p.name][:2]] = p.value
+                changes[self.gains[p.name]] = p.value
             elif p.name == "strategy" or p.name in COMMON_PARAMS:
                 changes[p.name] = p.value
         try:
@@ -106,7 +90,7 @@ class ControllerNode(Node):
         return SetParametersResult(successful=True)
 
     def _on_feedback(self, msg):
-        topic = SOURCES[self.source]
+        topic = STATE_TOPIC[self.source]
         try:
             data = feedback_from_msg(msg, self.source)
         except MessageError as exc:
@@ -115,10 +99,7 @@ class ControllerNode(Node):
         age = (self.get_clock().now().nanoseconds - stamp) * 1e-9
         if not self.strict and age > self.loop.feedback.timeout:
             return self.rejected(topic, f"stale: {age * 1e3:.1f} ms old")
-        now = self._now()
-        if not self.strict:
-            self.loop.feedback_stale(now)  # after a gap longer than the timeout: restart
-        self.loop.note_feedback(now)
+        self.loop.note_feedback(self._now(), restart=not self.strict)
         if stamp == self.answered:
             if self.strict and self.last_cmd is not None:
                 self.pub.publish(self.last_cmd)  # the plant re-sent its state: answer again
@@ -127,37 +108,16 @@ class ControllerNode(Node):
         self._cycle()
 
     def _on_reference(self, raw):
-        self.ref_unread += self.ref_raw is not None
-        self.ref_raw = raw
+        self.ref.put(raw)
         if self.strict:
             self._cycle()
-
-    def _window(self, stamp):
-        """Reference window at ``stamp`` [ns], or None (none yet, or stale)."""
-        rows = self.loop.rows_needed
-        if self.ref is not None and not self.strict:
-            window = shift_window(self.ref[1], (stamp - self.ref[0]) * 1e-9, self.dt)
-            if window is not None and len(window.t) >= rows:
-                return window  # the preview still covers the horizon
-        if self.ref_raw is not None:
-            raw, self.ref_raw = self.ref_raw, None
-            try:
-                self.ref = reference_window_from_msg(deserialize_message(raw, JointTrajectory),
-                                                     self.dt)
-                self.loop.max_horizon = len(self.ref[1].t) - 1
-            except MessageError as exc:
-                self.rejected(TOPIC_REFERENCE, str(exc))
-        if self.ref is None or (self.strict and self.ref[0] != stamp):
-            return None
-        window = shift_window(self.ref[1], (stamp - self.ref[0]) * 1e-9, self.dt)
-        self.ref_stale += window is None
-        return window
 
     def _cycle(self):
         if self.fb is None:
             return
         stamp, (q, qd, effort, truth) = self.fb
-        window = self._window(stamp)
+        window = self.ref.window(stamp, self.loop.rows_needed, self.strict)
+        self.loop.max_horizon = self.ref.rows - 1 if self.ref.rows else None
         if window is None:
             return
         self.fb = None
@@ -178,8 +138,7 @@ class ControllerNode(Node):
     def _publish_diagnostics(self):
         now = self._now()
         loop, age = self.loop, self.loop.feedback.age(now)
-        stale = loop.cycles > 0 and (loop.feedback.expired(now) if self.strict
-                                     else loop.feedback_stale(now))
+        stale = loop.feedback_stale(now)
         s = self.stats.snapshot(now)
         level, text = worst([
             (ERROR, f"controller fault: {self.fault}") if self.fault else None,
@@ -188,31 +147,29 @@ class ControllerNode(Node):
             (WARN, f"{s['late']} late cycles") if s["late"] else None])
         values = {"strategy": loop.strategy, "pending changes": len(loop.pending),
                   "cycles": loop.cycles, **cycle_values(s), "saturated cycles": self.saturated,
-                  "feedback age [ms]": age * 1e3, "reference stale": self.ref_stale,
-                  "references superseded unread": self.ref_unread,
-                  "preview padded": loop.padded, "deadline missed": self.missed,
+                  "feedback age [ms]": age * 1e3, "reference stale": self.ref.stale,
+                  "references superseded unread": self.ref.unread,
+                  "preview padded": loop.padded,
+                  "deadline missed": DEADLINES_MISSED[TOPIC_COMMAND],
                   **switch_values(loop.switches), **self.rejected.values()}
-        self.diag_pub.publish(diagnostic_array(self, [diagnostic_status(self, level, text,
-                                                                        values)]))
+        self.diagnose(level, text, values)
 
 
 def main(args=None):
     """Run the controller node until SIGINT/SIGTERM; 1 for a bad parameter."""
     rclpy.init(args=args)
-    node = None
+    node, code = create(ControllerNode, "controller")  # bad parameter: 1 log line, code 1
+    if node is None:
+        return code
     try:
-        node = ControllerNode()
         rclpy.spin(node)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
-    except ValueError as exc:
-        if node is not None:
+    except Exception:  # noqa: BLE001
+        if rclpy.ok():  # not a callback caught by the SIGINT/SIGTERM shutdown: a real error
             raise
-        rclpy.logging.get_logger("controller").fatal(f"cannot start: {exc}")
-        return 1
     finally:
-        if node is not None:
-            node.destroy_node()
+        node.destroy_node()
         rclpy.try_shutdown()
     return 0
 

@@ -14,21 +14,19 @@ import time
 
 import numpy as np
 import rclpy
-from diagnostic_msgs.msg import DiagnosticArray
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rosgraph_msgs.msg import Clock as ClockMsg
 from trajectory_msgs.msg import JointTrajectory
 
-from redpar_ros import config_path
 from redpar_ros.loop import CycleStats, reference_window
 from redpar_ros.model import RobotModel
-from redpar_ros.nodes.common import (DIAGNOSTICS_PERIOD, DIAGNOSTICS_QOS, TOPIC_CLOCK,
-                                     TOPIC_DIAGNOSTICS, TOPIC_REFERENCE, OK, WARN, declare,
-                                     diagnostic_array, diagnostic_status, loop_publisher,
-                                     loop_subscription, reference_encoder, stamp_ns,
-                                     steady_clock, worst)
+from redpar_ros.nodes.common import (DEADLINES_MISSED, DIAGNOSTICS_PERIOD, OK, TOPIC_CLOCK,
+                                     TOPIC_REFERENCE, WARN, create, cycle_values, declare_all,
+                                     diagnostics_publisher, loop_publisher, loop_subscription,
+                                     reference_encoder, stamp_ns, steady_clock, worst)
+from redpar_ros.nodes.parameters import TRAJECTORY
 from redpar_ros.trajectory import Trajectory
 
 
@@ -37,29 +35,20 @@ class TrajectoryPublisher(Node):
 
     def __init__(self, **kwargs):
         super().__init__("trajectory_publisher", **kwargs)
-        path = declare(self, "trajectory_file", str(config_path("trajectory.yaml")),
-                       "trajectory YAML (lines and arcs, see redpar_ros.trajectory)",
-                       read_only=True)
-        rate = declare(self, "rate_hz", 1000.0, "sampling and publishing rate [Hz]",
-                       lo=1.0, hi=10000.0, read_only=True)
-        self.preview = declare(self, "preview", 10, "samples after the current one in each "
-                               "message (>= the GPC horizon)", lo=0, hi=1000, integer=True)
-        self.loop = declare(self, "loop", False, "repeat: forward, then backward, and again")
-        delay = declare(self, "start_delay", 1.0, "rest at the start pose before the motion "
-                        "[s] (sim time in lockstep)", lo=0.0, hi=3600.0, read_only=True)
+        p = declare_all(self, TRAJECTORY)
+        rate, path, self.preview, self.loop = p.rate_hz, p.trajectory_file, p.preview, p.loop
         self.dt, self.dt_ns = 1.0 / rate, round(1e9 / rate)
         self.traj = Trajectory.from_yaml(path, dt=self.dt)
         self.traj.validate(RobotModel.default())
-        self.delay_ns = round(delay * 1e9)
+        self.delay_ns = round(p.start_delay * 1e9)
         self.sim_time = bool(self.get_parameter("use_sim_time").value)
         self.origin = self.delay_ns if self.sim_time else None
-        self.k, self.deadline_missed, self.encoder = None, 0, None
+        self.k, self.encoder = None, None
         self.add_on_set_parameters_callback(self._on_set)
         self.clock = steady_clock()
         self.stats = CycleStats(self.dt)
-        self.pub = loop_publisher(self, JointTrajectory, TOPIC_REFERENCE, self._on_deadline)
-        self.diag_pub = self.create_publisher(DiagnosticArray, TOPIC_DIAGNOSTICS,
-                                              DIAGNOSTICS_QOS)
+        self.pub = loop_publisher(self, JointTrajectory, TOPIC_REFERENCE)
+        self.diagnose = diagnostics_publisher(self)
         if self.sim_time:
             loop_subscription(self, ClockMsg, TOPIC_CLOCK, self._on_clock)
         else:
@@ -76,8 +65,6 @@ class TrajectoryPublisher(Node):
                 self.loop = p.value
         return SetParametersResult(successful=True)
 
-    def _on_deadline(self, topic):
-        self.deadline_missed += 1
 
     def _on_tick(self):
         now = self.get_clock().now().nanoseconds
@@ -116,34 +103,28 @@ class TrajectoryPublisher(Node):
         values = {"state": state, "sample": k if k is not None else "-", "samples": n,
                   "trajectory time [s]": (k or 0) * self.dt,
                   "start stamp [ns]": self.origin if self.origin is not None else "-",
-                  "preview": self.preview, "loop": self.loop,
-                  "rate achieved [Hz]": s["rate_hz"],
-                  "compute median [ms]": s["compute_median_s"] * 1e3,
-                  "compute max [ms]": s["compute_max_s"] * 1e3,
-                  "late cycles": s["late_total"], "deadline missed": self.deadline_missed}
+                  "preview": self.preview, "loop": self.loop, **cycle_values(s),
+                  "deadline missed": DEADLINES_MISSED[TOPIC_REFERENCE]}
         if level == OK:
             text = state
-        self.diag_pub.publish(diagnostic_array(self, [diagnostic_status(self, level, text,
-                                                                        values)]))
+        self.diagnose(level, text, values)
 
 
 def main(args=None):
     """Run the trajectory publisher until SIGINT/SIGTERM; 1 for a bad trajectory."""
     rclpy.init(args=args)
-    node = None
+    node, code = create(TrajectoryPublisher, "trajectory_publisher")  # None: exit with code
+    if node is None:
+        return code
     try:
-        node = TrajectoryPublisher()
         rclpy.spin(node)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
-    except (ValueError, OSError) as exc:
-        if node is not None:
+    except Exception:  # noqa: BLE001
+        if rclpy.ok():  # not a callback caught by the SIGINT/SIGTERM shutdown: a real error
             raise
-        rclpy.logging.get_logger("trajectory_publisher").fatal(f"cannot start: {exc}")
-        return 1
     finally:
-        if node is not None:
-            node.destroy_node()
+        node.destroy_node()
         rclpy.try_shutdown()
     return 0
 

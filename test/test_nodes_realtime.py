@@ -1,0 +1,74 @@
+"""Real time at 1 kHz: the loop tracks the trajectory, measured against lockstep.
+
+The plant runs on its own steady timer with the zero-order hold of the latest
+command (catching up the periods it owes when a tick comes late), the
+controller answers each state, the trajectory publisher samples the wall
+clock. The recorded ground truth is compared, at the same trajectory time,
+with the lockstep run (which equals ``sim.run``) and with the reference.
+"""
+
+import os
+import time
+
+import numpy as np
+import pytest
+from diagnostic_msgs.msg import DiagnosticArray
+from rclpy.qos import QoSProfile
+from sensor_msgs.msg import JointState
+
+from redpar_ros.sim import SimConfig, run
+from test_nodes_harness import diagnostics_values, platform_states, ros, wait_for  # noqa: F401
+
+MOTION = 1.5  # [s] of the default trajectory: start ramp, lead-in line, into the first arc
+RMS_BOUND = 50e-6  # [m] against lockstep
+
+
+def test_realtime_tracks_like_lockstep(ros):
+    procs, probe = ros(60)
+    states = probe.record(JointState, "/redpar/platform_state", raw=True, deferred=True)
+    diag = probe.record(DiagnosticArray, "/diagnostics", QoSProfile(depth=200))
+    procs.start("plant_simulator")
+    procs.start("controller", "strategy:=idc")
+    assert wait_for(lambda: probe.node.count_publishers("/redpar/command") > 0, 30)
+    procs.start("trajectory_publisher", "start_delay:=0.5")
+    origin = wait_for(lambda: diagnostics_values(diag, "trajectory_publisher")[0], 30)
+    origin = int(origin["start stamp [ns]"])
+    now = probe.node.get_clock().now().nanoseconds
+    time.sleep(max(0.0, (origin - now) * 1e-9) + MOTION + 0.3)
+    time.sleep(0.6)  # one more diagnostics report
+    plant, _, _ = diagnostics_values(diag, "plant_simulator")
+    ctrl, _, _ = diagnostics_values(diag, "controller")
+    print("\ncontroller diagnostics:", ctrl)
+    load = os.getloadavg()[0]
+    for name in ("trajectory_publisher", "controller", "plant_simulator"):
+        assert procs.stop(name) == 0
+        assert "Traceback" not in procs.stderr(name)
+    probe.collect()
+
+    stamps, pose, _ = platform_states(states)
+    tau = (stamps - origin) * 1e-9
+    m = (tau >= 0.0) & (tau <= MOTION)
+    lockstep = run(SimConfig(strategy="idc"))
+    ls = np.column_stack([np.interp(tau[m], lockstep.t, lockstep.pose[:, i]) for i in range(3)])
+    ref = np.column_stack([np.interp(tau[m], lockstep.t, lockstep.ref[:, i]) for i in range(3)])
+    e_ls = np.linalg.norm(pose[m, :2] - ls[:, :2], axis=1)
+    e_ref = np.linalg.norm(pose[m, :2] - ref[:, :2], axis=1)
+    rms = float(np.sqrt(np.mean(e_ls ** 2)))
+    print(f"\nreal time 1 kHz, {MOTION} s of motion: {m.sum()} states recorded; against lockstep "
+          f"RMS {rms * 1e6:.3f} um, max {e_ls.max() * 1e6:.3f} um; tracking error RMS "
+          f"{np.sqrt(np.mean(e_ref ** 2)) * 1e6:.3f} um (lockstep "
+          f"{lockstep.metrics['rms_position_error_m'] * 1e6:.3f} um over the whole run)\n"
+          f"plant: {plant['steps']} steps, {plant['answers in time']} answers in time, latency "
+          f"median {plant['latency median [ms]']} ms, {plant['command timeouts']} command "
+          f"timeouts, {plant['skipped periods']} skipped periods, tick rate "
+          f"{plant['rate achieved [Hz]']} Hz; controller: {ctrl['cycles']} cycles, compute "
+          f"median {ctrl['compute median [ms]']} ms; load average {load:.2f}")
+    in_time = int(plant["answers in time"]) / max(int(plant["steps"]), 1)
+    if in_time < 0.5 and load > 0.75 * os.cpu_count():
+        pytest.skip(f"the machine is overloaded by other processes (load {load:.1f} on "
+                    f"{os.cpu_count()} cores): the controller answered in time in "
+                    f"{100 * in_time:.0f} % of the periods; RMS against lockstep "
+                    f"{rms * 1e6:.1f} um")
+    assert m.sum() > 0.5 * MOTION * 1000, "too few states recorded"
+    assert rms < RMS_BOUND
+    assert int(plant["skipped periods"]) == 0 or float(plant["sim time [s]"]) > MOTION

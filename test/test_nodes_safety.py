@@ -1,0 +1,184 @@
+"""Safety: bad inputs are rejected and counted, never applied; timeouts; clean shutdown.
+
+Real-time mode, each test on its own domain. Bad messages come from the test
+process with the nodes' QoS; parameters are set through the nodes'
+set_parameters service (what ``ros2 param set`` calls).
+"""
+
+import json
+import math
+import signal
+import time
+
+import numpy as np
+from diagnostic_msgs.msg import DiagnosticArray
+from rclpy.qos import QoSProfile
+from sensor_msgs.msg import JointState
+from trajectory_msgs.msg import JointTrajectory
+
+from redpar_ros.nodes.common import DRIVE_NAMES, joint_state, reference_msg
+from redpar_ros.trajectory import Trajectory
+from test_nodes_harness import decoded, diagnostics_values, ros, wait_for  # noqa: F401
+
+NAN = math.nan
+NODES = ("plant_simulator", "controller", "trajectory_publisher")
+
+
+def start_running(procs, probe, delay=0.2):
+    """All three nodes in real time, until the plant applies the controller's commands.
+
+    The controller gets feedback_timeout 0.1 s (default 0.01 s) so that the test
+    also works on a loaded machine; the stale cases here are far older.
+    """
+    diag = probe.record(DiagnosticArray, "/diagnostics", QoSProfile(depth=1000))
+    procs.start("plant_simulator")
+    procs.start("controller", "feedback_timeout:=0.1")
+    procs.start("trajectory_publisher", f"start_delay:={delay}")
+    assert wait_for(lambda: (diagnostics_values(diag, "plant_simulator")[0] or {}).get(
+        "command") == "ok", 60), "the loop did not start"
+    return diag
+
+
+def rejected(diag, node, topic, pub, msg, reason, timeout=5.0):
+    """Publish ``msg`` until ``node`` reports its rejection for ``reason``; count ok."""
+    def last():
+        values = diagnostics_values(diag, node)[0] or {}
+        return int(values.get(f"rejected {topic}", 0)), values.get("last rejection", "")
+    before = last()[0]
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        pub.publish(msg)  # keep last 1: one may be overwritten by the node's own stream
+        time.sleep(0.01)
+        count, text = last()
+        if count > before and reason in text:
+            return text
+    raise AssertionError(f"{node} did not reject {reason!r} on {topic}: {last()}")
+
+
+def wait_matched(pub):
+    assert wait_for(lambda: pub.get_subscription_count() > 0, 10)
+    time.sleep(0.2)
+
+
+def test_bad_messages_and_parameters_are_rejected(ros):
+    procs, probe = ros(70)
+    diag = start_running(procs, probe)
+    clock = probe.node.get_clock()
+    five = list(DRIVE_NAMES) + ["drive_5"]
+    pub = probe.publisher(JointState, "/redpar/command")
+    wait_matched(pub)
+    for msg, reason in ((joint_state(0, DRIVE_NAMES, effort=[NAN, 0, 0, 0]),
+                         "effort of ['drive_1'] is not finite"),
+                        (joint_state(0, DRIVE_NAMES, effort=[0.1] * 3),
+                         "effort has 3 values for 4 joints"),
+                        (joint_state(0, ["a", "b", "c", "d"], effort=[0.0] * 4),
+                         "unknown joint(s) ['a', 'b', 'c', 'd']; missing joint(s)"),
+                        (joint_state(0, five, effort=[0.0] * 5), "unknown joint(s) ['drive_5']")):
+        print("plant:", rejected(diag, "plant_simulator", "/redpar/command", pub, msg, reason))
+    pub = probe.publisher(JointState, "/redpar/joint_states")
+    wait_matched(pub)
+    q = [0.1] * 4
+    now = clock.now().nanoseconds
+    for msg, reason in ((joint_state(now, DRIVE_NAMES, [NAN] + q[1:], q, q),
+                         "position of ['drive_1'] is not finite"),
+                        (joint_state(now, DRIVE_NAMES, q[:3], q, q),
+                         "position has 3 values for 4 joints"),
+                        (joint_state(now, ["x_E", "y_E", "psi", "z"], q, q, q),
+                         "unknown joint(s) ['x_E', 'y_E', 'psi', 'z']"),
+                        (joint_state(now, five, q + [0.0], q + [0.0]),
+                         "unknown joint(s) ['drive_5']"),
+                        (joint_state(now - 1_000_000_000, DRIVE_NAMES, q, q, q), "stale: ")):
+        print("controller:", rejected(diag, "controller", "/redpar/joint_states", pub, msg,
+                                      reason))
+    plant = diagnostics_values(diag, "plant_simulator")[0]
+    assert plant["command"] == "ok"
+    assert all(math.isfinite(v) and abs(v) < 20 for v in json.loads(plant["applied torque [N m]"]))
+
+    # Parameters: rejected with the core's reason, nothing changes.
+    for values, reason in (({"idc.kp": -1.0}, "kp must be in"),
+                           ({"strategy": "pid"}, "unknown strategy 'pid'"),
+                           ({"preload": 100.0}, "preload must be below the torque limit 20"),
+                           ({"rate_hz": 500.0}, "read-only"),
+                           ({"smc.jury": [110.0, 0.0]}, r"jury[1]")):
+        result, = probe.set_parameters("controller", values)
+        assert not result.successful and reason in result.reason, result.reason
+        print(f"{values}: rejected, {result.reason!r}")
+    got = probe.get_parameters("controller", ["idc.kp", "strategy", "preload", "rate_hz"])
+    assert list(got[0]) == [18000.0] * 3 and got[1:] == ["idc", 1.0, 1000.0]
+    result, = probe.set_parameters("plant_simulator", {"mode": "lockstep"})
+    assert not result.successful and "read-only" in result.reason
+
+    # References: without the trajectory publisher every one that arrives is parsed.
+    assert procs.stop("trajectory_publisher", signal.SIGTERM) == 0
+    traj = Trajectory.default(dt=0.001)
+    pub = probe.publisher(JointTrajectory, "/redpar/reference")
+    wait_matched(pub)
+    for change, reason in (("nan", "positions of ['y_E'] is not finite"),
+                           ("length", "point 0: velocities has 2 values for 3 joints"),
+                           ("names", "unknown joint(s) ['x', 'y']; missing joint(s)"),
+                           ("unknown", "unknown joint(s) ['z_E']"),
+                           ("spacing", "point 2 has time_from_start 0.005000 s")):
+        msg = reference_msg(clock.now().nanoseconds, traj.window(0, 10), 0.001)
+        if change == "nan":
+            msg.points[3].positions = [0.0, NAN, 0.0]
+        elif change == "length":
+            msg.points[0].velocities = [0.0, 0.0]
+        elif change == "names":
+            msg.joint_names = ["x", "y", "psi"]
+        elif change == "unknown":
+            msg.joint_names = ["x_E", "y_E", "psi", "z_E"]
+        else:
+            msg.points[2].time_from_start.nanosec = 5_000_000
+        print("controller:", rejected(diag, "controller", "/redpar/reference", pub, msg, reason))
+    assert all(procs.procs[n].poll() is None for n in NODES[:2])
+    for name in NODES[:2]:
+        assert procs.stop(name, signal.SIGTERM) == 0
+    for name in NODES:
+        assert "Traceback" not in procs.stderr(name), procs.stderr(name)
+
+
+def test_timeouts_stale_feedback_and_clean_shutdown(ros):
+    procs, probe = ros(71)
+    diag = start_running(procs, probe)
+    plant = procs.procs["plant_simulator"]
+
+    # Stale feedback: freeze the plant; the controller stops commanding and says so.
+    cycles = int(diagnostics_values(diag, "controller")[0]["cycles"])
+    plant.send_signal(signal.SIGSTOP)
+    try:
+        assert wait_for(lambda: "feedback stale" in (diagnostics_values(diag, "controller")[2]
+                                                     or ""), 5)
+        level = diagnostics_values(diag, "controller")[1]
+        assert level == b"\x02"
+    finally:
+        plant.send_signal(signal.SIGCONT)
+    assert wait_for(lambda: diagnostics_values(diag, "controller")[1] != b"\x02" and int(
+        diagnostics_values(diag, "controller")[0]["cycles"]) > cycles + 100, 10), \
+        "the controller did not resume"
+
+    # No command: kill the controller; the plant applies zero torque within the timeout.
+    states = probe.record(JointState, "/redpar/joint_states", raw=True)
+    time.sleep(0.3)
+    killed = probe.node.get_clock().now().nanoseconds
+    procs.procs["controller"].kill()
+    procs.procs["controller"].wait(5)
+    time.sleep(0.3)
+    msgs = decoded(states, JointState)
+    after = [(m.header.stamp.sec * 10**9 + m.header.stamp.nanosec, np.abs(m.effort).max())
+             for _, m in msgs]
+    zero = [s for s, e in after if s > killed and e == 0.0]
+    assert zero, "the plant kept applying torque"
+    delay = (zero[0] - killed) * 1e-9
+    print(f"zero torque {delay * 1e3:.1f} ms after the controller was killed "
+          f"(command_timeout 10 ms)")
+    assert delay < 0.010 + 0.030  # the timeout, plus scheduling slack on a loaded machine
+    assert all(e == 0.0 for s, e in after if s > zero[0])
+    assert wait_for(lambda: "no valid command" in (diagnostics_values(
+        diag, "plant_simulator")[2] or ""), 3)
+    assert diagnostics_values(diag, "plant_simulator")[1] == b"\x02"
+
+    # SIGTERM and SIGINT: exit code 0, no traceback.
+    assert procs.stop("plant_simulator", signal.SIGTERM) == 0
+    assert procs.stop("trajectory_publisher", signal.SIGINT) == 0
+    for name in ("plant_simulator", "trajectory_publisher", "controller"):
+        assert "Traceback" not in procs.stderr(name), procs.stderr(name)
