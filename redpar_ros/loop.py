@@ -121,16 +121,16 @@ def shift_window(window, offset, dt):
 
 
 def _fit_window(window, rows):
-    """The first ``rows`` rows of ``window``; a short one is padded with its last row."""
+    """The first ``rows`` rows of ``window`` and whether it has fewer (then as it is).
+
+    A short window goes to the law unchanged: each law extends a short preview
+    its own way (IDC and SMC hold the last row; GPC extrapolates).
+    """
     n = len(window.t)
-    if n == rows:
-        return window, False
-    if n > rows:
-        return ReferenceWindow(window.t[:rows], window.y[:rows], window.ydot[:rows],
-                               window.yddot[:rows]), False
-    idx = np.minimum(np.arange(rows), n - 1)
-    return ReferenceWindow(window.t[idx], window.y[idx], window.ydot[idx],
-                           window.yddot[idx]), True
+    if n <= rows:
+        return window, n < rows
+    return ReferenceWindow(window.t[:rows], window.y[:rows], window.ydot[:rows],
+                           window.yddot[:rows]), False
 
 
 # --------------------------------------------------------------------------- timing
@@ -408,7 +408,7 @@ class ControlLoop:
         self.cycles = 0
         self.last_u = None
         self.switches = []
-        self.padded = 0
+        self.short = 0
         self._pending = {}
         self._started = False
         self._restart = False
@@ -571,8 +571,7 @@ class ControlLoop:
         X : (6,) ndarray
         window : ReferenceWindow
             Row 0 = the sample of X; trimmed to the active law's horizon + 1
-            rows, or padded with its last row when shorter (counted in
-            :attr:`padded`).
+            rows (a shorter one is counted in :attr:`short` and passed as it is).
         u_applied : (4,) array_like, optional
             Torque applied over the last period (the plant's report), the
             starting torque of a bumpless switch; by default the last output
@@ -597,8 +596,8 @@ class ControlLoop:
         elif self._restart:
             self.ctrl.reset(X)
             self._restart = False
-        window, padded = _fit_window(window, self.horizon + 1)
-        self.padded += padded
+        window, short = _fit_window(window, self.horizon + 1)
+        self.short += short
         u = self.ctrl.step(X, window)
         if u_old is not None:
             self.switches[-1].bump = float(np.max(np.abs(u - u_old)))

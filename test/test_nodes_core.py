@@ -145,13 +145,13 @@ def test_restart_after_stale_feedback(model, traj):
     assert not loop._restart
 
 
-def test_short_window_is_padded_and_counted(model, traj):
+def test_short_window_is_counted(model, traj):
     loop = ControlLoop(model, DT, "idc", initial_pose=traj.initial_pose)
     X = np.concatenate([traj.initial_pose, np.zeros(3)])
     loop.step(X, traj.window(0, 0))
-    assert loop.padded == 1
-    loop.step(X, traj.window(1, 5))
-    assert loop.padded == 1
+    assert loop.short == 1
+    loop.step(X, traj.window(1, 5))  # longer than needed: trimmed
+    assert loop.short == 1
 
 
 # --------------------------------------------------------------- reference windows

@@ -149,7 +149,7 @@ class ControllerNode(Node):
                   "cycles": loop.cycles, **cycle_values(s), "saturated cycles": self.saturated,
                   "feedback age [ms]": age * 1e3, "reference stale": self.ref.stale,
                   "references superseded unread": self.ref.unread,
-                  "preview padded": loop.padded,
+                  "preview short": loop.short,
                   "deadline missed": DEADLINES_MISSED[TOPIC_COMMAND],
                   **switch_values(loop.switches), **self.rejected.values()}
         self.diagnose(level, text, values)
