@@ -12,6 +12,7 @@ import os
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -30,12 +31,42 @@ from redpar_ros.sim import SimConfig, run
 from redpar_ros.simrecord import SIM_TOPICS, SimRecorder, stamp_ns
 from redpar_ros.trajectory import Trajectory
 
-DOMAIN_ID = 86
 MS = 1_000_000
 # Same data, same law: the what-if commands equal the recorded ones up to rounding.
 COMMAND_TOL = 1e-9  # [N m]
 SHORT_LINE = {"start": {"position": [0.0, 0.0], "heading": 0.0}, "speed": 0.05,
               "ramp_time": 0.1, "segments": [{"type": "line", "length": 0.005}]}
+
+
+def claim_domain(preferred, ids=range(80, 90)):
+    """A ROS_DOMAIN_ID of ``ids`` that no other test process holds, ``preferred`` first.
+
+    Held with an exclusive ``flock`` on a file in the temp folder for the life of this
+    process, so two test sessions on one machine never share a graph.
+    """
+    import fcntl
+    import tempfile
+
+    for domain in [preferred] + [d for d in ids if d != preferred]:
+        lock = open(Path(tempfile.gettempdir()) / f"redpar_ros_test_domain_{domain}.lock", "w")
+        try:
+            fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            lock.close()
+            continue
+        _DOMAIN_LOCKS.append(lock)
+        return domain
+    return preferred
+
+
+_DOMAIN_LOCKS = []
+# Children get SIGTERM when this process dies (killed test run): no orphan keeps a graph.
+DIE_WITH_PARENT = [sys.executable, "-c",
+                   "import ctypes, os, signal, sys; ctypes.CDLL(None).prctl(1, signal.SIGTERM); "
+                   "os.execv(sys.executable, [sys.executable] + sys.argv[1:])"]
+
+
+DOMAIN_ID = claim_domain(86)
 
 
 def record_short(path, strategy="idc", **config):
@@ -277,7 +308,7 @@ def test_replay_publishes_in_order_at_rate_10(short, ros_context):
     env = dict(os.environ, ROS_DOMAIN_ID=str(DOMAIN_ID),
                ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
     proc = subprocess.Popen(
-        [sys.executable, "-m", "redpar_ros.replay", str(path), "--rate", "10",
+        DIE_WITH_PARENT + ["-m", "redpar_ros.replay", str(path), "--rate", "10",
          "--topics", R.TOPIC_JOINT_STATES, R.TOPIC_COMMAND, "--clock",
          "--wait-for-subscribers", "30"],
         env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
