@@ -5,6 +5,13 @@ import site
 import sys
 from pathlib import Path
 
+# The core works on matrices of at most a few hundred entries, where BLAS
+# threads only add latency (and, on a loaded 2-core machine, stalls of
+# milliseconds). One thread unless the user asks otherwise; this must run
+# before numpy is first imported, which every submodule does.
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
 __version__ = "0.1.0"
 
 PACKAGE_NAME = "redpar_ros"

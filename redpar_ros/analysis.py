@@ -284,10 +284,17 @@ def _applied_torque(run: Run, stamps: np.ndarray, dt_ns: int, metadata: Mapping[
     cmd_t, cmd_i = _first_unique(run.t_cmd_ns)
     js_t, js_i = _first_unique(run.t_js_ns)
     effort = run.effort_applied[js_i]
+    whatif = str(metadata.get("whatif", "")).lower() == "true"
+    if whatif:
+        # A what-if file (redpar-replay --controller): its joint states carry the
+        # recorded run's torques; the commands are the new controller's.
+        effort = np.full((0, 4), np.nan)
     if not np.isfinite(effort).any():
         if len(cmd_t) == 0:
             return torque, 0
-        notes.append(f"{TOPIC_JOINT_STATES} has no effort: using the commanded torque "
+        notes.append("what-if recording: the torques are its commands saturated at the limit"
+                     if whatif else
+                     f"{TOPIC_JOINT_STATES} has no effort: using the commanded torque "
                      "saturated at the torque limit")
         lag, js_t, effort = 0, np.zeros(0, np.int64), np.zeros((0, 4))
     else:

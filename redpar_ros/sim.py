@@ -293,7 +293,8 @@ def main(argv=None):
         finally:
             if writer is not None:
                 writer.close()
-    except (ModelError, TrajectoryError, ParameterError, PlantError, OSError) as exc:
+    except (ModelError, TrajectoryError, ParameterError, PlantError, OSError,
+            ValueError) as exc:  # ValueError covers RecordingError
         print(f"redpar-sim: error: {exc}", file=sys.stderr)
         return 2
     with open(args.out / "metrics.json", "w") as fh:

@@ -218,6 +218,18 @@ class Controller:
         """Torques (4,) [N m] for the state (6,) and the reference window."""
         raise NotImplementedError
 
+    def applied(self, torque):
+        """Tell the controller the torque (4,) [N m] actually applied since its last step.
+
+        It differs from the last command when the drives saturated it, or when
+        the controller runs on recorded data (what-if replay). Strategies whose
+        next step depends on the last input (SMC's perturbation estimate, GPC's
+        linearisation point) use it instead of their own command.
+        """
+        u = np.asarray(torque, dtype=float)
+        if u.shape == (4,) and np.isfinite(u).all():
+            self.last_u = u.copy()
+
     # -------------------------------------------------------------- helpers
     @staticmethod
     def _check_state(state):

@@ -75,12 +75,19 @@ class SMC(Controller):
         super().reset(state, u_prev)
         self._psi_est = np.zeros(6)
         self._pred = None
+        self._A_prev = None
         if u_prev is not None:
             # Predict the next state under the torque being applied, so that
             # Psi(k-1) is available at the first step (bumpless switching).
             X = np.asarray(state, float)
             A, Bm = self._discrete(X)
             self._pred = A + Bm @ np.asarray(u_prev, float)
+
+    def applied(self, torque):
+        """Use the applied torque (4,) in the prediction that Psi (26) compares with."""
+        super().applied(torque)
+        if getattr(self, "_A_prev", None) is not None and self._pred is not None:
+            self._pred = self._A_prev + self._B_prev @ self.last_u
 
     def _discrete(self, X):
         """A(X) (6,) and B(X) (6, 4) of eq. (16)-(17)."""
@@ -119,6 +126,7 @@ class SMC(Controller):
         b = -(Cr - self._decay * s + K * np.sign(s))       # eq. (25)
         u0, n = min_norm_and_null(CB, b)
         u, info = self.resolver.resolve_family(u0, n)
+        self._A_prev, self._B_prev = A, Bm
         self._pred = A + Bm @ u                            # for Psi at the next step
         info["sliding"] = s
         return self._finish(u, info)
