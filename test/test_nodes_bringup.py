@@ -85,3 +85,31 @@ def test_record_writes_a_recording(domain, tmp_path):
     code, text = finish(proc, tmp_path)
     assert code == 0, text
     assert out.is_file() and out.stat().st_size > 1000
+
+
+def test_trajectory_publisher_parameters(tmp_path):
+    """preview and loop change while it runs; the range is enforced; start_delay read-only."""
+    from trajectory_msgs.msg import JointTrajectory
+    from test_nodes_harness import Processes, decoded
+    d = claim_domain(76)
+    procs, probe = Processes(d, tmp_path), Probe(d)
+    try:
+        refs = probe.record(JointTrajectory, "/redpar/reference", raw=True)
+        procs.start("trajectory_publisher")
+        assert wait_for(lambda: len(refs) > 10, 30)
+        assert len(decoded(refs[-1:], JointTrajectory)[0][1].points) == 11
+        result, = probe.set_parameters("trajectory_publisher", {"preview": 15})
+        assert result.successful
+        n = len(refs)
+        assert wait_for(lambda: len(refs) > n + 10, 10)
+        assert len(decoded(refs[-1:], JointTrajectory)[0][1].points) == 16
+        for values, reason in (({"preview": -1}, "out of range"),
+                               ({"start_delay": 0.0}, "read-only")):
+            result, = probe.set_parameters("trajectory_publisher", values)
+            assert not result.successful and reason in result.reason, result.reason
+        assert procs.stop("trajectory_publisher") == 0
+        assert "Traceback" not in procs.stderr("trajectory_publisher")
+    finally:
+        procs.stop_all()
+        probe.close()
+        release_domain(d)

@@ -36,6 +36,8 @@ def start_running(procs, probe, delay=0.2):
     procs.start("trajectory_publisher", f"start_delay:={delay}")
     assert wait_for(lambda: (diagnostics_values(diag, "plant_simulator")[0] or {}).get(
         "command") == "ok", 60), "the loop did not start"
+    assert wait_for(lambda: int((diagnostics_values(diag, "controller")[0] or {}).get(
+        "cycles", 0)) > 0, 10), "no diagnostics from the controller"
     return diag
 
 
@@ -90,8 +92,9 @@ def test_bad_messages_and_parameters_are_rejected(ros):
                         (joint_state(now - 1_000_000_000, DRIVE_NAMES, q, q, q), "stale: ")):
         print("controller:", rejected(diag, "controller", "/redpar/joint_states", pub, msg,
                                       reason))
+    assert wait_for(lambda: diagnostics_values(diag, "plant_simulator")[0]["command"] == "ok",
+                    10), "the plant does not apply the controller's commands any more"
     plant = diagnostics_values(diag, "plant_simulator")[0]
-    assert plant["command"] == "ok"
     assert all(math.isfinite(v) and abs(v) < 20 for v in json.loads(plant["applied torque [N m]"]))
 
     # Parameters: rejected with the core's reason, nothing changes.

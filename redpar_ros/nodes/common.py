@@ -64,7 +64,7 @@ __all__ = ["LOOP_QOS", "CLOCK_QOS", "DIAGNOSTICS_QOS", "LOOP_DEADLINE", "DIAGNOS
            "Rejections", "ReferenceInput", "FixedEncoder", "joint_state_encoder",
            "reference_encoder", "feedback_from_msg", "cycle_values", "switch_values",
            "spec_descriptor", "diagnostic_array", "diagnostics_publisher", "declare_all",
-           "DEADLINES_MISSED", "create"]
+           "DEADLINES_MISSED", "create", "PolledInput"]
 
 LOOP_DEADLINE = 0.1
 """Offered deadline of the loop topics [s]: 100 periods at 1 kHz, a stall."""
@@ -146,6 +146,34 @@ def loop_subscription(node, msg_type, topic, callback, raw=False):
             f"(policy {info.last_policy_kind})", throttle_duration_sec=5.0))
     return node.create_subscription(msg_type, topic, callback, LOOP_QOS,
                                     event_callbacks=events, raw=raw)
+
+
+class PolledInput:
+    """The newest message of a loop topic, taken when the node asks for it.
+
+    For inputs a node needs only at its own cycle (the plant's command at its
+    tick, the controller's reference when the preview runs out): the
+    subscription lives on a hidden helper node (``_<node>_<topic>``) that no
+    executor spins, so a message costs no executor wake-up (~0.1-0.25 ms of
+    Python each at 1 kHz); DDS keeps the newest one (keep last 1) until
+    :meth:`take`. The helper node is destroyed with the context.
+    """
+
+    def __init__(self, node, msg_type, topic, raw=False):
+        import rclpy
+        name = f"_{node.get_name()}_{topic.strip('/').replace('/', '_')}"
+        self._node = rclpy.create_node(name, context=node.context, enable_rosout=False,
+                                       start_parameter_services=False)
+        self._sub = self._node.create_subscription(msg_type, topic, lambda _msg: None,
+                                                   LOOP_QOS, raw=raw)
+        node.context.on_shutdown(self._node.destroy_node)
+
+    def take(self):
+        """The newest message since the last take (bytes when raw), or None."""
+        sub = self._sub
+        with sub.handle:
+            info = sub.handle.take_message(sub.msg_type, sub.raw)
+        return None if info is None else info[0]
 
 
 # ------------------------------------------------------------------------- time

@@ -25,7 +25,8 @@ from redpar_ros.loop import ControlLoop, CycleStats
 from redpar_ros.model import RobotModel
 from redpar_ros.nodes.common import (DEADLINES_MISSED, DIAGNOSTICS_PERIOD, DRIVE_NAMES, ERROR,
                                      TOPIC_COMMAND, TOPIC_JOINT_STATES, TOPIC_PLATFORM_STATE,
-                                     TOPIC_REFERENCE, WARN, MessageError, ReferenceInput,
+                                     TOPIC_REFERENCE, WARN, MessageError, PolledInput,
+                                     ReferenceInput,
                                      Rejections, create, cycle_values, declare, declare_all,
                                      declare_strategy_parameters, diagnostics_publisher,
                                      feedback_from_msg, joint_state_encoder, loop_publisher,
@@ -62,7 +63,10 @@ class ControllerNode(Node):
         self.pub = loop_publisher(self, JointState, TOPIC_COMMAND)
         self.diagnose = diagnostics_publisher(self)
         loop_subscription(self, JointState, STATE_TOPIC[self.source], self._on_feedback)
-        loop_subscription(self, JointTrajectory, TOPIC_REFERENCE, self._on_reference, raw=True)
+        if self.strict:  # lockstep: compute when the reference of the stamp arrives
+            loop_subscription(self, JointTrajectory, TOPIC_REFERENCE, self._on_reference, True)
+        else:  # real time: read when the cycle needs it (no wake-up per reference)
+            self.ref_input = PolledInput(self, JointTrajectory, TOPIC_REFERENCE, raw=True)
         self.create_timer(DIAGNOSTICS_PERIOD, self._publish_diagnostics, clock=self.clock)
         self.get_logger().info(f"{p.strategy} at {p.rate_hz:g} Hz, state from {self.source}, "
                                f"{'lockstep (sim time)' if self.strict else 'real time'}")
@@ -116,6 +120,10 @@ class ControllerNode(Node):
         if self.fb is None:
             return
         stamp, (q, qd, effort, truth) = self.fb
+        if not self.strict:
+            raw = self.ref_input.take()
+            if raw is not None:
+                self.ref.put(raw)
         window = self.ref.window(stamp, self.loop.rows_needed, self.strict)
         self.loop.max_horizon = self.ref.rows - 1 if self.ref.rows else None
         if window is None:

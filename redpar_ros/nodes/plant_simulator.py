@@ -28,10 +28,10 @@ from redpar_ros.model import RobotModel
 from redpar_ros.nodes.common import (CLOCK_QOS, COORDINATE_NAMES, DEADLINES_MISSED,
                                      DIAGNOSTICS_PERIOD, DRIVE_NAMES, ERROR, TOPIC_CLOCK,
                                      TOPIC_COMMAND, TOPIC_JOINT_STATES, TOPIC_PLATFORM_STATE,
-                                     WARN, MessageError, Rejections, create, cycle_values,
-                                     declare_all, diagnostics_publisher, joint_state_encoder,
-                                     joint_values, loop_publisher, loop_subscription, stamp_ns,
-                                     steady_clock, time_msg, worst)
+                                     WARN, MessageError, PolledInput, Rejections, create,
+                                     cycle_values, declare_all, diagnostics_publisher,
+                                     joint_state_encoder, joint_values, loop_publisher,
+                                     loop_subscription, stamp_ns, steady_clock, time_msg, worst)
 from redpar_ros.nodes.parameters import MODES, PLANT
 from redpar_ros.plant import Plant, PlantError
 from redpar_ros.trajectory import Trajectory
@@ -65,12 +65,13 @@ class PlantSimulator(Node):
         self.pubs = [loop_publisher(self, JointState, t)
                      for t in (TOPIC_JOINT_STATES, TOPIC_PLATFORM_STATE)]
         self.diagnose = diagnostics_publisher(self)
-        loop_subscription(self, JointState, TOPIC_COMMAND, self._on_command)
         if self.lockstep:  # /clock first: the reference is then on its way
+            loop_subscription(self, JointState, TOPIC_COMMAND, self._on_command)
             self.pubs.insert(0, self.create_publisher(ClockMsg, TOPIC_CLOCK, CLOCK_QOS))
             self.create_timer(self.retry / 2, self._on_retry, clock=self.clock)
             self._publish()
-        else:
+        else:  # the newest command is taken at each tick (no wake-up per command)
+            self.commands = PolledInput(self, JointState, TOPIC_COMMAND)
             self.origin = None  # the wall-clock time of step 0, at the first tick
             self.create_timer(self.dt, self._on_tick, clock=self.clock)
         self.create_timer(DIAGNOSTICS_PERIOD, self._publish_diagnostics, clock=self.clock)
@@ -90,11 +91,12 @@ class PlantSimulator(Node):
         if self.lockstep and not answers:
             return  # an answer to an older state, re-sent: already applied
         self.hold.accept(u, now)
-        if answers:
-            self.fresh += 1
+        if self.lockstep:  # latency: state published -> its answer
             self.latency.append(now - self.sent_at)
-        if self.lockstep:
             self._advance(u)
+        else:  # latency: state measured -> its answer applied
+            self.latency.append((self.get_clock().now().nanoseconds - stamp) * 1e-9)
+        self.fresh += answers
 
     def _on_tick(self):
         now = self._now()
@@ -102,6 +104,9 @@ class PlantSimulator(Node):
         t0 = time.perf_counter()
         if self.origin is None:
             self.origin = self.get_clock().now().nanoseconds
+        msg = self.commands.take()
+        if msg is not None:
+            self._on_command(msg)
         for _ in range(self.schedule.due(now)):
             u, state = self.hold.torque(now)
             if state == "timeout" and self.hold_state != "timeout":

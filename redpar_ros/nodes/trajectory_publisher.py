@@ -14,7 +14,6 @@ import time
 
 import numpy as np
 import rclpy
-from rcl_interfaces.msg import SetParametersResult
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rosgraph_msgs.msg import Clock as ClockMsg
@@ -44,7 +43,7 @@ class TrajectoryPublisher(Node):
         self.sim_time = bool(self.get_parameter("use_sim_time").value)
         self.origin = self.delay_ns if self.sim_time else None
         self.k, self.encoder = None, None
-        self.add_on_set_parameters_callback(self._on_set)
+        self.add_post_set_parameters_callback(self._on_set)
         self.clock = steady_clock()
         self.stats = CycleStats(self.dt)
         self.pub = loop_publisher(self, JointTrajectory, TOPIC_REFERENCE)
@@ -58,12 +57,10 @@ class TrajectoryPublisher(Node):
                                f"samples at {rate:g} Hz, preview {self.preview}")
 
     def _on_set(self, params):
-        for p in params:  # ranges are checked by the descriptors
-            if p.name == "preview":
-                self.preview = p.value
-            elif p.name == "loop":
-                self.loop = p.value
-        return SetParametersResult(successful=True)
+        """After a change was accepted (the descriptors check the ranges): use it."""
+        for p in params:
+            if p.name in ("preview", "loop"):
+                setattr(self, p.name, p.value)
 
 
     def _on_tick(self):
