@@ -10,6 +10,7 @@
     strategy: idc                # gpc | idc | smc
     redundancy: min_energy       # min_energy | anti_backlash
     preload: 1.0                 # [N m] least |torque| of every drive in anti_backlash
+    preload_pattern: null_space  # null_space | opposite: anti-backlash sign pattern
     # Gains (defaults: config/robot.yaml, the paper's Tab. 1).
     idc:
       kp: [18000.0, 18000.0, 18000.0]   # diagonal of K_P [1/s^2]; a single number sets all

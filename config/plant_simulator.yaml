@@ -1,6 +1,6 @@
 # Parameters of the plant_simulator node (ROS 2 params file).
 #   ros2 run redpar_ros plant_simulator --ros-args --params-file config/plant_simulator.yaml
-# All read-only except command_timeout and lockstep_retry.
+# All read-only except command_timeout.
 /**:
   ros__parameters:
     mode: realtime               # realtime (own timer, zero-order hold) | lockstep (publishes /clock)

@@ -9,9 +9,10 @@ run does: same estimator, same controller, same reference window, same order.
   law, strategy and gain changes staged to the next cycle boundary (bumpless:
   the new law starts from the current state and the torque applied last),
   restart after stale feedback, and the torque jump at every switch.
-* :class:`CommandHold` -- the plant's zero-order hold of the last valid command
-  with its timeout (zero torque once the command is older than the timeout);
-  :class:`StepSchedule` -- the periods a real-time plant owes at a late tick.
+* :class:`PlantLoop` -- the plant's side: :class:`CommandHold`, the zero-order
+  hold of the last valid command with its timeout (zero torque once the
+  command is older than the timeout), :class:`StepSchedule`, the periods a
+  real-time plant owes at a late tick, faults and the end of a run.
 * :class:`Watchdog`, :class:`CycleStats` -- ages and rate / compute-time
   statistics of a periodic loop, for diagnostics.
 * :func:`reference_window`, :func:`shift_window` -- the reference window of
@@ -31,8 +32,8 @@ from redpar_ros.controllers import CONTROLLERS, COMMON_PARAMS, ParameterError, m
 from redpar_ros.estimation import EncoderStateEstimator
 from redpar_ros.trajectory import ReferenceWindow
 
-__all__ = ["ControlLoop", "CommandHold", "CycleStats", "StepSchedule", "SwitchRecord",
-           "Watchdog", "reference_window", "shift_window"]
+__all__ = ["ControlLoop", "CommandHold", "CycleStats", "PlantLoop", "StepSchedule",
+           "SwitchRecord", "Watchdog", "reference_window", "shift_window"]
 
 #: Cycles after a switch before the new law counts as tracking steadily.
 SWITCH_SETTLE = 50
@@ -306,6 +307,84 @@ class CommandHold:
             self.timeouts += 1
         self._state = state
         return (self.u if state == "ok" else np.zeros(self.size)), state
+
+
+class PlantLoop:
+    """The plant's side of the loop: zero-order hold with timeout, catch-up, faults, end.
+
+    Parameters
+    ----------
+    plant : redpar_ros.plant.Plant
+        Reset to its initial state.
+    timeout : float [s]
+        Command timeout (:class:`CommandHold`).
+    steps : int
+        Stop after this many steps (0: never).
+    max_catch_up : int
+        See :class:`StepSchedule`.
+
+    Attributes
+    ----------
+    k : int
+        Steps taken.
+    applied : (4,) ndarray [N m]
+        Torque applied over the last period.
+    state : str
+        The hold's state at the last step: ``waiting``, ``ok`` or ``timeout``.
+    fault : str
+        Why the plant stopped ("" while it runs), e.g. it left the workspace.
+    """
+
+    def __init__(self, plant, timeout, steps=0, max_catch_up=10):
+        self.plant = plant
+        self.hold = CommandHold(timeout)
+        self.schedule = StepSchedule(plant.dt, max_catch_up)
+        self.steps = int(steps)
+        self.k = 0
+        self.applied = np.zeros(4)
+        self.saturated = 0
+        self.state = "waiting"
+        self.fault = ""
+
+    @property
+    def done(self):
+        """True once ``steps`` steps are taken (or the plant stopped on a fault)."""
+        return bool(self.fault) or (self.steps > 0 and self.k >= self.steps)
+
+    def advance(self, torque):
+        """One step with ``torque`` (4,) [N m]; False when stopped (fault or done).
+
+        Raises PlantError (ValueError) for a non-finite or wrongly sized torque,
+        which is not applied; leaving the workspace stops the plant (:attr:`fault`).
+        """
+        if self.done:
+            return False
+        self.plant.saturate(torque)  # a bad command raises here, before anything happens
+        try:
+            res = self.plant.step(torque)
+        except ValueError as exc:  # PlantError: the plant left the workspace
+            self.fault = str(exc)
+            return False
+        self.k += 1
+        self.applied = res.applied
+        self.saturated += bool(res.saturated.any())
+        return True
+
+    def tick(self, now):
+        """Real time: take the steps owed at ``now`` [s] with the held command.
+
+        Returns
+        -------
+        bool
+            True when the command timed out in this tick (zero torque from now on).
+        """
+        entered = False
+        for _ in range(self.schedule.due(now)):
+            u, state = self.hold.torque(now)
+            entered |= state == "timeout" and self.state != "timeout"
+            self.state = state
+            self.advance(u)
+        return entered
 
 
 # --------------------------------------------------------------------------- control

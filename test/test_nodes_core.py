@@ -238,3 +238,30 @@ def test_watchdog_and_cycle_stats():
     assert math.isclose(snap["compute_median_s"], 0.0002)
     assert math.isclose(snap["compute_max_s"], 0.002)
     assert math.isclose(snap["rate_hz"], 11 / 0.013)
+
+
+def test_plant_loop_holds_times_out_and_stops(model, traj):
+    from redpar_ros.loop import PlantLoop
+    from redpar_ros.plant import PlantError
+    plant = Plant(model, dt=DT)
+    plant.reset(traj.initial_pose)
+    loop = PlantLoop(plant, timeout=0.01, steps=30)
+    assert not loop.tick(0.0) and loop.k == 0  # the first tick starts the time line
+    loop.hold.accept([0.5, 0.0, 0.0, 0.0], 0.0)
+    assert not loop.tick(0.0051) and loop.k == 5 and loop.state == "ok"
+    assert loop.applied.tolist() == [0.5, 0.0, 0.0, 0.0]
+    assert loop.tick(0.0121)  # the command timed out: zero torque, reported once
+    assert loop.k == 12 and loop.state == "timeout" and not loop.applied.any()
+    assert not loop.tick(0.0131)
+    loop.hold.accept([0.1, 0.0, 0.0, 0.0], 0.014)
+    assert not loop.tick(0.0141) and loop.state == "ok" and loop.applied[0] == 0.1
+    loop.tick(1.0)  # late: at most 10 periods caught up, the rest skipped
+    assert loop.k == 24 and loop.schedule.skipped == 1000 - 24
+    with pytest.raises(PlantError, match="finite"):
+        loop.advance([np.nan] * 4)  # refused, not a fault
+    assert not loop.fault
+    loop.tick(2.0)
+    assert loop.k == 30 and loop.done and not loop.advance(np.zeros(4))
+    loop = PlantLoop(plant, timeout=0.01)
+    assert loop.advance([1e3, -1e3, 0.0, 0.0]) and loop.saturated == 1
+    assert np.abs(loop.applied).max() == model.torque_limit.max()

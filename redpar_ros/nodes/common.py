@@ -64,7 +64,7 @@ __all__ = ["LOOP_QOS", "CLOCK_QOS", "DIAGNOSTICS_QOS", "LOOP_DEADLINE", "DIAGNOS
            "Rejections", "ReferenceInput", "FixedEncoder", "joint_state_encoder",
            "reference_encoder", "feedback_from_msg", "cycle_values", "switch_values",
            "spec_descriptor", "diagnostic_array", "diagnostics_publisher", "declare_all",
-           "DEADLINES_MISSED", "create", "PolledInput"]
+           "DEADLINES_MISSED", "create", "PolledInput", "latency_values"]
 
 LOOP_DEADLINE = 0.1
 """Offered deadline of the loop topics [s]: 100 periods at 1 kHz, a stall."""
@@ -489,6 +489,12 @@ def cycle_values(s):
     return {"rate achieved [Hz]": s["rate_hz"], "compute median [ms]": s["compute_median_s"]
             * 1e3, "compute max [ms]": s["compute_max_s"] * 1e3, "late cycles": s["late_total"],
             "late cycles (last window)": s["late"]}
+
+
+def latency_values(samples):
+    """``latency median [ms]`` and ``latency max [ms]`` of ``samples`` [s] (0 when empty)."""
+    lat = sorted(samples) or [0.0]
+    return {"latency median [ms]": lat[len(lat) // 2] * 1e3, "latency max [ms]": lat[-1] * 1e3}
 
 
 def switch_values(switches):

@@ -45,7 +45,7 @@ PLANT = (
     ("duration", 0.0, "simulated time after which the plant stops and the node exits [s] "
      "(0: run until stopped)", dict(lo=0.0, hi=1e6, **_RO)),
     ("lockstep_retry", 0.05, "lockstep: re-publish the state (and /clock) when no answer came "
-     "within this [s]", dict(lo=1e-3, hi=10.0)),
+     "within this [s]", dict(lo=1e-3, hi=10.0, **_RO)),
 )
 
 CONTROLLER = (

@@ -1,15 +1,13 @@
 """The ``plant_simulator`` node: the robot's drives and mechanism, simulated.
 
-``mode: realtime`` -- the plant advances on its own steady timer with the
-latest valid command held (zero-order hold), like real drives: a late tick
-takes the periods it owes (:class:`redpar_ros.loop.StepSchedule`). With no
-valid command for ``command_timeout`` it applies zero torque (ERROR). States
-are stamped on the wall-clock time line, ``t_start + k dt``.
-
-``mode: lockstep`` -- the plant advances only when the command answering its
-last state (same ``header.stamp``) arrives; it publishes ``/clock`` (sim time
-``k dt`` from 0) and re-publishes its state when no answer came within
-``lockstep_retry``. The run is deterministic and equals ``redpar-sim``'s.
+``mode: realtime``: the plant advances on its own steady timer with the newest
+valid command held (zero-order hold), like real drives; a late tick takes the
+periods it owes (:class:`redpar_ros.loop.StepSchedule`); with no valid command
+for ``command_timeout`` it applies zero torque (ERROR). States are stamped on
+the wall-clock time line. ``mode: lockstep``: it advances only when the command
+answering its last state (same ``header.stamp``) arrives, publishes ``/clock``
+(sim time ``k dt``) and re-publishes its state when no answer came within
+``lockstep_retry``; the run is deterministic and equals ``redpar-sim``'s.
 """
 
 import sys
@@ -23,17 +21,18 @@ from rclpy.task import Future
 from rosgraph_msgs.msg import Clock as ClockMsg
 from sensor_msgs.msg import JointState
 
-from redpar_ros.loop import CommandHold, CycleStats, StepSchedule
+from redpar_ros.loop import CycleStats, PlantLoop
 from redpar_ros.model import RobotModel
 from redpar_ros.nodes.common import (CLOCK_QOS, COORDINATE_NAMES, DEADLINES_MISSED,
                                      DIAGNOSTICS_PERIOD, DRIVE_NAMES, ERROR, TOPIC_CLOCK,
                                      TOPIC_COMMAND, TOPIC_JOINT_STATES, TOPIC_PLATFORM_STATE,
                                      WARN, MessageError, PolledInput, Rejections, create,
                                      cycle_values, declare_all, diagnostics_publisher,
-                                     joint_state_encoder, joint_values, loop_publisher,
-                                     loop_subscription, stamp_ns, steady_clock, time_msg, worst)
+                                     joint_state_encoder, joint_values, latency_values,
+                                     loop_publisher, loop_subscription, stamp_ns, steady_clock,
+                                     time_msg, worst)
 from redpar_ros.nodes.parameters import MODES, PLANT
-from redpar_ros.plant import Plant, PlantError
+from redpar_ros.plant import Plant
 from redpar_ros.trajectory import Trajectory
 
 
@@ -46,6 +45,7 @@ class PlantSimulator(Node):
         if p.mode not in MODES:
             raise ValueError(f"mode must be one of {MODES}, got {p.mode!r}")
         self.mode, self.retry, self.lockstep = p.mode, p.lockstep_retry, p.mode == "lockstep"
+        self.add_post_set_parameters_callback(self._on_set)  # command_timeout may change
         self.dt, self.dt_ns = 1.0 / p.rate_hz, round(1e9 / p.rate_hz)
         extra = {"backlash": p.backlash} if p.backlash else {}  # only when asked for
         self.plant = Plant(RobotModel.default(), dt=self.dt, noise_std_m=p.noise_std_m,
@@ -53,13 +53,12 @@ class PlantSimulator(Node):
                            joint_friction=p.joint_friction, **extra)
         self.plant.reset(Trajectory.from_yaml(p.trajectory_file, dt=self.dt).initial_pose
                          if p.initial_pose is None else list(p.initial_pose))
-        self.steps, self.hold = round(p.duration / self.dt), CommandHold(p.command_timeout)
+        self.loop = PlantLoop(self.plant, p.command_timeout, round(p.duration / self.dt))
         self.clock, self.stats = steady_clock(), CycleStats(self.dt)
-        self.rejected, self.schedule = Rejections(self), StepSchedule(self.dt)
+        self.rejected = Rejections(self)
         self.finished = Future()  # done at the end of ``duration``
-        self.k, self.origin, self.stamp, self.msgs, self.sent_at = 0, 0, None, (), 0.0
-        self.applied, self.latency, self.hold_state = np.zeros(4), [], "waiting"
-        self.fault, self.saturated, self.retries, self.fresh = "", 0, 0, 0
+        self.origin, self.stamp, self.msgs, self.sent_at, self.latency = 0, None, (), 0.0, []
+        self.retries = self.fresh = 0
         self.encode = (joint_state_encoder(DRIVE_NAMES),
                        joint_state_encoder(COORDINATE_NAMES, ("position", "velocity")))
         self.pubs = [loop_publisher(self, JointState, t)
@@ -81,6 +80,10 @@ class PlantSimulator(Node):
     def _now(self):
         return self.clock.now().nanoseconds * 1e-9
 
+    def _on_set(self, params):
+        hold = self.loop.hold
+        hold.timeout = {p.name: p.value for p in params}.get("command_timeout", hold.timeout)
+
     def _on_command(self, msg):
         try:
             u = joint_values(msg.name, DRIVE_NAMES, {"effort": msg.effort}, ("effort",))["effort"]
@@ -90,7 +93,7 @@ class PlantSimulator(Node):
         answers = stamp == self.stamp  # answers the last state published
         if self.lockstep and not answers:
             return  # an answer to an older state, re-sent: already applied
-        self.hold.accept(u, now)
+        self.loop.hold.accept(u, now)
         if self.lockstep:  # latency: state published -> its answer
             self.latency.append(now - self.sent_at)
             self._advance(u)
@@ -107,42 +110,35 @@ class PlantSimulator(Node):
         msg = self.commands.take()
         if msg is not None:
             self._on_command(msg)
-        for _ in range(self.schedule.due(now)):
-            u, state = self.hold.torque(now)
-            if state == "timeout" and self.hold_state != "timeout":
-                self.get_logger().error("no valid command within command_timeout: zero torque")
-            self.hold_state = state
-            self._advance(u, publish=False)
+        if self.loop.tick(now):
+            self.get_logger().error("no valid command within command_timeout: zero torque")
         self._publish()
+        self._check_end()
         self.stats.work(time.perf_counter() - t0)
 
     def _on_retry(self):
         now = self._now()
-        self.hold_state = self.hold.torque(now)[1]
+        self.loop.state = self.loop.hold.torque(now)[1]
         if self.msgs and now - self.sent_at > self.retry and not self.finished.done():
             self.retries += 1
             self._send()
 
-    def _advance(self, u, publish=True):
-        if self.fault or self.finished.done():
-            return
-        try:
-            res = self.plant.step(u)
-        except PlantError as exc:
-            self.fault = str(exc)
-            return self.get_logger().error(f"plant stopped: {exc}")
-        self.k, self.applied = self.k + 1, res.applied
-        self.saturated += bool(res.saturated.any())
-        if publish:
+    def _advance(self, u):
+        if self.loop.advance(u):
             self._publish()
-        if self.steps and self.k >= self.steps:
-            self.get_logger().info(f"duration reached after {self.k} steps")
-            self.finished.set_result(self.k)
+        self._check_end()
+
+    def _check_end(self):
+        if self.loop.fault and not self.finished.done():
+            self.get_logger().error(f"plant stopped: {self.loop.fault}", once=True)
+        elif self.loop.done and not self.finished.done():
+            self.get_logger().info(f"duration reached after {self.loop.k} steps")
+            self.finished.set_result(self.loop.k)
 
     def _publish(self):
-        self.stamp = self.origin + (self.k + self.schedule.skipped) * self.dt_ns
+        self.stamp = self.origin + (self.loop.k + self.loop.schedule.skipped) * self.dt_ns
         q, qd = self.plant.encoders()
-        self.msgs = (self.encode[0](self.stamp, np.concatenate([q, qd, self.applied])),
+        self.msgs = (self.encode[0](self.stamp, np.concatenate([q, qd, self.loop.applied])),
                      self.encode[1](self.stamp, self.plant.state))
         if self.lockstep:
             self.msgs = (ClockMsg(clock=time_msg(self.stamp)),) + self.msgs
@@ -154,25 +150,25 @@ class PlantSimulator(Node):
             pub.publish(msg)
 
     def _publish_diagnostics(self):
-        now, state, lockstep = self._now(), self.hold_state, self.lockstep
-        s, lat = self.stats.snapshot(now), sorted(self.latency) or [0.0]
-        self.latency, action = [], "waiting" if lockstep else "zero torque"
+        now, loop, lockstep = self._now(), self.loop, self.lockstep
+        state = loop.state
+        s, latency, self.latency = self.stats.snapshot(now), latency_values(self.latency), []
+        action = "waiting" if lockstep else "zero torque"
         level, text = worst([
-            (ERROR, f"plant stopped: {self.fault}") if self.fault else None,
-            (ERROR, f"no valid command for {self.hold.watchdog.age(now) * 1e3:.0f} ms: {action}")
+            (ERROR, f"plant stopped: {loop.fault}") if loop.fault else None,
+            (ERROR, f"no valid command for {loop.hold.watchdog.age(now) * 1e3:.0f} ms: {action}")
             if state == "timeout" else None,
             (WARN, f"waiting for the first command: {action}") if state == "waiting" else None,
             (WARN, f"{s['late']} late cycles") if s["late"] else None])
-        values = {"mode": self.mode, "sim time [s]": self.k * self.dt, "steps": self.k,
-                  "command": state, "command timeouts": self.hold.timeouts,
-                  "applied torque [N m]": np.round(self.applied, 4).tolist(),
-                  "saturated steps": self.saturated, **cycle_values(s),
-                  "answers in time": self.fresh, "latency median [ms]": lat[len(lat) // 2] * 1e3,
-                  "latency max [ms]": lat[-1] * 1e3, "deadline missed":
+        values = {"mode": self.mode, "sim time [s]": loop.k * self.dt, "steps": loop.k,
+                  "command": state, "command timeouts": loop.hold.timeouts,
+                  "applied torque [N m]": np.round(loop.applied, 4).tolist(),
+                  "saturated steps": loop.saturated, **cycle_values(s),
+                  "answers in time": self.fresh, **latency, "deadline missed":
                   DEADLINES_MISSED[TOPIC_JOINT_STATES] + DEADLINES_MISSED[TOPIC_PLATFORM_STATE],
                   **self.rejected.values()}
         values.update({"re-published states": self.retries} if lockstep else
-                      {"skipped periods": self.schedule.skipped})
+                      {"skipped periods": loop.schedule.skipped})
         self.diagnose(level, text, values)
 
 
