@@ -675,6 +675,10 @@ class ControlLoop:
         elif self._restart:
             self.ctrl.reset(X)
             self._restart = False
+        elif u_applied is not None:
+            # The torque the drives really applied (saturated, or recorded in a
+            # what-if replay): SMC's Psi (26) and GPC's linearisation use it.
+            self.ctrl.applied(u_applied)
         window, short = _fit_window(window, self.horizon + 1)
         self.short += short
         u = self.ctrl.step(X, window)
