@@ -189,7 +189,9 @@ def run(config: SimConfig, model: RobotModel | None = None,
         X = plant.state if config.ground_truth else loop.estimate(q, qd)
         ref = traj.window(k, loop.horizon)
         t0 = time.perf_counter()
-        u = loop.step(X, ref)   # the first step resets the law with X
+        # The first step resets the law with X; later ones learn the torque the
+        # plant applied over the last period (as the node does from its feedback).
+        u = loop.step(X, ref, u_applied=applied[k - 1] if k else None)
         step_time[k] = time.perf_counter() - t0
         pose[k] = plant.pose
         vel[k] = plant.velocity
