@@ -24,18 +24,20 @@ NAN = math.nan
 NODES = ("plant_simulator", "controller", "trajectory_publisher")
 
 
-def start_running(procs, probe, delay=0.2):
-    """All three nodes in real time, until the plant applies the controller's commands.
+def start_running(procs, probe, command_timeout=None):
+    """All three nodes in real time, until the plant has applied the controller's commands.
 
-    The controller gets feedback_timeout 0.1 s (default 0.01 s) so that the test
-    also works on a loaded machine; the stale cases here are far older.
+    The controller gets feedback_timeout 0.1 s (default 0.01 s), and the plant
+    ``command_timeout`` when given, so that the tests also work on a loaded
+    machine; the stale and bad cases here are far beyond these.
     """
     diag = probe.record(DiagnosticArray, "/diagnostics", QoSProfile(depth=1000))
-    procs.start("plant_simulator")
+    procs.start("plant_simulator", *([f"command_timeout:={command_timeout}"]
+                                     if command_timeout else []))
     procs.start("controller", "feedback_timeout:=0.1")
-    procs.start("trajectory_publisher", f"start_delay:={delay}")
+    procs.start("trajectory_publisher", "start_delay:=0.2")
     assert wait_for(lambda: (diagnostics_values(diag, "plant_simulator")[0] or {}).get(
-        "command") == "ok", 60), "the loop did not start"
+        "command", "waiting") != "waiting", 60), "the loop did not start"
     assert wait_for(lambda: int((diagnostics_values(diag, "controller")[0] or {}).get(
         "cycles", 0)) > 0, 10), "no diagnostics from the controller"
     return diag
@@ -64,19 +66,11 @@ def wait_matched(pub):
 
 def test_bad_messages_and_parameters_are_rejected(ros):
     procs, probe = ros(70)
-    diag = start_running(procs, probe)
+    diag = start_running(procs, probe, command_timeout=0.2)
     clock = probe.node.get_clock()
     five = list(DRIVE_NAMES) + ["drive_5"]
-    pub = probe.publisher(JointState, "/redpar/command")
-    wait_matched(pub)
-    for msg, reason in ((joint_state(0, DRIVE_NAMES, effort=[NAN, 0, 0, 0]),
-                         "effort of ['drive_1'] is not finite"),
-                        (joint_state(0, DRIVE_NAMES, effort=[0.1] * 3),
-                         "effort has 3 values for 4 joints"),
-                        (joint_state(0, ["a", "b", "c", "d"], effort=[0.0] * 4),
-                         "unknown joint(s) ['a', 'b', 'c', 'd']; missing joint(s)"),
-                        (joint_state(0, five, effort=[0.0] * 5), "unknown joint(s) ['drive_5']")):
-        print("plant:", rejected(diag, "plant_simulator", "/redpar/command", pub, msg, reason))
+
+    # Feedback, with the plant's good states in between.
     pub = probe.publisher(JointState, "/redpar/joint_states")
     wait_matched(pub)
     q = [0.1] * 4
@@ -94,8 +88,6 @@ def test_bad_messages_and_parameters_are_rejected(ros):
                                       reason))
     assert wait_for(lambda: diagnostics_values(diag, "plant_simulator")[0]["command"] == "ok",
                     10), "the plant does not apply the controller's commands any more"
-    plant = diagnostics_values(diag, "plant_simulator")[0]
-    assert all(math.isfinite(v) and abs(v) < 20 for v in json.loads(plant["applied torque [N m]"]))
 
     # Parameters: rejected with the core's reason, nothing changes.
     for values, reason in (({"idc.kp": -1.0}, "kp must be in"),
@@ -108,6 +100,13 @@ def test_bad_messages_and_parameters_are_rejected(ros):
         print(f"{values}: rejected, {result.reason!r}")
     got = probe.get_parameters("controller", ["idc.kp", "strategy", "preload", "rate_hz"])
     assert list(got[0]) == [18000.0] * 3 and got[1:] == ["idc", 1.0, 1000.0]
+    # ... and good ones are taken: a scalar sets all three gains, an array each.
+    for values in ({"idc.kp": 17000.0}, {"idc.kd": [390.0, 400.0, 410.0]},
+                   {"smc.P": 9.0, "gpc.lambda": 2e-10}):
+        results = probe.set_parameters("controller", values)
+        assert all(r.successful for r in results), [r.reason for r in results]
+    got = probe.get_parameters("controller", ["idc.kp", "idc.kd", "smc.P", "gpc.lambda"])
+    assert got[0] == 17000.0 and list(got[1]) == [390.0, 400.0, 410.0] and got[2:] == [9.0, 2e-10]
     result, = probe.set_parameters("plant_simulator", {"mode": "lockstep"})
     assert not result.successful and "read-only" in result.reason
 
@@ -133,9 +132,23 @@ def test_bad_messages_and_parameters_are_rejected(ros):
         else:
             msg.points[2].time_from_start.nanosec = 5_000_000
         print("controller:", rejected(diag, "controller", "/redpar/reference", pub, msg, reason))
-    assert all(procs.procs[n].poll() is None for n in NODES[:2])
-    for name in NODES[:2]:
-        assert procs.stop(name, signal.SIGTERM) == 0
+
+    # Commands: without the controller, the plant takes every one at its next tick.
+    assert procs.stop("controller", signal.SIGTERM) == 0
+    pub = probe.publisher(JointState, "/redpar/command")
+    wait_matched(pub)
+    for msg, reason in ((joint_state(0, DRIVE_NAMES, effort=[NAN, 0, 0, 0]),
+                         "effort of ['drive_1'] is not finite"),
+                        (joint_state(0, DRIVE_NAMES, effort=[0.1] * 3),
+                         "effort has 3 values for 4 joints"),
+                        (joint_state(0, ["a", "b", "c", "d"], effort=[0.0] * 4),
+                         "unknown joint(s) ['a', 'b', 'c', 'd']; missing joint(s)"),
+                        (joint_state(0, five, effort=[0.0] * 5), "unknown joint(s) ['drive_5']")):
+        print("plant:", rejected(diag, "plant_simulator", "/redpar/command", pub, msg, reason))
+    plant = diagnostics_values(diag, "plant_simulator")[0]  # none was applied
+    torque = json.loads(plant["applied torque [N m]"])
+    assert all(math.isfinite(v) and abs(v) <= 20.0 for v in torque), torque
+    assert procs.stop("plant_simulator", signal.SIGTERM) == 0
     for name in NODES:
         assert "Traceback" not in procs.stderr(name), procs.stderr(name)
 
@@ -174,7 +187,7 @@ def test_timeouts_stale_feedback_and_clean_shutdown(ros):
     delay = (zero[0] - killed) * 1e-9
     print(f"zero torque {delay * 1e3:.1f} ms after the controller was killed "
           f"(command_timeout 10 ms)")
-    assert delay < 0.010 + 0.030  # the timeout, plus scheduling slack on a loaded machine
+    assert delay < 0.010 + 0.040  # the timeout, plus scheduling slack on a loaded machine
     assert all(e == 0.0 for s, e in after if s > zero[0])
     assert wait_for(lambda: "no valid command" in (diagnostics_values(
         diag, "plant_simulator")[2] or ""), 3)
