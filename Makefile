@@ -36,11 +36,12 @@ export ROS_AUTOMATIC_DISCOVERY_RANGE := LOCALHOST
 # Deterministic hashing (set iteration order) for reproducible runs.
 export PYTHONHASHSEED := 0
 
-.PHONY: help venv test demo bench clean distclean
+.PHONY: help venv test demo bench results clean distclean
 
 help:
 	@echo "make test       create .venv if needed, run the test suite"
-	@echo "make demo       create .venv if needed, run a short simulation (output in out/demo)"
+	@echo "make demo       create .venv if needed, run every strategy over ROS 2, record, analyse (out/demo)"
+	@echo "make results    the README's results table (offline closed loop, every strategy and condition)"
 	@echo "make bench      run the benchmarks (redpar-bench)"
 	@echo "make venv       create/update .venv (pinned requirements + editable install)"
 	@echo "make clean      remove build, install, log, out and caches (keeps .venv)"
@@ -81,8 +82,10 @@ test: $(STAMP)
 	"$(VPY)" -m pytest -q test
 
 demo: $(STAMP)
-	"$(VENV)/bin/redpar-sim" --strategy idc --out out/demo
-	@echo "Demo output written to $(CURDIR)/out/demo"
+	"$(VPY)" -m redpar_ros.demo --out out/demo
+
+results: $(STAMP)
+	"$(VPY)" -m redpar_ros.results --out out/results.json
 
 bench: $(STAMP)
 	"$(VENV)/bin/redpar-bench"
