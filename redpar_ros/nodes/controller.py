@@ -74,7 +74,6 @@ class ControllerNode(Node):
     def _now(self):
         return self.clock.now().nanoseconds * 1e-9
 
-
     def _on_set(self, params):
         changes = {}
         for p in params:

@@ -62,7 +62,6 @@ class TrajectoryPublisher(Node):
             if p.name in ("preview", "loop"):
                 setattr(self, p.name, p.value)
 
-
     def _on_tick(self):
         now = self.get_clock().now().nanoseconds
         if self.origin is None:
