@@ -488,8 +488,6 @@ class ControlLoop:
         self.last_u = None
         self.switches = []
         self.short = 0
-        self.predicted = 0
-        self._predictor = None
         self._pending = {}
         self._started = False
         self._restart = False
@@ -609,28 +607,6 @@ class ControlLoop:
             self.ctrl = self.controller(target)
             if self._started:
                 self.ctrl.reset(self._last_X, u_prev)
-
-    def predict(self, X, periods, torque=None):
-        """State (6,) ``periods`` sampling periods after X under ``torque`` (4,) [N m].
-
-        The controller's own model integrated like the plant (RK4, zero-order
-        hold); by default with the torque it commanded last (what the plant is
-        holding). Used when an answer comes late: the law then acts on the state
-        at the time its torque will be applied. ``periods`` = 0 returns X.
-        """
-        if periods <= 0:
-            return X
-        if self._predictor is None:
-            from redpar_ros.plant import Plant
-            self._predictor = Plant(self.model, dt=self.dt)
-        u = self.last_u if torque is None else np.asarray(torque, float)
-        u = np.zeros(4) if u is None else np.clip(u, -self.model.torque_limit,
-                                                  self.model.torque_limit)
-        self._predictor.reset(X[:3], X[3:])
-        for _ in range(int(periods)):
-            self._predictor.step(u)
-        self.predicted += 1
-        return self._predictor.state
 
     def request_restart(self):
         """Restart the active law at the next step from its state, e.g. after stale feedback."""

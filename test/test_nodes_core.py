@@ -266,14 +266,3 @@ def test_plant_loop_holds_times_out_and_stops(model, traj):
     assert loop.advance([1e3, -1e3, 0.0, 0.0]) and loop.saturated == 1
     assert np.abs(loop.applied).max() == model.torque_limit.max()
 
-
-def test_predict_is_the_nominal_plant(model, traj):
-    loop = ControlLoop(model, DT, "idc", initial_pose=traj.initial_pose)
-    X = np.concatenate([traj.positions[800], traj.velocities[800]])
-    assert loop.predict(X, 0) is X
-    u = np.array([0.3, -0.2, 0.1, 0.05])
-    plant = Plant(model, dt=DT)
-    plant.reset(X[:3], X[3:])
-    for _ in range(3):
-        plant.step(u)
-    assert np.array_equal(loop.predict(X, 3, u), plant.state) and loop.predicted == 1

@@ -21,7 +21,7 @@ from sensor_msgs.msg import JointState
 from trajectory_msgs.msg import JointTrajectory
 
 from redpar_ros.controllers import COMMON_PARAMS, ParameterError
-from redpar_ros.loop import ControlLoop, CycleStats, shift_window
+from redpar_ros.loop import ControlLoop, CycleStats
 from redpar_ros.model import RobotModel
 from redpar_ros.nodes.common import (DEADLINES_MISSED, DIAGNOSTICS_PERIOD, DRIVE_NAMES, ERROR,
                                      TOPIC_COMMAND, TOPIC_JOINT_STATES, TOPIC_PLATFORM_STATE,
@@ -48,7 +48,7 @@ class ControllerNode(Node):
                              choices=s.choices) for k, s in COMMON_PARAMS.items()}
         if self.source not in SOURCES:
             raise ValueError(f"state_source must be one of {list(SOURCES)}, got {self.source!r}")
-        self.dt, self.dt_ns = 1.0 / p.rate_hz, round(1e9 / p.rate_hz)
+        self.dt = 1.0 / p.rate_hz
         self.loop = ControlLoop(RobotModel.default(), self.dt, p.strategy, **common,
                                 feedback_timeout=p.feedback_timeout)
         self.gains = declare_strategy_parameters(self, self.loop)  # idc.kp, gpc.lambda, ...
@@ -130,14 +130,9 @@ class ControllerNode(Node):
         self.fb = None
         self.stats.start(self._now())
         t0 = time.perf_counter()
-        # A late answer: the plant has gone on; act on the state the torque will meet.
-        late = 0 if self.strict else (self.get_clock().now().nanoseconds - stamp) // self.dt_ns
-        ahead = shift_window(window, late * self.dt, self.dt) if late > 0 else window
-        if ahead is None:
-            return
         try:
             X = truth if truth is not None else self.loop.estimate(q, qd, guess=window.y[0])
-            u = self.loop.step(self.loop.predict(X, late), ahead, u_applied=effort)
+            u = self.loop.step(X, window, u_applied=effort)
         except Exception as exc:  # noqa: BLE001 - a failing law must not stop the node
             self.fault = f"{type(exc).__name__}: {exc}"
             return self.get_logger().error(f"no command: {self.fault}", throttle_duration_sec=1)
@@ -161,7 +156,7 @@ class ControllerNode(Node):
                   "cycles": loop.cycles, **cycle_values(s), "saturated cycles": self.saturated,
                   "feedback age [ms]": age * 1e3, "reference stale": self.ref.stale,
                   "references superseded unread": self.ref.unread,
-                  "preview short": loop.short, "late answers predicted": loop.predicted,
+                  "preview short": loop.short,
                   "deadline missed": DEADLINES_MISSED[TOPIC_COMMAND],
                   **switch_values(loop.switches), **self.rejected.values()}
         self.diagnose(level, text, values)
