@@ -43,12 +43,13 @@ from rclpy.clock import Clock, ClockType
 from rclpy.duration import Duration
 from rclpy.event_handler import PublisherEventCallbacks, SubscriptionEventCallbacks
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
-from rclpy.serialization import deserialize_message, serialize_message
+from rclpy.serialization import deserialize_message
 from sensor_msgs.msg import JointState
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
 from redpar_ros.controllers import CONTROLLERS
 from redpar_ros.loop import shift_window
+from redpar_ros.recording import encode
 from redpar_ros.recording import (COORDINATE_NAMES, DRIVE_NAMES, TOPIC_CLOCK, TOPIC_COMMAND,
                                   TOPIC_DIAGNOSTICS, TOPIC_JOINT_STATES, TOPIC_PLATFORM_STATE,
                                   TOPIC_REFERENCE)
@@ -294,7 +295,12 @@ class FixedEncoder:
 
     def __init__(self, build, n):
         sentinels = (np.arange(n, dtype=np.uint64) + np.uint64(0x7FE5A5A5A5A50000)).view("<f8")
-        data = serialize_message(build(self._SEC * 1_000_000_000 + self._NSEC, sentinels))
+        msg = build(self._SEC * 1_000_000_000 + self._NSEC, sentinels)
+        # The exact CDR bytes (zero padding, no trailing slack): rclpy's
+        # serialize_message leaves padding uninitialised and adds slack bytes,
+        # which strict readers (rosbags) of a recording refuse.
+        module = type(msg).__module__.split(".")[0]
+        data = encode(f"{module}/msg/{type(msg).__name__}", msg)
         self._stamp = self._find(data, struct.pack("<iI", self._SEC, self._NSEC))
         offsets = np.array([self._find(data, v.tobytes()) for v in sentinels], dtype=np.int64)
         self.template = bytearray(data)
