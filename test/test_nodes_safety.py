@@ -24,18 +24,19 @@ NAN = math.nan
 NODES = ("plant_simulator", "controller", "trajectory_publisher")
 
 
-def start_running(procs, probe, command_timeout=None):
+def start_running(procs, probe, command_timeout=None, start_delay=0.2):
     """All three nodes in real time, until the plant has applied the controller's commands.
 
     The controller gets feedback_timeout 0.1 s (default 0.01 s), and the plant
     ``command_timeout`` when given, so that the tests also work on a loaded
-    machine; the stale and bad cases here are far beyond these.
+    machine; the stale and bad cases here are far beyond these. A long
+    ``start_delay`` keeps the robot at rest (nothing to lose on a starved loop).
     """
     diag = probe.record(DiagnosticArray, "/diagnostics", QoSProfile(depth=1000))
     procs.start("plant_simulator", *([f"command_timeout:={command_timeout}"]
                                      if command_timeout else []))
     procs.start("controller", "feedback_timeout:=0.1")
-    procs.start("trajectory_publisher", "start_delay:=0.2")
+    procs.start("trajectory_publisher", f"start_delay:={start_delay}")
     assert wait_for(lambda: (diagnostics_values(diag, "plant_simulator")[0] or {}).get(
         "command", "waiting") != "waiting", 60), "the loop did not start"
     assert wait_for(lambda: int((diagnostics_values(diag, "controller")[0] or {}).get(
@@ -66,7 +67,7 @@ def wait_matched(pub):
 
 def test_bad_messages_and_parameters_are_rejected(ros):
     procs, probe = ros(70)
-    diag = start_running(procs, probe, command_timeout=0.2)
+    diag = start_running(procs, probe, command_timeout=0.2, start_delay=100.0)
     clock = probe.node.get_clock()
     five = list(DRIVE_NAMES) + ["drive_5"]
 
