@@ -16,7 +16,7 @@ from rclpy.qos import QoSProfile
 from sensor_msgs.msg import JointState
 from trajectory_msgs.msg import JointTrajectory
 
-from redpar_ros.nodes.common import DRIVE_NAMES, joint_state, reference_msg
+from redpar_ros.nodes.common import DRIVE_NAMES, ERROR, joint_state, reference_msg
 from redpar_ros.trajectory import Trajectory
 from test_nodes_harness import decoded, diagnostics_values, ros, wait_for  # noqa: F401
 
@@ -45,14 +45,15 @@ def start_running(procs, probe, command_timeout=None, start_delay=0.2):
 
 
 def rejected(diag, node, topic, pub, msg, reason, timeout=5.0):
-    """Publish ``msg`` until ``node`` reports its rejection for ``reason``; count ok."""
+    """Publish ``msg`` (or ``msg()``) until ``node`` reports its rejection for ``reason``."""
     def last():
         values = diagnostics_values(diag, node)[0] or {}
         return int(values.get(f"rejected {topic}", 0)), values.get("last rejection", "")
     before = last()[0]
     end = time.monotonic() + timeout
     while time.monotonic() < end:
-        pub.publish(msg)  # keep last 1: one may be overwritten by the node's own stream
+        pub.publish(msg() if callable(msg) else msg)  # keep last 1: the node's own stream
+        # may overwrite one before it is taken, so it is sent until rejected
         time.sleep(0.01)
         count, text = last()
         if count > before and reason in text:
@@ -84,7 +85,12 @@ def test_bad_messages_and_parameters_are_rejected(ros):
                          "unknown joint(s) ['x_E', 'y_E', 'psi', 'z']"),
                         (joint_state(now, five, q + [0.0], q + [0.0]),
                          "unknown joint(s) ['drive_5']"),
-                        (joint_state(now - 1_000_000_000, DRIVE_NAMES, q, q, q), "stale: ")):
+                        (joint_state(now - 1_000_000_000, DRIVE_NAMES, q, q, q), "stale: "),
+                        (lambda: joint_state(clock.now().nanoseconds, DRIVE_NAMES,
+                                             [0.1, 2.0, -1.0, 0.5], q, q),  # fit no pose
+                         "drive angles [0.1, 2.0, -1.0, 0.5]"),
+                        (lambda: joint_state(clock.now().nanoseconds + 10**9, DRIVE_NAMES,
+                                             q, q, q), "in the future")):
         print("controller:", rejected(diag, "controller", "/redpar/joint_states", pub, msg,
                                       reason))
     assert wait_for(lambda: diagnostics_values(diag, "plant_simulator")[0]["command"] == "ok",
@@ -154,45 +160,67 @@ def test_bad_messages_and_parameters_are_rejected(ros):
         assert "Traceback" not in procs.stderr(name), procs.stderr(name)
 
 
-def test_timeouts_stale_feedback_and_clean_shutdown(ros):
-    procs, probe = ros(71)
-    diag = start_running(procs, probe)
-    plant = procs.procs["plant_simulator"]
+def test_stale_feedback_stops_commanding_until_it_is_fresh(ros):
+    """Freeze the plant (SIGSTOP): ERROR, no commands; thaw it: the controller resumes.
 
-    # Stale feedback: freeze the plant; the controller stops commanding and says so.
+    At rest (a long start_delay): a moving reference would have run on while
+    the plant stood still, and resuming would start from a large error.
+    """
+    procs, probe = ros(71)
+    diag = start_running(procs, probe, start_delay=100.0)
+    plant = procs.procs["plant_simulator"]
+    commands = probe.record(JointState, "/redpar/command", raw=True)
+    assert wait_for(lambda: len(commands) > 10, 20)
     cycles = int(diagnostics_values(diag, "controller")[0]["cycles"])
     plant.send_signal(signal.SIGSTOP)
     try:
         assert wait_for(lambda: "feedback stale" in (diagnostics_values(diag, "controller")[2]
                                                      or ""), 5)
-        level = diagnostics_values(diag, "controller")[1]
-        assert level == b"\x02"
+        assert diagnostics_values(diag, "controller")[1] == ERROR
+        n = len(commands)
+        time.sleep(0.3)
+        assert len(commands) == n, "the controller commanded without feedback"
     finally:
         plant.send_signal(signal.SIGCONT)
-    assert wait_for(lambda: diagnostics_values(diag, "controller")[1] != b"\x02" and int(
+    assert wait_for(lambda: diagnostics_values(diag, "controller")[1] != ERROR and int(
         diagnostics_values(diag, "controller")[0]["cycles"]) > cycles + 100, 10), \
         "the controller did not resume"
+    assert len(commands) > n
+    for name in NODES:
+        assert procs.stop(name, signal.SIGTERM) == 0
+        assert "Traceback" not in procs.stderr(name), procs.stderr(name)
 
-    # No command: kill the controller; the plant applies zero torque within the timeout.
+
+def test_no_command_means_zero_torque_and_clean_shutdown(ros):
+    procs, probe = ros(72)
+    timeout = 0.05  # s; the default 0.01 works too, but not on a starved machine
+    diag = start_running(procs, probe, command_timeout=timeout)
+
+    # No command: kill the controller while it moves the robot: zero torque within the timeout.
     states = probe.record(JointState, "/redpar/joint_states", raw=True)
-    time.sleep(0.3)
+    assert wait_for(lambda: len(states) > 50 and np.abs(decoded(states[-1:], JointState)[0][1]
+                                                        .effort).max() > 0.0, 20), \
+        "no torque applied before the controller is killed"
     killed = probe.node.get_clock().now().nanoseconds
     procs.procs["controller"].kill()
     procs.procs["controller"].wait(5)
-    time.sleep(0.3)
-    msgs = decoded(states, JointState)
-    after = [(m.header.stamp.sec * 10**9 + m.header.stamp.nanosec, np.abs(m.effort).max())
-             for _, m in msgs]
+
+    def efforts():
+        return [(m.header.stamp.sec * 10**9 + m.header.stamp.nanosec, np.abs(m.effort).max())
+                for _, m in decoded(states, JointState)]
+    assert wait_for(lambda: any(s > killed and e == 0.0 for s, e in efforts()), 5), \
+        "the plant kept applying torque"
+    time.sleep(0.1)
+    after = efforts()
     zero = [s for s, e in after if s > killed and e == 0.0]
-    assert zero, "the plant kept applying torque"
     delay = (zero[0] - killed) * 1e-9
     print(f"zero torque {delay * 1e3:.1f} ms after the controller was killed "
-          f"(command_timeout 10 ms)")
-    assert delay < 0.010 + 0.040  # the timeout, plus scheduling slack on a loaded machine
+          f"(command_timeout {timeout * 1e3:g} ms)")
+    assert delay < timeout + 0.030  # the timeout, plus scheduling slack on a loaded machine
     assert all(e == 0.0 for s, e in after if s > zero[0])
     assert wait_for(lambda: "no valid command" in (diagnostics_values(
         diag, "plant_simulator")[2] or ""), 3)
-    assert diagnostics_values(diag, "plant_simulator")[1] == b"\x02"
+    assert diagnostics_values(diag, "plant_simulator")[1] == ERROR
 
     # SIGTERM and SIGINT: exit code 0, no traceback.
     assert procs.stop("plant_simulator", signal.SIGTERM) == 0

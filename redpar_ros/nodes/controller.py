@@ -22,7 +22,7 @@ from trajectory_msgs.msg import JointTrajectory
 
 from redpar_ros.controllers import COMMON_PARAMS, ParameterError
 from redpar_ros.loop import ControlLoop, CycleStats
-from redpar_ros.model import RobotModel
+from redpar_ros.model import ModelError, RobotModel
 from redpar_ros.nodes.common import (DEADLINES_MISSED, DIAGNOSTICS_PERIOD, DRIVE_NAMES, ERROR,
                                      TOPIC_COMMAND, TOPIC_JOINT_STATES, TOPIC_PLATFORM_STATE,
                                      TOPIC_REFERENCE, WARN, MessageError, PolledInput,
@@ -100,8 +100,9 @@ class ControllerNode(Node):
             return self.rejected(topic, str(exc))
         stamp = stamp_ns(msg.header.stamp)
         age = (self.get_clock().now().nanoseconds - stamp) * 1e-9
-        if not self.strict and age > self.loop.feedback.timeout:
-            return self.rejected(topic, f"stale: {age * 1e3:.1f} ms old")
+        if not self.strict and abs(age) > self.loop.feedback.timeout:
+            return self.rejected(topic, f"stale: {age * 1e3:.1f} ms old" if age > 0 else
+                                 f"stamped {-age * 1e3:.1f} ms in the future")
         self.loop.note_feedback(self._now(), restart=not self.strict)
         if stamp == self.answered:
             if self.strict and self.last_cmd is not None:
@@ -132,6 +133,9 @@ class ControllerNode(Node):
         t0 = time.perf_counter()
         try:
             X = truth if truth is not None else self.loop.estimate(q, qd, guess=window.y[0])
+        except ModelError as exc:  # well-formed, but the four angles fit no pose
+            return self.rejected(STATE_TOPIC[self.source], str(exc))
+        try:
             u = self.loop.step(X, window, u_applied=effort)
         except Exception as exc:  # noqa: BLE001 - a failing law must not stop the node
             self.fault = f"{type(exc).__name__}: {exc}"
