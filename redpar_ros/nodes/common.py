@@ -116,6 +116,35 @@ def create(cls, name, **kwargs):
     return None, code
 
 
+def run_node(cls, name, args=None, until=None):
+    """The standard ``main()`` shell of a node: init, create, spin, clean shutdown.
+
+    Spins until SIGINT/SIGTERM, or until the future ``until(node)`` completes
+    when given. Returns the exit code: 0, or 1 for a bad parameter or file.
+    SIGINT and SIGTERM end it without a traceback.
+    """
+    import rclpy
+    from rclpy.executors import ExternalShutdownException
+    rclpy.init(args=args)
+    node, code = create(cls, name)
+    if node is None:
+        return code
+    try:
+        if until is None:
+            rclpy.spin(node)
+        else:
+            rclpy.spin_until_future_complete(node, until(node))
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except Exception:  # noqa: BLE001
+        if rclpy.ok():  # not a callback caught by the SIGINT/SIGTERM shutdown: a real error
+            raise
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown()
+    return 0
+
+
 def steady_clock():
     """A steady (monotonic) clock for the real-time timers."""
     return Clock(clock_type=ClockType.STEADY_TIME)

@@ -13,9 +13,7 @@ no longer covers the horizon. Strategy and gains change at run time.
 import sys
 import time
 
-import rclpy
 from rcl_interfaces.msg import SetParametersResult
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
 from trajectory_msgs.msg import JointTrajectory
@@ -27,7 +25,7 @@ from redpar_ros.nodes.common import (DEADLINES_MISSED, DIAGNOSTICS_PERIOD, DRIVE
                                      TOPIC_COMMAND, TOPIC_JOINT_STATES, TOPIC_PLATFORM_STATE,
                                      TOPIC_REFERENCE, WARN, MessageError, PolledInput,
                                      ReferenceInput,
-                                     Rejections, create, cycle_values, declare, declare_all,
+                                     Rejections, run_node, cycle_values, declare, declare_all,
                                      declare_strategy_parameters, diagnostics_publisher,
                                      feedback_from_msg, joint_state_encoder, loop_publisher,
                                      loop_subscription, stamp_ns, steady_clock, switch_values,
@@ -168,21 +166,7 @@ class ControllerNode(Node):
 
 def main(args=None):
     """Run the controller node until SIGINT/SIGTERM; 1 for a bad parameter."""
-    rclpy.init(args=args)
-    node, code = create(ControllerNode, "controller")  # bad parameter: 1 log line, code 1
-    if node is None:
-        return code
-    try:
-        rclpy.spin(node)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    except Exception:  # noqa: BLE001
-        if rclpy.ok():  # not a callback caught by the SIGINT/SIGTERM shutdown: a real error
-            raise
-    finally:
-        node.destroy_node()
-        rclpy.try_shutdown()
-    return 0
+    return run_node(ControllerNode, "controller", args)
 
 
 if __name__ == "__main__":

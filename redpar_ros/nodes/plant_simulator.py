@@ -14,8 +14,6 @@ import sys
 import time
 
 import numpy as np
-import rclpy
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.task import Future
 from rosgraph_msgs.msg import Clock as ClockMsg
@@ -26,7 +24,7 @@ from redpar_ros.model import RobotModel
 from redpar_ros.nodes.common import (CLOCK_QOS, COORDINATE_NAMES, DEADLINES_MISSED,
                                      DIAGNOSTICS_PERIOD, DRIVE_NAMES, ERROR, TOPIC_CLOCK,
                                      TOPIC_COMMAND, TOPIC_JOINT_STATES, TOPIC_PLATFORM_STATE,
-                                     WARN, MessageError, PolledInput, Rejections, create,
+                                     WARN, MessageError, PolledInput, Rejections, run_node,
                                      cycle_values, declare_all, diagnostics_publisher,
                                      joint_state_encoder, joint_values, latency_values,
                                      loop_publisher, loop_subscription, stamp_ns, steady_clock,
@@ -174,21 +172,7 @@ class PlantSimulator(Node):
 
 def main(args=None):
     """Run the plant until SIGINT/SIGTERM or the end of ``duration``; 1 for a bad setup."""
-    rclpy.init(args=args)
-    node, code = create(PlantSimulator, "plant_simulator")  # bad parameter: 1 log line, code 1
-    if node is None:
-        return code
-    try:
-        rclpy.spin_until_future_complete(node, node.finished)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    except Exception:  # noqa: BLE001
-        if rclpy.ok():  # not a callback caught by the SIGINT/SIGTERM shutdown: a real error
-            raise
-    finally:
-        node.destroy_node()
-        rclpy.try_shutdown()
-    return 0
+    return run_node(PlantSimulator, "plant_simulator", args, until=lambda node: node.finished)
 
 
 if __name__ == "__main__":

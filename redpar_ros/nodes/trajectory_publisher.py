@@ -13,8 +13,6 @@ import sys
 import time
 
 import numpy as np
-import rclpy
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rosgraph_msgs.msg import Clock as ClockMsg
 from trajectory_msgs.msg import JointTrajectory
@@ -22,7 +20,7 @@ from trajectory_msgs.msg import JointTrajectory
 from redpar_ros.loop import CycleStats, reference_window
 from redpar_ros.model import RobotModel
 from redpar_ros.nodes.common import (DEADLINES_MISSED, DIAGNOSTICS_PERIOD, OK, TOPIC_CLOCK,
-                                     TOPIC_REFERENCE, WARN, create, cycle_values, declare_all,
+                                     TOPIC_REFERENCE, WARN, run_node, cycle_values, declare_all,
                                      diagnostics_publisher, loop_publisher, loop_subscription,
                                      reference_encoder, stamp_ns, steady_clock, worst)
 from redpar_ros.nodes.parameters import TRAJECTORY
@@ -108,21 +106,7 @@ class TrajectoryPublisher(Node):
 
 def main(args=None):
     """Run the trajectory publisher until SIGINT/SIGTERM; 1 for a bad trajectory."""
-    rclpy.init(args=args)
-    node, code = create(TrajectoryPublisher, "trajectory_publisher")  # None: exit with code
-    if node is None:
-        return code
-    try:
-        rclpy.spin(node)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    except Exception:  # noqa: BLE001
-        if rclpy.ok():  # not a callback caught by the SIGINT/SIGTERM shutdown: a real error
-            raise
-    finally:
-        node.destroy_node()
-        rclpy.try_shutdown()
-    return 0
+    return run_node(TrajectoryPublisher, "trajectory_publisher", args)
 
 
 if __name__ == "__main__":
