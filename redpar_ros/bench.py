@@ -18,12 +18,22 @@ region, next to the 1 ms sampling period and the targets:
   that the QP is solved), over the first 1 s of the trajectory by default;
   skipped when GPC is not registered.
 
+* the ROS loop at 1 kHz in real time (``ros``, :mod:`redpar_ros.nodes.bench_loop`):
+  ``redpar-bringup --mode realtime --record`` as separate processes and
+  ``--composed``, for each strategy, ``--ros-duration`` (20) s each: the
+  achieved period, the late cycles, the feedback-to-command latency and the
+  CPU of each node (``ros_loop.<separate|composed>.<strategy>``), and the
+  costs of one cycle's pieces (``ros_costs``). Needs rclpy; skipped without.
+
 The results are merged into ``bench-results.json`` (``--out``): keys of an
 existing file that this run does not produce are kept.
 
 Options: ``--quick`` (fewer calls, model and plant only), ``--only
-model|controllers|horizon``, ``--calls N``, ``--horizon-steps K`` (periods
-of each horizon run, 1000 by default: a long horizon is slow), ``--out FILE``.
+model|controllers|horizon|ros``, ``--calls N``, ``--horizon-steps K`` (periods
+of each horizon run, 1000 by default: a long horizon is slow),
+``--ros-duration S``, ``--soak S`` (instead of the rest: the loop for S
+seconds, >= 600 for the soak, memory and rate sampled; ``ros_soak``),
+``--out FILE``.
 """
 
 from __future__ import annotations
@@ -39,6 +49,7 @@ from pathlib import Path
 import numpy as np
 
 __all__ = ["main", "time_calls", "bench_model", "bench_controllers", "bench_horizon"]
+# ``ros`` (the real-time ROS loop) is in redpar_ros.nodes.bench_loop: rclpy only there.
 
 PERIOD_US = 1000.0
 TARGETS_US = {"forward_dynamics": 30.0, "plant_step": 100.0}
@@ -266,7 +277,7 @@ def build_parser():
                     "and p99) and merge the results into bench-results.json.")
     p.add_argument("--quick", action="store_true",
                    help="fewer calls, model and plant only")
-    p.add_argument("--only", choices=("model", "controllers", "horizon"), default=None,
+    p.add_argument("--only", choices=("model", "controllers", "horizon", "ros"), default=None,
                    help="run one part only")
     p.add_argument("--calls", type=int, default=None, metavar="N",
                    help="timed calls per model function and plant (default 10000; "
@@ -275,6 +286,15 @@ def build_parser():
                    help="periods of the default trajectory in each GPC horizon run "
                         f"(default {HORIZON_STEPS}, 0 = the whole trajectory; long "
                         "horizons are slow)")
+    p.add_argument("--ros-duration", type=float, default=20.0, metavar="S",
+                   help="seconds of each real-time ROS loop run (default 20; 6 runs)")
+    p.add_argument("--ros-quiet", type=float, default=None, metavar="PCT",
+                   help="before each ROS loop run wait (up to 10 min) until other processes "
+                        "keep the machine below PCT %% busy")
+    p.add_argument("--soak", type=float, default=None, metavar="S",
+                   help="instead of the benchmarks: run the ROS loop S seconds (>= 600 for "
+                        "the soak; separate processes, idc), RSS of each node every 10 s and "
+                        "the rate per minute; merged as ros_soak")
     p.add_argument("--out", type=Path, default=Path("bench-results.json"), metavar="FILE",
                    help="results file, merged into when it exists (default "
                         "./bench-results.json)")
@@ -289,7 +309,9 @@ def main(argv=None):
         print("redpar-bench: error: --calls must be >= 1", file=sys.stderr)
         return 2
     parts = {args.only} if args.only else (
-        {"model"} if args.quick else {"model", "controllers", "horizon"})
+        {"model"} if args.quick else {"model", "controllers", "horizon", "ros"})
+    if args.soak is not None:
+        return _soak(args)
 
     from redpar_ros.controllers import CONTROLLERS
     from redpar_ros.model import RobotModel
@@ -353,9 +375,40 @@ def main(argv=None):
             skipped["gpc horizon"] = "gpc not registered in redpar_ros.controllers.CONTROLLERS"
             print("  skipped: gpc is not registered")
 
+    if "ros" in parts:
+        print(flush=True)
+        try:
+            from redpar_ros.nodes import bench_loop
+            import signal
+            signal.signal(signal.SIGTERM, bench_loop._terminate)  # children stopped on exit
+        except ImportError as exc:  # no rclpy or message packages
+            skipped["ros loop"] = f"needs rclpy ({exc})"
+        else:
+            results["ros_costs"] = bench_loop.costs(log=lambda m: print(m, flush=True))
+            print(flush=True)
+            loop = bench_loop.bench(duration=args.ros_duration, quiet=args.ros_quiet,
+                                    log=lambda m: print(m, flush=True))
+            results["ros_loop"] = {**loop, "machine": bench_loop.machine_facts(),
+                                   "targets": bench_loop.TARGETS}
+
     for what, why in skipped.items():
         print(f"  skipped {what}: {why}")
     write_results(args.out, results)
+    print(f"\nresults merged into {args.out.resolve()}")
+    return 0
+
+
+def _soak(args):
+    """``--soak S``: the ROS loop for S seconds (:func:`redpar_ros.nodes.bench_loop.soak`)."""
+    try:
+        from redpar_ros.nodes import bench_loop
+    except ImportError as exc:
+        print(f"redpar-bench: error: the soak needs rclpy ({exc})", file=sys.stderr)
+        return 2
+    import signal
+    signal.signal(signal.SIGTERM, bench_loop._terminate)  # children stopped on exit
+    out = bench_loop.soak(args.soak, log=lambda m: print(m, flush=True))
+    write_results(args.out, {"ros_soak": out})
     print(f"\nresults merged into {args.out.resolve()}")
     return 0
 

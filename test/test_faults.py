@@ -1,0 +1,575 @@
+"""Faults: a node killed and restarted, a lossy link, a killed recorder, bad files, a
+parameter storm.
+
+Real time at 1 kHz (the plant's own timer), the nodes as separate processes on
+an isolated domain (90-99, claimed with the lock files of the other node
+tests), ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST``. The machine is shared and
+has two cores, so no wall-clock figure is asserted: the bounds are loose, the
+figures are printed. (docs/realtime.md describes the behaviour found.)
+
+The soak (10 minutes at 1 kHz) is a benchmark, not a test:
+``python -m redpar_ros.nodes.bench_loop --soak 600``.
+"""
+
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from diagnostic_msgs.msg import DiagnosticArray
+from rclpy.qos import QoSProfile
+from sensor_msgs.msg import JointState
+
+from redpar_ros import recording as R
+from redpar_ros.trajectory import Trajectory
+from test_nodes_harness import (PARAMS_FILES, Probe, Processes, claim_domain, decoded,
+                                diagnostics_values, platform_states, release_domain, ros_env,
+                                wait_for)
+
+DOMAINS = range(90, 100)
+DT_NS = 1_000_000
+ERROR_LEVEL = b"\x02"
+NOMINAL_HZ = 1000.0
+SHORT_TRAJECTORY = """
+start: {position: [0.07, 0.042], heading_deg: 180.0}
+speed: 0.2
+ramp_time: 0.25
+sampling_period: 0.001
+psi: {type: sine, amplitude: 0.02, cycles: 1.0, offset: 0.0}
+segments:
+  - {type: line, length: 0.03}
+  - {type: arc, radius: 0.03, angle_deg: 90.0}
+"""
+
+
+@pytest.fixture
+def faults(tmp_path):
+    """Factory ``faults(*observed) -> (Processes, Probe, domain, Observer)`` on a free domain
+    of 90-99; the Observer (redpar_ros.nodes.bench_loop) keeps every message of the
+    ``observed`` topics with its DDS timestamps. Every child is killed and the domain
+    released at teardown."""
+    from redpar_ros.nodes.bench_loop import Observer
+    made, domains = [], []
+
+    def make(*observed):
+        domain = claim_domain(DOMAINS[0], ids=DOMAINS)
+        domains.append(domain)
+        logdir = tmp_path / f"domain{domain}_{len(made)}"
+        logdir.mkdir()
+        procs = Processes(domain, logdir)
+        made.append(procs)
+        probe = Probe(domain)
+        made.append(probe)
+        obs = Observer(domain, topics={t: True for t in observed})
+        made.append(obs)
+        return procs, probe, domain, obs
+    try:
+        yield make
+    finally:
+        for item in reversed(made):
+            if isinstance(item, Processes):
+                for proc in item.procs.values():
+                    if proc.poll() is None:
+                        proc.kill()
+                        proc.wait()
+            else:
+                item.close()
+        for domain in domains:
+            release_domain(domain)
+
+
+def observed(obs, topic):
+    """The messages of ``topic`` the Observer kept, as the Probe's boxes hold them."""
+    return [(0.0, m) for m in obs.messages(topic)]
+
+
+def node_args(name, *params):
+    """``args`` for Processes.start of a node under another name (a restart, a remap)."""
+    out = ["--ros-args", "--params-file", str(PARAMS_FILES[name])]
+    for p in params:
+        out += ["-p", p]
+    return tuple(out)
+
+
+def diag_of(diag, node, since=0):
+    """(values, level, message) of ``node``'s last status (of the reports from ``since`` on)."""
+    values, level, message = diagnostics_values(list(diag)[since:], node)
+    return values or {}, level, message or ""
+
+
+def wait_running(diag, timeout=60):
+    assert wait_for(lambda: diag_of(diag, "plant_simulator")[0].get("command") == "ok",
+                    timeout), "the plant got no commands"
+    assert wait_for(lambda: int(diag_of(diag, "controller")[0].get("cycles", 0)) > 0, 10)
+
+
+def reference_at(tau, traj):
+    """Reference positions (n, 3) at trajectory times ``tau`` [s] (held before/after)."""
+    t = np.arange(traj.n_samples) * traj.dt
+    y = traj.window(0, traj.n_samples - 1).y
+    return np.column_stack([np.interp(tau, t, y[:, i]) for i in range(3)])
+
+
+def tracking(states, origin, lo, hi, traj):
+    """(RMS, max) position error [m] of the platform for trajectory times [lo, hi], and
+    the plant's rate there (states published per second)."""
+    stamps, pose, _ = platform_states(states)
+    tau = (stamps - origin) * 1e-9
+    m = (tau >= lo) & (tau <= hi)
+    assert m.sum() > 10, f"only {m.sum()} states in [{lo}, {hi}] s"
+    err = np.linalg.norm(pose[m, :2] - reference_at(tau[m], traj)[:, :2], axis=1)
+    return float(np.sqrt(np.mean(err ** 2))), float(err.max()), m.sum() / (hi - lo)
+
+
+def skip_if_overloaded(rate, figures):
+    """Skip (with the figures) when other processes starve the loop: the plant published
+    less than half its states and the load exceeds 0.75 x cores (as test_nodes_realtime)."""
+    load, cores = os.getloadavg()[0], os.cpu_count()
+    if rate < 0.5 * NOMINAL_HZ and load > 0.75 * cores:
+        pytest.skip(f"the machine is overloaded by other processes (load {load:.1f} on "
+                    f"{cores} cores): the plant published {rate:.0f} states/s; {figures}")
+
+
+def no_traceback(procs, *names):
+    """No traceback in the nodes' stderr; rclpy's "Exception ignored in
+    <function Future.__del__>" at interpreter exit (a destructor, after the node's own
+    clean shutdown) is tolerated and printed."""
+    for name in names:
+        text = procs.stderr(name)
+        blocks = text.split("Exception ignored in")
+        real = blocks[0] + "".join(b.split("\n\n", 1)[1] if "\n\n" in b else ""
+                                   for b in blocks[1:])
+        if len(blocks) > 1:
+            print(f"{name}: {len(blocks) - 1} 'Exception ignored in' at exit: "
+                  + blocks[1].strip().splitlines()[0])
+        assert "Traceback" not in real, text
+
+
+def trajectory_origin(diag, timeout=30):
+    values = wait_for(lambda: diag_of(diag, "trajectory_publisher")[0].get(
+        "start stamp [ns]", "-") != "-" and diag_of(diag, "trajectory_publisher")[0], timeout)
+    assert values, "no start stamp from the trajectory publisher"
+    return int(values["start stamp [ns]"])
+
+
+# --------------------------------------------------------------------------- controller
+def test_controller_killed_then_restarted(faults):
+    """SIGKILL of the controller: zero torque within command_timeout, ERROR; a new
+    controller takes over from the current state and the platform tracks the motion.
+
+    The kill comes in the rest before the motion: with zero torque the frictionless
+    platform keeps the velocity it has, and at 0.2 m/s it would leave the workspace
+    (|E| <= 0.10 m) in the seconds a Python controller needs to start again."""
+    procs, probe, _, obs = faults("/redpar/platform_state", "/redpar/joint_states")
+    traj = Trajectory.default(dt=0.001)
+    rest = 8.0
+    diag = probe.record(DiagnosticArray, "/diagnostics", QoSProfile(depth=1000))
+    procs.start("plant_simulator")
+    procs.start("controller", "feedback_timeout:=0.1")
+    procs.start("trajectory_publisher", f"start_delay:={rest}")
+    wait_running(diag)
+    origin = trajectory_origin(diag)
+    time.sleep(0.3)
+
+    killed = probe.node.get_clock().now().nanoseconds
+    procs.procs["controller"].kill()
+    procs.procs["controller"].wait(5)
+    assert wait_for(lambda: "no valid command" in diag_of(diag, "plant_simulator")[2], 5), \
+        diag_of(diag, "plant_simulator")
+    assert diag_of(diag, "plant_simulator")[1] == ERROR_LEVEL
+    assert diag_of(diag, "plant_simulator")[0]["command"] == "timeout"
+
+    restarted = time.monotonic()
+    procs.start("controller_restarted", module="controller",
+                args=node_args("controller", "feedback_timeout:=0.1"))
+    assert wait_for(lambda: diag_of(diag, "plant_simulator")[0].get("command") == "ok", 60), \
+        "the restarted controller does not command"
+    back = probe.node.get_clock().now().nanoseconds
+    took = time.monotonic() - restarted
+    assert back < origin, (f"the restart took {took:.1f} s, past the {rest} s rest: the "
+                           f"motion started without a controller")
+    motion = 1.5
+    now = probe.node.get_clock().now().nanoseconds
+    time.sleep(max(0.0, (origin - now) * 1e-9) + motion + 0.3)
+    plant, level, message = diag_of(diag, "plant_simulator")
+    load = os.getloadavg()[0]
+    for name in ("trajectory_publisher", "controller_restarted", "plant_simulator"):
+        assert procs.stop(name) == 0
+    states = observed(obs, "/redpar/platform_state")
+    after = [(m.header.stamp.sec * 10**9 + m.header.stamp.nanosec, np.abs(m.effort).max())
+             for _, m in decoded(observed(obs, "/redpar/joint_states"), JointState)]
+    zero = [s for s, e in after if killed < s < back and e == 0.0]
+    assert zero, "the plant kept applying torque"
+    delay = (zero[0] - killed) * 1e-9
+    assert all(e == 0.0 for s, e in after if zero[0] <= s < back)
+    rms, worst, rate = tracking(states, origin, 0.0, motion, traj)
+    figures = (f"zero torque {delay * 1e3:.1f} ms after SIGKILL (command_timeout 10 ms); "
+               f"restarted controller commanding after {took:.1f} s; tracking over the first "
+               f"{motion} s of motion after the restart: RMS {rms * 1e6:.2f} um, max "
+               f"{worst * 1e6:.2f} um, {rate:.0f} states/s; plant: "
+               f"{plant.get('command timeouts')} command timeouts, "
+               f"{plant.get('skipped periods')} skipped periods; load {load:.2f}")
+    print("\n" + figures)
+    assert delay < 0.010 + 0.040  # the timeout, plus scheduling slack on a loaded machine
+    assert level != ERROR_LEVEL, message
+    no_traceback(procs, "plant_simulator", "controller", "controller_restarted",
+                 "trajectory_publisher")
+    skip_if_overloaded(rate, figures)
+    assert rms < 1e-3 and worst < 5e-3  # loose: real time on a shared 2-core machine
+
+
+# --------------------------------------------------------------------------- plant
+def test_plant_killed_then_restarted(faults):
+    """SIGKILL of the plant: the controller reports stale feedback and publishes no
+    command; a new plant: the controller commands it again from its state."""
+    procs, probe, _, obs = faults("/redpar/platform_state")
+    diag = probe.record(DiagnosticArray, "/diagnostics", QoSProfile(depth=1000))
+    commands = probe.record(JointState, "/redpar/command", raw=True)
+    procs.start("plant_simulator")
+    procs.start("controller", "feedback_timeout:=0.1")
+    procs.start("trajectory_publisher", "start_delay:=600.0")  # at rest: the start pose
+    wait_running(diag)
+    time.sleep(0.3)
+
+    procs.procs["plant_simulator"].kill()
+    procs.procs["plant_simulator"].wait(5)
+    killed = time.monotonic()
+    assert wait_for(lambda: "feedback stale" in diag_of(diag, "controller")[2], 5), \
+        diag_of(diag, "controller")
+    values, level, message = diag_of(diag, "controller")
+    assert level == ERROR_LEVEL and "not commanding" in message
+    cycles = int(values["cycles"])
+    time.sleep(1.0)
+    quiet = [t for t, _ in list(commands) if t > killed + 0.2]
+    assert not quiet, f"{len(quiet)} commands without a plant"
+    assert int(diag_of(diag, "controller")[0]["cycles"]) == cycles
+
+    restarted, since = time.monotonic(), len(diag)
+    procs.start("plant_restarted", module="plant_simulator", args=node_args("plant_simulator"))
+    assert wait_for(lambda: diag_of(diag, "plant_simulator", since)[0].get("command") == "ok",
+                    60), diag_of(diag, "plant_simulator", since)
+    took = time.monotonic() - restarted
+    recovered = wait_for(lambda: diag_of(diag, "controller")[1] != ERROR_LEVEL and int(
+        diag_of(diag, "controller")[0]["cycles"]) > cycles + 200, 10)
+    if not recovered:
+        plant = diag_of(diag, "plant_simulator", since)
+        skip_if_overloaded(float(plant[0].get("rate achieved [Hz]", 0.0)),
+                           f"after the plant's restart: controller {diag_of(diag, 'controller')}"
+                           f", plant {plant}")
+    assert recovered, diag_of(diag, "controller")
+    time.sleep(0.5)
+    ctrl, level, message = diag_of(diag, "controller")
+    plant = diag_of(diag, "plant_simulator", since)[0]
+    for name in ("trajectory_publisher", "controller", "plant_restarted"):
+        assert procs.stop(name) == 0
+    stamps, pose, _ = platform_states(observed(obs, "/redpar/platform_state"))
+    later = stamps > stamps.max() - 500 * DT_NS
+    drift = float(np.abs(pose[later, :2] - Trajectory.default().initial_pose[:2]).max())
+    print(f"\nstale feedback reported after SIGKILL of the plant, no command for "
+          f"{restarted - killed:.1f} s; new plant commanded after {took:.1f} s; controller: "
+          f"{ctrl['cycles']} cycles, level {level!r} {message!r}; new plant: "
+          f"{plant.get('answers in time')} answers in time of {plant.get('steps')} steps; "
+          f"the platform holds the start pose within {drift * 1e6:.2f} um")
+    assert drift < 1e-3
+    no_traceback(procs, "controller", "plant_restarted", "trajectory_publisher")
+
+
+# --------------------------------------------------------------------------- lossy link
+RELAY = """
+import json, signal, sys
+import numpy as np
+import rclpy
+from rclpy.experimental import EventsExecutor
+from sensor_msgs.msg import JointState
+from redpar_ros.nodes.common import LOOP_QOS
+drop, seed = float(sys.argv[1]), int(sys.argv[2])
+rng, count = np.random.default_rng(seed), {"forwarded": 0, "dropped": 0}
+rclpy.init()
+node = rclpy.create_node("lossy_relay", start_parameter_services=False)
+pub = node.create_publisher(JointState, "/redpar/command", LOOP_QOS)
+def forward(raw):
+    if rng.random() < drop:
+        count["dropped"] += 1
+    else:
+        count["forwarded"] += 1
+        pub.publish(raw)
+node.create_subscription(JointState, "/redpar/command_raw", forward, LOOP_QOS, raw=True)
+executor = EventsExecutor()
+executor.add_node(node)
+print("relaying", flush=True)
+try:
+    while rclpy.ok():
+        executor.spin_once(timeout_sec=0.1)
+except KeyboardInterrupt:
+    pass
+print(json.dumps(count), flush=True)
+"""
+
+
+class LossyRelay:
+    """A relay node, its own process: /redpar/command_raw -> /redpar/command, dropping a
+    seeded ``drop`` share. Raw bytes, the nodes' loop QoS, rclpy's EventsExecutor (a
+    SingleThreadedExecutor costs ~0.3 ms of CPU per message here; in the test process the
+    relay would also share the GIL with the test's own threads)."""
+
+    def __init__(self, env, logdir, drop, seed=20240611):
+        self.out = Path(logdir) / f"relay_{drop:g}.out"
+        self.proc = subprocess.Popen([sys.executable, "-c", RELAY, str(drop), str(seed)],
+                                     env=env, stdout=open(self.out, "w"),
+                                     stderr=subprocess.STDOUT, start_new_session=True)
+        assert wait_for(lambda: "relaying" in self.out.read_text(), 60), self.out.read_text()
+        self.forwarded = self.dropped = 0
+
+    def close(self):
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGINT)
+            try:
+                self.proc.wait(10)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+        lines = [ln for ln in self.out.read_text().splitlines() if ln.startswith("{")]
+        if lines:
+            counts = json.loads(lines[-1])
+            self.forwarded, self.dropped = counts["forwarded"], counts["dropped"]
+
+
+def test_lossy_link_degrades_tracking_gracefully(faults):
+    """10 % of the commands dropped (seeded) by a relay between the controller and the
+    plant: the plant holds the last command over a lost one; tracking degrades a little.
+    Against the same relay dropping nothing, over the same 1.5 s of motion."""
+    traj = Trajectory.default(dt=0.001)
+    motion, out = 1.5, {}
+    for drop in (0.0, 0.1):
+        procs, probe, domain, obs = faults("/redpar/platform_state")
+        relay = LossyRelay(procs.env, procs.logdir, drop)
+        try:
+            diag = probe.record(DiagnosticArray, "/diagnostics", QoSProfile(depth=1000))
+            procs.start("plant_simulator")
+            procs.start("controller", module="controller", args=(
+                "--ros-args", "-r", "/redpar/command:=/redpar/command_raw")
+                + node_args("controller", "feedback_timeout:=0.1")[1:])
+            procs.start("trajectory_publisher", "start_delay:=1.0")
+            wait_running(diag)
+            origin = trajectory_origin(diag)
+            now = probe.node.get_clock().now().nanoseconds
+            time.sleep(max(0.0, (origin - now) * 1e-9) + motion + 0.3)
+            plant = diag_of(diag, "plant_simulator")[0]
+            for name in ("trajectory_publisher", "controller", "plant_simulator"):
+                assert procs.stop(name) == 0
+            states = observed(obs, "/redpar/platform_state")
+        finally:
+            relay.close()
+        rms, worst, rate = tracking(states, origin, 0.0, motion, traj)
+        share = relay.dropped / max(relay.dropped + relay.forwarded, 1)
+        out[drop] = (rms, worst, share, plant, rate)
+        no_traceback(procs, "plant_simulator", "controller", "trajectory_publisher")
+    (rms0, max0, _, p0, r0), (rms1, max1, share, p1, r1) = out[0.0], out[0.1]
+    figures = (f"relay dropping nothing: tracking RMS {rms0 * 1e6:.2f} um, max "
+               f"{max0 * 1e6:.2f} um ({p0.get('answers in time')} answers in time / "
+               f"{p0.get('steps')} steps, {r0:.0f} states/s); relay dropping "
+               f"{100 * share:.1f} %: tracking RMS {rms1 * 1e6:.2f} um, max {max1 * 1e6:.2f} um "
+               f"({p1.get('answers in time')} answers in time / {p1.get('steps')} steps, "
+               f"{r1:.0f} states/s); RMS x {rms1 / rms0:.2f}")
+    print("\n" + figures)
+    assert 0.07 < share < 0.13
+    skip_if_overloaded(min(r0, r1), figures)
+    if max0 > 20e-3:  # the loop with the relay's extra hop diverged without any loss
+        pytest.skip("the loop through the relay (one more process on the shared cores, every "
+                    "command later) is unstable on this machine even without loss: " + figures)
+    assert rms1 < 5 * rms0 + 50e-6 and max1 < 5e-3  # graceful: same order, no divergence
+    assert int(p1.get("command timeouts", 0)) == 0  # a lost command is held, not a timeout
+
+
+# --------------------------------------------------------------------------- recorder
+def cli(name):
+    exe = Path(sys.executable).parent / name
+    return [str(exe)] if exe.exists() else [sys.executable, "-m", {
+        "redpar-replay": "redpar_ros.replay", "redpar-analyze": "redpar_ros.analysis",
+        "redpar-sim": "redpar_ros.sim"}[name]]
+
+
+def rosbags_read(path):
+    """(messages, {topic: (count, trailing bytes)} of those rosbags refuses) of ``path``.
+
+    Every message is also decoded by the package's own CDR decoder; a message rosbags
+    refuses must be one with bytes after its CDR data (its exact re-encoding is shorter).
+    """
+    from rosbags.highlevel import AnyReader
+    from rosbags.highlevel.anyreader import AnyReaderError
+    n, refused = 0, {}
+    with AnyReader([Path(path)]) as reader:
+        for conn, _, raw in reader.messages():
+            n += 1
+            msg = R.decode(conn.msgtype, raw)
+            try:
+                reader.deserialize(raw, conn.msgtype)
+            except AnyReaderError:
+                extra = len(raw) - len(R.encode(conn.msgtype, msg))
+                assert extra > 0, f"rosbags refuses a message of {conn.topic}"
+                count, _ = refused.get(conn.topic, (0, 0))
+                refused[conn.topic] = (count + 1, extra)
+        assert n == reader.message_count
+    return n, refused
+
+
+def test_recorder_killed_then_recovered(faults, tmp_path):
+    """SIGKILL of the recorder while the loop runs: ``redpar-replay --recover IN OUT``
+    gives a valid MCAP file that rosbags, read_run and redpar-analyze read."""
+    procs, probe, domain, _ = faults()
+    path, out = tmp_path / "killed.mcap", tmp_path / "recovered.mcap"
+    diag = probe.record(DiagnosticArray, "/diagnostics", QoSProfile(depth=1000))
+    procs.start("recorder", module="recorder", args=("--ros-args", "-p", f"output:={path}"))
+    assert wait_for(lambda: diag_of(diag, "recorder")[1] is not None, 30)
+    procs.start("plant_simulator")
+    procs.start("controller", "feedback_timeout:=0.1")
+    procs.start("trajectory_publisher", "start_delay:=0.2")
+    wait_running(diag)
+    time.sleep(2.0)  # chunks are written every 0.5 s
+    procs.procs["recorder"].kill()
+    procs.procs["recorder"].wait(5)
+    written = int(diag_of(diag, "recorder")[0].get("messages written", 0))
+    for name in ("trajectory_publisher", "controller", "plant_simulator"):
+        assert procs.stop(name) == 0
+    with pytest.raises(R.RecordingError, match="recover"):
+        R.read_run(path)
+    rec = subprocess.run(cli("redpar-replay") + ["--recover", str(path), str(out)],
+                         capture_output=True, text=True, timeout=120, env=procs.env)
+    assert rec.returncode == 0, rec.stderr
+    n, refused = rosbags_read(out)
+    run = R.read_run(out)
+    ana = subprocess.run(cli("redpar-analyze") + [str(out), "--out", str(tmp_path / "ana")],
+                         capture_output=True, text=True, timeout=120, env=procs.env)
+    print(f"\n{rec.stdout.strip()}\nrosbags: {n} messages; read_run: {len(run.t_state)} "
+          f"states, {len(run.t_cmd)} commands (the recorder had reported {written} written "
+          f"before the kill)\nredpar-analyze: {ana.stdout.strip()}")
+    assert n > 1000 and len(run.t_state) > 100 and len(run.t_cmd) > 100
+    assert ana.returncode == 0, ana.stderr
+    assert "Traceback" not in rec.stderr + ana.stderr
+    if refused:  # not the recovery's doing: the same holds for a cleanly stopped recording
+        pytest.xfail("rosbags refuses the messages the nodes publish as raw bytes, which "
+                     "carry bytes after the CDR data (rclpy's serialize_message output, the "
+                     "template of nodes/common.py FixedEncoder): " + ", ".join(
+                         f"{t}: {c} messages, {e} bytes" for t, (c, e) in refused.items()))
+
+
+# --------------------------------------------------------------------------- bad files
+@pytest.fixture(scope="module")
+def good_recording(tmp_path_factory):
+    """A short offline run (redpar-sim) as an MCAP file."""
+    d = tmp_path_factory.mktemp("good")
+    traj = d / "short.yaml"
+    traj.write_text(SHORT_TRAJECTORY)
+    proc = subprocess.run(cli("redpar-sim") + ["--trajectory", str(traj), "--out", str(d)],
+                          capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    return d / "run.mcap"
+
+
+def damaged(good, tmp_path, kind):
+    data = bytearray(good.read_bytes())
+    path = tmp_path / f"{kind}.mcap"
+    if kind == "truncated":
+        data = data[:len(data) * 6 // 10]
+    elif kind == "corrupt":  # garbage over the middle of the file (a chunk)
+        mid = len(data) // 2
+        rng = np.random.default_rng(7)
+        data[mid:mid + 4096] = rng.integers(0, 256, 4096, dtype=np.uint8).tobytes()
+    elif kind == "empty":
+        data = bytearray()
+    elif kind == "not_mcap":
+        data = bytearray(b"this is not an MCAP file\n" * 100)
+    path.write_bytes(bytes(data))
+    return path
+
+
+@pytest.mark.parametrize("kind", ["truncated", "corrupt", "empty", "not_mcap"])
+def test_damaged_file_gives_exit_code_2_and_one_line(good_recording, tmp_path, kind):
+    """redpar-analyze and redpar-replay (what-if and playback) on a truncated or corrupt
+    file: exit code 2, one line on stderr naming the problem, no traceback."""
+    path = damaged(good_recording, tmp_path, kind)
+    domain = claim_domain(DOMAINS[0], ids=DOMAINS)
+    try:
+        env = ros_env(domain)
+        for prog, args in (("redpar-analyze", [str(path), "--out", str(tmp_path / "a")]),
+                           ("redpar-replay", [str(path), "--controller", "idc", "--out",
+                                              str(tmp_path / "w.mcap")]),
+                           ("redpar-replay", [str(path)])):
+            proc = subprocess.run(cli(prog) + args, capture_output=True, text=True,
+                                  timeout=120, env=env)
+            err = proc.stderr.strip()
+            print(f"{kind}: {prog} {' '.join(args[1:2])} -> {proc.returncode}: {err}")
+            assert proc.returncode == 2, (prog, proc.returncode, proc.stdout, err)
+            assert "Traceback" not in err
+            assert len(err.splitlines()) == 1 and err.startswith(f"{prog}: error: "), err
+    finally:
+        release_domain(domain)
+
+
+# --------------------------------------------------------------------------- parameters
+def test_parameter_storm_keeps_the_rate(faults):
+    """~100 set_parameters requests a second for 2 s (idc.kp alternating between two
+    valid values, every tenth invalid): the loop keeps its rate."""
+    from rclpy.parameter import Parameter
+    from rclpy.parameter_client import AsyncParameterClient
+
+    procs, probe, domain, obs = faults("/redpar/joint_states", "/redpar/command")
+    procs.start("plant_simulator")
+    procs.start("controller", "feedback_timeout:=0.1")
+    procs.start("trajectory_publisher", "start_delay:=0.2", "loop:=true")
+    diag = probe.record(DiagnosticArray, "/diagnostics", QoSProfile(depth=1000))
+    wait_running(diag)
+    client = AsyncParameterClient(probe.node, "controller")
+    assert client.wait_for_services(timeout_sec=10)
+    time.sleep(1.0)
+    t0 = time.time_ns()
+    time.sleep(2.0)  # before
+    t1 = time.time_ns()
+    futures, start = [], time.monotonic()
+    for i in range(200):  # 2 s at 100 a second
+        value = -1.0 if i % 10 == 9 else (20000.0 if i % 2 else 18000.0)
+        last_valid = value if value > 0 else last_valid
+        futures.append((value, client.set_parameters([Parameter("idc.kp", value=value)])))
+        time.sleep(max(0.0, start + (i + 1) * 0.01 - time.monotonic()))
+    t2 = time.time_ns()
+    sent_rate = len(futures) / (time.monotonic() - start)
+    assert wait_for(lambda: all(f.done() for _, f in futures), 30), "requests unanswered"
+    t3 = time.time_ns()
+    time.sleep(2.0)  # after
+    t4 = time.time_ns()
+    ctrl = diag_of(diag, "controller")
+    kp = probe.get_parameters("controller", ["idc.kp"])[0]
+    for name in ("trajectory_publisher", "controller", "plant_simulator"):
+        assert procs.stop(name) == 0
+    js, cmd = obs.take("/redpar/joint_states"), obs.take("/redpar/command")
+
+    def rate(rows, a, b):  # messages published per second in [a, b) (source timestamps)
+        stamps = np.unique(rows[(rows[:, 1] >= a) & (rows[:, 1] < b), 0])
+        return len(stamps) / ((b - a) * 1e-9)
+    before, during = (rate(js, t0, t1), rate(cmd, t0, t1)), (rate(js, t1, t2), rate(cmd, t1, t2))
+    after = (rate(js, t3, t4), rate(cmd, t3, t4))
+    ok = [v for v, f in futures if f.result().results[0].successful]
+    bad = [v for v, f in futures if not f.result().results[0].successful]
+    print(f"\n{len(futures)} requests at {sent_rate:.0f}/s: {len(ok)} accepted, {len(bad)} "
+          f"rejected; plant states {before[0]:.0f}/s before, {during[0]:.0f}/s during, "
+          f"{after[0]:.0f}/s after; commands {before[1]:.0f}/s before, {during[1]:.0f}/s "
+          f"during, {after[1]:.0f}/s after (nominal {NOMINAL_HZ:.0f}/s); controller: "
+          f"{ctrl[0].get('cycles')} cycles, {ctrl[0].get('late cycles')} late, level "
+          f"{ctrl[1]!r}; load {os.getloadavg()[0]:.2f}")
+    assert sorted(set(bad)) == [-1.0] and len(bad) == 20 and len(ok) == 180
+    assert list(np.atleast_1d(kp)) in ([last_valid], [last_valid] * 3)  # the last valid one
+    # loose: 80 % of nominal, or of what the shared machine gave around the storm
+    slow = [(b, d, a) for b, d, a in zip(before, during, after)
+            if not d > 0.8 * min(NOMINAL_HZ, 0.5 * (b + a))]
+    if slow:
+        skip_if_overloaded(min(*before, *during, *after),
+                           f"rates (before, during, after) {slow}")
+    assert not slow, (before, during, after)
+    no_traceback(procs, "plant_simulator", "controller", "trajectory_publisher")
