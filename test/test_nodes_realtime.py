@@ -48,6 +48,10 @@ def test_realtime_tracks_like_lockstep(ros):
     stamps, pose, _ = platform_states(states)
     tau = (stamps - origin) * 1e-9
     m = (tau >= 0.0) & (tau <= MOTION)
+    if m.sum() <= 0.5 * MOTION * 1000 and load > 0.75 * os.cpu_count():
+        pytest.skip(f"the machine is overloaded by other processes (load {load:.1f} on "
+                    f"{os.cpu_count()} cores): {int(m.sum())} states recorded in the motion")
+    assert m.sum() > 0.5 * MOTION * 1000, "too few states recorded"
     lockstep = run(SimConfig(strategy="idc"))
     ls = np.column_stack([np.interp(tau[m], lockstep.t, lockstep.pose[:, i]) for i in range(3)])
     ref = np.column_stack([np.interp(tau[m], lockstep.t, lockstep.ref[:, i]) for i in range(3)])
