@@ -215,7 +215,10 @@ def test_loop_closes_across_network_namespaces(namespaces, tmp_path):
     rec = R.read_run(out)
     offline = run(SimConfig(strategy="idc"), trajectory=traj)
     k = rec.t_state_ns // 1_000_000
-    assert np.array_equal(rec.t_state_ns, k * 1_000_000) and k[-1] == steps
+    # every recorded state on the 1 ms grid; the plant lingers 0.25 s after its
+    # last step so that its last (best-effort, sent once) state leaves the
+    # process, but a datagram may still be lost: the last one or two may be missing
+    assert np.array_equal(rec.t_state_ns, k * 1_000_000) and k[-1] >= steps - 2
     err = float(np.abs(rec.pose - offline.pose[k]).max())
     crossed = (rx1[0] - rx0[0], rx1[1] - rx0[1])
     print(f"\n{steps} lockstep steps across the veth in {wall:.1f} s "

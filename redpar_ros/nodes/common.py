@@ -32,6 +32,7 @@ import array
 import collections
 import math
 import struct
+import time
 from types import SimpleNamespace
 
 import numpy as np
@@ -116,12 +117,14 @@ def create(cls, name, **kwargs):
     return None, code
 
 
-def run_node(cls, name, args=None, until=None):
+def run_node(cls, name, args=None, until=None, linger=0.25):
     """The standard ``main()`` shell of a node: init, create, spin, clean shutdown.
 
     Spins until SIGINT/SIGTERM, or until the future ``until(node)`` completes
-    when given. Returns the exit code: 0, or 1 for a bad parameter or file.
-    SIGINT and SIGTERM end it without a traceback.
+    when given; then goes on spinning for ``linger`` seconds, so that the last
+    messages (best effort: sent once) leave the process before it exits and
+    late requests are still answered. Returns the exit code: 0, or 1 for a bad
+    parameter or file. SIGINT and SIGTERM end it without a traceback.
     """
     import rclpy
     from rclpy.executors import ExternalShutdownException
@@ -134,6 +137,9 @@ def run_node(cls, name, args=None, until=None):
             rclpy.spin(node)
         else:
             rclpy.spin_until_future_complete(node, until(node))
+            end = time.monotonic() + linger
+            while rclpy.ok() and time.monotonic() < end:
+                rclpy.spin_once(node, timeout_sec=max(0.0, end - time.monotonic()))
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except Exception:  # noqa: BLE001

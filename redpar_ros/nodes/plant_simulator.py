@@ -100,6 +100,8 @@ class PlantSimulator(Node):
         self.fresh += answers
 
     def _on_tick(self):
+        if self.finished.done():  # lingering before exit: nothing more to send
+            return
         now = self._now()
         self.stats.start(now)
         t0 = time.perf_counter()
