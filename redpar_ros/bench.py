@@ -53,6 +53,8 @@ __all__ = ["main", "time_calls", "bench_model", "bench_controllers", "bench_hori
 
 PERIOD_US = 1000.0
 TARGETS_US = {"forward_dynamics": 30.0, "plant_step": 100.0}
+#: Issue 3 section 6: controller step targets [us], (median, p99 or None).
+STEP_TARGETS_US = {"idc": (50.0, None), "smc": (50.0, None), "gpc": (300.0, 600.0)}
 HORIZONS = (5, 10, 20, 40)
 REDUNDANCY = ("min_energy", "anti_backlash")
 SEED = 12345
@@ -256,17 +258,23 @@ def write_results(path, results):
     return merged
 
 
-def _row(name, st, target=None):
-    tgt = f"<= {target:6.0f}" if target is not None else " " * 9
+def _row(name, st, target=None, target_p99=None):
+    if target is None:
+        tgt = " " * 11
+    elif target_p99 is None:
+        tgt = f"<= {target:8.0f}"
+    else:
+        tgt = f"<= {target:3.0f} / {target_p99:3.0f}"
     ok = ""
     if target is not None:
-        ok = "ok" if st["median"] <= target else "MISSED"
+        met = st["median"] <= target and (target_p99 is None or st["p99"] <= target_p99)
+        ok = "ok" if met else "MISSED"
     return (f"  {name:<36} {st['median']:10.1f} {st['p99']:10.1f}   {tgt}  "
             f"{100.0 * st['median'] / PERIOD_US:6.1f} %  {ok}")
 
 
 def _header(title):
-    return (f"\n{title}\n  {'':<36} {'median us':>10} {'p99 us':>10}   {'target':>9}  "
+    return (f"\n{title}\n  {'':<36} {'median us':>10} {'p99 us':>10}   {'target':>11}  "
             f"{'of 1 ms':>8}")
 
 
@@ -353,7 +361,8 @@ def main(argv=None):
         print(_header("Controller step"))
         for strategy, modes in steps.items():
             for redundancy, st in modes.items():
-                print(_row(f"{strategy}/{redundancy}", st, PERIOD_US))
+                print(_row(f"{strategy}/{redundancy}", st,
+                           *STEP_TARGETS_US.get(strategy, (PERIOD_US, None))))
         print("\n  offline real-time factor (min_energy runs, simulated s per wall s)")
         for strategy, factor in rtf.items():
             print(f"  {strategy:<36} {factor:10.2f} x")
@@ -370,7 +379,7 @@ def main(argv=None):
                 results["gpc_horizon_us"] = hor
                 print(_header("GPC step against the horizon N"))
                 for n, st in hor.items():
-                    print(_row(f"gpc N = {n}", st, PERIOD_US))
+                    print(_row(f"gpc N = {n}", st, *STEP_TARGETS_US["gpc"]))
         else:
             skipped["gpc horizon"] = "gpc not registered in redpar_ros.controllers.CONTROLLERS"
             print("  skipped: gpc is not registered")

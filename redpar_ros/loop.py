@@ -656,15 +656,15 @@ class ControlLoop:
             starting torque of a bumpless switch; by default the last output
             clipped to the torque limits.
         """
-        if self.last_u is None:
-            u_prev = np.zeros(4)
-        elif u_applied is not None:
-            u_prev = np.asarray(u_applied, float)
-        else:
-            lim = self.model.torque_limit
-            u_prev = np.clip(self.last_u, -lim, lim)
         u_old = None
         if self._pending:
+            if self.last_u is None:
+                u_prev = np.zeros(4)
+            elif u_applied is not None:
+                u_prev = np.asarray(u_applied, float)
+            else:
+                lim = self.model.torque_limit
+                u_prev = np.clip(self.last_u, -lim, lim)
             if self._started and self._pending.get("strategy", self.strategy) != self.strategy:
                 u_old = self.ctrl.step(X, _fit_window(window, self.horizon + 1)[0])
             self._apply_pending(X, u_prev)
@@ -690,7 +690,7 @@ class ControlLoop:
         return u
 
     def _track_jump(self, u):
-        if self.last_u is None:
+        if self.last_u is None or not self.switches:
             return
         du = float(np.max(np.abs(u - self.last_u)))
         if self.switches:

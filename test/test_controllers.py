@@ -84,6 +84,24 @@ def test_min_norm_solution_matches_lstsq_and_null_space():
         np.testing.assert_allclose(A @ n, 0.0, atol=1e-12)
 
 
+def test_min_norm_on_the_robots_systems_and_rank_deficiency(model):
+    """The float Householder QR on B(y) of the robot (badly scaled: psi in rad)."""
+    rng = np.random.default_rng(11)
+    for _ in range(50):
+        pose = np.array([*rng.uniform(-0.06, 0.06, 2), rng.uniform(-0.1, 0.1)])
+        B = model.B(pose)
+        b = B @ rng.normal(scale=5.0, size=4)
+        u0, n = min_norm_and_null(B, b)
+        ref = np.linalg.lstsq(B, b, rcond=None)[0]
+        np.testing.assert_allclose(u0, ref, rtol=1e-11, atol=1e-12 * np.abs(ref).max())
+        assert abs(abs(n @ model.null_space(pose)) - 1.0) < 1e-12
+    A = np.array([[1.0, 2.0, 3.0, 4.0], [2.0, 4.0, 6.0, 8.0], [0.0, 1.0, 0.0, 1.0]])
+    with pytest.raises(np.linalg.LinAlgError, match="rank deficient"):
+        min_norm_and_null(A, np.ones(3))
+    with pytest.raises(ValueError, match="shape"):
+        min_norm_and_null(np.ones((4, 3)), np.ones(3))
+
+
 def test_anti_backlash_keeps_signs_and_preload_at_least_energy():
     rng = np.random.default_rng(2)
     for _ in range(20):

@@ -12,6 +12,7 @@ validates all of them before it changes any.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from math import isfinite
 
 import numpy as np
 
@@ -241,9 +242,27 @@ class Controller:
             raise ValueError(f"state must be finite, got {X.tolist()}")
         return X
 
+    @staticmethod
+    def _state_floats(state):
+        """The state (6,) as a list of 6 floats; ValueError for a wrong size or non-finite."""
+        X = np.asarray(state, dtype=float)
+        if X.shape != (6,):
+            raise ValueError(f"state must have shape (6,), got {X.shape}")
+        x = X.tolist()
+        if not all(map(isfinite, x)):
+            raise ValueError(f"state must be finite, got {x}")
+        return x
+
     def _finish(self, u, info):
-        """Guard: a non-finite torque is never returned."""
-        if not np.all(np.isfinite(u)):
+        """Guard: a non-finite torque is never returned.
+
+        ``u``: (4,) ndarray or a list of 4 floats [N m]; returns a (4,) ndarray.
+        """
+        if isinstance(u, list):
+            if not all(map(isfinite, u)):
+                raise FloatingPointError(f"{self.name} computed a non-finite torque {u}")
+            u = np.array(u)
+        elif not np.all(np.isfinite(u)):
             raise FloatingPointError(f"{self.name} computed a non-finite torque {u}")
         self.last_u = u
         self.last_info = info

@@ -2,10 +2,9 @@
 
 from __future__ import annotations
 
-import numpy as np
 
 from redpar_ros.controllers.base import Controller, ParamSpec
-from redpar_ros.controllers.redundancy import min_norm_and_null
+from redpar_ros.controllers.redundancy import min_norm_and_null_floats
 
 __all__ = ["IDC"]
 
@@ -45,24 +44,36 @@ class IDC(Controller):
     }
 
     def _configure(self):
-        self._kp = np.array(self.params["kp"])
-        self._kd = np.array(self.params["kd"])
+        self._kp = tuple(float(v) for v in self.params["kp"])
+        self._kd = tuple(float(v) for v in self.params["kd"])
         self._zoh = self.params["feedforward"] == "zoh"
 
     def step(self, state, reference):
-        """Torques (4,) [N m]: eq. (10), (11) in tracking form, redundancy resolved."""
-        X = self._check_state(state)
-        y, yd = X[:3], X[3:]
-        yref, vref, aref = reference.y[0], reference.ydot[0], reference.yddot[0]
+        """Torques (4,) [N m]: eq. (10), (11) in tracking form, redundancy resolved.
+
+        Parameters
+        ----------
+        state : (6,) array_like -- X = (y, ydot) [m, m, rad, m/s, m/s, rad/s]
+        reference : ReferenceWindow -- y, ydot, yddot (n, 3), sample 0 = now
+        """
+        y0, y1, y2, v0, v1, v2 = self._state_floats(state)
+        ry, rv, ra = reference.y[0], reference.ydot[0], reference.yddot[0]
+        a0, a1, a2 = ra.tolist()
         if self._zoh and len(reference.yddot) > 1:
-            aref = 0.5 * (aref + reference.yddot[1])
-        q = aref + self._kd * (vref - yd) + self._kp * (yref - y)       # eq. (11), (13)
-        Jq, Mv, h, G = self.model._fast_terms(y.tolist(), yd.tolist())
+            n0, n1, n2 = reference.yddot[1].tolist()
+            a0, a1, a2 = 0.5 * (a0 + n0), 0.5 * (a1 + n1), 0.5 * (a2 + n2)
+        p0, p1, p2 = ry.tolist()
+        w0, w1, w2 = rv.tolist()
+        kp, kd = self._kp, self._kd
+        q0 = a0 + kd[0] * (w0 - v0) + kp[0] * (p0 - y0)                 # eq. (11), (13)
+        q1 = a1 + kd[1] * (w1 - v1) + kp[1] * (p1 - y1)
+        q2 = a2 + kd[2] * (w2 - v2) + kp[2] * (p2 - y2)
+        Jq, Mv, h, G = self.model._fast_terms((y0, y1, y2), (v0, v1, v2))
         # B u = q - f  <=>  R^T T u = M q + R^T M Rdot ydot - R^T g   (eq. (8), (10))
         m00, m01, m02, m11, m12, m22 = Mv
-        b = np.array([m00 * q[0] + m01 * q[1] + m02 * q[2] + h[0] - G[0],
-                      m01 * q[0] + m11 * q[1] + m12 * q[2] + h[1] - G[1],
-                      m02 * q[0] + m12 * q[1] + m22 * q[2] + h[2] - G[2]])
-        u0, n = min_norm_and_null(np.array(Jq).T, b)
-        u, info = self.resolver.resolve_family(u0, n)
+        b = (m00 * q0 + m01 * q1 + m02 * q2 + h[0] - G[0],
+             m01 * q0 + m11 * q1 + m12 * q2 + h[1] - G[1],
+             m02 * q0 + m12 * q1 + m22 * q2 + h[2] - G[2])
+        u0, n = min_norm_and_null_floats(list(zip(*Jq)), b)    # R^T T = Jq^T (3, 4)
+        u, info = self.resolver.resolve_floats(u0, n)
         return self._finish(u, info)

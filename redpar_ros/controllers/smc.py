@@ -2,12 +2,12 @@
 
 from __future__ import annotations
 
-from math import exp
+from math import exp, sqrt
 
 import numpy as np
 
 from redpar_ros.controllers.base import Controller, ParamSpec
-from redpar_ros.controllers.redundancy import min_norm_and_null
+from redpar_ros.controllers.redundancy import min_norm_and_null_floats
 
 __all__ = ["SMC"]
 
@@ -63,70 +63,119 @@ class SMC(Controller):
             raise ParameterError(f"jury[1] (the velocity weight) must be > 0, got {c2:g}")
 
     def _configure(self):
-        self._c1, self._c2 = self.params["jury"]
+        self._c1, self._c2 = (float(v) for v in self.params["jury"])
         self._decay = exp(-self.params["P"] * self.dt)
-        self._eta = self.params["eta"]
-        self._beta = self.params["psi_filter"]
-        self._psi_est = np.zeros(6)
+        self._eta = float(self.params["eta"])
+        self._beta = float(self.params["psi_filter"])
+        self._psi_est = [0.0] * 6
         self._pred = None
 
     def reset(self, state, u_prev=None):
         """Start from ``state`` (6,); Psi is estimated from the next step on."""
         super().reset(state, u_prev)
-        self._psi_est = np.zeros(6)
+        self._psi_est = [0.0] * 6
         self._pred = None
-        self._A_prev = None
+        self._prev = None
         if u_prev is not None:
             # Predict the next state under the torque being applied, so that
             # Psi(k-1) is available at the first step (bumpless switching).
-            X = np.asarray(state, float)
-            A, Bm = self._discrete(X)
-            self._pred = A + Bm @ np.asarray(u_prev, float)
+            A, g = self._discrete(self._state_floats(state))
+            self._pred = self._predict(A, g, np.asarray(u_prev, float).tolist())
 
     def applied(self, torque):
         """Use the applied torque (4,) in the prediction that Psi (26) compares with."""
         super().applied(torque)
-        if getattr(self, "_A_prev", None) is not None and self._pred is not None:
-            self._pred = self._A_prev + self._B_prev @ self.last_u
+        if getattr(self, "_prev", None) is not None and self._pred is not None:
+            self._pred = self._predict(*self._prev, self.last_u.tolist())
 
-    def _discrete(self, X):
-        """A(X) (6,) and B(X) (6, 4) of eq. (16)-(17)."""
+    def _discrete(self, x):
+        """A(X) (6 floats) and g = B(y) of eq. (8) (3 rows of 4 floats), eq. (16)-(17).
+
+        The B(X) of (17) is ``[d^2/2 g; d g]``; it is kept as g.
+        ``x``: the state X as 6 floats [m, m, rad, m/s, m/s, rad/s].
+        """
         d = self.dt
-        y, yd = X[:3], X[3:]
-        Jq, Mv, h, G = self.model._fast_terms(y.tolist(), yd.tolist())
-        M = np.array([[Mv[0], Mv[1], Mv[2]], [Mv[1], Mv[3], Mv[4]], [Mv[2], Mv[4], Mv[5]]])
-        Jt = np.array(Jq).T
-        sol = np.linalg.solve(M, np.column_stack([np.array(G) - np.array(h), Jt]))
-        f, g = sol[:, 0], sol[:, 1:]                      # eq. (8): f(y, ydot), B(y)
-        A = np.concatenate([y + d * yd + 0.5 * d * d * f, yd + d * f])
-        Bm = np.vstack([0.5 * d * d * g, d * g])
-        return A, Bm
+        Jq, Mv, h, G = self.model._fast_terms(x[:3], x[3:])
+        chol = _chol3(Mv)
+        f = _chol_solve3(chol, G[0] - h[0], G[1] - h[1], G[2] - h[2])   # eq. (8): f(y, ydot)
+        cols = [_chol_solve3(chol, *row) for row in Jq]                 # columns of B(y)
+        g = [[c[i] for c in cols] for i in range(3)]
+        hd2 = 0.5 * d * d
+        A = [x[0] + d * x[3] + hd2 * f[0], x[1] + d * x[4] + hd2 * f[1],
+             x[2] + d * x[5] + hd2 * f[2],
+             x[3] + d * f[0], x[4] + d * f[1], x[5] + d * f[2]]
+        return A, g
+
+    def _predict(self, A, g, u):
+        """X(k+1) = A + B u of eq. (16) (6 floats), B = [d^2/2 g; d g]."""
+        d = self.dt
+        gu = [r[0] * u[0] + r[1] * u[1] + r[2] * u[2] + r[3] * u[3] for r in g]
+        hd2 = 0.5 * d * d
+        return [A[0] + hd2 * gu[0], A[1] + hd2 * gu[1], A[2] + hd2 * gu[2],
+                A[3] + d * gu[0], A[4] + d * gu[1], A[5] + d * gu[2]]
 
     def step(self, state, reference):
-        """Torques (4,) [N m] by the law (25) with Psi from (26) and K from (28)."""
-        X = self._check_state(state)
+        """Torques (4,) [N m] by the law (25) with Psi from (26) and K from (28).
+
+        Parameters
+        ----------
+        state : (6,) array_like -- X = (y, ydot) [m, m, rad, m/s, m/s, rad/s]
+        reference : ReferenceWindow -- y, ydot (n, 3); samples 0 (now) and 1 (next)
+        """
+        x = self._state_floats(state)
         c1, c2 = self._c1, self._c2
-        A, Bm = self._discrete(X)
-        if self._pred is not None:
-            raw = X - self._pred                           # eq. (26): Psi(k-1)
-            beta = self._beta
-            self._psi_est = beta * self._psi_est + (1.0 - beta) * raw if beta else raw
+        A, g = self._discrete(x)
         psi = self._psi_est
-        Xd = np.concatenate([reference.y[0], reference.ydot[0]])
+        if self._pred is not None:
+            raw = [a - b for a, b in zip(x, self._pred)]         # eq. (26): Psi(k-1)
+            beta = self._beta
+            psi = [beta * p + (1.0 - beta) * r for p, r in zip(psi, raw)] if beta else raw
+            self._psi_est = psi
+        yd0, vd0 = reference.y[0].tolist(), reference.ydot[0].tolist()
         if len(reference.y) > 1:
-            Xd1 = np.concatenate([reference.y[1], reference.ydot[1]])
+            yd1, vd1 = reference.y[1].tolist(), reference.ydot[1].tolist()
         else:
-            Xd1 = Xd
-        e = X - Xd
-        s = c1 * e[:3] + c2 * e[3:]                        # eq. (23)
-        K = self._eta * (c1 * np.abs(psi[:3]) + c2 * np.abs(psi[3:]))   # eq. (28)
-        r = A + psi - Xd1
-        Cr = c1 * r[:3] + c2 * r[3:]
-        CB = c1 * Bm[:3] + c2 * Bm[3:]                     # (3, 4)
-        b = -(Cr - self._decay * s + K * np.sign(s))       # eq. (25)
-        u0, n = min_norm_and_null(CB, b)
-        u, info = self.resolver.resolve_family(u0, n)
-        self._A_prev, self._B_prev = A, Bm
-        self._pred = A + Bm @ u                            # for Psi at the next step
-        info["sliding"] = s
-        return self._finish(u, info)
+            yd1, vd1 = yd0, vd0
+        decay, eta = self._decay, self._eta
+        kappa = 0.5 * c1 * self.dt * self.dt + c2 * self.dt    # C B = kappa g
+        sl, b = [], []
+        for i in range(3):
+            si = c1 * (x[i] - yd0[i]) + c2 * (x[3 + i] - vd0[i])          # eq. (23)
+            Ki = eta * (c1 * abs(psi[i]) + c2 * abs(psi[3 + i]))           # eq. (28)
+            Cr = c1 * (A[i] + psi[i] - yd1[i]) + c2 * (A[3 + i] + psi[3 + i] - vd1[i])
+            sign = 1.0 if si > 0.0 else (-1.0 if si < 0.0 else 0.0)
+            b.append(-(Cr - decay * si + Ki * sign) / kappa)               # eq. (25)
+            sl.append(si)
+        u0, n = min_norm_and_null_floats(g, b)        # C B u = kappa g u = kappa b
+        u, info = self.resolver.resolve_floats(u0, n)
+        u = self._finish(u, info)
+        self._prev = (A, g)
+        self._pred = self._predict(A, g, self.last_u.tolist())   # for Psi at the next step
+        info["sliding"] = np.array(sl)
+        return u
+
+
+def _chol3(Mv):
+    """Cholesky factor of the symmetric positive definite 3 x 3 mass matrix.
+
+    ``Mv`` = (m00, m01, m02, m11, m12, m22); returns (L00, L10, L20, L11, L21, L22).
+    """
+    m00, m01, m02, m11, m12, m22 = Mv
+    L00 = sqrt(m00)
+    L10 = m01 / L00
+    L20 = m02 / L00
+    L11 = sqrt(m11 - L10 * L10)
+    L21 = (m12 - L20 * L10) / L11
+    L22 = sqrt(m22 - L20 * L20 - L21 * L21)
+    return L00, L10, L20, L11, L21, L22
+
+
+def _chol_solve3(L, r0, r1, r2):
+    """Solve M x = r with the factor of :func:`_chol3`; a tuple of 3 floats."""
+    L00, L10, L20, L11, L21, L22 = L
+    z0 = r0 / L00
+    z1 = (r1 - L10 * z0) / L11
+    z2 = (r2 - L20 * z0 - L21 * z1) / L22
+    x2 = z2 / L22
+    x1 = (z1 - L21 * x2) / L11
+    return ((z0 - L10 * x1 - L20 * x2) / L00, x1, x2)
