@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-
 from redpar_ros.controllers.base import Controller, ParamSpec
 from redpar_ros.controllers.redundancy import min_norm_and_null_floats
 
