@@ -64,6 +64,7 @@ from redpar_ros.metrics import run_metrics
 from redpar_ros.recording import (
     TOPIC_DIAGNOSTICS,
     TOPIC_JOINT_STATES,
+    TOPIC_PARAMETER_EVENTS,
     TOPIC_PLATFORM_STATE,
     TOPIC_REFERENCE,
     RecordingError,
@@ -408,6 +409,52 @@ def _diagnostic_step_times(path: str) -> tuple[np.ndarray | None, dict | None]:
     return None, None
 
 
+#: The run-description keys taken from the controller's parameters when a
+#: recording has no ``redpar`` metadata (a recorder node's file).
+_DESCRIBED_PARAMETERS = ("strategy", "redundancy", "preload")
+
+
+def _controller_description(path: str) -> dict[str, str]:
+    """What the controller ran, from the recording itself: the last value of
+    each of :data:`_DESCRIBED_PARAMETERS` in ``/parameter_events`` of a node
+    named ``controller``, and the ``strategy`` of its ``/diagnostics``.
+
+    When the strategy changed during the run the values are joined by ``->`` in
+    order (e.g. ``idc->smc``). Empty when the recording holds neither.
+    """
+    seen: dict[str, list[str]] = {}
+
+    def note(key: str, value: str) -> None:
+        values = seen.setdefault(key, [])
+        if value and (not values or values[-1] != value):
+            values.append(value)
+
+    topics = [TOPIC_PARAMETER_EVENTS, TOPIC_DIAGNOSTICS]
+    for topic, _type, _log, msg in iter_messages(path, topics=topics):
+        if topic == TOPIC_PARAMETER_EVENTS:
+            if str(getattr(msg, "node", "")).rsplit("/", 1)[-1] != "controller":
+                continue
+            for p in (*getattr(msg, "new_parameters", ()),
+                      *getattr(msg, "changed_parameters", ())):
+                if p.name in _DESCRIBED_PARAMETERS:
+                    v = p.value
+                    text = (v.string_value if v.type == 4 else
+                            f"{v.double_value:g}" if v.type == 3 else "")
+                    note(p.name, text)
+            continue
+        for status in getattr(msg, "status", ()):
+            if re.split(r"[:/]", str(status.name))[-1].strip() != "controller":
+                continue
+            for kv in status.values:
+                if kv.key == "strategy":
+                    note("strategy", str(kv.value))
+    out = {}
+    for key, values in seen.items():
+        if values:
+            out[key] = "->".join(values) if key == "strategy" else values[-1]
+    return out
+
+
 def _reference_at(run: Run, ref_t: np.ndarray, ref_i: np.ndarray, st_t: np.ndarray):
     """The reference at the stamps ``st_t`` [ns] by cubic Hermite interpolation.
 
@@ -464,6 +511,8 @@ def load_run(path: str | Path, name: str | None = None) -> AnalyzedRun:
     path = str(path)
     run = read_run(path, require=ANALYSIS_REQUIRED_TOPICS)
     md = dict(run.metadata)
+    if not md.get("strategy"):  # a recorder node's file: ask the recording itself
+        md = {**_controller_description(path), **{k: v for k, v in md.items() if v}}
     notes: list[str] = []
     ref_t, ref_i = _first_unique(run.t_ref_ns)
     st_t, st_i = _first_unique(run.t_state_ns)

@@ -223,7 +223,7 @@ def test_redpar_sim_recording_gives_its_metrics(tmp_path):
 
 
 def write_synthetic(path: Path, n: int = 50, *, t0_ns: int = 1_700_000_000 * 10**9,
-                    skip_effort_at=(), diagnostics=None):
+                    skip_effort_at=(), diagnostics=None, metadata=True, parameter_events=()):
     """A short hand-made recording with epoch stamps: the platform lags a straight
     reference by 1 um in x; torques u_i = i + k / n (joint states at t_k carry the
     torque from t_k on). Returns the arrays written."""
@@ -233,7 +233,8 @@ def write_synthetic(path: Path, n: int = 50, *, t0_ns: int = 1_700_000_000 * 10*
     u = np.arange(1, 5)[None, :] + (k / n)[:, None]
     with R.McapRecorder(path) as rec:
         ids = {t: rec.add_channel(t, R.TOPIC_TYPES[t]) for t in R.RUN_TOPICS}
-        rec.add_metadata(R.METADATA_NAME, {"strategy": "idc", "redundancy": "min_energy"})
+        if metadata:
+            rec.add_metadata(R.METADATA_NAME, {"strategy": "idc", "redundancy": "min_energy"})
 
         def put(topic, msg, t):
             rec.write(ids[topic], R.encode(R.TOPIC_TYPES[topic], msg), t)
@@ -255,7 +256,39 @@ def write_synthetic(path: Path, n: int = 50, *, t0_ns: int = 1_700_000_000 * 10*
                     "name": "redpar: controller",
                     "values": [{"key": key, "value": v} for key, v in values.items()]}]}
                 rec.write(ch, R.encode(DIAG, msg), t)
+        if parameter_events:
+            pe = R.TOPIC_TYPES[R.TOPIC_PARAMETER_EVENTS]
+            ch = rec.add_channel(R.TOPIC_PARAMETER_EVENTS, pe)
+            for j, (node, kind, params) in enumerate(parameter_events):
+                t = t0_ns + j * 10 * MS
+                msg = {"stamp": R.time_msg(t), "node": node, kind: [
+                    {"name": name, "value": ({"type": 4, "string_value": v}
+                                             if isinstance(v, str) else
+                                             {"type": 3, "double_value": float(v)})}
+                    for name, v in params.items()]}
+                rec.write(ch, R.encode(pe, msg), t)
     return ref, pose, u
+
+
+def test_a_recorder_file_is_described_by_the_controllers_parameters(tmp_path):
+    """No ``redpar`` metadata (the recorder node writes none): strategy,
+    redundancy and preload come from the controller's /parameter_events and
+    its /diagnostics, switches in order; other nodes' parameters are ignored."""
+    path = tmp_path / "recorder.mcap"
+    write_synthetic(path, metadata=False, diagnostics=[
+        {"strategy": "idc"}, {"strategy": "smc"}], parameter_events=[
+        ("/controller", "new_parameters", {"strategy": "idc", "redundancy": "min_energy",
+                                           "preload": 1.0}),
+        ("/plant_simulator", "new_parameters", {"redundancy": "nonsense"}),
+        ("/controller", "changed_parameters", {"redundancy": "anti_backlash",
+                                               "preload": 2.5})])
+    r = analysis.load_run(path)
+    assert (r.strategy, r.redundancy, r.preload) == ("idc->smc", "anti_backlash", 2.5)
+    assert r.metrics["strategy"] == "idc->smc"
+    plain = tmp_path / "plain.mcap"
+    write_synthetic(plain, metadata=False)
+    r = analysis.load_run(plain)
+    assert (r.strategy, r.redundancy, r.preload) == ("", "", None)
 
 
 def test_synthetic_recording_with_epoch_stamps(tmp_path):

@@ -40,7 +40,8 @@ class SMC(Controller):
     perturbation varies slowly against the sampling; measurement noise does
     not, and with beta = 0 the estimate feeds the noise straight back. The
     default beta = 0.5 halves that (1e-7 m noise: 2.2 um RMS with 0, 0.9 um
-    with 0.5) and also tracks a +20 % payload better (0.78 um against 0.17 um).
+    with 0.5) and also tracks a +20 % payload better (0.17 um RMS with 0.5
+    against 0.78 um with 0).
     """
 
     name = "smc"
