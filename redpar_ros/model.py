@@ -961,6 +961,277 @@ class RobotModel:
     def linearize(self, X, u):
         """Analytic linearisation of eq. (2) at the state X (6,) and input u (4,).
 
+        The scalar leg-by-leg path :meth:`_linearize_terms` (Python floats, no
+        numpy temporaries: ~4 times faster than the batched numpy formulation
+        :meth:`_linearize_numpy`, which the tests keep as its reference).
+
+        Returns
+        -------
+        A_c : (6, 6) ndarray
+            d(f(X) + g(X) u)/dX.
+        B_c : (6, 4) ndarray
+            g(X).
+        xdot : (6,) ndarray
+            f(X) + g(X) u, so that
+            ``Xdot ~= xdot + A_c (X' - X) + B_c (u' - u)``.
+        """
+        Xl = _floats(X, 6, "X")
+        ul = _floats(u, 4, "u")
+        dA, dV, Bl, a = self._linearize_terms(Xl, ul)
+        A_c = np.zeros((6, 6))
+        A_c[0, 3] = A_c[1, 4] = A_c[2, 5] = 1.0
+        A_c[3:6, 0:3] = dA
+        A_c[3:6, 3:6] = dV
+        B_c = np.zeros((6, 4))
+        B_c[3:6] = Bl
+        return A_c, B_c, np.array(Xl[3:] + a)
+
+    def _linearize_terms(self, X, u):
+        r"""Scalar core of :meth:`linearize`: the lower blocks of A_c and B_c, and a.
+
+        Parameters
+        ----------
+        X : list of 6 floats [m, m, rad, m/s, m/s, rad/s]
+        u : list of 4 floats [N m]
+
+        Returns
+        -------
+        dA : list of 3 lists of 3 floats
+            da/dy (row i: the acceleration a_i, column k: y_k) [1/s^2].
+        dV : list of 3 lists of 3 floats
+            da/dydot [1/s].
+        B : list of 3 lists of 4 floats
+            B(y) = (R^T M R)^{-1} R^T T, eq. (8) [m/(N m s^2), rad/(N m s^2)].
+        a : list of 3 floats
+            yddot = f(y, ydot) + B(y) u [m/s^2, rad/s^2].
+
+        Notes
+        -----
+        Eq. (1) as the balance of generalised forces, leg by leg, on the body
+        coordinates q (drive: proximal arm plus rotor, inertia I_a about the
+        axis), D (distal centre of mass, m_d) and phi (distal angle, I_d):
+
+        .. math::
+
+            \Phi(y, \dot y, a) = \sum_i ig[J_{q,i}(u_i + g_{q,i} - I_a\ddot q_i)
+            + J_{D,i}^T m_d (g - \ddot D_i) - J_{\phi,i}^T I_d \ddot\phi_iig]
+            + m_E g - M_E a = 0,
+
+        with :math:`g_{q,i} = (l_1/2) m_p\, u_p\cdot g` (the proximal arm's weight,
+        its centre at A + (l1/2) u). Then :math:`ar M\,\partial a/\partial y_k =
+        \partial\Phi/\partial y_k` and :math:`ar M\,\partial a/\partial\dot y_j =
+        \partial\Phi/\partial\dot y_j` at fixed a, where per leg
+
+        * :math:`\partial_k J^T F` terms: all second-derivative forms of the leg
+          reduce to the one of q, :math:`H_q(e_k, e_j) = (-\delta_{k2}\delta_{j2}
+          w\cdot r + l_1 (w\cdot u) J_k J_j + w_k'\cdot w_j')/den` (w_k' = dw/dy_k),
+          because :math:`H_B = l_1(u_p H_q - u J J^T)`, :math:`H_C = -r` at
+          (psi, psi) only and :math:`H_\phi = e_p\cdot(H_C - H_B)/l_2`;
+        * the body accelerations' own derivatives at fixed (ydot, a):
+          :math:`\partial_k \ddot q = H_q(e_k, a) + \partial_k H_q(\dot y, \dot y)`,
+          the latter from :math:`H_q(\dot y, \dot y) = N/den` differentiated,
+          then :math:`\partial_k\ddot B`, :math:`\partial_k\ddot C`,
+          :math:`\partial_k\ddot\phi` by the chain rule;
+        * :math:`\partial/\partial\dot y_j` of the body accelerations:
+          :math:`2 H_q(\dot y, e_j)` and the same chain.
+
+        The same quantities as the polarisation identities of
+        :meth:`_linearize_numpy`, evaluated in closed form instead of along 22
+        directions; the tests compare both (to round-off) and both against
+        finite differences of the forward dynamics.
+        """
+        y, v = X[:3], X[3:]
+        v0, v1, v2 = v
+        legs = []
+        Jq, Mv, h, G = self._fast_terms(y, v, legs)
+        (a0_, a1_, a2_), (b0_, b1_, b2_), (c0_, c1_, c2_), (d0_, d1_, d2_) = Jq
+        u0, u1, u2, u3 = u
+        L = _chol3(Mv)
+        a0, a1, a2 = _chol3_solve(
+            L, a0_ * u0 + b0_ * u1 + c0_ * u2 + d0_ * u3 + G[0] - h[0],
+            a1_ * u0 + b1_ * u1 + c1_ * u2 + d1_ * u3 + G[1] - h[1],
+            a2_ * u0 + b2_ * u1 + c2_ * u2 + d2_ * u3 + G[2] - h[2])
+        l1, l2 = self.l1, self.l2
+        il2 = 1.0 / l2
+        il2sq = il2 * il2
+        Ia, md, Id = self._I_axis, self.m_d, self.I_d
+        qmd = 0.25 * md
+        qmdl = qmd * l1 * l1                    # (m_d l1/2) (l1/2)
+        Iaq = Ia + qmdl
+        gx, gy = self._gravity_xy
+        hmp = 0.5 * l1 * self.m_p
+        p2 = v2 * v2
+        # Sums over legs of dPhi/dy_k (Y{k}{i}) and dPhi/dydot_j (V{j}{i}).
+        Y00 = Y01 = Y02 = Y10 = Y11 = Y12 = Y20 = Y21 = Y22 = 0.0
+        V00 = V01 = V02 = V10 = V11 = V12 = V20 = V21 = V22 = 0.0
+        for (rx, ry, wx, wy, cq, sq, den), (j0, j1, j2), ui in zip(legs, Jq, u):
+            idn = 1.0 / den
+            l1s = l1 * sq
+            l1c = l1 * cq
+            # w_k' = dw/dy_k = dC/dy_k - l1 u_p J_k, u_p = (-sin q, cos q).
+            w0x = 1.0 + l1s * j0
+            w0y = -l1c * j0
+            w1x = l1s * j1
+            w1y = 1.0 - l1c * j1
+            w2x = -ry + l1s * j2
+            w2y = rx - l1c * j2
+            wu = wx * cq + wy * sq                  # w . u
+            cwu = l1 * wu
+            # H_q(e_k, e_j), symmetric.
+            H00 = (cwu * j0 * j0 + w0x * w0x + w0y * w0y) * idn
+            H01 = (cwu * j0 * j1 + w0x * w1x + w0y * w1y) * idn
+            H02 = (cwu * j0 * j2 + w0x * w2x + w0y * w2y) * idn
+            H11 = (cwu * j1 * j1 + w1x * w1x + w1y * w1y) * idn
+            H12 = (cwu * j1 * j2 + w1x * w2x + w1y * w2y) * idn
+            H22 = (cwu * j2 * j2 + w2x * w2x + w2y * w2y - (wx * rx + wy * ry)) * idn
+            # H_q(e_k, ydot), H_q(e_k, a), H_q(ydot, ydot); qdot; wdot.
+            Hv0 = H00 * v0 + H01 * v1 + H02 * v2
+            Hv1 = H01 * v0 + H11 * v1 + H12 * v2
+            Hv2 = H02 * v0 + H12 * v1 + H22 * v2
+            Hvv = Hv0 * v0 + Hv1 * v1 + Hv2 * v2
+            Ha0 = H00 * a0 + H01 * a1 + H02 * a2
+            Ha1 = H01 * a0 + H11 * a1 + H12 * a2
+            Ha2 = H02 * a0 + H12 * a1 + H22 * a2
+            qd = j0 * v0 + j1 * v1 + j2 * v2
+            q2 = qd * qd
+            wdx = w0x * v0 + w1x * v1 + w2x * v2
+            wdy = w0y * v0 + w1y * v1 + w2y * v2
+            # Body accelerations of the actual motion (ydot, a).
+            qdd = j0 * a0 + j1 * a1 + j2 * a2 + Hvv
+            Bddx = l1 * (-sq * qdd - cq * q2)
+            Bddy = l1 * (cq * qdd - sq * q2)
+            Cddx = a0 - a2 * ry - p2 * rx
+            Cddy = a1 + a2 * rx - p2 * ry
+            Wx = Cddx - Bddx                        # wddot
+            Wy = Cddy - Bddy
+            epx = -wy * il2
+            epy = wx * il2
+            phidd = (epx * Wx + epy * Wy) * il2
+            # Residual forces: on q (with the proximal weight), on D, on phi.
+            Fq = ui + hmp * (cq * gy - sq * gx) - Ia * qdd
+            FDx = md * (gx - 0.5 * (Bddx + Cddx))
+            FDy = md * (gy - 0.5 * (Bddy + Cddy))
+            Fp = -Id * phidd
+            # d(J^T F)/dy_k at fixed F = alpha H_q + beta J J^T + gamma (psi, psi).
+            alpha = Fq + 0.5 * l1 * (cq * FDy - sq * FDx) - Fp * l1 * wu * il2sq
+            beta = (-0.5 * l1 * (cq * FDx + sq * FDy) - Fp * den * il2sq
+                    - hmp * (cq * gx + sq * gy))
+            gamma = -0.5 * (rx * FDx + ry * FDy) - Fp * (wx * ry - wy * rx) * il2sq
+            # Generalised force of body accelerations (xq, xB, xC, xphi), with
+            # D = (B + C)/2: J_q (I_a xq + (m_d l1/2) u_p . xD) + (m_d/2) dC/dy^T xD
+            # + I_d J_phi xphi. For xB = l1 (u_p s1 - u s2) (every B below):
+            # u_p . xB = l1 s1 and e_p . xB = (l1 (w . u) s1 + den s2) / l2.
+            kk = cwu * il2                          # l1 e_p . u_p
+            Idf0 = Id * (epx - kk * j0) * il2       # I_d J_phi
+            Idf1 = Id * (epy - kk * j1) * il2
+            Idf2 = Id * (epy * rx - epx * ry - kk * j2) * il2
+            # d/dy_k of H_q(ydot, ydot) = N / den: dN_k and d den_k (k = 0, 1, 2);
+            # w_k' . u = dC_k . u, w_k' . u_p = dC_k . u_p - l1 J_k.
+            wup = den / l1                          # w . u_p
+            cq2 = 2.0 * cwu * qd - 2.0 * l1 * (wdy * cq - wdx * sq)
+            l1qd2 = 2.0 * l1 * qd * (wdx * cq + wdy * sq)
+            l1q2 = l1 * q2
+            p2rx, p2ry = p2 * rx, p2 * ry
+            u2 = cq * rx + sq * ry                  # dC_2 . u_p (psi column)
+            dN0 = -(w0x * p2rx + w0y * p2ry) + l1q2 * (cq + wup * j0) + cq2 * Hv0 + l1qd2 * j0
+            dN1 = -(w1x * p2rx + w1y * p2ry) + l1q2 * (sq + wup * j1) + cq2 * Hv1 + l1qd2 * j1
+            dN2 = (-(w2x * p2rx + w2y * p2ry) + l1q2 * (sq * rx - cq * ry + wup * j2)
+                   + cq2 * Hv2 + l1qd2 * j2
+                   + p2 * (wx * ry - wy * rx) - 2.0 * v2 * (wdx * rx + wdy * ry))
+            lw = l1 + wu
+            Tq0 = (dN0 + Hvv * l1 * (sq + lw * j0)) * idn
+            Tq1 = (dN1 - Hvv * l1 * (cq - lw * j1)) * idn
+            Tq2 = (dN2 - Hvv * l1 * (u2 - lw * j2)) * idn
+            qd2 = 2.0 * qd
+            # k = 0, 1, 2: S = d/dy_k of the body accelerations at fixed (ydot, a);
+            # Y_k += alpha H_q(e_k, .) + beta J_k J - (generalised force of S).
+            Sq = Ha0 + Tq0
+            s1 = Sq - q2 * j0
+            s2 = j0 * qdd + qd2 * Hv0
+            SBx = -l1s * s1 - l1c * s2
+            SBy = l1c * s1 - l1s * s2
+            Sp = (w0x * Wy - w0y * Wx - cwu * s1 - den * s2) * il2sq
+            bt = beta * j0 - Ia * Sq - qmdl * s1
+            Y00 += alpha * H00 + bt * j0 - qmd * SBx - Idf0 * Sp
+            Y01 += alpha * H01 + bt * j1 - qmd * SBy - Idf1 * Sp
+            Y02 += alpha * H02 + bt * j2 - qmd * (rx * SBy - ry * SBx) - Idf2 * Sp
+            Sq = Ha1 + Tq1
+            s1 = Sq - q2 * j1
+            s2 = j1 * qdd + qd2 * Hv1
+            SBx = -l1s * s1 - l1c * s2
+            SBy = l1c * s1 - l1s * s2
+            Sp = (w1x * Wy - w1y * Wx - cwu * s1 - den * s2) * il2sq
+            bt = beta * j1 - Ia * Sq - qmdl * s1
+            Y10 += alpha * H01 + bt * j0 - qmd * SBx - Idf0 * Sp
+            Y11 += alpha * H11 + bt * j1 - qmd * SBy - Idf1 * Sp
+            Y12 += alpha * H12 + bt * j2 - qmd * (rx * SBy - ry * SBx) - Idf2 * Sp
+            # psi: C moves too, dC''/dpsi = (-a2 rx + p2 ry, -a2 ry - p2 rx).
+            SCx = p2ry - a2 * rx
+            SCy = -a2 * ry - p2rx
+            Sq = Ha2 + Tq2
+            s1 = Sq - q2 * j2
+            s2 = j2 * qdd + qd2 * Hv2
+            SDx = -l1s * s1 - l1c * s2 + SCx        # 2 S_D
+            SDy = l1c * s1 - l1s * s2 + SCy
+            Sp = ((w2x * Wy - w2y * Wx - cwu * s1 - den * s2) * il2
+                  + epx * SCx + epy * SCy) * il2
+            bt = beta * j2 - Ia * Sq - qmdl * s1 - qmd * l1 * (cq * SCy - sq * SCx)
+            Y20 += alpha * H02 + bt * j0 - qmd * SDx - Idf0 * Sp
+            Y21 += alpha * H12 + bt * j1 - qmd * SDy - Idf1 * Sp
+            Y22 += (alpha * H22 + bt * j2 - qmd * (rx * SDy - ry * SDx) - Idf2 * Sp
+                    + gamma)
+            # j = 0, 1, 2: d/dydot_j of the body accelerations: q'' -> 2 H_q(ydot, e_j),
+            # B'' -> l1 (u_p 2 H_q(ydot, e_j) - u 2 qdot J_j), C'' -> -2 psidot r (psi).
+            # V_j -= their generalised force; u_p . X_D = l1 X_q / 2.
+            Xq = 2.0 * Hv0
+            s2 = qd2 * j0
+            XBx = -l1s * Xq - l1c * s2
+            XBy = l1c * Xq - l1s * s2
+            Xp = (cwu * Xq + den * s2) * il2sq      # -phi''
+            t = Iaq * Xq
+            V00 -= t * j0 + qmd * XBx - Idf0 * Xp
+            V01 -= t * j1 + qmd * XBy - Idf1 * Xp
+            V02 -= t * j2 + qmd * (rx * XBy - ry * XBx) - Idf2 * Xp
+            Xq = 2.0 * Hv1
+            s2 = qd2 * j1
+            XBx = -l1s * Xq - l1c * s2
+            XBy = l1c * Xq - l1s * s2
+            Xp = (cwu * Xq + den * s2) * il2sq
+            t = Iaq * Xq
+            V10 -= t * j0 + qmd * XBx - Idf0 * Xp
+            V11 -= t * j1 + qmd * XBy - Idf1 * Xp
+            V12 -= t * j2 + qmd * (rx * XBy - ry * XBx) - Idf2 * Xp
+            Xq = 2.0 * Hv2
+            s2 = qd2 * j2
+            XCx = -2.0 * v2 * rx
+            XCy = -2.0 * v2 * ry
+            XDx = -l1s * Xq - l1c * s2 + XCx        # 2 X_D
+            XDy = l1c * Xq - l1s * s2 + XCy
+            Xp = (cwu * Xq + den * s2) * il2sq - (epx * XCx + epy * XCy) * il2
+            t = Iaq * Xq + qmd * l1 * (cq * XCy - sq * XCx)
+            V20 -= t * j0 + qmd * XDx - Idf0 * Xp
+            V21 -= t * j1 + qmd * XDy - Idf1 * Xp
+            V22 -= t * j2 + qmd * (rx * XDy - ry * XDx) - Idf2 * Xp
+        # Mbar x = rhs for the 3 + 3 + 4 columns (one Cholesky factor).
+        sol = _chol3_solve
+        c0 = sol(L, Y00, Y01, Y02)
+        c1 = sol(L, Y10, Y11, Y12)
+        c2 = sol(L, Y20, Y21, Y22)
+        e0 = sol(L, V00, V01, V02)
+        e1 = sol(L, V10, V11, V12)
+        e2 = sol(L, V20, V21, V22)
+        b0 = sol(L, a0_, a1_, a2_)
+        b1 = sol(L, b0_, b1_, b2_)
+        b2 = sol(L, c0_, c1_, c2_)
+        b3 = sol(L, d0_, d1_, d2_)
+        dA = [[c0[i], c1[i], c2[i]] for i in range(3)]
+        dV = [[e0[i], e1[i], e2[i]] for i in range(3)]
+        B = [[b0[i], b1[i], b2[i], b3[i]] for i in range(3)]
+        return dA, dV, B, [a0, a1, a2]
+
+    def _linearize_numpy(self, X, u):
+        """The batched numpy formulation of :meth:`linearize` (reference of the scalar path).
+
         Returns
         -------
         A_c : (6, 6) ndarray
@@ -1126,6 +1397,33 @@ def _solve_sym3(Mv, r0, r1, r2):
     L11 = sqrt(m11 - L10 * L10)
     L21 = (m12 - L20 * L10) / L11
     L22 = sqrt(m22 - L20 * L20 - L21 * L21)
+    z0 = r0 / L00
+    z1 = (r1 - L10 * z0) / L11
+    z2 = (r2 - L20 * z0 - L21 * z1) / L22
+    x2 = z2 / L22
+    x1 = (z1 - L21 * x2) / L11
+    x0 = (z0 - L10 * x1 - L20 * x2) / L00
+    return (x0, x1, x2)
+
+
+def _chol3(Mv):
+    """Cholesky factor of the symmetric positive definite 3x3 ``Mv`` (as in _solve_sym3).
+
+    Returns (L00, L10, L20, L11, L21, L22), floats.
+    """
+    m00, m01, m02, m11, m12, m22 = Mv
+    L00 = sqrt(m00)
+    L10 = m01 / L00
+    L20 = m02 / L00
+    L11 = sqrt(m11 - L10 * L10)
+    L21 = (m12 - L20 * L10) / L11
+    L22 = sqrt(m22 - L20 * L20 - L21 * L21)
+    return (L00, L10, L20, L11, L21, L22)
+
+
+def _chol3_solve(L, r0, r1, r2):
+    """Solve L L^T x = r for the factor of :func:`_chol3`; a tuple of 3 floats."""
+    L00, L10, L20, L11, L21, L22 = L
     z0 = r0 / L00
     z1 = (r1 - L10 * z0) / L11
     z2 = (r2 - L20 * z0 - L21 * z1) / L22

@@ -25,7 +25,7 @@ import yaml
 from scipy.integrate import solve_ivp
 
 from conftest import ACCELERATIONS, GRAVITY, POSES, STATE_IDS, TORQUES, VELOCITIES, TOL
-from redpar_ros.model import RobotModel
+from redpar_ros.model import ModelError, RobotModel
 
 STATES = list(zip(POSES, VELOCITIES, TORQUES, ACCELERATIONS))
 state_params = pytest.mark.parametrize("state", STATES, ids=STATE_IDS)
@@ -501,11 +501,18 @@ def _assert_jacobian(analytic, fd):
     assert np.abs(analytic - fd).max() < TOL.lin_rtol * scale, (analytic, fd)
 
 
+# linearize() is the scalar leg-by-leg path; _linearize_numpy the batched numpy
+# formulation (polarisation identities over 22 directions) it replaced, kept as
+# its reference. Both are checked against finite differences.
+LINEARIZE_IMPLS = pytest.mark.parametrize("impl", ["linearize", "_linearize_numpy"])
+
+
+@LINEARIZE_IMPLS
 @state_params
-def test_linearize_against_central_differences(any_model, state):
+def test_linearize_against_central_differences(any_model, state, impl):
     y, yd, u, _ = state
     X = np.concatenate([y, yd])
-    A_c, B_c, xdot = any_model.linearize(X, u)
+    A_c, B_c, xdot = getattr(any_model, impl)(X, u)
     assert A_c.shape == (6, 6) and B_c.shape == (6, 4) and xdot.shape == (6,)
 
     def F(Z):
@@ -533,6 +540,58 @@ def test_df_dX_and_dgu_dX(any_model, state):
     h = TOL.lin_step
     _assert_jacobian(any_model.df_dX(X), _fd_jacobian(any_model.f_X, X, h))
     _assert_jacobian(any_model.dgu_dX(X, u), _fd_jacobian(lambda Z: any_model.g_X(Z) @ u, X, h))
+
+
+def _lin_models(reference_model):
+    """The reference robot, a tilted gravity with rotor inertia, and a payload."""
+    return [reference_model,
+            reference_model.with_gravity((3.0, -9.81)).with_rotor_inertia(2e-3),
+            reference_model.with_payload(0.5, 0.01).with_gravity((0.0, -9.81))]
+
+
+def test_fast_linearize_matches_numpy_formulation(reference_model):
+    """The scalar linearize() equals _linearize_numpy() to round-off, block by block,
+    at seeded states over the working region with fast motions and large torques."""
+    rng = np.random.default_rng(7)
+    for model in _lin_models(reference_model):
+        for _ in range(60):
+            rad = 0.09 * math.sqrt(rng.random())
+            ang = rng.uniform(0.0, 2.0 * math.pi)
+            X = np.array([rad * math.cos(ang), rad * math.sin(ang), rng.uniform(-0.18, 0.18),
+                          *rng.normal(0.0, 0.5, 2), rng.normal(0.0, 3.0)])
+            u = rng.normal(0.0, 8.0, 4)
+            A1, B1, x1 = model.linearize(X, u)
+            A2, B2, x2 = model._linearize_numpy(X, u)
+            np.testing.assert_array_equal(A1[:3], A2[:3])
+            for name, a, b in (("da/dy", A1[3:, :3], A2[3:, :3]),
+                               ("da/dydot", A1[3:, 3:], A2[3:, 3:]),
+                               ("B", B1, B2), ("xdot", x1, x2)):
+                scale = np.abs(b).max()
+                assert np.abs(a - b).max() <= 1e-10 * scale, (name, a, b)
+
+
+def test_fast_linearize_at_rest_and_zero_torque(reference_model, gravity_model):
+    """At rest without torque only gravity is left: da/dydot = 0 exactly, and without
+    gravity a = 0 and da/dy = 0 too."""
+    X = np.array([0.02, -0.01, 0.05, 0.0, 0.0, 0.0])
+    A_c, B_c, xdot = reference_model.linearize(X, np.zeros(4))
+    np.testing.assert_array_equal(A_c[3:], 0.0)
+    np.testing.assert_array_equal(xdot, 0.0)
+    A_c, _, xdot = gravity_model.linearize(X, np.zeros(4))
+    np.testing.assert_array_equal(A_c[3:, 3:], 0.0)
+    A2, _, x2 = gravity_model._linearize_numpy(X, np.zeros(4))
+    np.testing.assert_allclose(A_c, A2, rtol=0, atol=1e-10 * np.abs(A2).max())
+
+
+@pytest.mark.parametrize("X, u, match", [
+    (np.zeros(5), np.zeros(4), "X must have shape"),
+    (np.array([0, 0, 0, np.nan, 0, 0]), np.zeros(4), "X must be finite"),
+    (np.zeros(6), np.zeros(3), "u must have shape"),
+    (np.zeros(6), [0, 0, np.inf, 0], "u must be finite"),
+])
+def test_linearize_rejects_bad_input(reference_model, X, u, match):
+    with pytest.raises(ModelError, match=match):
+        reference_model.linearize(X, u)
 
 
 # ------------------------------------------------------------ two formulations

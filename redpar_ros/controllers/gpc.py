@@ -81,7 +81,7 @@ from scipy.linalg.lapack import dposv
 
 from redpar_ros.controllers.base import Controller, ParameterError, ParamSpec
 from redpar_ros.controllers.redundancy import RedundancyResolver
-from redpar_ros.model import ModelError, _solve_sym3
+from redpar_ros.model import ModelError, _floats, _solve_sym3
 
 __all__ = ["GPC", "taylor_order", "discretize", "discretize_affine", "predict",
            "min_norm_and_null_3x4"]
@@ -333,6 +333,12 @@ def min_norm_and_null_3x4(Jq, b):
     ModelError
         When A A^T is not positive definite (a singular pose).
     """
+    u, n = _min_norm_and_null_3x4_floats(Jq, b)
+    return np.array(u), np.array(n)
+
+
+def _min_norm_and_null_3x4_floats(Jq, b):
+    """:func:`min_norm_and_null_3x4` on floats: (u, n) as lists of 4 floats."""
     (a0, a1, a2), (b0, b1, b2), (c0, c1, c2), (d0, d1, d2) = Jq
     n = _null_3x4(Jq)
     # A A^T (3 x 3, symmetric): sum over drives of the outer products of the rows.
@@ -348,7 +354,7 @@ def min_norm_and_null_3x4(Jq, b):
         raise ModelError("the input matrix is rank deficient: the pose is singular") from exc
     u = [a0 * z0 + a1 * z1 + a2 * z2, b0 * z0 + b1 * z1 + b2 * z2,
          c0 * z0 + c1 * z1 + c2 * z2, d0 * z0 + d1 * z1 + d2 * z2]
-    return np.array(u), np.array(n)
+    return u, n
 
 
 # ----------------------------------------------------------------------- QPs
@@ -807,7 +813,7 @@ class GPC(Controller):
         b = (m00 * a0 + m01 * a1 + m02 * a2 + h[0] - G[0],
              m01 * a0 + m11 * a1 + m12 * a2 + h[1] - G[1],
              m02 * a0 + m12 * a1 + m22 * a2 + h[2] - G[2])
-        u0, n = min_norm_and_null_3x4(Jq, b)
+        u0, n = _min_norm_and_null_3x4_floats(Jq, b)
         if not self._anti:
             return u0
         signs = self.resolver.signs
@@ -871,18 +877,29 @@ class GPC(Controller):
             return _DenseQP(self._N, self._settings)
         return _SparseQP(self._N, self.dt, self._cost_scale, self._lam, self._settings)
 
-    def _closed_form(self, P, r, G, res, U_ref):
-        """Eq. (7): P U = r by Cholesky (LAPACK dposv); lambda = 0 by least squares.
+    def _closed_form(self, G, res, U_ref):
+        r"""Eq. (7), U (4N,) [N m], in its dual form: 3N equations instead of 4N.
+
+        With U = U_ref + D, (7) is :math:`(G^T G + \lambda I) D = G^T d`,
+        :math:`d = (w - f) - G U_{ref}` (3N,), and by the push-through identity
+        :math:`(G^T G + \lambda I)^{-1} G^T = G^T (G G^T + \lambda I)^{-1}`:
+        :math:`D = G^T z` with :math:`(G G^T + \lambda I) z = d`, solved by
+        Cholesky (LAPACK ``dposv``; 3N x 3N instead of 4N x 4N: ~3 against
+        ~8 us at N = 10). The same optimum; the small correction D is solved
+        for itself, not as the difference of two large U.
 
         With lambda = 0, G^T G is singular (G (I x n) = 0 for the null vector n
         of the drives), and the limit lambda -> 0+ of (7) is taken: U_ref plus
         the minimum-norm least-squares correction.
         """
+        d = res - G @ U_ref
         if self._lam > 0.0:
-            _, U, fail = dposv(P.T, r)             # P is symmetric; P.T is Fortran-ordered
+            K = G @ G.T
+            K.flat[::K.shape[0] + 1] += self._lam
+            _, z, fail = dposv(K, d, overwrite_a=1, overwrite_b=1)   # K symmetric
             if fail == 0:
-                return U
-        return U_ref + scipy.linalg.lstsq(G, res - G @ U_ref, check_finite=False)[0]
+                return U_ref + z @ G
+        return U_ref + scipy.linalg.lstsq(G, d, check_finite=False)[0]
 
     # ------------------------------------------------------------ the law
     def step(self, state, reference):
@@ -893,31 +910,41 @@ class GPC(Controller):
         if self._anti and self.resolver.signs is None:
             self.resolver.fix_signs(self.model.null_space(X[:3]))
         u_lin = self.last_u
-        # Eq. (2) linearised at X(k), u(k-1): Xdot ~ xdot + A_c (X - X(k)) + B_c (u - u(k-1)).
-        A_c, B_c, xdot = self.model.linearize(X, u_lin)
+        # Eq. (2) linearised at X(k), u(k-1): Xdot ~ xdot + A_c (X - X(k)) + B_c (u - u(k-1)),
+        # on Python floats (model._linearize_terms: the lower blocks of A_c and B_c, a).
+        Xl = _floats(X, 6, "state")
+        u0, u1, u2, u3 = _floats(u_lin, 4, "u(k-1)")
+        dA, dV, Bl, acc = self.model._linearize_terms(Xl, [u0, u1, u2, u3])
+        A_c = np.array(((0.0, 0.0, 0.0, 1.0, 0.0, 0.0), (0.0, 0.0, 0.0, 0.0, 1.0, 0.0),
+                        (0.0, 0.0, 0.0, 0.0, 0.0, 1.0),
+                        dA[0] + dV[0], dA[1] + dV[1], dA[2] + dV[2]))
         # Eq. (3), exact at dt, in the deviation z = X - X(k) (z(0) = 0):
-        # z(j+1) = Phi z(j) + Gamma u(j) + c,  c = Psi (xdot - B_c u(k-1)).
-        E = np.concatenate((B_c, (xdot - B_c @ u_lin)[:, None]), axis=1)
+        # z(j+1) = Phi z(j) + Gamma u(j) + c,  c = Psi (xdot - B_c u(k-1)),
+        # E = [B_c, xdot - B_c u(k-1)] (6, 5); xdot - B_c u(k-1) = (ydot, f(y, ydot)).
+        E = np.array([(0.0, 0.0, 0.0, 0.0, Xl[3]), (0.0, 0.0, 0.0, 0.0, Xl[4]),
+                      (0.0, 0.0, 0.0, 0.0, Xl[5])]
+                     + [(b0, b1, b2, b3, ai - (b0 * u0 + b1 * u1 + b2 * u2 + b3 * u3))
+                        for (b0, b1, b2, b3), ai in zip(Bl, acc)])
         Phi, PsiE = discretize(A_c, E, self.dt)
         Gamma, c = PsiE[:, :4], PsiE[:, 4]
         # Eq. (4)-(5): y_hat - C X(k) = G U + f over k+1..k+N.
         G, f = self._predict(Phi, Gamma, c)
         ry, rv, ra, n_real = self._window(reference)
-        e = (ry[1:] - X[:3]).reshape(-1)                 # w - C X(k)
-        res = e - f                                      # w - y_hat(U = 0)
+        res = (ry[1:] - X[:3]).reshape(-1)               # w - C X(k) ...
+        res -= f                                         # ... - f: w - y_hat(U = 0)
         U_ref = self._feedforward(ry, rv, ra, n_real) if self._ff else np.zeros(4 * N)
         lb, ub = self._bounds()
         # Eq. (6)-(7): (G^T G + lambda I) U = G^T (w - f) + lambda U_ref.
-        P = G.T @ G
-        r = G.T @ res
-        if lam > 0.0:
-            P.flat[::4 * N + 1] += lam
-            r += lam * U_ref
-        U_cf = self._closed_form(P, r, G, res, U_ref)
+        U_cf = self._closed_form(G, res, U_ref)
         viol = bool((U_cf < self._lb_tol).any() or (U_cf > self._ub_tol).any())
         info = {"saturated": False, "preload_ok": True, "solver": "closed_form",
                 "qp_status": None, "qp_iter": 0}
         if self._solver == "qp" or (self._solver == "auto" and viol):
+            P = G.T @ G
+            r = G.T @ res
+            if lam > 0.0:
+                P.flat[::4 * N + 1] += lam
+                r += lam * U_ref
             ctx = _Step()
             ctx.Phi, ctx.Gamma, ctx.c = Phi, Gamma, c
             ctx.R = np.concatenate((ry - X[:3], rv - X[3:]), axis=1)
@@ -928,7 +955,7 @@ class GPC(Controller):
             if rho < 1.0 and lam > 0.0:
                 # lambda (I - (1 - rho) n n^T) on each block: G (I x n) = 0, so the
                 # unconstrained optimum (7) is the same, only the QP changes.
-                n = np.array(_null_3x4(B_c[3:].T.tolist()))
+                n = np.array(_null_3x4(list(zip(*Bl))))         # null vector of B(y)
                 w_n = lam * (1.0 - rho)
                 idx = self._block_index
                 P.reshape(N, 4, N, 4)[idx, :, idx, :] -= w_n * np.outer(n, n)
