@@ -70,6 +70,7 @@ the feedforward passes ``.tolist()`` values.
 
 from __future__ import annotations
 
+import threading
 from bisect import bisect_left
 from math import factorial, sqrt
 
@@ -171,12 +172,17 @@ def discretize(A_c, E, dt):
 
     Notes
     -----
-    The truncated Taylor series of :func:`taylor_order` is summed by Horner's
-    rule (p products of n x n matrices), its remainder below round-off. When
+    The truncated Taylor series :math:`S = \sum_{j=0}^{p} X^j/(j+1)!` of
+    :func:`taylor_order` (X = A_c dt, remainder below round-off) is evaluated
+    by Paterson-Stockmeyer in blocks of four powers: with
+    :math:`P = (I, X, X^2, X^3)`, :math:`S = B_0 + X^4 (B_1 + X^4 (B_2 + ...))`,
+    each :math:`B_b` a combination of P (one product of a coefficient
+    matrix with the stacked P for all of them). S is a polynomial in X, so it
+    commutes with X: :math:`\Phi = I + S X` and :math:`\Psi E = S E\,dt`
+    come from the one product :math:`S\,[X, E\,dt]`. At p = 5-7: 6 matrix
+    products instead of Horner's p + 2, ~7 against ~11 us (6 x 6). When
     :math:`\|A_c dt\|_1 > 0.5` (not at the robot's periods) it takes
     ``scipy.linalg.expm`` of the augmented matrix ``[[A_c, E], [0, 0]] dt``.
-    Measured on the reference robot (6 x 6, p = 6): 12-17 us, against
-    14-30 us for ``expm`` of the 11 x 11 augmented matrix.
     """
     n = A_c.shape[0]
     X = A_c * dt
@@ -189,26 +195,51 @@ def discretize(A_c, E, dt):
         ex = scipy.linalg.expm(aug)
         return ex[:n, :n], ex[:n, n:]
     p = bisect_left(_THETA_LIMITS, theta) + 1
-    coef = _eye_coefficients(n)
-    # Horner: S = I/1! + X (I/2! + X (I/3! + ... + X I/(p+1)!)).
-    S = X * (1.0 / _FACT[p + 1]) + coef[p]
-    for j in range(p - 2, -1, -1):
-        S = X @ S
-        S += coef[j + 1]
-    Phi = X @ S
-    Phi += coef[0]
-    return Phi, dt * (S @ E)
+    return _discretize_taylor(np.concatenate((X, E * dt), axis=1), n, p)
 
 
-_EYE_COEF = {}
+def _discretize_taylor(Y, n, p):
+    """Phi (n, n) and Psi E (n, m) from Y = [A_c dt, E dt] (n, n + m) and the order p.
+
+    The Taylor part of :func:`discretize` (see there), for callers that have
+    Y and p already.
+    """
+    X = Y[:, :n]
+    pw, coef = _ps_workspace(n, p)
+    pw[1] = X
+    np.matmul(X, X, out=pw[2])
+    np.matmul(pw[2], X, out=pw[3])
+    B = (coef @ pw.reshape(4, n * n)).reshape(-1, n, n)
+    S = B[-1]
+    if len(B) > 1:
+        X4 = pw[2] @ pw[2]
+        for b in range(len(B) - 2, -1, -1):
+            S = X4 @ S
+            S += B[b]
+    SY = S @ Y                                          # S [X, E dt]
+    Phi = SY[:, :n]
+    Phi += pw[0]
+    return Phi, SY[:, n:]
 
 
-def _eye_coefficients(n):
-    """The matrices I/j! (n x n) for j = 0..len(_FACT)-1, cached per n."""
-    out = _EYE_COEF.get(n)
+_PS_WORK = threading.local()
+
+
+def _ps_workspace(n, p):
+    """(pw, coef) of :func:`discretize`: the stack (I, X, X^2, X^3) (4, n, n), the
+    identity in place, and the coefficients (nb, 4), ``coef[b, i] = 1/(4b+i+1)!``
+    for 4b + i <= p (else 0); cached per (n, p) and per thread."""
+    key = (n, p)
+    cache = _PS_WORK.__dict__
+    out = cache.get(key)
     if out is None:
-        eye = np.eye(n)
-        out = _EYE_COEF[n] = [eye * (1.0 / f) for f in _FACT]
+        pw = np.zeros((4, n, n))
+        pw[0] = np.eye(n)
+        nb = p // 4 + 1
+        coef = np.zeros((nb, 4))
+        for j in range(p + 1):
+            coef[j // 4, j % 4] = 1.0 / _FACT[j + 1]
+        out = cache[key] = (pw, coef)
     return out
 
 
@@ -242,13 +273,23 @@ class _Predictor:
         self.T = np.empty((N, n, m + 2))
 
     def __call__(self, Phi, Gamma, c, X0=None):
-        N, m, n_out = self.N, self.m, self.n_out
+        m = self.m
         cols = m + 1 if X0 is None else m + 2
         T = self.T[:, :, :cols]
         T[0, :, :m] = Gamma
         T[0, :, m] = c
         if X0 is not None:
             T[0, :, m + 1] = Phi @ X0
+        return self._run(Phi, T, X0 is not None)
+
+    def from_block(self, Phi, W):
+        """G, f for W = [Gamma, c] (n, m + 1) in one block (X0 = 0)."""
+        T = self.T[:, :, :self.m + 1]
+        T[0] = W
+        return self._run(Phi, T, False)
+
+    def _run(self, Phi, T, with_x0):
+        N, m, n_out = self.N, self.m, self.n_out
         # Doubling: T[j] = Phi^j W for j = 0..N-1 in log2(N) batched products.
         done, Q = 1, Phi
         while done < N:
@@ -261,7 +302,7 @@ class _Predictor:
         self.Hpad[:N] = H[:, :, :m]
         G = np.take(self.Hpad, self.flat)
         f = np.cumsum(H[:, :, m], axis=0)
-        if X0 is not None:
+        if with_x0:
             f += H[:, :, m + 1]
         return G, f.reshape(-1)
 
@@ -365,6 +406,56 @@ OSQP_SETTINGS = dict(polishing=False, verbose=False, warm_starting=True, scaling
                      check_termination=5)
 
 
+class _OSQP:
+    """One OSQP problem: set up once, then updated in place, warm-started and solved.
+
+    osqp 1.x's Python methods wrap a compiled solver object (``OSQP._solver``)
+    and add per-call work this loop does not need: ``solve`` copies every
+    field of the info struct into a namespace (~10 us) and converts four
+    arrays, ``update`` keeps the data for its derivative API. Those calls go
+    to the compiled object directly (the same C calls, bit-identical
+    results: ~20 us less per QP at N = 10); when it is not there (another
+    osqp version) the public methods are used.
+    """
+
+    _METHODS = ("update_data_vec", "update_data_mat", "warm_start", "solve", "info",
+                "solution")
+
+    def __init__(self, P, q, A, l, u, settings):
+        self.prob = osqp.OSQP()
+        self.prob.setup(P, q, A, l, u, **settings)
+        s = getattr(self.prob, "_solver", None)
+        self._s = s if s is not None and all(hasattr(s, m) for m in self._METHODS) else None
+
+    def update(self, Px=None, q=None, Ax=None, l=None, u=None):
+        """New values of P (upper triangle) / A in their fixed patterns, q, l, u."""
+        s = self._s
+        if s is None:
+            kw = dict(Px=Px, q=q, Ax=Ax, l=l, u=u)
+            self.prob.update(**{k: v for k, v in kw.items() if v is not None})
+            return
+        if q is not None or l is not None or u is not None:
+            s.update_data_vec(q=q, l=l, u=u)
+        if Px is not None or Ax is not None:
+            s.update_data_mat(P_x=Px, P_i=None, A_x=Ax, A_i=None)
+
+    def warm_start(self, x, y):
+        if self._s is None:
+            self.prob.warm_start(x=x, y=y)
+        else:
+            self._s.warm_start(x, y)
+
+    def solve(self):
+        """(x, y, status, iterations); x and y are OSQP's buffers (copy to keep them)."""
+        s = self._s
+        if s is None:
+            res = self.prob.solve(raise_error=False)
+            return res.x, res.y, res.info.status, int(res.info.iter)
+        s.solve()
+        info, sol = s.info, s.solution
+        return sol.x, sol.y, info.status, int(info.iter)
+
+
 def _box(v, lo, hi):
     """v clipped to [lo, hi] elementwise (np.clip without its overhead)."""
     return np.minimum(np.maximum(v, lo), hi)
@@ -383,7 +474,7 @@ class _Step:
 
     Phi (6, 6), Gamma (6, 4), c (6,): the discrete model in deviation
     coordinates; R (N+1, 6): the reference states of samples k..k+N minus
-    X(k); U_ref, U_cf, lb, ub (4N,); P (4N, 4N) and r (4N,) of eq. (7):
+    X(k) (None for the dense form, which does not use it); U_ref, U_cf, lb, ub (4N,); P (4N, 4N) and r (4N,) of eq. (7):
     P U = r (with the null-space weight applied); scale: the cost scale s;
     null (4,) and null_w: the null vector and the weight lambda (1 - rho)
     taken off its component of U - U_ref (null_w = 0: lambda I).
@@ -422,9 +513,8 @@ class _DenseQP:
         lb, ub = ctx.lb, ctx.ub
         if self.prob is None:
             P = scipy.sparse.csc_matrix((Px, self._indices, self._indptr), shape=(n, n))
-            self.prob = osqp.OSQP()
-            self.prob.setup(P, q, scipy.sparse.identity(n, format="csc"), lb, ub,
-                            **self.settings)
+            self.prob = _OSQP(P, q, scipy.sparse.identity(n, format="csc"), lb, ub,
+                              self.settings)
             self._lb, self._ub = lb, ub
         elif lb is self._lb and ub is self._ub:
             self.prob.update(Px=Px, q=q)
@@ -433,13 +523,13 @@ class _DenseQP:
             self._lb, self._ub = lb, ub
         if self.prev is not None:
             x, y = self.prev
-            self.prob.warm_start(x=_shift(x, 4), y=_shift(y, 4))
+            self.prob.warm_start(_shift(x, 4), _shift(y, 4))
         else:
-            self.prob.warm_start(x=_box(ctx.U_cf, lb, ub), y=np.zeros(n))
-        res = self.prob.solve(raise_error=False)
-        status = res.info.status
-        self.prev = (res.x.copy(), res.y.copy()) if status in _QP_OK else None
-        return res.x, status, int(res.info.iter)
+            self.prob.warm_start(_box(ctx.U_cf, lb, ub), np.zeros(n))
+        x, y, status, iters = self.prob.solve()
+        x = np.array(x)
+        self.prev = (x, np.array(y)) if status in _QP_OK else None
+        return x, status, iters
 
 
 class _SparseQP:
@@ -558,8 +648,7 @@ class _SparseQP:
             self._P_identity = ctx.null_w == 0.0
         if self.prob is None:
             A = scipy.sparse.csc_matrix((Ax, self._rows, self._indptr), shape=(nz + nv,) * 2)
-            self.prob = osqp.OSQP()
-            self.prob.setup(self.P, self.q, A, lo, hi, **self.settings)
+            self.prob = _OSQP(self.P, self.q, A, lo, hi, self.settings)
             if Px is not None:
                 self.prob.update(Px=Px)
         elif Px is not None:
@@ -568,19 +657,18 @@ class _SparseQP:
             self.prob.update(Ax=Ax, l=lo, u=hi)
         if self.prev is not None:
             x, y = self.prev
-            self.prob.warm_start(x=np.concatenate([_shift(x[:nz], 6), _shift(x[nz:], 4)]),
-                                 y=np.concatenate([_shift(y[:nz], 6), _shift(y[nz:], 4)]))
+            self.prob.warm_start(np.concatenate([_shift(x[:nz], 6), _shift(x[nz:], 4)]),
+                                 np.concatenate([_shift(y[:nz], 6), _shift(y[nz:], 4)]))
         else:
             # From the clipped closed form and the errors it predicts.
             U = _box(ctx.U_cf, ctx.lb, ctx.ub)
             G6, f6 = predict(Phi, Gamma, ctx.c, N, n_out=6)
             Z = ((G6 @ U + f6).reshape(N, 6) - R[1:]) * D
-            self.prob.warm_start(x=np.concatenate([Z.ravel(), U - Uref]),
-                                 y=np.zeros(nz + nv))
-        res = self.prob.solve(raise_error=False)
-        status = res.info.status
-        self.prev = (res.x.copy(), res.y.copy()) if status in _QP_OK else None
-        return res.x[nz:] + Uref, status, int(res.info.iter)
+            self.prob.warm_start(np.concatenate([Z.ravel(), U - Uref]), np.zeros(nz + nv))
+        x, y, status, iters = self.prob.solve()
+        x = np.array(x)
+        self.prev = (x, np.array(y)) if status in _QP_OK else None
+        return x[nz:] + Uref, status, iters
 
 
 # ------------------------------------------------------------------ controller
@@ -746,6 +834,9 @@ class GPC(Controller):
         self._settings = dict(OSQP_SETTINGS, eps_abs=p["eps_abs"], eps_rel=p["eps_rel"],
                               max_iter=int(p["max_iter"]))
         self._predict = _Predictor(N)
+        # [A_c, B_c, xdot - B_c u(k-1)] dt (6, 11): rows 0-2 are (0, dt I, 0, ydot dt).
+        self._Y = np.zeros((6, 11))
+        self._Y[0:3, 3:6] = np.eye(3) * self.dt
         self._block_index = np.arange(N)
         self._qp = None                       # set up at first use
         self._ff_rows = None
@@ -872,6 +963,40 @@ class GPC(Controller):
         ra = np.vstack([ra, np.repeat(a1[None], N + 1 - m, axis=0)])
         return ry, rv, ra, m
 
+    def _discretize(self, Xl, dA, dV, Bl, acc, u):
+        """Phi (6, 6) and Psi [B_c, d] (6, 5) of eq. (3) from the linearisation's floats.
+
+        ``d = xdot - B_c u(k-1)``. Fills the buffer Y = [A_c, B_c, d] dt (its
+        constant rows are set once) and takes the Taylor order from the column
+        sums of |A_c dt| (:func:`taylor_order`) on floats, then
+        :func:`_discretize_taylor`; the same as :func:`discretize`.
+        """
+        dt = self.dt
+        u0, u1, u2, u3 = u
+        low = []
+        for i in range(3):
+            b0, b1, b2, b3 = Bl[i]
+            low += dA[i]
+            low += dV[i]
+            low += (b0, b1, b2, b3, acc[i] - (b0 * u0 + b1 * u1 + b2 * u2 + b3 * u3))
+        Y = self._Y
+        Yf = Y.reshape(-1)
+        Yf[33:] = low
+        Y[3:] *= dt
+        Yf[10] = Xl[3] * dt
+        Yf[21] = Xl[4] * dt
+        Yf[32] = Xl[5] * dt
+        a, b, c = dA
+        d, e, f = dV[0], dV[1], dV[2]
+        theta = dt * max(abs(a[0]) + abs(b[0]) + abs(c[0]), abs(a[1]) + abs(b[1]) + abs(c[1]),
+                         abs(a[2]) + abs(b[2]) + abs(c[2]),
+                         1.0 + abs(d[0]) + abs(e[0]) + abs(f[0]),
+                         1.0 + abs(d[1]) + abs(e[1]) + abs(f[1]),
+                         1.0 + abs(d[2]) + abs(e[2]) + abs(f[2]))
+        if theta > _TAYLOR_MAX_THETA:
+            return discretize(Y[:, :6] / dt, Y[:, 6:] / dt, dt)
+        return _discretize_taylor(Y, 6, bisect_left(_THETA_LIMITS, theta) + 1)
+
     def _make_qp(self):
         if self.formulation == "dense":
             return _DenseQP(self._N, self._settings)
@@ -915,20 +1040,13 @@ class GPC(Controller):
         Xl = _floats(X, 6, "state")
         u0, u1, u2, u3 = _floats(u_lin, 4, "u(k-1)")
         dA, dV, Bl, acc = self.model._linearize_terms(Xl, [u0, u1, u2, u3])
-        A_c = np.array(((0.0, 0.0, 0.0, 1.0, 0.0, 0.0), (0.0, 0.0, 0.0, 0.0, 1.0, 0.0),
-                        (0.0, 0.0, 0.0, 0.0, 0.0, 1.0),
-                        dA[0] + dV[0], dA[1] + dV[1], dA[2] + dV[2]))
         # Eq. (3), exact at dt, in the deviation z = X - X(k) (z(0) = 0):
-        # z(j+1) = Phi z(j) + Gamma u(j) + c,  c = Psi (xdot - B_c u(k-1)),
-        # E = [B_c, xdot - B_c u(k-1)] (6, 5); xdot - B_c u(k-1) = (ydot, f(y, ydot)).
-        E = np.array([(0.0, 0.0, 0.0, 0.0, Xl[3]), (0.0, 0.0, 0.0, 0.0, Xl[4]),
-                      (0.0, 0.0, 0.0, 0.0, Xl[5])]
-                     + [(b0, b1, b2, b3, ai - (b0 * u0 + b1 * u1 + b2 * u2 + b3 * u3))
-                        for (b0, b1, b2, b3), ai in zip(Bl, acc)])
-        Phi, PsiE = discretize(A_c, E, self.dt)
-        Gamma, c = PsiE[:, :4], PsiE[:, 4]
+        # z(j+1) = Phi z(j) + Gamma u(j) + c,  c = Psi (xdot - B_c u(k-1)), from
+        # Y = [A_c, B_c, xdot - B_c u(k-1)] dt (6, 11); xdot - B_c u(k-1) = (ydot, f(y, ydot)).
+        Phi, W = self._discretize(Xl, dA, dV, Bl, acc, (u0, u1, u2, u3))
+        Gamma, c = W[:, :4], W[:, 4]
         # Eq. (4)-(5): y_hat - C X(k) = G U + f over k+1..k+N.
-        G, f = self._predict(Phi, Gamma, c)
+        G, f = self._predict.from_block(Phi, W)
         ry, rv, ra, n_real = self._window(reference)
         res = (ry[1:] - X[:3]).reshape(-1)               # w - C X(k) ...
         res -= f                                         # ... - f: w - y_hat(U = 0)
@@ -945,9 +1063,13 @@ class GPC(Controller):
             if lam > 0.0:
                 P.flat[::4 * N + 1] += lam
                 r += lam * U_ref
+            if self._qp is None:
+                self._qp = self._make_qp()
             ctx = _Step()
             ctx.Phi, ctx.Gamma, ctx.c = Phi, Gamma, c
-            ctx.R = np.concatenate((ry - X[:3], rv - X[3:]), axis=1)
+            # The reference states relative to X(k): only the sparse form uses them.
+            ctx.R = (np.concatenate((ry - X[:3], rv - X[3:]), axis=1)
+                     if isinstance(self._qp, _SparseQP) else None)
             ctx.U_ref, ctx.U_cf, ctx.P, ctx.r = U_ref, U_cf, P, r
             ctx.scale, ctx.lb, ctx.ub = self._cost_scale, lb, ub
             ctx.null_w = 0.0
@@ -961,8 +1083,6 @@ class GPC(Controller):
                 P.reshape(N, 4, N, 4)[idx, :, idx, :] -= w_n * np.outer(n, n)
                 r -= w_n * ((U_ref.reshape(N, 4) @ n)[:, None] * n).reshape(-1)
                 ctx.null, ctx.null_w = n, w_n
-            if self._qp is None:
-                self._qp = self._make_qp()
             try:
                 U, status, iters = self._qp.solve(ctx)
             except (ValueError, RuntimeError) as exc:   # OSQP refused the data
