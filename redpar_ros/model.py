@@ -1046,11 +1046,14 @@ class RobotModel:
         Jq, Mv, h, G = self._fast_terms(y, v, legs)
         (a0_, a1_, a2_), (b0_, b1_, b2_), (c0_, c1_, c2_), (d0_, d1_, d2_) = Jq
         u0, u1, u2, u3 = u
-        L = _chol3(Mv)
-        a0, a1, a2 = _chol3_solve(
-            L, a0_ * u0 + b0_ * u1 + c0_ * u2 + d0_ * u3 + G[0] - h[0],
-            a1_ * u0 + b1_ * u1 + c1_ * u2 + d1_ * u3 + G[1] - h[1],
-            a2_ * u0 + b2_ * u1 + c2_ * u2 + d2_ * u3 + G[2] - h[2])
+        # Mbar^{-1} (symmetric) from the Cholesky factor, applied to 11 vectors below.
+        n00, n01, n02, n11, n12, n22 = _inv_sym3(Mv)
+        r0 = a0_ * u0 + b0_ * u1 + c0_ * u2 + d0_ * u3 + G[0] - h[0]
+        r1 = a1_ * u0 + b1_ * u1 + c1_ * u2 + d1_ * u3 + G[1] - h[1]
+        r2 = a2_ * u0 + b2_ * u1 + c2_ * u2 + d2_ * u3 + G[2] - h[2]
+        a0 = n00 * r0 + n01 * r1 + n02 * r2
+        a1 = n01 * r0 + n11 * r1 + n12 * r2
+        a2 = n02 * r0 + n12 * r1 + n22 * r2
         l1, l2 = self.l1, self.l2
         il2 = 1.0 / l2
         il2sq = il2 * il2
@@ -1117,14 +1120,37 @@ class RobotModel:
             beta = (-0.5 * l1 * (cq * FDx + sq * FDy) - Fp * den * il2sq
                     - hmp * (cq * gx + sq * gy))
             gamma = -0.5 * (rx * FDx + ry * FDy) - Fp * (wx * ry - wy * rx) * il2sq
-            # Generalised force of body accelerations (xq, xB, xC, xphi), with
-            # D = (B + C)/2: J_q (I_a xq + (m_d l1/2) u_p . xD) + (m_d/2) dC/dy^T xD
-            # + I_d J_phi xphi. For xB = l1 (u_p s1 - u s2) (every B below):
-            # u_p . xB = l1 s1 and e_p . xB = (l1 (w . u) s1 + den s2) / l2.
+            # Generalised force of a perturbation of the leg's body accelerations
+            # (xq, xB, xC, xphi), D = (B + C)/2: J_q (I_a xq + (m_d l1/2) u_p . xD)
+            # + (m_d/2) dC/dy^T xD + I_d J_phi xphi. Every perturbation below has
+            # xB = l1 (u_p s1 - u s2) (+ xC) and xphi = (cross - l1 (w . u) s1 - den s2)/l2^2
+            # (+ e_p . xC / l2), so its force is linear in (xq, s1, s2, cross):
+            # with s1 = xq - q2 J_k it is xq GS + s2 G2 + cross Gp - q2 J_k G1.
             kk = cwu * il2                          # l1 e_p . u_p
             Idf0 = Id * (epx - kk * j0) * il2       # I_d J_phi
             Idf1 = Id * (epy - kk * j1) * il2
             Idf2 = Id * (epy * rx - epx * ry - kk * j2) * il2
+            c1 = cwu * il2sq
+            c2 = den * il2sq
+            ql = qmd * l1
+            rup = rx * cq + ry * sq                 # r x u_p
+            ru = rx * sq - ry * cq                  # r x u
+            G10 = qmdl * j0 - ql * sq - c1 * Idf0
+            G11 = qmdl * j1 + ql * cq - c1 * Idf1
+            G12 = qmdl * j2 + ql * rup - c1 * Idf2
+            GS0 = Ia * j0 + G10
+            GS1 = Ia * j1 + G11
+            GS2 = Ia * j2 + G12
+            G20 = -ql * cq - c2 * Idf0
+            G21 = -ql * sq - c2 * Idf1
+            G22 = -ql * ru - c2 * Idf2
+            Gp0 = Idf0 * il2sq
+            Gp1 = Idf1 * il2sq
+            Gp2 = Idf2 * il2sq
+            # alpha H_q(e_k, .) + beta J_k J plus the -q2 J_k G1 part of the force.
+            BJ0 = beta * j0 + q2 * G10
+            BJ1 = beta * j1 + q2 * G11
+            BJ2 = beta * j2 + q2 * G12
             # d/dy_k of H_q(ydot, ydot) = N / den: dN_k and d den_k (k = 0, 1, 2);
             # w_k' . u = dC_k . u, w_k' . u_p = dC_k . u_p - l1 J_k.
             wup = den / l1                          # w . u_p
@@ -1132,101 +1158,70 @@ class RobotModel:
             l1qd2 = 2.0 * l1 * qd * (wdx * cq + wdy * sq)
             l1q2 = l1 * q2
             p2rx, p2ry = p2 * rx, p2 * ry
-            u2 = cq * rx + sq * ry                  # dC_2 . u_p (psi column)
             dN0 = -(w0x * p2rx + w0y * p2ry) + l1q2 * (cq + wup * j0) + cq2 * Hv0 + l1qd2 * j0
             dN1 = -(w1x * p2rx + w1y * p2ry) + l1q2 * (sq + wup * j1) + cq2 * Hv1 + l1qd2 * j1
-            dN2 = (-(w2x * p2rx + w2y * p2ry) + l1q2 * (sq * rx - cq * ry + wup * j2)
+            dN2 = (-(w2x * p2rx + w2y * p2ry) + l1q2 * (ru + wup * j2)
                    + cq2 * Hv2 + l1qd2 * j2
                    + p2 * (wx * ry - wy * rx) - 2.0 * v2 * (wdx * rx + wdy * ry))
             lw = l1 + wu
-            Tq0 = (dN0 + Hvv * l1 * (sq + lw * j0)) * idn
-            Tq1 = (dN1 - Hvv * l1 * (cq - lw * j1)) * idn
-            Tq2 = (dN2 - Hvv * l1 * (u2 - lw * j2)) * idn
             qd2 = 2.0 * qd
-            # k = 0, 1, 2: S = d/dy_k of the body accelerations at fixed (ydot, a);
-            # Y_k += alpha H_q(e_k, .) + beta J_k J - (generalised force of S).
-            Sq = Ha0 + Tq0
-            s1 = Sq - q2 * j0
+            # k = 0, 1, 2: S = d/dy_k of the body accelerations at fixed (ydot, a):
+            # S_q = H_q(e_k, a) + d/dy_k H_q(ydot, ydot), s2 = J_k qdd + 2 qdot H_q(e_k, ydot).
+            Sq = Ha0 + (dN0 + Hvv * l1 * (sq + lw * j0)) * idn
             s2 = j0 * qdd + qd2 * Hv0
-            SBx = -l1s * s1 - l1c * s2
-            SBy = l1c * s1 - l1s * s2
-            Sp = (w0x * Wy - w0y * Wx - cwu * s1 - den * s2) * il2sq
-            bt = beta * j0 - Ia * Sq - qmdl * s1
-            Y00 += alpha * H00 + bt * j0 - qmd * SBx - Idf0 * Sp
-            Y01 += alpha * H01 + bt * j1 - qmd * SBy - Idf1 * Sp
-            Y02 += alpha * H02 + bt * j2 - qmd * (rx * SBy - ry * SBx) - Idf2 * Sp
-            Sq = Ha1 + Tq1
-            s1 = Sq - q2 * j1
+            cr = w0x * Wy - w0y * Wx
+            Y00 += alpha * H00 + j0 * BJ0 - Sq * GS0 - s2 * G20 - cr * Gp0
+            Y01 += alpha * H01 + j0 * BJ1 - Sq * GS1 - s2 * G21 - cr * Gp1
+            Y02 += alpha * H02 + j0 * BJ2 - Sq * GS2 - s2 * G22 - cr * Gp2
+            Sq = Ha1 + (dN1 - Hvv * l1 * (cq - lw * j1)) * idn
             s2 = j1 * qdd + qd2 * Hv1
-            SBx = -l1s * s1 - l1c * s2
-            SBy = l1c * s1 - l1s * s2
-            Sp = (w1x * Wy - w1y * Wx - cwu * s1 - den * s2) * il2sq
-            bt = beta * j1 - Ia * Sq - qmdl * s1
-            Y10 += alpha * H01 + bt * j0 - qmd * SBx - Idf0 * Sp
-            Y11 += alpha * H11 + bt * j1 - qmd * SBy - Idf1 * Sp
-            Y12 += alpha * H12 + bt * j2 - qmd * (rx * SBy - ry * SBx) - Idf2 * Sp
-            # psi: C moves too, dC''/dpsi = (-a2 rx + p2 ry, -a2 ry - p2 rx).
+            cr = w1x * Wy - w1y * Wx
+            Y10 += alpha * H01 + j1 * BJ0 - Sq * GS0 - s2 * G20 - cr * Gp0
+            Y11 += alpha * H11 + j1 * BJ1 - Sq * GS1 - s2 * G21 - cr * Gp1
+            Y12 += alpha * H12 + j1 * BJ2 - Sq * GS2 - s2 * G22 - cr * Gp2
+            Sq = Ha2 + (dN2 - Hvv * l1 * (rup - lw * j2)) * idn
+            s2 = j2 * qdd + qd2 * Hv2
+            cr = w2x * Wy - w2y * Wx
+            # psi moves C too: S_C = dC''/dpsi = (-a2 rx + p2 ry, -a2 ry - p2 rx).
             SCx = p2ry - a2 * rx
             SCy = -a2 * ry - p2rx
-            Sq = Ha2 + Tq2
-            s1 = Sq - q2 * j2
-            s2 = j2 * qdd + qd2 * Hv2
-            SDx = -l1s * s1 - l1c * s2 + SCx        # 2 S_D
-            SDy = l1c * s1 - l1s * s2 + SCy
-            Sp = ((w2x * Wy - w2y * Wx - cwu * s1 - den * s2) * il2
-                  + epx * SCx + epy * SCy) * il2
-            bt = beta * j2 - Ia * Sq - qmdl * s1 - qmd * l1 * (cq * SCy - sq * SCx)
-            Y20 += alpha * H02 + bt * j0 - qmd * SDx - Idf0 * Sp
-            Y21 += alpha * H12 + bt * j1 - qmd * SDy - Idf1 * Sp
-            Y22 += (alpha * H22 + bt * j2 - qmd * (rx * SDy - ry * SDx) - Idf2 * Sp
-                    + gamma)
-            # j = 0, 1, 2: d/dydot_j of the body accelerations: q'' -> 2 H_q(ydot, e_j),
-            # B'' -> l1 (u_p 2 H_q(ydot, e_j) - u 2 qdot J_j), C'' -> -2 psidot r (psi).
-            # V_j -= their generalised force; u_p . X_D = l1 X_q / 2.
-            Xq = 2.0 * Hv0
-            s2 = qd2 * j0
-            XBx = -l1s * Xq - l1c * s2
-            XBy = l1c * Xq - l1s * s2
-            Xp = (cwu * Xq + den * s2) * il2sq      # -phi''
-            t = Iaq * Xq
-            V00 -= t * j0 + qmd * XBx - Idf0 * Xp
-            V01 -= t * j1 + qmd * XBy - Idf1 * Xp
-            V02 -= t * j2 + qmd * (rx * XBy - ry * XBx) - Idf2 * Xp
-            Xq = 2.0 * Hv1
-            s2 = qd2 * j1
-            XBx = -l1s * Xq - l1c * s2
-            XBy = l1c * Xq - l1s * s2
-            Xp = (cwu * Xq + den * s2) * il2sq
-            t = Iaq * Xq
-            V10 -= t * j0 + qmd * XBx - Idf0 * Xp
-            V11 -= t * j1 + qmd * XBy - Idf1 * Xp
-            V12 -= t * j2 + qmd * (rx * XBy - ry * XBx) - Idf2 * Xp
-            Xq = 2.0 * Hv2
-            s2 = qd2 * j2
-            XCx = -2.0 * v2 * rx
-            XCy = -2.0 * v2 * ry
-            XDx = -l1s * Xq - l1c * s2 + XCx        # 2 X_D
-            XDy = l1c * Xq - l1s * s2 + XCy
-            Xp = (cwu * Xq + den * s2) * il2sq - (epx * XCx + epy * XCy) * il2
-            t = Iaq * Xq + qmd * l1 * (cq * XCy - sq * XCx)
-            V20 -= t * j0 + qmd * XDx - Idf0 * Xp
-            V21 -= t * j1 + qmd * XDy - Idf1 * Xp
-            V22 -= t * j2 + qmd * (rx * XDy - ry * XDx) - Idf2 * Xp
-        # Mbar x = rhs for the 3 + 3 + 4 columns (one Cholesky factor).
-        sol = _chol3_solve
-        c0 = sol(L, Y00, Y01, Y02)
-        c1 = sol(L, Y10, Y11, Y12)
-        c2 = sol(L, Y20, Y21, Y22)
-        e0 = sol(L, V00, V01, V02)
-        e1 = sol(L, V10, V11, V12)
-        e2 = sol(L, V20, V21, V22)
-        b0 = sol(L, a0_, a1_, a2_)
-        b1 = sol(L, b0_, b1_, b2_)
-        b2 = sol(L, c0_, c1_, c2_)
-        b3 = sol(L, d0_, d1_, d2_)
-        dA = [[c0[i], c1[i], c2[i]] for i in range(3)]
-        dV = [[e0[i], e1[i], e2[i]] for i in range(3)]
-        B = [[b0[i], b1[i], b2[i], b3[i]] for i in range(3)]
+            e = ql * (cq * SCy - sq * SCx)          # (m_d l1/4) u_p . S_C
+            f = (epx * SCx + epy * SCy) * il2       # e_p . S_C / l2
+            Y20 += (alpha * H02 + j2 * BJ0 - Sq * GS0 - s2 * G20 - cr * Gp0
+                    - e * j0 - qmd * SCx - Idf0 * f)
+            Y21 += (alpha * H12 + j2 * BJ1 - Sq * GS1 - s2 * G21 - cr * Gp1
+                    - e * j1 - qmd * SCy - Idf1 * f)
+            Y22 += (alpha * H22 + j2 * BJ2 - Sq * GS2 - s2 * G22 - cr * Gp2
+                    - e * j2 - qmd * (rx * SCy - ry * SCx) - Idf2 * f + gamma)
+            # j = 0, 1, 2: d/dydot_j of the body accelerations: xq = 2 H_q(ydot, e_j),
+            # s1 = xq, s2 = 2 qdot J_j, cross = 0; for psi also x_C = -2 psidot r.
+            x0 = 2.0 * Hv0
+            s0 = qd2 * j0
+            V00 -= x0 * GS0 + s0 * G20
+            V01 -= x0 * GS1 + s0 * G21
+            V02 -= x0 * GS2 + s0 * G22
+            x0 = 2.0 * Hv1
+            s0 = qd2 * j1
+            V10 -= x0 * GS0 + s0 * G20
+            V11 -= x0 * GS1 + s0 * G21
+            V12 -= x0 * GS2 + s0 * G22
+            x0 = 2.0 * Hv2
+            s0 = qd2 * j2
+            m2v = -2.0 * v2
+            e = ql * m2v * (cq * ry - sq * rx)      # (m_d l1/4) u_p . x_C
+            f = m2v * (epx * rx + epy * ry) * il2   # e_p . x_C / l2
+            V20 -= x0 * GS0 + s0 * G20 + e * j0 + qmd * m2v * rx + Idf0 * f
+            V21 -= x0 * GS1 + s0 * G21 + e * j1 + qmd * m2v * ry + Idf1 * f
+            V22 -= x0 * GS2 + s0 * G22 + e * j2 + Idf2 * f
+        # Mbar^{-1} times the columns: row i of each result, n_i. = row i of Mbar^{-1}.
+        dA, dV, B = [], [], []
+        for m0, m1, m2 in ((n00, n01, n02), (n01, n11, n12), (n02, n12, n22)):
+            dA.append([m0 * Y00 + m1 * Y01 + m2 * Y02, m0 * Y10 + m1 * Y11 + m2 * Y12,
+                       m0 * Y20 + m1 * Y21 + m2 * Y22])
+            dV.append([m0 * V00 + m1 * V01 + m2 * V02, m0 * V10 + m1 * V11 + m2 * V12,
+                       m0 * V20 + m1 * V21 + m2 * V22])
+            B.append([m0 * a0_ + m1 * a1_ + m2 * a2_, m0 * b0_ + m1 * b1_ + m2 * b2_,
+                      m0 * c0_ + m1 * c1_ + m2 * c2_, m0 * d0_ + m1 * d1_ + m2 * d2_])
         return dA, dV, B, [a0, a1, a2]
 
     def _linearize_numpy(self, X, u):
@@ -1406,10 +1401,13 @@ def _solve_sym3(Mv, r0, r1, r2):
     return (x0, x1, x2)
 
 
-def _chol3(Mv):
-    """Cholesky factor of the symmetric positive definite 3x3 ``Mv`` (as in _solve_sym3).
+def _inv_sym3(Mv):
+    """Inverse of the symmetric positive definite 3x3 ``Mv`` = (m00, m01, m02, m11, m12, m22).
 
-    Returns (L00, L10, L20, L11, L21, L22), floats.
+    By Cholesky, M = L L^T and M^{-1} = L^{-T} L^{-1}; returns the inverse's
+    (i00, i01, i02, i11, i12, i22), floats. The mass matrix of the working
+    region has cond ~1e2-1e3 (psi in rad, x and y in m): applying the inverse
+    instead of two triangular solves costs ~1e-16 relative.
     """
     m00, m01, m02, m11, m12, m22 = Mv
     L00 = sqrt(m00)
@@ -1418,16 +1416,12 @@ def _chol3(Mv):
     L11 = sqrt(m11 - L10 * L10)
     L21 = (m12 - L20 * L10) / L11
     L22 = sqrt(m22 - L20 * L20 - L21 * L21)
-    return (L00, L10, L20, L11, L21, L22)
-
-
-def _chol3_solve(L, r0, r1, r2):
-    """Solve L L^T x = r for the factor of :func:`_chol3`; a tuple of 3 floats."""
-    L00, L10, L20, L11, L21, L22 = L
-    z0 = r0 / L00
-    z1 = (r1 - L10 * z0) / L11
-    z2 = (r2 - L20 * z0 - L21 * z1) / L22
-    x2 = z2 / L22
-    x1 = (z1 - L21 * x2) / L11
-    x0 = (z0 - L10 * x1 - L20 * x2) / L00
-    return (x0, x1, x2)
+    # L^{-1} (lower triangular).
+    k00 = 1.0 / L00
+    k11 = 1.0 / L11
+    k22 = 1.0 / L22
+    k10 = -L10 * k00 * k11
+    k21 = -L21 * k11 * k22
+    k20 = -(L20 * k00 + L21 * k10) * k22
+    return (k00 * k00 + k10 * k10 + k20 * k20, k10 * k11 + k20 * k21, k20 * k22,
+            k11 * k11 + k21 * k21, k21 * k22, k22 * k22)

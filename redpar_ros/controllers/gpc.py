@@ -267,28 +267,32 @@ class _Predictor:
         blk[blk < 0] = N                            # ... or the zero block N
         a = np.arange(n_out)[None, :, None, None]
         b = np.arange(m)[None, None, None, :]
-        # Flat index into Hpad (N+1, n_out, m) of every entry of G (n_out N, m N).
-        self.flat = (blk[:, None, :, None] * (n_out * m) + a * m + b).reshape(n_out * N, m * N)
-        self.Hpad = np.zeros((N + 1, n_out, m))     # the last block stays zero
-        self.T = np.empty((N, n, m + 2))
+        # Buffers T (N+1, n, cols) of the products Phi^j [Gamma, c(, Phi X0)], their
+        # last block kept zero, and the flat index into T of every entry of G
+        # (n_out N, m N): G is gathered from T in one np.take.
+        self.T, self.flat = {}, {}
+        for cols in (m + 1, m + 2):
+            self.T[cols] = np.zeros((N + 1, n, cols))
+            self.flat[cols] = (blk[:, None, :, None] * (n * cols) + a * cols + b).reshape(
+                n_out * N, m * N)
 
     def __call__(self, Phi, Gamma, c, X0=None):
         m = self.m
         cols = m + 1 if X0 is None else m + 2
-        T = self.T[:, :, :cols]
+        T = self.T[cols]
         T[0, :, :m] = Gamma
         T[0, :, m] = c
         if X0 is not None:
             T[0, :, m + 1] = Phi @ X0
-        return self._run(Phi, T, X0 is not None)
+        return self._run(Phi, T, cols)
 
     def from_block(self, Phi, W):
         """G, f for W = [Gamma, c] (n, m + 1) in one block (X0 = 0)."""
-        T = self.T[:, :, :self.m + 1]
+        T = self.T[self.m + 1]
         T[0] = W
-        return self._run(Phi, T, False)
+        return self._run(Phi, T, self.m + 1)
 
-    def _run(self, Phi, T, with_x0):
+    def _run(self, Phi, T, cols):
         N, m, n_out = self.N, self.m, self.n_out
         # Doubling: T[j] = Phi^j W for j = 0..N-1 in log2(N) batched products.
         done, Q = 1, Phi
@@ -298,12 +302,10 @@ class _Predictor:
             done += k
             if done < N:
                 Q = Q @ Q
-        H = T[:, :n_out]                            # C Phi^j W
-        self.Hpad[:N] = H[:, :, :m]
-        G = np.take(self.Hpad, self.flat)
-        f = np.cumsum(H[:, :, m], axis=0)
-        if with_x0:
-            f += H[:, :, m + 1]
+        G = np.take(T, self.flat[cols])             # blocks C Phi^(i-j) Gamma
+        f = np.cumsum(T[:N, :n_out, m], axis=0)
+        if cols == m + 2:
+            f += T[:N, :n_out, m + 1]
         return G, f.reshape(-1)
 
 
@@ -463,10 +465,19 @@ def _box(v, lo, hi):
 
 def _shift(v, block):
     """Shift a stacked vector forward by one block, repeating the last block."""
-    out = np.empty_like(v)
-    out[:-block] = v[block:]
-    out[-block:] = v[-block:]
-    return out
+    return v.take(_shift_index(v.shape[0], block))
+
+
+_SHIFT_INDEX = {}
+
+
+def _shift_index(n, block):
+    """Index of :func:`_shift` for n entries in blocks of ``block`` (cached)."""
+    idx = _SHIFT_INDEX.get((n, block))
+    if idx is None:
+        idx = np.concatenate([np.arange(block, n), np.arange(n - block, n)])
+        idx = _SHIFT_INDEX[(n, block)] = idx
+    return idx
 
 
 class _Step:
