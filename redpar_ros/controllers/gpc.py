@@ -204,9 +204,9 @@ def _discretize_taylor(Y, n, p):
     The Taylor part of :func:`discretize` (see there), for callers that have
     Y and p already.
     """
-    X = Y[:, :n]
-    pw, coef = _ps_workspace(n, p)
-    pw[1] = X
+    pw, coef, eye_y = _ps_workspace(n, p, Y.shape[1])
+    X = pw[1]
+    X[...] = Y[:, :n]
     np.matmul(X, X, out=pw[2])
     np.matmul(pw[2], X, out=pw[3])
     B = (coef @ pw.reshape(4, n * n)).reshape(-1, n, n)
@@ -216,20 +216,20 @@ def _discretize_taylor(Y, n, p):
         for b in range(len(B) - 2, -1, -1):
             S = X4 @ S
             S += B[b]
-    SY = S @ Y                                          # S [X, E dt]
-    Phi = SY[:, :n]
-    Phi += pw[0]
-    return Phi, SY[:, n:]
+    SY = S @ Y                                          # S [X, E dt] ...
+    SY += eye_y                                         # ... + [I, 0]
+    return SY[:, :n], SY[:, n:]
 
 
 _PS_WORK = threading.local()
 
 
-def _ps_workspace(n, p):
-    """(pw, coef) of :func:`discretize`: the stack (I, X, X^2, X^3) (4, n, n), the
-    identity in place, and the coefficients (nb, 4), ``coef[b, i] = 1/(4b+i+1)!``
-    for 4b + i <= p (else 0); cached per (n, p) and per thread."""
-    key = (n, p)
+def _ps_workspace(n, p, width):
+    """(pw, coef, eye_y) of :func:`discretize`: the stack (I, X, X^2, X^3) (4, n, n),
+    the identity in place, the coefficients (nb, 4), ``coef[b, i] = 1/(4b+i+1)!``
+    for 4b + i <= p (else 0), and [I, 0] (n, width); cached per (n, p, width)
+    and per thread."""
+    key = (n, p, width)
     cache = _PS_WORK.__dict__
     out = cache.get(key)
     if out is None:
@@ -239,7 +239,9 @@ def _ps_workspace(n, p):
         coef = np.zeros((nb, 4))
         for j in range(p + 1):
             coef[j // 4, j % 4] = 1.0 / _FACT[j + 1]
-        out = cache[key] = (pw, coef)
+        eye_y = np.zeros((n, width))
+        eye_y[:, :n] = np.eye(n)
+        out = cache[key] = (pw, coef, eye_y)
     return out
 
 
@@ -845,6 +847,8 @@ class GPC(Controller):
         self._settings = dict(OSQP_SETTINGS, eps_abs=p["eps_abs"], eps_rel=p["eps_rel"],
                               max_iter=int(p["max_iter"]))
         self._predict = _Predictor(N)
+        self._lam_eye_y = np.eye(3 * N) * self._lam      # lambda I of (7), dual and primal
+        self._lam_eye_u = np.eye(4 * N) * self._lam
         # [A_c, B_c, xdot - B_c u(k-1)] dt (6, 11): rows 0-2 are (0, dt I, 0, ydot dt).
         self._Y = np.zeros((6, 11))
         self._Y[0:3, 3:6] = np.eye(3) * self.dt
@@ -984,15 +988,13 @@ class GPC(Controller):
         """
         dt = self.dt
         u0, u1, u2, u3 = u
-        low = []
-        for i in range(3):
-            b0, b1, b2, b3 = Bl[i]
-            low += dA[i]
-            low += dV[i]
-            low += (b0, b1, b2, b3, acc[i] - (b0 * u0 + b1 * u1 + b2 * u2 + b3 * u3))
+        B0, B1, B2 = Bl
+        a0, a1, a2 = acc
         Y = self._Y
         Yf = Y.reshape(-1)
-        Yf[33:] = low
+        Yf[33:] = [*dA[0], *dV[0], *B0, a0 - (B0[0] * u0 + B0[1] * u1 + B0[2] * u2 + B0[3] * u3),
+                   *dA[1], *dV[1], *B1, a1 - (B1[0] * u0 + B1[1] * u1 + B1[2] * u2 + B1[3] * u3),
+                   *dA[2], *dV[2], *B2, a2 - (B2[0] * u0 + B2[1] * u1 + B2[2] * u2 + B2[3] * u3)]
         Y[3:] *= dt
         Yf[10] = Xl[3] * dt
         Yf[21] = Xl[4] * dt
@@ -1031,7 +1033,7 @@ class GPC(Controller):
         d = res - G @ U_ref
         if self._lam > 0.0:
             K = G @ G.T
-            K.flat[::K.shape[0] + 1] += self._lam
+            K += self._lam_eye_y
             _, z, fail = dposv(K, d, overwrite_a=1, overwrite_b=1)   # K symmetric
             if fail == 0:
                 return U_ref + z @ G
@@ -1072,7 +1074,7 @@ class GPC(Controller):
             P = G.T @ G
             r = G.T @ res
             if lam > 0.0:
-                P.flat[::4 * N + 1] += lam
+                P += self._lam_eye_u
                 r += lam * U_ref
             if self._qp is None:
                 self._qp = self._make_qp()
