@@ -227,9 +227,9 @@ class Controller:
         next step depends on the last input (SMC's perturbation estimate, GPC's
         linearisation point) use it instead of their own command.
         """
-        u = np.asarray(torque, dtype=float)
-        if u.shape == (4,) and np.isfinite(u).all():
-            self.last_u = u.copy()
+        u = np.array(torque, dtype=float)        # a copy
+        if u.shape == (4,) and all(map(isfinite, u.tolist())):
+            self.last_u = u
 
     # -------------------------------------------------------------- helpers
     @staticmethod

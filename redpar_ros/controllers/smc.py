@@ -100,7 +100,7 @@ class SMC(Controller):
         chol = _chol3(Mv)
         f = _chol_solve3(chol, G[0] - h[0], G[1] - h[1], G[2] - h[2])   # eq. (8): f(y, ydot)
         cols = [_chol_solve3(chol, *row) for row in Jq]                 # columns of B(y)
-        g = [[c[i] for c in cols] for i in range(3)]
+        g = list(zip(*cols))
         hd2 = 0.5 * d * d
         A = [x[0] + d * x[3] + hd2 * f[0], x[1] + d * x[4] + hd2 * f[1],
              x[2] + d * x[5] + hd2 * f[2],
