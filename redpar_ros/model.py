@@ -28,11 +28,17 @@ The state form, eq. (2) and (8): ``X = (y, ydot)``,
 ``g(X) = (0, B(y))``, ``B = (R^T M R)^{-1} R^T T`` and
 ``f(y, ydot) = (R^T M R)^{-1} (R^T g - R^T M Rdot ydot)``.
 
-All legs are evaluated together on (4, ...) arrays. The Jacobians of
+All legs are evaluated together on (4, ...) arrays, and the hot paths leg by
+leg on Python floats (``_fast_terms``, ``_linearize_terms``: numpy's per-call
+overhead outweighs the arithmetic of four legs). The Jacobians of
 ``f(X) + g(X) u`` with respect to X (:meth:`RobotModel.linearize`) are
-analytic: the second and third derivatives of s(y) are obtained from the
-acceleration- and jerk-level kinematics by polarisation identities, which are
-exact for quadratic and cubic forms (no finite differences).
+analytic (no finite differences): on floats, from the closed-form second
+derivative of each drive angle and its derivative (``_linearize_terms``,
+~40 us); the batched numpy formulation ``_linearize_numpy`` (~185 us), which
+obtains the second and third derivatives of s(y) from the acceleration- and
+jerk-level kinematics by polarisation identities, exact for quadratic and
+cubic forms, is kept as its reference (the tests compare both, to round-off,
+and both against finite differences).
 
 Units: m, rad, kg, kg m^2, N m, s.
 """
@@ -1060,7 +1066,6 @@ class RobotModel:
         Ia, md, Id = self._I_axis, self.m_d, self.I_d
         qmd = 0.25 * md
         qmdl = qmd * l1 * l1                    # (m_d l1/2) (l1/2)
-        Iaq = Ia + qmdl
         gx, gy = self._gravity_xy
         hmp = 0.5 * l1 * self.m_p
         p2 = v2 * v2

@@ -9,7 +9,7 @@ import pytest
 import scipy.linalg
 
 from redpar_ros.controllers import CONTROLLERS, ParameterError, make_controller
-from redpar_ros.controllers.gpc import (GPC, discretize, discretize_affine,
+from redpar_ros.controllers.gpc import (GPC, _Predictor, discretize, discretize_affine,
                                         min_norm_and_null_3x4, predict, taylor_order)
 from redpar_ros.controllers.redundancy import min_norm_and_null
 from redpar_ros.plant import Plant
@@ -124,6 +124,75 @@ def test_discretisation_large_step_uses_expm():
         np.testing.assert_allclose(PsiE, ex[:6, 6:], rtol=0, atol=1e-13 * scale)
 
 
+def test_discretisation_every_taylor_order_matches_expm():
+    """The Paterson-Stockmeyer evaluation in blocks of four powers, for Taylor
+    orders 1..20 (one to six blocks), against expm of the augmented matrix."""
+    rng = np.random.default_rng(11)
+    A = rng.standard_normal((6, 6))
+    E = rng.standard_normal((6, 5))
+    base = np.abs(A).sum(axis=0).max()
+    seen = set()
+    for theta in np.geomspace(1e-6, 0.49, 40):
+        dt = theta / base
+        seen.add(taylor_order(theta))
+        Phi, PsiE = discretize(A, E, dt)
+        aug = np.zeros((11, 11))
+        aug[:6, :6], aug[:6, 6:] = A, E
+        ex = scipy.linalg.expm(aug * dt)
+        np.testing.assert_allclose(Phi, ex[:6, :6], rtol=0, atol=2e-15)
+        np.testing.assert_allclose(PsiE, ex[:6, 6:], rtol=0, atol=2e-15 * np.abs(ex[:6, 6:]).max())
+    assert len(seen) >= 10 and max(seen) >= 13
+
+
+@pytest.mark.parametrize("variant", ["reference", "gravity"])
+def test_step_discretisation_from_floats_matches_discretize(reference_model, gravity_model,
+                                                            traj, variant):
+    """GPC._discretize (Y filled from model._linearize_terms' floats, the Taylor
+    order from their column sums) equals discretize() of model.linearize()."""
+    model = reference_model if variant == "reference" else gravity_model
+    c = make_controller("gpc", model, DT)
+    rng = np.random.default_rng(5)
+    for k in (300, 900, 1500, 2500):
+        X = _ref_state(traj, k, rng.normal(0, 1e-5, 3), rng.normal(0, 1e-2, 3))
+        u = rng.normal(0, 3.0, 4)
+        A_c, B_c, xdot = model.linearize(X, u)
+        Phi0, PsiE0 = discretize(A_c, np.column_stack([B_c, xdot - B_c @ u]), DT)
+        dA, dV, Bl, acc = model._linearize_terms(X.tolist(), u.tolist())
+        Phi, W = c._discretize(X.tolist(), dA, dV, Bl, acc, u.tolist())
+        np.testing.assert_allclose(Phi, Phi0, rtol=0, atol=1e-15)
+        np.testing.assert_allclose(W, PsiE0, rtol=0, atol=1e-14 * np.abs(PsiE0).max())
+
+
+def test_step_discretisation_large_period_falls_back_to_expm(reference_model, traj):
+    """With ||A_c dt||_1 > 0.5 the step's discretisation takes expm, as discretize()."""
+    dt = 0.05
+    c = make_controller("gpc", reference_model, dt)
+    X = _ref_state(traj, 900, (0.0, 0.0, 0.0), (0.05, -0.03, 2.0))
+    u = np.array([1.0, -2.0, 0.5, 3.0])
+    A_c, B_c, xdot = reference_model.linearize(X, u)
+    assert np.abs(A_c * dt).sum(axis=0).max() > 0.5
+    E = np.column_stack([B_c, xdot - B_c @ u])
+    aug = np.zeros((11, 11))
+    aug[:6, :6], aug[:6, 6:] = A_c, E
+    ex = scipy.linalg.expm(aug * dt)
+    dA, dV, Bl, acc = reference_model._linearize_terms(X.tolist(), u.tolist())
+    Phi, W = c._discretize(X.tolist(), dA, dV, Bl, acc, u.tolist())
+    np.testing.assert_allclose(Phi, ex[:6, :6], rtol=0, atol=1e-13 * np.abs(ex).max())
+    np.testing.assert_allclose(W, ex[:6, 6:], rtol=0, atol=1e-13 * np.abs(ex[:6, 6:]).max())
+
+
+@pytest.mark.parametrize("N", [1, 4, 10, 23])
+def test_prediction_from_block_equals_predict(reference_model, traj, N):
+    A_c, B_c, xdot, X0, u0 = _linearisation(reference_model, traj)
+    Phi, Gamma, c = discretize_affine(A_c, B_c, xdot - B_c @ u0, DT)
+    G0, f0 = predict(Phi, Gamma, c, N)
+    pred = _Predictor(N)
+    for _ in range(2):                        # the buffers are reused
+        G, f = pred.from_block(Phi, np.column_stack([Gamma, c]))
+        np.testing.assert_array_equal(G, G0)
+        np.testing.assert_array_equal(f, f0)
+
+
 @pytest.mark.parametrize("N", [1, 3, 10, 17])
 def test_prediction_matches_stepwise_simulation(reference_model, traj, N):
     A_c, B_c, xdot, X0, u0 = _linearisation(reference_model, traj)
@@ -211,6 +280,50 @@ def test_closed_form_equals_qp_when_constraints_inactive(reference_model, traj, 
             worst = max(worst, np.abs(u_cf - u_qp).max())
     assert qp.formulation == formulation
     assert worst < 1e-6
+
+
+@pytest.mark.parametrize("N, lam", [(3, 1e-10), (10, 1e-10), (10, 1e-6), (25, 1e-10)])
+def test_dual_closed_form_equals_equation_7(reference_model, traj, N, lam):
+    """The closed form solved as (G G^T + lambda I) z = d, U = U_ref + G^T z (3N
+    equations) equals (7) itself, (G^T G + lambda I) U = G^T (w - f) + lambda U_ref."""
+    c = make_controller("gpc", reference_model, DT, horizon=N, lambda_=lam)
+    A_c, B_c, xdot, X0, u0 = _linearisation(reference_model, traj)
+    Phi, Gamma, cc = discretize_affine(A_c, B_c, xdot - B_c @ u0, DT)
+    G, f = predict(Phi, Gamma, cc, N)
+    rng = np.random.default_rng(N)
+    res = rng.normal(0.0, 1e-6, 3 * N)
+    U_ref = np.tile(u0, N) + rng.normal(0.0, 1e-3, 4 * N)
+    U = c._closed_form(G, res, U_ref)
+    P = G.T @ G + lam * np.eye(4 * N)
+    U7 = np.linalg.solve(P, G.T @ res + lam * U_ref)
+    # (7)'s own solve loses ~cond(P) eps |U| (cond ~1e3); D = U - U_ref is ~1e-3.
+    np.testing.assert_allclose(U, U7, rtol=0, atol=1e-10 * np.abs(U7).max())
+    np.testing.assert_allclose(P @ (U - U_ref), G.T @ (res - G @ U_ref), rtol=0,
+                               atol=1e-9 * np.abs(G.T @ (res - G @ U_ref)).max())
+
+
+@pytest.mark.parametrize("formulation", ["dense", "sparse"])
+def test_osqp_direct_calls_equal_public_api(reference_model, traj, formulation):
+    """_OSQP's calls into osqp's compiled solver give bit-identical torques to
+    osqp's public update / warm_start / solve."""
+    ctrls = []
+    for direct in (True, False):
+        c = make_controller("gpc", reference_model, DT, redundancy="anti_backlash",
+                            preload=4.0, solver="qp")
+        c.qp_formulation = formulation
+        ctrls.append((c, direct))
+    X = _ref_state(traj, 500)
+    out = {True: [], False: []}
+    for c, direct in ctrls:
+        c.reset(X)
+        for k in range(500, 530):
+            Xk = _ref_state(traj, k, (2e-6, -1e-6, 1e-5))
+            if k == 501 and not direct:
+                assert c._qp.prob._s is not None     # osqp 1.x: the compiled object
+                c._qp.prob._s = None                 # from now on the public methods
+            out[direct].append(c.step(Xk, traj.window(k, 10)))
+            assert c.last_info["qp_status"] == "solved"
+    np.testing.assert_array_equal(np.array(out[True]), np.array(out[False]))
 
 
 def test_auto_uses_closed_form_when_feasible(reference_model, traj):

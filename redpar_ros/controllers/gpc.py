@@ -25,47 +25,56 @@ and the sparse one beyond.
   iteration costs more and OSQP needs about twice the iterations (40-50
   against 20-25).
 
-Measured step times [us] of GPC's own work (the linearisation ``model.linearize``
-excluded: it is the model's, 170-190 us median on the same machine), with
-OSQP at every step (``solver="qp"``), anti_backlash, on the 3394 states of a
-closed-loop run of the default trajectory replayed through both
-formulations interleaved in blocks of 25 steps (so that both see the same
-machine load; 2 vCPUs with a load average of ~3.4 from other jobs, so the
-absolute figures are pessimistic and the p99 noisy):
+Measured step times [us] of the whole step (linearisation included), with
+OSQP at every step (``solver="qp"``), anti_backlash, on the first 800 states
+of a closed-loop run of the default trajectory replayed through each
+formulation, the better of two interleaved passes (2 vCPUs shared with other
+jobs, load average ~1.5-2: the p99 is noisy):
 
 =====  ===================  ===================
 N      dense median / p99   sparse median / p99
 =====  ===================  ===================
-5      217 / 512            275 / 652
-10     251 / 603            364 / 845
-20     547 / 1116           576 / 1203
-30     1054 / 1850          909 / 1629
-40     1727 / 3020          1246 / 2197
+5      183 / 349            244 / 374
+10     231 / 363            319 / 474
+20     533 / 719            575 / 796
+30     1112 / 1823          960 / 1442
+40     1939 / 3337          1233 / 1566
 =====  ===================  ===================
 
-Dense wins up to N = 20, sparse from N = 30 (at N = 40 by 30 %), hence the
-switch at 24. Both agree with the closed form (7) on inactive constraints to
-<= 2e-8 N m (eps_abs = eps_rel = 1e-8). In the closed loop the QP is rarely
-needed (``solver="auto"``): with the default ``preload_margin`` it runs at
-2 % of the steps of the anti_backlash run (65 of 3394 at N = 10), and the
-step's own work is then ~130 us median at N = 10 (closed form every step:
-~100 us in min_energy).
+Dense wins up to N = 20, sparse from N = 30 (at N = 40 by 35 %), hence the
+switch at 24. At N = 10 the dense QP costs ~70 us of the step (the update of
+P, i.e. OSQP's refactorisation of the KKT matrix, ~20 us; ~20 ADMM iterations
+~50 us); at N = 40 the sparse QP's solve is ~85 % of its step. Both agree with
+the closed form (7) on inactive constraints to <= 2e-8 N m (eps_abs = eps_rel
+= 1e-8). In the closed loop the QP is rarely needed (``solver="auto"``): with
+the default ``preload_margin`` it runs at 2 % of the steps of the
+anti_backlash run (65 of 3394 at N = 10), and the step is then ~150 us median
+at N = 10 (min_energy, closed form every step: ~145 us); the p99 of that run
+is the QP steps'. In the closed loop of ``redpar-bench`` (the plant steps in
+between, so caches are colder) the figures are ~10-20 % higher.
 
 OSQP settings (:data:`OSQP_SETTINGS`): no polishing; warm start from the
 previous solution shifted by one period; termination checked every 5
 iterations; no Ruiz equilibration (``scaling=0``), because both problems are
 scaled by hand (cost J/(2s), torques in N m, states in um): this halves the
 update-plus-solve time (dense, N = 10: 86 -> 58 us) at the same accuracy.
+Other rho (0.03-30), check_termination (1-10), sigma or alpha gave no fewer
+iterations at the same tolerance. The QP is set up once and then only
+updated (:class:`_OSQP` calls the compiled solver directly: osqp's Python
+``solve`` copies its whole info struct into a namespace every call).
 
 Where the time of a step goes (N = 10, anti_backlash, ``solver="auto"``,
-shares of the step measured in the closed loop): the linearisation
-``model.linearize`` 52-57 %; the feedforward 10-17 % (one new reference sample
-per step: the model's terms, the minimum-norm torque and null vector, and in
-anti_backlash ``resolve_family``, ~20 of its ~45 us); the prediction G, f
-7-8 %; the discretisation 6 %; the closed form (G^T G and ``dposv``) 5 %; the
-rest (windowing, bounds, checks) ~10 %. Scalar model code runs ~3 times faster
-on Python floats than on numpy scalars (``_fast_terms``: 9 against 31 us), so
-the feedforward passes ``.tolist()`` values.
+medians of each section over the closed-loop states, ~150 us in all): the
+linearisation ``model._linearize_terms`` ~45 us (30 %; its own scalar pass
+~30 us, the model's ``_fast_terms`` ~15 us); the feedforward ~39 us (26 %: one
+new reference sample per step, the model's ``_fast_terms``, the minimum-norm
+torque and null vector, and in anti_backlash ``resolve_family``); the
+discretisation ~17 us (11 %); the prediction G, f ~16 us (11 %); the closed
+form (7) ~14 us (9 %); the rest (window, bounds, checks) ~17 us. What is left
+is mostly numpy's per-call overhead (~1 us a call on these 6 x 6 to 40 x 40
+arrays, ~50 calls a step) and the scalar model code. Scalar model code runs
+~3 times faster on Python floats than on numpy scalars (``_fast_terms``: 9
+against 31 us), so the step passes ``.tolist()`` values.
 """
 
 from __future__ import annotations
@@ -487,8 +496,9 @@ class _Step:
 
     Phi (6, 6), Gamma (6, 4), c (6,): the discrete model in deviation
     coordinates; R (N+1, 6): the reference states of samples k..k+N minus
-    X(k) (None for the dense form, which does not use it); U_ref, U_cf, lb, ub (4N,); P (4N, 4N) and r (4N,) of eq. (7):
-    P U = r (with the null-space weight applied); scale: the cost scale s;
+    X(k) (None for the dense form, which does not use it); U_ref, U_cf, lb,
+    ub (4N,); P (4N, 4N) and r (4N,) of eq. (7): P U = r (with the
+    null-space weight applied); scale: the cost scale s;
     null (4,) and null_w: the null vector and the weight lambda (1 - rho)
     taken off its component of U - U_ref (null_w = 0: lambda I).
     """
@@ -692,7 +702,8 @@ class GPC(Controller):
 
     1. **Linearisation** of eq. (2) at the estimated state X(k) and the torque
        applied last, u(k-1) (``last_u``; seeded by ``reset(state, u_prev)``):
-       ``A_c, B_c, xdot = model.linearize(X(k), u(k-1))``, so that
+       ``A_c, B_c, xdot = model.linearize(X(k), u(k-1))`` (the step takes the
+       same from ``model._linearize_terms`` as floats), so that
        :math:`\dot X \approx A_c X + B_c u + d` with the drift
        :math:`d = \dot x - A_c X(k) - B_c u(k-1)`.
     2. **Discretisation**, eq. (3), exact for the zero-order hold at the period
@@ -902,7 +913,9 @@ class GPC(Controller):
         return self._lb, self._ub
 
     def _tau(self, y, yd, ydd):
-        """Feedforward torque (4,) [N m] of one reference sample, redundancy resolved.
+        """Feedforward torque [N m] of one reference sample, redundancy resolved.
+
+        Returns 4 floats (min_energy) or a (4,) array (anti_backlash).
 
         The minimum-norm inverse-dynamics torque (what ``model.inverse_dynamics``
         returns) and the null vector at the reference pose (``model.null_space``)
