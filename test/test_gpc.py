@@ -255,7 +255,7 @@ def test_drift_term_one_step_prediction_against_plant(reference_model, gravity_m
 
 
 # ------------------------------------------------------- closed form and QP
-@pytest.mark.parametrize("formulation", ["dense", "sparse"])
+@pytest.mark.parametrize("formulation", ["dense", "null", "sparse"])
 @pytest.mark.parametrize("N, lam", [(5, 1e-10), (10, 1e-10), (10, 1e-7), (30, 1e-10)])
 def test_closed_form_equals_qp_when_constraints_inactive(reference_model, traj, formulation,
                                                          N, lam):
@@ -302,7 +302,7 @@ def test_dual_closed_form_equals_equation_7(reference_model, traj, N, lam):
                                atol=1e-9 * np.abs(G.T @ (res - G @ U_ref)).max())
 
 
-@pytest.mark.parametrize("formulation", ["dense", "sparse"])
+@pytest.mark.parametrize("formulation", ["dense", "null", "sparse"])
 def test_osqp_direct_calls_equal_public_api(reference_model, traj, formulation):
     """_OSQP's calls into osqp's compiled solver give bit-identical torques to
     osqp's public update / warm_start / solve."""
@@ -335,7 +335,7 @@ def test_auto_uses_closed_form_when_feasible(reference_model, traj):
                            "qp_status": None, "qp_iter": 0}
 
 
-@pytest.mark.parametrize("formulation", ["dense", "sparse"])
+@pytest.mark.parametrize("formulation", ["dense", "null", "sparse"])
 def test_qp_meets_active_constraints(reference_model, traj, formulation):
     """A large preload (anti_backlash) and a tight torque limit are both active."""
     model = reference_model.with_payload()
@@ -360,9 +360,56 @@ def test_qp_meets_active_constraints(reference_model, traj, formulation):
     assert np.any(sig * u_free < preload) or np.any(np.abs(u_free) > 7.5)
     # The whole horizon of the QP solution holds them too.
     x = c._qp.prev[0]
-    U = x if formulation == "dense" else x[60:] + c._feedforward(*c._window(ref))
+    U = x if formulation in ("dense", "null") else x[60:] + c._feedforward(*c._window(ref))
     lb, ub = c._bounds()
     assert np.all(U >= lb - 1e-6) and np.all(U <= ub + 1e-6)
+
+
+@pytest.mark.parametrize("N", [3, 10, 18])
+def test_null_space_qp_equals_dense_qp(reference_model, traj, N):
+    """The null-space form is the dense QP rotated: with active constraints (preload,
+    torque limit) both give the same torques to OSQP's accuracy."""
+    model = reference_model.with_payload()
+    model.torque_limit = np.full(4, 7.5)
+    out = {}
+    for form in ("dense", "null"):
+        c = make_controller("gpc", model, DT, redundancy="anti_backlash", preload=4.0,
+                            solver="qp", horizon=N)
+        c.qp_formulation = form
+        X = _ref_state(traj, 520, (3e-5, -2e-5, 1e-4))
+        c.reset(X)
+        us, its = [], []
+        for k in range(520, 540):
+            us.append(c.step(_ref_state(traj, k, (3e-5, -2e-5, 1e-4)), traj.window(k, N)))
+            assert c.last_info["qp_status"] == "solved"
+            its.append(c.last_info["qp_iter"])
+        assert c.formulation == form and type(c._qp).__name__ == (
+            "_DenseQP" if form == "dense" else "_NullSpaceQP")
+        out[form] = np.array(us), np.array(its)
+    np.testing.assert_allclose(out["null"][0], out["dense"][0], rtol=0, atol=1e-6)
+    # OSQP's inf-norm termination and rho adaptation are not rotation-invariant:
+    # with these many active bounds the null form takes up to ~25 % more (cheaper)
+    # iterations (in the closed loop of the default trajectory: the same).
+    assert np.mean(out["null"][1]) <= 1.3 * np.mean(out["dense"][1]) + 5.0
+
+
+def test_null_basis_is_orthogonal_with_n_last():
+    from redpar_ros.controllers.gpc import _null_basis
+    rng = np.random.default_rng(2)
+    for _ in range(50):
+        n = rng.standard_normal(4)
+        n /= np.linalg.norm(n)
+        Q = _null_basis(n.tolist())
+        np.testing.assert_allclose(Q @ Q.T, np.eye(4), rtol=0, atol=1e-15)
+        np.testing.assert_array_equal(Q, Q.T)
+        np.testing.assert_allclose(np.abs(Q[:, 3] @ n), 1.0, rtol=0, atol=1e-15)
+
+
+def test_auto_formulation_by_horizon(reference_model):
+    forms = {N: make_controller("gpc", reference_model, DT, horizon=N).formulation
+             for N in (1, GPC.DENSE_MAX_N, GPC.DENSE_MAX_N + 1, GPC.NULL_MAX_N,
+                       GPC.NULL_MAX_N + 1)}
+    assert list(forms.values()) == ["dense", "dense", "null", "null", "sparse"]
 
 
 def test_closed_form_solver_clips_and_reports(reference_model, traj):
@@ -437,10 +484,12 @@ def test_short_preview_is_extrapolated(reference_model, traj):
     np.testing.assert_allclose(u[5], u[10], rtol=0, atol=1e-2 * np.abs(u[10]).max())
 
 
-def test_null_penalty_keeps_the_unconstrained_optimum(reference_model, traj):
+@pytest.mark.parametrize("formulation", ["dense", "null", "sparse"])
+def test_null_penalty_keeps_the_unconstrained_optimum(reference_model, traj, formulation):
     """G (I x n) = 0: a smaller weight on the null-space part changes only the QP."""
     cf = make_controller("gpc", reference_model, DT, solver="closed_form")
     qp = make_controller("gpc", reference_model, DT, solver="qp", null_penalty=1e-3)
+    qp.qp_formulation = formulation
     X = _ref_state(traj, 640, (2e-6, -1e-6, 3e-6))
     cf.reset(X)
     qp.reset(X)

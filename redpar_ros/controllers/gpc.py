@@ -9,15 +9,23 @@ vector).
 
 QP formulation and step times
 -----------------------------
-Two formulations of the same QP are implemented; ``GPC.qp_formulation =
-"auto"`` (the default) takes the dense one for N <= ``GPC.DENSE_MAX_N`` = 24
-and the sparse one beyond.
+Three formulations of the same QP are implemented; ``GPC.qp_formulation =
+"auto"`` (the default) takes the dense one for N <= ``GPC.DENSE_MAX_N`` = 12,
+the null-space one for N <= ``GPC.NULL_MAX_N`` = 30 and the sparse one beyond.
 
 * dense (condensed): the 4N inputs are the variables; ``P = (G^T G + lambda
   I)/s`` is dense (its upper triangle, 8N^2 + 2N entries, updated in place
   every step with q), the constraint matrix is the constant identity (a box).
   OSQP's KKT matrix holds the dense 4N x 4N block: its factorisation grows
   like N^3.
+* null (condensed, rotated): each input u(k+j) in the coordinates of an
+  orthogonal Q whose last column is the null vector n of the drives. Since
+  G (I x n) = 0 the dense block shrinks to 3N x 3N (the null components only
+  get lambda on the diagonal) and the box becomes the block-diagonal
+  constraint matrix I x Q (updated in place). The same QP rotated, so about
+  the same iterations: ~(3/4)^3 of the factorisation and ~(3/4)^2 of each
+  iteration's solve, for ~15 more numpy calls a step (which is why it only
+  pays from N ~ 15). See :class:`_NullSpaceQP`.
 * sparse: the 6N predicted state errors and the 4N input deviations are the
   variables, the dynamics are 6N banded equality constraints whose Phi and
   Gamma blocks (~70N entries) are updated in place, P is constant (diagonal).
@@ -31,27 +39,29 @@ of a closed-loop run of the default trajectory replayed through each
 formulation, the better of two interleaved passes (2 vCPUs shared with other
 jobs, load average ~1.5-2: the p99 is noisy):
 
-=====  ===================  ===================
-N      dense median / p99   sparse median / p99
-=====  ===================  ===================
-5      183 / 349            244 / 374
-10     231 / 363            319 / 474
-20     533 / 719            575 / 796
-30     1112 / 1823          960 / 1442
-40     1939 / 3337          1233 / 1566
-=====  ===================  ===================
+=====  ===============  ===============  ===============
+N      dense med / p99  null med / p99   sparse med / p99
+=====  ===============  ===============  ===============
+5      185 / 294        198 / 345        245 / 411
+10     234 / 380        235 / 581        321 / 523
+20     525 / 762        472 / 727        546 / 749
+30     1060 / 1565      856 / 1357       871 / 1528
+40     1879 / 2324      1386 / 2054      1192 / 2160
+=====  ===============  ===============  ===============
 
-Dense wins up to N = 20, sparse from N = 30 (at N = 40 by 35 %), hence the
-switch at 24. At N = 10 the dense QP costs ~70 us of the step (the update of
-P, i.e. OSQP's refactorisation of the KKT matrix, ~20 us; ~20 ADMM iterations
-~50 us); at N = 40 the sparse QP's solve is ~85 % of its step. Both agree with
-the closed form (7) on inactive constraints to <= 2e-8 N m (eps_abs = eps_rel
-= 1e-8). In the closed loop the QP is rarely needed (``solver="auto"``): with
-the default ``preload_margin`` it runs at 2 % of the steps of the
-anti_backlash run (65 of 3394 at N = 10), and the step is then ~150 us median
-at N = 10 (min_energy, closed form every step: ~145 us); the p99 of that run
-is the QP steps'. In the closed loop of ``redpar-bench`` (the plant steps in
-between, so caches are colder) the figures are ~10-20 % higher.
+Dense wins at small N (fewest numpy calls), null from N ~ 15 to 30 (at
+N = 30 by 20 % over dense), sparse beyond (at N = 40 by 14 % over null),
+hence the switches at 12 and 30. At N = 10 the dense QP costs ~70 us of the
+step (the update of P, i.e. OSQP's refactorisation of the KKT matrix, ~20 us;
+~20 ADMM iterations ~50 us); at N = 40 the sparse QP's solve is ~85 % of its
+step. All agree with the closed form (7) on inactive constraints to <= 2e-8
+N m (eps_abs = eps_rel = 1e-8). In the closed loop the QP is rarely needed
+(``solver="auto"``): with the default ``preload_margin`` it runs at 2 % of the
+steps of the anti_backlash run (65 of 3394 at N = 10; 25 % at N = 20), and
+the step is then ~150 us median at N = 10 (min_energy, closed form every
+step: ~145 us); the p99 of that run is the QP steps'. In the closed loop of
+``redpar-bench`` (the plant steps in between, so caches are colder) the
+figures are ~10-20 % higher.
 
 OSQP settings (:data:`OSQP_SETTINGS`): no polishing; warm start from the
 previous solution shifted by one period; termination checked every 5
@@ -496,7 +506,7 @@ class _Step:
 
     Phi (6, 6), Gamma (6, 4), c (6,): the discrete model in deviation
     coordinates; R (N+1, 6): the reference states of samples k..k+N minus
-    X(k) (None for the dense form, which does not use it); U_ref, U_cf, lb,
+    X(k) (None for the condensed forms, which do not use it); U_ref, U_cf, lb,
     ub (4N,); P (4N, 4N) and r (4N,) of eq. (7): P U = r (with the
     null-space weight applied); scale: the cost scale s;
     null (4,) and null_w: the null vector and the weight lambda (1 - rho)
@@ -504,7 +514,7 @@ class _Step:
     """
 
     __slots__ = ("Phi", "Gamma", "c", "R", "U_ref", "U_cf", "P", "r", "scale", "lb", "ub",
-                 "null", "null_w")
+                 "null", "null_w", "G", "res")
 
 
 class _DenseQP:
@@ -553,6 +563,121 @@ class _DenseQP:
         x = np.array(x)
         self.prev = (x, np.array(y)) if status in _QP_OK else None
         return x, status, iters
+
+
+def _null_basis(n):
+    """Symmetric orthogonal Q (4, 4): columns 0-2 span the complement of the unit vector
+    n (4 floats), column 3 is -sign(n_4) n.
+
+    The Householder reflection I - 2 w w^T / (w^T w), w = sign(n_4) n + e_4, that
+    exchanges e_4 and -sign(n_4) n (no cancellation in w); built on floats.
+    """
+    sg = 1.0 if n[3] >= 0.0 else -1.0
+    w0, w1, w2, w3 = sg * n[0], sg * n[1], sg * n[2], sg * n[3] + 1.0
+    k = -2.0 / (w0 * w0 + w1 * w1 + w2 * w2 + w3 * w3)
+    a0, a1, a2, a3 = k * w0, k * w1, k * w2, k * w3
+    q01, q02, q03, q12, q13, q23 = a0 * w1, a0 * w2, a0 * w3, a1 * w2, a1 * w3, a2 * w3
+    return np.array([a0 * w0 + 1.0, q01, q02, q03,        # exactly symmetric
+                     q01, a1 * w1 + 1.0, q12, q13,
+                     q02, q12, a2 * w2 + 1.0, q23,
+                     q03, q13, q23, a3 * w3 + 1.0]).reshape(4, 4)
+
+
+class _NullSpaceQP:
+    r"""The condensed QP in the drives' null-space coordinates: the same optimum as
+    :class:`_DenseQP` with a 3N x 3N dense block instead of 4N x 4N.
+
+    Per input block j, :math:`u(k+j) = Q x_j`, Q (4 x 4) symmetric orthogonal
+    (:func:`_null_basis`: columns 0-2 span the complement of the null vector n
+    of the drives at X(k), column 3 is +-n), :math:`x_j = Q u(k+j) = (v_j,
+    \alpha_j)`. Since :math:`\Gamma n = 0` (:math:`B_c n = 0`),
+    :math:`G (I \otimes n) = 0` and the criterion (6), divided by 2s, separates:
+
+    .. math::
+
+        \tfrac{1}{2s}\big(\|G_q x - (w - f)\|^2 + \lambda\|v - v_{ref}\|^2
+        + \rho\lambda\|\alpha - \alpha_{ref}\|^2\big),
+        \qquad G_q = G (I \otimes Q),\; x_{ref} = (I \otimes Q) U_{ref},
+
+    where the columns of G_q along the alphas vanish, subject to
+    :math:`lb \le (I \otimes Q)\,x \le ub` (rho = ``null_penalty``). Variables
+    ``x = (x_1..x_N)``, 4 a block. P holds the v-v entries of
+    :math:`(G_q^T G_q + \lambda I)/s` (upper triangle, a dense 3N x 3N pattern)
+    and :math:`\rho\lambda/s` on the alphas' diagonal; P, q and the constraint
+    matrix :math:`I \otimes Q` (16N entries, same pattern) are updated in place
+    every step. It is the dense form's QP rotated (the dropped v-alpha terms
+    of P are G's round-off along n), so OSQP takes nearly the dense form's
+    iterations (its termination test uses inf-norms, which are not
+    rotation-invariant), but the factorisation of the KKT matrix (its dense
+    block) costs ~(3/4)^3 and each iteration's solve ~(3/4)^2 of the dense
+    form's. The warm start is the previous u and y (the constraint rows are
+    u's, so y is in u-space) shifted by one period, u rotated into the
+    current Q.
+    """
+
+    def __init__(self, N, lam, rho, cost_scale, settings):
+        self.N = N
+        n = 4 * N
+        self.n = n
+        # P's pattern: v-v pairs (i <= j, neither an alpha) and the alphas' diagonal,
+        # column by column (CSC order), as flat indices into the 4N x 4N matrix.
+        flat, rows, indptr = [], [], [0]
+        for j in range(n):
+            rs = [j] if j % 4 == 3 else [i for i in range(j + 1) if i % 4 != 3]
+            rows.extend(rs)
+            flat.extend(i * n + j for i in rs)
+            indptr.append(len(rows))
+        self._flat = np.array(flat, np.int64)
+        self._rows = np.array(rows, np.int64)
+        self._indptr = np.array(indptr, np.int64)
+        self._Px = np.empty(len(flat))
+        w = np.tile([lam, lam, lam, rho * lam], N)
+        self._lam_diag = np.diag(w)           # lambda on the v, rho lambda on the alphas
+        self._lam_vec = w
+        self._A_rows = (4 * np.repeat(np.arange(N), 4)[:, None] + np.arange(4)).ravel()
+        self._Ax = np.empty(16 * N)
+        self._A_indptr = np.arange(0, 4 * n + 1, 4, dtype=np.int64)
+        self.settings = settings
+        self.prob = None
+        self._lb = self._ub = None
+        self.prev = None                      # (U, y) of the last solve, in u-space
+
+    def solve(self, ctx):
+        """Solve; returns U (4N,) [N m], the OSQP status and its iteration count."""
+        N, n = self.N, self.n
+        inv_s = 1.0 / ctx.scale
+        Q = _null_basis(ctx.null)
+        Gq = (ctx.G.reshape(-1, 4) @ Q).reshape(3 * N, n)
+        P4 = Gq.T @ Gq
+        P4 += self._lam_diag
+        Px = np.take(P4, self._flat, out=self._Px)
+        Px *= inv_s
+        q = Gq.T @ ctx.res
+        q += self._lam_vec * (ctx.U_ref.reshape(N, 4) @ Q).reshape(-1)
+        q *= -inv_s
+        Ax = self._Ax                         # column (j, i): Q[:, i] = Q[i] (symmetric)
+        Ax.reshape(N, 16)[:] = Q.reshape(-1)
+        lb, ub = ctx.lb, ctx.ub
+        if self.prob is None:
+            P = scipy.sparse.csc_matrix((Px, self._rows, self._indptr), shape=(n, n))
+            A = scipy.sparse.csc_matrix((Ax, self._A_rows, self._A_indptr), shape=(n, n))
+            self.prob = _OSQP(P, q, A, lb, ub, self.settings)
+            self._lb, self._ub = lb, ub
+        elif lb is self._lb and ub is self._ub:
+            self.prob.update(Px=Px, q=q, Ax=Ax)
+        else:
+            self.prob.update(Px=Px, q=q, Ax=Ax, l=lb, u=ub)
+            self._lb, self._ub = lb, ub
+        if self.prev is not None:
+            U0, y0 = self.prev
+            U0, y0 = _shift(U0, 4), _shift(y0, 4)
+        else:
+            U0, y0 = _box(ctx.U_cf, lb, ub), np.zeros(n)
+        self.prob.warm_start((U0.reshape(N, 4) @ Q).reshape(-1), y0)
+        x, y, status, iters = self.prob.solve()
+        U = (np.asarray(x).reshape(N, 4) @ Q).reshape(-1)
+        self.prev = (U, np.array(y)) if status in _QP_OK else None
+        return U, status, iters
 
 
 class _SparseQP:
@@ -774,7 +899,7 @@ class GPC(Controller):
     s = lambda + 1e-12 m^2/(N m)^2, torques in N m (positions in um in the sparse
     form), so that OSQP's tolerances (``eps_abs``, ``eps_rel``, 1e-8) mean
     something: on inactive constraints the QP agrees with (7) to ~1e-8 N m.
-    Dense or sparse formulation: see the module docstring. If OSQP fails
+    Dense, null-space or sparse formulation: see the module docstring. If OSQP fails
     (status other than "solved"/"solved inaccurate"), u(k) is the closed form
     clipped to the constraints, ``saturated`` is set and ``qp_status`` tells
     why. A non-finite torque is never returned.
@@ -831,11 +956,13 @@ class GPC(Controller):
         "max_iter": ParamSpec(4000, "OSQP iteration limit", lo=10, hi=1e6, integer=True),
     }
 
-    #: QP formulation: "dense" (condensed), "sparse" (states as variables) or
-    #: "auto": dense up to DENSE_MAX_N, sparse beyond (see the module docstring).
-    #: Read when the QP is set up (first use after a parameter change).
+    #: QP formulation: "dense" (condensed), "null" (condensed, in the drives'
+    #: null-space coordinates), "sparse" (states as variables) or "auto": dense
+    #: up to DENSE_MAX_N, null up to NULL_MAX_N, sparse beyond (see the module
+    #: docstring). Read when the QP is set up (first use after a parameter change).
     qp_formulation = "auto"
-    DENSE_MAX_N = 24
+    DENSE_MAX_N = 12
+    NULL_MAX_N = 30
 
     def _check_combination(self, params):
         super()._check_combination(params)
@@ -886,10 +1013,12 @@ class GPC(Controller):
 
     @property
     def formulation(self):
-        """The QP formulation in use: "dense" or "sparse"."""
+        """The QP formulation in use: "dense", "null" or "sparse"."""
         form = self.qp_formulation
         if form == "auto":
-            form = "dense" if self._N <= self.DENSE_MAX_N else "sparse"
+            N = self._N
+            form = ("dense" if N <= self.DENSE_MAX_N else
+                    "null" if N <= self.NULL_MAX_N else "sparse")
         return form
 
     # ------------------------------------------------------------ pieces
@@ -1026,6 +1155,9 @@ class GPC(Controller):
     def _make_qp(self):
         if self.formulation == "dense":
             return _DenseQP(self._N, self._settings)
+        if self.formulation == "null":
+            return _NullSpaceQP(self._N, self._lam, self.params["null_penalty"],
+                                self._cost_scale, self._settings)
         return _SparseQP(self._N, self.dt, self._cost_scale, self._lam, self._settings)
 
     def _closed_form(self, G, res, U_ref):
@@ -1084,14 +1216,18 @@ class GPC(Controller):
         info = {"saturated": False, "preload_ok": True, "solver": "closed_form",
                 "qp_status": None, "qp_iter": 0}
         if self._solver == "qp" or (self._solver == "auto" and viol):
-            P = G.T @ G
-            r = G.T @ res
-            if lam > 0.0:
-                P += self._lam_eye_u
-                r += lam * U_ref
             if self._qp is None:
                 self._qp = self._make_qp()
+            if isinstance(self._qp, _NullSpaceQP):
+                P = r = None                   # it builds its own, 3N x 3N
+            else:
+                P = G.T @ G
+                r = G.T @ res
+                if lam > 0.0:
+                    P += self._lam_eye_u
+                    r += lam * U_ref
             ctx = _Step()
+            ctx.G, ctx.res = G, res
             ctx.Phi, ctx.Gamma, ctx.c = Phi, Gamma, c
             # The reference states relative to X(k): only the sparse form uses them.
             ctx.R = (np.concatenate((ry - X[:3], rv - X[3:]), axis=1)
@@ -1100,7 +1236,9 @@ class GPC(Controller):
             ctx.scale, ctx.lb, ctx.ub = self._cost_scale, lb, ub
             ctx.null_w = 0.0
             rho = self.params["null_penalty"]
-            if rho < 1.0 and lam > 0.0:
+            if P is None:
+                ctx.null = _null_3x4(list(zip(*Bl)))       # null vector of B(y), floats
+            elif rho < 1.0 and lam > 0.0:
                 # lambda (I - (1 - rho) n n^T) on each block: G (I x n) = 0, so the
                 # unconstrained optimum (7) is the same, only the QP changes.
                 n = np.array(_null_3x4(list(zip(*Bl))))         # null vector of B(y)
