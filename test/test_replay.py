@@ -19,6 +19,7 @@ import pytest
 
 from redpar_ros import recording as R
 from redpar_ros.controllers import CONTROLLERS
+from redpar_ros.domains import DIE_WITH_PARENT, claim_domain
 from redpar_ros.replay import (
     TOPIC_RECORDED_COMMAND,
     main,
@@ -38,35 +39,7 @@ SHORT_LINE = {"start": {"position": [0.0, 0.0], "heading": 0.0}, "speed": 0.05,
               "ramp_time": 0.1, "segments": [{"type": "line", "length": 0.005}]}
 
 
-def claim_domain(preferred, ids=range(80, 90)):
-    """A ROS_DOMAIN_ID of ``ids`` that no other test process holds, ``preferred`` first.
-
-    Held with an exclusive ``flock`` on a file in the temp folder for the life of this
-    process, so two test sessions on one machine never share a graph.
-    """
-    import fcntl
-    import tempfile
-
-    for domain in [preferred] + [d for d in ids if d != preferred]:
-        lock = open(Path(tempfile.gettempdir()) / f"redpar_ros_test_domain_{domain}.lock", "w")
-        try:
-            fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except OSError:
-            lock.close()
-            continue
-        _DOMAIN_LOCKS.append(lock)
-        return domain
-    return preferred
-
-
-_DOMAIN_LOCKS = []
-# Children get SIGTERM when this process dies (killed test run): no orphan keeps a graph.
-DIE_WITH_PARENT = [sys.executable, "-c",
-                   "import ctypes, os, signal, sys; ctypes.CDLL(None).prctl(1, signal.SIGTERM); "
-                   "os.execv(sys.executable, [sys.executable] + sys.argv[1:])"]
-
-
-DOMAIN_ID = claim_domain(86)
+DOMAIN_ID = claim_domain(86, ids=range(80, 90))  # held for the life of this process
 
 
 def record_short(path, strategy="idc", **config):
