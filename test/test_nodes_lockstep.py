@@ -88,7 +88,7 @@ def test_switching_gpc_idc_smc_keeps_tracking(ros):
     """Switch GPC -> IDC -> SMC with the parameter service while the loop runs."""
     procs, probe = ros(53)
     traj = Trajectory.default(dt=0.001)
-    steps = 1500
+    steps = 1700  # ends before the junction at 1.80 s; 0.6 s after the last switch
     states = probe.record(JointState, "/redpar/platform_state", raw=True)
     diag = probe.record(DiagnosticArray, "/diagnostics", QoSProfile(depth=200))
     procs.start("plant_simulator", "mode:=lockstep", "use_sim_time:=true",
@@ -99,7 +99,9 @@ def test_switching_gpc_idc_smc_keeps_tracking(ros):
     switched = []
     # Switch at these sim times [ms], away from the path junctions (0.81 s, 1.80 s) where
     # the laws' feedforward of the acceleration step differs (see docs/nodes.md).
-    for at, target in ((600, "idc"), (1200, "smc")):
+    # The last one leaves 600 periods for the request to arrive before the plant ends
+    # (a lockstep loop can run several times faster than real time).
+    for at, target in ((600, "idc"), (1100, "smc")):
         assert wait_for(lambda: platform_states(states)[0][-1] >= at * 1_000_000, 90)
         result, = probe.set_parameters("controller", {"strategy": target})
         assert result.successful, result.reason
