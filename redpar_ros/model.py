@@ -1385,10 +1385,11 @@ def null_vector(Bm):
     return n
 
 
-def _solve_sym3(Mv, r0, r1, r2):
-    """Solve the symmetric positive definite 3x3 system M x = r by Cholesky.
+def _chol3(Mv):
+    """Cholesky factor L (M = L L^T) of a symmetric positive definite 3x3 matrix.
 
-    ``Mv`` = (m00, m01, m02, m11, m12, m22); returns a tuple of 3 floats.
+    ``Mv`` = (m00, m01, m02, m11, m12, m22); returns (L00, L10, L20, L11, L21, L22).
+    A matrix that is not positive definite raises ValueError (math domain error).
     """
     m00, m01, m02, m11, m12, m22 = Mv
     L00 = sqrt(m00)
@@ -1397,13 +1398,26 @@ def _solve_sym3(Mv, r0, r1, r2):
     L11 = sqrt(m11 - L10 * L10)
     L21 = (m12 - L20 * L10) / L11
     L22 = sqrt(m22 - L20 * L20 - L21 * L21)
+    return L00, L10, L20, L11, L21, L22
+
+
+def _chol_solve3(L, r0, r1, r2):
+    """Solve M x = r with the factor L of :func:`_chol3`; a tuple of 3 floats."""
+    L00, L10, L20, L11, L21, L22 = L
     z0 = r0 / L00
     z1 = (r1 - L10 * z0) / L11
     z2 = (r2 - L20 * z0 - L21 * z1) / L22
     x2 = z2 / L22
     x1 = (z1 - L21 * x2) / L11
-    x0 = (z0 - L10 * x1 - L20 * x2) / L00
-    return (x0, x1, x2)
+    return ((z0 - L10 * x1 - L20 * x2) / L00, x1, x2)
+
+
+def _solve_sym3(Mv, r0, r1, r2):
+    """Solve the symmetric positive definite 3x3 system M x = r by Cholesky.
+
+    ``Mv`` = (m00, m01, m02, m11, m12, m22); returns a tuple of 3 floats.
+    """
+    return _chol_solve3(_chol3(Mv), r0, r1, r2)
 
 
 def _inv_sym3(Mv):

@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
-from math import exp, sqrt
+from math import exp
 
 import numpy as np
 
 from redpar_ros.controllers.base import Controller, ParamSpec
 from redpar_ros.controllers.redundancy import min_norm_and_null_floats
+from redpar_ros.model import _chol3, _chol_solve3
 
 __all__ = ["SMC"]
 
@@ -155,28 +156,3 @@ class SMC(Controller):
         info["sliding"] = np.array(sl)
         return u
 
-
-def _chol3(Mv):
-    """Cholesky factor of the symmetric positive definite 3 x 3 mass matrix.
-
-    ``Mv`` = (m00, m01, m02, m11, m12, m22); returns (L00, L10, L20, L11, L21, L22).
-    """
-    m00, m01, m02, m11, m12, m22 = Mv
-    L00 = sqrt(m00)
-    L10 = m01 / L00
-    L20 = m02 / L00
-    L11 = sqrt(m11 - L10 * L10)
-    L21 = (m12 - L20 * L10) / L11
-    L22 = sqrt(m22 - L20 * L20 - L21 * L21)
-    return L00, L10, L20, L11, L21, L22
-
-
-def _chol_solve3(L, r0, r1, r2):
-    """Solve M x = r with the factor of :func:`_chol3`; a tuple of 3 floats."""
-    L00, L10, L20, L11, L21, L22 = L
-    z0 = r0 / L00
-    z1 = (r1 - L10 * z0) / L11
-    z2 = (r2 - L20 * z0 - L21 * z1) / L22
-    x2 = z2 / L22
-    x1 = (z1 - L21 * x2) / L11
-    return ((z0 - L10 * x1 - L20 * x2) / L00, x1, x2)
