@@ -81,8 +81,8 @@ class SMC(Controller):
         if u_prev is not None:
             # Predict the next state under the torque being applied, so that
             # Psi(k-1) is available at the first step (bumpless switching).
-            A, g = self._discrete(self._state_floats(state))
-            self._pred = self._predict(A, g, np.asarray(u_prev, float).tolist())
+            A, Jq, chol, _ = self._discrete(self._state_floats(state))
+            self._pred = self._predict(A, Jq, chol, np.asarray(u_prev, float).tolist())
 
     def applied(self, torque):
         """Use the applied torque (4,) in the prediction that Psi (26) compares with."""
@@ -91,27 +91,29 @@ class SMC(Controller):
             self._pred = self._predict(*self._prev, self.last_u.tolist())
 
     def _discrete(self, x):
-        """A(X) (6 floats) and g = B(y) of eq. (8) (3 rows of 4 floats), eq. (16)-(17).
+        """A(X) of eq. (16)-(17) and the factors of B(X).
 
-        The B(X) of (17) is ``[d^2/2 g; d g]``; it is kept as g.
-        ``x``: the state X as 6 floats [m, m, rad, m/s, m/s, rad/s].
+        ``x``: the state X as 6 floats [m, m, rad, m/s, m/s, rad/s]. Returns A
+        (6 floats), ``Jq`` (4 rows dq_i/dy, so that ``R^T T = Jq^T``), the
+        Cholesky factor of the mass matrix M and M itself (6 floats, the upper
+        triangle by rows): B(y) of eq. (8) is
+        ``g = M^-1 Jq^T`` (3 x 4) and the B(X) of (17) is ``[d^2/2 g; d g]``.
         """
         d = self.dt
         Jq, Mv, h, G = self.model._fast_terms(x[:3], x[3:])
         chol = _chol3(Mv)
         f = _chol_solve3(chol, G[0] - h[0], G[1] - h[1], G[2] - h[2])   # eq. (8): f(y, ydot)
-        cols = [_chol_solve3(chol, *row) for row in Jq]                 # columns of B(y)
-        g = list(zip(*cols))
         hd2 = 0.5 * d * d
         A = [x[0] + d * x[3] + hd2 * f[0], x[1] + d * x[4] + hd2 * f[1],
              x[2] + d * x[5] + hd2 * f[2],
              x[3] + d * f[0], x[4] + d * f[1], x[5] + d * f[2]]
-        return A, g
+        return A, Jq, chol, Mv
 
-    def _predict(self, A, g, u):
-        """X(k+1) = A + B u of eq. (16) (6 floats), B = [d^2/2 g; d g]."""
+    def _predict(self, A, Jq, chol, u):
+        """X(k+1) = A + B u of eq. (16) (6 floats), B = [d^2/2 g; d g], g u = M^-1 Jq^T u."""
         d = self.dt
-        gu = [r[0] * u[0] + r[1] * u[1] + r[2] * u[2] + r[3] * u[3] for r in g]
+        t = [r[0] * u[0] + r[1] * u[1] + r[2] * u[2] + r[3] * u[3] for r in zip(*Jq)]
+        gu = _chol_solve3(chol, *t)
         hd2 = 0.5 * d * d
         return [A[0] + hd2 * gu[0], A[1] + hd2 * gu[1], A[2] + hd2 * gu[2],
                 A[3] + d * gu[0], A[4] + d * gu[1], A[5] + d * gu[2]]
@@ -126,7 +128,7 @@ class SMC(Controller):
         """
         x = self._state_floats(state)
         c1, c2 = self._c1, self._c2
-        A, g = self._discrete(x)
+        A, Jq, chol, Mv = self._discrete(x)
         psi = self._psi_est
         if self._pred is not None:
             raw = [a - b for a, b in zip(x, self._pred)]         # eq. (26): Psi(k-1)
@@ -148,11 +150,17 @@ class SMC(Controller):
             sign = 1.0 if si > 0.0 else (-1.0 if si < 0.0 else 0.0)
             b.append(-(Cr - decay * si + Ki * sign) / kappa)               # eq. (25)
             sl.append(si)
-        u0, n = min_norm_and_null_floats(g, b)        # C B u = kappa g u = kappa b
+        # C B u = kappa g u = kappa b with g = M^-1 Jq^T: the same solutions as
+        # Jq^T u = M b, so the same minimum-norm u and null vector, without
+        # forming g (M is positive definite).
+        m00, m01, m02, m11, m12, m22 = Mv
+        Mb = (m00 * b[0] + m01 * b[1] + m02 * b[2], m01 * b[0] + m11 * b[1] + m12 * b[2],
+              m02 * b[0] + m12 * b[1] + m22 * b[2])
+        u0, n = min_norm_and_null_floats(list(zip(*Jq)), Mb)
         u, info = self.resolver.resolve_floats(u0, n)
         u = self._finish(u, info)
-        self._prev = (A, g)
-        self._pred = self._predict(A, g, self.last_u.tolist())   # for Psi at the next step
+        self._prev = (A, Jq, chol)
+        self._pred = self._predict(A, Jq, chol, self.last_u.tolist())   # for Psi next step
         info["sliding"] = np.array(sl)
         return u
 
