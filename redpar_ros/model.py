@@ -483,9 +483,10 @@ class RobotModel:
             When the fit does not converge, or the residual shows that the
             angles belong to no pose (inconsistent by more than 1e-3 rad RMS).
         """
-        qm = _as_vector(drive_angles, 4, "drive_angles").tolist()
-        y = list(self.home_pose) if guess is None else _as_vector(guess, 3, "guess").tolist()
-        two_pi = 2.0 * np.pi
+        qm = _floats(drive_angles, 4, "drive_angles")
+        y = self.home_pose.tolist() if guess is None else _floats(guess, 3, "guess")
+        pi = np.pi
+        two_pi = 2.0 * pi
         step_max = np.inf
         for _ in range(max_iter):
             try:
@@ -494,7 +495,7 @@ class RobotModel:
                 raise ModelError(
                     f"forward kinematics of drive angles {qm} did not converge: "
                     f"the iteration left the workspace ({exc})") from exc
-            res = [((q[i] - qm[i] + np.pi) % two_pi) - np.pi for i in range(4)]
+            res = [((a - b + pi) % two_pi) - pi for a, b in zip(q, qm)]
             # Gauss-Newton step: (J^T J) step = J^T res.
             n00 = n01 = n02 = n11 = n12 = n22 = g0 = g1 = g2 = 0.0
             for (a, b, c), r in zip(J, res):
@@ -520,8 +521,8 @@ class RobotModel:
 
     def platform_velocity(self, pose, drive_velocities):
         """Least-squares platform velocity (3,) from drive velocities (4,) [rad/s]."""
-        qd = _as_vector(drive_velocities, 4, "drive_velocities").tolist()
-        _, J = self._fast_kin(_as_vector(pose, 3, "pose"))
+        qd = _floats(drive_velocities, 4, "drive_velocities")
+        _, J = self._fast_kin(_floats(pose, 3, "pose"))
         n00 = n01 = n02 = n11 = n12 = n22 = g0 = g1 = g2 = 0.0
         for (a, b, c), r in zip(J, qd):
             n00 += a * a; n01 += a * b; n02 += a * c  # noqa: E702

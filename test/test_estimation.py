@@ -1,0 +1,56 @@
+"""The encoder state estimator: exact on exact readings, bad readings change nothing."""
+
+import numpy as np
+import pytest
+
+from redpar_ros.estimation import EncoderStateEstimator
+from redpar_ros.model import ModelError, RobotModel
+from redpar_ros.sim import SimConfig, run
+
+
+@pytest.fixture(scope="module")
+def model():
+    return RobotModel.default()
+
+
+@pytest.fixture(scope="module")
+def motion():
+    return run(SimConfig(strategy="idc"))  # noise-free encoders along the default path
+
+
+def test_exact_readings_give_the_plants_state(model, motion):
+    est = EncoderStateEstimator(model)
+    X = np.array([est.update(q, qd) for q, qd in zip(motion.q, motion.qdot)])
+    assert np.abs(X[:, :3] - motion.pose).max() < 1e-12            # m, rad
+    assert np.abs(X[:, 3:] - motion.velocity).max() < 1e-9         # m/s, rad/s
+    # the velocity is the least-squares solution of J_q ydot = qdot (a second formulation)
+    k = 1700
+    Jq = np.array([np.gradient([model.drive_angles(motion.pose[k] + e)[i]
+                                for e in (-1e-7 * d, 0 * d, 1e-7 * d)], 1e-7)[1]
+                   for i in range(4) for d in np.eye(3)]).reshape(4, 3)
+    ref = np.linalg.lstsq(Jq, motion.qdot[k], rcond=None)[0]
+    np.testing.assert_allclose(X[k, 3:], ref, rtol=1e-6, atol=1e-9)
+
+
+@pytest.mark.parametrize("bad", [
+    (np.full(4, np.nan), np.zeros(4)), (np.zeros(3), np.zeros(4)),
+    (np.zeros(4), [0.0, 0.0, np.inf, 0.0]), ("abcd", np.zeros(4))])
+def test_bad_readings_raise_and_leave_the_estimate_unchanged(model, motion, bad):
+    a, b = EncoderStateEstimator(model), EncoderStateEstimator(model)
+    for k in range(3):
+        a.update(motion.q[k], motion.qdot[k])
+        b.update(motion.q[k], motion.qdot[k])
+    with pytest.raises(ModelError, match="encoders must give 4 finite"):
+        a.update(*bad)
+    assert np.array_equal(a.update(motion.q[3], motion.qdot[3]),
+                          b.update(motion.q[3], motion.qdot[3]))
+
+
+def test_readings_of_no_pose_raise_and_reset_restarts(model, motion):
+    est = EncoderStateEstimator(model)
+    est.update(motion.q[0], motion.qdot[0])
+    with pytest.raises(ModelError):
+        est.update(motion.q[0] + np.array([0.3, -0.3, 0.3, -0.3]), motion.qdot[0])
+    est.reset(motion.pose[2000])
+    X = est.update(motion.q[2000], motion.qdot[2000])
+    assert np.abs(X[:3] - motion.pose[2000]).max() < 1e-12
