@@ -4,6 +4,13 @@
     ros2 launch redpar_ros redpar.launch.py mode:=lockstep strategy:=smc duration:=3.4
     ros2 launch redpar_ros redpar.launch.py controller_params:=/path/to/my_gains.yaml
     ros2 launch redpar_ros redpar.launch.py record:=run.mcap
+    ros2 launch redpar_ros redpar.launch.py rt_priority:=10
+
+Each node spins rclpy's EventsExecutor. ``rt_priority:=N`` (N >= 1) runs the
+plant and the controller with SCHED_FIFO priority N and the trajectory
+publisher with N - 1 (nice -10 / -5 where SCHED_FIFO is not permitted; see
+docs/realtime.md), like ``redpar-bringup --rt-priority N``; the recorder keeps
+the normal policy.
 
 Each node reads its params file (by default the package's share/config/<node>.yaml),
 then the launch arguments as overrides. In lockstep every node runs on the
@@ -42,6 +49,9 @@ def generate_launch_description():
                               description="real time: rest before the motion [s]"),
         DeclareLaunchArgument("record", default_value="",
                               description="MCAP file to record to (empty: no recording)"),
+        DeclareLaunchArgument("rt_priority", default_value="0",
+                              description="SCHED_FIFO priority of the plant and the controller "
+                                          "(trajectory publisher: one less); 0: normal"),
     ] + [DeclareLaunchArgument(arg, default_value=os.path.join(config, f"{name}.yaml"),
                                description=f"params file of {name}")
          for name, arg in NODES.items()]
@@ -51,9 +61,17 @@ def generate_launch_description():
         "trajectory_publisher": {"start_delay": PythonExpression(
             ["0.0 if '", mode, "' == 'lockstep' else ", LaunchConfiguration("start_delay")])},
     }
+    prio = LaunchConfiguration("rt_priority")
+    # $REDPAR_RT_PRIORITY of each node ("N:NICE", "0": normal; redpar_ros.nodes.common)
+    priority = {name: PythonExpression([
+        "'%d:%d' % (max(int(", prio, ") - ", str(less), ", 1), ", str(nice), ") if int(", prio,
+        ") > 0 else '0'"]) for name, less, nice in (("plant_simulator", 0, -10),
+                                                    ("controller", 0, -10),
+                                                    ("trajectory_publisher", 1, -5))}
     nodes = [Node(package="redpar_ros", executable=name, name=name, output="screen",
                   emulate_tty=True, parameters=[LaunchConfiguration(arg),
-                                                {**overrides[name], "use_sim_time": lockstep}])
+                                                {**overrides[name], "use_sim_time": lockstep}],
+                  additional_env={"REDPAR_RT_PRIORITY": priority[name]})
              for name, arg in NODES.items()]
     nodes.append(Node(package="redpar_ros", executable="recorder", name="recorder",
                       output="screen", parameters=[{"output": record, "use_sim_time": lockstep}],

@@ -138,18 +138,11 @@ def skip_if_overloaded(rate, figures):
 
 
 def no_traceback(procs, *names):
-    """No traceback in the nodes' stderr; rclpy's "Exception ignored in
-    <function Future.__del__>" at interpreter exit (a destructor, after the node's own
-    clean shutdown) is tolerated and printed."""
+    """No traceback in the nodes' stderr, and no "Exception ignored in" either (rclpy's
+    ``Future.__del__`` at exit, seen before the nodes handled signals themselves)."""
     for name in names:
         text = procs.stderr(name)
-        blocks = text.split("Exception ignored in")
-        real = blocks[0] + "".join(b.split("\n\n", 1)[1] if "\n\n" in b else ""
-                                   for b in blocks[1:])
-        if len(blocks) > 1:
-            print(f"{name}: {len(blocks) - 1} 'Exception ignored in' at exit: "
-                  + blocks[1].strip().splitlines()[0])
-        assert "Traceback" not in real, text
+        assert "Traceback" not in text and "Exception ignored" not in text, text
 
 
 def trajectory_origin(diag, timeout=30):
@@ -352,7 +345,9 @@ def test_lossy_link_degrades_tracking_gracefully(faults):
         relay = LossyRelay(procs.env, procs.logdir, drop)
         try:
             diag = probe.record(DiagnosticArray, "/diagnostics", QoSProfile(depth=1000))
-            procs.start("plant_simulator")
+            # 100 periods before a timeout: the loss is held; the relay's extra hop on the
+            # shared cores must not time the commands out either (the controller has the same)
+            procs.start("plant_simulator", "command_timeout:=0.1")
             procs.start("controller", module="controller", args=(
                 "--ros-args", "-r", "/redpar/command:=/redpar/command_raw")
                 + node_args("controller", "feedback_timeout:=0.1")[1:])
@@ -367,7 +362,11 @@ def test_lossy_link_degrades_tracking_gracefully(faults):
             states = observed(obs, "/redpar/platform_state")
         finally:
             relay.close()
-        rms, worst, rate = tracking(states, origin, 0.0, motion, traj)
+        try:
+            rms, worst, rate = tracking(states, origin, 0.0, motion, traj)
+        except AssertionError:  # the plant stopped (left the workspace): it diverged
+            rms = worst = math.inf
+            rate = len(platform_states(states)[0]) / motion
         share = relay.dropped / max(relay.dropped + relay.forwarded, 1)
         out[drop] = (rms, worst, share, plant, rate)
         no_traceback(procs, "plant_simulator", "controller", "trajectory_publisher")
@@ -515,9 +514,11 @@ def test_damaged_file_gives_exit_code_2_and_one_line(good_recording, tmp_path, k
 
 # --------------------------------------------------------------------------- parameters
 @pytest.mark.skipif(os.environ.get("CI") == "true",
-                    reason="flaky on a 2-core machine: the rate during the storm was seen below "
-                           "80 % of the rate around it with no other load; kept as a local check "
-                           "until the executor change of docs/realtime.md lands")
+                    reason="not yet reliable on the shared 2-core machine: with the "
+                           "EventsExecutor and the loop at SCHED_FIFO it passed 5 of 6 runs "
+                           "(commands 910-978/s during the storm), one run lost requests "
+                           "(unanswered after 30 s); without the priority 3 of 4 (the "
+                           "controller starved by other jobs); see docs/realtime.md")
 def test_parameter_storm_keeps_the_rate(faults):
     """~100 set_parameters requests a second for 2 s (idc.kp alternating between two
     valid values, every tenth invalid): the loop keeps its rate."""
@@ -525,9 +526,14 @@ def test_parameter_storm_keeps_the_rate(faults):
     from rclpy.parameter_client import AsyncParameterClient
 
     procs, probe, domain, obs = faults("/redpar/joint_states", "/redpar/command")
-    procs.start("plant_simulator")
-    procs.start("controller", "feedback_timeout:=0.1")
-    procs.start("trajectory_publisher", "start_delay:=0.2", "loop:=true")
+    # as redpar-bringup --rt-priority 10 runs them (SCHED_FIFO where permitted, else nice,
+    # else nothing): the storm is measured, not other people's jobs on the shared cores
+    for name, prio in (("plant_simulator", "10:-10"), ("controller", "10:-10"),
+                       ("trajectory_publisher", "9:-5")):
+        procs.env["REDPAR_RT_PRIORITY"] = prio
+        procs.start(name, *{"controller": ("feedback_timeout:=0.1",), "trajectory_publisher": (
+            "start_delay:=0.2", "loop:=true")}.get(name, ()))
+    procs.env.pop("REDPAR_RT_PRIORITY")
     diag = probe.record(DiagnosticArray, "/diagnostics", QoSProfile(depth=1000))
     wait_running(diag)
     client = AsyncParameterClient(probe.node, "controller")

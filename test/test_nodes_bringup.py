@@ -50,15 +50,17 @@ def test_lockstep_run_ends_cleanly_and_equals_the_offline_loop(domain, tmp_path,
     probe = Probe(domain)
     try:
         states = probe.record(JointState, "/redpar/platform_state", raw=True)
+        # 3 s: the nodes now run 1 s of lockstep in about a second, before a probe of
+        # another process has discovered them
         proc = bringup(domain, tmp_path, "--mode", "lockstep", "--strategy", "smc",
-                       "--duration", "1.0", *(["--composed"] if composed else []))
+                       "--duration", "3.0", *(["--composed"] if composed else []))
         code, text = finish(proc, tmp_path)
         time.sleep(0.3)
     finally:
         probe.close()
     assert code == 0, text
     stamps, pose, _ = platform_states(states)  # the probe may connect after the start
-    assert len(stamps) > 10 and stamps[-1] >= 990_000_000  # the very last may be in flight
+    assert len(stamps) > 10 and stamps[-1] >= 2_990_000_000  # the last may be in flight
     k = stamps // 1_000_000
     assert np.abs(pose - run(SimConfig(strategy="smc")).pose[k]).max() <= 1e-9
 
@@ -95,16 +97,21 @@ def test_trajectory_publisher_parameters(tmp_path):
     procs, probe = Processes(d, tmp_path), Probe(d)
     try:
         refs = probe.record(JointTrajectory, "/redpar/reference", raw=True)
-        procs.start("trajectory_publisher")
+        procs.start("trajectory_publisher")  # config: preview 10, publish_every 5
         assert wait_for(lambda: len(refs) > 10, 30)
-        assert len(decoded(refs[-1:], JointTrajectory)[0][1].points) == 11
+        assert len(decoded(refs[-1:], JointTrajectory)[0][1].points) == 11 + 4
+        n, t0 = len(refs), time.monotonic()
+        time.sleep(1.0)
+        rate = (len(refs) - n) / (time.monotonic() - t0)
+        assert 50 < rate < 260, rate  # every 5th period of 1 ms: 200 a second
         result, = probe.set_parameters("trajectory_publisher", {"preview": 15})
         assert result.successful
         n = len(refs)
         assert wait_for(lambda: len(refs) > n + 10, 10)
-        assert len(decoded(refs[-1:], JointTrajectory)[0][1].points) == 16
+        assert len(decoded(refs[-1:], JointTrajectory)[0][1].points) == 16 + 4
         for values, reason in (({"preview": -1}, "out of range"),
-                               ({"start_delay": 0.0}, "read-only")):
+                               ({"start_delay": 0.0}, "read-only"),
+                               ({"publish_every": 1}, "read-only")):
             result, = probe.set_parameters("trajectory_publisher", values)
             assert not result.successful and reason in result.reason, result.reason
         assert procs.stop("trajectory_publisher") == 0
@@ -113,3 +120,67 @@ def test_trajectory_publisher_parameters(tmp_path):
         procs.stop_all()
         probe.close()
         release_domain(d)
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
+def test_nodes_stop_on_a_signal_at_any_moment_without_a_message(tmp_path, sig):
+    """SIGINT/SIGTERM at random moments of the 1 kHz loop: exit 0, nothing on stderr
+    but the nodes' logs (no traceback, no "Exception ignored in ... Future.__del__":
+    rclpy's own signal handler raised KeyboardInterrupt inside a half-built Task)."""
+    from test_nodes_harness import Processes
+    d = claim_domain(77)
+    rng = np.random.default_rng(0)
+    names = ("plant_simulator", "controller", "trajectory_publisher")
+    try:
+        for attempt in range(2):
+            procs = Processes(d, tmp_path / f"{attempt}")
+            (tmp_path / f"{attempt}").mkdir()
+            try:
+                for name in names:
+                    procs.start(name, "publish_every:=1") if name == "trajectory_publisher" \
+                        else procs.start(name)
+                time.sleep(4.0)  # running: the plant waits for commands, or is commanded
+                for name in names:
+                    time.sleep(float(rng.uniform(0.0, 0.05)))
+                    assert procs.stop(name, sig=sig, timeout=15.0) == 0, procs.stderr(name)
+                for name in names:
+                    err = procs.stderr(name)
+                    assert "Traceback" not in err and "Exception ignored" not in err, err
+            finally:
+                procs.stop_all()
+    finally:
+        release_domain(d)
+
+
+def test_priorities_of_the_nodes():
+    from redpar_ros.nodes import bringup
+    args = bringup.build_parser().parse_args(["--rt-priority", "20"])
+    assert bringup.priorities(args) == {"plant_simulator": "20:-10", "controller": "20:-10",
+                                        "trajectory_publisher": "19:-5"}
+    assert bringup.node_env("controller", args)["REDPAR_RT_PRIORITY"] == "20:-10"
+    assert "REDPAR_RT_PRIORITY" not in bringup.node_env("recorder", args)
+    plain = bringup.build_parser().parse_args([])
+    assert bringup.priorities(plain) == {}
+    assert "REDPAR_RT_PRIORITY" not in bringup.node_env("plant_simulator", plain)
+
+
+def test_set_priority_falls_back_to_nice_then_nothing():
+    """In a child process (not this one): SCHED_FIFO where permitted, else nice, else
+    nothing, and the text says which."""
+    code = ("import os, sys; from redpar_ros.nodes.common import set_priority; "
+            "r = set_priority(int(sys.argv[1]), -3); "
+            "pol = os.sched_getscheduler(0); nice = os.getpriority(os.PRIO_PROCESS, 0); "
+            "print(r, pol == os.SCHED_FIFO, nice)")
+    out = subprocess.run([sys.executable, "-c", code, "5"], capture_output=True, text=True,
+                         timeout=60)
+    assert out.returncode == 0, out.stderr
+    text, fifo, nice = out.stdout.rsplit(None, 2)
+    if text.startswith("SCHED_FIFO"):
+        assert text == "SCHED_FIFO 5" and fifo == "True"
+    elif text.startswith("nice"):
+        assert text == "nice -3" and nice == "-3"
+    else:
+        assert text.startswith("none (") and fifo == "False"
+    out = subprocess.run([sys.executable, "-c", code, "0"], capture_output=True, text=True,
+                         timeout=60)
+    assert out.stdout.startswith("none False")

@@ -14,7 +14,6 @@ import numpy as np
 import pytest
 from diagnostic_msgs.msg import DiagnosticArray
 from rclpy.qos import QoSProfile
-from sensor_msgs.msg import JointState
 
 from redpar_ros.sim import SimConfig, run
 from test_nodes_harness import diagnostics_values, platform_states, ros, wait_for  # noqa: F401
@@ -24,8 +23,11 @@ RMS_BOUND = 50e-6  # [m] against lockstep
 
 
 def test_realtime_tracks_like_lockstep(ros):
+    from redpar_ros.nodes.bench_loop import Observer
     procs, probe = ros(60)
-    states = probe.record(JointState, "/redpar/platform_state", raw=True, deferred=True)
+    # drained by a thread every 0.2 s: a deferred reader keeps at most 5000 samples (Fast
+    # DDS), fewer than the punctual plant publishes before and during the motion
+    obs = Observer(procs.domain, topics={"/redpar/platform_state": True})
     diag = probe.record(DiagnosticArray, "/diagnostics", QoSProfile(depth=200))
     procs.start("plant_simulator")
     procs.start("controller", "strategy:=idc")
@@ -44,6 +46,8 @@ def test_realtime_tracks_like_lockstep(ros):
         assert procs.stop(name) == 0
         assert "Traceback" not in procs.stderr(name)
     probe.collect()
+    states = [(0.0, m) for m in obs.messages("/redpar/platform_state")]
+    obs.close()
 
     stamps, pose, _ = platform_states(states)
     tau = (stamps - origin) * 1e-9

@@ -776,7 +776,7 @@ class LoopRun:
     """
 
     def __init__(self, strategy, composed, domain, workdir, record=True, executor="stock",
-                 params=None):
+                 params=None, rt_priority=0):
         workdir = Path(workdir)
         workdir.mkdir(parents=True, exist_ok=True)
         layout = "composed" if composed else "separate"
@@ -799,6 +799,8 @@ class LoopRun:
                 cmd += ["--record", str(self.record)]
             if composed:
                 cmd.append("--composed")
+            if rt_priority:
+                cmd += ["--rt-priority", str(int(rt_priority))]
             self._start("bringup", cmd)
             return
         if record:
@@ -915,7 +917,7 @@ def _cpu(pids):
 
 
 def measure(strategy, composed, duration=20.0, warmup=2.0, workdir=None, domain=None,
-            record=True, executor="stock", log=print):
+            record=True, executor="stock", log=print, rt_priority=0):
     """One run of the loop in real time; returns the figures (see the module docstring)."""
     own_lock = None
     if domain is None:
@@ -924,7 +926,8 @@ def measure(strategy, composed, duration=20.0, warmup=2.0, workdir=None, domain=
     layout = "composed" if composed else "separate"
     obs = Observer(domain)
     try:
-        with LoopRun(strategy, composed, domain, workdir, record, executor) as run:
+        with LoopRun(strategy, composed, domain, workdir, record, executor,
+                     rt_priority=rt_priority) as run:
             expected = ["trajectory_publisher"] + (["recorder"] if record else [])
             _wait_running(obs, run, expected)
             time.sleep(warmup)
@@ -953,6 +956,7 @@ def measure(strategy, composed, duration=20.0, warmup=2.0, workdir=None, domain=
     ours = sum(c1[n] - c0[n] for n in cpu)
     busy = b1[0] - b0[0]
     out.update(cpu_percent=cpu, duration_s=round(wall, 3), exit_code=code, executor=executor,
+               rt_priority=rt_priority,
                machine={"cpu_count": facts["cpu_count"], "load_average_start":
                         facts["load_average"], "load_average_end": [round(x, 2) for x in load],
                         "busy_cpu_percent": round(100.0 * busy / wall, 1),
@@ -1016,7 +1020,8 @@ def table(results):
 
 
 def bench(strategies=STRATEGIES, layouts=LAYOUTS, duration=20.0, warmup=2.0, workdir=None,
-          keep=False, executor="stock", record=True, quiet=None, max_wait=600.0, log=print):
+          keep=False, executor="stock", record=True, quiet=None, max_wait=600.0, log=print,
+          rt_priority=0):
     """Every layout x strategy; returns ``{layout: {strategy: result}}``.
 
     ``executor`` may be a list (e.g. ``["stock", "events"]``): each configuration is
@@ -1040,7 +1045,8 @@ def bench(strategies=STRATEGIES, layouts=LAYOUTS, duration=20.0, warmup=2.0, wor
                         before = wait_quiet(quiet, max_wait, log)
                     try:
                         r = measure(strategy, layout == "composed", duration, warmup, base,
-                                    domain=domain, record=record, executor=ex, log=log)
+                                    domain=domain, record=record, executor=ex, log=log,
+                                    rt_priority=rt_priority)
                     except RuntimeError as exc:
                         log(f"  {layout} {strategy} ({ex}): failed: {exc}")
                         r = {"failed": str(exc), "executor": ex, "machine": {
@@ -1062,7 +1068,7 @@ def bench(strategies=STRATEGIES, layouts=LAYOUTS, duration=20.0, warmup=2.0, wor
 # ------------------------------------------------------------------------ soak
 def soak(duration=600.0, strategy="idc", composed=False, sample=SOAK_SAMPLE_S, record=False,
          workdir=None, executor="stock", keep=False, stop_on_fault=True, tolerant=False,
-         log=print):
+         log=print, rt_priority=0):
     """The loop for ``duration`` s: RSS of each node every ``sample`` s, rate per minute.
 
     Rates come from the nodes' diagnostics (cumulative counters, differenced
@@ -1080,7 +1086,8 @@ def soak(duration=600.0, strategy="idc", composed=False, sample=SOAK_SAMPLE_S, r
     samples, minutes = [], []
     try:
         extra = TOLERANT if tolerant else None
-        with LoopRun(strategy, composed, domain, workdir, record, executor, extra) as run:
+        with LoopRun(strategy, composed, domain, workdir, record, executor, extra,
+                     rt_priority=rt_priority) as run:
             _wait_running(obs, run, ["trajectory_publisher"] + (["recorder"] if record
                                                                  else []))
             time.sleep(2.0)
@@ -1126,7 +1133,7 @@ def soak(duration=600.0, strategy="idc", composed=False, sample=SOAK_SAMPLE_S, r
            "exit_code": code, "machine": machine_facts(),
            "rss_mb": {n: [s[1][n] for s in samples] for n in pids},
            "sample_s": sample, "minutes": minutes, "executor": executor,
-           "params": extra,
+           "params": extra, "rt_priority": rt_priority,
            "loop_stopped": None if stopped is None else {"at_s": stopped[0],
                                                          "message": stopped[1]}}
     out["verdict"] = _verdict(out)
@@ -1256,6 +1263,9 @@ def build_parser():
     p.add_argument("--no-record", action="store_true",
                    help="bench: without the recorder (results go to ros_loop..._norecord)")
     p.add_argument("--keep", action="store_true", help="keep the recordings")
+    p.add_argument("--rt-priority", type=int, default=0, metavar="N",
+                   help="bench and soak: redpar-bringup --rt-priority N (SCHED_FIFO for the "
+                        "plant and the controller; bench results go to ros_loop..._rt)")
     p.add_argument("--workdir", type=Path, default=None)
     p.add_argument("--out", type=Path, default=Path("bench-results.json"),
                    help="results merged into this file (default ./bench-results.json)")
@@ -1287,17 +1297,17 @@ def main(argv=None):
     if args.soak is not None:
         out = soak(args.soak, args.strategy, args.composed, record=args.record,
                    workdir=args.workdir, executor=args.executor[0], keep=args.keep,
-                   tolerant=args.tolerant)
+                   tolerant=args.tolerant, rt_priority=args.rt_priority)
         write_results(args.out, {"ros_soak": out})
         print(f"results merged into {args.out.resolve()} (ros_soak)")
         return 0
     res = bench(args.strategies, args.layouts, args.duration, args.warmup, args.workdir,
                 keep=args.keep, executor=args.executor, record=not args.no_record,
-                quiet=args.quiet, max_wait=args.max_wait)
+                quiet=args.quiet, max_wait=args.max_wait, rt_priority=args.rt_priority)
     keys = []
     for ex, per in res.items():
         key = ("ros_loop" if ex == "stock" else f"ros_loop_{ex}") + (
-            "_norecord" if args.no_record else "")
+            "_norecord" if args.no_record else "") + ("_rt" if args.rt_priority else "")
         write_results(args.out, {key: {**per, "machine": machine_facts(), "targets": TARGETS}})
         keys.append(key)
     print(f"results merged into {args.out.resolve()} ({', '.join(keys)})")

@@ -6,8 +6,16 @@ files given, then the options below as ``-p`` overrides. SIGINT and SIGTERM are
 forwarded to every node; the run ends when the plant exits (``--duration``)
 or on a signal, and the exit code is 0 when every node stopped cleanly.
 ``--composed`` runs the three nodes in this process on one executor instead
-(cheaper at 1 kHz: one interpreter, one wait set). ``--record FILE`` also
-starts the ``recorder`` (always as a process) when it is installed.
+(cheaper at 1 kHz: one interpreter, one executor thread). ``--record FILE`` also
+starts the ``recorder`` (always as a process) when it is installed. Every
+node spins rclpy's ``EventsExecutor`` (``REDPAR_EXECUTOR=single`` for the
+``SingleThreadedExecutor``).
+
+``--rt-priority N`` protects the loop from other processes: the plant and the
+controller (or the composed process) run with ``SCHED_FIFO`` priority N, the
+trajectory publisher with N - 1 (nice -10 and -5 where SCHED_FIFO is not
+permitted; nothing, with a warning in the node's log, where neither is); the
+recorder keeps the normal policy, below them.
 
 Examples::
 
@@ -26,6 +34,7 @@ import time
 from redpar_ros import config_path
 
 NODES = ("plant_simulator", "controller", "trajectory_publisher")
+PRIORITY_ENV = "REDPAR_RT_PRIORITY"  # common.PRIORITY_ENV (not imported: no rclpy here)
 
 
 def build_parser():
@@ -41,7 +50,30 @@ def build_parser():
     p.add_argument("--record", default=None, metavar="FILE", help="record to this MCAP file")
     p.add_argument("--composed", action="store_true",
                    help="run the nodes in this process on one executor")
+    p.add_argument("--rt-priority", type=int, default=0, metavar="N",
+                   help="SCHED_FIFO priority 2-99 of the plant and the controller (the "
+                        "trajectory publisher N-1; nice -10/-5 where not permitted; "
+                        "default 0: normal scheduling)")
     return p
+
+
+def priorities(args):
+    """``$REDPAR_RT_PRIORITY`` of each node (``N:NICE``), or {} without ``--rt-priority``."""
+    n = max(0, min(int(args.rt_priority or 0), 99))
+    if n <= 0:
+        return {}
+    return {"plant_simulator": f"{n}:-10", "controller": f"{n}:-10",
+            "trajectory_publisher": f"{max(n - 1, 1)}:-5"}
+
+
+def node_env(name, args):
+    """The environment of node ``name``'s process (its priority, when asked for)."""
+    env = dict(os.environ)
+    env.pop(PRIORITY_ENV, None)  # the recorder and unlisted nodes: normal scheduling
+    prio = priorities(args).get(name)
+    if prio:
+        env[PRIORITY_ENV] = prio
+    return env
 
 
 def node_arguments(name, args):
@@ -75,7 +107,7 @@ def _recorder(args):
     if args.mode == "lockstep":
         ros += ["-p", "use_sim_time:=true"]
     return subprocess.Popen([sys.executable, "-m", "redpar_ros.nodes.recorder", *ros],
-                            start_new_session=True)
+                            start_new_session=True, env=node_env("recorder", args))
 
 
 def _stop(procs, sig=signal.SIGINT, timeout=10.0):
@@ -100,7 +132,8 @@ def run_processes(args):
         signal.signal(sig, lambda s, _f: got.append(s))
     recorder = _recorder(args)
     procs = [subprocess.Popen([sys.executable, "-m", f"redpar_ros.nodes.{n}",
-                               *node_arguments(n, args)], start_new_session=True)
+                               *node_arguments(n, args)], start_new_session=True,
+                              env=node_env(n, args))
              for n in NODES]
     while not got and all(p.poll() is None for p in procs):
         time.sleep(0.05)  # until a signal, the end of the plant's duration, or a failure
@@ -114,22 +147,30 @@ def run_processes(args):
 
 
 def run_composed(args):
-    """The three nodes in this process, on one SingleThreadedExecutor."""
+    """The three nodes in this process, on one executor (the nodes' ``EventsExecutor``)."""
     import rclpy
-    from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+    from rclpy.executors import ExternalShutdownException
 
+    from redpar_ros.nodes.common import freeze_heap, init, make_executor, set_priority, spin
     from redpar_ros.nodes.controller import ControllerNode
     from redpar_ros.nodes.plant_simulator import PlantSimulator
     from redpar_ros.nodes.trajectory_publisher import TrajectoryPublisher
 
     recorder = _recorder(args)
-    rclpy.init()
-    executor, nodes = SingleThreadedExecutor(), []
+    priority = None
+    if priorities(args):  # before rclpy starts its threads
+        priority = set_priority(*map(int, priorities(args)["plant_simulator"].split(":")))
+    stop = init()
+    nodes = []
     try:
+        executor = make_executor()
         for cls, name in zip((PlantSimulator, ControllerNode, TrajectoryPublisher), NODES):
             nodes.append(cls(cli_args=node_arguments(name, args)))
             executor.add_node(nodes[-1])
-        executor.spin_until_future_complete(nodes[0].finished)
+        if priority is not None:
+            nodes[0].get_logger().info(f"priority of the composed process: {priority}")
+        freeze_heap()
+        spin(executor, stop, nodes[0].finished)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except ValueError as exc:

@@ -30,7 +30,10 @@ from __future__ import annotations
 
 import array
 import collections
+import gc
 import math
+import os
+import signal
 import struct
 import time
 from types import SimpleNamespace
@@ -63,10 +66,14 @@ __all__ = ["LOOP_QOS", "CLOCK_QOS", "DIAGNOSTICS_QOS", "LOOP_DEADLINE", "DIAGNOS
            "stamp_ns", "time_msg", "joint_values", "joint_state", "reference_msg",
            "reference_window_from_msg", "diagnostic_status", "worst", "declare",
            "descriptor", "strategy_parameters", "declare_strategy_parameters", "to_ros",
-           "Rejections", "ReferenceInput", "FixedEncoder", "joint_state_encoder",
+           "Rejections", "ReferenceInput", "ReferenceDecoder", "FixedEncoder",
+           "FixedDecoder", "joint_state_encoder",
            "reference_encoder", "feedback_from_msg", "cycle_values", "switch_values",
            "spec_descriptor", "diagnostic_array", "diagnostics_publisher", "declare_all",
-           "DEADLINES_MISSED", "create", "PolledInput", "latency_values"]
+           "DEADLINES_MISSED", "create", "PolledInput", "latency_values", "init",
+           "make_executor", "freeze_heap", "spin", "set_priority",
+           "priority_from_env", "PRIORITY_ENV", "EXECUTOR_ENV", "feedback_decoder", "feedback_from_raw",
+           "command_decoder", "command_from_raw"]
 
 LOOP_DEADLINE = 0.1
 """Offered deadline of the loop topics [s]: 100 periods at 1 kHz, a stall."""
@@ -117,33 +124,157 @@ def create(cls, name, **kwargs):
     return None, code
 
 
+EXECUTOR_ENV = "REDPAR_EXECUTOR"
+"""Environment variable choosing the executor of :func:`spin`: ``events`` (default) or
+``single`` (rclpy's ``SingleThreadedExecutor``, for comparison)."""
+SPIN_TIMEOUT = 0.1
+"""[s] longest time :func:`spin` stays in the executor: how soon a signal is seen."""
+
+
+def init(args=None):
+    """``rclpy.init`` for a ``main()``; returns the stop list (SIGINT/SIGTERM append to it).
+
+    rclpy's own signal handlers are not installed: they shut the context down
+    at once (nothing more can be published, not even a last state) and let
+    Python raise ``KeyboardInterrupt`` wherever the main thread happens to
+    be - inside rclpy's ``Task.__init__``, for one, which left a half-built
+    Task whose ``__del__`` printed ``Exception ignored in: Future.__del__ ...
+    'Task' object has no attribute '_exception'`` at exit. Here a signal
+    only sets a flag, and :func:`spin` returns at its next check.
+    """
+    import rclpy
+    from rclpy.signals import SignalHandlerOptions
+    stop = []
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda signum, _frame: stop.append(signum))
+    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+    return stop
+
+
+def make_executor(context=None, kind=None):
+    """The nodes' executor: ``rclpy.experimental.EventsExecutor`` unless ``kind`` (or
+    ``$REDPAR_EXECUTOR``) is ``single``.
+
+    The EventsExecutor costs a third of the SingleThreadedExecutor's CPU per
+    callback with the nodes' entities (docs/realtime.md): it keeps its entity
+    list instead of rebuilding a wait set for every callback. It fires
+    timers (steady and ROS clocks), subscriptions (raw too), services and QoS
+    events. Its ``spin()`` never returns to the interpreter (so no signal is
+    seen): :func:`spin` calls ``spin_once`` in a loop instead.
+    """
+    kind = kind or os.environ.get(EXECUTOR_ENV, "events")
+    if kind == "single":
+        from rclpy.executors import SingleThreadedExecutor
+        return SingleThreadedExecutor(context=context)
+    if kind != "events":
+        raise ValueError(f"{EXECUTOR_ENV} must be events or single, got {kind!r}")
+    from rclpy.experimental import EventsExecutor
+    return EventsExecutor(context=context)
+
+
+def freeze_heap():
+    """Collect once, then move every object alive to the permanent generation.
+
+    Called after the nodes are built, before spinning: the ~60 000 start-up
+    objects are never walked again by the collector (a full collection of them
+    took 21-112 ms here, a stall of 20-110 periods); the loop itself keeps no
+    objects (docs/realtime.md), so the young generations stay small.
+    """
+    gc.collect()
+    gc.freeze()
+
+
+def spin(executor, stop, until=None, linger=0.25):
+    """Spin ``executor`` until ``stop`` is non-empty (a signal) or the context ends, or
+    until the future ``until`` is done; then ``linger`` s more (unless stopped), so that
+    the last messages (best effort: sent once) leave the process and late requests are
+    still answered."""
+    from rclpy.utilities import get_default_context
+    ok, once = get_default_context().ok, executor.spin_once  # bound: called ~3000 times a second
+    if until is None:
+        while not stop and ok():
+            once(timeout_sec=SPIN_TIMEOUT)
+        return
+    while not stop and ok() and not until.done():
+        once(timeout_sec=SPIN_TIMEOUT)
+    end = time.monotonic() + linger
+    while not stop and ok() and (left := end - time.monotonic()) > 0:
+        once(timeout_sec=min(left, SPIN_TIMEOUT))
+
+
+PRIORITY_ENV = "REDPAR_RT_PRIORITY"
+"""Environment variable: a real-time priority (1-99) for :func:`run_node`'s process
+(``redpar-bringup --rt-priority``, the launch file's ``rt_priority``)."""
+
+
+def set_priority(priority, nice=-10):
+    """Give this process (its threads created from now on) a real-time priority.
+
+    ``SCHED_FIFO`` at ``priority`` (1-99) when permitted (root or
+    CAP_SYS_NICE, an ``rtprio`` limit), else the ``nice`` value when
+    permitted, else nothing. Linux applies both per thread and new threads
+    inherit them: call it before ``rclpy.init`` so that the DDS threads get
+    it too. Returns what was set, as text (``"SCHED_FIFO 10"``,
+    ``"nice -10"``, ``"none (...)"``).
+    """
+    priority = int(priority)
+    if priority <= 0:
+        return "none"
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(min(priority, 99)))
+        return f"SCHED_FIFO {min(priority, 99)}"
+    except (AttributeError, OSError):
+        pass
+    try:
+        os.setpriority(os.PRIO_PROCESS, 0, nice)
+        return f"nice {nice}"
+    except OSError as exc:
+        return f"none (neither SCHED_FIFO nor nice {nice} permitted: {exc.strerror})"
+
+
+def priority_from_env():
+    """:func:`set_priority` of ``$REDPAR_RT_PRIORITY`` (``N`` or ``N:NICE``), or None."""
+    text = os.environ.get(PRIORITY_ENV, "").strip()
+    if not text or text == "0":
+        return None
+    prio, _, nice = text.partition(":")
+    try:
+        return set_priority(int(prio), int(nice) if nice else -10)
+    except ValueError:
+        return f"none (${PRIORITY_ENV}={text!r} is not N or N:NICE)"
+
+
 def run_node(cls, name, args=None, until=None, linger=0.25):
     """The standard ``main()`` shell of a node: init, create, spin, clean shutdown.
 
-    Spins until SIGINT/SIGTERM, or until the future ``until(node)`` completes
-    when given; then goes on spinning for ``linger`` seconds, so that the last
-    messages (best effort: sent once) leave the process before it exits and
-    late requests are still answered. Returns the exit code: 0, or 1 for a bad
-    parameter or file. SIGINT and SIGTERM end it without a traceback.
+    Spins (:func:`make_executor`, :func:`spin`) until SIGINT/SIGTERM, or until
+    the future ``until(node)`` completes when given; then goes on spinning for
+    ``linger`` seconds, so that the last messages (best effort: sent once)
+    leave the process before it exits and late requests are still answered.
+    The heap is frozen (:func:`freeze_heap`) before spinning; with
+    ``$REDPAR_RT_PRIORITY`` set, the process first gets that real-time
+    priority (:func:`priority_from_env`). Returns the exit
+    code: 0, or 1 for a bad parameter or file. SIGINT and SIGTERM end it
+    without a traceback.
     """
     import rclpy
     from rclpy.executors import ExternalShutdownException
-    rclpy.init(args=args)
+    priority = priority_from_env()  # before rclpy starts its threads
+    stop = init(args)
     node, code = create(cls, name)
     if node is None:
         return code
+    if priority is not None:
+        node.get_logger().info(f"priority: {priority}")
     try:
-        if until is None:
-            rclpy.spin(node)
-        else:
-            rclpy.spin_until_future_complete(node, until(node))
-            end = time.monotonic() + linger
-            while rclpy.ok() and time.monotonic() < end:
-                rclpy.spin_once(node, timeout_sec=max(0.0, end - time.monotonic()))
+        executor = make_executor()
+        executor.add_node(node)
+        freeze_heap()
+        spin(executor, stop, None if until is None else until(node), linger)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except Exception:  # noqa: BLE001
-        if rclpy.ok():  # not a callback caught by the SIGINT/SIGTERM shutdown: a real error
+        if rclpy.ok():  # not a callback caught by a shutdown: a real error
             raise
     finally:
         node.destroy_node()
@@ -304,6 +435,54 @@ def feedback_from_msg(msg, source):
     return None, None, None, np.concatenate([v["position"], v["velocity"]])
 
 
+def _deserialize_joint_state(raw):
+    try:
+        return deserialize_message(raw, JointState)
+    except Exception as exc:  # noqa: BLE001 - rclpy raises several kinds
+        raise MessageError(f"not a sensor_msgs/JointState ({type(exc).__name__}: {exc})") \
+            from None
+
+
+def feedback_decoder(source):
+    """:class:`FixedDecoder` of the plant's feedback for ``source`` (what it publishes)."""
+    if source == "encoders":
+        return FixedDecoder(joint_state_encoder(DRIVE_NAMES))
+    return FixedDecoder(joint_state_encoder(COORDINATE_NAMES, ("position", "velocity")))
+
+
+def feedback_from_raw(raw, source, decoder):
+    """``(stamp [ns], (q, qdot, effort, truth))`` of serialized feedback.
+
+    The plant's own layout takes ``decoder``'s fast path; any other message is
+    deserialized and converted by :func:`feedback_from_msg` (by name; a
+    MessageError with the reason when it does not convert).
+    """
+    fast = decoder(raw)
+    if fast is not None:
+        stamp, v = fast
+        if source == "encoders":
+            return stamp, (v[0:4], v[4:8], v[8:12], None)
+        return stamp, (None, None, None, v)
+    msg = _deserialize_joint_state(raw)
+    return stamp_ns(msg.header.stamp), feedback_from_msg(msg, source)
+
+
+def command_decoder():
+    """:class:`FixedDecoder` of the controller's command (effort of the four drives)."""
+    return FixedDecoder(joint_state_encoder(DRIVE_NAMES, ("effort",)))
+
+
+def command_from_raw(raw, decoder):
+    """``(stamp [ns], torques (4,))`` of a serialized command: ``decoder``'s fast path for
+    the controller's layout, else deserialized and matched by name (MessageError)."""
+    fast = decoder(raw)
+    if fast is not None:
+        return fast
+    msg = _deserialize_joint_state(raw)
+    u = joint_values(msg.name, DRIVE_NAMES, {"effort": msg.effort}, ("effort",))["effort"]
+    return stamp_ns(msg.header.stamp), u
+
+
 def joint_state(stamp, names, position=(), velocity=(), effort=()):
     """sensor_msgs/JointState with ``header.stamp`` = ``stamp`` [ns]."""
     msg = JointState()
@@ -362,6 +541,49 @@ class FixedEncoder:
                              count=(len(buf) - self._base) // 8)
         view[self._idx] = values
         return bytes(buf)
+
+
+class FixedDecoder:
+    """Fast parsing of the messages a :class:`FixedEncoder` makes (names and lengths fixed).
+
+    ``decoder(raw)`` returns ``(stamp [ns], values)`` - the ``n`` doubles of
+    ``encoder``, a new array - when ``raw`` has exactly the encoder's layout:
+    the same length and the same bytes everywhere but the stamp and the
+    doubles (encapsulation, frame id, the joint names in their order, the
+    sequence lengths), and every value is finite. Anything else returns
+    None, and the caller parses the message the ordinary way (deserialize +
+    the by-name conversion), which accepts it (other order, other frame id,
+    big endian) or rejects it with the reason. So a message is never matched
+    by position alone: its names are compared byte for byte.
+    """
+
+    def __init__(self, encoder):
+        tpl = bytes(encoder.template)
+        fixed = np.ones(len(tpl), bool)
+        fixed[encoder._stamp:encoder._stamp + 8] = False
+        for i in encoder._idx:
+            at = encoder._base + 8 * int(i)
+            fixed[at:at + 8] = False
+        # the fixed bytes as a few contiguous (start, end, bytes) runs
+        edges = np.flatnonzero(np.diff(np.concatenate([[0], fixed.view(np.int8), [0]])))
+        self._runs = [(int(a), int(b), tpl[a:b]) for a, b in zip(edges[::2], edges[1::2])]
+        self._size, self._stamp = len(tpl), encoder._stamp
+        self._base, self._idx = encoder._base, encoder._idx
+        self._count = (len(tpl) - encoder._base) // 8
+        self.n = encoder.n
+
+    def __call__(self, raw):
+        """``(stamp, values)`` of ``raw`` (bytes) in the fixed layout, else None."""
+        if len(raw) != self._size:
+            return None
+        for a, b, ref in self._runs:
+            if raw[a:b] != ref:
+                return None
+        values = np.frombuffer(raw, "<f8", count=self._count, offset=self._base)[self._idx]
+        if not np.isfinite(values).all():
+            return None  # the full path names the field and the joints
+        sec, nsec = struct.unpack_from("<iI", raw, self._stamp)
+        return sec * 1_000_000_000 + nsec, values
 
 
 def joint_state_encoder(names, fields=("position", "velocity", "effort")):
@@ -435,6 +657,55 @@ def reference_window_from_msg(msg, dt, tolerance=1e-6):
     return t0, ReferenceWindow(t0 * 1e-9 + t, *out)
 
 
+class ReferenceDecoder:
+    """:func:`reference_window_from_msg` of serialized references, fast for the
+    trajectory publisher's own layout.
+
+    ``decoder(raw)`` returns ``(stamp [ns], ReferenceWindow)``. The first
+    message of each size is parsed the ordinary way (deserialize + the checks
+    by name, MessageError with the reason); when it converts, a
+    :class:`FixedDecoder` of :func:`reference_encoder`'s layout with as many
+    points is kept for that size, and later messages whose bytes match it
+    (the names, the times ``i dt``, the lengths; every value finite) are read
+    straight from the bytes. The window is the same, bit for bit (tested).
+    """
+
+    MAX_LAYOUTS = 8
+
+    def __init__(self, dt):
+        self.dt = dt
+        self._layouts = {}  # message size -> (FixedDecoder, t relative to the stamp, rows)
+
+    def __call__(self, raw):
+        layout = self._layouts.get(len(raw))
+        if layout is not None:
+            fast = layout[0](raw)
+            if fast is not None:
+                stamp, v = fast
+                n = 3 * layout[2]
+                return stamp, ReferenceWindow(stamp * 1e-9 + layout[1], v[:n].reshape(-1, 3),
+                                              v[n:2 * n].reshape(-1, 3),
+                                              v[2 * n:].reshape(-1, 3))
+        try:
+            msg = deserialize_message(raw, JointTrajectory)
+        except Exception as exc:  # noqa: BLE001 - rclpy raises several kinds
+            raise MessageError(f"not a trajectory_msgs/JointTrajectory ({type(exc).__name__}: "
+                               f"{exc})") from None
+        out = reference_window_from_msg(msg, self.dt)
+        if len(raw) not in self._layouts and len(self._layouts) < self.MAX_LAYOUTS:
+            self._learn(len(raw), len(out[1].t))
+        return out
+
+    def _learn(self, size, rows):
+        enc = reference_encoder(rows, self.dt)
+        if len(enc.template) != size:
+            return  # another publisher's layout: always the ordinary way
+        points = deserialize_message(bytes(enc.template), JointTrajectory).points
+        # t exactly as reference_window_from_msg computes it
+        t = np.array([p.time_from_start.sec + 1e-9 * p.time_from_start.nanosec for p in points])
+        self._layouts[size] = (FixedDecoder(enc), t, rows)
+
+
 class ReferenceInput:
     """The /redpar/reference stream of a controller, deserialized only when needed.
 
@@ -453,6 +724,7 @@ class ReferenceInput:
 
     def __init__(self, dt, reject):
         self.dt, self.reject = dt, reject
+        self.decode = ReferenceDecoder(dt)
         self.raw = self.parsed = None
         self.stale = self.unread = 0
 
@@ -475,8 +747,7 @@ class ReferenceInput:
         if self.raw is not None:
             raw, self.raw = self.raw, None
             try:
-                self.parsed = reference_window_from_msg(
-                    deserialize_message(raw, JointTrajectory), self.dt)
+                self.parsed = self.decode(raw)
             except MessageError as exc:
                 self.reject(TOPIC_REFERENCE, str(exc))
         if self.parsed is None or (strict and self.parsed[0] != stamp):

@@ -27,8 +27,9 @@ from redpar_ros.nodes.common import (DEADLINES_MISSED, DIAGNOSTICS_PERIOD, DRIVE
                                      ReferenceInput,
                                      Rejections, run_node, cycle_values, declare, declare_all,
                                      declare_strategy_parameters, diagnostics_publisher,
-                                     feedback_from_msg, joint_state_encoder, loop_publisher,
-                                     loop_subscription, stamp_ns, steady_clock, switch_values,
+                                     feedback_decoder, feedback_from_raw, joint_state_encoder,
+                                     loop_publisher,
+                                     loop_subscription, steady_clock, switch_values,
                                      worst)
 from redpar_ros.nodes.parameters import CONTROLLER, SOURCES
 
@@ -60,7 +61,8 @@ class ControllerNode(Node):
         self.encode = joint_state_encoder(DRIVE_NAMES, ("effort",))
         self.pub = loop_publisher(self, JointState, TOPIC_COMMAND)
         self.diagnose = diagnostics_publisher(self)
-        loop_subscription(self, JointState, STATE_TOPIC[self.source], self._on_feedback)
+        self.decode = feedback_decoder(self.source)  # the plant's layout, else by name
+        loop_subscription(self, JointState, STATE_TOPIC[self.source], self._on_feedback, True)
         if self.strict:  # lockstep: compute when the reference of the stamp arrives
             loop_subscription(self, JointTrajectory, TOPIC_REFERENCE, self._on_reference, True)
         else:  # real time: read when the cycle needs it (no wake-up per reference)
@@ -70,7 +72,7 @@ class ControllerNode(Node):
                                f"{'lockstep (sim time)' if self.strict else 'real time'}")
 
     def _now(self):
-        return self.clock.now().nanoseconds * 1e-9
+        return time.monotonic()  # = self.clock (CLOCK_MONOTONIC), without rclpy's Time objects
 
     def _on_set(self, params):
         changes = {}
@@ -90,13 +92,12 @@ class ControllerNode(Node):
             self.get_logger().info(f"staged for the next cycle: {changes}")
         return SetParametersResult(successful=True)
 
-    def _on_feedback(self, msg):
+    def _on_feedback(self, raw):
         topic = STATE_TOPIC[self.source]
         try:
-            data = feedback_from_msg(msg, self.source)
+            stamp, data = feedback_from_raw(raw, self.source, self.decode)
         except MessageError as exc:
             return self.rejected(topic, str(exc))
-        stamp = stamp_ns(msg.header.stamp)
         age = (self.get_clock().now().nanoseconds - stamp) * 1e-9
         if not self.strict and abs(age) > self.loop.feedback.timeout:
             return self.rejected(topic, f"stale: {age * 1e3:.1f} ms old" if age > 0 else

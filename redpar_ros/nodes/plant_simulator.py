@@ -25,10 +25,10 @@ from redpar_ros.nodes.common import (CLOCK_QOS, COORDINATE_NAMES, DEADLINES_MISS
                                      DIAGNOSTICS_PERIOD, DRIVE_NAMES, ERROR, TOPIC_CLOCK,
                                      TOPIC_COMMAND, TOPIC_JOINT_STATES, TOPIC_PLATFORM_STATE,
                                      WARN, MessageError, PolledInput, Rejections, run_node,
-                                     cycle_values, declare_all, diagnostics_publisher,
-                                     joint_state_encoder, joint_values, latency_values,
-                                     loop_publisher, loop_subscription, stamp_ns, steady_clock,
-                                     time_msg, worst)
+                                     command_decoder, command_from_raw, cycle_values,
+                                     declare_all, diagnostics_publisher, joint_state_encoder,
+                                     latency_values, loop_publisher, loop_subscription,
+                                     steady_clock, time_msg, worst)
 from redpar_ros.nodes.parameters import MODES, PLANT
 from redpar_ros.plant import Plant
 from redpar_ros.trajectory import Trajectory
@@ -62,32 +62,33 @@ class PlantSimulator(Node):
         self.pubs = [loop_publisher(self, JointState, t)
                      for t in (TOPIC_JOINT_STATES, TOPIC_PLATFORM_STATE)]
         self.diagnose = diagnostics_publisher(self)
+        self.decode = command_decoder()  # the controller's layout, else by name
         if self.lockstep:  # /clock first: the reference is then on its way
-            loop_subscription(self, JointState, TOPIC_COMMAND, self._on_command)
+            loop_subscription(self, JointState, TOPIC_COMMAND, self._on_command, True)
             self.pubs.insert(0, self.create_publisher(ClockMsg, TOPIC_CLOCK, CLOCK_QOS))
             self.create_timer(self.retry / 2, self._on_retry, clock=self.clock)
             self._publish()
         else:  # the newest command is taken at each tick (no wake-up per command)
-            self.commands = PolledInput(self, JointState, TOPIC_COMMAND)
+            self.commands = PolledInput(self, JointState, TOPIC_COMMAND, raw=True)
             self.origin = None  # the wall-clock time of step 0, at the first tick
-            self.create_timer(self.dt, self._on_tick, clock=self.clock)
+            self.timer = self.create_timer(self.dt, self._on_tick, clock=self.clock)
         self.create_timer(DIAGNOSTICS_PERIOD, self._publish_diagnostics, clock=self.clock)
         self.get_logger().info(f"{self.mode} at {p.rate_hz:g} Hz from pose "
                                f"{np.round(self.plant.pose, 6).tolist()}")
 
     def _now(self):
-        return self.clock.now().nanoseconds * 1e-9
+        return time.monotonic()  # = self.clock (CLOCK_MONOTONIC), without rclpy's Time objects
 
     def _on_set(self, params):
         hold = self.loop.hold
         hold.timeout = {p.name: p.value for p in params}.get("command_timeout", hold.timeout)
 
-    def _on_command(self, msg):
+    def _on_command(self, raw):
         try:
-            u = joint_values(msg.name, DRIVE_NAMES, {"effort": msg.effort}, ("effort",))["effort"]
+            stamp, u = command_from_raw(raw, self.decode)
         except MessageError as exc:
             return self.rejected(TOPIC_COMMAND, str(exc))
-        stamp, now = stamp_ns(msg.header.stamp), self._now()
+        now = self._now()
         answers = stamp == self.stamp  # answers the last state published
         if self.lockstep and not answers:
             return  # an answer to an older state, re-sent: already applied
@@ -105,16 +106,35 @@ class PlantSimulator(Node):
         now = self._now()
         self.stats.start(now)
         t0 = time.perf_counter()
-        if self.origin is None:
-            self.origin = self.get_clock().now().nanoseconds
+        first, k = self.origin is None, self.loop.k
+        if first:
+            # The time line starts at this tick's place on the timer's grid, not when
+            # the (often late) first callback ran: the stamps are the times the ticks
+            # were due (what the deadline stamp + dt of a command means). Step k is
+            # taken at the tick nearest to its time (half a period either way), so that
+            # timer jitter never moves a step by a whole period.
+            late = self._tick_lateness()
+            self.origin = self.get_clock().now().nanoseconds - round(late * 1e9)
+            now -= late + 0.5 * self.dt
         msg = self.commands.take()
         if msg is not None:
             self._on_command(msg)
         if self.loop.tick(now):
             self.get_logger().error("no valid command within command_timeout: zero torque")
-        self._publish()
+        if first or self.loop.k != k:  # no step, no new state: nothing to send
+            self._publish()
         self._check_end()
         self.stats.work(time.perf_counter() - t0)
+
+    def _tick_lateness(self):
+        """How long after its place on the timer's grid [s] this tick runs, in [0, dt)."""
+        try:
+            until = self.timer.time_until_next_call()
+        except Exception:  # noqa: BLE001 - no grid to align to: start now
+            until = None
+        if until is None:
+            return 0.0
+        return (self.dt - until * 1e-9) % self.dt
 
     def _on_retry(self):
         now = self._now()

@@ -18,9 +18,22 @@ every publisher offers it. A subscription a publisher's QoS cannot match is
 re-made that way. A channel's ``offered_qos_profiles`` are read from the graph
 at its first message.
 
-A stop by SIGINT or SIGTERM takes what is still queued and finishes the file;
-chunks are written every ``flush_interval`` seconds, so after SIGKILL
-everything up to the last one is recoverable (``redpar-replay --recover IN OUT``).
+Batches, not one wake-up per message: the subscriptions live on a hidden helper
+node that no executor spins, and a timer every ``drain_period`` seconds (15 ms)
+takes every message waiting in each subscription (``take_message`` until
+none; the subscriptions keep ``SUBSCRIPTION_DEPTH`` = 1000, > 1 s of a 1 kHz
+topic) and writes the batch in reception order. Log time = the DDS reception
+time of each message (``received_timestamp``, the system clock); with
+``use_sim_time`` the simulated time of the newest ``/clock`` message received
+before it (the node's clock while ``/clock`` is not recorded). Lost samples
+(the ``message_lost`` QoS event) and incompatible offers are polled too. The
+loop's four 1 kHz topics cost the recorder ~0.1 core this way instead of
+0.3-0.6 (docs/realtime.md).
+
+A stop by SIGINT or SIGTERM takes what is still queued (drains until nothing
+came for 0.3 s) and finishes the file; chunks are written every
+``flush_interval`` seconds, so after SIGKILL everything up to the last one is
+recoverable (``redpar-replay --recover IN OUT``).
 
 ``ros2 run redpar_ros recorder --ros-args -p output:=run.mcap``
 """
@@ -37,18 +50,21 @@ import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.clock import Clock, ClockType
-from rclpy.event_handler import SubscriptionEventCallbacks
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.event_handler import QoSSubscriptionEventType
+from rclpy.executors import ExternalShutdownException
+from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.signals import SignalHandlerOptions
 
-from redpar_ros.recording import (DEFAULT_CHUNK_SIZE, TOPIC_DIAGNOSTICS, TOPIC_QOS,
+from redpar_ros.nodes.common import freeze_heap, make_executor
+from redpar_ros.recording import (DEFAULT_CHUNK_SIZE, TOPIC_CLOCK, TOPIC_DIAGNOSTICS, TOPIC_QOS,
                                   TOPIC_TYPES, McapRecorder, RecordingError,
                                   message_definition, qos_profile)
 from redpar_ros.simrecord import OFFERED_QOS
 
 SUBSCRIPTION_DEPTH = 1000  # keep_last depth of the subscriptions: > 1 s of a 1 kHz topic
+DRAIN_PERIOD = 0.015  # [s] default of ``drain_period``: the batches' period
 DISCOVERY_PERIOD = 0.5  # [s] graph check for new topics
 DIAGNOSTICS_PERIOD = 1.0  # [s]
 EXPECTED_QOS = {**TOPIC_QOS, **OFFERED_QOS}  # what the nodes (and rcl) offer, per topic
@@ -115,21 +131,34 @@ class Recorder(Node):
         flush = self.declare_parameter("flush_interval", 0.5, ParameterDescriptor(
             description="longest time a chunk is kept before it is written [s], > 0",
             **ro)).value
+        drain = self.declare_parameter("drain_period", DRAIN_PERIOD, ParameterDescriptor(
+            description="period of the batches: every subscription is emptied this often "
+            "[s], 0.001-0.5", **ro)).value
         if chunk <= 0 or not flush > 0:
             raise ValueError(f"chunk_size and flush_interval must be > 0, got {chunk}, {flush}")
+        if not 0.001 <= drain <= 0.5:
+            raise ValueError(f"drain_period must be in [0.001, 0.5] s, got {drain}")
         self.path = Path(out or time.strftime("runs/redpar_%Y%m%d_%H%M%S.mcap"))
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.wanted = list(dict.fromkeys("/" + t.lstrip("/") for t in topics or TOPIC_TYPES))
         self.rec = McapRecorder(self.path, chunk_size=chunk, flush_interval_ns=None)
         self.rec.add_metadata("redpar", {"source": "redpar-recorder"})
         self.subs, self.types, self.cids, self.last_seq = {}, {}, {}, {}
+        self.stamped, self.events = {}, {}
         self.skipped, self.remake, self.matched = set(), set(), {}
-        self.received = self.dropped = self.flushed_at = 0
+        self.received = self.dropped = self.flushed_at = self.batches = 0
+        self.sim_time = bool(self.get_parameter("use_sim_time").value)
+        self.sim_now = None  # lockstep: the newest /clock received [ns]
+        # the subscriptions' node: never spun (no wake-up per message), drained by a timer
+        self.sub_node = rclpy.create_node(f"_{self.get_name()}_subscriptions",
+                                          context=self.context, enable_rosout=False,
+                                          start_parameter_services=False)
         steady = Clock(clock_type=ClockType.STEADY_TIME)
         self.diag_pub = self.create_publisher(DiagnosticArray, TOPIC_DIAGNOSTICS, 10)
         for topic in self.wanted:
             if topic in TOPIC_TYPES:
                 self.subscribe(topic, TOPIC_TYPES[topic], EXPECTED_QOS[topic])
+        self.create_timer(drain, self.drain, clock=steady)
         self.create_timer(DISCOVERY_PERIOD, self.discover, clock=steady)
         self.create_timer(flush, self.flush, clock=steady)
         self.create_timer(DIAGNOSTICS_PERIOD, self.publish_diagnostics, clock=steady)
@@ -145,16 +174,99 @@ class Recorder(Node):
             self.skipped.add(topic)
             return self.get_logger().error(f"cannot record {topic} ({type_name}): {exc}")
         if topic in self.subs:
-            self.destroy_subscription(self.subs.pop(topic))
-        events = SubscriptionEventCallbacks(
-            message_lost=self.on_lost, incompatible_qos=lambda _s: self.remake.add(topic))
-        self.types[topic] = type_name
-        self.subs[topic] = self.create_subscription(
-            msg_type, topic, self.make_callback(topic, stamped), subscription_qos(profiles),
-            raw=True, event_callbacks=events)
+            self.drain([topic])  # what the old subscription holds is kept
+            self.events.pop(topic, None)
+            self.sub_node.destroy_subscription(self.subs.pop(topic))
+        self.types[topic], self.stamped[topic] = type_name, stamped
+        sub = self.sub_node.create_subscription(msg_type, topic, lambda _msg: None,
+                                                subscription_qos(profiles), raw=True)
+        self.subs[topic] = sub
+        self.events[topic] = {kind: self._event(sub, kind) for kind in (
+            QoSSubscriptionEventType.RCL_SUBSCRIPTION_MESSAGE_LOST,
+            QoSSubscriptionEventType.RCL_SUBSCRIPTION_REQUESTED_INCOMPATIBLE_QOS)}
+
+    @staticmethod
+    def _event(sub, kind):
+        """A QoS event of ``sub`` to poll (``take_event``), or None where not supported."""
+        try:
+            with sub.handle:
+                return _rclpy.EventHandle(sub.handle, kind)
+        except Exception:  # noqa: BLE001 - UnsupportedEventTypeError (rmw without it)
+            return None
+
+    def poll_events(self):
+        """Count lost samples; mark topics whose publisher offers an incompatible QoS."""
+        lost = QoSSubscriptionEventType.RCL_SUBSCRIPTION_MESSAGE_LOST
+        for topic, events in self.events.items():
+            for kind, handle in events.items():
+                if handle is None:
+                    continue
+                with handle:
+                    status = handle.take_event()
+                change = getattr(status, "total_count_change", 0) if status else 0
+                if change and kind == lost:
+                    self.dropped += change
+                elif change:
+                    self.remake.add(topic)
+
+    def drain(self, topics=None):
+        """Take every message waiting in the subscriptions and write them; returns how many.
+
+        The batch is written in reception order (DDS ``received_timestamp``),
+        each message with its reception time as log time (see the module
+        docstring for simulated time).
+        """
+        batch = []
+        for topic in self.subs if topics is None else topics:
+            sub = self.subs[topic]
+            take, msg_type = sub.handle.take_message, sub.msg_type
+            n = len(batch)
+            with sub.handle:
+                while (got := take(msg_type, True)) is not None:
+                    batch.append((got[1].get("received_timestamp", 0), topic, got[0], got[1]))
+            if len(batch) > n:
+                self._count_gaps(topic, sub, batch[n:])
+        if not batch:
+            return 0
+        if all(r[0] > 0 for r in batch):
+            batch.sort(key=lambda r: r[0])  # stable: a topic's messages keep their order
+        self.received += len(batch)
+        self.batches += 1
+        self._write(batch)
+        return len(batch)
+
+    def _count_gaps(self, topic, sub, rows):
+        """Gaps in the publication sequence numbers of the only publisher: lost samples."""
+        single = sub.get_publisher_count() == 1
+        last = self.last_seq.get(topic)
+        for row in rows:
+            seq = row[3].get("publication_sequence_number")
+            if single and seq and last and seq > last + 1:
+                self.dropped += seq - last - 1
+            last = seq if single else None
+        self.last_seq[topic] = last
+
+    def _write(self, batch):
+        now = self.get_clock().now().nanoseconds
+        for recv, topic, data, _info in batch:
+            if not self.sim_time:
+                log_ns = recv if recv > 0 else now
+            else:  # sim time at reception: the newest /clock before it (the batch is in order)
+                if topic == TOPIC_CLOCK:
+                    self.sim_now = leading_stamp_ns(data)
+                log_ns = self.sim_now if self.sim_now is not None else now
+            pub_ns = leading_stamp_ns(data) if self.stamped[topic] else None
+            try:
+                cid = self.cids.get(topic)
+                cid = self.channel(topic) if cid is None else cid
+                self.rec.write(cid, data, log_ns, log_ns if pub_ns is None else pub_ns)
+            except RecordingError as exc:
+                self.dropped += 1
+                self.get_logger().error(f"{topic}: {exc}", throttle_duration_sec=5.0)
 
     def discover(self):
         """Subscribe to new topics, re-make subscriptions a publisher cannot match."""
+        self.poll_events()
         for topic in self.wanted:
             infos = self.get_publishers_info_by_topic(topic)
             matched = self.subs[topic].get_publisher_count() if topic in self.subs else 0
@@ -180,30 +292,9 @@ class Recorder(Node):
         self.cids[topic] = cid = self.rec.add_channel(topic, self.types[topic], profiles)
         return cid
 
-    def make_callback(self, topic, stamped):
-        def callback(data, info):
-            self.received += 1
-            log_ns = self.get_clock().now().nanoseconds
-            pub_ns = leading_stamp_ns(data) if stamped else None
-            seq, last = info.get("publication_sequence_number"), self.last_seq.get(topic)
-            single = self.subs[topic].get_publisher_count() == 1
-            if single and seq and last and seq > last + 1:
-                self.dropped += seq - last - 1  # a gap from the only publisher
-            self.last_seq[topic] = seq if single else None
-            try:
-                cid = self.cids.get(topic)
-                cid = self.channel(topic) if cid is None else cid
-                self.rec.write(cid, data, log_ns, log_ns if pub_ns is None else pub_ns)
-            except RecordingError as exc:
-                self.dropped += 1
-                self.get_logger().error(f"{topic}: {exc}", throttle_duration_sec=5.0)
-        return callback
-
-    def on_lost(self, status):
-        self.dropped += status.total_count_change
-
     def flush(self):
         """Write the chunk in progress (bounds the loss on SIGKILL)."""
+        self.drain()
         if self.rec.message_count != self.flushed_at:
             self.rec.flush()
             self.flushed_at = self.rec.message_count
@@ -221,17 +312,21 @@ class Recorder(Node):
         msg.header.stamp = self.get_clock().now().to_msg()
         self.diag_pub.publish(msg)
 
-    def drain(self, executor, quiet=0.3, limit=5.0):
-        """Take the messages still queued: spin until none came for ``quiet`` s."""
+    def drain_all(self, executor, quiet=0.3, limit=5.0):
+        """At the stop: drain until no message came for ``quiet`` s (at most ``limit`` s)."""
         start = last_change = time.monotonic()
-        seen = self.received
         while time.monotonic() - last_change < quiet and time.monotonic() - start < limit:
-            executor.spin_once(timeout_sec=0.02)
-            if self.received != seen:
-                seen, last_change = self.received, time.monotonic()
+            executor.spin_once(timeout_sec=0.02)  # discovery, services
+            if self.drain():
+                last_change = time.monotonic()
+        self.poll_events()
 
     def close(self):
         """Finish the file: last chunk, summary, index."""
+        try:
+            self.drain()
+        except Exception as exc:  # noqa: BLE001 - the context is gone: the file still closes
+            self.get_logger().warn(f"last drain failed: {exc}")
         self.rec.close()
         self.get_logger().info(
             f"{self.path}: {self.rec.message_count} messages written, {self.dropped} dropped")
@@ -246,16 +341,18 @@ def main(args=None):
     node = None
     try:
         node = Recorder()
-        executor = SingleThreadedExecutor()
+        executor = make_executor()
         executor.add_node(node)
+        freeze_heap()
         while not stop and rclpy.ok():
             executor.spin_once(timeout_sec=0.1)
-        node.drain(executor)
+        node.drain_all(executor)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
         if node is not None:
             node.close()
+            node.sub_node.destroy_node()
             node.destroy_node()
         if rclpy.ok():
             rclpy.shutdown()

@@ -3,10 +3,14 @@
 Each /redpar/reference message carries the current sample (``points[0]``) and
 the next ``preview`` samples, ``dt`` apart, with positions, velocities and
 accelerations; ``header.stamp`` is the time of the current sample. In real
-time it publishes on a steady timer at ``rate_hz``, the trajectory starting
-``start_delay`` after the node; with ``use_sim_time`` (lockstep) it publishes
-the sample of each /clock tick, the trajectory starting at sim time
-``start_delay``.
+time it publishes on a steady timer at ``rate_hz`` / ``publish_every``, the
+trajectory starting ``start_delay`` after the node; with ``publish_every``
+n > 1 a message carries ``preview + n - 1`` samples after its current one (the
+controller re-samples the newest reference at each feedback stamp, so it
+still sees ``preview`` samples ahead at every period, and parses a message
+only when the preview of the last one runs out). With ``use_sim_time``
+(lockstep) it publishes the sample of each /clock tick (``publish_every`` is
+not used), the trajectory starting at sim time ``start_delay``.
 """
 
 import sys
@@ -41,18 +45,21 @@ class TrajectoryPublisher(Node):
         self.sim_time = bool(self.get_parameter("use_sim_time").value)
         self.origin = self.delay_ns if self.sim_time else None
         self.k, self.encoder = None, None
+        self.every = 1 if self.sim_time else p.publish_every
         self.add_post_set_parameters_callback(self._on_set)
         self.clock = steady_clock()
-        self.stats = CycleStats(self.dt)
+        self.stats = CycleStats(self.dt * self.every)
         self.pub = loop_publisher(self, JointTrajectory, TOPIC_REFERENCE)
         self.diagnose = diagnostics_publisher(self)
         if self.sim_time:
             loop_subscription(self, ClockMsg, TOPIC_CLOCK, self._on_clock)
         else:
-            self.create_timer(self.dt, self._on_tick, clock=self.clock)
+            self.create_timer(self.dt * self.every, self._on_tick, clock=self.clock)
         self.create_timer(DIAGNOSTICS_PERIOD, self._publish_diagnostics, clock=self.clock)
         self.get_logger().info(f"{path}: {self.traj.duration:.3f} s, {self.traj.n_samples} "
-                               f"samples at {rate:g} Hz, preview {self.preview}")
+                               f"samples at {rate:g} Hz, preview {self.preview}"
+                               + (f", every {self.every}th sample published" if self.every > 1
+                                  else ""))
 
     def _on_set(self, params):
         """After a change was accepted (the descriptors check the ranges): use it."""
@@ -70,10 +77,10 @@ class TrajectoryPublisher(Node):
         self._publish_at(stamp_ns(msg.clock))
 
     def _publish_at(self, t_ns):
-        self.stats.start(self.clock.now().nanoseconds * 1e-9)
+        self.stats.start(time.monotonic())  # the steady clock's time base
         t0 = time.perf_counter()
         self.k = (t_ns - self.origin) // self.dt_ns
-        w = reference_window(self.traj, self.k, self.preview, self.loop)
+        w = reference_window(self.traj, self.k, self.preview + self.every - 1, self.loop)
         if self.encoder is None or self.encoder.n != w.y.size * 3:
             self.encoder = reference_encoder(len(w.t), self.dt)
         self.pub.publish(self.encoder(self.origin + self.k * self.dt_ns,
@@ -82,7 +89,7 @@ class TrajectoryPublisher(Node):
         self.stats.work(time.perf_counter() - t0)
 
     def _publish_diagnostics(self):
-        s = self.stats.snapshot(self.clock.now().nanoseconds * 1e-9)
+        s = self.stats.snapshot(time.monotonic())
         k, n = self.k, self.traj.n_samples
         if k is None:
             state = "waiting for " + ("/clock" if self.sim_time else "the first tick")
@@ -97,7 +104,8 @@ class TrajectoryPublisher(Node):
         values = {"state": state, "sample": k if k is not None else "-", "samples": n,
                   "trajectory time [s]": (k or 0) * self.dt,
                   "start stamp [ns]": self.origin if self.origin is not None else "-",
-                  "preview": self.preview, "loop": self.loop, **cycle_values(s),
+                  "preview": self.preview, "publish every": self.every, "loop": self.loop,
+                  **cycle_values(s),
                   "deadline missed": DEADLINES_MISSED[TOPIC_REFERENCE]}
         if level == OK:
             text = state
