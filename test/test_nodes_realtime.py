@@ -29,10 +29,16 @@ def test_realtime_tracks_like_lockstep(ros):
     # DDS), fewer than the punctual plant publishes before and during the motion
     obs = Observer(procs.domain, topics={"/redpar/platform_state": True})
     diag = probe.record(DiagnosticArray, "/diagnostics", QoSProfile(depth=200))
+    # as redpar-bringup --rt-priority 10 runs them (SCHED_FIFO where permitted, else nice,
+    # else nothing): without it, other processes on the two shared cores make about half
+    # of the answers late, and a stall of the loop then can make it diverge
+    procs.env["REDPAR_RT_PRIORITY"] = "10:-10"
     procs.start("plant_simulator")
     procs.start("controller", "strategy:=idc")
     assert wait_for(lambda: probe.node.count_publishers("/redpar/command") > 0, 30)
+    procs.env["REDPAR_RT_PRIORITY"] = "9:-5"
     procs.start("trajectory_publisher", "start_delay:=0.5")
+    procs.env.pop("REDPAR_RT_PRIORITY")
     origin = wait_for(lambda: diagnostics_values(diag, "trajectory_publisher")[0], 30)
     origin = int(origin["start stamp [ns]"])
     now = probe.node.get_clock().now().nanoseconds

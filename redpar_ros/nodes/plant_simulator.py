@@ -107,15 +107,17 @@ class PlantSimulator(Node):
         self.stats.start(now)
         t0 = time.perf_counter()
         first, k = self.origin is None, self.loop.k
+        # Each tick is placed on its timer's grid (the time it was due): the time line
+        # starts at the first tick's grid point (the stamps are the times the ticks were
+        # due, what the deadline stamp + dt of a command means), and the steps owed are
+        # counted between grid points, rounded: a tick takes exactly its own step
+        # whatever its jitter and however late the first callback ran.
+        due_at = now - self._tick_lateness()
         if first:
-            # The time line starts at this tick's place on the timer's grid, not when
-            # the (often late) first callback ran: the stamps are the times the ticks
-            # were due (what the deadline stamp + dt of a command means). Step k is
-            # taken at the tick nearest to its time (half a period either way), so that
-            # timer jitter never moves a step by a whole period.
-            late = self._tick_lateness()
-            self.origin = self.get_clock().now().nanoseconds - round(late * 1e9)
-            now -= late + 0.5 * self.dt
+            self.origin = self.get_clock().now().nanoseconds - round((now - due_at) * 1e9)
+            now = due_at
+        else:
+            now = due_at + 0.5 * self.dt
         msg = self.commands.take()
         if msg is not None:
             self._on_command(msg)
