@@ -22,17 +22,19 @@ import sys
 import tempfile
 from pathlib import Path
 
-__all__ = ["claim_domain", "release_domain", "lock_path", "DIE_WITH_PARENT"]
+__all__ = ["claim_domain", "release_domain", "lock_path", "DIE_WITH_PARENT",
+           "DIE_WITH_PARENT_CODE"]
 
 _LOCKS: dict[int, object] = {}
 
-#: Command prefix ``DIE_WITH_PARENT + ["-m", module, ...]`` that runs a Python
-#: module in a child that gets SIGTERM when its parent dies
-#: (``prctl(PR_SET_PDEATHSIG)``, Linux): a killed test run leaves no orphan
-#: node holding a domain.
-DIE_WITH_PARENT = [sys.executable, "-c",
-                   "import ctypes, os, signal, sys; ctypes.CDLL(None).prctl(1, signal.SIGTERM); "
-                   "os.execv(sys.executable, [sys.executable] + sys.argv[1:])"]
+#: ``python -c DIE_WITH_PARENT_CODE ARGS...`` runs ``python ARGS...`` in a
+#: process that gets SIGTERM when its parent dies (``prctl(PR_SET_PDEATHSIG)``,
+#: Linux): a killed test run leaves no orphan node holding a domain.
+DIE_WITH_PARENT_CODE = ("import ctypes, os, signal, sys; "
+                        "ctypes.CDLL(None).prctl(1, signal.SIGTERM); "
+                        "os.execv(sys.executable, [sys.executable] + sys.argv[1:])")
+#: Command prefix: ``DIE_WITH_PARENT + ["-m", module, ...]``.
+DIE_WITH_PARENT = [sys.executable, "-c", DIE_WITH_PARENT_CODE]
 
 
 def lock_path(domain: int) -> Path:

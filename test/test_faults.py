@@ -29,24 +29,14 @@ from sensor_msgs.msg import JointState
 
 from redpar_ros import recording as R
 from redpar_ros.trajectory import Trajectory
-from test_nodes_harness import (PARAMS_FILES, Probe, Processes, claim_domain, decoded,
-                                diagnostics_values, platform_states, release_domain, ros_env,
-                                wait_for)
+from test_nodes_harness import (PARAMS_FILES, SHORT_TRAJECTORY, Probe, Processes, claim_domain,
+                                decoded, diagnostics_values, platform_states, release_domain,
+                                ros_env, wait_for)
 
 DOMAINS = range(90, 100)
 DT_NS = 1_000_000
 ERROR_LEVEL = b"\x02"
 NOMINAL_HZ = 1000.0
-SHORT_TRAJECTORY = """
-start: {position: [0.07, 0.042], heading_deg: 180.0}
-speed: 0.2
-ramp_time: 0.25
-sampling_period: 0.001
-psi: {type: sine, amplitude: 0.02, cycles: 1.0, offset: 0.0}
-segments:
-  - {type: line, length: 0.03}
-  - {type: arc, radius: 0.03, angle_deg: 90.0}
-"""
 
 
 @pytest.fixture

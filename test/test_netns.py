@@ -27,26 +27,14 @@ import numpy as np
 import pytest
 
 from redpar_ros import recording as R
+from redpar_ros.domains import DIE_WITH_PARENT_CODE
 from redpar_ros.sim import SimConfig, run
 from redpar_ros.trajectory import Trajectory
-from test_nodes_harness import PARAMS_FILES, claim_domain, release_domain, wait_for
+from test_nodes_harness import (EQUAL, PARAMS_FILES, SHORT_TRAJECTORY, claim_domain,
+                                release_domain, wait_for)
 
 SIDE_A, SIDE_B = "10.213.7.1", "10.213.7.2"  # plant side, controller side
 PREFIX = "redpar_tst"
-SHORT_TRAJECTORY = """
-start: {position: [0.07, 0.042], heading_deg: 180.0}
-speed: 0.2
-ramp_time: 0.25
-sampling_period: 0.001
-psi: {type: sine, amplitude: 0.02, cycles: 1.0, offset: 0.0}
-segments:
-  - {type: line, length: 0.03}
-  - {type: arc, radius: 0.03, angle_deg: 90.0}
-"""
-EQUAL = 1e-9  # [m], as test_nodes_lockstep
-# Children get SIGTERM when this process dies: no orphan keeps a namespace busy.
-DIE_WITH_PARENT = ("import ctypes, os, signal, sys; ctypes.CDLL(None).prctl(1, signal.SIGTERM); "
-                   "os.execv(sys.executable, [sys.executable] + sys.argv[1:])")
 
 
 def _ip(*args, check=True):
@@ -100,7 +88,7 @@ class Namespaces:
     def start(self, ns, env, module, args, log):
         """``python -m redpar_ros.nodes.<module>`` in ``ns`` with ``env``; dies with us."""
         cmd = ["ip", "netns", "exec", ns, "env", *[f"{k}={v}" for k, v in env.items()],
-               sys.executable, "-c", DIE_WITH_PARENT, "-m", f"redpar_ros.nodes.{module}",
+               sys.executable, "-c", DIE_WITH_PARENT_CODE, "-m", f"redpar_ros.nodes.{module}",
                *args]
         proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT,
                                 start_new_session=True)

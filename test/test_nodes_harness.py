@@ -6,12 +6,10 @@ other test processes, :func:`claim_domain`) and
 started, whatever happens. (This module holds no tests.)
 """
 
-import fcntl
 import os
 import signal
 import subprocess
 import sys
-import tempfile
 import threading
 import time
 from pathlib import Path
@@ -19,11 +17,27 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from redpar_ros.domains import DIE_WITH_PARENT, release_domain  # noqa: F401 (re-exported)
+from redpar_ros.domains import claim_domain as _claim_domain
+
 REPO = Path(__file__).resolve().parent.parent
 CONFIG = REPO / "config"
 PARAMS_FILES = {"trajectory_publisher": CONFIG / "trajectory_publisher.yaml",
                 "controller": CONFIG / "controller.yaml",
                 "plant_simulator": CONFIG / "plant_simulator.yaml"}
+#: A short path (0.64 s: a line and an arc, psi oscillating) for the node tests
+#: that run the whole loop.
+SHORT_TRAJECTORY = """
+start: {position: [0.07, 0.042], heading_deg: 180.0}
+speed: 0.2
+ramp_time: 0.25
+sampling_period: 0.001
+psi: {type: sine, amplitude: 0.02, cycles: 1.0, offset: 0.0}
+segments:
+  - {type: line, length: 0.03}
+  - {type: arc, radius: 0.03, angle_deg: 90.0}
+"""
+EQUAL = 1e-9  # [m]: a lockstep ROS run equals redpar-sim to this (the brief's bound)
 
 
 def ros_env(domain):
@@ -75,32 +89,10 @@ class Processes:
             self.stop(name, timeout=5.0)
 
 
-_LOCKS = {}
-
-
 def claim_domain(preferred, ids=range(50, 80)):
-    """A ROS_DOMAIN_ID no other test process holds, ``preferred`` first.
-
-    Held with an exclusive lock on ``<tmp>/redpar_ros_test_domain_<id>.lock``
-    (the convention of the package's other node tests) until released.
-    """
-    for domain in [preferred] + [d for d in ids if d != preferred]:
-        lock = open(Path(tempfile.gettempdir()) / f"redpar_ros_test_domain_{domain}.lock", "w")
-        try:
-            fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except OSError:
-            lock.close()
-            continue
-        _LOCKS[domain] = lock
-        return domain
-    raise RuntimeError(f"no free ROS domain in {list(ids)}")
-
-
-def release_domain(domain):
-    lock = _LOCKS.pop(domain, None)
-    if lock is not None:
-        fcntl.flock(lock, fcntl.LOCK_UN)
-        lock.close()
+    """A ROS_DOMAIN_ID no other test process holds, ``preferred`` first, held until
+    released (:func:`redpar_ros.domains.claim_domain`; node tests use 50-79)."""
+    return _claim_domain(preferred, ids)
 
 
 @pytest.fixture

@@ -19,19 +19,9 @@ from sensor_msgs.msg import JointState
 from redpar_ros.controllers import CONTROLLERS
 from redpar_ros.sim import SimConfig, run
 from redpar_ros.trajectory import Trajectory
-from test_nodes_harness import diagnostics_values, platform_states, ros, wait_for  # noqa: F401
+from test_nodes_harness import (EQUAL, SHORT_TRAJECTORY, diagnostics_values,  # noqa: F401
+                                platform_states, ros, wait_for)
 
-SHORT_TRAJECTORY = """
-start: {position: [0.07, 0.042], heading_deg: 180.0}
-speed: 0.2
-ramp_time: 0.25
-sampling_period: 0.001
-psi: {type: sine, amplitude: 0.02, cycles: 1.0, offset: 0.0}
-segments:
-  - {type: line, length: 0.03}
-  - {type: arc, radius: 0.03, angle_deg: 90.0}
-"""
-EQUAL = 1e-9  # [m], the brief's bound; the runs agree exactly
 STRATEGIES = [s if s in CONTROLLERS else pytest.param(s, marks=pytest.mark.skip(
     reason=f"{s} is not registered")) for s in ("idc", "smc", "gpc")]
 

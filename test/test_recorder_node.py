@@ -23,6 +23,7 @@ from pathlib import Path
 import pytest
 
 from redpar_ros import recording as R
+from redpar_ros.domains import DIE_WITH_PARENT, claim_domain
 from redpar_ros.simrecord import OFFERED_QOS
 
 rclpy = pytest.importorskip("rclpy")
@@ -40,35 +41,7 @@ PACKAGE_TOPICS = (R.TOPIC_CLOCK, R.TOPIC_REFERENCE, R.TOPIC_JOINT_STATES,
 LATCHED = "/redpar/test_latched"
 
 
-def claim_domain(preferred, ids=range(80, 90)):
-    """A ROS_DOMAIN_ID of ``ids`` that no other test process holds, ``preferred`` first.
-
-    Held with an exclusive ``flock`` on a file in the temp folder for the life of this
-    process, so two test sessions on one machine never share a graph.
-    """
-    import fcntl
-    import tempfile
-
-    for domain in [preferred] + [d for d in ids if d != preferred]:
-        lock = open(Path(tempfile.gettempdir()) / f"redpar_ros_test_domain_{domain}.lock", "w")
-        try:
-            fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except OSError:
-            lock.close()
-            continue
-        _DOMAIN_LOCKS.append(lock)
-        return domain
-    return preferred
-
-
-_DOMAIN_LOCKS = []
-# Children get SIGTERM when this process dies (killed test run): no orphan keeps a graph.
-DIE_WITH_PARENT = [sys.executable, "-c",
-                   "import ctypes, os, signal, sys; ctypes.CDLL(None).prctl(1, signal.SIGTERM); "
-                   "os.execv(sys.executable, [sys.executable] + sys.argv[1:])"]
-
-
-DOMAIN_ID = claim_domain(87)
+DOMAIN_ID = claim_domain(87, ids=range(80, 90))  # held for the life of this process
 
 
 def ros_env():
