@@ -13,5 +13,6 @@
     seed: 0                      # noise seed
     duration: 0.0                # [s] of simulated time, then the node exits (0: forever)
     lockstep_retry: 0.05         # [s] lockstep: re-publish the state when no answer came
+    wait_for_subscribers: 0      # lockstep: first state once /redpar/joint_states has this many readers
     # trajectory_file: /path/to/trajectory.yaml   # default: the package's config/trajectory.yaml
     # initial_pose: [0.07, 0.042, 0.0]           # [m, m, rad]; default: the trajectory's start

@@ -50,17 +50,20 @@ def test_lockstep_run_ends_cleanly_and_equals_the_offline_loop(domain, tmp_path,
     probe = Probe(domain)
     try:
         states = probe.record(JointState, "/redpar/platform_state", raw=True)
-        # 3 s: the nodes now run 1 s of lockstep in about a second, before a probe of
-        # another process has discovered them
+        probe.record(JointState, "/redpar/joint_states", raw=True)
+        # the plant waits for the controller and this probe (a lockstep second takes
+        # about a second of wall time, less than discovery may)
         proc = bringup(domain, tmp_path, "--mode", "lockstep", "--strategy", "smc",
-                       "--duration", "3.0", *(["--composed"] if composed else []))
+                       "--duration", "3.0", "--wait-for-subscribers", "2",
+                       *(["--composed"] if composed else []))
         code, text = finish(proc, tmp_path)
         time.sleep(0.3)
     finally:
         probe.close()
     assert code == 0, text
-    stamps, pose, _ = platform_states(states)  # the probe may connect after the start
-    assert len(stamps) > 10 and stamps[-1] >= 2_990_000_000  # the last may be in flight
+    stamps, pose, _ = platform_states(states)
+    # from step 0 (the plant waited for the probe); the last may be in flight
+    assert len(stamps) > 2900 and stamps[0] == 0 and stamps[-1] >= 2_990_000_000
     k = stamps // 1_000_000
     assert np.abs(pose - run(SimConfig(strategy="smc")).pose[k]).max() <= 1e-9
 

@@ -373,20 +373,21 @@ def lockstep(tmp_path_factory):
     procs = [recorder]
     try:
         # Started one by one, each matched by the recorder before the next: the
-        # controller (idle without feedback), the plant (re-sends its first state until
-        # answered), the trajectory publisher (the loop starts with its first message).
+        # controller (idle without feedback), the trajectory publisher (idle without
+        # /clock), then the plant, which holds its first state until the controller and
+        # the recorder subscribe (wait_for_subscribers, as redpar-bringup --record does).
         recorder.wait_for(["recording 8 topics"])
         procs.append(NodeProcess(NODES[1], sim_time))
         recorder.wait_matched([R.TOPIC_COMMAND])
-        plant = NodeProcess(NODES[0], "mode:=lockstep", "duration:=0.2",
-                            f"trajectory_file:={traj_file}")
-        procs.append(plant)
-        recorder.wait_matched([R.TOPIC_JOINT_STATES, R.TOPIC_PLATFORM_STATE, R.TOPIC_CLOCK])
         procs.append(NodeProcess(NODES[2], sim_time, "start_delay:=0.0",
                                  f"trajectory_file:={traj_file}"))
+        recorder.wait_matched([R.TOPIC_REFERENCE])
+        plant = NodeProcess(NODES[0], "mode:=lockstep", "duration:=0.2",
+                            f"trajectory_file:={traj_file}", "wait_for_subscribers:=2")
+        procs.append(plant)
         rc, out = plant.wait(timeout=60)  # exits after 200 steps
         assert rc == 0, out
-        for proc in (procs[1], procs[3]):
+        for proc in (procs[1], procs[2]):
             proc.stop(signal.SIGINT)
         rc, out = recorder.stop(signal.SIGINT)
         assert rc == 0, out

@@ -50,6 +50,10 @@ def build_parser():
     p.add_argument("--record", default=None, metavar="FILE", help="record to this MCAP file")
     p.add_argument("--composed", action="store_true",
                    help="run the nodes in this process on one executor")
+    p.add_argument("--wait-for-subscribers", type=int, default=None, metavar="N",
+                   help="lockstep: the plant takes its first step once /redpar/joint_states "
+                        "has N subscriptions (default: 2 with --record, the controller and "
+                        "the recorder, so that the recording starts at step 0; else 0)")
     p.add_argument("--rt-priority", type=int, default=0, metavar="N",
                    help="SCHED_FIFO priority 2-99 of the plant and the controller (the "
                         "trajectory publisher N-1; nice -10/-5 where not permitted; "
@@ -88,6 +92,11 @@ def node_arguments(name, args):
         params.append(f"mode:={args.mode}")
         if args.duration is not None:
             params.append(f"duration:={float(args.duration)}")
+        wait = args.wait_for_subscribers
+        if wait is None:
+            wait = 2 if args.record else 0  # the controller and the recorder
+        if args.mode == "lockstep" and wait > 0:
+            params.append(f"wait_for_subscribers:={int(wait)}")
     elif name == "controller" and args.strategy:
         params.append(f"strategy:={args.strategy}")
     elif name == "trajectory_publisher" and args.mode == "lockstep":

@@ -46,6 +46,9 @@ PLANT = (
      "(0: run until stopped)", dict(lo=0.0, hi=1e6, **_RO)),
     ("lockstep_retry", 0.05, "lockstep: re-publish the state (and /clock) when no answer came "
      "within this [s]", dict(lo=1e-3, hi=10.0, **_RO)),
+    ("wait_for_subscribers", 0, "lockstep: publish the first state only once "
+     "/redpar/joint_states has this many subscriptions (2: the controller and a recorder, "
+     "so that a recording starts at step 0)", dict(lo=0, hi=100, integer=True, **_RO)),
 )
 
 CONTROLLER = (

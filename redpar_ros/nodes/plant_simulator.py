@@ -61,6 +61,9 @@ class PlantSimulator(Node):
                        joint_state_encoder(COORDINATE_NAMES, ("position", "velocity")))
         self.pubs = [loop_publisher(self, JointState, t)
                      for t in (TOPIC_JOINT_STATES, TOPIC_PLATFORM_STATE)]
+        # lockstep: hold the first state until this many readers (controller, recorder)
+        self.wait_subs, self.state_pub = (p.wait_for_subscribers if self.lockstep else 0,
+                                          self.pubs[0])
         self.diagnose = diagnostics_publisher(self)
         self.decode = command_decoder()  # the controller's layout, else by name
         if self.lockstep:  # /clock first: the reference is then on its way
@@ -75,6 +78,9 @@ class PlantSimulator(Node):
         self.create_timer(DIAGNOSTICS_PERIOD, self._publish_diagnostics, clock=self.clock)
         self.get_logger().info(f"{self.mode} at {p.rate_hz:g} Hz from pose "
                                f"{np.round(self.plant.pose, 6).tolist()}")
+        if self.wait_subs:
+            self.get_logger().info(f"waiting for {self.wait_subs} subscription(s) on "
+                                   f"{TOPIC_JOINT_STATES} before the first step")
 
     def _now(self):
         return time.monotonic()  # = self.clock (CLOCK_MONOTONIC), without rclpy's Time objects
@@ -142,7 +148,7 @@ class PlantSimulator(Node):
         now = self._now()
         self.loop.state = self.loop.hold.torque(now)[1]
         if self.msgs and now - self.sent_at > self.retry and not self.finished.done():
-            self.retries += 1
+            self.retries += not self.wait_subs
             self._send()
 
     def _advance(self, u):
@@ -167,6 +173,12 @@ class PlantSimulator(Node):
         self._send()
 
     def _send(self):
+        if self.wait_subs:  # before the first state: the retry timer tries again
+            if self.state_pub.get_subscription_count() < self.wait_subs:
+                return
+            self.get_logger().info(f"{self.wait_subs} subscription(s) on {TOPIC_JOINT_STATES}: "
+                                   "starting")
+            self.wait_subs = 0
         self.sent_at = self._now()
         for pub, msg in zip(self.pubs, self.msgs):
             pub.publish(msg)
