@@ -71,6 +71,7 @@ class SMC(Controller):
         self._beta = float(self.params["psi_filter"])
         self._psi_est = [0.0] * 6
         self._pred = None
+        self._prev = None
 
     def reset(self, state, u_prev=None):
         """Start from ``state`` (6,); Psi is estimated from the next step on."""
@@ -85,10 +86,12 @@ class SMC(Controller):
             self._pred = self._predict(A, Jq, chol, np.asarray(u_prev, float).tolist())
 
     def applied(self, torque):
-        """Use the applied torque (4,) in the prediction that Psi (26) compares with."""
+        """Use the applied torque (4,) in the prediction that Psi (26) compares with.
+
+        The prediction X(k) = A(k-1) + B(k-1) u(k-1) is formed at the next step
+        from ``last_u``, which this sets (the commanded torque otherwise).
+        """
         super().applied(torque)
-        if getattr(self, "_prev", None) is not None and self._pred is not None:
-            self._pred = self._predict(*self._prev, self.last_u.tolist())
 
     def _discrete(self, x):
         """A(X) of eq. (16)-(17) and the factors of B(X).
@@ -130,6 +133,8 @@ class SMC(Controller):
         c1, c2 = self._c1, self._c2
         A, Jq, chol, Mv = self._discrete(x)
         psi = self._psi_est
+        if self._prev is not None:  # X(k) predicted at k-1 with the torque applied since
+            self._pred = self._predict(*self._prev, self.last_u.tolist())
         if self._pred is not None:
             raw = [a - b for a, b in zip(x, self._pred)]         # eq. (26): Psi(k-1)
             beta = self._beta
@@ -159,8 +164,7 @@ class SMC(Controller):
         u0, n = min_norm_and_null_floats(list(zip(*Jq)), Mb)
         u, info = self.resolver.resolve_floats(u0, n)
         u = self._finish(u, info)
-        self._prev = (A, Jq, chol)
-        self._pred = self._predict(A, Jq, chol, self.last_u.tolist())   # for Psi next step
+        self._prev = (A, Jq, chol)      # for the prediction that Psi(k) compares with
         info["sliding"] = np.array(sl)
         return u
 
