@@ -371,6 +371,9 @@ def find_junctions(t: np.ndarray, ydot: np.ndarray, yddot: np.ndarray,
 
 _TIME_KEY_RE = re.compile(
     r"^(step|compute|solve)_time(?:_(median|p99))?_(ns|us|ms|s)$", re.IGNORECASE)
+#: The nodes' own form, e.g. ``compute median [ms]`` (only the controller's status
+#: counts: the plant reports its step's compute time the same way).
+_NODE_TIME_KEY_RE = re.compile(r"^(compute) (median|p99) \[(ns|us|ms|s)\]$", re.IGNORECASE)
 _TIME_UNITS = {"ns": 1e-9, "us": 1e-6, "ms": 1e-3, "s": 1.0}
 _TIME_PRIORITY = ("step", "compute", "solve")
 
@@ -382,8 +385,11 @@ def _diagnostic_step_times(path: str) -> tuple[np.ndarray | None, dict | None]:
     summary: dict[str, dict[str, float]] = {}
     for _topic, _type, _log, msg in iter_messages(path, topics=[TOPIC_DIAGNOSTICS]):
         for status in getattr(msg, "status", ()):
+            controller = _is_controller(status)
             for kv in getattr(status, "values", ()):
-                m = _TIME_KEY_RE.match(str(kv.key).strip())
+                key = str(kv.key).strip()
+                m = _TIME_KEY_RE.match(key) or (_NODE_TIME_KEY_RE.match(key) if controller
+                                                else None)
                 if m is None:
                     continue
                 base, stat, unit = m.group(1).lower(), m.group(2), m.group(3).lower()
@@ -412,6 +418,15 @@ def _diagnostic_step_times(path: str) -> tuple[np.ndarray | None, dict | None]:
 #: The run-description keys taken from the controller's parameters when a
 #: recording has no ``redpar`` metadata (a recorder node's file).
 _DESCRIBED_PARAMETERS = ("strategy", "redundancy", "preload")
+
+
+#: The controller node's /diagnostics keys that describe the run.
+_DIAGNOSTIC_DESCRIPTION = {"strategy": "strategy", "redundancy": "redundancy",
+                           "preload [N m]": "preload"}
+
+
+def _is_controller(status) -> bool:
+    return re.split(r"[:/]", str(status.name))[-1].strip() == "controller"
 
 
 def _controller_description(path: str) -> dict[str, str]:
@@ -443,11 +458,12 @@ def _controller_description(path: str) -> dict[str, str]:
                     note(p.name, text)
             continue
         for status in getattr(msg, "status", ()):
-            if re.split(r"[:/]", str(status.name))[-1].strip() != "controller":
+            if not _is_controller(status):
                 continue
             for kv in status.values:
-                if kv.key == "strategy":
-                    note("strategy", str(kv.value))
+                key = _DIAGNOSTIC_DESCRIPTION.get(kv.key)
+                if key is not None:
+                    note(key, str(kv.value))
     out = {}
     for key, values in seen.items():
         if values:

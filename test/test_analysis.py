@@ -276,7 +276,8 @@ def test_a_recorder_file_is_described_by_the_controllers_parameters(tmp_path):
     its /diagnostics, switches in order; other nodes' parameters are ignored."""
     path = tmp_path / "recorder.mcap"
     write_synthetic(path, metadata=False, diagnostics=[
-        {"strategy": "idc"}, {"strategy": "smc"}], parameter_events=[
+        {"strategy": "idc", "compute median [ms]": "0.25"},
+        {"strategy": "smc", "compute median [ms]": "0.125"}], parameter_events=[
         ("/controller", "new_parameters", {"strategy": "idc", "redundancy": "min_energy",
                                            "preload": 1.0}),
         ("/plant_simulator", "new_parameters", {"redundancy": "nonsense"}),
@@ -285,10 +286,18 @@ def test_a_recorder_file_is_described_by_the_controllers_parameters(tmp_path):
     r = analysis.load_run(path)
     assert (r.strategy, r.redundancy, r.preload) == ("idc->smc", "anti_backlash", 2.5)
     assert r.metrics["strategy"] == "idc->smc"
+    assert r.metrics["step_time_us"]["median"] == pytest.approx(125.0)  # the node's own key
     plain = tmp_path / "plain.mcap"
     write_synthetic(plain, metadata=False)
     r = analysis.load_run(plain)
     assert (r.strategy, r.redundancy, r.preload) == ("", "", None)
+    # only the diagnostics of the controller node (as it publishes them now)
+    diag = tmp_path / "diag.mcap"
+    write_synthetic(diag, metadata=False, diagnostics=[
+        {"strategy": "gpc", "redundancy": "anti_backlash", "preload [N m]": "1.5",
+         "compute median [ms]": "0.2"}])
+    r = analysis.load_run(diag)
+    assert (r.strategy, r.redundancy, r.preload) == ("gpc", "anti_backlash", 1.5)
 
 
 def test_synthetic_recording_with_epoch_stamps(tmp_path):

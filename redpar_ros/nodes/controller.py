@@ -155,7 +155,9 @@ class ControllerNode(Node):
             (ERROR, f"feedback stale ({age * 1e3:.0f} ms): not commanding") if stale else None,
             (WARN, "waiting for feedback and reference") if loop.cycles == 0 else None,
             (WARN, f"{s['late']} late cycles") if s["late"] else None])
-        values = {"strategy": loop.strategy, "pending changes": len(loop.pending),
+        law = loop.ctrl.params
+        values = {"strategy": loop.strategy, "redundancy": law.get("redundancy", ""),
+                  "preload [N m]": law.get("preload", ""), "pending changes": len(loop.pending),
                   "cycles": loop.cycles, **cycle_values(s), "saturated cycles": self.saturated,
                   "feedback age [ms]": age * 1e3, "reference stale": self.ref.stale,
                   "references superseded unread": self.ref.unread,
