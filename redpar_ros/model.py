@@ -1233,15 +1233,7 @@ class RobotModel:
     def _linearize_numpy(self, X, u):
         """The batched numpy formulation of :meth:`linearize` (reference of the scalar path).
 
-        Returns
-        -------
-        A_c : (6, 6) ndarray
-            d(f(X) + g(X) u)/dX.
-        B_c : (6, 4) ndarray
-            g(X).
-        xdot : (6,) ndarray
-            f(X) + g(X) u, so that
-            ``Xdot ~= xdot + A_c (X' - X) + B_c (u' - u)``.
+        Returns the same (A_c (6, 6), B_c (6, 4), xdot (6,)) as :meth:`linearize`.
 
         Notes
         -----
