@@ -31,7 +31,8 @@ existing file that this run does not produce are kept.
 Options: ``--quick`` (fewer calls, model and plant only), ``--only
 model|controllers|horizon|ros``, ``--calls N``, ``--horizon-steps K`` (periods
 of each horizon run, 1000 by default: a long horizon is slow),
-``--ros-duration S``, ``--soak S`` (instead of the rest: the loop for S
+``--ros-duration S``, ``--rt-priority N`` (the ROS loop and the soak as
+``redpar-bringup --rt-priority N``), ``--soak S`` (instead of the rest: the loop for S
 seconds, >= 600 for the soak, memory and rate sampled; ``ros_soak``),
 ``--out FILE``.
 """
@@ -299,6 +300,9 @@ def build_parser():
     p.add_argument("--ros-quiet", type=float, default=None, metavar="PCT",
                    help="before each ROS loop run wait (up to 10 min) until other processes "
                         "keep the machine below PCT %% busy")
+    p.add_argument("--rt-priority", type=int, default=0, metavar="N",
+                   help="ROS loop and soak: run the nodes as redpar-bringup --rt-priority N "
+                        "(SCHED_FIFO where permitted, else nice; default 0: normal)")
     p.add_argument("--soak", type=float, default=None, metavar="S",
                    help="instead of the benchmarks: run the ROS loop S seconds (>= 600 for "
                         "the soak; separate processes, idc), RSS of each node every 10 s and "
@@ -396,7 +400,8 @@ def main(argv=None):
             results["ros_costs"] = bench_loop.costs(log=lambda m: print(m, flush=True))
             print(flush=True)
             loop = bench_loop.bench(duration=args.ros_duration, quiet=args.ros_quiet,
-                                    log=lambda m: print(m, flush=True))
+                                    log=lambda m: print(m, flush=True),
+                                    rt_priority=args.rt_priority)
             results["ros_loop"] = {**loop, "machine": bench_loop.machine_facts(),
                                    "targets": bench_loop.TARGETS}
 
@@ -416,7 +421,8 @@ def _soak(args):
         return 2
     import signal
     signal.signal(signal.SIGTERM, bench_loop._terminate)  # children stopped on exit
-    out = bench_loop.soak(args.soak, log=lambda m: print(m, flush=True))
+    out = bench_loop.soak(args.soak, log=lambda m: print(m, flush=True),
+                          rt_priority=args.rt_priority)
     write_results(args.out, {"ros_soak": out})
     print(f"\nresults merged into {args.out.resolve()}")
     return 0
