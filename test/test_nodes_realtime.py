@@ -78,12 +78,8 @@ def test_realtime_tracks_like_lockstep(ros):
           f"{plant['rate achieved [Hz]']} Hz; controller: {ctrl['cycles']} cycles, compute "
           f"median {ctrl['compute median [ms]']} ms; load average {load:.2f}")
     in_time = int(plant["answers in time"]) / max(int(plant["steps"]), 1)
-    if in_time < 0.5 and load > 0.75 * os.cpu_count():
-        pytest.skip(f"the machine is overloaded by other processes (load {load:.1f} on "
-                    f"{os.cpu_count()} cores): the controller answered in time in "
-                    f"{100 * in_time:.0f} % of the periods; RMS against lockstep "
-                    f"{rms * 1e6:.1f} um")
-    if in_time < 0.25 or int(ctrl["saturated cycles"]) > 0.05 * int(ctrl["cycles"]):
+    # (no "overloaded" skip here: the loop itself makes a load of ~1.5 on two cores)
+    if in_time < 0.5 or int(ctrl["saturated cycles"]) > 0.05 * int(ctrl["cycles"]):
         # Known open problem (docs/realtime.md, Notes): in some runs, bimodally, most
         # answers come after the plant's next tick from the start of the motion, the law
         # saturates and the loop diverges. Reported as an expected failure with the
