@@ -1,5 +1,7 @@
 """Domain claims exclude each other across processes and are released."""
 
+import os
+import signal
 import subprocess
 import sys
 import time
@@ -53,11 +55,22 @@ def test_children_die_with_their_parent(tmp_path):
         "import subprocess, sys, time; "
         f"p = subprocess.Popen({DIE_WITH_PARENT!r} + ['-c', 'import time; time.sleep(60)']); "
         f"open({str(pid_file)!r}, 'w').write(str(p.pid)); time.sleep(60)")])
-    for _ in range(200):
+    for _ in range(400):
         if pid_file.exists() and pid_file.read_text():
             break
         time.sleep(0.05)
     grandchild = int(pid_file.read_text())
+    # wait until it has set its death signal and exec'd the target (its command line
+    # then is the target's), else killing the parent first would be a race
+    for _ in range(400):
+        try:
+            with open(f"/proc/{grandchild}/cmdline", "rb") as f:
+                cmdline = f.read()
+            if b"time.sleep(60)" in cmdline and b"prctl" not in cmdline:
+                break
+        except FileNotFoundError:
+            break
+        time.sleep(0.05)
     parent.kill()
     parent.wait()
     for _ in range(200):
@@ -70,4 +83,5 @@ def test_children_die_with_their_parent(tmp_path):
             break
         time.sleep(0.05)
     else:
+        os.kill(grandchild, signal.SIGKILL)
         pytest.fail("the grandchild outlived its parent")
