@@ -80,11 +80,14 @@ def test_switching_gpc_idc_smc_keeps_tracking(ros):
     traj = Trajectory.default(dt=0.001)
     steps = 1700  # ends before the junction at 1.80 s; 0.6 s after the last switch
     states = probe.record(JointState, "/redpar/platform_state", raw=True)
+    probe.record(JointState, "/redpar/joint_states", raw=True)
     diag = probe.record(DiagnosticArray, "/diagnostics", QoSProfile(depth=200))
+    # the plant waits for the controller and this probe: a probe that discovers the
+    # nodes late sees the run only after it has passed the switch times
     procs.start("plant_simulator", "mode:=lockstep", "use_sim_time:=true",
-                f"duration:={steps / 1000}")
-    assert wait_for(lambda: len(states) > 0, 30)
+                f"duration:={steps / 1000}", "wait_for_subscribers:=2")
     procs.start("controller", "strategy:=gpc", "use_sim_time:=true")
+    assert wait_for(lambda: len(states) > 0, 30)
     procs.start("trajectory_publisher", "use_sim_time:=true", "start_delay:=0.0")
     switched = []
     # Switch at these sim times [ms], away from the path junctions (0.81 s, 1.80 s) where
