@@ -46,7 +46,6 @@ What is measured, and how (docs/realtime.md has the discussion):
 from __future__ import annotations
 
 import argparse
-import fcntl
 import json
 import os
 import platform
@@ -59,6 +58,8 @@ import time
 from pathlib import Path
 
 import numpy as np
+
+from redpar_ros.domains import claim_domain, release_domain
 
 STRATEGIES = ("gpc", "idc", "smc")
 LAYOUTS = ("separate", "composed")
@@ -86,23 +87,10 @@ trajectory_publisher:
 # the controller calls its feedback stale (defaults: 10).
 TOLERANT = {"plant_simulator": {"command_timeout": 0.1}, "controller": {"feedback_timeout": 0.1}}
 
-__all__ = ["measure", "soak", "loop_metrics", "machine_facts", "claim_domain", "main"]
+__all__ = ["measure", "soak", "loop_metrics", "machine_facts", "main"]
 
 
 # ------------------------------------------------------------------------ machine
-def claim_domain(ids=DOMAINS):
-    """(ROS_DOMAIN_ID, lock file) that no other process holds (the tests' lock-file rule)."""
-    for domain in ids:
-        lock = open(Path(tempfile.gettempdir()) / f"redpar_ros_test_domain_{domain}.lock", "w")
-        try:
-            fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except OSError:
-            lock.close()
-            continue
-        return domain, lock
-    raise RuntimeError(f"no free ROS domain in {list(ids)}")
-
-
 def cpu_seconds(pid):
     """utime + stime of process ``pid`` [s] (all its threads), or None when it is gone."""
     try:
@@ -555,9 +543,9 @@ def costs(domain=None, n=2000, log=print):
     from redpar_ros.plant import Plant
     from redpar_ros.trajectory import Trajectory
 
-    own = None
-    if domain is None:
-        domain, own = claim_domain()
+    own = domain is None
+    if own:
+        domain = claim_domain(ids=DOMAINS)
     dt = 0.001
     model, traj = RobotModel.default(), Trajectory.default(dt=dt)
     plant = Plant(model, dt=dt)
@@ -667,8 +655,8 @@ def costs(domain=None, n=2000, log=print):
             node.destroy_node()
         ctx.try_shutdown()
     finally:
-        if own is not None:
-            own.close()
+        if own:
+            release_domain(domain)
     log(f"  {'':<62} {'tight loop':>17} {'paced (1 kHz)':>17}")
     for part in ("conversion_us", "work_us"):
         for k, v in out[part].items():
@@ -919,9 +907,9 @@ def _cpu(pids):
 def measure(strategy, composed, duration=20.0, warmup=2.0, workdir=None, domain=None,
             record=True, executor="stock", log=print, rt_priority=0):
     """One run of the loop in real time; returns the figures (see the module docstring)."""
-    own_lock = None
-    if domain is None:
-        domain, own_lock = claim_domain()
+    own_lock = domain is None
+    if own_lock:
+        domain = claim_domain(ids=DOMAINS)
     workdir = Path(workdir or tempfile.mkdtemp(prefix="redpar_bench_"))
     layout = "composed" if composed else "separate"
     obs = Observer(domain)
@@ -947,8 +935,8 @@ def measure(strategy, composed, duration=20.0, warmup=2.0, workdir=None, domain=
         js, cmd = obs.take(TOPIC_JOINT_STATES), obs.take(TOPIC_COMMAND)
     finally:
         obs.close()
-        if own_lock is not None:
-            own_lock.close()
+        if own_lock:
+            release_domain(domain)
     wall = m1 - m0
     out = loop_metrics(js, cmd, t0, t1)
     cpu = {n: round(100.0 * (c1[n] - c0[n]) / wall, 1) for n in pids
@@ -1031,7 +1019,7 @@ def bench(strategies=STRATEGIES, layouts=LAYOUTS, duration=20.0, warmup=2.0, wor
     """
     executors = [executor] if isinstance(executor, str) else list(executor)
     results = {e: {} for e in executors}
-    domain, lock = claim_domain()
+    domain = claim_domain(ids=DOMAINS)
     base = Path(workdir or tempfile.mkdtemp(prefix="redpar_bench_"))
     try:
         log(f"ROS loop at 1 kHz, real time, {duration:g} s per run after {warmup:g} s, "
@@ -1057,7 +1045,7 @@ def bench(strategies=STRATEGIES, layouts=LAYOUTS, duration=20.0, warmup=2.0, wor
                         r["recording"] = None
                     results[ex].setdefault(layout, {})[strategy] = r
     finally:
-        lock.close()
+        release_domain(domain)
     for ex in executors:
         if len(executors) > 1:
             log(f"executor {ex}:")
@@ -1080,7 +1068,7 @@ def soak(duration=600.0, strategy="idc", composed=False, sample=SOAK_SAMPLE_S, r
     When the plant stops (the loop went unstable and left the workspace) the
     soak ends there (``stop_on_fault``) and says when (``loop_stopped``).
     """
-    domain, lock = claim_domain()
+    domain = claim_domain(ids=DOMAINS)
     workdir = Path(workdir or tempfile.mkdtemp(prefix="redpar_soak_"))
     obs = Observer(domain, topics={})
     samples, minutes = [], []
@@ -1127,7 +1115,7 @@ def soak(duration=600.0, strategy="idc", composed=False, sample=SOAK_SAMPLE_S, r
                 Path(run.record).unlink(missing_ok=True)
     finally:
         obs.close()
-        lock.close()
+        release_domain(domain)
     out = {"duration_s": duration, "strategy": strategy,
            "layout": "composed" if composed else "separate", "record": record,
            "exit_code": code, "machine": machine_facts(),
