@@ -173,19 +173,30 @@ def test_stale_feedback_stops_commanding_until_it_is_fresh(ros):
     assert wait_for(lambda: len(commands) > 10, 20)
     cycles = int(diagnostics_values(diag, "controller")[0]["cycles"])
     plant.send_signal(signal.SIGSTOP)
+
+    def controller_reports():  # (cycles, level, message) of every controller status so far
+        return [(int(kv["cycles"]), level, text) for kv, level, text in (
+            diagnostics_values([m], "controller") for m in list(diag)) if kv is not None]
     try:
         assert wait_for(lambda: "feedback stale" in (diagnostics_values(diag, "controller")[2]
                                                      or ""), 5)
         assert diagnostics_values(diag, "controller")[1] == ERROR
+        seen = len(controller_reports())
+        # The controller's own count, not the probe's reception: the probe (one
+        # executor thread in the loaded test process) may get commands that were
+        # published before the freeze a few hundred ms late.
+        assert wait_for(lambda: len(controller_reports()) >= seen + 2, 5)
+        reports = controller_reports()[seen - 1:]
+        assert all(level == ERROR and "feedback stale" in text for _, level, text in reports)
+        assert len({c for c, _, _ in reports}) == 1, \
+            f"the controller commanded without feedback: cycles {[c for c, _, _ in reports]}"
         n = len(commands)
-        time.sleep(0.3)
-        assert len(commands) == n, "the controller commanded without feedback"
     finally:
         plant.send_signal(signal.SIGCONT)
     assert wait_for(lambda: diagnostics_values(diag, "controller")[1] != ERROR and int(
         diagnostics_values(diag, "controller")[0]["cycles"]) > cycles + 100, 10), \
         "the controller did not resume"
-    assert len(commands) > n
+    assert wait_for(lambda: len(commands) > n, 5)
     for name in NODES:
         assert procs.stop(name, signal.SIGTERM) == 0
         assert "Traceback" not in procs.stderr(name), procs.stderr(name)
