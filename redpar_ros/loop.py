@@ -18,7 +18,8 @@ run does: same estimator, same controller, same reference window, same order.
 * :func:`reference_window`, :func:`shift_window` -- the reference window of
   sample ``k`` (with a hold before the start, and forward/backward looping),
   and a window re-sampled at a time offset (used when the feedback and the
-  reference are not on the same sample grid, i.e. in real-time mode).
+  reference are not on the same sample grid, i.e. in real-time mode);
+  :class:`WindowShifter`, the same re-sampling fast, for every cycle.
 """
 
 from __future__ import annotations
@@ -33,7 +34,7 @@ from redpar_ros.estimation import EncoderStateEstimator
 from redpar_ros.trajectory import ReferenceWindow
 
 __all__ = ["ControlLoop", "CommandHold", "CycleStats", "PlantLoop", "StepSchedule",
-           "SwitchRecord", "Watchdog", "reference_window", "shift_window"]
+           "SwitchRecord", "Watchdog", "WindowShifter", "reference_window", "shift_window"]
 
 #: Cycles after a switch before the new law counts as tracking steadily.
 SWITCH_SETTLE = 50
@@ -119,6 +120,70 @@ def shift_window(window, offset, dt):
     t2, t3 = 0.5 * tau * tau, tau * tau * tau / 6.0
     return ReferenceWindow(window.t[j:] + tau, y + tau * yd + t2 * ydd + t3 * slope,
                            yd + tau * ydd + t2 * slope, ydd + tau * slope)
+
+
+class WindowShifter:
+    """:func:`shift_window` of one window, fast, for a controller re-sampling it every cycle.
+
+    The rows and the jerk estimate are stacked once, ``Z = [y, ydot, yddot, j]``
+    (n, 12), and each shift is one product ``Z[j0:j0 + rows] @ T(tau)`` with the
+    (12, 9) Taylor matrix of the fraction ``tau`` (cached): ~5 us where
+    :func:`shift_window` takes 20-40 us (two dozen small numpy operations).
+    The values equal :func:`shift_window`'s to rounding (a few 1e-16
+    relative; the sums may be ordered differently); offset 0 returns the
+    window itself, bit for bit.
+
+    Parameters
+    ----------
+    window : ReferenceWindow
+        Rows ``dt`` apart.
+    dt : float [s]
+    """
+
+    _CACHE = 64  # Taylor matrices kept (one per distinct fraction; usually one per run)
+
+    def __init__(self, window, dt):
+        self.window, self.dt = window, float(dt)
+        ydd = window.yddot
+        slope = np.zeros_like(ydd)
+        slope[:-1] = np.diff(ydd, axis=0) / dt
+        self.z = np.hstack([window.y, window.ydot, ydd, slope])
+        self.n = len(window.t)
+        self._taylor = {}
+
+    def _matrix(self, tau):
+        m = self._taylor.get(tau)
+        if m is None:
+            if len(self._taylor) >= self._CACHE:
+                self._taylor.clear()
+            t2, t3 = 0.5 * tau * tau, tau * tau * tau / 6.0
+            eye = np.eye(3)
+            m = np.zeros((12, 9))
+            for row, coefs in enumerate(((1.0, 0.0, 0.0), (tau, 1.0, 0.0), (t2, tau, 1.0),
+                                         (t3, t2, tau))):
+                for col, c in enumerate(coefs):
+                    if c:
+                        m[3 * row:3 * row + 3, 3 * col:3 * col + 3] = c * eye
+            self._taylor[tau] = m
+        return m
+
+    def at(self, offset, rows=None):
+        """The window at ``offset`` [s] after its row 0 (as :func:`shift_window`).
+
+        ``rows``: at most this many rows (all that remain by default). None
+        when ``offset`` is past the last row.
+        """
+        if offset == 0.0:
+            return self.window
+        dt = self.dt
+        j = max(int(math.floor(offset / dt + 1e-6)), 0)
+        if j >= self.n:
+            return None
+        tau = offset - j * dt
+        end = self.n if rows is None else min(self.n, j + max(int(rows), 1))
+        out = self.z[j:end] @ self._matrix(tau)
+        return ReferenceWindow(self.window.t[j:end] + tau, out[:, 0:3], out[:, 3:6],
+                               out[:, 6:9])
 
 
 def _fit_window(window, rows):
@@ -345,6 +410,9 @@ class PlantLoop:
         self.saturated = 0
         self.state = "waiting"
         self.fault = ""
+        self.prepared = None  # (torque, plant steps, after the step, after ``after``, result)
+        self.prepared_result = None
+        self.prepared_used = 0
 
     @property
     def done(self):
@@ -370,8 +438,58 @@ class PlantLoop:
         self.saturated += bool(res.saturated.any())
         return True
 
+    def _snapshot(self):
+        return self.plant.snapshot(), self.k, self.applied, self.saturated, self.fault
+
+    def _restore(self, snap):
+        plant, self.k, self.applied, self.saturated, self.fault = snap
+        self.plant.restore(plant)
+
+    def prepare(self, torque, after=None):
+        """Compute the next tick's step with ``torque`` (4,) [N m] now, ahead of the tick.
+
+        For a real-time plant whose command (the answer to its last state)
+        arrives before its next tick: the tick then installs this step instead
+        of computing it, so that the new state can be sent at once (the step's
+        0.1-0.3 ms of Python are taken off the path from the tick to the
+        state). Nothing visible changes until then: the step is taken and
+        undone (:meth:`Plant.snapshot`). The tick's result is bit for bit what
+        it computes without ``prepare``: the prepared step is used only for
+        the tick's first step, when the hold gives this very command there
+        (the same array ``torque``, state ``ok``) and nothing stepped in
+        between; otherwise the tick computes as usual. A newer command before
+        the tick is simply prepared again (or not: then the tick computes).
+
+        ``after()``, called right after the prepared step (the sensors read and
+        encoded, say), is part of what is undone and installed; what it
+        returns is :attr:`prepared_result` after a tick that took exactly this
+        one step (None otherwise: the caller then reads the state itself).
+
+        Returns True when a step was prepared; False when the loop is done or
+        the step would fault (the tick then takes it and finds the fault).
+        Raises PlantError for a non-finite or wrongly sized torque.
+        """
+        self.prepared = None
+        if self.done:
+            return False
+        before = self._snapshot()
+        try:
+            if not self.advance(torque):
+                return False
+            mid = self._snapshot()
+            result = after() if after is not None else None
+            end = self._snapshot()
+        finally:
+            self._restore(before)
+        self.prepared = (torque, self.plant.steps, mid, end, result)
+        return True
+
     def tick(self, now):
         """Real time: take the steps owed at ``now`` [s] with the held command.
+
+        A step made ready by :meth:`prepare` is installed instead of computed
+        when it is still valid (see there); :attr:`prepared_result` is then its
+        ``after()`` result when it was the tick's only step, else None.
 
         Returns
         -------
@@ -379,10 +497,18 @@ class PlantLoop:
             True when the command timed out in this tick (zero torque from now on).
         """
         entered = False
-        for _ in range(self.schedule.due(now)):
+        prepared, self.prepared, self.prepared_result = self.prepared, None, None
+        n = self.schedule.due(now)
+        for i in range(n):
             u, state = self.hold.torque(now)
             entered |= state == "timeout" and self.state != "timeout"
             self.state = state
+            if (i == 0 and prepared is not None and prepared[0] is u and state == "ok"
+                    and prepared[1] == self.plant.steps and not self.done):
+                self._restore(prepared[3] if n == 1 else prepared[2])
+                self.prepared_result = prepared[4] if n == 1 else None
+                self.prepared_used += 1
+                continue
             self.advance(u)
         return entered
 

@@ -176,6 +176,26 @@ class Plant:
         self._last_noise = None
         self.last_applied = np.zeros(4)
 
+    def snapshot(self):
+        """Everything a step and :meth:`encoders` change, for :meth:`restore`.
+
+        An opaque tuple (positions, velocities, the drives' motor side with
+        backlash, time, step count, last torque, the noise generator's state):
+        cheap (~2 us), so that a step can be computed ahead and undone
+        (:meth:`redpar_ros.loop.PlantLoop.prepare`).
+        """
+        return (self._y, self._yd, getattr(self, "_th", None), getattr(self, "_thd", None),
+                self.time, self.steps, self.last_applied, self._last_noise,
+                self._rng.bit_generator.state)
+
+    def restore(self, snap):
+        """Put the plant back to a :meth:`snapshot` (bit for bit, noise stream included)."""
+        (self._y, self._yd, th, thd, self.time, self.steps, self.last_applied,
+         self._last_noise, rng) = snap
+        if th is not None:
+            self._th, self._thd = th, thd
+        self._rng.bit_generator.state = rng
+
     @property
     def pose(self):
         """True platform pose (3,) [m, m, rad]."""

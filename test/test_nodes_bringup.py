@@ -12,6 +12,7 @@ import time
 import numpy as np
 import pytest
 from sensor_msgs.msg import JointState
+from trajectory_msgs.msg import JointTrajectory
 
 from redpar_ros.sim import SimConfig, run
 from test_nodes_harness import claim_domain, platform_states, release_domain, ros_env
@@ -73,8 +74,11 @@ def test_realtime_run_stops_on_a_signal(domain, tmp_path, sig):
     probe = Probe(domain)
     try:
         states = probe.record(JointState, "/redpar/joint_states", raw=True)
+        # every node up (a node still importing when the signal comes dies of it, -15)
+        refs = probe.record(JointTrajectory, "/redpar/reference", raw=True)
+        cmds = probe.record(JointState, "/redpar/command", raw=True)
         proc = bringup(domain, tmp_path, "--strategy", "idc")
-        assert wait_for(lambda: len(states) > 100, 60), "the nodes did not run"
+        assert wait_for(lambda: len(states) > 100 and refs and cmds, 60), "the nodes did not run"
         proc.send_signal(sig)
         code, text = finish(proc, tmp_path, timeout=30)
     finally:

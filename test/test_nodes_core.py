@@ -195,6 +195,26 @@ def test_shift_window(traj):
     assert np.allclose(s.y[0], y, atol=1e-11, rtol=0)
 
 
+def test_window_shifter_equals_shift_window(traj):
+    """The fast re-sampling of the controller equals shift_window to rounding, and the
+    analytic trajectory as shift_window does (which the test above checks)."""
+    from redpar_ros.loop import WindowShifter
+    w = traj.window(1500, 10)
+    fast = WindowShifter(w, DT)
+    assert fast.at(0.0) is w and fast.at(11 * DT) is None
+    rng = np.random.default_rng(5)
+    for offset in [3 * DT, 2.4e-3, -0.5e-3, 1e-9, 10.9 * DT, *rng.uniform(-1e-3, 1e-2, 40)]:
+        want = shift_window(w, offset, DT)
+        for rows in (None, 1, 2, 11, 40):
+            got = fast.at(offset, rows)
+            n = len(want.t) if rows is None else min(len(want.t), rows)
+            assert len(got.t) == n
+            scale = np.abs(np.hstack([w.y, w.ydot, w.yddot])).max()
+            for a, b in ((got.t, want.t[:n]), (got.y, want.y[:n]), (got.ydot, want.ydot[:n]),
+                         (got.yddot, want.yddot[:n])):
+                assert np.allclose(a, b, rtol=0, atol=4e-16 * scale), offset
+
+
 # --------------------------------------------------------------- timing helpers
 def test_command_hold():
     hold = CommandHold(0.01)
@@ -266,3 +286,46 @@ def test_plant_loop_holds_times_out_and_stops(model, traj):
     assert loop.advance([1e3, -1e3, 0.0, 0.0]) and loop.saturated == 1
     assert np.abs(loop.applied).max() == model.torque_limit.max()
 
+
+
+@pytest.mark.parametrize("extra", [dict(noise_std_m=2e-6), dict(backlash=0.002)],
+                         ids=["noise", "backlash"])
+def test_prepared_steps_equal_the_ticks_own_bit_for_bit(model, traj, extra):
+    """PlantLoop.prepare (the step computed when the answer arrives, before the tick)
+    gives exactly the states, sensor readings and torques of the tick computing it:
+    with encoder noise (its random stream) and with backlash, through commands
+    early, late and twice in a period, ticks late by several periods and timeouts."""
+    from redpar_ros.loop import PlantLoop
+    rng = np.random.default_rng(7)
+    loops = []
+    for _ in range(2):
+        plant = Plant(model, dt=DT, seed=3, **extra)
+        plant.reset(traj.initial_pose)
+        loops.append(PlantLoop(plant, timeout=0.004))
+    ahead, plain = loops
+    t, used, seen = 0.0, 0, set()
+    for k in range(400):
+        late = DT * rng.choice([0.1, 0.4, 1.2, 3.3], p=[0.8, 0.1, 0.07, 0.03])
+        t += DT
+        now = t + late
+        ahead.tick(now)
+        plain.tick(now)
+        got = ahead.prepared_result
+        used += got is not None
+        if got is None:
+            got = ahead.plant.encoders()
+        want = plain.plant.encoders()
+        for a, b in zip(got, want):
+            assert a.tolist() == b.tolist(), k
+        assert ahead.plant.state.tolist() == plain.plant.state.tolist(), k
+        assert ahead.k == plain.k and ahead.state == plain.state, k
+        assert ahead.applied.tolist() == plain.applied.tolist(), k
+        seen.add(plain.state)
+        t = max(t, now - 0.5 * DT)  # the time line moves on after a late tick
+        for _ in range(rng.choice([0, 1, 2], p=[0.1, 0.8, 0.1])):  # commands before the tick
+            u = rng.uniform(-0.3, 0.3, 4)
+            when = now + 0.0001
+            ahead.hold.accept(u, when)
+            plain.hold.accept(u, when)
+            ahead.prepare(ahead.hold.u, after=ahead.plant.encoders)
+    assert used > 250 and {"ok", "timeout"} <= seen  # the prepared path did the work

@@ -6,7 +6,11 @@ files given, then the options below as ``-p`` overrides. SIGINT and SIGTERM are
 forwarded to every node; the run ends when the plant exits (``--duration``)
 or on a signal, and the exit code is 0 when every node stopped cleanly.
 ``--composed`` runs the three nodes in this process on one executor instead
-(cheaper at 1 kHz: one interpreter, one executor thread). ``--record FILE`` also
+(cheaper at 1 kHz: one interpreter, one executor thread); in real time the
+plant then hands each state straight to the controller and the controller each
+command to the plant, in the same thread (like rclcpp's intra-process
+communication; every message is still published), unless
+``--no-intra-process``. ``--record FILE`` also
 starts the ``recorder`` (always as a process) when it is installed. Every
 node spins rclpy's ``EventsExecutor`` (``REDPAR_EXECUTOR=single`` for the
 ``SingleThreadedExecutor``).
@@ -50,6 +54,10 @@ def build_parser():
     p.add_argument("--record", default=None, metavar="FILE", help="record to this MCAP file")
     p.add_argument("--composed", action="store_true",
                    help="run the nodes in this process on one executor")
+    p.add_argument("--no-intra-process", action="store_true",
+                   help="composed, real time: states and commands over DDS only (default: "
+                        "delivered in-process too, like rclcpp's intra-process "
+                        "communication, still published for every other reader)")
     p.add_argument("--wait-for-subscribers", type=int, default=None, metavar="N",
                    help="lockstep: the plant takes its first step once /redpar/joint_states "
                         "has N subscriptions (default: 2 with --record, the controller and "
@@ -176,6 +184,8 @@ def run_composed(args):
         for cls, name in zip((PlantSimulator, ControllerNode, TrajectoryPublisher), NODES):
             nodes.append(cls(cli_args=node_arguments(name, args)))
             executor.add_node(nodes[-1])
+        if not args.no_intra_process and nodes[1].use_intra_process(nodes[0]):
+            nodes[0].get_logger().info("composed: states and commands delivered in-process")
         if priority is not None:
             nodes[0].get_logger().info(f"priority of the composed process: {priority}")
         freeze_heap()

@@ -52,7 +52,7 @@ from sensor_msgs.msg import JointState
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
 from redpar_ros.controllers import CONTROLLERS
-from redpar_ros.loop import shift_window
+from redpar_ros.loop import WindowShifter
 from redpar_ros.recording import encode
 from redpar_ros.recording import (COORDINATE_NAMES, DRIVE_NAMES, TOPIC_CLOCK, TOPIC_COMMAND,
                                   TOPIC_DIAGNOSTICS, TOPIC_JOINT_STATES, TOPIC_PLATFORM_STATE,
@@ -739,20 +739,25 @@ class ReferenceInput:
         return 0 if self.parsed is None else len(self.parsed[1].t)
 
     def window(self, stamp, rows, strict=False):
-        """ReferenceWindow at ``stamp`` [ns] with >= 1 row, or None (none yet, or stale)."""
+        """ReferenceWindow at ``stamp`` [ns] with >= 1 row, or None (none yet, or stale).
+
+        At most ``rows`` rows (the law's horizon); re-sampled by a
+        :class:`redpar_ros.loop.WindowShifter` of the message parsed last.
+        """
         if self.parsed is not None and not strict:
-            w = shift_window(self.parsed[1], (stamp - self.parsed[0]) * 1e-9, self.dt)
+            w = self.shifter.at((stamp - self.parsed[0]) * 1e-9, rows)
             if w is not None and len(w.t) >= rows:
                 return w  # the preview still covers the horizon
         if self.raw is not None:
             raw, self.raw = self.raw, None
             try:
                 self.parsed = self.decode(raw)
+                self.shifter = WindowShifter(self.parsed[1], self.dt)
             except MessageError as exc:
                 self.reject(TOPIC_REFERENCE, str(exc))
         if self.parsed is None or (strict and self.parsed[0] != stamp):
             return None
-        w = shift_window(self.parsed[1], (stamp - self.parsed[0]) * 1e-9, self.dt)
+        w = self.shifter.at((stamp - self.parsed[0]) * 1e-9, rows)
         self.stale += w is None
         return w
 

@@ -62,7 +62,9 @@ class ControllerNode(Node):
         self.pub = loop_publisher(self, JointState, TOPIC_COMMAND)
         self.diagnose = diagnostics_publisher(self)
         self.decode = feedback_decoder(self.source)  # the plant's layout, else by name
-        loop_subscription(self, JointState, STATE_TOPIC[self.source], self._on_feedback, True)
+        self.listeners = []  # callables given each command sent (in-process delivery)
+        self.feedback_sub = loop_subscription(self, JointState, STATE_TOPIC[self.source],
+                                              self._on_feedback, True)
         if self.strict:  # lockstep: compute when the reference of the stamp arrives
             loop_subscription(self, JointTrajectory, TOPIC_REFERENCE, self._on_reference, True)
         else:  # real time: read when the cycle needs it (no wake-up per reference)
@@ -91,6 +93,28 @@ class ControllerNode(Node):
         if changes:
             self.get_logger().info(f"staged for the next cycle: {changes}")
         return SetParametersResult(successful=True)
+
+    def use_intra_process(self, plant):
+        """Composed with ``plant`` (a :class:`PlantSimulator`, real time): in-process delivery.
+
+        Like rclcpp's intra-process communication: the plant hands each state
+        to :meth:`_on_feedback` right after publishing it, and each command
+        goes to the plant's ``_on_command`` right after it is published, with
+        the same bytes, decoders and checks as over DDS; every message is
+        still published (recorder, other processes). The controller's own
+        DDS subscription of the state is dropped (its copies would cost an
+        executor wake-up each): the composed controller hears only its plant.
+        Returns False (nothing changed) for a lockstep plant.
+        """
+        if plant.lockstep:
+            return False
+        plant.use_intra_process()
+        if self.feedback_sub is not None:
+            self.destroy_subscription(self.feedback_sub)
+            self.feedback_sub = None
+        plant.listeners.setdefault(STATE_TOPIC[self.source], []).append(self._on_feedback)
+        self.listeners.append(plant._on_command)
+        return True
 
     def _on_feedback(self, raw):
         topic = STATE_TOPIC[self.source]
@@ -144,6 +168,8 @@ class ControllerNode(Node):
         self.last_cmd = self.encode(stamp, u)
         self.pub.publish(self.last_cmd)
         self.answered, self.fault = stamp, ""
+        for deliver in self.listeners:
+            deliver(self.last_cmd)
 
     def _publish_diagnostics(self):
         now = self._now()

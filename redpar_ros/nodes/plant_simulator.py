@@ -4,7 +4,10 @@
 valid command held (zero-order hold), like real drives; a late tick takes the
 periods it owes (:class:`redpar_ros.loop.StepSchedule`); with no valid command
 for ``command_timeout`` it applies zero torque (ERROR). States are stamped on
-the wall-clock time line. ``mode: lockstep``: it advances only when the command
+the wall-clock time line. The command answering the last state is taken when
+it arrives and the next step computed then (:meth:`PlantLoop.prepare`): the
+tick installs it and publishes at once, bit for bit what it would compute
+itself, with the step's cost off the path from tick to state. ``mode: lockstep``: it advances only when the command
 answering its last state (same ``header.stamp``) arrives, publishes ``/clock``
 (sim time ``k dt``) and re-publishes its state when no answer came within
 ``lockstep_retry``; the run is deterministic and equals ``redpar-sim``'s.
@@ -57,22 +60,27 @@ class PlantSimulator(Node):
         self.finished = Future()  # done at the end of ``duration``
         self.origin, self.stamp, self.msgs, self.sent_at, self.latency = 0, None, (), 0.0, []
         self.retries = self.fresh = 0
+        self.delivered = 0.0  # [s] spent in in-process listeners this tick (not the plant's)
+        self.accepted = None  # (stamp, torque) of the last command taken: duplicates dropped
+        self.listeners = {}  # topic -> callables given each state sent (in-process delivery)
+        self.commands = None  # PolledInput of the commands, with in-process delivery
         self.encode = (joint_state_encoder(DRIVE_NAMES),
                        joint_state_encoder(COORDINATE_NAMES, ("position", "velocity")))
-        self.pubs = [loop_publisher(self, JointState, t)
-                     for t in (TOPIC_JOINT_STATES, TOPIC_PLATFORM_STATE)]
+        self.topics = [TOPIC_JOINT_STATES, TOPIC_PLATFORM_STATE]
+        self.pubs = [loop_publisher(self, JointState, t) for t in self.topics]
         # lockstep: hold the first state until this many readers (controller, recorder)
         self.wait_subs, self.state_pub = (p.wait_for_subscribers if self.lockstep else 0,
                                           self.pubs[0])
         self.diagnose = diagnostics_publisher(self)
         self.decode = command_decoder()  # the controller's layout, else by name
+        self.command_sub = loop_subscription(self, JointState, TOPIC_COMMAND, self._on_command,
+                                             True)
         if self.lockstep:  # /clock first: the reference is then on its way
-            loop_subscription(self, JointState, TOPIC_COMMAND, self._on_command, True)
             self.pubs.insert(0, self.create_publisher(ClockMsg, TOPIC_CLOCK, CLOCK_QOS))
+            self.topics.insert(0, TOPIC_CLOCK)
             self.create_timer(self.retry / 2, self._on_retry, clock=self.clock)
             self._publish()
-        else:  # the newest command is taken at each tick (no wake-up per command)
-            self.commands = PolledInput(self, JointState, TOPIC_COMMAND, raw=True)
+        else:  # each command on arrival: the answer to the last state prepares the next step
             self.origin = None  # the wall-clock time of step 0, at the first tick
             self.timer = self.create_timer(self.dt, self._on_tick, clock=self.clock)
         self.create_timer(DIAGNOSTICS_PERIOD, self._publish_diagnostics, clock=self.clock)
@@ -89,21 +97,42 @@ class PlantSimulator(Node):
         hold = self.loop.hold
         hold.timeout = {p.name: p.value for p in params}.get("command_timeout", hold.timeout)
 
+    def use_intra_process(self):
+        """Composed with the controller: commands come by :meth:`_on_command` calls.
+
+        The DDS subscription of /redpar/command (whose copies of the in-process
+        commands would cost an executor wake-up each) is replaced by a
+        :class:`PolledInput` that the tick reads: a command from another
+        process is still taken, at the tick; the in-process ones, delivered
+        again by DDS, are dropped there as duplicates.
+        """
+        if self.lockstep or self.commands is not None:
+            return
+        self.destroy_subscription(self.command_sub)
+        self.command_sub = None
+        self.commands = PolledInput(self, JointState, TOPIC_COMMAND, raw=True)
+
     def _on_command(self, raw):
         try:
             stamp, u = command_from_raw(raw, self.decode)
         except MessageError as exc:
             return self.rejected(TOPIC_COMMAND, str(exc))
+        accepted = self.accepted
+        if accepted is not None and accepted[0] == stamp and np.array_equal(accepted[1], u):
+            return  # the same command again (in-process and DDS delivery, or re-sent)
         now = self._now()
         answers = stamp == self.stamp  # answers the last state published
         if self.lockstep and not answers:
             return  # an answer to an older state, re-sent: already applied
         self.loop.hold.accept(u, now)
+        self.accepted = (stamp, self.loop.hold.u)
         if self.lockstep:  # latency: state published -> its answer
             self.latency.append(now - self.sent_at)
             self._advance(u)
         else:  # latency: state measured -> its answer applied
             self.latency.append((self.get_clock().now().nanoseconds - stamp) * 1e-9)
+            if answers and self.origin is not None and not self.finished.done():
+                self.loop.prepare(self.loop.hold.u, after=self._messages)
         self.fresh += answers
 
     def _on_tick(self):
@@ -124,15 +153,20 @@ class PlantSimulator(Node):
             now = due_at
         else:
             now = due_at + 0.5 * self.dt
-        msg = self.commands.take()
-        if msg is not None:
-            self._on_command(msg)
+        if self.commands is not None:  # composed: a command from another process
+            msg = self.commands.take()
+            if msg is not None:
+                self._on_command(msg)
         if self.loop.tick(now):
             self.get_logger().error("no valid command within command_timeout: zero torque")
-        if first or self.loop.k != k:  # no step, no new state: nothing to send
+        self.delivered = 0.0
+        if self.loop.prepared_result is not None:  # computed when the answer came
+            self.stamp, self.msgs = self.loop.prepared_result
+            self._send()
+        elif first or self.loop.k != k:  # no step, no new state: nothing to send
             self._publish()
         self._check_end()
-        self.stats.work(time.perf_counter() - t0)
+        self.stats.work(time.perf_counter() - t0 - self.delivered)
 
     def _tick_lateness(self):
         """How long after its place on the timer's grid [s] this tick runs, in [0, dt)."""
@@ -163,11 +197,15 @@ class PlantSimulator(Node):
             self.get_logger().info(f"duration reached after {self.loop.k} steps")
             self.finished.set_result(self.loop.k)
 
-    def _publish(self):
-        self.stamp = self.origin + (self.loop.k + self.loop.schedule.skipped) * self.dt_ns
+    def _messages(self):
+        """(stamp [ns], (joint state, platform state) serialized) of the plant as it is now."""
+        stamp = self.origin + (self.loop.k + self.loop.schedule.skipped) * self.dt_ns
         q, qd = self.plant.encoders()
-        self.msgs = (self.encode[0](self.stamp, np.concatenate([q, qd, self.loop.applied])),
-                     self.encode[1](self.stamp, self.plant.state))
+        return stamp, (self.encode[0](stamp, np.concatenate([q, qd, self.loop.applied])),
+                       self.encode[1](stamp, self.plant.state))
+
+    def _publish(self):
+        self.stamp, self.msgs = self._messages()
         if self.lockstep:
             self.msgs = (ClockMsg(clock=time_msg(self.stamp)),) + self.msgs
         self._send()
@@ -180,8 +218,12 @@ class PlantSimulator(Node):
                                    "starting")
             self.wait_subs = 0
         self.sent_at = self._now()
-        for pub, msg in zip(self.pubs, self.msgs):
+        for topic, pub, msg in zip(self.topics, self.pubs, self.msgs):
             pub.publish(msg)
+            for deliver in self.listeners.get(topic, ()):  # in-process: the controller now
+                t0 = time.perf_counter()
+                deliver(msg)
+                self.delivered += time.perf_counter() - t0
 
     def _publish_diagnostics(self):
         now, loop, lockstep = self._now(), self.loop, self.lockstep
@@ -198,7 +240,7 @@ class PlantSimulator(Node):
                   "command": state, "command timeouts": loop.hold.timeouts,
                   "applied torque [N m]": np.round(loop.applied, 4).tolist(),
                   "saturated steps": loop.saturated, **cycle_values(s),
-                  "answers in time": self.fresh, **latency, "deadline missed":
+                  "answers in time": self.fresh, "prepared steps": loop.prepared_used, **latency, "deadline missed":
                   DEADLINES_MISSED[TOPIC_JOINT_STATES] + DEADLINES_MISSED[TOPIC_PLATFORM_STATE],
                   **self.rejected.values()}
         values.update({"re-published states": self.retries} if lockstep else
