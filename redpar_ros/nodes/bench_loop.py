@@ -69,6 +69,7 @@ RATE_HZ = 1000.0
 DT_NS = 1_000_000
 LATE_FACTOR = 1.5  # a period longer than 1.5 dt is late (the nodes' CycleStats rule)
 DOMAINS = range(90, 100)
+FLOOR_S = 10.0  # [s] of the machine's timer floor before a bench (timer_floor)
 TARGETS = {"on_time": 0.999, "latency_p99_ms": {"composed": 0.3, "separate": 1.0}}
 SOAK_SAMPLE_S = 10.0
 CLK_TCK = os.sysconf("SC_CLK_TCK")
@@ -135,6 +136,58 @@ def machine_facts():
             "python": platform.python_version(),
             "rmw": os.environ.get("RMW_IMPLEMENTATION", "rmw_fastrtps_cpp (default)"),
             "load_average": [round(x, 2) for x in os.getloadavg()]}
+
+
+FLOOR_LATE_S = 0.5e-3
+"""A wake-up later than this misses the loop's on-time rule (a period > 1.5 dt)."""
+
+
+def timer_floor(duration=10.0, rt_priority=0, dt=1e-3):
+    """What this machine allows a 1 kHz loop: a bare sleep loop, nothing else in it.
+
+    A child process (with ``rt_priority`` as the plant gets it, SCHED_FIFO
+    when permitted) sleeps to absolute deadlines ``dt`` apart for
+    ``duration`` s and records how late it wakes. No program can be on time
+    more often than this on the machine (a C loop with ``clock_nanosleep``
+    measured about the same here: docs/realtime.md), so it is the ceiling
+    for the loop's on-time share. Returns ``late_fraction`` (wake-ups more
+    than 0.5 ms late), ``lateness_ms`` (median, p99, p99.9, max), the
+    priority set and the load average.
+    """
+    code = (
+        "import json, sys, time\n"
+        "from redpar_ros.nodes.common import set_priority\n"
+        f"prio = set_priority({int(rt_priority)}) if {int(rt_priority)} else 'none'\n"
+        f"dt, n = {dt!r}, {max(int(duration / dt), 100)}\n"
+        "late = []\n"
+        "t = time.monotonic() + dt\n"
+        "for _ in range(n):\n"
+        "    r = t - time.monotonic()\n"
+        "    if r > 0:\n"
+        "        time.sleep(r)\n"
+        "    late.append(time.monotonic() - t)\n"
+        "    t += dt\n"
+        "print(json.dumps({'late': late, 'priority': prio}))\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True, timeout=duration * 3 + 30)
+    data = json.loads(out.stdout)
+    late = np.sort(np.asarray(data["late"]))
+    q = lambda p: round(float(np.quantile(late, p)) * 1e3, 3)  # noqa: E731
+    return {"duration_s": duration, "priority": data["priority"],
+            "late_fraction": round(float(np.mean(late > FLOOR_LATE_S)), 5),
+            "lateness_ms": {"median": q(0.5), "p99": q(0.99), "p99.9": q(0.999),
+                            "max": round(float(late[-1]) * 1e3, 3)},
+            "load_average": [round(x, 2) for x in os.getloadavg()]}
+
+
+def floor_text(f):
+    """One line on :func:`timer_floor`'s result."""
+    lat = f["lateness_ms"]
+    return (f"machine floor (bare 1 kHz sleep loop, priority {f['priority']}, "
+            f"{f['duration_s']:g} s): {100 * f['late_fraction']:.2f} % of wake-ups > 0.5 ms "
+            f"late (lateness median {lat['median']:.3f}, p99 {lat['p99']:.3f}, p99.9 "
+            f"{lat['p99.9']:.3f}, max {lat['max']:.2f} ms): the on-time share cannot exceed "
+            f"{100 * (1 - f['late_fraction']):.2f} %")
 
 
 def wait_quiet(limit_percent, max_wait, log=print, sample=2.0):
@@ -1009,8 +1062,11 @@ def table(results):
 
 def bench(strategies=STRATEGIES, layouts=LAYOUTS, duration=20.0, warmup=2.0, workdir=None,
           keep=False, executor="stock", record=True, quiet=None, max_wait=600.0, log=print,
-          rt_priority=0):
+          rt_priority=0, floor=True):
     """Every layout x strategy; returns ``{layout: {strategy: result}}``.
+
+    With ``floor``, first :func:`timer_floor` (``FLOOR_S`` s, at ``rt_priority``):
+    its result is under the key ``floor``.
 
     ``executor`` may be a list (e.g. ``["stock", "events"]``): each configuration is
     then run with each executor in turn, so that they meet the same machine, and the
@@ -1019,6 +1075,9 @@ def bench(strategies=STRATEGIES, layouts=LAYOUTS, duration=20.0, warmup=2.0, wor
     """
     executors = [executor] if isinstance(executor, str) else list(executor)
     results = {e: {} for e in executors}
+    if floor:
+        results["floor"] = timer_floor(FLOOR_S, rt_priority)
+        log(floor_text(results["floor"]))
     domain = claim_domain(ids=DOMAINS)
     base = Path(workdir or tempfile.mkdtemp(prefix="redpar_bench_"))
     try:
@@ -1046,10 +1105,15 @@ def bench(strategies=STRATEGIES, layouts=LAYOUTS, duration=20.0, warmup=2.0, wor
                     results[ex].setdefault(layout, {})[strategy] = r
     finally:
         release_domain(domain)
+    floor_result = results.pop("floor", None)
     for ex in executors:
         if len(executors) > 1:
             log(f"executor {ex}:")
         log(table(results[ex]))
+        if floor_result is not None:
+            results[ex]["floor"] = floor_result
+    if floor_result is not None:
+        log(floor_text(floor_result))
     return results[executors[0]] if isinstance(executor, str) else results
 
 
@@ -1232,6 +1296,9 @@ def build_parser():
                    help="stock: redpar-bringup (default); single/events: this module's "
                         "runner on rclpy's SingleThreadedExecutor / EventsExecutor; results "
                         "of a non-stock executor go to ros_loop_<executor>")
+    p.add_argument("--floor", type=float, default=None, metavar="S",
+                   help="instead: the machine's timer floor only (a bare 1 kHz sleep loop for "
+                        "S s at --rt-priority) -> ros_floor[_rt]")
     p.add_argument("--costs", action="store_true",
                    help="instead: the costs of one cycle's pieces (conversion, work, "
                         "allocation, executor) -> ros_costs")
@@ -1278,6 +1345,11 @@ def main(argv=None):
                          args.strategy, args.params_file, args.stats)
     from redpar_ros.bench import write_results
     signal.signal(signal.SIGTERM, _terminate)
+    if args.floor is not None:
+        f = timer_floor(args.floor, args.rt_priority)
+        print(floor_text(f))
+        write_results(args.out, {"ros_floor" + ("_rt" if args.rt_priority else ""): f})
+        return 0
     if args.costs:
         write_results(args.out, {"ros_costs": costs()})
         print(f"results merged into {args.out.resolve()} (ros_costs)")
