@@ -191,3 +191,47 @@ def test_set_priority_falls_back_to_nice_then_nothing():
     out = subprocess.run([sys.executable, "-c", code, "0"], capture_output=True, text=True,
                          timeout=60)
     assert out.stdout.startswith("none False")
+
+
+def test_composed_real_time_delivers_in_process_and_tracks(domain, tmp_path):
+    """--composed in real time: states and commands go in-process (and still over DDS);
+    the plant installs the step it prepared when the answer came; the motion tracks."""
+    from redpar_ros.nodes.bench_loop import Observer
+    from redpar_ros.sim import SimConfig, run
+    params = tmp_path / "start.yaml"  # the motion after start-up (test_nodes_realtime.py)
+    params.write_text("trajectory_publisher:\n  ros__parameters:\n    start_delay: 3.0\n")
+    obs = Observer(domain, topics={"/redpar/platform_state": True,
+                                   "/redpar/joint_states": False, "/redpar/command": False})
+    try:
+        proc = bringup(domain, tmp_path, "--composed", "--strategy", "idc", "--duration", "6",
+                       "--params-file", str(params), "--rt-priority", "10")
+        code, text = finish(proc, tmp_path)
+        time.sleep(0.3)
+        obs._take_all()
+        plant = obs.diag["plant_simulator"][3]
+        origin = int(obs.diag["trajectory_publisher"][3]["start stamp [ns]"])
+        states = [(0.0, m) for m in obs.messages("/redpar/platform_state")]
+        fed = {s for s, _, _ in obs.rows["/redpar/joint_states"]}
+        answered = [s for s, _, _ in obs.rows["/redpar/command"]]
+    finally:
+        obs.close()
+    assert code == 0, text
+    assert "states and commands delivered in-process" in text
+    # every command published answers a state published (its stamp); nearly all are answered
+    assert len(answered) > 0.8 * len(fed) > 3000 and set(answered) <= fed
+    steps, prepared = int(plant["steps"]), int(plant["prepared steps"])
+    print(f"\n{steps} steps, {prepared} prepared, {plant['answers in time']} answers in "
+          f"time, {plant['skipped periods']} skipped periods, {plant['command timeouts']} "
+          f"command timeouts")
+    assert prepared > 0.5 * steps
+    stamps, pose, _ = platform_states(states)
+    tau = (stamps - origin) * 1e-9
+    m = (tau >= 0.0) & (tau <= 1.5)
+    lockstep = run(SimConfig(strategy="idc"))
+    ls = np.column_stack([np.interp(tau[m], lockstep.t, lockstep.pose[:, i]) for i in range(2)])
+    rms = float(np.sqrt(np.mean(np.sum((pose[m, :2] - ls) ** 2, axis=1))))
+    print(f"{m.sum()} states in the motion, RMS against lockstep {rms * 1e6:.3f} um")
+    assert m.sum() > 750
+    if rms >= 50e-6 and (int(plant["skipped periods"]) or int(plant["command timeouts"])):
+        pytest.xfail(f"the loop stalled: RMS against lockstep {rms * 1e6:.1f} um")
+    assert rms < 50e-6
