@@ -7,6 +7,8 @@ values and the rejection reasons are those of the full conversion, and a
 message is never matched by position alone.
 """
 
+import math
+
 import numpy as np
 import pytest
 from rclpy.serialization import deserialize_message, serialize_message
@@ -177,3 +179,42 @@ def test_reference_decoder_falls_back_with_the_reasons():
         dec(serialize_message(bad))
     with pytest.raises(MessageError, match="not a trajectory_msgs/JointTrajectory"):
         dec(b"\x00\x01\x00\x00\xff")
+
+
+def test_log_throttle_logs_once_per_period_and_key():
+    """Throttled logging without rclpy's per-call caller look-up (~265 us a call)."""
+    from redpar_ros.nodes.common import LogThrottle, Rejections
+    calls, now = [], [0.0]
+
+    class Logger:
+        def warn(self, text):
+            calls.append(("warn", text))
+
+        def error(self, text):
+            calls.append(("error", text))
+    log = LogThrottle(Logger(), 1.0, clock=lambda: now[0])
+    formatted = []
+    for i in range(1000):  # 1 kHz for 1 s, two keys
+        now[0] = i * 1e-3
+        log("warn", "a", "first")
+        log("error", "b", lambda: formatted.append(i) or f"b {i}")
+    now[0] = 1.0
+    log("warn", "a", "again")
+    assert calls == [("warn", "first"), ("error", "b 0"), ("warn", "again")]
+    assert formatted == [0] and log.suppressed == 1998
+    once = LogThrottle(Logger(), math.inf, clock=lambda: now[0])
+    now[0] = 1e9
+    assert once("error", "k", "x") and not once("error", "k", "x")
+
+    class Node:
+        def get_logger(self):
+            return Logger()
+    rej = Rejections(Node())
+    for _ in range(50):
+        rej("/t", "bad")
+    assert rej.counts == {"/t": 50} and rej.log.suppressed == 49
+    # an rclpy logger refuses a call site that changes severity: each level has its own
+    import rclpy.logging
+    real = LogThrottle(rclpy.logging.get_logger("test_log_throttle"), 0.0)
+    for level in ("warn", "error", "info", "debug", "warn", "error"):
+        assert real(level, level, f"{level} message")

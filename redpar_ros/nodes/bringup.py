@@ -168,7 +168,8 @@ def run_composed(args):
     import rclpy
     from rclpy.executors import ExternalShutdownException
 
-    from redpar_ros.nodes.common import freeze_heap, init, make_executor, set_priority, spin
+    from redpar_ros.nodes.common import (freeze_heap, init, make_executor, set_priority,
+                                         shutdown_executor, spin)
     from redpar_ros.nodes.controller import ControllerNode
     from redpar_ros.nodes.plant_simulator import PlantSimulator
     from redpar_ros.nodes.trajectory_publisher import TrajectoryPublisher
@@ -178,7 +179,7 @@ def run_composed(args):
     if priorities(args):  # before rclpy starts its threads
         priority = set_priority(*map(int, priorities(args)["plant_simulator"].split(":")))
     stop = init()
-    nodes = []
+    nodes, executor = [], None
     try:
         executor = make_executor()
         for cls, name in zip((PlantSimulator, ControllerNode, TrajectoryPublisher), NODES):
@@ -196,6 +197,7 @@ def run_composed(args):
         print(f"redpar-bringup: cannot start: {exc}", file=sys.stderr)
         return 1
     finally:
+        shutdown_executor(executor)
         for node in nodes:
             node.destroy_node()
         rclpy.try_shutdown()

@@ -266,6 +266,7 @@ def run_node(cls, name, args=None, until=None, linger=0.25):
         return code
     if priority is not None:
         node.get_logger().info(f"priority: {priority}")
+    executor = None
     try:
         executor = make_executor()
         executor.add_node(node)
@@ -277,9 +278,27 @@ def run_node(cls, name, args=None, until=None, linger=0.25):
         if rclpy.ok():  # not a callback caught by a shutdown: a real error
             raise
     finally:
+        shutdown_executor(executor)
         node.destroy_node()
         rclpy.try_shutdown()
     return 0
+
+
+def shutdown_executor(executor, timeout=1.0):
+    """Stop ``executor`` and detach its nodes before they are destroyed.
+
+    Destroying the nodes while an EventsExecutor still holds them sometimes
+    (1 exit in 8 here) hung the process for good: the last node's
+    ``rmw_destroy_node`` destroys the DDS participant, whose ``set_listener``
+    waits for a discovery callback that waits for the executor, while the main
+    thread holds the GIL (seen with py-spy in a node stopped by SIGINT).
+    """
+    if executor is None:
+        return
+    try:
+        executor.shutdown(timeout_sec=timeout)
+    except Exception:  # noqa: BLE001 - already shut down with the context
+        pass
 
 
 def steady_clock():
@@ -831,19 +850,62 @@ def switch_values(switches):
     return out
 
 
+class LogThrottle:
+    """At most one message per ``period`` [s] and key, without rclpy's cost per call.
+
+    rclpy's logger identifies its caller on every call that passes the severity
+    (``inspect`` and file-system look-ups, for its ``once``/``throttle``
+    filters): ~265 us per call here, paid even when the message is then
+    throttled out. A fault that repeats every period (a rejected message, a
+    failing law) would pay it every period, in the loop's thread, just when the
+    loop is in trouble. This keeps the time of the last message per key and
+    calls the logger only when one is due (``period`` inf: once per key).
+    """
+
+    def __init__(self, logger, period=1.0, clock=time.monotonic):
+        self.logger, self.period, self.clock = logger, float(period), clock
+        self._next = {}
+        self.suppressed = 0
+
+    def __call__(self, level, key, text):
+        """Log ``text`` at ``level`` (debug, info, warn, error, fatal) unless ``key`` logged
+        within the period; ``text`` may be a callable (formatted only when logged).
+        Returns True when logged."""
+        now = self.clock()
+        if now < self._next.get(key, -math.inf):
+            self.suppressed += 1
+            return False
+        self._next[key] = now + self.period
+        text = text() if callable(text) else text
+        # one call site per severity: rclpy refuses a call site that changes severity
+        # ("Logger severity cannot be changed between calls")
+        if level == "error":
+            self.logger.error(text)
+        elif level == "warn":
+            self.logger.warn(text)
+        elif level == "info":
+            self.logger.info(text)
+        elif level == "fatal":
+            self.logger.fatal(text)
+        else:
+            self.logger.debug(text)
+        return True
+
+
 class Rejections:
-    """Counts rejected messages per topic and logs the reason, throttled."""
+    """Counts rejected messages per topic and logs the reason, at most once a second
+    per topic (:class:`LogThrottle`)."""
 
     def __init__(self, node):
         self.node = node
         self.counts = {}
         self.last_reason = ""
+        self.log = LogThrottle(node.get_logger(), 1.0)
 
     def __call__(self, topic, reason):
         self.counts[topic] = self.counts.get(topic, 0) + 1
         self.last_reason = f"{topic}: {reason}"
-        self.node.get_logger().warn(f"rejected a message on {topic}: {reason}",
-                                    throttle_duration_sec=1.0)
+        self.log("warn", topic, lambda: f"rejected a message on {topic}: {reason}")
 
     @property
     def total(self):

@@ -23,14 +23,12 @@ from redpar_ros.loop import ControlLoop, CycleStats
 from redpar_ros.model import ModelError, RobotModel
 from redpar_ros.nodes.common import (DEADLINES_MISSED, DIAGNOSTICS_PERIOD, DRIVE_NAMES, ERROR,
                                      TOPIC_COMMAND, TOPIC_JOINT_STATES, TOPIC_PLATFORM_STATE,
-                                     TOPIC_REFERENCE, WARN, MessageError, PolledInput,
-                                     ReferenceInput,
-                                     Rejections, run_node, cycle_values, declare, declare_all,
-                                     declare_strategy_parameters, diagnostics_publisher,
-                                     feedback_decoder, feedback_from_raw, joint_state_encoder,
-                                     loop_publisher,
-                                     loop_subscription, steady_clock, switch_values,
-                                     worst)
+                                     TOPIC_REFERENCE, WARN, LogThrottle, MessageError,
+                                     PolledInput, ReferenceInput, Rejections, cycle_values,
+                                     declare, declare_all, declare_strategy_parameters,
+                                     diagnostics_publisher, feedback_decoder, feedback_from_raw,
+                                     joint_state_encoder, loop_publisher, loop_subscription,
+                                     run_node, steady_clock, switch_values, worst)
 from redpar_ros.nodes.parameters import CONTROLLER, SOURCES
 
 STATE_TOPIC = dict(zip(SOURCES, (TOPIC_JOINT_STATES, TOPIC_PLATFORM_STATE)))
@@ -55,6 +53,7 @@ class ControllerNode(Node):
         self.strict = bool(self.get_parameter("use_sim_time").value)
         self.clock, self.stats = steady_clock(), CycleStats(self.dt)
         self.rejected = Rejections(self)
+        self.log = LogThrottle(self.get_logger(), 1.0)  # in the loop: cheap, throttled
         self.ref = ReferenceInput(self.dt, self.rejected)
         self.fb = self.last_cmd = self.answered = None
         self.fault, self.saturated = "", 0
@@ -162,7 +161,7 @@ class ControllerNode(Node):
             u = self.loop.step(X, window, u_applied=effort)
         except Exception as exc:  # noqa: BLE001 - a failing law must not stop the node
             self.fault = f"{type(exc).__name__}: {exc}"
-            return self.get_logger().error(f"no command: {self.fault}", throttle_duration_sec=1)
+            return self.log("error", "no command", lambda: f"no command: {self.fault}")
         self.stats.work(time.perf_counter() - t0)
         self.saturated += bool(self.loop.last_info.get("saturated", False))
         self.last_cmd = self.encode(stamp, u)

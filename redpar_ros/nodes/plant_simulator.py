@@ -7,12 +7,15 @@ for ``command_timeout`` it applies zero torque (ERROR). States are stamped on
 the wall-clock time line. The command answering the last state is taken when
 it arrives and the next step computed then (:meth:`PlantLoop.prepare`): the
 tick installs it and publishes at once, bit for bit what it would compute
-itself, with the step's cost off the path from tick to state. ``mode: lockstep``: it advances only when the command
-answering its last state (same ``header.stamp``) arrives, publishes ``/clock``
-(sim time ``k dt``) and re-publishes its state when no answer came within
-``lockstep_retry``; the run is deterministic and equals ``redpar-sim``'s.
+itself, with the step's cost off the path from tick to state.
+
+``mode: lockstep``: it advances only when the command answering its last state
+(same ``header.stamp``) arrives, publishes ``/clock`` (sim time ``k dt``) and
+re-publishes its state when no answer came within ``lockstep_retry``; the run
+is deterministic and equals ``redpar-sim``'s.
 """
 
+import math
 import sys
 import time
 
@@ -27,8 +30,8 @@ from redpar_ros.model import RobotModel
 from redpar_ros.nodes.common import (CLOCK_QOS, COORDINATE_NAMES, DEADLINES_MISSED,
                                      DIAGNOSTICS_PERIOD, DRIVE_NAMES, ERROR, TOPIC_CLOCK,
                                      TOPIC_COMMAND, TOPIC_JOINT_STATES, TOPIC_PLATFORM_STATE,
-                                     WARN, MessageError, PolledInput, Rejections, run_node,
-                                     command_decoder, command_from_raw, cycle_values,
+                                     WARN, LogThrottle, MessageError, PolledInput, Rejections,
+                                     run_node, command_decoder, command_from_raw, cycle_values,
                                      declare_all, diagnostics_publisher, joint_state_encoder,
                                      latency_values, loop_publisher, loop_subscription,
                                      steady_clock, time_msg, worst)
@@ -57,6 +60,8 @@ class PlantSimulator(Node):
         self.loop = PlantLoop(self.plant, p.command_timeout, round(p.duration / self.dt))
         self.clock, self.stats = steady_clock(), CycleStats(self.dt)
         self.rejected = Rejections(self)
+        self.log = LogThrottle(self.get_logger(), 1.0)  # in the loop: cheap, throttled
+        self.log_once = LogThrottle(self.get_logger(), math.inf)
         self.finished = Future()  # done at the end of ``duration``
         self.origin, self.stamp, self.msgs, self.sent_at, self.latency = 0, None, (), 0.0, []
         self.retries = self.fresh = 0
@@ -158,7 +163,7 @@ class PlantSimulator(Node):
             if msg is not None:
                 self._on_command(msg)
         if self.loop.tick(now):
-            self.get_logger().error("no valid command within command_timeout: zero torque")
+            self.log("error", "timeout", "no valid command within command_timeout: zero torque")
         self.delivered = 0.0
         if self.loop.prepared_result is not None:  # computed when the answer came
             self.stamp, self.msgs = self.loop.prepared_result
@@ -192,7 +197,7 @@ class PlantSimulator(Node):
 
     def _check_end(self):
         if self.loop.fault and not self.finished.done():
-            self.get_logger().error(f"plant stopped: {self.loop.fault}", once=True)
+            self.log_once("error", "stopped", lambda: f"plant stopped: {self.loop.fault}")
         elif self.loop.done and not self.finished.done():
             self.get_logger().info(f"duration reached after {self.loop.k} steps")
             self.finished.set_result(self.loop.k)
@@ -240,7 +245,8 @@ class PlantSimulator(Node):
                   "command": state, "command timeouts": loop.hold.timeouts,
                   "applied torque [N m]": np.round(loop.applied, 4).tolist(),
                   "saturated steps": loop.saturated, **cycle_values(s),
-                  "answers in time": self.fresh, "prepared steps": loop.prepared_used, **latency, "deadline missed":
+                  "answers in time": self.fresh, "prepared steps": loop.prepared_used,
+                  **latency, "deadline missed":
                   DEADLINES_MISSED[TOPIC_JOINT_STATES] + DEADLINES_MISSED[TOPIC_PLATFORM_STATE],
                   **self.rejected.values()}
         values.update({"re-published states": self.retries} if lockstep else

@@ -57,7 +57,7 @@ from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.signals import SignalHandlerOptions
 
-from redpar_ros.nodes.common import freeze_heap, make_executor
+from redpar_ros.nodes.common import freeze_heap, make_executor, shutdown_executor
 from redpar_ros.recording import (DEFAULT_CHUNK_SIZE, TOPIC_CLOCK, TOPIC_DIAGNOSTICS, TOPIC_QOS,
                                   TOPIC_TYPES, McapRecorder, RecordingError,
                                   message_definition, qos_profile)
@@ -338,7 +338,7 @@ def main(args=None):
     rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda signum, frame: stop.append(signum))
-    node = None
+    node = executor = None
     try:
         node = Recorder()
         executor = make_executor()
@@ -350,6 +350,7 @@ def main(args=None):
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
+        shutdown_executor(executor)
         if node is not None:
             node.close()
             node.sub_node.destroy_node()
