@@ -169,23 +169,27 @@ def test_loop_closes_across_network_namespaces(namespaces, tmp_path):
         text = lambda name: (tmp_path / f"{name}.log").read_text()  # noqa: E731
         assert wait_for(lambda: "recording" in text("recorder"), 60), text("recorder")
         # The controller first (idle without feedback), matched across the veth by the
-        # recorder; then the plant (re-sends its first state until answered); then the
-        # trajectory publisher: the loop starts with its first reference.
+        # recorder; then the trajectory publisher (idle until the plant's /clock),
+        # matched by the recorder; then the plant, which waits for the controller's and
+        # the recorder's subscriptions (wait_for_subscribers) and re-sends its first
+        # state (and /clock) until answered: the loop starts with the first reference,
+        # and the recorder has every topic from step 0 (a lockstep step takes 3-10 ms
+        # across the veth: the whole run may be shorter than a late discovery).
         ns.start(ns.b, env_b, "controller", node_args("controller", "strategy:=idc",
                                                       "use_sim_time:=true"),
                  logs["controller"])
         assert wait_for(lambda: "/redpar/command: 1 publisher(s) matched" in text("recorder"),
                         60), "no discovery across the veth:\n" + text("recorder")
-        plant = ns.start(ns.a, env_a, "plant_simulator", node_args(
-            "plant_simulator", "mode:=lockstep", "use_sim_time:=true",
-            f"duration:={steps / 1000}", f"trajectory_file:={traj_file}"),
-            logs["plant_simulator"])
-        assert wait_for(lambda: "/redpar/platform_state: 1 publisher(s) matched"
-                        in text("recorder"), 60), text("recorder")
-        t_loop = time.monotonic()
         ns.start(ns.a, env_a, "trajectory_publisher", node_args(
             "trajectory_publisher", "use_sim_time:=true", "start_delay:=0.0",
             f"trajectory_file:={traj_file}"), logs["trajectory_publisher"])
+        assert wait_for(lambda: "/redpar/reference: 1 publisher(s) matched"
+                        in text("recorder"), 60), text("recorder")
+        t_loop = time.monotonic()
+        plant = ns.start(ns.a, env_a, "plant_simulator", node_args(
+            "plant_simulator", "mode:=lockstep", "use_sim_time:=true",
+            f"duration:={steps / 1000}", f"trajectory_file:={traj_file}",
+            "wait_for_subscribers:=2"), logs["plant_simulator"])
         assert plant.wait(180) == 0, text("plant_simulator")
         wall = time.monotonic() - t_loop
         for proc in ns.procs[1:]:
@@ -209,7 +213,7 @@ def test_loop_closes_across_network_namespaces(namespaces, tmp_path):
     assert np.array_equal(rec.t_state_ns, k * 1_000_000) and k[-1] >= steps - 2
     err = float(np.abs(rec.pose - offline.pose[k]).max())
     crossed = (rx1[0] - rx0[0], rx1[1] - rx0[1])
-    print(f"\n{steps} lockstep steps across the veth in {wall:.1f} s "
+    print(f"\n{steps} lockstep steps across the veth in {wall:.1f} s with the plant's start "
           f"({1e3 * wall / steps:.2f} ms per step, set-up {t_loop - t_start:.1f} s); "
           f"{len(k)} states and {len(rec.t_cmd)} commands recorded on the plant's side; "
           f"max |ROS - sim.run| = {err:.3g} m; veth received {crossed[0] / 1e3:.0f} kB on the "
