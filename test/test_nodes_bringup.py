@@ -207,12 +207,11 @@ def test_composed_real_time_delivers_in_process_and_tracks(domain, tmp_path):
                        "--params-file", str(params), "--rt-priority", "10")
         code, text = finish(proc, tmp_path)
         time.sleep(0.3)
-        obs._take_all()
-        plant = obs.diag["plant_simulator"][3]
-        origin = int(obs.diag["trajectory_publisher"][3]["start stamp [ns]"])
+        plant = obs.diagnostics("plant_simulator")[3]
+        origin = int(obs.diagnostics("trajectory_publisher")[3]["start stamp [ns]"])
         states = [(0.0, m) for m in obs.messages("/redpar/platform_state")]
-        fed = {s for s, _, _ in obs.rows["/redpar/joint_states"]}
-        answered = [s for s, _, _ in obs.rows["/redpar/command"]]
+        fed = set(obs.take("/redpar/joint_states")[:, 0].tolist())
+        answered = obs.take("/redpar/command")[:, 0].tolist()
     finally:
         obs.close()
     assert code == 0, text

@@ -251,9 +251,15 @@ def platform_states(box):
     return stamps, pose, vel
 
 
-def diagnostics_values(box, node_name):
-    """Key/values of the last /diagnostics status of ``node_name``, and its level/message."""
+def diagnostics_values(box, node_name, before=None):
+    """Key/values of the last /diagnostics status of ``node_name``, and its level/message.
+
+    ``before`` [ns]: the last one in an array stamped before it.
+    """
+    from redpar_ros.nodes.common import stamp_ns
     for _, arr in reversed(list(box)):
+        if before is not None and stamp_ns(arr.header.stamp) >= before:
+            continue
         for st in arr.status:
             if st.name == f"redpar/{node_name}":
                 return {kv.key: kv.value for kv in st.values}, st.level, st.message

@@ -22,17 +22,6 @@ MOTION = 1.5  # [s] of the default trajectory: start ramp, lead-in line, into th
 RMS_BOUND = 50e-6  # [m] against lockstep
 
 
-def plant_report_before(diag, stamp):
-    """Key/values of the plant's last /diagnostics report stamped before ``stamp`` [ns]."""
-    found = None
-    for _, arr in list(diag):
-        t = arr.header.stamp.sec * 1_000_000_000 + arr.header.stamp.nanosec
-        for st in arr.status:
-            if st.name == "redpar/plant_simulator" and t < stamp:
-                found = {kv.key: kv.value for kv in st.values}
-    return found
-
-
 def test_realtime_tracks_like_lockstep(ros):
     from redpar_ros.nodes.bench_loop import Observer
     procs, probe = ros(60)
@@ -93,7 +82,8 @@ def test_realtime_tracks_like_lockstep(ros):
           f"median {ctrl['compute median [ms]']} ms; load average {load:.2f}")
     # The plant's counters from its last report before the motion to the one read after
     # it: what happened in and around the motion (not the start-up before it).
-    start = plant_report_before(diag, origin) or {k: 0 for k in plant}
+    start = diagnostics_values(diag, "plant_simulator", before=origin)[0] or {
+        k: 0 for k in plant}
     delta = {k: int(plant[k]) - int(start[k]) for k in
              ("command timeouts", "skipped periods", "answers in time", "steps")}
     in_time = delta["answers in time"] / max(delta["steps"], 1)

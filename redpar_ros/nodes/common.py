@@ -71,9 +71,9 @@ __all__ = ["LOOP_QOS", "CLOCK_QOS", "DIAGNOSTICS_QOS", "LOOP_DEADLINE", "DIAGNOS
            "reference_encoder", "feedback_from_msg", "cycle_values", "switch_values",
            "spec_descriptor", "diagnostic_array", "diagnostics_publisher", "declare_all",
            "DEADLINES_MISSED", "create", "PolledInput", "latency_values", "init",
-           "make_executor", "freeze_heap", "spin", "set_priority",
-           "priority_from_env", "PRIORITY_ENV", "EXECUTOR_ENV", "feedback_decoder", "feedback_from_raw",
-           "command_decoder", "command_from_raw"]
+           "make_executor", "freeze_heap", "spin", "shutdown_executor", "set_priority",
+           "priority_from_env", "PRIORITY_ENV", "EXECUTOR_ENV", "feedback_decoder",
+           "feedback_from_raw", "command_decoder", "command_from_raw", "LogThrottle"]
 
 LOOP_DEADLINE = 0.1
 """Offered deadline of the loop topics [s]: 100 periods at 1 kHz, a stall."""
