@@ -619,6 +619,8 @@ class ControlLoop:
         self._restart = False
         self._steady = 0.0
         self._last_X = None
+        self._prepared = None
+        self.prepared = 0
 
     # ------------------------------------------------------------ controllers
     def controller(self, name):
@@ -768,6 +770,27 @@ class ControlLoop:
         self._has_guess = True
         return X
 
+    def prepare(self, window):
+        """Prepare the next step, whose reference window is ``window`` (real time).
+
+        Call after :meth:`step`, before the next state is measured; the next
+        :meth:`step` with this same ``window`` object then does only the
+        work that needs the state (the law's :meth:`Controller.prepare`; GPC
+        prepares, the others do not). Nothing is prepared before the first
+        step, after a :meth:`request_restart` or while changes are staged.
+
+        Returns
+        -------
+        bool
+            True when the law prepared its step.
+        """
+        self._prepared = None
+        if not self._started or self._restart or self._pending:
+            return False
+        fitted, short = _fit_window(window, self.horizon + 1)
+        self._prepared = (window, fitted, short)
+        return self.ctrl.prepare(fitted)
+
     def step(self, X, window, u_applied=None):
         """Torques u (4,) [N m] for the state X (6,) and the reference window.
 
@@ -805,9 +828,14 @@ class ControlLoop:
             # The torque the drives really applied (saturated, or recorded in a
             # what-if replay): SMC's Psi (26) and GPC's linearisation use it.
             self.ctrl.applied(u_applied)
-        window, short = _fit_window(window, self.horizon + 1)
+        prepared, self._prepared = self._prepared, None
+        if prepared is not None and prepared[0] is window and u_old is None:
+            window, short = prepared[1:]
+        else:
+            window, short = _fit_window(window, self.horizon + 1)
         self.short += short
         u = self.ctrl.step(X, window)
+        self.prepared += bool(self.ctrl.last_info.get("prepared", False))
         if u_old is not None:
             self.switches[-1].bump = float(np.max(np.abs(u - u_old)))
         self._track_jump(u)

@@ -59,6 +59,11 @@ class SimConfig:
         Extra controller parameters.
     ground_truth : bool
         Give the controller the plant's true state instead of the estimate.
+    prepare : bool
+        Split each step as the real-time controller node does: after step k,
+        :meth:`ControlLoop.prepare` with the window of k+1 (GPC's real-time
+        iteration); ``step_time`` is then the step alone, the part that
+        needs the state.
     """
 
     strategy: str = "idc"
@@ -71,6 +76,7 @@ class SimConfig:
     backlash: float = 0.0
     params: dict = field(default_factory=dict)
     ground_truth: bool = False
+    prepare: bool = False
 
 
 @dataclass
@@ -184,10 +190,11 @@ def run(config: SimConfig, model: RobotModel | None = None,
     sat = np.zeros(n, bool)
     bar = _Progress(n, f"{config.strategy}/{config.redundancy}") if progress else None
     wall0 = time.perf_counter()
+    prepared = None
     for k in range(n):
         q, qd = plant.encoders()
         X = plant.state if config.ground_truth else loop.estimate(q, qd)
-        ref = traj.window(k, loop.horizon)
+        ref = traj.window(k, loop.horizon) if prepared is None else prepared
         t0 = time.perf_counter()
         # The first step resets the law with X; later ones learn the torque the
         # plant applied over the last period (as the node does from its feedback).
@@ -197,6 +204,9 @@ def run(config: SimConfig, model: RobotModel | None = None,
         vel[k] = plant.velocity
         res = plant.step(u)
         estimate[k], qs[k], qds[k], cmd[k], applied[k] = X, q, qd, u, res.applied
+        if config.prepare and k + 1 < n:
+            prepared = traj.window(k + 1, loop.horizon)
+            loop.prepare(prepared)
         sat[k] = bool(res.saturated.any() or loop.last_info.get("saturated", False))
         if recorder is not None:
             recorder(k, t[k], dict(ref=ref, pose=pose[k], velocity=vel[k], q=q, qdot=qd,
@@ -210,6 +220,7 @@ def run(config: SimConfig, model: RobotModel | None = None,
     metrics = run_metrics(pose, ref_y, applied, dt, config.strategy, config.redundancy,
                           step_time)
     metrics["saturated_steps"] = int(sat.sum())
+    metrics["prepared_steps"] = int(loop.prepared)
     metrics["realtime_factor"] = float(n * dt / wall)
     metrics.update(noise_m=config.noise, mismatch=config.mismatch, preload_nm=config.preload,
                    backlash_rad=config.backlash, friction=config.friction)

@@ -332,7 +332,7 @@ def test_auto_uses_closed_form_when_feasible(reference_model, traj):
     c.reset(X)
     c.step(X, traj.window(700, 10))
     assert c.last_info == {"saturated": False, "preload_ok": True, "solver": "closed_form",
-                           "qp_status": None, "qp_iter": 0}
+                           "qp_status": None, "qp_iter": 0, "prepared": False}
 
 
 @pytest.mark.parametrize("formulation", ["dense", "null", "sparse"])
@@ -563,3 +563,140 @@ def test_closed_loop_noise(redundancy, params, rms):
     assert np.all(np.isfinite(r.command))
     if redundancy == "anti_backlash":
         assert r.metrics["torque_sign_changes"] == [0, 0, 0, 0]
+
+
+# ------------------------------------------------------------ real-time split (prepare)
+def test_free_response_is_the_powers_of_phi(reference_model, traj):
+    A_c, B_c, xdot, X0, u0 = _linearisation(reference_model, traj)
+    Phi, _ = discretize(A_c, B_c, DT)
+    N = 7
+    H = _Predictor(N).free_response(Phi)
+    ref = np.vstack([np.linalg.matrix_power(Phi, j)[:3] for j in range(1, N + 1)])
+    np.testing.assert_allclose(H, ref, rtol=1e-13, atol=1e-15)
+
+
+def _prepared_pair(model, traj, k, z0, redundancy="min_energy"):
+    """u of a step prepared at sample k+1 and of the full step, both at X_hat + z0."""
+    w0, w1 = traj.window(k, 10), traj.window(k + 1, 10)
+    X = _ref_state(traj, k)
+    a = make_controller("gpc", model, DT, redundancy=redundancy)
+    b = make_controller("gpc", model, DT, redundancy=redundancy)
+    for c in (a, b):
+        c.reset(X, model.inverse_dynamics(w0.y[0], w0.ydot[0], w0.yddot[0]))
+        c.step(X, w0)
+    assert a.prepare(w1)
+    X1 = a._prep.X + z0                       # the measured state: prediction + deviation
+    ua = a.step(X1, w1)
+    ub = b.step(X1, w1)
+    return ua, ub, a.last_info, b.last_info
+
+
+def test_prepared_step_differs_from_the_full_step_at_second_order(reference_model, traj):
+    """The prepared step linearises at the prediction, the full one at the measured state.
+
+    Both are the same closed form (7) of the same linear model to first order in
+    the deviation z0: the difference must shrink 100-fold for a 10-fold smaller z0.
+    """
+    v = np.array([1.0, -0.7, 3.0, 40.0, -25.0, 90.0])   # [m, m, rad, m/s, m/s, rad/s]
+    diffs = []
+    for s in (1e-5, 1e-6):
+        ua, ub, ia, ib = _prepared_pair(reference_model, traj, 900, s * v)
+        assert ia["prepared"] and not ib["prepared"]
+        diffs.append(np.abs(ua - ub).max())
+    assert diffs[0] > 1e-9                                # z0 = 1e-5: a visible difference
+    assert 50 < diffs[0] / diffs[1] < 200, diffs          # second order
+
+
+def test_prepared_step_equals_the_full_step_when_the_deviation_is_zero(reference_model, traj):
+    ua, ub, ia, ib = _prepared_pair(reference_model, traj, 1500, np.zeros(6), "anti_backlash")
+    assert ia["prepared"]
+    np.testing.assert_allclose(ua, ub, rtol=0, atol=1e-9)
+
+
+@pytest.mark.parametrize("config, prepared", [
+    (dict(), 0.99), (dict(noise=1e-7), 0.98), (dict(redundancy="anti_backlash"), 0.95),
+    (dict(mismatch=0.2), 0.99),
+    # the noise pushes drives onto the preload: the QP (the full step) at most steps
+    (dict(redundancy="anti_backlash", noise=1e-7, params={"null_penalty": 1e-3}), 0.05),
+], ids=["exact", "noise", "anti_backlash", "mismatch", "anti_noise_rho"])
+def test_prepared_closed_loop_equals_the_full_steps(config, prepared):
+    """The offline loop split as the real-time node splits it tracks as the full steps do.
+
+    ``prepared``: the least share of the steps that take the prepared path.
+    """
+    full = run(SimConfig(strategy="gpc", **config))
+    split = run(SimConfig(strategy="gpc", prepare=True, **config))
+    n = len(split.t)
+    assert split.metrics["prepared_steps"] >= prepared * n, split.metrics["prepared_steps"]
+    assert full.metrics["prepared_steps"] == 0
+    np.testing.assert_allclose(split.command, full.command, rtol=0, atol=1e-4)   # [N m]
+    np.testing.assert_allclose(split.pose, full.pose, rtol=0, atol=1e-9)         # [m]
+    assert split.metrics["rms_position_error_m"] == pytest.approx(
+        full.metrics["rms_position_error_m"], rel=1e-3, abs=1e-10)
+    assert np.isfinite(split.command).all()
+
+
+def test_prepared_step_is_dropped_when_it_does_not_apply(reference_model, traj):
+    """Each reason to leave the prepared path gives exactly the full step."""
+    w0, w1 = traj.window(900, 10), traj.window(901, 10)
+    X = _ref_state(traj, 900)
+    X1 = X.copy()
+    X1[:3] += X[3:] * DT
+
+    def pair(**params):
+        a = make_controller("gpc", reference_model, DT, **params)
+        b = make_controller("gpc", reference_model, DT, **params)
+        for c in (a, b):
+            c.reset(X)
+            c.step(X, w0)
+        return a, b
+
+    def other_torque(c):
+        c.applied(c.last_u + 1e-3)
+
+    # (what happens to both controllers after the preparation, window, state)
+    cases = {
+        "another window object": (None, traj.window(901, 10), X1),
+        "another torque applied": (other_torque, w1, X1),
+        "deviation too large": (None, w1, "far"),
+        "after reset": (lambda c: c.reset(X1), w1, X1),
+    }
+    for name, (event, window, state) in cases.items():
+        a, b = pair()
+        assert a.prepare(w1), name
+        if isinstance(state, str):
+            state = a._prep.X + np.array([2e-4, 0, 0, 0, 0, 0])
+        if event is not None:
+            event(a)
+            event(b)
+        ua, ub = a.step(state, window), b.step(state, window)
+        assert not a.last_info["prepared"], name
+        np.testing.assert_array_equal(ua, ub, err_msg=name)
+    # the QP solver and lambda = 0 prepare nothing
+    for params in ({"solver": "qp"}, {"lambda_": 0.0}):
+        a, _ = pair(**params)
+        assert not a.prepare(w1), params
+    # a non-finite state still fails as the full step does
+    a, _ = pair()
+    assert a.prepare(w1)
+    with pytest.raises(Exception, match="finite"):
+        a.step(np.full(6, np.nan), w1)
+
+
+def test_prepared_step_leaves_active_constraints_to_the_qp(reference_model, traj):
+    """A preload the prepared closed form would violate: the full step and its QP."""
+    k = 900
+    w0, w1 = traj.window(k, 10), traj.window(k + 1, 10)
+    X = _ref_state(traj, k)
+    params = dict(redundancy="anti_backlash", preload=1.0, preload_margin=0.0)
+    a = make_controller("gpc", reference_model, DT, **params)
+    b = make_controller("gpc", reference_model, DT, **params)
+    for c in (a, b):
+        c.reset(X)
+        c.step(X, w0)
+    assert a.prepare(w1)
+    X1 = a._prep.X + np.array([3e-5, -3e-5, 1e-4, 0.0, 0.0, 0.0])  # pulls a drive below
+    ua, ub = a.step(X1, w1), b.step(X1, w1)
+    assert b.last_info["solver"] == "qp"
+    assert not a.last_info["prepared"] and a.last_info["solver"] == "qp"
+    np.testing.assert_array_equal(ua, ub)

@@ -128,6 +128,54 @@ def test_switching_is_bumpless(model, traj, source, target, at):
     assert err.max() < 2e-6
 
 
+@pytest.mark.parametrize("strategy", STRATEGIES)
+def test_prepare_is_skipped_where_it_must_not_act(model, traj, strategy):
+    """ControlLoop.prepare: nothing before the first step, with changes staged or after a
+    restart; a prepared window changes nothing for laws that do not prepare."""
+    X = np.concatenate([traj.initial_pose, np.zeros(3)])
+    loop = ControlLoop(model, DT, strategy, initial_pose=traj.initial_pose)
+    plain = ControlLoop(model, DT, strategy, initial_pose=traj.initial_pose)
+    assert not loop.prepare(traj.window(0, 10))           # not started
+    for k in range(3):
+        w = traj.window(k, 10)
+        loop.prepare(w)
+        u, u_plain = loop.step(X, w), plain.step(X, traj.window(k, 10))
+        if strategy == "gpc":  # linearised at its prediction: second order off (GPC tests)
+            np.testing.assert_allclose(u, u_plain, rtol=0, atol=1e-9)
+        else:
+            np.testing.assert_array_equal(u, u_plain)
+    w = traj.window(3, 10)
+    assert loop.prepare(w) == (strategy == "gpc")          # only GPC prepares
+    loop.request({"preload": 2.0})
+    assert not loop.prepare(w)                             # staged: the step applies them
+    loop.step(X, w)
+    assert loop.params()["preload"] == 2.0
+    loop.request_restart()
+    assert not loop.prepare(traj.window(4, 10))
+    assert loop.prepared == (2 if strategy == "gpc" else 0)
+
+
+def test_prepared_gpc_switches_and_restarts_cleanly(model, traj):
+    """A switch away from a prepared GPC and back, and a restart: the same torques as a
+    loop that never prepares (a stale preparation is never used)."""
+    X = np.concatenate([traj.initial_pose, np.zeros(3)])
+    loop = ControlLoop(model, DT, "gpc", initial_pose=traj.initial_pose)
+    plain = ControlLoop(model, DT, "gpc", initial_pose=traj.initial_pose)
+    events = {5: {"strategy": "idc"}, 8: {"strategy": "gpc"}}
+    for k in range(14):
+        for lp in (loop, plain):
+            if k in events:
+                lp.request(events[k])
+            if k == 11:
+                lp.request_restart()
+        w = traj.window(k, 10)
+        u = loop.step(X, w)
+        if k % 2:
+            loop.prepare(traj.window(k + 1, 10))   # prepared, then a new window object comes
+        u_plain = plain.step(X, traj.window(k, 10))
+        np.testing.assert_allclose(u, u_plain, rtol=0, atol=1e-12, err_msg=f"cycle {k}")
+
+
 def test_restart_after_stale_feedback(model, traj):
     loop = ControlLoop(model, DT, "smc", feedback_timeout=0.01)
     assert not loop.feedback_stale(0.0)  # not started: waiting, not stale

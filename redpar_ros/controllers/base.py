@@ -219,6 +219,16 @@ class Controller:
         """Torques (4,) [N m] for the state (6,) and the reference window."""
         raise NotImplementedError
 
+    def prepare(self, reference):
+        """Do what the next step can do before its state is known (real time).
+
+        ``reference``: the ReferenceWindow the next :meth:`step` will get
+        (row 0 = its sample). Returns True when something was prepared; the
+        base class prepares nothing (IDC and SMC need the state for all their
+        work); :class:`~redpar_ros.controllers.gpc.GPC` does.
+        """
+        return False
+
     def applied(self, torque):
         """Tell the controller the torque (4,) [N m] actually applied since its last step.
 

@@ -29,12 +29,14 @@ What is measured, and how (docs/realtime.md has the discussion):
   state (``period > 1.5 ms``), or its command did not arrive before the
   plant's next step (deadline: ``header stamp + dt``; a later answer is
   applied one period late). Each part is also reported on its own.
-* **Latency** (``latency_ms``): feedback-to-command, the arrival of the
-  command (``received_timestamp``) minus the publication of the state it
+* **Latency** (``latency_ms``): feedback-to-command, the publication of the
+  command (``source_timestamp``) minus the publication of the state it
   answers (``source_timestamp`` of the joint state with the same header
-  stamp): the transport both ways and the controller's cycle, what the plant
-  waits for. ``latency_from_stamp_ms`` is arrival minus the header stamp (it
-  adds the plant's own tick delay and step, and is what the deadline
+  stamp): the state's transport to the controller and the controller's
+  cycle. ``latency_arrival_ms`` uses the command's arrival at the observer
+  instead (adds the return transport, ``return_transport_ms``);
+  ``latency_from_stamp_ms`` is the command's publication minus the header
+  stamp (it adds the plant's own tick delay, and is what the deadline
   compares with ``dt``).
 * **CPU**: ``utime + stime`` of each process (``/proc/<pid>/stat``) over the
   window, in percent of one core: the plant, the controller, the trajectory
@@ -1013,7 +1015,8 @@ def measure(strategy, composed, duration=20.0, warmup=2.0, workdir=None, domain=
     ctrl = diag["controller"]
     if ctrl:
         out["controller_diagnostics"] = {k: ctrl[3].get(k) for k in (
-            "cycles", "compute median [ms]", "compute max [ms]", "late cycles")}
+            "cycles", "prepared cycles", "compute median [ms]", "compute max [ms]",
+            "late cycles")}
     if gc_stats:
         out["runner"] = gc_stats
     out["recording"] = str(run.record) if record else None

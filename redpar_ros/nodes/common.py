@@ -66,7 +66,7 @@ __all__ = ["LOOP_QOS", "CLOCK_QOS", "DIAGNOSTICS_QOS", "LOOP_DEADLINE", "DIAGNOS
            "stamp_ns", "time_msg", "joint_values", "joint_state", "reference_msg",
            "reference_window_from_msg", "diagnostic_status", "worst", "declare",
            "descriptor", "strategy_parameters", "declare_strategy_parameters", "to_ros",
-           "Rejections", "ReferenceInput", "ReferenceDecoder", "FixedEncoder",
+           "Rejections", "CallbackErrors", "ReferenceInput", "ReferenceDecoder", "FixedEncoder",
            "FixedDecoder", "joint_state_encoder",
            "reference_encoder", "feedback_from_msg", "cycle_values", "switch_values",
            "spec_descriptor", "diagnostic_array", "diagnostics_publisher", "declare_all",
@@ -321,11 +321,14 @@ def loop_publisher(node, msg_type, topic):
     return node.create_publisher(msg_type, topic, _LOOP_PUB_QOS, event_callbacks=events)
 
 
-def loop_subscription(node, msg_type, topic, callback, raw=False):
+def loop_subscription(node, msg_type, topic, callback, raw=False, errors=None):
     """Subscription of a loop topic (best effort, keep last 1, no deadline requested).
 
     ``raw``: the callback gets the serialized bytes (deserialize only when needed).
+    ``errors``: a :class:`CallbackErrors` that guards the callback.
     """
+    if errors is not None:
+        callback = errors.guard(topic, callback)
     events = SubscriptionEventCallbacks(
         incompatible_qos=lambda info: node.get_logger().warn(
             f"{topic}: a publisher offers an incompatible QoS "
@@ -757,11 +760,12 @@ class ReferenceInput:
         """Points of the last message parsed (0 before the first)."""
         return 0 if self.parsed is None else len(self.parsed[1].t)
 
-    def window(self, stamp, rows, strict=False):
+    def window(self, stamp, rows, strict=False, count=True):
         """ReferenceWindow at ``stamp`` [ns] with >= 1 row, or None (none yet, or stale).
 
         At most ``rows`` rows (the law's horizon); re-sampled by a
         :class:`redpar_ros.loop.WindowShifter` of the message parsed last.
+        ``count``: a stale answer counts in :attr:`stale` (not for a look ahead).
         """
         if self.parsed is not None and not strict:
             w = self.shifter.at((stamp - self.parsed[0]) * 1e-9, rows)
@@ -777,7 +781,7 @@ class ReferenceInput:
         if self.parsed is None or (strict and self.parsed[0] != stamp):
             return None
         w = self.shifter.at((stamp - self.parsed[0]) * 1e-9, rows)
-        self.stale += w is None
+        self.stale += count and w is None
         return w
 
 
@@ -890,6 +894,54 @@ class LogThrottle:
         else:
             self.logger.debug(text)
         return True
+
+
+class CallbackErrors:
+    """Exceptions caught in a node's callbacks: counted, logged (throttled) and reported.
+
+    rclpy's EventsExecutor logs an exception that escapes a callback and then
+    never calls that subscription's callback again: the node would run on,
+    its diagnostics alive, and deaf. The nodes' subscriptions and timers run
+    through :meth:`guard`: an unexpected exception is counted, logged at
+    most once a second per callback, and the node's diagnostics report ERROR
+    (:meth:`status`); the next message or tick is handled again. Expected
+    faults (a bad message, a failing law) are handled where they occur;
+    this is for the rest (a bug). KeyboardInterrupt and SystemExit pass.
+    """
+
+    def __init__(self, node):
+        self.log = LogThrottle(node.get_logger(), 1.0)
+        self.count = 0
+        self.last = ""
+        self._reported = 0
+
+    def guard(self, name, callback):
+        """``callback`` that never raises an Exception into the executor (None instead)."""
+        def guarded(*args):
+            try:
+                return callback(*args)
+            except Exception as exc:  # noqa: BLE001 - reported, and the callback stays alive
+                self.count += 1
+                self.last = f"{name}: {type(exc).__name__}: {exc}"
+                self.log("error", name, lambda: f"callback {self.last} "
+                         "(caught; the node goes on and reports ERROR)")
+                return None
+        guarded.__wrapped__ = callback
+        return guarded
+
+    def status(self):
+        """(ERROR, text) when errors were caught since the last call, else None."""
+        if self.count == self._reported:
+            return None
+        new, self._reported = self.count - self._reported, self.count
+        return ERROR, f"{new} callback errors, last {self.last}"
+
+    def values(self):
+        """Diagnostic key/values."""
+        out = {"callback errors": self.count}
+        if self.last:
+            out["last callback error"] = self.last
+        return out
 
 
 class Rejections:

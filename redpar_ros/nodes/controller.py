@@ -23,7 +23,7 @@ from redpar_ros.loop import ControlLoop, CycleStats
 from redpar_ros.model import ModelError, RobotModel
 from redpar_ros.nodes.common import (DEADLINES_MISSED, DIAGNOSTICS_PERIOD, DRIVE_NAMES, ERROR,
                                      TOPIC_COMMAND, TOPIC_JOINT_STATES, TOPIC_PLATFORM_STATE,
-                                     TOPIC_REFERENCE, WARN, LogThrottle, MessageError,
+                                     TOPIC_REFERENCE, WARN, CallbackErrors, LogThrottle, MessageError,
                                      PolledInput, ReferenceInput, Rejections, cycle_values,
                                      declare, declare_all, declare_strategy_parameters,
                                      diagnostics_publisher, feedback_decoder, feedback_from_raw,
@@ -53,22 +53,27 @@ class ControllerNode(Node):
         self.strict = bool(self.get_parameter("use_sim_time").value)
         self.clock, self.stats = steady_clock(), CycleStats(self.dt)
         self.rejected = Rejections(self)
+        self.errors = CallbackErrors(self)  # an unexpected exception: ERROR, not a deaf node
         self.log = LogThrottle(self.get_logger(), 1.0)  # in the loop: cheap, throttled
         self.ref = ReferenceInput(self.dt, self.rejected)
-        self.fb = self.last_cmd = self.answered = None
-        self.fault, self.saturated = "", 0
+        self.fb = self.last_cmd = self.answered = self.next = None
+        self.dt_ns = round(self.dt * 1e9)
+        self.fault, self.saturated, self.prepare_failures = "", 0, 0
         self.encode = joint_state_encoder(DRIVE_NAMES, ("effort",))
         self.pub = loop_publisher(self, JointState, TOPIC_COMMAND)
         self.diagnose = diagnostics_publisher(self)
         self.decode = feedback_decoder(self.source)  # the plant's layout, else by name
         self.listeners = []  # callables given each command sent (in-process delivery)
         self.feedback_sub = loop_subscription(self, JointState, STATE_TOPIC[self.source],
-                                              self._on_feedback, True)
+                                              self._on_feedback, True, self.errors)
         if self.strict:  # lockstep: compute when the reference of the stamp arrives
-            loop_subscription(self, JointTrajectory, TOPIC_REFERENCE, self._on_reference, True)
+            loop_subscription(self, JointTrajectory, TOPIC_REFERENCE, self._on_reference, True,
+                              self.errors)
         else:  # real time: read when the cycle needs it (no wake-up per reference)
             self.ref_input = PolledInput(self, JointTrajectory, TOPIC_REFERENCE, raw=True)
-        self.create_timer(DIAGNOSTICS_PERIOD, self._publish_diagnostics, clock=self.clock)
+        self.create_timer(DIAGNOSTICS_PERIOD,
+                          self.errors.guard("diagnostics", self._publish_diagnostics),
+                          clock=self.clock)
         self.get_logger().info(f"{p.strategy} at {p.rate_hz:g} Hz, state from {self.source}, "
                                f"{'lockstep (sim time)' if self.strict else 'real time'}")
 
@@ -98,21 +103,22 @@ class ControllerNode(Node):
 
         Like rclcpp's intra-process communication: the plant hands each state
         to :meth:`_on_feedback` right after publishing it, and each command
-        goes to the plant's ``_on_command`` right after it is published, with
-        the same bytes, decoders and checks as over DDS; every message is
-        still published (recorder, other processes). The controller's own
+        goes to the plant (:meth:`PlantSimulator.use_intra_process`) right
+        after it is published, with the same bytes, decoders and checks as
+        over DDS, each side guarded by its own node's CallbackErrors; every
+        message is still published (recorder, other processes). The controller's own
         DDS subscription of the state is dropped (its copies would cost an
         executor wake-up each): the composed controller hears only its plant.
         Returns False (nothing changed) for a lockstep plant.
         """
-        if plant.lockstep:
+        topic = STATE_TOPIC[self.source]
+        take_command = plant.use_intra_process(topic, self.errors.guard(topic, self._on_feedback))
+        if take_command is None:
             return False
-        plant.use_intra_process()
         if self.feedback_sub is not None:
             self.destroy_subscription(self.feedback_sub)
             self.feedback_sub = None
-        plant.listeners.setdefault(STATE_TOPIC[self.source], []).append(self._on_feedback)
-        self.listeners.append(plant._on_command)
+        self.listeners.append(take_command)
         return True
 
     def _on_feedback(self, raw):
@@ -142,11 +148,15 @@ class ControllerNode(Node):
         if self.fb is None:
             return
         stamp, (q, qd, effort, truth) = self.fb
-        if not self.strict:
-            raw = self.ref_input.take()
-            if raw is not None:
-                self.ref.put(raw)
-        window = self.ref.window(stamp, self.loop.rows_needed, self.strict)
+        nxt, self.next = self.next, None
+        if nxt is not None and nxt[0] == stamp:
+            window = nxt[1]  # read and re-sampled after the last cycle (_prepare)
+        else:
+            if not self.strict:
+                raw = self.ref_input.take()
+                if raw is not None:
+                    self.ref.put(raw)
+            window = self.ref.window(stamp, self.loop.rows_needed, self.strict)
         self.loop.max_horizon = self.ref.rows - 1 if self.ref.rows else None
         if window is None:
             return
@@ -169,6 +179,34 @@ class ControllerNode(Node):
         self.answered, self.fault = stamp, ""
         for deliver in self.listeners:
             deliver(self.last_cmd)
+        if not self.strict and time.time_ns() <= stamp + self.dt_ns:
+            self._prepare(stamp + self.dt_ns)
+        # (a command after its deadline is applied a period late: the next
+        # feedback reports another torque and a prepared step would not apply)
+
+    def _prepare(self, stamp):
+        """After the command is out: the next cycle's reference window and the law's preparation.
+
+        The feedback expected next is stamped one period later (the plant's
+        time line). What needs no state is done now, in the idle time before
+        it: read a new reference message, re-sample the window at ``stamp``,
+        and ``ControlLoop.prepare`` (GPC linearises at its own prediction of
+        the next state, see ``GPC.prepare``). A state with another stamp takes
+        the full cycle. A reference message that arrives after this is read
+        by the next cycle's preparation (at most one period later).
+        """
+        raw = self.ref_input.take()
+        if raw is not None:
+            self.ref.put(raw)
+        window = self.ref.window(stamp, self.loop.rows_needed, count=False)
+        if window is None:
+            return
+        self.next = (stamp, window)
+        try:
+            self.loop.prepare(window)
+        except Exception as exc:  # noqa: BLE001 - a failed preparation leaves the full cycle
+            self.prepare_failures += 1
+            self.log("warn", "prepare", lambda: f"preparation failed, full cycles: {exc}")
 
     def _publish_diagnostics(self):
         now = self._now()
@@ -177,6 +215,7 @@ class ControllerNode(Node):
         s = self.stats.snapshot(now)
         level, text = worst([
             (ERROR, f"controller fault: {self.fault}") if self.fault else None,
+            self.errors.status(),
             (ERROR, f"feedback stale ({age * 1e3:.0f} ms): not commanding") if stale else None,
             (WARN, "waiting for feedback and reference") if loop.cycles == 0 else None,
             (WARN, f"{s['late']} late cycles") if s["late"] else None])
@@ -186,9 +225,11 @@ class ControllerNode(Node):
                   "cycles": loop.cycles, **cycle_values(s), "saturated cycles": self.saturated,
                   "feedback age [ms]": age * 1e3, "reference stale": self.ref.stale,
                   "references superseded unread": self.ref.unread,
-                  "preview short": loop.short,
+                  "preview short": loop.short, "prepared cycles": loop.prepared,
+                  "preparations failed": self.prepare_failures,
                   "deadline missed": DEADLINES_MISSED[TOPIC_COMMAND],
-                  **switch_values(loop.switches), **self.rejected.values()}
+                  **switch_values(loop.switches), **self.rejected.values(),
+                  **self.errors.values()}
         self.diagnose(level, text, values)
 
 

@@ -30,7 +30,7 @@ from redpar_ros.model import RobotModel
 from redpar_ros.nodes.common import (CLOCK_QOS, COORDINATE_NAMES, DEADLINES_MISSED,
                                      DIAGNOSTICS_PERIOD, DRIVE_NAMES, ERROR, TOPIC_CLOCK,
                                      TOPIC_COMMAND, TOPIC_JOINT_STATES, TOPIC_PLATFORM_STATE,
-                                     WARN, LogThrottle, MessageError, PolledInput, Rejections,
+                                     WARN, CallbackErrors, LogThrottle, MessageError, PolledInput, Rejections,
                                      run_node, command_decoder, command_from_raw, cycle_values,
                                      declare_all, diagnostics_publisher, joint_state_encoder,
                                      latency_values, loop_publisher, loop_subscription,
@@ -60,6 +60,7 @@ class PlantSimulator(Node):
         self.loop = PlantLoop(self.plant, p.command_timeout, round(p.duration / self.dt))
         self.clock, self.stats = steady_clock(), CycleStats(self.dt)
         self.rejected = Rejections(self)
+        self.errors = CallbackErrors(self)  # an unexpected exception: ERROR, not a deaf node
         self.log = LogThrottle(self.get_logger(), 1.0)  # in the loop: cheap, throttled
         self.log_once = LogThrottle(self.get_logger(), math.inf)
         self.finished = Future()  # done at the end of ``duration``
@@ -79,16 +80,20 @@ class PlantSimulator(Node):
         self.diagnose = diagnostics_publisher(self)
         self.decode = command_decoder()  # the controller's layout, else by name
         self.command_sub = loop_subscription(self, JointState, TOPIC_COMMAND, self._on_command,
-                                             True)
+                                             True, self.errors)
         if self.lockstep:  # /clock first: the reference is then on its way
             self.pubs.insert(0, self.create_publisher(ClockMsg, TOPIC_CLOCK, CLOCK_QOS))
             self.topics.insert(0, TOPIC_CLOCK)
-            self.create_timer(self.retry / 2, self._on_retry, clock=self.clock)
+            self.create_timer(self.retry / 2, self.errors.guard("retry", self._on_retry),
+                              clock=self.clock)
             self._publish()
         else:  # each command on arrival: the answer to the last state prepares the next step
             self.origin = None  # the wall-clock time of step 0, at the first tick
-            self.timer = self.create_timer(self.dt, self._on_tick, clock=self.clock)
-        self.create_timer(DIAGNOSTICS_PERIOD, self._publish_diagnostics, clock=self.clock)
+            self.timer = self.create_timer(self.dt, self.errors.guard("tick", self._on_tick),
+                                           clock=self.clock)
+        self.create_timer(DIAGNOSTICS_PERIOD,
+                          self.errors.guard("diagnostics", self._publish_diagnostics),
+                          clock=self.clock)
         self.get_logger().info(f"{self.mode} at {p.rate_hz:g} Hz from pose "
                                f"{np.round(self.plant.pose, 6).tolist()}")
         if self.wait_subs:
@@ -102,8 +107,14 @@ class PlantSimulator(Node):
         hold = self.loop.hold
         hold.timeout = {p.name: p.value for p in params}.get("command_timeout", hold.timeout)
 
-    def use_intra_process(self):
-        """Composed with the controller: commands come by :meth:`_on_command` calls.
+    def use_intra_process(self, topic, on_state):
+        """Composed with a controller in this process: in-process delivery both ways.
+
+        ``on_state(raw)`` is called with the serialized bytes of each state
+        published on ``topic``, right after it is published. Returns the
+        callable that takes the controller's commands (serialized bytes, the
+        same decoder and checks as the subscription, guarded by this node's
+        :class:`CallbackErrors`), or None for a lockstep plant (nothing changed).
 
         The DDS subscription of /redpar/command (whose copies of the in-process
         commands would cost an executor wake-up each) is replaced by a
@@ -111,11 +122,14 @@ class PlantSimulator(Node):
         process is still taken, at the tick; the in-process ones, delivered
         again by DDS, are dropped there as duplicates.
         """
-        if self.lockstep or self.commands is not None:
-            return
-        self.destroy_subscription(self.command_sub)
-        self.command_sub = None
-        self.commands = PolledInput(self, JointState, TOPIC_COMMAND, raw=True)
+        if self.lockstep:
+            return None
+        if self.commands is None:
+            self.destroy_subscription(self.command_sub)
+            self.command_sub = None
+            self.commands = PolledInput(self, JointState, TOPIC_COMMAND, raw=True)
+        self.listeners.setdefault(topic, []).append(on_state)
+        return self.errors.guard(TOPIC_COMMAND, self._on_command)
 
     def _on_command(self, raw):
         try:
@@ -237,6 +251,7 @@ class PlantSimulator(Node):
         action = "waiting" if lockstep else "zero torque"
         level, text = worst([
             (ERROR, f"plant stopped: {loop.fault}") if loop.fault else None,
+            self.errors.status(),
             (ERROR, f"no valid command for {loop.hold.watchdog.age(now) * 1e3:.0f} ms: {action}")
             if state == "timeout" else None,
             (WARN, f"waiting for the first command: {action}") if state == "waiting" else None,
@@ -248,7 +263,7 @@ class PlantSimulator(Node):
                   "answers in time": self.fresh, "prepared steps": loop.prepared_used,
                   **latency, "deadline missed":
                   DEADLINES_MISSED[TOPIC_JOINT_STATES] + DEADLINES_MISSED[TOPIC_PLATFORM_STATE],
-                  **self.rejected.values()}
+                  **self.rejected.values(), **self.errors.values()}
         values.update({"re-published states": self.retries} if lockstep else
                       {"skipped periods": loop.schedule.skipped})
         self.diagnose(level, text, values)

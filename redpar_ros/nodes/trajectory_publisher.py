@@ -24,7 +24,7 @@ from trajectory_msgs.msg import JointTrajectory
 from redpar_ros.loop import CycleStats, reference_window
 from redpar_ros.model import RobotModel
 from redpar_ros.nodes.common import (DEADLINES_MISSED, DIAGNOSTICS_PERIOD, OK, TOPIC_CLOCK,
-                                     TOPIC_REFERENCE, WARN, run_node, cycle_values, declare_all,
+                                     TOPIC_REFERENCE, WARN, CallbackErrors, run_node, cycle_values, declare_all,
                                      diagnostics_publisher, loop_publisher, loop_subscription,
                                      reference_encoder, stamp_ns, steady_clock, worst)
 from redpar_ros.nodes.parameters import TRAJECTORY
@@ -51,11 +51,15 @@ class TrajectoryPublisher(Node):
         self.stats = CycleStats(self.dt * self.every)
         self.pub = loop_publisher(self, JointTrajectory, TOPIC_REFERENCE)
         self.diagnose = diagnostics_publisher(self)
+        self.errors = CallbackErrors(self)  # an unexpected exception: ERROR, not a deaf node
         if self.sim_time:
-            loop_subscription(self, ClockMsg, TOPIC_CLOCK, self._on_clock)
+            loop_subscription(self, ClockMsg, TOPIC_CLOCK, self._on_clock, errors=self.errors)
         else:
-            self.create_timer(self.dt * self.every, self._on_tick, clock=self.clock)
-        self.create_timer(DIAGNOSTICS_PERIOD, self._publish_diagnostics, clock=self.clock)
+            self.create_timer(self.dt * self.every, self.errors.guard("tick", self._on_tick),
+                              clock=self.clock)
+        self.create_timer(DIAGNOSTICS_PERIOD,
+                          self.errors.guard("diagnostics", self._publish_diagnostics),
+                          clock=self.clock)
         self.get_logger().info(f"{path}: {self.traj.duration:.3f} s, {self.traj.n_samples} "
                                f"samples at {rate:g} Hz, preview {self.preview}"
                                + (f", every {self.every}th sample published" if self.every > 1
@@ -99,14 +103,14 @@ class TrajectoryPublisher(Node):
             state = "looping" if self.loop and k >= n else "running"
         else:
             state = "finished: holding the final pose"
-        level, text = worst([(WARN, state) if k is None else None,
+        level, text = worst([self.errors.status(), (WARN, state) if k is None else None,
                              (WARN, f"{s['late']} late cycles") if s["late"] else None])
         values = {"state": state, "sample": k if k is not None else "-", "samples": n,
                   "trajectory time [s]": (k or 0) * self.dt,
                   "start stamp [ns]": self.origin if self.origin is not None else "-",
                   "preview": self.preview, "publish every": self.every, "loop": self.loop,
                   **cycle_values(s),
-                  "deadline missed": DEADLINES_MISSED[TOPIC_REFERENCE]}
+                  "deadline missed": DEADLINES_MISSED[TOPIC_REFERENCE], **self.errors.values()}
         if level == OK:
             text = state
         self.diagnose(level, text, values)

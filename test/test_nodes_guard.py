@@ -1,0 +1,131 @@
+"""Callbacks that raise: caught, counted, logged, reported as ERROR, and called again.
+
+rclpy's EventsExecutor (what the nodes spin) logs an exception that escapes a
+callback and then never calls that subscription's callback again: the node
+runs on, its diagnostics look alive, and it is deaf. The nodes' loop callbacks
+and timers go through ``common.CallbackErrors.guard``, so that an unexpected
+error is loud (diagnostics ERROR, a throttled log line) and the next message
+or tick is handled again.
+"""
+
+import os
+import time
+
+import pytest
+import rclpy
+from rclpy.serialization import serialize_message
+from sensor_msgs.msg import JointState
+
+from redpar_ros.domains import claim_domain
+from redpar_ros.nodes.common import (DRIVE_NAMES, ERROR, CallbackErrors, joint_state,
+                                     loop_publisher, loop_subscription, make_executor)
+
+DOMAIN_ID = claim_domain(85, ids=range(80, 90))  # held for the life of this process
+
+
+class _Logger:
+    def __init__(self):
+        self.lines = []
+
+    def error(self, text):
+        self.lines.append(text)
+
+
+class _Node:
+    def __init__(self):
+        self.logger = _Logger()
+
+    def get_logger(self):
+        return self.logger
+
+
+def test_guard_counts_logs_and_goes_on():
+    node = _Node()
+    errors = CallbackErrors(node)
+    calls = []
+
+    def callback(x):
+        calls.append(x)
+        if x % 2:
+            raise ValueError(f"odd {x}")
+        return x
+
+    guarded = errors.guard("/t", callback)
+    assert [guarded(x) for x in range(6)] == [0, None, 2, None, 4, None]
+    assert calls == list(range(6)) and errors.count == 3
+    assert errors.last == "/t: ValueError: odd 5"
+    assert len(node.logger.lines) == 1 and "odd 1" in node.logger.lines[0]  # throttled
+    level, text = errors.status()
+    assert level == ERROR and "3 callback errors" in text and "odd 5" in text
+    assert errors.status() is None  # reported once; the count stays in the values
+    assert errors.values() == {"callback errors": 3, "last callback error": "/t: ValueError: odd 5"}
+    with pytest.raises(KeyboardInterrupt):  # not an error of the callback: passes
+        errors.guard("/t", lambda: (_ for _ in ()).throw(KeyboardInterrupt()))()
+
+
+@pytest.fixture(scope="module")
+def ctx():
+    os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+    context = rclpy.Context()
+    rclpy.init(context=context, domain_id=DOMAIN_ID)
+    yield context
+    context.try_shutdown()
+
+
+def test_events_executor_keeps_calling_a_guarded_subscription(ctx):
+    node = rclpy.create_node("guard_probe", context=ctx)
+    errors = CallbackErrors(node)
+    got = []
+
+    def callback(msg):
+        got.append(msg.header.stamp.nanosec)
+        if len(got) == 1:
+            raise RuntimeError("the first message fails")
+
+    loop_subscription(node, JointState, "/guard_test", callback, errors=errors)
+    pub = loop_publisher(node, JointState, "/guard_test")
+    ex = make_executor(ctx)
+    ex.add_node(node)
+    try:
+        end = time.monotonic() + 10.0
+        n = 0
+        while len(got) < 3 and time.monotonic() < end:
+            n += 1
+            pub.publish(joint_state(n, DRIVE_NAMES, effort=[0.0] * 4))
+            ex.spin_once(timeout_sec=0.05)
+        assert len(got) >= 3, f"delivered {got}: the subscription went deaf"
+        assert errors.count == 1 and "the first message fails" in errors.last
+    finally:
+        ex.shutdown()
+        node.destroy_node()
+
+
+def test_the_nodes_report_an_error_in_their_loop_callbacks(ctx):
+    from redpar_ros.nodes.controller import ControllerNode
+    from redpar_ros.nodes.plant_simulator import PlantSimulator
+    ctrl = ControllerNode(context=ctx)
+    plant = PlantSimulator(context=ctx)
+    reports = []
+    ctrl.diagnose = lambda level, text, values: reports.append((level, text, values))
+    try:
+        def boom(*_a, **_k):
+            raise RuntimeError("injected")
+        # the controller's feedback callback: an unexpected error inside
+        ctrl.loop.note_feedback = boom
+        now = ctrl.get_clock().now().nanoseconds
+        raw = serialize_message(joint_state(now, DRIVE_NAMES, position=[0.0] * 4,
+                                            velocity=[0.0] * 4, effort=[0.0] * 4))
+        ctrl.feedback_sub.callback(raw)   # raises into the executor without the guard
+        ctrl.feedback_sub.callback(raw)
+        assert ctrl.errors.count == 2 and "RuntimeError: injected" in ctrl.errors.last
+        ctrl._publish_diagnostics()
+        level, text, values = reports[-1]
+        assert level == ERROR and "callback errors" in text, (level, text)
+        assert values["callback errors"] == 2
+        # the plant's tick
+        plant.loop.tick = boom
+        plant.timer.callback()
+        assert plant.errors.count == 1 and "injected" in plant.errors.last
+    finally:
+        ctrl.destroy_node()
+        plant.destroy_node()
