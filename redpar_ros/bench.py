@@ -13,7 +13,11 @@ region, next to the 1 ms sampling period and the targets:
 * the controller step of every registered strategy (idc, smc, gpc) and
   redundancy mode (min_energy, anti_backlash), from the offline closed loop
   (:func:`redpar_ros.sim.run`: ``metrics["step_time_us"]``), and the offline
-  real-time factor of each strategy (its min_energy run);
+  real-time factor of each strategy (its min_energy run); GPC once more split
+  as the real-time controller node splits it (``SimConfig(prepare=True)``):
+  ``controller_step_us.gpc_prepared.<redundancy>``, the step after
+  ``GPC.prepare`` (the part on the path from the state to the torque) with
+  ``prepare_median``/``prepare_p99`` [us] and ``prepared_steps``;
 * GPC's step time against its horizon N = 5, 10, 20, 40 (anti_backlash, so
   that the QP is solved), over the first 1 s of the trajectory by default;
   skipped when GPC is not registered.
@@ -164,17 +168,21 @@ class _FirstSamples:
         return getattr(self._traj, name)
 
 
-def _run_sim(strategy, redundancy, params=None, max_steps=None):
+def _run_sim(strategy, redundancy, params=None, max_steps=None, prepare=False):
     from redpar_ros.sim import SimConfig, run
     from redpar_ros.trajectory import Trajectory
     traj = None
     if max_steps:
         traj = _FirstSamples(Trajectory.default(), max_steps)
-    res = run(SimConfig(strategy=strategy, redundancy=redundancy, params=dict(params or {})),
-              trajectory=traj)
+    res = run(SimConfig(strategy=strategy, redundancy=redundancy, params=dict(params or {}),
+                        prepare=prepare), trajectory=traj)
     st = res.metrics["step_time_us"]
-    return {"median": float(st["median"]), "p99": float(st["p99"])}, \
-        float(res.metrics["realtime_factor"])
+    out = {"median": float(st["median"]), "p99": float(st["p99"])}
+    if prepare:
+        out["prepare_median"] = round(res.metrics["prepare_time_us"]["median"], 3)
+        out["prepare_p99"] = round(res.metrics["prepare_time_us"]["p99"], 3)
+        out["prepared_steps"] = res.metrics["prepared_steps"]
+    return out, float(res.metrics["realtime_factor"])
 
 
 def bench_controllers(strategies, log=print):
@@ -195,6 +203,15 @@ def bench_controllers(strategies, log=print):
             steps.setdefault(strategy, {})[redundancy] = st
             if redundancy == "min_energy":
                 rtf[strategy] = factor
+    if "gpc" in strategies:  # the real-time node's split: the step after GPC.prepare
+        for redundancy in REDUNDANCY:
+            log(f"  running gpc/{redundancy}, prepared ...")
+            try:
+                st, _ = _run_sim("gpc", redundancy, prepare=True)
+            except Exception as exc:  # noqa: BLE001 - reported, the bench goes on
+                skipped[f"gpc_prepared/{redundancy}"] = f"{type(exc).__name__}: {exc}"
+                continue
+            steps.setdefault("gpc_prepared", {})[redundancy] = st
     return steps, rtf, skipped
 
 
@@ -366,7 +383,10 @@ def main(argv=None):
         for strategy, modes in steps.items():
             for redundancy, st in modes.items():
                 print(_row(f"{strategy}/{redundancy}", st,
-                           *STEP_TARGETS_US.get(strategy, (PERIOD_US, None))))
+                           *STEP_TARGETS_US.get(strategy.split("_")[0], (PERIOD_US, None))))
+                if "prepare_median" in st:
+                    print(f"  {'  its prepare (off the path)':<36} {st['prepare_median']:10.1f} "
+                          f"{st['prepare_p99']:10.1f}   ({st['prepared_steps']} steps prepared)")
         print("\n  offline real-time factor (min_energy runs, simulated s per wall s)")
         for strategy, factor in rtf.items():
             print(f"  {strategy:<36} {factor:10.2f} x")

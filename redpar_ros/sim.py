@@ -191,6 +191,7 @@ def run(config: SimConfig, model: RobotModel | None = None,
     bar = _Progress(n, f"{config.strategy}/{config.redundancy}") if progress else None
     wall0 = time.perf_counter()
     prepared = None
+    prepare_time = []
     for k in range(n):
         q, qd = plant.encoders()
         X = plant.state if config.ground_truth else loop.estimate(q, qd)
@@ -206,7 +207,9 @@ def run(config: SimConfig, model: RobotModel | None = None,
         estimate[k], qs[k], qds[k], cmd[k], applied[k] = X, q, qd, u, res.applied
         if config.prepare and k + 1 < n:
             prepared = traj.window(k + 1, loop.horizon)
+            t0 = time.perf_counter()
             loop.prepare(prepared)
+            prepare_time.append(time.perf_counter() - t0)
         sat[k] = bool(res.saturated.any() or loop.last_info.get("saturated", False))
         if recorder is not None:
             recorder(k, t[k], dict(ref=ref, pose=pose[k], velocity=vel[k], q=q, qdot=qd,
@@ -221,6 +224,9 @@ def run(config: SimConfig, model: RobotModel | None = None,
                           step_time)
     metrics["saturated_steps"] = int(sat.sum())
     metrics["prepared_steps"] = int(loop.prepared)
+    if prepare_time:  # [us] of ControlLoop.prepare, off the path from state to torque
+        metrics["prepare_time_us"] = {"median": float(np.median(prepare_time) * 1e6),
+                                      "p99": float(np.percentile(prepare_time, 99) * 1e6)}
     metrics["realtime_factor"] = float(n * dt / wall)
     metrics.update(noise_m=config.noise, mismatch=config.mismatch, preload_nm=config.preload,
                    backlash_rad=config.backlash, friction=config.friction)
