@@ -17,7 +17,11 @@ class EncoderStateEstimator:
     two estimates extrapolated to the next sample (``2 y(k-1) - y(k-2)``: the
     start is then off by about yddot dt^2, ~1e-6 m, instead of ydot dt, ~2e-4 m,
     which saves one Gauss-Newton iteration of about four); the velocity the
-    least-squares solution of ``J_q ydot = qdot``.
+    least-squares solution of ``J_q ydot = qdot`` with the Jacobian of the fit's
+    last iteration (its step was below 1e-13: the pose's own to ~1e-13).
+    :meth:`prepare` computes the kinematics at the next start pose ahead (the
+    first iteration's), so that an update after it does one ``_fast_kin``
+    fewer on the path from the encoders to the torque (the same result).
 
     Parameters
     ----------
@@ -34,6 +38,30 @@ class EncoderStateEstimator:
         """Forget the last estimates; ``pose`` (3,) becomes the next first guess."""
         self._guess = None if pose is None else _floats(pose, 3, "pose")
         self._before = None
+        self._ahead = None
+
+    def _start(self):
+        """The next fit's start pose (3 floats), or None (the home pose)."""
+        last, before = self._guess, self._before
+        if last is None or before is None:
+            return last
+        return [2.0 * a - b for a, b in zip(last, before)]
+
+    def prepare(self):
+        """Compute ahead the kinematics at the next update's start pose; True if done.
+
+        Nothing changes but the time the next :meth:`update` takes (one
+        inverse-kinematics evaluation fewer); :meth:`reset` drops it.
+        """
+        start = self._start()
+        self._ahead = None
+        if start is None:
+            return False
+        try:
+            self._ahead = (start, self.model._fast_kin(start))
+        except ModelError:  # the start pose is outside the workspace: update() says so
+            return False
+        return True
 
     def update(self, q, qdot):
         """Estimate X (6,) from drive angles q (4,) [rad] and velocities qdot (4,) [rad/s].
@@ -50,9 +78,14 @@ class EncoderStateEstimator:
         except ModelError as exc:
             raise ModelError(f"encoders must give 4 finite angles and 4 finite velocities: "
                              f"{exc}") from None
-        last, before = self._guess, self._before
-        guess = last if before is None else [2.0 * a - b for a, b in zip(last, before)]
-        pose = self.model.platform_pose(q, guess=guess).tolist()
-        vel = self.model.platform_velocity(pose, qdot)
-        self._before, self._guess = last, pose
-        return np.concatenate([pose, vel])
+        model, ahead, self._ahead = self.model, self._ahead, None
+        start = self._start()
+        if start is None:
+            start = model.home_pose.tolist()
+        kin = ahead[1] if ahead is not None and ahead[0] == start else None
+        pose, J = model._pose_fit(q, start, kin=kin)
+        if J is None:  # ended on the iteration limit: the Jacobian at the pose itself
+            J = model._fast_kin(pose)[1]
+        vel = model._velocity_fit(J, qdot)
+        self._before, self._guess = self._guess, pose
+        return np.array([*pose, *vel])

@@ -770,7 +770,7 @@ class ControlLoop:
         self._has_guess = True
         return X
 
-    def prepare(self, window):
+    def prepare(self, window, estimate=True):
         """Prepare the next step, whose reference window is ``window`` (real time).
 
         Call after :meth:`step`, before the next state is measured; the next
@@ -778,6 +778,8 @@ class ControlLoop:
         work that needs the state (the law's :meth:`Controller.prepare`; GPC
         prepares, the others do not). Nothing is prepared before the first
         step, after a :meth:`request_restart` or while changes are staged.
+        With ``estimate`` the estimator prepares its next :meth:`estimate`
+        (``EncoderStateEstimator.prepare``: the same estimate, sooner).
 
         Returns
         -------
@@ -785,6 +787,8 @@ class ControlLoop:
             True when the law prepared its step.
         """
         self._prepared = None
+        if estimate:
+            self.estimator.prepare()
         if not self._started or self._restart or self._pending:
             return False
         fitted, short = _fit_window(window, self.horizon + 1)

@@ -485,16 +485,27 @@ class RobotModel:
         """
         qm = _floats(drive_angles, 4, "drive_angles")
         y = self.home_pose.tolist() if guess is None else _floats(guess, 3, "guess")
+        return np.array(self._pose_fit(qm, y, tol, max_iter)[0])
+
+    def _pose_fit(self, qm, y, tol=1e-13, max_iter=30, kin=None):
+        """:meth:`platform_pose` on floats: (pose, Jq) from angles ``qm`` and start ``y``.
+
+        ``kin``: ``_fast_kin(y)`` if the caller has it already (computed ahead).
+        Jq (4 tuples of 3 floats) is the Jacobian at the start of the last
+        iteration, whose step was below ``tol`` (else None): the pose's own
+        to within that step.
+        """
         pi = np.pi
         two_pi = 2.0 * pi
         step_max = np.inf
         for _ in range(max_iter):
             try:
-                q, J = self._fast_kin(y)
+                q, J = self._fast_kin(y) if kin is None else kin
             except SingularPoseError as exc:
                 raise ModelError(
                     f"forward kinematics of drive angles {qm} did not converge: "
                     f"the iteration left the workspace ({exc})") from exc
+            kin = None
             res = [((a - b + pi) % two_pi) - pi for a, b in zip(q, qm)]
             # Gauss-Newton step: (J^T J) step = J^T res.
             n00 = n01 = n02 = n11 = n12 = n22 = g0 = g1 = g2 = 0.0
@@ -517,18 +528,23 @@ class RobotModel:
             raise ModelError(
                 f"drive angles {qm} are inconsistent: no pose matches them "
                 f"(RMS residual {rms:.3g} rad)")
-        return np.array(y)
+        return y, (J if step_max < tol else None)
 
     def platform_velocity(self, pose, drive_velocities):
         """Least-squares platform velocity (3,) from drive velocities (4,) [rad/s]."""
         qd = _floats(drive_velocities, 4, "drive_velocities")
         _, J = self._fast_kin(_floats(pose, 3, "pose"))
+        return np.array(self._velocity_fit(J, qd))
+
+    @staticmethod
+    def _velocity_fit(J, qd):
+        """Least-squares ydot (3 floats) of ``J ydot = qd`` (J: 4 rows of 3 floats)."""
         n00 = n01 = n02 = n11 = n12 = n22 = g0 = g1 = g2 = 0.0
         for (a, b, c), r in zip(J, qd):
             n00 += a * a; n01 += a * b; n02 += a * c  # noqa: E702
             n11 += b * b; n12 += b * c; n22 += c * c  # noqa: E702
             g0 += a * r; g1 += b * r; g2 += c * r  # noqa: E702
-        return np.array(_solve_sym3((n00, n01, n02, n11, n12, n22), g0, g1, g2))
+        return _solve_sym3((n00, n01, n02, n11, n12, n22), g0, g1, g2)
 
     # ------------------------------------------------------ body derivatives
     def _body_derivatives(self, geo, V, Acc=None, order=2):

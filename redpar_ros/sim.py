@@ -208,7 +208,7 @@ def run(config: SimConfig, model: RobotModel | None = None,
         if config.prepare and k + 1 < n:
             prepared = traj.window(k + 1, loop.horizon)
             t0 = time.perf_counter()
-            loop.prepare(prepared)
+            loop.prepare(prepared, estimate=not config.ground_truth)
             prepare_time.append(time.perf_counter() - t0)
         sat[k] = bool(res.saturated.any() or loop.last_info.get("saturated", False))
         if recorder is not None:

@@ -54,3 +54,46 @@ def test_readings_of_no_pose_raise_and_reset_restarts(model, motion):
     est.reset(motion.pose[2000])
     X = est.update(motion.q[2000], motion.qdot[2000])
     assert np.abs(X[:3] - motion.pose[2000]).max() < 1e-12
+
+
+def test_prepare_gives_the_same_estimate_with_one_evaluation_fewer():
+    """prepare() computes the first iteration's kinematics ahead: bit for bit the same
+    estimates, and the update after it evaluates the inverse kinematics once less."""
+    noisy = run(SimConfig(strategy="idc", noise=1e-7, seed=3))
+    model = RobotModel.default()             # its own: _fast_kin counted on the instance
+    calls = []
+    real = model._fast_kin
+
+    def counted(pose):
+        calls.append(1)
+        return real(pose)
+    model._fast_kin = counted
+    plain, ahead = EncoderStateEstimator(model), EncoderStateEstimator(model)
+    on_path = {"plain": 0, "ahead": 0}
+    for k, (q, qd) in enumerate(zip(noisy.q, noisy.qdot)):
+        n = len(calls)
+        a = plain.update(q, qd)
+        on_path["plain"] += len(calls) - n
+        n = len(calls)
+        b = ahead.update(q, qd)
+        on_path["ahead"] += len(calls) - n
+        np.testing.assert_array_equal(a, b, err_msg=f"sample {k}")
+        assert ahead.prepare()
+    n = len(noisy.q)
+    assert on_path["plain"] >= 2 * n                       # ~2-3 iterations an update
+    assert on_path["ahead"] == on_path["plain"] - (n - 1), on_path
+    # a reset drops what was prepared: the next update starts from the given pose
+    ahead.reset(noisy.pose[0])
+    np.testing.assert_array_equal(ahead.update(noisy.q[0], noisy.qdot[0]),
+                                  EncoderStateEstimator(model, noisy.pose[0]).update(
+                                      noisy.q[0], noisy.qdot[0]))
+
+
+def test_velocity_uses_the_fits_last_jacobian(model, motion):
+    """The velocity from the Jacobian of the fit's last iteration equals the one at the
+    pose itself (platform_velocity) to round-off."""
+    est = EncoderStateEstimator(model)
+    for k in range(0, len(motion.q), 97):
+        X = est.update(motion.q[k], motion.qdot[k])
+        ref = model.platform_velocity(X[:3], motion.qdot[k])
+        np.testing.assert_allclose(X[3:], ref, rtol=0, atol=1e-12)

@@ -203,7 +203,7 @@ class ControllerNode(Node):
             return
         self.next = (stamp, window)
         try:
-            self.loop.prepare(window)
+            self.loop.prepare(window, estimate=self.source == "encoders")
         except Exception as exc:  # noqa: BLE001 - a failed preparation leaves the full cycle
             self.prepare_failures += 1
             self.log("warn", "prepare", lambda: f"preparation failed, full cycles: {exc}")
