@@ -3,6 +3,7 @@ predictions (4)-(5), closed form (7) against OSQP, constraints, the drift term
 against the plant, and the closed-loop accuracy on the default trajectory."""
 
 import math
+import time
 
 import numpy as np
 import pytest
@@ -700,3 +701,38 @@ def test_prepared_step_leaves_active_constraints_to_the_qp(reference_model, traj
     assert b.last_info["solver"] == "qp"
     assert not a.last_info["prepared"] and a.last_info["solver"] == "qp"
     np.testing.assert_array_equal(ua, ub)
+
+
+def test_a_sigint_during_the_qp_reaches_the_program():
+    """OSQP swallows a SIGINT that arrives while it solves (its own listener); _OSQP passes
+    it on, so that a node's signal handler still stops the node."""
+    import os
+    import signal
+    import threading
+
+    import scipy.sparse as sp
+
+    from redpar_ros.controllers.gpc import OSQP_SETTINGS, _OSQP
+    rng = np.random.default_rng(0)
+    n = 1500                                   # a QP that takes long enough to interrupt
+    M = sp.random(n, n, density=0.01, random_state=1)
+    P = sp.triu(M @ M.T + sp.eye(n) * 1e-3, format="csc")
+    A = sp.vstack([sp.eye(n), sp.random(n, n, density=0.01, random_state=2)], format="csc")
+    lo, hi = -np.ones(2 * n), np.ones(2 * n)
+    settings = dict(OSQP_SETTINGS, eps_abs=1e-14, eps_rel=1e-14, max_iter=10**7,
+                    check_termination=1)
+    qp = _OSQP(P, rng.standard_normal(n) * 100, A, lo, hi, settings)
+    got = []
+    old = signal.signal(signal.SIGINT, lambda *_: got.append("SIGINT"))
+    timer = threading.Timer(0.3, os.kill, (os.getpid(), signal.SIGINT))
+    try:
+        timer.start()
+        t0 = time.monotonic()
+        _, _, status, _ = qp.solve()
+        elapsed = time.monotonic() - t0
+    finally:
+        timer.cancel()
+        signal.signal(signal.SIGINT, old)
+    if status != "interrupted":
+        pytest.skip(f"the QP ended before the signal ({status} after {elapsed:.2f} s)")
+    assert got == ["SIGINT"]

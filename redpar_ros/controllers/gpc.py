@@ -89,6 +89,7 @@ against 31 us), so the step passes ``.tolist()`` values.
 
 from __future__ import annotations
 
+import signal
 import threading
 from bisect import bisect_left
 from math import factorial, isfinite, sqrt
@@ -458,6 +459,12 @@ class _OSQP:
     to the compiled object directly (the same C calls, bit-identical
     results: ~20 us less per QP at N = 10); when it is not there (another
     osqp version) the public methods are used.
+
+    OSQP's solver installs its own SIGINT listener while it solves: a Ctrl-C
+    (or the SIGINT of ``ros2 launch`` and bringup) that arrives then is
+    swallowed ("Solver interrupted", status ``interrupted``), and a node
+    would not stop. :meth:`solve` passes such an interrupt on to the
+    process (``signal.raise_signal``), so that its own handler sees it.
     """
 
     _METHODS = ("update_data_vec", "update_data_mat", "warm_start", "solve", "info",
@@ -492,9 +499,13 @@ class _OSQP:
         s = self._s
         if s is None:
             res = self.prob.solve(raise_error=False)
+            if res.info.status == "interrupted":
+                signal.raise_signal(signal.SIGINT)
             return res.x, res.y, res.info.status, int(res.info.iter)
         s.solve()
         info, sol = s.info, s.solution
+        if info.status == "interrupted":  # OSQP caught a SIGINT meant for the program
+            signal.raise_signal(signal.SIGINT)
         return sol.x, sol.y, info.status, int(info.iter)
 
 
@@ -1251,12 +1262,14 @@ class GPC(Controller):
         factorisation, seven right-hand sides) and :math:`d_0 = w - C\hat X -
         f - G U_{ref}`. The next :meth:`step` with this same window object and
         u(k) applied then only measures z_0 and takes :math:`U_0 - M z_0`:
-        one 4N x 6 product and the constraint check. The prediction of (4)-(5) is the same linear model in the
-        deviation from :math:`\hat X` with z(0) = z_0 instead of 0, so the
-        only difference from the full step is where the model is linearised:
-        second order in z_0, which is the one-period prediction error
-        (~1e-12 m without noise). The closed-loop runs of the tests agree
-        with the full step to ~1e-9 N m.
+        one 4N x 6 product and the constraint check. The prediction of
+        (4)-(5) is the same linear model in the deviation from
+        :math:`\hat X` with z(0) = z_0 instead of 0, so the only difference
+        from the full step is where the model is linearised: second order in
+        z_0, the one-period prediction error (~1e-12 m without noise). In the
+        closed loop of the default trajectory the commands agree with the full
+        steps' to 4e-10 N m without noise and 1.5e-5 N m with 1e-7 m noise
+        (tests).
 
         The prepared path is left for the full step when u(k) was not what the
         drives applied (``applied``), z_0 exceeds ``PREPARED_MAX_DEVIATION``,

@@ -23,8 +23,9 @@ from redpar_ros.loop import ControlLoop, CycleStats
 from redpar_ros.model import ModelError, RobotModel
 from redpar_ros.nodes.common import (DEADLINES_MISSED, DIAGNOSTICS_PERIOD, DRIVE_NAMES, ERROR,
                                      TOPIC_COMMAND, TOPIC_JOINT_STATES, TOPIC_PLATFORM_STATE,
-                                     TOPIC_REFERENCE, WARN, CallbackErrors, LogThrottle, MessageError,
-                                     PolledInput, ReferenceInput, Rejections, cycle_values,
+                                     TOPIC_REFERENCE, WARN, CallbackErrors, LogThrottle,
+                                     MessageError, PolledInput, ReferenceInput, Rejections,
+                                     cycle_values,
                                      declare, declare_all, declare_strategy_parameters,
                                      diagnostics_publisher, feedback_decoder, feedback_from_raw,
                                      joint_state_encoder, loop_publisher, loop_subscription,
@@ -149,8 +150,8 @@ class ControllerNode(Node):
             return
         stamp, (q, qd, effort, truth) = self.fb
         nxt, self.next = self.next, None
-        if nxt is not None and nxt[0] == stamp:
-            window = nxt[1]  # read and re-sampled after the last cycle (_prepare)
+        if nxt is not None and nxt[0] == stamp and nxt[1] == self.loop.rows_needed:
+            window = nxt[2]  # read and re-sampled after the last cycle (_prepare)
         else:
             if not self.strict:
                 raw = self.ref_input.take()
@@ -198,10 +199,11 @@ class ControllerNode(Node):
         raw = self.ref_input.take()
         if raw is not None:
             self.ref.put(raw)
-        window = self.ref.window(stamp, self.loop.rows_needed, count=False)
+        rows = self.loop.rows_needed
+        window = self.ref.window(stamp, rows, count=False)
         if window is None:
             return
-        self.next = (stamp, window)
+        self.next = (stamp, rows, window)  # (a change of horizon staged since: not used)
         try:
             self.loop.prepare(window, estimate=self.source == "encoders")
         except Exception as exc:  # noqa: BLE001 - a failed preparation leaves the full cycle

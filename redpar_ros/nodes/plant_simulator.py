@@ -30,9 +30,10 @@ from redpar_ros.model import RobotModel
 from redpar_ros.nodes.common import (CLOCK_QOS, COORDINATE_NAMES, DEADLINES_MISSED,
                                      DIAGNOSTICS_PERIOD, DRIVE_NAMES, ERROR, TOPIC_CLOCK,
                                      TOPIC_COMMAND, TOPIC_JOINT_STATES, TOPIC_PLATFORM_STATE,
-                                     WARN, CallbackErrors, LogThrottle, MessageError, PolledInput, Rejections,
-                                     run_node, command_decoder, command_from_raw, cycle_values,
-                                     declare_all, diagnostics_publisher, joint_state_encoder,
+                                     WARN, CallbackErrors, LogThrottle, MessageError,
+                                     PolledInput, Rejections, run_node, command_decoder,
+                                     command_from_raw, cycle_values, declare_all,
+                                     diagnostics_publisher, joint_state_encoder,
                                      latency_values, loop_publisher, loop_subscription,
                                      steady_clock, time_msg, worst)
 from redpar_ros.nodes.parameters import MODES, PLANT

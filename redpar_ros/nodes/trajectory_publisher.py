@@ -24,9 +24,10 @@ from trajectory_msgs.msg import JointTrajectory
 from redpar_ros.loop import CycleStats, reference_window
 from redpar_ros.model import RobotModel
 from redpar_ros.nodes.common import (DEADLINES_MISSED, DIAGNOSTICS_PERIOD, OK, TOPIC_CLOCK,
-                                     TOPIC_REFERENCE, WARN, CallbackErrors, run_node, cycle_values, declare_all,
-                                     diagnostics_publisher, loop_publisher, loop_subscription,
-                                     reference_encoder, stamp_ns, steady_clock, worst)
+                                     TOPIC_REFERENCE, WARN, CallbackErrors, run_node,
+                                     cycle_values, declare_all, diagnostics_publisher,
+                                     loop_publisher, loop_subscription, reference_encoder,
+                                     stamp_ns, steady_clock, worst)
 from redpar_ros.nodes.parameters import TRAJECTORY
 from redpar_ros.trajectory import Trajectory
 

@@ -1,6 +1,8 @@
-"""Callbacks that raise: caught, counted, logged, reported as ERROR, and called again.
+"""Nodes in this process, called directly: callbacks that raise, and the controller's
+prepared cycles.
 
-rclpy's EventsExecutor (what the nodes spin) logs an exception that escapes a
+Callbacks that raise are caught, counted, logged, reported as ERROR, and called
+again: rclpy's EventsExecutor (what the nodes spin) logs an exception that escapes a
 callback and then never calls that subscription's callback again: the node
 runs on, its diagnostics look alive, and it is deaf. The nodes' loop callbacks
 and timers go through ``common.CallbackErrors.guard``, so that an unexpected
@@ -11,14 +13,21 @@ or tick is handled again.
 import os
 import time
 
+import numpy as np
 import pytest
 import rclpy
+from rclpy.parameter import Parameter
 from rclpy.serialization import serialize_message
 from sensor_msgs.msg import JointState
 
 from redpar_ros.domains import claim_domain
+from redpar_ros.loop import ControlLoop, reference_window
+from redpar_ros.model import RobotModel
 from redpar_ros.nodes.common import (DRIVE_NAMES, ERROR, CallbackErrors, joint_state,
-                                     loop_publisher, loop_subscription, make_executor)
+                                     loop_publisher, loop_subscription, make_executor,
+                                     reference_msg)
+from redpar_ros.plant import Plant
+from redpar_ros.trajectory import Trajectory
 
 DOMAIN_ID = claim_domain(85, ids=range(80, 90))  # held for the life of this process
 
@@ -58,7 +67,8 @@ def test_guard_counts_logs_and_goes_on():
     level, text = errors.status()
     assert level == ERROR and "3 callback errors" in text and "odd 5" in text
     assert errors.status() is None  # reported once; the count stays in the values
-    assert errors.values() == {"callback errors": 3, "last callback error": "/t: ValueError: odd 5"}
+    assert errors.values() == {"callback errors": 3,
+                               "last callback error": "/t: ValueError: odd 5"}
     with pytest.raises(KeyboardInterrupt):  # not an error of the callback: passes
         errors.guard("/t", lambda: (_ for _ in ()).throw(KeyboardInterrupt()))()
 
@@ -129,3 +139,42 @@ def test_the_nodes_report_an_error_in_their_loop_callbacks(ctx):
     finally:
         ctrl.destroy_node()
         plant.destroy_node()
+
+
+def test_real_time_controller_prepares_its_next_cycle(ctx):
+    """The real-time controller node, fed states and references directly: after the
+    first cycle GPC's steps take the prepared path, and its torques are the offline
+    loop's (full steps) to second order."""
+    from redpar_ros.nodes.controller import ControllerNode
+    model = RobotModel.default()
+    dt = model.dt_default
+    dt_ns = round(dt * 1e9)
+    traj = Trajectory.default(dt=dt)
+    ctrl = ControllerNode(context=ctx, parameter_overrides=[
+        Parameter("strategy", value="gpc"), Parameter("feedback_timeout", value=5.0)])
+    k0, n = 800, 150                       # from sample 800 on: moving
+    start = traj.window(k0, 0)
+    offline = ControlLoop(model, dt, "gpc", initial_pose=start.y[0])
+    plant = Plant(model, dt=dt)
+    plant.reset(start.y[0], start.ydot[0])
+    base = time.time_ns() + 2_000_000_000  # stamps ahead of the clock: never past a deadline
+    applied = np.zeros(4)
+    try:
+        for i in range(n):
+            k, stamp = k0 + i, base + i * dt_ns
+            ctrl.ref.put(serialize_message(reference_msg(
+                stamp, reference_window(traj, k, 20), dt)))
+            q, qd = plant.encoders()
+            ctrl._on_feedback(serialize_message(joint_state(
+                stamp, DRIVE_NAMES, position=q, velocity=qd, effort=applied)))
+            u = ctrl.loop.last_u
+            X = offline.estimate(q, qd)
+            u_off = offline.step(X, traj.window(k, 10), u_applied=applied if i else None)
+            np.testing.assert_allclose(u, u_off, rtol=0, atol=1e-6, err_msg=f"cycle {i}")
+            applied = plant.step(u).applied
+        assert ctrl.loop.cycles == n
+        print(f"prepared {ctrl.loop.prepared} of {n} cycles")
+        assert ctrl.loop.prepared >= n - 2, ctrl.loop.prepared
+        assert ctrl.prepare_failures == 0 and ctrl.errors.count == 0
+    finally:
+        ctrl.destroy_node()
