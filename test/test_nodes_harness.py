@@ -6,6 +6,7 @@ other test processes, :func:`claim_domain`) and
 started, whatever happens. (This module holds no tests.)
 """
 
+import contextlib
 import os
 import signal
 import subprocess
@@ -87,6 +88,19 @@ class Processes:
     def stop_all(self):
         for name in list(self.procs):
             self.stop(name, timeout=5.0)
+
+
+@contextlib.contextmanager
+def rclpy_context(domain):
+    """An rclpy context of this process on ``domain``, localhost discovery; shut down after."""
+    import rclpy
+    os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx, domain_id=domain)
+    try:
+        yield ctx
+    finally:
+        ctx.try_shutdown()
 
 
 def claim_domain(preferred, ids=range(50, 80)):

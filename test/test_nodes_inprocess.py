@@ -10,7 +10,6 @@ error is loud (diagnostics ERROR, a throttled log line) and the next message
 or tick is handled again.
 """
 
-import os
 import time
 
 import numpy as np
@@ -28,6 +27,7 @@ from redpar_ros.nodes.common import (DRIVE_NAMES, ERROR, CallbackErrors, joint_s
                                      reference_msg)
 from redpar_ros.plant import Plant
 from redpar_ros.trajectory import Trajectory
+from test_nodes_harness import rclpy_context
 
 DOMAIN_ID = claim_domain(85, ids=range(80, 90))  # held for the life of this process
 
@@ -75,11 +75,8 @@ def test_guard_counts_logs_and_goes_on():
 
 @pytest.fixture(scope="module")
 def ctx():
-    os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
-    context = rclpy.Context()
-    rclpy.init(context=context, domain_id=DOMAIN_ID)
-    yield context
-    context.try_shutdown()
+    with rclpy_context(DOMAIN_ID) as context:
+        yield context
 
 
 def test_events_executor_keeps_calling_a_guarded_subscription(ctx):

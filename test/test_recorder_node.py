@@ -34,6 +34,8 @@ from sensor_msgs.msg import JointState  # noqa: E402
 from std_msgs.msg import String  # noqa: E402
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint  # noqa: E402
 
+from test_nodes_harness import rclpy_context  # noqa: E402
+
 MS = 1_000_000
 N_PERIODS = 800  # ~1 s at 1 kHz
 PACKAGE_TOPICS = (R.TOPIC_CLOCK, R.TOPIC_REFERENCE, R.TOPIC_JOINT_STATES,
@@ -52,11 +54,8 @@ def ros_env():
 
 @pytest.fixture(scope="module")
 def ros():
-    os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
-    ctx = rclpy.Context()
-    rclpy.init(context=ctx, domain_id=DOMAIN_ID)
-    yield ctx
-    ctx.try_shutdown()
+    with rclpy_context(DOMAIN_ID) as ctx:
+        yield ctx
 
 
 def loop_publisher(node, msg_type, topic):

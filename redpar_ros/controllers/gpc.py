@@ -279,6 +279,17 @@ def discretize_affine(A_c, B_c, d, dt):
     return Phi, PsiE[:, :-1], PsiE[:, -1]
 
 
+def _times_powers(Phi, T, N):
+    """T[j] = Phi^j T[0] for j = 0..N-1, in place: doubling, log2(N) batched products."""
+    done, Q = 1, Phi
+    while done < N:
+        k = min(done, N - done)
+        np.matmul(Q, T[:k], out=T[done:done + k])
+        done += k
+        if done < N:
+            Q = Q @ Q
+
+
 class _Predictor:
     """Workspace of :func:`predict` for one horizon N (index arrays and buffers)."""
 
@@ -318,13 +329,7 @@ class _Predictor:
         N, n, n_out = self.N, self.n, self.n_out
         P = self.powers
         P[0] = Phi
-        done, Q = 1, Phi
-        while done < N:
-            k = min(done, N - done)
-            np.matmul(Q, P[:k], out=P[done:done + k])
-            done += k
-            if done < N:
-                Q = Q @ Q
+        _times_powers(Phi, P, N)                     # P[j] = Phi^(j+1)
         return P[:, :n_out, :].reshape(n_out * N, n)    # a copy (not contiguous)
 
     def from_block(self, Phi, W):
@@ -335,14 +340,7 @@ class _Predictor:
 
     def _run(self, Phi, T, cols):
         N, m, n_out = self.N, self.m, self.n_out
-        # Doubling: T[j] = Phi^j W for j = 0..N-1 in log2(N) batched products.
-        done, Q = 1, Phi
-        while done < N:
-            k = min(done, N - done)
-            np.matmul(Q, T[:k], out=T[done:done + k])
-            done += k
-            if done < N:
-                Q = Q @ Q
+        _times_powers(Phi, T, N)                     # T[j] = Phi^j W, j = 0..N-1
         G = np.take(T, self.flat[cols])             # blocks C Phi^(i-j) Gamma
         f = np.cumsum(T[:N, :n_out, m], axis=0)
         if cols == m + 2:
