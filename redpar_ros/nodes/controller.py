@@ -183,7 +183,9 @@ class ControllerNode(Node):
         if not self.strict and time.time_ns() <= stamp + self.dt_ns:
             self._prepare(stamp + self.dt_ns)
         # (a command after its deadline is applied a period late: the next
-        # feedback reports another torque and a prepared step would not apply)
+        # feedback reports another torque and a prepared step would not apply;
+        # also where it is in time, composed: preparing costs ~20 % more work,
+        # and a loop already behind its time line sheds it this way)
 
     def _prepare(self, stamp):
         """After the command is out: the next cycle's reference window and the law's preparation.
