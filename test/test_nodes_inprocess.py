@@ -138,40 +138,69 @@ def test_the_nodes_report_an_error_in_their_loop_callbacks(ctx):
         plant.destroy_node()
 
 
-def test_real_time_controller_prepares_its_next_cycle(ctx):
-    """The real-time controller node, fed states and references directly: after the
-    first cycle GPC's steps take the prepared path, and its torques are the offline
-    loop's (full steps) to second order."""
-    from redpar_ros.nodes.controller import ControllerNode
+def _drive_real_time_gpc(ctrl, n, k0=800):
+    """Feed ``ctrl`` (a real-time ControllerNode, GPC) n states of a plant under its own
+    commands and the references, directly; compare each torque with the offline loop's
+    full steps. Returns the largest difference [N m]."""
     model = RobotModel.default()
     dt = model.dt_default
     dt_ns = round(dt * 1e9)
     traj = Trajectory.default(dt=dt)
-    ctrl = ControllerNode(context=ctx, parameter_overrides=[
-        Parameter("strategy", value="gpc"), Parameter("feedback_timeout", value=5.0)])
-    k0, n = 800, 150                       # from sample 800 on: moving
-    start = traj.window(k0, 0)
+    start = traj.window(k0, 0)            # from sample 800 on: moving
     offline = ControlLoop(model, dt, "gpc", initial_pose=start.y[0])
     plant = Plant(model, dt=dt)
     plant.reset(start.y[0], start.ydot[0])
     base = time.time_ns() + 2_000_000_000  # stamps ahead of the clock: never past a deadline
-    applied = np.zeros(4)
+    applied, worst = np.zeros(4), 0.0
+    for i in range(n):
+        k, stamp = k0 + i, base + i * dt_ns
+        ctrl.ref.put(serialize_message(reference_msg(stamp, reference_window(traj, k, 20), dt)))
+        q, qd = plant.encoders()
+        ctrl._on_feedback(serialize_message(joint_state(
+            stamp, DRIVE_NAMES, position=q, velocity=qd, effort=applied)))
+        u = ctrl.loop.last_u
+        X = offline.estimate(q, qd)
+        u_off = offline.step(X, traj.window(k, 10), u_applied=applied if i else None)
+        worst = max(worst, float(np.abs(u - u_off).max()))
+        applied = plant.step(u).applied
+    return worst
+
+
+def _gpc_controller(ctx):
+    from redpar_ros.nodes.controller import ControllerNode
+    return ControllerNode(context=ctx, parameter_overrides=[
+        Parameter("strategy", value="gpc"), Parameter("feedback_timeout", value=5.0)])
+
+
+def test_real_time_controller_prepares_its_next_cycle(ctx):
+    """The real-time controller node, fed states and references directly: after the
+    first cycle GPC's steps take the prepared path, and its torques are the offline
+    loop's (full steps) to second order."""
+    ctrl = _gpc_controller(ctx)
+    n = 150
     try:
-        for i in range(n):
-            k, stamp = k0 + i, base + i * dt_ns
-            ctrl.ref.put(serialize_message(reference_msg(
-                stamp, reference_window(traj, k, 20), dt)))
-            q, qd = plant.encoders()
-            ctrl._on_feedback(serialize_message(joint_state(
-                stamp, DRIVE_NAMES, position=q, velocity=qd, effort=applied)))
-            u = ctrl.loop.last_u
-            X = offline.estimate(q, qd)
-            u_off = offline.step(X, traj.window(k, 10), u_applied=applied if i else None)
-            np.testing.assert_allclose(u, u_off, rtol=0, atol=1e-6, err_msg=f"cycle {i}")
-            applied = plant.step(u).applied
+        worst = _drive_real_time_gpc(ctrl, n)
+        assert worst < 1e-6, worst                                   # [N m]
         assert ctrl.loop.cycles == n
-        print(f"prepared {ctrl.loop.prepared} of {n} cycles")
+        print(f"prepared {ctrl.loop.prepared} of {n} cycles, worst {worst:.2g} N m")
         assert ctrl.loop.prepared >= n - 2, ctrl.loop.prepared
         assert ctrl.prepare_failures == 0 and ctrl.errors.count == 0
+    finally:
+        ctrl.destroy_node()
+
+
+def test_a_failing_preparation_leaves_the_full_cycles(ctx):
+    """An exception in the preparation is counted and logged; the cycles go on, full."""
+    ctrl = _gpc_controller(ctx)
+    n = 30
+
+    def broken(*_a, **_k):
+        raise RuntimeError("injected")
+    ctrl.loop.prepare = broken
+    try:
+        worst = _drive_real_time_gpc(ctrl, n)
+        assert worst < 1e-12, worst           # the full steps: the offline loop's own
+        assert ctrl.loop.cycles == n and ctrl.loop.prepared == 0
+        assert ctrl.prepare_failures == n and ctrl.errors.count == 0
     finally:
         ctrl.destroy_node()
