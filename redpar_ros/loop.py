@@ -177,9 +177,24 @@ class WindowShifter:
             return self.window
         dt = self.dt
         j = max(int(math.floor(offset / dt + 1e-6)), 0)
+        return self._at(j, offset - j * dt, rows)
+
+    def at_ns(self, offset_ns, dt_ns, rows=None):
+        """:meth:`at` for an offset of ``offset_ns`` [ns] on a period of ``dt_ns`` [ns].
+
+        The row index and the fraction come from the integers, so that every
+        offset with the same fraction of a period uses the very same Taylor
+        matrix: the windows of consecutive stamps then share their rows bit
+        for bit, also across messages (what a law's caches compare).
+        """
+        if offset_ns == 0:
+            return self.window
+        j = max(offset_ns // dt_ns, 0)
+        return self._at(j, (offset_ns - j * dt_ns) * 1e-9, rows)
+
+    def _at(self, j, tau, rows):
         if j >= self.n:
             return None
-        tau = offset - j * dt
         end = self.n if rows is None else min(self.n, j + max(int(rows), 1))
         out = self.z[j:end] @ self._matrix(tau)
         return ReferenceWindow(self.window.t[j:end] + tau, out[:, 0:3], out[:, 3:6],

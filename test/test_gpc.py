@@ -736,3 +736,31 @@ def test_a_sigint_during_the_qp_reaches_the_program():
     if status != "interrupted":
         pytest.skip(f"the QP ended before the signal ({status} after {elapsed:.2f} s)")
     assert got == ["SIGINT"]
+
+
+def test_feedforward_cache_equals_a_full_computation(reference_model, traj):
+    """U_ref from the cache (windows moved by 0-3 samples, short previews, a re-sampled
+    end that differs) is bit for bit what a controller without cache computes."""
+    cached = make_controller("gpc", reference_model, DT)
+    windows = []
+    for k in (900, 901, 903, 903, 904, 907, 908):
+        windows.append(traj.window(k, 10))
+    short = traj.window(909, 10)
+    windows.append(type(short)(short.t[:9], short.y[:9], short.ydot[:9], short.yddot[:9]))
+    w = traj.window(910, 10)                      # its 9th row re-sampled otherwise
+    ydd = w.yddot.copy()
+    ydd[8:] += 1e-3
+    windows.append(type(w)(w.t, w.y, w.ydot, ydd))
+    windows.append(traj.window(911, 10))
+    calls = []
+    real_tau = cached._tau
+    cached._tau = lambda *a: calls.append(1) or real_tau(*a)
+    for i, win in enumerate(windows):
+        fresh = make_controller("gpc", reference_model, DT)
+        n = len(calls)
+        got = cached._feedforward(*cached._window(win)[:3], cached._window(win)[3])
+        want = fresh._feedforward(*fresh._window(win)[:3], fresh._window(win)[3])
+        np.testing.assert_array_equal(got, want, err_msg=f"window {i}")
+        if i:
+            print(f"window {i}: {len(calls) - n} new samples")
+    assert len(calls) < 11 + 3 * (len(windows) - 1)   # far fewer than 11 a window

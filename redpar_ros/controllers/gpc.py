@@ -1129,8 +1129,14 @@ class GPC(Controller):
 
         ``tau_j`` is the torque of reference sample k+j (:meth:`_tau`); the
         torque held over [t_{k+j}, t_{k+j+1}) is taken as (tau_j + tau_{j+1})/2.
-        The tau of the window are cached: when the window moved on by one
-        sample (compared row by row) only the new last sample is computed.
+        The tau of the window are cached: when the window moved on by s >= 0
+        samples (its first row equal to row s of the last one, value by
+        value), the tau of the leading rows both share unchanged are taken
+        over and only the others computed: the same values a full
+        computation gives. In real time the state can come two periods after
+        the last (the plant caught up a late tick), and a window re-sampled
+        from a new message differs from the last one's extrapolated end:
+        then two or three, not N + 1, new samples.
         Rows from ``n_real`` on are extrapolated (:meth:`_window`); they get the
         tau of the last given sample.
         """
@@ -1138,14 +1144,24 @@ class GPC(Controller):
         m = N + 1 if n_real is None else n_real
         rows = np.concatenate((ry[:m], rv[:m], ra[:m]), axis=1)      # (m, 9)
         old = self._ff_rows
-        if old is not None and old.shape[0] == m and (rows[:m - 1] == old[1:]).all():
-            tau = np.empty((m, 4))
-            tau[:m - 1] = self._ff_tau[1:]
-            tau[m - 1] = self._tau(ry[m - 1], rv[m - 1], ra[m - 1])
-        elif old is not None and old.shape == rows.shape and (rows == old).all():
+        keep = shift = 0
+        if old is not None:
+            for s in np.flatnonzero((old == rows[0]).all(axis=1)).tolist():
+                n = min(len(old) - s, m)                 # rows shared
+                same = (rows[:n] == old[s:s + n]).all(axis=1)
+                k = n if same.all() else int(np.argmin(same))   # the equal leading rows
+                if k > keep:
+                    keep, shift = k, s
+                if keep == n:
+                    break
+        if keep == m and shift == 0 and len(old) == m:
             tau = self._ff_tau
         else:
-            tau = np.array([self._tau(ry[j], rv[j], ra[j]) for j in range(m)])
+            tau = np.empty((m, 4))
+            if keep:
+                tau[:keep] = self._ff_tau[shift:shift + keep]
+            for j in range(keep, m):
+                tau[j] = self._tau(ry[j], rv[j], ra[j])
         self._ff_rows, self._ff_tau = rows, tau
         if m < N + 1:
             tau = np.concatenate([tau, np.repeat(tau[-1:], N + 1 - m, axis=0)])

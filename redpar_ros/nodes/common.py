@@ -729,13 +729,21 @@ class ReferenceDecoder:
 
 
 class ReferenceInput:
-    """The /redpar/reference stream of a controller, deserialized only when needed.
+    """The /redpar/reference stream of a controller, re-sampled at feedback stamps.
 
-    Messages come in raw (``raw=True`` subscription). :meth:`window` returns the
-    reference re-sampled at a feedback stamp: from the message parsed last while
-    its preview still covers the rows needed, else from the newest message (a
-    1 kHz reference with a 10-sample preview is parsed about once in nine).
-    With ``strict`` (lockstep) only a message of exactly that stamp is used.
+    Messages come in raw (``raw=True`` subscription), each parsed once, at the
+    first :meth:`window` after it arrived (the fast decoder, ~5-10 us; the
+    controller asks in its preparation, off the path). :meth:`window` returns
+    the reference re-sampled at a feedback stamp from the newest message that
+    starts at or before the stamp (forward interpolation within one period;
+    a newer message starting after the stamp is used only when the current
+    one no longer covers the rows needed, or there is none). So consecutive
+    stamps get windows that share their rows bit for bit, also across
+    messages (the same fraction of a period, :meth:`WindowShifter.at_ns`, and
+    the same samples), which GPC's feedforward cache compares; a message
+    never reaches its last row, which has no jerk estimate, while its
+    successor has started. With ``strict`` (lockstep) only a message of
+    exactly that stamp is used.
 
     Parameters
     ----------
@@ -746,8 +754,9 @@ class ReferenceInput:
 
     def __init__(self, dt, reject):
         self.dt, self.reject = dt, reject
+        self.dt_ns = round(dt * 1e9)
         self.decode = ReferenceDecoder(dt)
-        self.raw = self.parsed = None
+        self.raw = self.parsed = self.newest = None
         self.stale = self.unread = 0
 
     def put(self, raw):
@@ -767,20 +776,23 @@ class ReferenceInput:
         :class:`redpar_ros.loop.WindowShifter` of the message parsed last.
         ``count``: a stale answer counts in :attr:`stale` (not for a look ahead).
         """
-        if self.parsed is not None and not strict:
-            w = self.shifter.at((stamp - self.parsed[0]) * 1e-9, rows)
-            if w is not None and len(w.t) >= rows:
-                return w  # the preview still covers the horizon
         if self.raw is not None:
             raw, self.raw = self.raw, None
             try:
-                self.parsed = self.decode(raw)
-                self.shifter = WindowShifter(self.parsed[1], self.dt)
+                parsed = self.decode(raw)
+                self.newest = (parsed, WindowShifter(parsed[1], self.dt))
             except MessageError as exc:
                 self.reject(TOPIC_REFERENCE, str(exc))
+        if self.newest is not None and (strict or self.parsed is None
+                                        or self.newest[0][0] <= stamp):
+            (self.parsed, self.shifter), self.newest = self.newest, None
         if self.parsed is None or (strict and self.parsed[0] != stamp):
             return None
-        w = self.shifter.at((stamp - self.parsed[0]) * 1e-9, rows)
+        w = self.shifter.at_ns(stamp - self.parsed[0], self.dt_ns, rows)
+        if (w is None or len(w.t) < rows) and self.newest is not None:
+            # the current one runs out: the newer one, although it starts after the stamp
+            (self.parsed, self.shifter), self.newest = self.newest, None
+            w = self.shifter.at_ns(stamp - self.parsed[0], self.dt_ns, rows)
         self.stale += count and w is None
         return w
 
