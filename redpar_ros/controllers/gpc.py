@@ -497,11 +497,10 @@ class _OSQP:
         s = self._s
         if s is None:
             res = self.prob.solve(raise_error=False)
-            if res.info.status == "interrupted":
-                signal.raise_signal(signal.SIGINT)
-            return res.x, res.y, res.info.status, int(res.info.iter)
-        s.solve()
-        info, sol = s.info, s.solution
+            info, sol = res.info, res
+        else:
+            s.solve()
+            info, sol = s.info, s.solution
         if info.status == "interrupted":  # OSQP caught a SIGINT meant for the program
             signal.raise_signal(signal.SIGINT)
         return sol.x, sol.y, info.status, int(info.iter)
@@ -1049,7 +1048,6 @@ class GPC(Controller):
         self._anti = p["redundancy"] == "anti_backlash"
         self._lin = None                      # (X_base, Phi, W) of the last step (prepare)
         self._prep = None                     # a _Prepared step
-        self.prepared_steps = 0               # steps that took the prepared path
 
     def reset(self, state, u_prev=None):
         """Start from ``state`` (6,); ``u_prev`` (4,) seeds u(k-1) (bumpless switching).
@@ -1092,6 +1090,10 @@ class GPC(Controller):
             self._ub_tol = self._ub + _BOUND_TOL
             self._bounds_key = key
         return self._lb, self._ub
+
+    def _violates(self, U):
+        """True when U (4N,) [N m] leaves the box of :meth:`_bounds` by more than 1e-9 N m."""
+        return bool((U < self._lb_tol).any() or (U > self._ub_tol).any())
 
     def _tau(self, y, yd, ydd):
         """Feedforward torque [N m] of one reference sample, redundancy resolved.
@@ -1350,7 +1352,7 @@ class GPC(Controller):
             return None
         U_cf = p.U0 - p.M @ z0
         lb, ub = self._bounds()
-        if (U_cf < self._lb_tol).any() or (U_cf > self._ub_tol).any():
+        if self._violates(U_cf):
             return None                              # the QP: the full step
         u = _box(U_cf[:4], lb[:4], ub[:4])
         if not np.isfinite(u).all():
@@ -1358,7 +1360,6 @@ class GPC(Controller):
         if self._qp is not None:
             self._qp.prev = None
         self._lin = (p.X + p.Phi @ z0, p.Phi, p.W)   # X_hat(k+1) + Phi z0 (+ Gamma u + c next)
-        self.prepared_steps += 1
         info = {"saturated": bool((np.abs(u) >= self._lim_tol).any()), "preload_ok": True,
                 "solver": "closed_form", "qp_status": None, "qp_iter": 0, "prepared": True}
         return self._finish(u, info)
@@ -1401,7 +1402,7 @@ class GPC(Controller):
         lb, ub = self._bounds()
         # Eq. (6)-(7): (G^T G + lambda I) U = G^T (w - f) + lambda U_ref.
         U_cf = self._closed_form(G, res, U_ref)
-        viol = bool((U_cf < self._lb_tol).any() or (U_cf > self._ub_tol).any())
+        viol = self._violates(U_cf)
         info = {"saturated": False, "preload_ok": True, "solver": "closed_form",
                 "qp_status": None, "qp_iter": 0, "prepared": False}
         if self._solver == "qp" or (self._solver == "auto" and viol):

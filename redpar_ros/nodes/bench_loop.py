@@ -1078,9 +1078,9 @@ def bench(strategies=STRATEGIES, layouts=LAYOUTS, duration=20.0, warmup=2.0, wor
     """
     executors = [executor] if isinstance(executor, str) else list(executor)
     results = {e: {} for e in executors}
-    if floor:
-        results["floor"] = timer_floor(FLOOR_S, rt_priority)
-        log(floor_text(results["floor"]))
+    floor_result = timer_floor(FLOOR_S, rt_priority) if floor else None
+    if floor_result is not None:
+        log(floor_text(floor_result))
     domain = claim_domain(ids=DOMAINS)
     base = Path(workdir or tempfile.mkdtemp(prefix="redpar_bench_"))
     try:
@@ -1108,7 +1108,6 @@ def bench(strategies=STRATEGIES, layouts=LAYOUTS, duration=20.0, warmup=2.0, wor
                     results[ex].setdefault(layout, {})[strategy] = r
     finally:
         release_domain(domain)
-    floor_result = results.pop("floor", None)
     for ex in executors:
         if len(executors) > 1:
             log(f"executor {ex}:")

@@ -766,15 +766,16 @@ class ReferenceInput:
 
     @property
     def rows(self):
-        """Points of the last message parsed (0 before the first)."""
+        """Points of the message in use (0 before the first)."""
         return 0 if self.parsed is None else len(self.parsed[1].t)
 
     def window(self, stamp, rows, strict=False, count=True):
         """ReferenceWindow at ``stamp`` [ns] with >= 1 row, or None (none yet, or stale).
 
         At most ``rows`` rows (the law's horizon); re-sampled by a
-        :class:`redpar_ros.loop.WindowShifter` of the message parsed last.
-        ``count``: a stale answer counts in :attr:`stale` (not for a look ahead).
+        :class:`redpar_ros.loop.WindowShifter` of the message in use (see the
+        class). ``count``: a stale answer counts in :attr:`stale` (not for a
+        look ahead).
         """
         if self.raw is not None:
             raw, self.raw = self.raw, None
