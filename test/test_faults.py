@@ -184,7 +184,7 @@ def test_controller_killed_then_restarted(faults):
     plant, level, message = diag_of(diag, "plant_simulator")
     load = os.getloadavg()[0]
     for name in ("trajectory_publisher", "controller_restarted", "plant_simulator"):
-        assert procs.stop(name) == 0
+        procs.stop_clean(name, after_peer_kill=True)
     states = observed(obs, "/redpar/platform_state")
     after = [(m.header.stamp.sec * 10**9 + m.header.stamp.nanosec, np.abs(m.effort).max())
              for _, m in decoded(observed(obs, "/redpar/joint_states"), JointState)]
@@ -251,7 +251,7 @@ def test_plant_killed_then_restarted(faults):
     ctrl, level, message = diag_of(diag, "controller")
     plant = diag_of(diag, "plant_simulator", since)[0]
     for name in ("trajectory_publisher", "controller", "plant_restarted"):
-        assert procs.stop(name) == 0
+        procs.stop_clean(name, after_peer_kill=True)
     stamps, pose, _ = platform_states(observed(obs, "/redpar/platform_state"))
     later = stamps > stamps.max() - 500 * DT_NS
     drift = float(np.abs(pose[later, :2] - Trajectory.default().initial_pose[:2]).max())
@@ -438,7 +438,7 @@ def test_recorder_killed_then_recovered(faults, tmp_path):
     procs.procs["recorder"].wait(5)
     written = int(diag_of(diag, "recorder")[0].get("messages written", 0))
     for name in ("trajectory_publisher", "controller", "plant_simulator"):
-        assert procs.stop(name) == 0
+        procs.stop_clean(name, after_peer_kill=True)
     with pytest.raises(R.RecordingError, match="recover"):
         R.read_run(path)
     rec = subprocess.run(cli("redpar-replay") + ["--recover", str(path), str(out)],

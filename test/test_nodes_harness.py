@@ -85,9 +85,45 @@ class Processes:
                 proc.wait()
         return proc.returncode
 
+    def stop_clean(self, name, sig=signal.SIGINT, after_peer_kill=False):
+        """Stop ``name`` with ``sig`` and assert that it exited cleanly (code 0).
+
+        ``after_peer_kill``: another node of this graph was killed with SIGKILL
+        during the test. Fast DDS 2.14's shared-memory transport then
+        sometimes (about 1 stop in 30-50 here) crashes the stopping node in its
+        last step, the DDS participant's teardown under ``destroy_node``: a
+        peer killed while it wrote into this node's port leaves the port marked
+        broken; the port's listener thread re-creates the port when the
+        teardown wakes it, and frees the old one while the teardown still
+        locks its mutex (``SharedMemChannelResource::release`` ->
+        ``interprocess_mutex::lock`` on the unmapped segment, from a core
+        dump). Only that crash, recognised by :func:`fastdds_teardown_crash`,
+        is accepted then, and it is printed; any other non-zero code fails.
+        """
+        code = self.stop(name, sig)
+        if code != 0 and after_peer_kill and fastdds_teardown_crash(code, self.stderr(name)):
+            print(f"\n{name}: exit code {code} in the DDS participant's teardown after a "
+                  f"peer's SIGKILL (Fast DDS shared-memory transport; docs/realtime.md, "
+                  f"Faults): accepted")
+            return code
+        assert code == 0, f"{name} exited with {code}:\n{self.stderr(name)[-3000:]}"
+        return code
+
     def stop_all(self):
         for name in list(self.procs):
             self.stop(name, timeout=5.0)
+
+
+def fastdds_teardown_crash(code, stderr):
+    """True when a node's exit (``code``, its ``stderr``) is the Fast DDS teardown crash
+    of :meth:`Processes.stop_clean`: SIGSEGV, and Python's fault handler shows the
+    crashing thread in rclpy's ``destroy_node`` called from the node's own shutdown
+    (``redpar_ros/nodes/...``), i.e. after everything of the node's own had ended."""
+    if code != -signal.SIGSEGV or "Fatal Python error: Segmentation fault" not in stderr:
+        return False
+    frames = stderr.split("Current thread", 1)[-1].splitlines()[1:3]
+    return (len(frames) == 2 and "rclpy/node.py" in frames[0] and "in destroy_node" in frames[0]
+            and "redpar_ros/nodes/" in frames[1])
 
 
 @contextlib.contextmanager

@@ -18,7 +18,8 @@ from trajectory_msgs.msg import JointTrajectory
 
 from redpar_ros.nodes.common import DRIVE_NAMES, ERROR, joint_state, reference_msg
 from redpar_ros.trajectory import Trajectory
-from test_nodes_harness import decoded, diagnostics_values, ros, wait_for  # noqa: F401
+from test_nodes_harness import (decoded, diagnostics_values, fastdds_teardown_crash,  # noqa: F401
+                                ros, wait_for)
 
 NAN = math.nan
 NODES = ("plant_simulator", "controller", "trajectory_publisher")
@@ -233,8 +234,36 @@ def test_no_command_means_zero_torque_and_clean_shutdown(ros):
         diag, "plant_simulator")[2] or ""), 3)
     assert diagnostics_values(diag, "plant_simulator")[1] == ERROR
 
-    # SIGTERM and SIGINT: exit code 0, no traceback.
-    assert procs.stop("plant_simulator", signal.SIGTERM) == 0
-    assert procs.stop("trajectory_publisher", signal.SIGINT) == 0
+    # SIGTERM and SIGINT: exit code 0, no traceback (the controller's SIGKILL may make
+    # Fast DDS crash in the participant's teardown: Processes.stop_clean).
+    procs.stop_clean("plant_simulator", signal.SIGTERM, after_peer_kill=True)
+    procs.stop_clean("trajectory_publisher", signal.SIGINT, after_peer_kill=True)
     for name in ("plant_simulator", "trajectory_publisher", "controller"):
         assert "Traceback" not in procs.stderr(name), procs.stderr(name)
+
+
+#: Python's fault handler on the Fast DDS teardown crash (plant_simulator, a CI run).
+TEARDOWN_CRASH = """\
+[ERROR] [1797318833.274739597] [plant_simulator]: no valid command within command_timeout
+Fatal Python error: Segmentation fault
+
+Current thread 0x00007efeac496740 (most recent call first):
+  File "/x/.venv/lib/python3.11/site-packages/rclpy/node.py", line 1965 in destroy_node
+  File "/x/redpar_ros/nodes/common.py", line 282 in run_node
+  File "/x/redpar_ros/nodes/plant_simulator.py", line 275 in main
+"""
+
+
+def test_only_the_fastdds_teardown_crash_is_accepted():
+    """The one upstream crash that stop_clean accepts after a peer's SIGKILL, and nothing
+    else: another signal, a crash in the loop, or a crash outside the node's shutdown."""
+    segv = -signal.SIGSEGV
+    assert fastdds_teardown_crash(segv, TEARDOWN_CRASH)
+    assert not fastdds_teardown_crash(-signal.SIGABRT, TEARDOWN_CRASH)
+    assert not fastdds_teardown_crash(1, TEARDOWN_CRASH)
+    in_loop = TEARDOWN_CRASH.replace("node.py\", line 1965 in destroy_node",
+                                     "executors.py\", line 10 in spin_once")
+    assert not fastdds_teardown_crash(segv, in_loop)
+    elsewhere = TEARDOWN_CRASH.replace("redpar_ros/nodes/common.py", "test/some_test.py")
+    assert not fastdds_teardown_crash(segv, elsewhere)
+    assert not fastdds_teardown_crash(segv, "Segmentation fault")
