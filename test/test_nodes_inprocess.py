@@ -22,9 +22,9 @@ from sensor_msgs.msg import JointState
 from redpar_ros.domains import claim_domain
 from redpar_ros.loop import ControlLoop, reference_window
 from redpar_ros.model import RobotModel
-from redpar_ros.nodes.common import (DRIVE_NAMES, ERROR, CallbackErrors, joint_state,
-                                     loop_publisher, loop_subscription, make_executor,
-                                     reference_msg)
+from redpar_ros.nodes.common import (DRIVE_NAMES, ERROR, CallbackErrors, DrivenTick,
+                                     drive_ticks, joint_state, loop_publisher,
+                                     loop_subscription, make_executor, reference_msg, spin)
 from redpar_ros.plant import Plant
 from redpar_ros.trajectory import Trajectory
 from test_nodes_harness import rclpy_context
@@ -71,6 +71,19 @@ def test_guard_counts_logs_and_goes_on():
                                "last callback error": "/t: ValueError: odd 5"}
     with pytest.raises(KeyboardInterrupt):  # not an error of the callback: passes
         errors.guard("/t", lambda: (_ for _ in ()).throw(KeyboardInterrupt()))()
+
+
+def test_driven_tick_calls_at_its_grid_times_and_skips_missed_periods():
+    calls = []
+    tick = DrivenTick(0.001, calls.append, start=10.0)
+    assert not tick.fire(9.9995) and calls == []              # not due yet
+    assert tick.fire(10.0002) and calls == [10.0]             # due: the grid time, not now
+    assert tick.due == pytest.approx(10.001)
+    assert tick.fire(10.0035)                                 # 2.5 periods late: the latest
+    assert calls[-1] == pytest.approx(10.003)                 # grid time passed, once
+    assert tick.due == pytest.approx(10.004) and len(calls) == 2
+    with pytest.raises(ValueError, match="period"):
+        DrivenTick(0.0, calls.append)
 
 
 @pytest.fixture(scope="module")
@@ -204,3 +217,61 @@ def test_a_failing_preparation_leaves_the_full_cycles(ctx):
         assert ctrl.prepare_failures == n and ctrl.errors.count == 0
     finally:
         ctrl.destroy_node()
+
+
+def test_spin_drives_ticks_and_still_runs_callbacks_when_a_tick_overruns(ctx):
+    """spin() calls a DrivenTick on its grid, and a tick slower than its period does not
+    starve the executor: the subscription's messages are still handled between ticks."""
+    node = rclpy.create_node("tick_probe", context=ctx)
+    got, due = [], []
+    loop_subscription(node, JointState, "/tick_test", lambda msg: got.append(msg))
+    pub = loop_publisher(node, JointState, "/tick_test")
+    ex = make_executor(ctx)
+    ex.add_node(node)
+    stop = []
+
+    def slow_tick(t):            # 2 ms of work every 1 ms period, publishing each time
+        due.append(t)
+        pub.publish(joint_state(len(due), DRIVE_NAMES, effort=[0.0] * 4))
+        end = time.monotonic() + 0.002
+        while time.monotonic() < end:
+            pass
+        if len(due) == 200:
+            stop.append("done")
+    try:
+        start = time.monotonic() + 0.01
+        spin(ex, stop, ticks=[DrivenTick(0.001, slow_tick, start=start)])
+        assert len(due) == 200
+        steps = np.round(np.diff(due) / 0.001)
+        assert np.allclose(np.diff(due), steps * 0.001, atol=1e-9)   # on the grid
+        assert (steps >= 2).all()     # the periods an overrun missed are skipped
+        assert len(got) >= 150, f"{len(got)} of 200 messages handled: starved"
+    finally:
+        ex.shutdown()
+        node.destroy_node()
+
+
+def test_the_plant_hands_its_tick_to_the_runner(ctx):
+    """Real time: drive_ticks() cancels the rclpy timer and returns one tick at the
+    plant's period; lockstep has none. Driven, the plant steps and publishes as with its
+    timer."""
+    from redpar_ros.nodes.plant_simulator import PlantSimulator
+    lock = PlantSimulator(context=ctx, parameter_overrides=[
+        Parameter("mode", value="lockstep"), Parameter("wait_for_subscribers", value=0)])
+    real = PlantSimulator(context=ctx, parameter_overrides=[Parameter("duration", value=0.2)])
+    try:
+        assert drive_ticks(lock) == []
+        ticks = drive_ticks(real)
+        assert len(ticks) == 1 and ticks[0].period == pytest.approx(0.001)
+        assert real.timer is None and drive_ticks(real) == []
+        ex = make_executor(ctx)
+        ex.add_node(real)
+        try:
+            spin(ex, [], real.finished, linger=0.0, ticks=ticks)
+        finally:
+            ex.shutdown()
+        assert real.finished.done() and real.loop.k == 200       # 0.2 s at 1 kHz
+        assert real.stats.cycles >= 190                            # ticks, not catch-ups
+    finally:
+        lock.destroy_node()
+        real.destroy_node()

@@ -168,8 +168,8 @@ def run_composed(args):
     import rclpy
     from rclpy.executors import ExternalShutdownException
 
-    from redpar_ros.nodes.common import (freeze_heap, init, make_executor, set_priority,
-                                         shutdown_executor, spin)
+    from redpar_ros.nodes.common import (drive_ticks, freeze_heap, init, make_executor,
+                                         set_priority, shutdown_executor, spin)
     from redpar_ros.nodes.controller import ControllerNode
     from redpar_ros.nodes.plant_simulator import PlantSimulator
     from redpar_ros.nodes.trajectory_publisher import TrajectoryPublisher
@@ -190,7 +190,7 @@ def run_composed(args):
         if priority is not None:
             nodes[0].get_logger().info(f"priority of the composed process: {priority}")
         freeze_heap()
-        spin(executor, stop, nodes[0].finished)
+        spin(executor, stop, nodes[0].finished, ticks=drive_ticks(*nodes))
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except ValueError as exc:

@@ -71,7 +71,8 @@ __all__ = ["LOOP_QOS", "CLOCK_QOS", "DIAGNOSTICS_QOS", "LOOP_DEADLINE", "DIAGNOS
            "reference_encoder", "feedback_from_msg", "cycle_values", "switch_values",
            "spec_descriptor", "diagnostic_array", "diagnostics_publisher", "declare_all",
            "DEADLINES_MISSED", "create", "PolledInput", "latency_values", "init",
-           "make_executor", "freeze_heap", "spin", "shutdown_executor", "set_priority",
+           "make_executor", "freeze_heap", "spin", "DrivenTick",
+           "drive_ticks", "shutdown_executor", "set_priority",
            "priority_from_env", "PRIORITY_ENV", "EXECUTOR_ENV", "feedback_decoder",
            "feedback_from_raw", "command_decoder", "command_from_raw", "LogThrottle"]
 
@@ -131,6 +132,7 @@ SPIN_TIMEOUT = 0.1
 """[s] longest time :func:`spin` stays in the executor: how soon a signal is seen."""
 
 
+
 def init(args=None):
     """``rclpy.init`` for a ``main()``; returns the stop list (SIGINT/SIGTERM append to it).
 
@@ -184,22 +186,83 @@ def freeze_heap():
     gc.freeze()
 
 
-def spin(executor, stop, until=None, linger=0.25):
+class DrivenTick:
+    """A node's periodic loop callback, called by :func:`spin` instead of an rclpy timer.
+
+    rclpy's EventsExecutor runs a timer's callback through its timer thread
+    and its event queue, and calls ``inspect.signature`` on the callback each
+    time: at 1 kHz (SCHED_FIFO, this VM) the callback ran 0.155 ms median
+    (p99 0.40) after the time it was due, and an empty one cost ~60 us of CPU.
+    :func:`spin` instead waits in the executor (its callbacks run meanwhile)
+    until the due time and calls ``callback(due)`` itself: 0.071 ms median
+    (p99 0.33) late, one thread hop fewer (docs/realtime.md, Fifth round).
+
+    ``due`` is the time on the tick's grid [s, ``time.monotonic``] the call
+    was due. A call later than a whole period gets the latest grid time
+    passed and the next one comes a period after it: periods missed are not
+    called again, as with rclpy's timers.
+
+    Parameters
+    ----------
+    period : float
+        [s] the grid's spacing, > 0.
+    callback : callable
+        ``callback(due)``, ``due`` in [s].
+    start : float, optional
+        [s] the first due time (default: one period from now).
+    """
+
+    def __init__(self, period, callback, start=None):
+        if not period > 0.0:
+            raise ValueError(f"period must be > 0, got {period!r}")
+        self.period, self.callback = float(period), callback
+        self.due = time.monotonic() + self.period if start is None else float(start)
+
+    def fire(self, now):
+        """Call the callback for the latest grid time at or before ``now`` [s] (when due)."""
+        if now < self.due:
+            return False
+        behind = now - self.due
+        if behind >= self.period:
+            self.due += (behind // self.period) * self.period
+        due, self.due = self.due, self.due + self.period
+        self.callback(due)
+        return True
+
+
+def spin(executor, stop, until=None, linger=0.25, ticks=()):
     """Spin ``executor`` until ``stop`` is non-empty (a signal) or the context ends, or
     until the future ``until`` is done; then ``linger`` s more (unless stopped), so that
     the last messages (best effort: sent once) leave the process and late requests are
-    still answered."""
-    from rclpy.utilities import get_default_context
-    ok, once = get_default_context().ok, executor.spin_once  # bound: called ~3000 times a second
-    if until is None:
-        while not stop and ok():
-            once(timeout_sec=SPIN_TIMEOUT)
-        return
-    while not stop and ok() and not until.done():
-        once(timeout_sec=SPIN_TIMEOUT)
-    end = time.monotonic() + linger
-    while not stop and ok() and (left := end - time.monotonic()) > 0:
-        once(timeout_sec=min(left, SPIN_TIMEOUT))
+    still answered. ``ticks``: :class:`DrivenTick` objects, called when due.
+
+    The executor runs one callback per ``spin_once``, which waits at most
+    until the next tick is due (or :data:`SPIN_TIMEOUT`, how soon a signal is
+    seen): a tick is late by at most the callback running when it comes due,
+    and a tick that overran its period still lets one waiting callback run
+    before the next. (``spin_until_future_complete`` would cost ~11 us less
+    per callback, but rclpy's EventsExecutor checks its timeout only when its
+    queue is empty: a tick could wait behind a burst of events.)
+    """
+    from rclpy.task import Future
+    ok, once, ticks, monotonic = executor.context.ok, executor.spin_once, list(ticks), \
+        time.monotonic
+
+    def run(target, end):
+        while not stop and ok() and not target.done():
+            now = monotonic()
+            if now >= end:
+                return
+            timeout = min(SPIN_TIMEOUT, end - now)
+            for tick in ticks:
+                if tick.fire(now):
+                    now = monotonic()
+                timeout = min(timeout, tick.due - now)
+            once(timeout_sec=max(timeout, 0.0))
+
+    run(Future() if until is None else until, math.inf)
+    if until is not None and linger > 0.0:
+        run(Future(), monotonic() + linger)
 
 
 PRIORITY_ENV = "REDPAR_RT_PRIORITY"
@@ -271,7 +334,7 @@ def run_node(cls, name, args=None, until=None, linger=0.25):
         executor = make_executor()
         executor.add_node(node)
         freeze_heap()
-        spin(executor, stop, None if until is None else until(node), linger)
+        spin(executor, stop, None if until is None else until(node), linger, drive_ticks(node))
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except Exception:  # noqa: BLE001
@@ -282,6 +345,12 @@ def run_node(cls, name, args=None, until=None, linger=0.25):
         node.destroy_node()
         rclpy.try_shutdown()
     return 0
+
+
+def drive_ticks(*nodes):
+    """The :class:`DrivenTick` objects of ``nodes`` that hand their loop tick over to
+    :func:`spin` (a node's ``drive_ticks()``, e.g. the plant simulator's)."""
+    return [t for n in nodes if hasattr(n, "drive_ticks") for t in n.drive_ticks()]
 
 
 def shutdown_executor(executor, timeout=1.0):
