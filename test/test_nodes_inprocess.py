@@ -275,3 +275,36 @@ def test_the_plant_hands_its_tick_to_the_runner(ctx):
     finally:
         lock.destroy_node()
         real.destroy_node()
+
+
+def test_the_trajectory_publisher_hands_its_tick_to_the_runner(ctx):
+    """Real time: one tick every publish_every periods, published when driven; on sim
+    time (/clock) there is no tick to hand over."""
+    from redpar_ros.nodes.trajectory_publisher import TrajectoryPublisher
+    real = TrajectoryPublisher(context=ctx, parameter_overrides=[
+        Parameter("publish_every", value=5), Parameter("start_delay", value=0.0)])
+    sim = TrajectoryPublisher(context=ctx, parameter_overrides=[
+        Parameter("use_sim_time", value=True)])
+    try:
+        assert drive_ticks(sim) == []
+        ticks = drive_ticks(real)
+        assert len(ticks) == 1 and ticks[0].period == pytest.approx(0.005)
+        assert real.timer is None
+        ex = make_executor(ctx)
+        ex.add_node(real)
+        stop, tick = [], ticks[0]
+        publish = tick.callback
+
+        def counted(due):
+            publish(due)
+            if real.stats.cycles >= 20:
+                stop.append("done")
+        tick.callback = counted
+        try:
+            spin(ex, stop, ticks=ticks)
+        finally:
+            ex.shutdown()
+        assert real.stats.cycles >= 20 and real.k is not None and real.k >= 0
+    finally:
+        real.destroy_node()
+        sim.destroy_node()

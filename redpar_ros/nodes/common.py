@@ -191,11 +191,11 @@ class DrivenTick:
 
     rclpy's EventsExecutor runs a timer's callback through its timer thread
     and its event queue, and calls ``inspect.signature`` on the callback each
-    time: at 1 kHz (SCHED_FIFO, this VM) the callback ran 0.155 ms median
-    (p99 0.40) after the time it was due, and an empty one cost ~60 us of CPU.
-    :func:`spin` instead waits in the executor (its callbacks run meanwhile)
-    until the due time and calls ``callback(due)`` itself: 0.071 ms median
-    (p99 0.33) late, one thread hop fewer (docs/realtime.md, Fifth round).
+    time: at 1 kHz (SCHED_FIFO, this VM) an empty callback ran 0.10-0.16 ms
+    (median) after the time it was due and took 10.8-14.0 % of a core.
+    :func:`spin` instead waits in the executor's ``spin_once`` (its callbacks
+    run meanwhile) until the due time and calls ``callback(due)`` itself:
+    0.05-0.06 ms late, 5.0-6.0 % of a core (docs/realtime.md, Fifth round).
 
     ``due`` is the time on the tick's grid [s, ``time.monotonic``] the call
     was due. A call later than a whole period gets the latest grid time

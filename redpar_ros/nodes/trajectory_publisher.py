@@ -24,7 +24,7 @@ from trajectory_msgs.msg import JointTrajectory
 from redpar_ros.loop import CycleStats, reference_window
 from redpar_ros.model import RobotModel
 from redpar_ros.nodes.common import (DEADLINES_MISSED, DIAGNOSTICS_PERIOD, OK, TOPIC_CLOCK,
-                                     TOPIC_REFERENCE, WARN, CallbackErrors, run_node,
+                                     TOPIC_REFERENCE, WARN, CallbackErrors, DrivenTick, run_node,
                                      cycle_values, declare_all, diagnostics_publisher,
                                      loop_publisher, loop_subscription, reference_encoder,
                                      stamp_ns, steady_clock, worst)
@@ -53,11 +53,13 @@ class TrajectoryPublisher(Node):
         self.pub = loop_publisher(self, JointTrajectory, TOPIC_REFERENCE)
         self.diagnose = diagnostics_publisher(self)
         self.errors = CallbackErrors(self)  # an unexpected exception: ERROR, not a deaf node
+        self.timer = None  # real time: the tick's rclpy timer, until drive_ticks()
         if self.sim_time:
             loop_subscription(self, ClockMsg, TOPIC_CLOCK, self._on_clock, errors=self.errors)
         else:
-            self.create_timer(self.dt * self.every, self.errors.guard("tick", self._on_tick),
-                              clock=self.clock)
+            self.timer = self.create_timer(self.dt * self.every,
+                                           self.errors.guard("tick", self._on_tick),
+                                           clock=self.clock)
         self.create_timer(DIAGNOSTICS_PERIOD,
                           self.errors.guard("diagnostics", self._publish_diagnostics),
                           clock=self.clock)
@@ -71,6 +73,17 @@ class TrajectoryPublisher(Node):
         for p in params:
             if p.name in ("preview", "loop"):
                 setattr(self, p.name, p.value)
+
+    def drive_ticks(self):
+        """Hand the tick over to the runner, as ``PlantSimulator.drive_ticks`` does:
+        the rclpy timer is cancelled and a ``DrivenTick`` returned (none on sim time)."""
+        if self.timer is None:
+            return []
+        self.timer.cancel()
+        self.destroy_timer(self.timer)
+        self.timer = None
+        return [DrivenTick(self.dt * self.every,
+                           self.errors.guard("tick", lambda _due: self._on_tick()))]
 
     def _on_tick(self):
         now = self.get_clock().now().nanoseconds
