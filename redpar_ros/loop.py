@@ -619,6 +619,7 @@ class ControlLoop:
         if strategy in self._gains:
             self._gains[strategy].update(params or {})
         self._ctrls = {}
+        self._realtime = False
         self.strategy = strategy
         self.ctrl = self.controller(strategy)
         self.estimator = EncoderStateEstimator(model, initial_pose=initial_pose)
@@ -641,9 +642,25 @@ class ControlLoop:
     def controller(self, name):
         """The controller ``name``, built on first use with the current parameters."""
         if name not in self._ctrls:
-            self._ctrls[name] = make_controller(name, self.model, self.dt,
-                                                **self._common, **self._gains.get(name, {}))
+            ctrl = make_controller(name, self.model, self.dt,
+                                   **self._common, **self._gains.get(name, {}))
+            if self._realtime:
+                ctrl.realtime = True
+            self._ctrls[name] = ctrl
         return self._ctrls[name]
+
+    @property
+    def realtime(self):
+        """True in a real-time loop (the controller node, not lockstep): the controllers
+        may bound a step's time (``Controller.realtime``; GPC's ``qp_time_limit``).
+        False (default): exact and deterministic steps."""
+        return self._realtime
+
+    @realtime.setter
+    def realtime(self, on):
+        self._realtime = bool(on)
+        for ctrl in self._ctrls.values():
+            ctrl.realtime = self._realtime
 
     @property
     def horizon(self):

@@ -764,3 +764,46 @@ def test_feedforward_cache_equals_a_full_computation(reference_model, traj):
         if i:
             print(f"window {i}: {len(calls) - n} new samples")
     assert len(calls) < 11 + 3 * (len(windows) - 1)   # far fewer than 11 a window
+
+
+def test_qp_time_limit_bounds_the_real_time_qp_only(reference_model, traj):
+    """Real time: a QP that reaches ``qp_time_limit`` gives the clipped closed form (the
+    torques a ``solver: closed_form`` controller gives), reported, within the limits,
+    and its iterate warm-starts the next QP. Offline the limit is not applied: the
+    same step solves the QP."""
+    w = traj.window(900, 10)
+    X = _ref_state(traj, 900, dy=(5e-3, -5e-3, 0.0))    # far off: the limits are active
+
+    def gpc(**params):
+        c = make_controller("gpc", reference_model, DT, **params)
+        c.reset(X)
+        return c
+    rt = gpc(qp_time_limit=1e-9)
+    rt.realtime = True
+    u = rt.step(X, w)
+    assert rt.last_info["solver"] == "qp", rt.last_info
+    assert rt.last_info["qp_status"] == "run time limit reached", rt.last_info
+    assert rt.last_info["saturated"] and np.isfinite(u).all()
+    assert (np.abs(u) <= reference_model.torque_limit).all()
+    np.testing.assert_array_equal(u, gpc(solver="closed_form").step(X, w))
+    assert rt._qp.prev is not None                       # the next QP starts from it
+
+    offline = gpc(qp_time_limit=1e-9)                    # realtime False (the default)
+    offline.step(X, w)
+    assert offline.last_info["qp_status"] == "solved", offline.last_info
+    assert offline._settings["time_limit"] == 1e10
+    none = gpc(qp_time_limit=0.0)                        # 0: no limit, also in real time
+    none.realtime = True
+    none.step(X, w)
+    assert none.last_info["qp_status"] == "solved" and none._settings["time_limit"] == 1e10
+
+
+def test_control_loop_passes_real_time_to_its_controllers(reference_model):
+    from redpar_ros.loop import ControlLoop
+    loop = ControlLoop(reference_model, DT, "gpc")
+    assert not loop.realtime and not loop.ctrl.realtime
+    loop.realtime = True
+    assert loop.ctrl.realtime and loop.ctrl._settings["time_limit"] == pytest.approx(5e-4)
+    assert loop.controller("idc").realtime                 # built later: real time too
+    loop.realtime = False
+    assert not loop.ctrl.realtime and loop.ctrl._settings["time_limit"] == 1e10

@@ -202,6 +202,25 @@ def test_real_time_controller_prepares_its_next_cycle(ctx):
         ctrl.destroy_node()
 
 
+def test_the_real_time_controller_bounds_its_qp_and_lockstep_does_not(ctx):
+    """Real time: the loop's controllers are real-time ones (GPC's QP gets
+    gpc.qp_time_limit, also after a change of it); lockstep (sim time): exact steps."""
+    from redpar_ros.nodes.controller import ControllerNode
+    rt = _gpc_controller(ctx)
+    lock = ControllerNode(context=ctx, parameter_overrides=[
+        Parameter("strategy", value="gpc"), Parameter("use_sim_time", value=True)])
+    try:
+        assert rt.loop.realtime and rt.loop.ctrl._settings["time_limit"] == pytest.approx(5e-4)
+        assert not lock.loop.realtime and lock.loop.ctrl._settings["time_limit"] == 1e10
+        assert rt.set_parameters([Parameter("gpc.qp_time_limit", value=2e-4)])[0].successful
+        rt.loop.step(np.concatenate([Trajectory.default().initial_pose, np.zeros(3)]),
+                     reference_window(Trajectory.default(), 0, 10))   # staged changes apply
+        assert rt.loop.ctrl._settings["time_limit"] == pytest.approx(2e-4)
+    finally:
+        rt.destroy_node()
+        lock.destroy_node()
+
+
 def test_a_failing_preparation_leaves_the_full_cycles(ctx):
     """An exception in the preparation is counted and logged; the cycles go on, full."""
     ctrl = _gpc_controller(ctx)

@@ -134,10 +134,16 @@ class Controller:
         What the last step did: ``saturated`` (bool, a torque was clipped or a
         constraint could not be met), ``preload_ok`` (bool) and
         strategy-specific entries.
+    realtime : bool
+        False (default): every step computes its exact result, whatever it
+        takes (offline runs, lockstep, replay: deterministic). True (set by
+        the real-time controller node, through ``ControlLoop.realtime``): a
+        strategy may bound a step's time (GPC: ``qp_time_limit``).
     """
 
     name = "base"
     PARAMS: dict = {}
+    realtime = False
 
     def __init__(self, model, dt=None, **params):
         self.model = model

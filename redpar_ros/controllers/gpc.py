@@ -120,6 +120,12 @@ _POS_UNIT = 1e6
 _BOUND_TOL = 1e-9
 
 _QP_OK = ("solved", "solved inaccurate")
+#: OSQP's status when ``time_limit`` ends a solve: not a solution (the step takes the
+#: clipped closed form), but the iterate reached warm-starts the next QP.
+_QP_TIME_LIMIT = "run time limit reached"
+_QP_WARM = _QP_OK + (_QP_TIME_LIMIT,)
+#: OSQP's own default time limit [s]: none in practice.
+_NO_TIME_LIMIT = 1e10
 
 
 # ----------------------------------------------------------------- discretisation
@@ -600,7 +606,7 @@ class _DenseQP:
             self.prob.warm_start(_box(ctx.U_cf, lb, ub), np.zeros(n))
         x, y, status, iters = self.prob.solve()
         x = np.array(x)
-        self.prev = (x, np.array(y)) if status in _QP_OK else None
+        self.prev = (x, np.array(y)) if status in _QP_WARM else None
         return x, status, iters
 
 
@@ -715,7 +721,7 @@ class _NullSpaceQP:
         self.prob.warm_start((U0.reshape(N, 4) @ Q).reshape(-1), y0)
         x, y, status, iters = self.prob.solve()
         U = (np.asarray(x).reshape(N, 4) @ Q).reshape(-1)
-        self.prev = (U, np.array(y)) if status in _QP_OK else None
+        self.prev = (U, np.array(y)) if status in _QP_WARM else None
         return U, status, iters
 
 
@@ -854,7 +860,7 @@ class _SparseQP:
             self.prob.warm_start(np.concatenate([Z.ravel(), U - Uref]), np.zeros(nz + nv))
         x, y, status, iters = self.prob.solve()
         x = np.array(x)
-        self.prev = (x, np.array(y)) if status in _QP_OK else None
+        self.prev = (x, np.array(y)) if status in _QP_WARM else None
         return x[nz:] + Uref, status, iters
 
 
@@ -1001,6 +1007,11 @@ class GPC(Controller):
                              lo=1e-12, hi=1e-3),
         "eps_rel": ParamSpec(1e-8, "OSQP relative tolerance", lo=0.0, hi=1e-3),
         "max_iter": ParamSpec(4000, "OSQP iteration limit", lo=10, hi=1e6, integer=True),
+        "qp_time_limit": ParamSpec(5e-4, "real time only: OSQP's time limit for one QP "
+                                   "solve [s], 0 for none; when it is reached the step "
+                                   "takes the clipped closed form and the next QP starts "
+                                   "from the iterate reached (offline and lockstep runs "
+                                   "ignore it: deterministic)", lo=0.0, hi=1.0),
     }
 
     #: QP formulation: "dense" (condensed), "null" (condensed, in the drives'
@@ -1030,7 +1041,7 @@ class GPC(Controller):
         # the tracking error weighs 1e-12/s per um^2, the inputs lambda/s per (N m)^2.
         self._cost_scale = self._lam + 1e-12
         self._settings = dict(OSQP_SETTINGS, eps_abs=p["eps_abs"], eps_rel=p["eps_rel"],
-                              max_iter=int(p["max_iter"]))
+                              max_iter=int(p["max_iter"]), time_limit=self._time_limit())
         self._predict = _Predictor(N)
         self._lam_eye_y = np.eye(3 * N) * self._lam      # lambda I of (7), dual and primal
         self._lam_eye_u = np.eye(4 * N) * self._lam
@@ -1048,6 +1059,24 @@ class GPC(Controller):
         self._anti = p["redundancy"] == "anti_backlash"
         self._lin = None                      # (X_base, Phi, W) of the last step (prepare)
         self._prep = None                     # a _Prepared step
+
+    def _time_limit(self):
+        """OSQP's ``time_limit`` [s]: ``qp_time_limit`` in real time, else none."""
+        limit = float(self.params["qp_time_limit"])
+        return limit if getattr(self, "_realtime", False) and limit > 0.0 else _NO_TIME_LIMIT
+
+    @property
+    def realtime(self):
+        """True in a real-time loop: the QP gets ``qp_time_limit`` (see the base class)."""
+        return getattr(self, "_realtime", False)
+
+    @realtime.setter
+    def realtime(self, on):
+        self._realtime = bool(on)
+        limit = self._time_limit()
+        if self._settings.get("time_limit") != limit:
+            self._settings["time_limit"] = limit
+            self._qp = None                   # set up again with the new limit
 
     def reset(self, state, u_prev=None):
         """Start from ``state`` (6,); ``u_prev`` (4,) seeds u(k-1) (bumpless switching).

@@ -52,6 +52,7 @@ class ControllerNode(Node):
         self.gains = declare_strategy_parameters(self, self.loop)  # idc.kp, gpc.lambda, ...
         self.add_on_set_parameters_callback(self._on_set)
         self.strict = bool(self.get_parameter("use_sim_time").value)
+        self.loop.realtime = not self.strict  # bounded steps (gpc.qp_time_limit) in real time
         self.clock, self.stats = steady_clock(), CycleStats(self.dt)
         self.rejected = Rejections(self)
         self.errors = CallbackErrors(self)  # an unexpected exception: ERROR, not a deaf node
