@@ -882,14 +882,15 @@ class ControlLoop:
     def _track_jump(self, u):
         if self.last_u is None or not self.switches:
             return
+        rec = self.switches[-1]
+        since = self.cycles - rec.cycle
+        if since != 0 and not SWITCH_SETTLE <= since < SWITCH_SETTLE + SWITCH_WINDOW:
+            return                      # nothing to measure: no array work every cycle
         du = float(np.max(np.abs(u - self.last_u)))
-        if self.switches:
-            rec = self.switches[-1]
-            since = self.cycles - rec.cycle
-            if since == 0:
-                rec.jump = du
-                self._steady = 0.0
-            elif SWITCH_SETTLE <= since < SWITCH_SETTLE + SWITCH_WINDOW:
-                self._steady = max(self._steady, du)
-                if since == SWITCH_SETTLE + SWITCH_WINDOW - 1:
-                    rec.steady = self._steady
+        if since == 0:
+            rec.jump = du
+            self._steady = 0.0
+        else:
+            self._steady = max(self._steady, du)
+            if since == SWITCH_SETTLE + SWITCH_WINDOW - 1:
+                rec.steady = self._steady

@@ -327,3 +327,24 @@ def test_the_trajectory_publisher_hands_its_tick_to_the_runner(ctx):
     finally:
         real.destroy_node()
         sim.destroy_node()
+
+
+def test_spin_ends_when_the_context_is_shut_down():
+    """A context shut down from within (rclpy.shutdown in a callback) ends spin(): it
+    returns, or the executor's ExternalShutdownException comes out (run_node catches
+    it), within a fraction of a second, with no signal and no future."""
+    from rclpy.executors import ExternalShutdownException
+    with rclpy_context(DOMAIN_ID) as context:
+        node = rclpy.create_node("shutdown_probe", context=context)
+        ex = make_executor(context)
+        ex.add_node(node)
+        node.create_timer(0.05, context.try_shutdown)
+        start = time.monotonic()
+        try:
+            spin(ex, [])
+        except ExternalShutdownException:
+            pass
+        assert time.monotonic() - start < 2.0
+        assert not context.ok()
+        ex.shutdown()
+        node.destroy_node()

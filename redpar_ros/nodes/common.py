@@ -132,7 +132,6 @@ SPIN_TIMEOUT = 0.1
 """[s] longest time :func:`spin` stays in the executor: how soon a signal is seen."""
 
 
-
 def init(args=None):
     """``rclpy.init`` for a ``main()``; returns the stop list (SIGINT/SIGTERM append to it).
 
@@ -249,8 +248,16 @@ def spin(executor, stop, until=None, linger=0.25, ticks=()):
         time.monotonic
 
     def run(target, end):
-        while not stop and ok() and not target.done():
+        check = 0.0  # when to ask the context next: Context.ok takes a lock and calls
+        # rcl (7.5 % of the gpc controller's busy samples under py-spy, half of them
+        # here, the rest in spin_once, which raises ExternalShutdownException on a
+        # context shut down anyway)
+        while not stop and not target.done():
             now = monotonic()
+            if now >= check:
+                if not ok():
+                    return
+                check = now + SPIN_TIMEOUT
             if now >= end:
                 return
             timeout = min(SPIN_TIMEOUT, end - now)
