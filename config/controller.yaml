@@ -24,4 +24,4 @@
     gpc:
       lambda: 1.0e-10                   # input penalisation [m^2/(N m)^2]
       horizon: 10                       # prediction horizon [samples] (<= the reference preview)
-      qp_time_limit: 0.0005             # real time only: OSQP's budget per QP [s] (0: none)
+      qp_time_limit: 0.00025            # real time only: OSQP's budget per QP [s] (0: none)

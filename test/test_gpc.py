@@ -803,7 +803,7 @@ def test_control_loop_passes_real_time_to_its_controllers(reference_model):
     loop = ControlLoop(reference_model, DT, "gpc")
     assert not loop.realtime and not loop.ctrl.realtime
     loop.realtime = True
-    assert loop.ctrl.realtime and loop.ctrl._settings["time_limit"] == pytest.approx(5e-4)
+    assert loop.ctrl.realtime and loop.ctrl._settings["time_limit"] == pytest.approx(2.5e-4)
     assert loop.controller("idc").realtime                 # built later: real time too
     loop.realtime = False
     assert not loop.ctrl.realtime and loop.ctrl._settings["time_limit"] == 1e10

@@ -210,7 +210,7 @@ def test_the_real_time_controller_bounds_its_qp_and_lockstep_does_not(ctx):
     lock = ControllerNode(context=ctx, parameter_overrides=[
         Parameter("strategy", value="gpc"), Parameter("use_sim_time", value=True)])
     try:
-        assert rt.loop.realtime and rt.loop.ctrl._settings["time_limit"] == pytest.approx(5e-4)
+        assert rt.loop.realtime and rt.loop.ctrl._settings["time_limit"] == pytest.approx(2.5e-4)
         assert not lock.loop.realtime and lock.loop.ctrl._settings["time_limit"] == 1e10
         assert rt.set_parameters([Parameter("gpc.qp_time_limit", value=2e-4)])[0].successful
         rt.loop.step(np.concatenate([Trajectory.default().initial_pose, np.zeros(3)]),

@@ -1007,7 +1007,7 @@ class GPC(Controller):
                              lo=1e-12, hi=1e-3),
         "eps_rel": ParamSpec(1e-8, "OSQP relative tolerance", lo=0.0, hi=1e-3),
         "max_iter": ParamSpec(4000, "OSQP iteration limit", lo=10, hi=1e6, integer=True),
-        "qp_time_limit": ParamSpec(5e-4, "real time only: OSQP's time limit for one QP "
+        "qp_time_limit": ParamSpec(2.5e-4, "real time only: OSQP's time limit for one QP "
                                    "solve [s], 0 for none; when it is reached the step "
                                    "takes the clipped closed form and the next QP starts "
                                    "from the iterate reached (offline and lockstep runs "
