@@ -249,9 +249,8 @@ def spin(executor, stop, until=None, linger=0.25, ticks=()):
 
     def run(target, end):
         check = 0.0  # when to ask the context next: Context.ok takes a lock and calls
-        # rcl (7.5 % of the gpc controller's busy samples under py-spy, half of them
-        # here, the rest in spin_once, which raises ExternalShutdownException on a
-        # context shut down anyway)
+        # into rcl, at every callback before; once per SPIN_TIMEOUT is enough, since
+        # spin_once raises ExternalShutdownException on a context shut down anyway
         while not stop and not target.done():
             now = monotonic()
             if now >= check:
