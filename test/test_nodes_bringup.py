@@ -16,7 +16,7 @@ from trajectory_msgs.msg import JointTrajectory
 
 from redpar_ros.sim import SimConfig, run
 from test_nodes_harness import claim_domain, platform_states, release_domain, ros_env
-from test_nodes_harness import Probe, wait_for
+from test_nodes_harness import Probe, decoded, wait_for
 
 
 @pytest.fixture
@@ -51,7 +51,7 @@ def test_lockstep_run_ends_cleanly_and_equals_the_offline_loop(domain, tmp_path,
     probe = Probe(domain)
     try:
         states = probe.record(JointState, "/redpar/platform_state", raw=True)
-        probe.record(JointState, "/redpar/joint_states", raw=True)
+        drives = probe.record(JointState, "/redpar/joint_states", raw=True)
         # the plant waits for the controller and this probe (a lockstep second takes
         # about a second of wall time, less than discovery may)
         proc = bringup(domain, tmp_path, "--mode", "lockstep", "--strategy", "smc",
@@ -63,10 +63,15 @@ def test_lockstep_run_ends_cleanly_and_equals_the_offline_loop(domain, tmp_path,
         probe.close()
     assert code == 0, text
     stamps, pose, _ = platform_states(states)
-    # from step 0 (the plant waited for the probe) to the end; the last may be in flight.
-    # The probe reads best effort in the test's own thread: it may lose a few percent
-    # when the lockstep loop outruns it (2839 of 3001 once), the nodes lose nothing.
-    assert len(stamps) > 2700 and stamps[0] == 0 and stamps[-1] >= 2_990_000_000
+    # From step 0: the plant waited for the probe's /redpar/joint_states reader (its
+    # platform_state reader may be matched a few steps later: the first stamp there was
+    # 2 ms once) to the end; the last may be in flight. The probe reads best effort in
+    # the test's own thread: it may lose a few percent when the lockstep loop outruns it
+    # (2839 of 3001 once); the lockstep loop itself loses nothing (it retries).
+    first = min(m.header.stamp.sec * 10**9 + m.header.stamp.nanosec
+                for _, m in decoded(drives, JointState))
+    assert first == 0
+    assert len(stamps) > 2700 and stamps[0] <= 10_000_000 and stamps[-1] >= 2_990_000_000
     k = stamps // 1_000_000
     assert np.abs(pose - run(SimConfig(strategy="smc")).pose[k]).max() <= 1e-9
 
