@@ -1063,12 +1063,14 @@ class GPC(Controller):
     def _time_limit(self):
         """OSQP's ``time_limit`` [s]: ``qp_time_limit`` in real time, else none."""
         limit = float(self.params["qp_time_limit"])
-        return limit if getattr(self, "_realtime", False) and limit > 0.0 else _NO_TIME_LIMIT
+        return limit if self._realtime and limit > 0.0 else _NO_TIME_LIMIT
+
+    _realtime = False  # until set (the base class's __init__ configures before that)
 
     @property
     def realtime(self):
         """True in a real-time loop: the QP gets ``qp_time_limit`` (see the base class)."""
-        return getattr(self, "_realtime", False)
+        return self._realtime
 
     @realtime.setter
     def realtime(self, on):

@@ -217,6 +217,15 @@ class DrivenTick:
         self.period, self.callback = float(period), callback
         self.due = time.monotonic() + self.period if start is None else float(start)
 
+    @classmethod
+    def from_timer(cls, node, timer, callback):
+        """The tick that replaces ``node``'s rclpy ``timer`` (cancelled and destroyed
+        here), at the timer's period; ``callback(due)`` as above."""
+        period = timer.timer_period_ns * 1e-9
+        timer.cancel()
+        node.destroy_timer(timer)
+        return cls(period, callback)
+
     def fire(self, now):
         """Call the callback for the latest grid time at or before ``now`` [s] (when due)."""
         if now < self.due:

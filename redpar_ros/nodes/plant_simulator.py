@@ -166,12 +166,11 @@ class PlantSimulator(Node):
         hop less than through the EventsExecutor's timer. A plant spun by any
         other executor keeps its timer.
         """
-        if self.lockstep or self.timer is None:
+        if self.timer is None:  # lockstep (no tick), or handed over already
             return []
-        self.timer.cancel()
-        self.destroy_timer(self.timer)
+        tick = DrivenTick.from_timer(self, self.timer, self.errors.guard("tick", self._tick_at))
         self.timer = None
-        return [DrivenTick(self.dt, self.errors.guard("tick", self._tick_at))]
+        return [tick]
 
     def _on_tick(self):  # the rclpy timer's callback (no parameter: no TimerInfo passed)
         self._tick_at(None)

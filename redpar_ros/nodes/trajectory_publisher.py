@@ -79,11 +79,10 @@ class TrajectoryPublisher(Node):
         the rclpy timer is cancelled and a ``DrivenTick`` returned (none on sim time)."""
         if self.timer is None:
             return []
-        self.timer.cancel()
-        self.destroy_timer(self.timer)
+        tick = DrivenTick.from_timer(self, self.timer,
+                                     self.errors.guard("tick", lambda _due: self._on_tick()))
         self.timer = None
-        return [DrivenTick(self.dt * self.every,
-                           self.errors.guard("tick", lambda _due: self._on_tick()))]
+        return [tick]
 
     def _on_tick(self):
         now = self.get_clock().now().nanoseconds
