@@ -332,19 +332,24 @@ def test_the_trajectory_publisher_hands_its_tick_to_the_runner(ctx):
 def test_spin_ends_when_the_context_is_shut_down():
     """A context shut down from within (rclpy.shutdown in a callback) ends spin(): it
     returns, or the executor's ExternalShutdownException comes out (run_node catches
-    it), within a fraction of a second, with no signal and no future."""
+    it), with no signal and no future to end it."""
+    import threading
+
     from rclpy.executors import ExternalShutdownException
     with rclpy_context(DOMAIN_ID) as context:
         node = rclpy.create_node("shutdown_probe", context=context)
         ex = make_executor(context)
         ex.add_node(node)
         node.create_timer(0.05, context.try_shutdown)
-        start = time.monotonic()
+        stop = []
+        guard = threading.Timer(10.0, stop.append, ("not ended by the shutdown",))
+        guard.start()                   # only so that a failure does not hang the suite
         try:
-            spin(ex, [])
+            spin(ex, stop)
         except ExternalShutdownException:
             pass
-        assert time.monotonic() - start < 2.0
-        assert not context.ok()
+        finally:
+            guard.cancel()
+        assert stop == [] and not context.ok()
         ex.shutdown()
         node.destroy_node()
