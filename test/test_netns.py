@@ -197,12 +197,15 @@ def test_loop_closes_across_network_namespaces(namespaces, tmp_path):
                 proc.send_signal(signal.SIGINT)
         hung = []
         for proc in ns.procs[1:]:
+            module = proc.args[proc.args.index("-m") + 1]
             try:
                 proc.wait(15)
             except subprocess.TimeoutExpired:  # seen once in ~10 runs (the controller, in
-                hung.append(proc.args[proc.args.index("-m") + 1])  # its namespace); not this
-                proc.kill()  # test's subject: reported below, the loop is what is asserted
+                hung.append(module)  # its namespace); not this test's subject: reported
+                proc.kill()  # below, the loop is what is asserted
                 proc.wait()
+            if proc.returncode == 1 and "Timeout (0:00:" in text(module.rsplit(".", 1)[-1]):
+                hung.append(f"{module}, ended by bounded_teardown")  # the same, bounded
         recorder.send_signal(signal.SIGINT)
         assert recorder.wait(30) == 0, text("recorder")
         rx1 = ns.bytes_received(ns.a, ns.veth_a), ns.bytes_received(ns.b, ns.veth_b)
@@ -220,7 +223,7 @@ def test_loop_closes_across_network_namespaces(namespaces, tmp_path):
     err = float(np.abs(rec.pose - offline.pose[k]).max())
     crossed = (rx1[0] - rx0[0], rx1[1] - rx0[1])
     if hung:
-        print(f"\nWARNING: killed after 15 s without exiting on SIGINT: {hung} "
+        print(f"\nWARNING: hung in its exit after SIGINT: {hung} "
               "(docs/realtime.md, Notes: a rare exit hang across namespaces)")
     print(f"\n{steps} lockstep steps across the veth in {wall:.1f} s with the plant's start "
           f"({1e3 * wall / steps:.2f} ms per step, set-up {t_loop - t_start:.1f} s); "

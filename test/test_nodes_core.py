@@ -323,8 +323,12 @@ def test_plant_loop_holds_times_out_and_stops(model, traj):
     assert not loop.tick(0.0131)
     loop.hold.accept([0.1, 0.0, 0.0, 0.0], 0.014)
     assert not loop.tick(0.0141) and loop.state == "ok" and loop.applied[0] == 0.1
-    loop.tick(1.0)  # late: at most 10 periods caught up, the rest skipped
+    # Late (a plant process stalled for 1 s, e.g. in a DDS write): at most 10 periods
+    # caught up, the rest skipped, and the command held from before timed out: the
+    # steps caught up apply zero torque.
+    assert loop.tick(1.0)
     assert loop.k == 24 and loop.schedule.skipped == 1000 - 24
+    assert loop.state == "timeout" and not loop.applied.any()
     with pytest.raises(PlantError, match="finite"):
         loop.advance([np.nan] * 4)  # refused, not a fault
     assert not loop.fault

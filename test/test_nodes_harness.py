@@ -8,6 +8,7 @@ started, whatever happens. (This module holds no tests.)
 
 import contextlib
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -89,19 +90,25 @@ class Processes:
         """Stop ``name`` with ``sig`` and assert that it exited cleanly (code 0).
 
         ``after_peer_kill``: another node of this graph was killed with SIGKILL
-        during the test. Fast DDS 2.14's shared-memory transport then
-        sometimes (about 1 stop in 30-50 here) crashes the stopping node in its
-        last step, the DDS participant's teardown under ``destroy_node``: a
-        peer killed while it wrote into this node's port leaves the port marked
-        broken; the port's listener thread re-creates the port when the
-        teardown wakes it, and frees the old one while the teardown still
-        locks its mutex (``SharedMemChannelResource::release`` ->
-        ``interprocess_mutex::lock`` on the unmapped segment, from a core
-        dump). Only that crash, recognised by :func:`fastdds_teardown_crash`,
-        is accepted then, and it is printed; any other non-zero code fails.
+        during the test. Fast DDS 2.14 then sometimes fails the stopping node
+        in its last step, the DDS participant's teardown under ``destroy_node``,
+        in one of two ways (docs/realtime.md, Faults):
+
+        - a crash (about 1 stop in 30-50 here): a peer killed while it held a
+          lock of this node's shared-memory port leaves the port broken; the
+          port's listener thread re-creates it when the teardown wakes it, and
+          frees the old one while the teardown still locks its mutex
+          (``SharedMemChannelResource::release`` -> ``interprocess_mutex::lock``
+          on the unmapped segment, from a core dump);
+        - a livelock (``DomainParticipant::set_listener`` spinning, from gdb),
+          which the node's :func:`~redpar_ros.nodes.common.bounded_teardown`
+          ends after 5 s with exit code 1 and a dump of the stacks.
+
+        Only those, recognised by :func:`fastdds_teardown_failure`, are accepted
+        then, and they are printed; any other non-zero code fails.
         """
         code = self.stop(name, sig)
-        if code != 0 and after_peer_kill and fastdds_teardown_crash(code, self.stderr(name)):
+        if code != 0 and after_peer_kill and fastdds_teardown_failure(code, self.stderr(name)):
             print(f"\n{name}: exit code {code} in the DDS participant's teardown after a "
                   f"peer's SIGKILL (Fast DDS shared-memory transport; docs/realtime.md, "
                   f"Faults): accepted")
@@ -114,16 +121,33 @@ class Processes:
             self.stop(name, timeout=5.0)
 
 
-def fastdds_teardown_crash(code, stderr):
-    """True when a node's exit (``code``, its ``stderr``) is the Fast DDS teardown crash
-    of :meth:`Processes.stop_clean`: SIGSEGV, and Python's fault handler shows the
-    crashing thread in rclpy's ``destroy_node`` called from the node's own shutdown
-    (``redpar_ros/nodes/...``), i.e. after everything of the node's own had ended."""
-    if code != -signal.SIGSEGV or "Fatal Python error: Segmentation fault" not in stderr:
+#: The first line of the fault handler's dump when bounded_teardown ends a node.
+_TEARDOWN_TIMEOUT = re.compile(r"^Timeout \(\d+:\d\d:\d\d(\.\d+)?\)!$", re.M)
+_THREAD = re.compile(r"^Thread 0x[0-9a-f]+ \(most recent call first\):$", re.M)
+
+
+def fastdds_teardown_failure(code, stderr):
+    """True when a node's exit (``code``, its ``stderr``) is one of the Fast DDS teardown
+    failures of :meth:`Processes.stop_clean`, in rclpy's ``destroy_node`` called from
+    the node's own shutdown (``redpar_ros/nodes/...``), i.e. after everything of the
+    node's own had ended:
+
+    - the crash: SIGSEGV, and Python's fault handler shows the crashing thread there;
+    - the livelock: exit code 1 from :func:`~redpar_ros.nodes.common.bounded_teardown`,
+      whose dump shows a thread there.
+    """
+    if code == -signal.SIGSEGV and "Fatal Python error: Segmentation fault" in stderr:
+        blocks = [stderr.split("Current thread", 1)[-1]]
+    elif code == 1 and _TEARDOWN_TIMEOUT.search(stderr):
+        blocks = _THREAD.split(stderr[_TEARDOWN_TIMEOUT.search(stderr).end():])[1:]
+    else:
         return False
-    frames = stderr.split("Current thread", 1)[-1].splitlines()[1:3]
-    return (len(frames) == 2 and "rclpy/node.py" in frames[0] and "in destroy_node" in frames[0]
-            and "redpar_ros/nodes/" in frames[1])
+    for block in blocks:
+        frames = block.splitlines()[1:3]
+        if (len(frames) == 2 and "rclpy/node.py" in frames[0] and "in destroy_node" in frames[0]
+                and "redpar_ros/nodes/" in frames[1]):
+            return True
+    return False
 
 
 @contextlib.contextmanager
@@ -285,6 +309,42 @@ def decoded(box, msg_type):
     from rclpy.serialization import deserialize_message
     return [(t, deserialize_message(m, msg_type) if isinstance(m, bytes) else m)
             for t, m in list(box)]
+
+
+#: [s] a gap between the plant's states this long after a kill is the stall of
+#: :func:`torque_after_kill`, reported by the tests.
+SHM_STALL = 0.5
+
+
+def torque_after_kill(efforts, killed):
+    """How the plant answered a controller killed at ``killed`` [ns].
+
+    ``efforts``: (stamp [ns], max |effort| [N m]) of the plant's joint states.
+    Returns ``(applied, zero, stall)`` in s after the kill: the stamp of the last
+    state that still carried a torque (0.0 if none did), of the first with zero
+    torque (None if none), and the longest interval between consecutive states.
+    Asserts that no state after the first zero carries a torque.
+
+    The safety property is ``applied``: no torque for longer than the timeout
+    on the plant's time line. The first zero alone would not say it, for the
+    plant may publish nothing for a while: a controller killed while it held
+    the lock of a shared-memory port it shares with the plant leaves that
+    lock taken, and the plant's next write waits for Fast DDS's 1 s lock
+    timeout (``SharedMemManager::Port::try_push`` -> ``interprocess_mutex::lock``,
+    seen with py-spy; about 1 kill in 40 here). The plant is not stepped in
+    that second; its next state is stamped 1 s later, with zero torque
+    (docs/realtime.md, Faults).
+    """
+    after = sorted((s, e) for s, e in efforts if s > killed)
+    applied = max([(s - killed) * 1e-9 for s, e in after if e != 0.0], default=0.0)
+    zeros = [s for s, e in after if e == 0.0]
+    zero = (zeros[0] - killed) * 1e-9 if zeros else None
+    if zeros:
+        torque = [(s - killed) * 1e-9 for s, e in after if s > zeros[0] and e != 0.0]
+        assert not torque, f"torque again {torque[:5]} s after the kill, after zero torque"
+    stamps = [killed] + [s for s, _ in after]
+    stall = max(np.diff(stamps), default=0) * 1e-9
+    return applied, zero, stall
 
 
 def platform_states(box):

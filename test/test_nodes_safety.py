@@ -8,9 +8,12 @@ set_parameters service (what ``ros2 param set`` calls).
 import json
 import math
 import signal
+import subprocess
+import sys
 import time
 
 import numpy as np
+import pytest
 from diagnostic_msgs.msg import DiagnosticArray
 from rclpy.qos import QoSProfile
 from sensor_msgs.msg import JointState
@@ -18,8 +21,9 @@ from trajectory_msgs.msg import JointTrajectory
 
 from redpar_ros.nodes.common import DRIVE_NAMES, ERROR, joint_state, reference_msg
 from redpar_ros.trajectory import Trajectory
-from test_nodes_harness import (decoded, diagnostics_values, fastdds_teardown_crash,  # noqa: F401
-                                ros, wait_for)
+from test_nodes_harness import (SHM_STALL, claim_domain, decoded, diagnostics_values,  # noqa: F401
+                                fastdds_teardown_failure, release_domain, ros, ros_env,
+                                torque_after_kill, wait_for)
 
 NAN = math.nan
 NODES = ("plant_simulator", "controller", "trajectory_publisher")
@@ -206,30 +210,32 @@ def test_stale_feedback_stops_commanding_until_it_is_fresh(ros):
 def test_no_command_means_zero_torque_and_clean_shutdown(ros):
     procs, probe = ros(72)
     timeout = 0.05  # s; the default 0.01 works too, but not on a starved machine
+    # The probe's reader before the nodes start: one created later may wait for seconds
+    # to receive (the SHM start-up stall, docs/realtime.md; seen once in 40 runs here).
+    states = probe.record(JointState, "/redpar/joint_states", raw=True)
     diag = start_running(procs, probe, command_timeout=timeout)
 
     # No command: kill the controller while it moves the robot: zero torque within the timeout.
-    states = probe.record(JointState, "/redpar/joint_states", raw=True)
     assert wait_for(lambda: len(states) > 50 and np.abs(decoded(states[-1:], JointState)[0][1]
                                                         .effort).max() > 0.0, 20), \
         "no torque applied before the controller is killed"
-    killed = probe.node.get_clock().now().nanoseconds
+    killed, before = probe.node.get_clock().now().nanoseconds, len(states)
     procs.procs["controller"].kill()
     procs.procs["controller"].wait(5)
 
-    def efforts():
+    def efforts():  # of the states received after the kill
         return [(m.header.stamp.sec * 10**9 + m.header.stamp.nanosec, np.abs(m.effort).max())
-                for _, m in decoded(states, JointState)]
+                for _, m in decoded(list(states)[before:], JointState)]
     assert wait_for(lambda: any(s > killed and e == 0.0 for s, e in efforts()), 5), \
         "the plant kept applying torque"
     time.sleep(0.1)
-    after = efforts()
-    zero = [s for s, e in after if s > killed and e == 0.0]
-    delay = (zero[0] - killed) * 1e-9
-    print(f"zero torque {delay * 1e3:.1f} ms after the controller was killed "
-          f"(command_timeout {timeout * 1e3:g} ms)")
-    assert delay < timeout + 0.030  # the timeout, plus scheduling slack on a loaded machine
-    assert all(e == 0.0 for s, e in after if s > zero[0])
+    applied, zero, stall = torque_after_kill(efforts(), killed)
+    print(f"torque last applied {applied * 1e3:.1f} ms after the controller was killed, "
+          f"zero from {zero * 1e3:.1f} ms (command_timeout {timeout * 1e3:g} ms)")
+    if stall > SHM_STALL:
+        print(f"the plant published nothing for {stall * 1e3:.0f} ms after the kill: the "
+              f"killed controller held a shared-memory lock (torque_after_kill)")
+    assert applied < timeout + 0.030  # the timeout, plus scheduling slack on a loaded machine
     assert wait_for(lambda: "no valid command" in (diagnostics_values(
         diag, "plant_simulator")[2] or ""), 3)
     assert diagnostics_values(diag, "plant_simulator")[1] == ERROR
@@ -240,6 +246,21 @@ def test_no_command_means_zero_torque_and_clean_shutdown(ros):
     procs.stop_clean("trajectory_publisher", signal.SIGINT, after_peer_kill=True)
     for name in ("plant_simulator", "trajectory_publisher", "controller"):
         assert "Traceback" not in procs.stderr(name), procs.stderr(name)
+
+
+def test_torque_after_kill_reads_the_plants_time_line():
+    """torque_after_kill on made-up states: the last torque, the first zero, the stall."""
+    ms, killed = 1_000_000, 10**12
+    normal = [(killed - ms, 1.0), (killed + ms, 0.8), (killed + 50 * ms, 0.5),
+              (killed + 51 * ms, 0.0), (killed + 52 * ms, 0.0)]
+    assert np.allclose(torque_after_kill(normal, killed), (0.050, 0.051, 0.049))
+    stalled = [(killed + ms, 0.8), (killed + 1002 * ms, 0.0)]  # the 1 s lock timeout
+    assert np.allclose(torque_after_kill(stalled, killed), (0.001, 1.002, 1.001))
+    late = [(killed + ms, 0.8), (killed + 1002 * ms, 0.3), (killed + 1003 * ms, 0.0)]
+    assert torque_after_kill(late, killed)[0] == pytest.approx(1.002)  # what the tests refuse
+    with pytest.raises(AssertionError, match="torque again"):
+        torque_after_kill(normal + [(killed + 60 * ms, 0.1)], killed)
+    assert torque_after_kill([(killed - ms, 1.0)], killed) == (0.0, None, 0.0)
 
 
 #: Python's fault handler on the Fast DDS teardown crash (plant_simulator, a CI run).
@@ -253,17 +274,80 @@ Current thread 0x00007efeac496740 (most recent call first):
   File "/x/redpar_ros/nodes/plant_simulator.py", line 275 in main
 """
 
+#: bounded_teardown's dump on the Fast DDS teardown livelock (the format of
+#: faulthandler.dump_traceback_later; the frames of a hung plant_simulator, from py-spy).
+TEARDOWN_LIVELOCK = """\
+[ERROR] [1797328157.777992719] [plant_simulator]: no valid command within command_timeout
+Timeout (0:00:05)!
+Thread 0x00007f19b3fff6c0 (most recent call first):
+  File "/usr/lib/python3.11/threading.py", line 327 in wait
+Thread 0x00007f19d5dcf740 (most recent call first):
+  File "/x/.venv/lib/python3.11/site-packages/rclpy/node.py", line 1965 in destroy_node
+  File "/x/redpar_ros/nodes/common.py", line 360 in run_node
+  File "/x/redpar_ros/nodes/plant_simulator.py", line 297 in main
+"""
 
-def test_only_the_fastdds_teardown_crash_is_accepted():
-    """The one upstream crash that stop_clean accepts after a peer's SIGKILL, and nothing
-    else: another signal, a crash in the loop, or a crash outside the node's shutdown."""
+
+def test_only_the_fastdds_teardown_failures_are_accepted():
+    """The two upstream teardown failures that stop_clean accepts after a peer's SIGKILL,
+    and nothing else: another exit code or signal, a failure in the loop, or one
+    outside the node's shutdown."""
     segv = -signal.SIGSEGV
-    assert fastdds_teardown_crash(segv, TEARDOWN_CRASH)
-    assert not fastdds_teardown_crash(-signal.SIGABRT, TEARDOWN_CRASH)
-    assert not fastdds_teardown_crash(1, TEARDOWN_CRASH)
+    assert fastdds_teardown_failure(segv, TEARDOWN_CRASH)
+    assert not fastdds_teardown_failure(-signal.SIGABRT, TEARDOWN_CRASH)
+    assert not fastdds_teardown_failure(1, TEARDOWN_CRASH)
     in_loop = TEARDOWN_CRASH.replace("node.py\", line 1965 in destroy_node",
                                      "executors.py\", line 10 in spin_once")
-    assert not fastdds_teardown_crash(segv, in_loop)
+    assert not fastdds_teardown_failure(segv, in_loop)
     elsewhere = TEARDOWN_CRASH.replace("redpar_ros/nodes/common.py", "test/some_test.py")
-    assert not fastdds_teardown_crash(segv, elsewhere)
-    assert not fastdds_teardown_crash(segv, "Segmentation fault")
+    assert not fastdds_teardown_failure(segv, elsewhere)
+    assert not fastdds_teardown_failure(segv, "Segmentation fault")
+
+    assert fastdds_teardown_failure(1, TEARDOWN_LIVELOCK)
+    assert not fastdds_teardown_failure(0, TEARDOWN_LIVELOCK)
+    assert not fastdds_teardown_failure(segv, TEARDOWN_LIVELOCK)
+    in_loop = TEARDOWN_LIVELOCK.replace("node.py\", line 1965 in destroy_node",
+                                        "executors.py\", line 10 in spin_once")
+    assert not fastdds_teardown_failure(1, in_loop)
+    assert not fastdds_teardown_failure(1, TEARDOWN_LIVELOCK.replace("Timeout (0:00:05)!", ""))
+    assert not fastdds_teardown_failure(1, TEARDOWN_LIVELOCK.replace(
+        "redpar_ros/nodes/common.py", "test/some_test.py"))
+
+
+#: A node whose teardown never returns and holds the GIL, as the Fast DDS livelock does
+#: (ctypes.PyDLL calls C without releasing the GIL).
+HUNG_TEARDOWN = """
+import ctypes, sys
+from rclpy.node import Node
+from rclpy.task import Future
+from redpar_ros.nodes import common
+
+class Hung(Node):
+    def __init__(self):
+        super().__init__("hung_teardown")
+        self.done = Future()
+        self.done.set_result(True)
+
+    def destroy_node(self):
+        ctypes.PyDLL(None).sleep(60)
+        return super().destroy_node()
+
+common.TEARDOWN_TIMEOUT = 1.0
+sys.exit(common.run_node(Hung, "hung_teardown", until=lambda node: node.done, linger=0.0))
+"""
+
+
+def test_a_hung_teardown_ends_the_node_with_its_stacks(tmp_path):
+    """bounded_teardown: a node's teardown that does not return (the Fast DDS livelock
+    after a peer's SIGKILL) ends the process with exit code 1 and every thread's stack,
+    which stop_clean's recogniser reads; without it the node would hang for good."""
+    domain = claim_domain(73)
+    try:
+        proc = subprocess.run([sys.executable, "-c", HUNG_TEARDOWN], env=ros_env(domain),
+                              capture_output=True, text=True,
+                              timeout=30)  # the sleep is 60 s: only the watchdog ends it
+    finally:
+        release_domain(domain)
+    assert proc.returncode == 1, proc.stderr
+    assert "Timeout (0:00:01)!" in proc.stderr, proc.stderr
+    assert "in destroy_node" in proc.stderr and "redpar_ros/nodes/common.py" in proc.stderr

@@ -168,8 +168,8 @@ def run_composed(args):
     import rclpy
     from rclpy.executors import ExternalShutdownException
 
-    from redpar_ros.nodes.common import (drive_ticks, freeze_heap, init, make_executor,
-                                         set_priority, shutdown_executor, spin)
+    from redpar_ros.nodes.common import (bounded_teardown, drive_ticks, freeze_heap, init,
+                                         make_executor, set_priority, shutdown_executor, spin)
     from redpar_ros.nodes.controller import ControllerNode
     from redpar_ros.nodes.plant_simulator import PlantSimulator
     from redpar_ros.nodes.trajectory_publisher import TrajectoryPublisher
@@ -197,10 +197,11 @@ def run_composed(args):
         print(f"redpar-bringup: cannot start: {exc}", file=sys.stderr)
         return 1
     finally:
-        shutdown_executor(executor)
-        for node in nodes:
-            node.destroy_node()
-        rclpy.try_shutdown()
+        with bounded_teardown():
+            shutdown_executor(executor)
+            for node in nodes:
+                node.destroy_node()
+            rclpy.try_shutdown()
         if recorder is not None:
             _stop([recorder])
     return 0

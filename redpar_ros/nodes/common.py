@@ -30,6 +30,8 @@ from __future__ import annotations
 
 import array
 import collections
+import contextlib
+import faulthandler
 import gc
 import math
 import os
@@ -356,10 +358,39 @@ def run_node(cls, name, args=None, until=None, linger=0.25):
         if rclpy.ok():  # not a callback caught by a shutdown: a real error
             raise
     finally:
-        shutdown_executor(executor)
-        node.destroy_node()
-        rclpy.try_shutdown()
+        with bounded_teardown():
+            shutdown_executor(executor)
+            node.destroy_node()
+            rclpy.try_shutdown()
     return 0
+
+
+#: [s] the longest a node's middleware teardown may take (:func:`bounded_teardown`).
+TEARDOWN_TIMEOUT = 5.0
+
+
+@contextlib.contextmanager
+def bounded_teardown(timeout=None):
+    """End the process (exit code 1) if the block, a node's DDS teardown, takes longer
+    than ``timeout`` [s] (default :data:`TEARDOWN_TIMEOUT`), after dumping every thread's Python stack to stderr
+    (``Timeout (0:00:05)!`` and the stacks, from :func:`faulthandler.dump_traceback_later`).
+
+    After a peer's SIGKILL, Fast DDS 2.14 sometimes livelocks in the participant's
+    teardown: ``DomainParticipant::set_listener`` spins at 100 % of a core, holding
+    the GIL, waiting for a discovery callback that waits for a lock it cannot get
+    (gdb: the callback in ``onReaderDiscovery``, a second thread in
+    ``PDP::check_remote_participant_liveliness``; Fast DDS #6513 is the spin). It
+    never returns: without this, the node would burn a core until it is killed.
+    The fault handler's watchdog is a C thread, which needs no GIL. Whatever the
+    node had to send or write is done before its teardown starts (the recorder
+    closes its file first).
+    """
+    faulthandler.dump_traceback_later(TEARDOWN_TIMEOUT if timeout is None else timeout,
+                                      exit=True)
+    try:
+        yield
+    finally:
+        faulthandler.cancel_dump_traceback_later()
 
 
 def drive_ticks(*nodes):
