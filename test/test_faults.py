@@ -149,13 +149,17 @@ def test_controller_killed_then_restarted(faults):
 
     The kill comes in the rest before the motion: with zero torque the frictionless
     platform keeps the velocity it has, and at 0.2 m/s it would leave the workspace
-    (|E| <= 0.10 m) in the seconds a Python controller needs to start again."""
+    (|E| <= 0.10 m) in the seconds a Python controller needs to start again. The
+    controllers resolve the redundancy for anti-backlash: at rest every drive then
+    holds the preload (1 N m, in the null space: no net force), so there is a torque
+    for the plant to drop (with min_energy the torque at rest is about zero)."""
     procs, probe, _, obs = faults("/redpar/platform_state", "/redpar/joint_states")
     traj = Trajectory.default(dt=0.001)
     rest = 8.0
+    preload = 1.0  # [N m], config/controller.yaml
     diag = probe.record(DiagnosticArray, "/diagnostics", QoSProfile(depth=1000))
     procs.start("plant_simulator")
-    procs.start("controller", "feedback_timeout:=0.1")
+    procs.start("controller", "feedback_timeout:=0.1", "redundancy:=anti_backlash")
     procs.start("trajectory_publisher", f"start_delay:={rest}")
     wait_running(diag)
     origin = trajectory_origin(diag)
@@ -169,9 +173,10 @@ def test_controller_killed_then_restarted(faults):
     assert diag_of(diag, "plant_simulator")[1] == ERROR_LEVEL
     assert diag_of(diag, "plant_simulator")[0]["command"] == "timeout"
 
-    restarted = time.monotonic()
+    restarted, restarted_ns = time.monotonic(), probe.node.get_clock().now().nanoseconds
     procs.start("controller_restarted", module="controller",
-                args=node_args("controller", "feedback_timeout:=0.1"))
+                args=node_args("controller", "feedback_timeout:=0.1",
+                               "redundancy:=anti_backlash"))
     assert wait_for(lambda: diag_of(diag, "plant_simulator")[0].get("command") == "ok", 60), \
         "the restarted controller does not command"
     back = probe.node.get_clock().now().nanoseconds
@@ -188,7 +193,11 @@ def test_controller_killed_then_restarted(faults):
     states = observed(obs, "/redpar/platform_state")
     after = [(m.header.stamp.sec * 10**9 + m.header.stamp.nanosec, np.abs(m.effort).max())
              for _, m in decoded(observed(obs, "/redpar/joint_states"), JointState)]
-    applied, zero, stall = torque_after_kill([(s, e) for s, e in after if s < back], killed)
+    held = [e for s, e in after if s <= killed]
+    assert held and held[-1] >= preload - 1e-6, \
+        f"no preload held before the kill: max |torque| {held[-1:]} N m"
+    applied, zero, stall = torque_after_kill([(s, e) for s, e in after if s < restarted_ns],
+                                             killed)  # the new controller's commands come after
     assert zero is not None, "the plant kept applying torque"
     rms, worst, rate = tracking(states, origin, 0.0, motion, traj)
     stalled = (f"; the plant published nothing for {stall * 1e3:.0f} ms: the killed controller "
