@@ -529,13 +529,15 @@ def test_damaged_file_gives_exit_code_2_and_one_line(good_recording, tmp_path, k
                     reason="not yet reliable on the shared 2-core machine: with the "
                            "EventsExecutor and the loop at SCHED_FIFO it passed 5 of 6 runs "
                            "(commands 910-978/s during the storm), one run lost requests "
-                           "(unanswered after 30 s); without the priority 3 of 4 (the "
-                           "controller starved by other jobs); see docs/realtime.md")
+                           "(unanswered after 30 s; once more in a local run since, before "
+                           "the client's queues were deepened); without the priority 3 of 4 "
+                           "(the controller starved by other jobs); see docs/realtime.md")
 def test_parameter_storm_keeps_the_rate(faults):
     """~100 set_parameters requests a second for 2 s (idc.kp alternating between two
     valid values, every tenth invalid): the loop keeps its rate."""
     from rclpy.parameter import Parameter
     from rclpy.parameter_client import AsyncParameterClient
+    from rclpy.qos import qos_profile_parameters
 
     procs, probe, domain, obs = faults("/redpar/joint_states", "/redpar/command")
     # as redpar-bringup --rt-priority 10 runs them (SCHED_FIFO where permitted, else nice,
@@ -548,7 +550,10 @@ def test_parameter_storm_keeps_the_rate(faults):
     procs.env.pop("REDPAR_RT_PRIORITY")
     diag = probe.record(DiagnosticArray, "/diagnostics", QoSProfile(depth=1000))
     wait_running(diag)
-    client = AsyncParameterClient(probe.node, "controller")
+    # The client's queues as deep as the node's parameter services' (qos_profile_parameters,
+    # depth 1000): with the client's default (keep_last 10), 200 requests in flight can
+    # overwrite their own requests and responses before they are taken.
+    client = AsyncParameterClient(probe.node, "controller", qos_profile=qos_profile_parameters)
     assert client.wait_for_services(timeout_sec=10)
     time.sleep(1.0)
     t0 = time.time_ns()
@@ -562,7 +567,12 @@ def test_parameter_storm_keeps_the_rate(faults):
         time.sleep(max(0.0, start + (i + 1) * 0.01 - time.monotonic()))
     t2 = time.time_ns()
     sent_rate = len(futures) / (time.monotonic() - start)
-    assert wait_for(lambda: all(f.done() for _, f in futures), 30), "requests unanswered"
+    if not wait_for(lambda: all(f.done() for _, f in futures), 30):
+        missing = [i for i, (_, f) in enumerate(futures) if not f.done()]
+        pytest.fail(f"{len(missing)} of {len(futures)} requests unanswered after 30 s (numbers "
+                    f"{missing[:10]}{' ...' if len(missing) > 10 else ''}); idc.kp now "
+                    f"{probe.get_parameters('controller', ['idc.kp'])}, the controller "
+                    f"{diag_of(diag, 'controller')}")
     t3 = time.time_ns()
     time.sleep(2.0)  # after
     t4 = time.time_ns()
