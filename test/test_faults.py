@@ -29,9 +29,9 @@ from sensor_msgs.msg import JointState
 
 from redpar_ros import recording as R
 from redpar_ros.trajectory import Trajectory
-from test_nodes_harness import (PARAMS_FILES, SHM_STALL, SHORT_TRAJECTORY, Probe, Processes,
-                                claim_domain, decoded, diagnostics_values, platform_states,
-                                release_domain, ros_env, torque_after_kill, wait_for)
+from test_nodes_harness import (PARAMS_FILES, SHORT_TRAJECTORY, Probe, Processes, claim_domain,
+                                diagnostics_values, efforts, platform_states, release_domain,
+                                ros_env, stall_note, torque_after_kill, wait_for)
 
 DOMAINS = range(90, 100)
 DT_NS = 1_000_000
@@ -191,8 +191,7 @@ def test_controller_killed_then_restarted(faults):
     for name in ("trajectory_publisher", "controller_restarted", "plant_simulator"):
         procs.stop_clean(name, after_peer_kill=True)
     states = observed(obs, "/redpar/platform_state")
-    after = [(m.header.stamp.sec * 10**9 + m.header.stamp.nanosec, np.abs(m.effort).max())
-             for _, m in decoded(observed(obs, "/redpar/joint_states"), JointState)]
+    after = efforts(observed(obs, "/redpar/joint_states"))
     held = [e for s, e in after if s <= killed]
     assert held and held[-1] >= preload - 1e-6, \
         f"no preload held before the kill: max |torque| {held[-1:]} N m"
@@ -200,8 +199,7 @@ def test_controller_killed_then_restarted(faults):
                                              killed)  # the new controller's commands come after
     assert zero is not None, "the plant kept applying torque"
     rms, worst, rate = tracking(states, origin, 0.0, motion, traj)
-    stalled = (f"; the plant published nothing for {stall * 1e3:.0f} ms: the killed controller "
-               f"held a shared-memory lock, torque_after_kill" if stall > SHM_STALL else "")
+    stalled = f"; {stall_note(stall)}" if stall_note(stall) else ""
     figures = (f"torque last applied {applied * 1e3:.1f} ms after SIGKILL, zero from "
                f"{zero * 1e3:.1f} ms (command_timeout 10 ms{stalled}); restarted controller "
                f"commanding after {took:.1f} s; tracking over the first "

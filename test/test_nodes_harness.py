@@ -138,8 +138,8 @@ def fastdds_teardown_failure(code, stderr):
     """
     if code == -signal.SIGSEGV and "Fatal Python error: Segmentation fault" in stderr:
         blocks = [stderr.split("Current thread", 1)[-1]]
-    elif code == 1 and _TEARDOWN_TIMEOUT.search(stderr):
-        blocks = _THREAD.split(stderr[_TEARDOWN_TIMEOUT.search(stderr).end():])[1:]
+    elif code == 1 and (timeout := _TEARDOWN_TIMEOUT.search(stderr)):
+        blocks = _THREAD.split(stderr[timeout.end():])[1:]
     else:
         return False
     for block in blocks:
@@ -314,6 +314,22 @@ def decoded(box, msg_type):
 #: [s] a gap between the plant's states this long after a kill is the stall of
 #: :func:`torque_after_kill`, reported by the tests.
 SHM_STALL = 0.5
+
+
+def efforts(box):
+    """(stamp [ns], max |effort| [N m]) of the joint states of a box recorded with
+    ``raw=True``: what :func:`torque_after_kill` reads."""
+    from sensor_msgs.msg import JointState
+
+    from redpar_ros.nodes.common import stamp_ns
+    return [(stamp_ns(m.header.stamp), np.abs(m.effort).max()) for _, m in decoded(box, JointState)]
+
+
+def stall_note(stall):
+    """What a test prints about the ``stall`` [s] of :func:`torque_after_kill` (or "")."""
+    return (f"the plant published nothing for {stall * 1e3:.0f} ms after the kill: the killed "
+            f"controller held a shared-memory lock (torque_after_kill)" if stall > SHM_STALL
+            else "")
 
 
 def torque_after_kill(efforts, killed):

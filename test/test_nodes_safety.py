@@ -21,9 +21,9 @@ from trajectory_msgs.msg import JointTrajectory
 
 from redpar_ros.nodes.common import DRIVE_NAMES, ERROR, joint_state, reference_msg
 from redpar_ros.trajectory import Trajectory
-from test_nodes_harness import (SHM_STALL, claim_domain, decoded, diagnostics_values,  # noqa: F401
-                                fastdds_teardown_failure, release_domain, ros, ros_env,
-                                torque_after_kill, wait_for)
+from test_nodes_harness import (claim_domain, decoded, diagnostics_values,  # noqa: F401
+                                efforts, fastdds_teardown_failure, release_domain, ros, ros_env,
+                                stall_note, torque_after_kill, wait_for)
 
 NAN = math.nan
 NODES = ("plant_simulator", "controller", "trajectory_publisher")
@@ -223,18 +223,16 @@ def test_no_command_means_zero_torque_and_clean_shutdown(ros):
     procs.procs["controller"].kill()
     procs.procs["controller"].wait(5)
 
-    def efforts():  # of the states received after the kill
-        return [(m.header.stamp.sec * 10**9 + m.header.stamp.nanosec, np.abs(m.effort).max())
-                for _, m in decoded(list(states)[before:], JointState)]
-    assert wait_for(lambda: any(s > killed and e == 0.0 for s, e in efforts()), 5), \
+    def received():  # (stamp, max |effort|) of the states received after the kill
+        return efforts(list(states)[before:])
+    assert wait_for(lambda: any(s > killed and e == 0.0 for s, e in received()), 5), \
         "the plant kept applying torque"
     time.sleep(0.1)
-    applied, zero, stall = torque_after_kill(efforts(), killed)
+    applied, zero, stall = torque_after_kill(received(), killed)
     print(f"torque last applied {applied * 1e3:.1f} ms after the controller was killed, "
           f"zero from {zero * 1e3:.1f} ms (command_timeout {timeout * 1e3:g} ms)")
-    if stall > SHM_STALL:
-        print(f"the plant published nothing for {stall * 1e3:.0f} ms after the kill: the "
-              f"killed controller held a shared-memory lock (torque_after_kill)")
+    if stall_note(stall):
+        print(stall_note(stall))
     assert applied < timeout + 0.030  # the timeout, plus scheduling slack on a loaded machine
     assert wait_for(lambda: "no valid command" in (diagnostics_values(
         diag, "plant_simulator")[2] or ""), 3)
@@ -337,7 +335,7 @@ sys.exit(common.run_node(Hung, "hung_teardown", until=lambda node: node.done, li
 """
 
 
-def test_a_hung_teardown_ends_the_node_with_its_stacks(tmp_path):
+def test_a_hung_teardown_ends_the_node_with_its_stacks():
     """bounded_teardown: a node's teardown that does not return (the Fast DDS livelock
     after a peer's SIGKILL) ends the process with exit code 1 and every thread's stack,
     which stop_clean's recogniser reads; without it the node would hang for good."""

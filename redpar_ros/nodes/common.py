@@ -372,8 +372,9 @@ TEARDOWN_TIMEOUT = 5.0
 @contextlib.contextmanager
 def bounded_teardown(timeout=None):
     """End the process (exit code 1) if the block, a node's DDS teardown, takes longer
-    than ``timeout`` [s] (default :data:`TEARDOWN_TIMEOUT`), after dumping every thread's Python stack to stderr
-    (``Timeout (0:00:05)!`` and the stacks, from :func:`faulthandler.dump_traceback_later`).
+    than ``timeout`` [s] (default :data:`TEARDOWN_TIMEOUT`), after dumping every
+    thread's Python stack to stderr (``Timeout (0:00:05)!`` and the stacks, from
+    :func:`faulthandler.dump_traceback_later`).
 
     After a peer's SIGKILL, Fast DDS 2.14 sometimes livelocks in the participant's
     teardown: ``DomainParticipant::set_listener`` spins at 100 % of a core, holding
