@@ -492,7 +492,6 @@ def what_if(path: str | Path, strategy: str, out: str | Path, *,
     meta = rec.meta
     model = _robot(src, meta, robot)
     dt = _dt(rec, model)
-    dt_ns = int(round(dt * 1e9))
     chosen: dict[str, Any] = {}
     if meta.get("strategy") == strategy and meta.get("params"):
         chosen.update(json.loads(meta["params"]))

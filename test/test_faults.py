@@ -17,7 +17,6 @@ import os
 import signal
 import subprocess
 import sys
-import threading
 import time
 from pathlib import Path
 
@@ -277,6 +276,7 @@ RELAY = """
 import json, signal, sys
 import numpy as np
 import rclpy
+from rclpy.executors import ExternalShutdownException
 from rclpy.experimental import EventsExecutor
 from sensor_msgs.msg import JointState
 from redpar_ros.nodes.common import LOOP_QOS, priority_from_env
@@ -299,8 +299,8 @@ print("relaying", flush=True)
 try:
     while rclpy.ok():
         executor.spin_once(timeout_sec=0.1)
-except KeyboardInterrupt:
-    pass
+except (KeyboardInterrupt, ExternalShutdownException):  # SIGINT: rclpy's handler shuts
+    pass  # the context down, and a spin_once under way raises the latter
 print(json.dumps(count), flush=True)
 """
 
@@ -327,10 +327,11 @@ class LossyRelay:
             except subprocess.TimeoutExpired:
                 self.proc.kill()
                 self.proc.wait()
-        lines = [ln for ln in self.out.read_text().splitlines() if ln.startswith("{")]
-        if lines:
-            counts = json.loads(lines[-1])
-            self.forwarded, self.dropped = counts["forwarded"], counts["dropped"]
+        output = self.out.read_text()
+        lines = [ln for ln in output.splitlines() if ln.startswith("{")]
+        assert lines, f"the relay ended without its counts: {output}"
+        counts = json.loads(lines[-1])
+        self.forwarded, self.dropped = counts["forwarded"], counts["dropped"]
 
 
 def test_lossy_link_degrades_tracking_gracefully(faults):
@@ -523,13 +524,6 @@ def test_damaged_file_gives_exit_code_2_and_one_line(good_recording, tmp_path, k
 
 
 # --------------------------------------------------------------------------- parameters
-@pytest.mark.skipif(os.environ.get("CI") == "true",
-                    reason="not yet reliable on the shared 2-core machine: with the "
-                           "EventsExecutor and the loop at SCHED_FIFO it passed 5 of 6 runs "
-                           "(commands 910-978/s during the storm), one run lost requests "
-                           "(unanswered after 30 s; once more in a local run since, before "
-                           "the client's queues were deepened); without the priority 3 of 4 "
-                           "(the controller starved by other jobs); see docs/realtime.md")
 def test_parameter_storm_keeps_the_rate(faults):
     """~100 set_parameters requests a second for 2 s (idc.kp alternating between two
     valid values, every tenth invalid): the loop keeps its rate."""
@@ -549,15 +543,18 @@ def test_parameter_storm_keeps_the_rate(faults):
     diag = probe.record(DiagnosticArray, "/diagnostics", QoSProfile(depth=1000))
     wait_running(diag)
     # The client's queues as deep as the node's parameter services' (qos_profile_parameters,
-    # depth 1000): with the client's default (keep_last 10), 200 requests in flight can
-    # overwrite their own requests and responses before they are taken.
+    # depth 1000). With rclpy's default (keep_last 10), a stall of this process's spinning
+    # thread while the requests go on overwrites the responses beyond the 10th: a 300 ms
+    # stall during the storm lost exactly 20 of the 30 responses due in it, and none with
+    # depth 1000 (docs/realtime.md, Faults): the likely cause of this test's rare
+    # "requests unanswered" (this process runs below the nodes' SCHED_FIFO priority).
     client = AsyncParameterClient(probe.node, "controller", qos_profile=qos_profile_parameters)
     assert client.wait_for_services(timeout_sec=10)
     time.sleep(1.0)
     t0 = time.time_ns()
     time.sleep(2.0)  # before
     t1 = time.time_ns()
-    futures, start = [], time.monotonic()
+    futures, start, last_valid = [], time.monotonic(), None
     for i in range(200):  # 2 s at 100 a second
         value = -1.0 if i % 10 == 9 else (20000.0 if i % 2 else 18000.0)
         last_valid = value if value > 0 else last_valid

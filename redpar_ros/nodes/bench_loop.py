@@ -409,12 +409,14 @@ def run_nodes(names, executor="single", strategy=None, params_files=(), stats=No
     so that Python's signal handling runs between callbacks
     (``EventsExecutor.spin()`` never returns to the interpreter and so
     ignores SIGINT). ``stats``: a JSON file written
-    at exit with the garbage collections and their pauses.
+    at exit with the garbage collections and their pauses, before the teardown
+    (which, like every node's here, is bounded: :func:`common.bounded_teardown`).
     """
     import rclpy
     from rclpy.executors import ExternalShutdownException
 
     from redpar_ros.nodes import bringup
+    from redpar_ros.nodes.common import bounded_teardown, shutdown_executor
     from redpar_ros.nodes.controller import ControllerNode
     from redpar_ros.nodes.plant_simulator import PlantSimulator
     from redpar_ros.nodes.trajectory_publisher import TrajectoryPublisher
@@ -441,12 +443,14 @@ def run_nodes(names, executor="single", strategy=None, params_files=(), stats=No
         pass
     finally:
         wall = time.monotonic() - t0
-        for node in nodes:
-            node.destroy_node()
-        rclpy.try_shutdown()
-        if stats:
+        if stats:  # first: a teardown that hangs ends the process (below)
             Path(stats).write_text(json.dumps({"executor": executor, "nodes": list(names),
                                                "gc": watch.summary(wall)}, indent=1))
+        with bounded_teardown():
+            shutdown_executor(ex)
+            for node in nodes:
+                node.destroy_node()
+            rclpy.try_shutdown()
     return 0
 
 

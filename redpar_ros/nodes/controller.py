@@ -211,7 +211,8 @@ class ControllerNode(Node):
             self.loop.prepare(window, estimate=self.source == "encoders")
         except Exception as exc:  # noqa: BLE001 - a failed preparation leaves the full cycle
             self.prepare_failures += 1
-            self.log("warn", "prepare", lambda: f"preparation failed, full cycles: {exc}")
+            # (bound now: ``exc`` is unbound once the except clause ends)
+            self.log("warn", "prepare", lambda exc=exc: f"preparation failed, full cycles: {exc}")
 
     def _publish_diagnostics(self):
         now = self._now()

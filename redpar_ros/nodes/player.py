@@ -19,6 +19,7 @@ from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.signals import SignalHandlerOptions
 from rosgraph_msgs.msg import Clock
 
+from redpar_ros.nodes.common import bounded_teardown
 from redpar_ros.nodes.recorder import message_class
 from redpar_ros.recording import TOPIC_CLOCK
 from redpar_ros.replay import playback_qos
@@ -108,8 +109,9 @@ def play(channels, events, *, loop=False, delay=0.0, wait_for_subscribers=None, 
     finally:
         for sig, handler in previous.items():
             signal.signal(sig, handler)
-        if node is not None:
-            node.destroy_node()
-        if rclpy.ok():
-            rclpy.shutdown()
+        with bounded_teardown():  # everything is published (and acknowledged) by now
+            if node is not None:
+                node.destroy_node()
+            if rclpy.ok():
+                rclpy.shutdown()
     return 0
