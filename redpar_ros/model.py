@@ -507,13 +507,7 @@ class RobotModel:
                     f"the iteration left the workspace ({exc})") from exc
             kin = None
             res = [((a - b + pi) % two_pi) - pi for a, b in zip(q, qm)]
-            # Gauss-Newton step: (J^T J) step = J^T res.
-            n00 = n01 = n02 = n11 = n12 = n22 = g0 = g1 = g2 = 0.0
-            for (a, b, c), r in zip(J, res):
-                n00 += a * a; n01 += a * b; n02 += a * c  # noqa: E702
-                n11 += b * b; n12 += b * c; n22 += c * c  # noqa: E702
-                g0 += a * r; g1 += b * r; g2 += c * r  # noqa: E702
-            d0, d1, d2 = _solve_sym3((n00, n01, n02, n11, n12, n22), g0, g1, g2)
+            d0, d1, d2 = _lstsq3(J, res)  # Gauss-Newton step: (J^T J) step = J^T res
             y = [y[0] - d0, y[1] - d1, y[2] - d2]
             step_max = max(abs(d0), abs(d1), abs(d2))
             if step_max < tol:
@@ -539,12 +533,7 @@ class RobotModel:
     @staticmethod
     def _velocity_fit(J, qd):
         """Least-squares ydot (3 floats) of ``J ydot = qd`` (J: 4 rows of 3 floats)."""
-        n00 = n01 = n02 = n11 = n12 = n22 = g0 = g1 = g2 = 0.0
-        for (a, b, c), r in zip(J, qd):
-            n00 += a * a; n01 += a * b; n02 += a * c  # noqa: E702
-            n11 += b * b; n12 += b * c; n22 += c * c  # noqa: E702
-            g0 += a * r; g1 += b * r; g2 += c * r  # noqa: E702
-        return _solve_sym3((n00, n01, n02, n11, n12, n22), g0, g1, g2)
+        return _lstsq3(J, qd)
 
     # ------------------------------------------------------ body derivatives
     def _body_derivatives(self, geo, V, Acc=None, order=2):
@@ -1419,6 +1408,17 @@ def _chol_solve3(L, r0, r1, r2):
     x2 = z2 / L22
     x1 = (z1 - L21 * x2) / L11
     return ((z0 - L10 * x1 - L20 * x2) / L00, x1, x2)
+
+
+def _lstsq3(J, r):
+    """Least-squares x (3 floats) of ``J x = r`` (J: rows of 3 floats, r: as many floats),
+    from the normal equations ``(J^T J) x = J^T r`` (J of full column rank)."""
+    n00 = n01 = n02 = n11 = n12 = n22 = g0 = g1 = g2 = 0.0
+    for (a, b, c), v in zip(J, r):
+        n00 += a * a; n01 += a * b; n02 += a * c  # noqa: E702
+        n11 += b * b; n12 += b * c; n22 += c * c  # noqa: E702
+        g0 += a * v; g1 += b * v; g2 += c * v  # noqa: E702
+    return _solve_sym3((n00, n01, n02, n11, n12, n22), g0, g1, g2)
 
 
 def _solve_sym3(Mv, r0, r1, r2):

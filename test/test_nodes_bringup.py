@@ -14,6 +14,7 @@ import pytest
 from sensor_msgs.msg import JointState
 from trajectory_msgs.msg import JointTrajectory
 
+from redpar_ros.nodes.common import stamp_ns
 from redpar_ros.sim import SimConfig, run
 from test_nodes_harness import claim_domain, platform_states, release_domain, ros_env
 from test_nodes_harness import Probe, decoded, wait_for
@@ -68,8 +69,7 @@ def test_lockstep_run_ends_cleanly_and_equals_the_offline_loop(domain, tmp_path,
     # 2 ms once) to the end; the last may be in flight. The probe reads best effort in
     # the test's own thread: it may lose a few percent when the lockstep loop outruns it
     # (2839 of 3001 once); the lockstep loop itself loses nothing (it retries).
-    first = min(m.header.stamp.sec * 10**9 + m.header.stamp.nanosec
-                for _, m in decoded(drives, JointState))
+    first = min(stamp_ns(m.header.stamp) for _, m in decoded(drives, JointState))
     assert first == 0
     assert len(stamps) > 2700 and stamps[0] <= 10_000_000 and stamps[-1] >= 2_990_000_000
     k = stamps // 1_000_000

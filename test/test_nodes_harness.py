@@ -366,9 +366,11 @@ def torque_after_kill(efforts, killed):
 def platform_states(box):
     """Sorted unique (stamp [ns], pose (3,), velocity (3,)) of recorded platform states."""
     from sensor_msgs.msg import JointState
+
+    from redpar_ros.nodes.common import stamp_ns
     seen = {}
     for _, msg in decoded(box, JointState):
-        stamp = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
+        stamp = stamp_ns(msg.header.stamp)
         order = [list(msg.name).index(n) for n in ("x_E", "y_E", "psi")]
         seen[stamp] = (np.array(msg.position)[order], np.array(msg.velocity)[order])
     stamps = np.array(sorted(seen), dtype=np.int64)

@@ -228,8 +228,8 @@ def rosbags_messages(path):
 
 
 def stamp_of(topic, msg):
-    s = msg.clock if topic == R.TOPIC_CLOCK else msg.header.stamp
-    return s.sec * 1_000_000_000 + s.nanosec
+    from redpar_ros.nodes.common import stamp_ns
+    return stamp_ns(msg.clock if topic == R.TOPIC_CLOCK else msg.header.stamp)
 
 
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
