@@ -41,8 +41,9 @@ What is measured, and how (docs/realtime.md has the discussion):
 * **CPU**: ``utime + stime`` of each process (``/proc/<pid>/stat``) over the
   window, in percent of one core: the plant, the controller, the trajectory
   publisher and the recorder (separate), or the one composed process and the
-  recorder. The machine's total busy time (``/proc/stat``) minus ours is what
-  other processes took meanwhile (``machine.others_cpu_percent``).
+  recorder. The machine's busy time (cores x wall time minus the idle time of
+  ``/proc/stat``: :func:`machine_busy`) minus ours is what other processes took
+  meanwhile (``machine.others_cpu_percent``).
 """
 
 from __future__ import annotations
@@ -117,12 +118,23 @@ def rss_mb(pid):
 
 
 def machine_busy():
-    """(busy, total) CPU seconds of the machine since boot (/proc/stat, all cores)."""
+    """(busy, total) CPU seconds of the machine, all cores: differences of two calls give
+    how busy it was in between.
+
+    ``total`` is the number of cores times ``CLOCK_MONOTONIC``; ``busy`` is ``total``
+    minus the idle and iowait time of ``/proc/stat``. Not the sum of its user, system,
+    irq... fields: the kernel samples those at its scheduler tick, and a 1 kHz loop
+    aliases with the tick. A process busy 0.3 ms of every 1 ms (34 % of a core by its
+    own ``/proc/<pid>/stat``) showed as 1.6 % and as 101 % machine-busy in two 5 s
+    runs here, while the idle time (accounted exactly by the tickless kernel) gave 35 %,
+    as the sum over every process did. ``test_bench.py`` checks this against the sum
+    over every process.
+    """
     with open("/proc/stat") as f:
         v = [int(x) for x in f.readline().split()[1:]]
-    idle = v[3] + (v[4] if len(v) > 4 else 0)
-    total = sum(v[:8])
-    return (total - idle) / CLK_TCK, total / CLK_TCK
+    total = (os.cpu_count() or 1) * time.monotonic()
+    idle = (v[3] + (v[4] if len(v) > 4 else 0)) / CLK_TCK
+    return total - idle, total
 
 
 def machine_facts():
