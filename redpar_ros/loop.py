@@ -802,7 +802,7 @@ class ControlLoop:
         self._has_guess = True
         return X
 
-    def prepare(self, window, estimate=True):
+    def prepare(self, window, estimate=True, law=True):
         """Prepare the next step, whose reference window is ``window`` (real time).
 
         Call after :meth:`step`, before the next state is measured; the next
@@ -812,6 +812,9 @@ class ControlLoop:
         step, after a :meth:`request_restart` or while changes are staged.
         With ``estimate`` the estimator prepares its next :meth:`estimate`
         (``EncoderStateEstimator.prepare``: the same estimate, sooner).
+        Without ``law`` only the window is fitted to the horizon ahead, the
+        law does not prepare (its preparation assumes the last command is
+        applied from the next sample on).
 
         Returns
         -------
@@ -825,7 +828,7 @@ class ControlLoop:
             return False
         fitted, short = _fit_window(window, self.horizon + 1)
         self._prepared = (window, fitted, short)
-        return self.ctrl.prepare(fitted)
+        return bool(law) and self.ctrl.prepare(fitted)
 
     def step(self, X, window, u_applied=None):
         """Torques u (4,) [N m] for the state X (6,) and the reference window.

@@ -151,10 +151,12 @@ def test_the_nodes_report_an_error_in_their_loop_callbacks(ctx):
         plant.destroy_node()
 
 
-def _drive_real_time_gpc(ctrl, n, k0=800):
+def _drive_real_time_gpc(ctrl, n, k0=800, ahead=2.0):
     """Feed ``ctrl`` (a real-time ControllerNode, GPC) n states of a plant under its own
     commands and the references, directly; compare each torque with the offline loop's
-    full steps. Returns the largest difference [N m]."""
+    full steps. The stamps start ``ahead`` s ahead of the clock (> 0: every command
+    in time; < 0: every command after its deadline). Returns the largest difference
+    [N m]."""
     model = RobotModel.default()
     dt = model.dt_default
     dt_ns = round(dt * 1e9)
@@ -163,7 +165,7 @@ def _drive_real_time_gpc(ctrl, n, k0=800):
     offline = ControlLoop(model, dt, "gpc", initial_pose=start.y[0])
     plant = Plant(model, dt=dt)
     plant.reset(start.y[0], start.ydot[0])
-    base = time.time_ns() + 2_000_000_000  # stamps ahead of the clock: never past a deadline
+    base = time.time_ns() + round(ahead * 1e9)
     applied, worst = np.zeros(4), 0.0
     for i in range(n):
         k, stamp = k0 + i, base + i * dt_ns
@@ -198,6 +200,30 @@ def test_real_time_controller_prepares_its_next_cycle(ctx):
         print(f"prepared {ctrl.loop.prepared} of {n} cycles, worst {worst:.2g} N m")
         assert ctrl.loop.prepared >= n - 2, ctrl.loop.prepared
         assert ctrl.prepare_failures == 0 and ctrl.errors.count == 0
+    finally:
+        ctrl.destroy_node()
+
+
+def test_after_a_late_command_the_controller_prepares_the_window_not_the_law(ctx):
+    """Every command after its deadline: the law never prepares (its preparation assumes
+    the command applied from the next sample on), but the next cycle's reference window
+    is still read and re-sampled after the command, off the next cycle's path: after
+    the first cycle no cycle re-samples the reference itself. Torques as offline."""
+    ctrl = _gpc_controller(ctx)
+    on_path = []
+    window = ctrl.ref.window
+
+    def counted(stamp, rows, strict=False, count=True):
+        on_path.append(count)  # the cycle's own call counts stale answers; _prepare's not
+        return window(stamp, rows, strict, count)
+    ctrl.ref.window = counted
+    n = 60
+    try:
+        worst = _drive_real_time_gpc(ctrl, n, ahead=-2.0)  # 2 s old: late, not stale (5 s)
+        assert worst < 1e-9, worst                                   # full steps [N m]
+        assert ctrl.loop.cycles == n and ctrl.loop.prepared == 0
+        assert on_path.count(True) == 1 and on_path.count(False) == n, on_path[:5]
+        assert ctrl.next is not None and ctrl.prepare_failures == 0 and ctrl.errors.count == 0
     finally:
         ctrl.destroy_node()
 

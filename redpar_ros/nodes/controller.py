@@ -129,10 +129,11 @@ class ControllerNode(Node):
             stamp, data = feedback_from_raw(raw, self.source, self.decode)
         except MessageError as exc:
             return self.rejected(topic, str(exc))
-        age = (self.get_clock().now().nanoseconds - stamp) * 1e-9
-        if not self.strict and abs(age) > self.loop.feedback.timeout:
-            return self.rejected(topic, f"stale: {age * 1e3:.1f} ms old" if age > 0 else
-                                 f"stamped {-age * 1e3:.1f} ms in the future")
+        if not self.strict:  # real time: ROS time is the system clock (no rclpy Time, ~10 us)
+            age = (time.time_ns() - stamp) * 1e-9
+            if abs(age) > self.loop.feedback.timeout:
+                return self.rejected(topic, f"stale: {age * 1e3:.1f} ms old" if age > 0 else
+                                     f"stamped {-age * 1e3:.1f} ms in the future")
         self.loop.note_feedback(self._now(), restart=not self.strict)
         if stamp == self.answered:
             if self.strict and self.last_cmd is not None:
@@ -181,14 +182,18 @@ class ControllerNode(Node):
         self.answered, self.fault = stamp, ""
         for deliver in self.listeners:
             deliver(self.last_cmd)
-        if not self.strict and time.time_ns() <= stamp + self.dt_ns:
-            self._prepare(stamp + self.dt_ns)
-        # (a command after its deadline is applied a period late: the next
-        # feedback reports another torque and a prepared step would not apply;
-        # also where it is in time, composed: preparing costs ~20 % more work,
-        # and a loop already behind its time line sheds it this way)
+        if not self.strict:
+            self._prepare(stamp + self.dt_ns, law=time.time_ns() <= stamp + self.dt_ns)
+        # (the law prepares only after a command in time: one after its deadline is
+        # applied a period late, the next feedback reports another torque and a
+        # prepared step would not apply; also where it is in time, composed: GPC's
+        # preparation costs ~20 % more work, and a loop already behind its time
+        # line sheds it this way. The reference window and the estimate's
+        # kinematics do not depend on the command: prepared anyway, they leave
+        # the next cycle's path, which would do them otherwise: there the reference
+        # re-sampled took 29 us median, 119 us with a new message to read, composed)
 
-    def _prepare(self, stamp):
+    def _prepare(self, stamp, law=True):
         """After the command is out: the next cycle's reference window and the law's preparation.
 
         The feedback expected next is stamped one period later (the plant's
@@ -197,7 +202,8 @@ class ControllerNode(Node):
         and ``ControlLoop.prepare`` (GPC linearises at its own prediction of
         the next state, see ``GPC.prepare``). A state with another stamp takes
         the full cycle. A reference message that arrives after this is read
-        by the next cycle's preparation (at most one period later).
+        by the next cycle's preparation (at most one period later). Without
+        ``law`` (the command was late) the law does not prepare.
         """
         raw = self.ref_input.take()
         if raw is not None:
@@ -208,7 +214,7 @@ class ControllerNode(Node):
             return
         self.next = (stamp, rows, window)  # (a change of horizon staged since: not used)
         try:
-            self.loop.prepare(window, estimate=self.source == "encoders")
+            self.loop.prepare(window, estimate=self.source == "encoders", law=law)
         except Exception as exc:  # noqa: BLE001 - a failed preparation leaves the full cycle
             self.prepare_failures += 1
             # (bound now: ``exc`` is unbound once the except clause ends)
