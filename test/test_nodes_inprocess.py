@@ -151,12 +151,15 @@ def test_the_nodes_report_an_error_in_their_loop_callbacks(ctx):
         plant.destroy_node()
 
 
-def _drive_real_time_gpc(ctrl, n, k0=800, ahead=2.0):
+def _drive_real_time_gpc(ctrl, n, k0=800, ahead=2.0, every=1, queue=None):
     """Feed ``ctrl`` (a real-time ControllerNode, GPC) n states of a plant under its own
     commands and the references, directly; compare each torque with the offline loop's
     full steps. The stamps start ``ahead`` s ahead of the clock (> 0: every command
-    in time; < 0: every command after its deadline). Returns the largest difference
-    [N m]."""
+    in time; < 0: every command after its deadline) and advance ``every`` periods (2:
+    a period skipped each time, so no cycle was prepared for its state; the plant
+    holds the torque meanwhile). References: put into the controller's reference
+    input, or with ``queue`` (a list) appended there for its ``ref_input`` to take.
+    Returns the largest difference [N m]."""
     model = RobotModel.default()
     dt = model.dt_default
     dt_ns = round(dt * 1e9)
@@ -168,8 +171,12 @@ def _drive_real_time_gpc(ctrl, n, k0=800, ahead=2.0):
     base = time.time_ns() + round(ahead * 1e9)
     applied, worst = np.zeros(4), 0.0
     for i in range(n):
-        k, stamp = k0 + i, base + i * dt_ns
-        ctrl.ref.put(serialize_message(reference_msg(stamp, reference_window(traj, k, 20), dt)))
+        k, stamp = k0 + every * i, base + every * i * dt_ns
+        raw = serialize_message(reference_msg(stamp, reference_window(traj, k, 20), dt))
+        if queue is None or i == 0:
+            ctrl.ref.put(raw)
+        else:
+            queue.append(raw)
         q, qd = plant.encoders()
         ctrl._on_feedback(serialize_message(joint_state(
             stamp, DRIVE_NAMES, position=q, velocity=qd, effort=applied)))
@@ -177,7 +184,8 @@ def _drive_real_time_gpc(ctrl, n, k0=800, ahead=2.0):
         X = offline.estimate(q, qd)
         u_off = offline.step(X, traj.window(k, 10), u_applied=applied if i else None)
         worst = max(worst, float(np.abs(u - u_off).max()))
-        applied = plant.step(u).applied
+        for _ in range(every):
+            applied = plant.step(u).applied
     return worst
 
 
@@ -224,6 +232,32 @@ def test_after_a_late_command_the_controller_prepares_the_window_not_the_law(ctx
         assert ctrl.loop.cycles == n and ctrl.loop.prepared == 0
         assert on_path.count(True) == 1 and on_path.count(False) == n, on_path[:5]
         assert ctrl.next is not None and ctrl.prepare_failures == 0 and ctrl.errors.count == 0
+    finally:
+        ctrl.destroy_node()
+
+
+def test_an_unprepared_cycle_reads_no_new_reference_while_the_old_one_covers(ctx):
+    """States that skip a period (a late tick of the plant): no cycle was prepared
+    for its state. The cycle re-samples the message in use, which covers the rows
+    needed; the new message (decoding it and building its re-sampler takes ~90 us)
+    is read after the command, in the preparation. Torques as offline."""
+    import inspect
+    ctrl = _gpc_controller(ctx)
+    queue, takers = [], []
+
+    def take():
+        takers.append(inspect.stack()[1].function)
+        return queue.pop(0) if queue else None
+    ctrl.ref_input.take = take
+    n = 40
+    try:
+        worst = _drive_real_time_gpc(ctrl, n, every=2, queue=queue)
+        assert worst < 1e-9, worst                                   # full steps [N m]
+        assert ctrl.loop.cycles == n and ctrl.loop.prepared == 0    # none prepared
+        # the first cycle has no message in use yet: it reads; after it only the
+        # preparations do, one each
+        assert takers == ["_window"] + ["_prepare"] * n, takers[:6]
+        assert not queue and ctrl.ref.stale == 0 and ctrl.errors.count == 0
     finally:
         ctrl.destroy_node()
 

@@ -155,11 +155,7 @@ class ControllerNode(Node):
         if nxt is not None and nxt[0] == stamp and nxt[1] == self.loop.rows_needed:
             window = nxt[2]  # read and re-sampled after the last cycle (_prepare)
         else:
-            if not self.strict:
-                raw = self.ref_input.take()
-                if raw is not None:
-                    self.ref.put(raw)
-            window = self.ref.window(stamp, self.loop.rows_needed, self.strict)
+            window = self._window(stamp)
         self.loop.max_horizon = self.ref.rows - 1 if self.ref.rows else None
         if window is None:
             return
@@ -192,6 +188,27 @@ class ControllerNode(Node):
         # kinematics do not depend on the command: prepared anyway, they leave
         # the next cycle's path, which would do them otherwise: there the reference
         # re-sampled took 29 us median, 119 us with a new message to read, composed)
+
+    def _window(self, stamp):
+        """The reference window at ``stamp`` in a cycle that was not prepared for it.
+
+        Real time: from the message in use when it covers the rows needed; a new
+        message is read (and its re-sampler built: ~90 us, composed) only when it
+        does not. Otherwise the new one waits for the preparation after the
+        command, as in a prepared cycle (at most one period). Most such cycles
+        follow a late tick of the plant, whose state skips a period, and are
+        among the slowest already.
+        """
+        rows = self.loop.rows_needed
+        if not self.strict:
+            if self.ref.rows:
+                window = self.ref.window(stamp, rows, count=False)
+                if window is not None and len(window.t) >= rows:
+                    return window
+            raw = self.ref_input.take()
+            if raw is not None:
+                self.ref.put(raw)
+        return self.ref.window(stamp, rows, self.strict)
 
     def _prepare(self, stamp, law=True):
         """After the command is out: the next cycle's reference window and the law's preparation.
