@@ -127,8 +127,8 @@ def machine_busy():
     aliases with the tick. A process busy 0.3 ms of every 1 ms (34 % of a core by its
     own ``/proc/<pid>/stat``) showed as 1.6 % and as 101 % machine-busy in two 5 s
     runs here, while the idle time (accounted exactly by the tickless kernel) gave 35 %,
-    as the sum over every process did. ``test_bench.py`` checks this against the sum
-    over every process.
+    as the sum over every process did. ``test/test_bench_loop.py`` checks it against
+    that sum.
     """
     with open("/proc/stat") as f:
         v = [int(x) for x in f.readline().split()[1:]]

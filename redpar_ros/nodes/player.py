@@ -109,7 +109,7 @@ def play(channels, events, *, loop=False, delay=0.0, wait_for_subscribers=None, 
     finally:
         for sig, handler in previous.items():
             signal.signal(sig, handler)
-        with bounded_teardown():  # everything is published (and acknowledged) by now
+        with bounded_teardown():  # played (or stopped): nothing is left to publish
             if node is not None:
                 node.destroy_node()
             if rclpy.ok():
