@@ -52,6 +52,35 @@ def _bringup(strategy, redundancy, mode, duration, record, env, log):
     return proc.returncode
 
 
+ATTEMPTS = 3  # runs of a case whose recording came out incomplete
+
+
+def gaps(record, steps, dt_ns=1_000_000):
+    """What an (otherwise readable) recording of a lockstep run lacks: a list of
+    "topic: N of M stamps missing" (empty when complete).
+
+    Every state of steps 0..``steps`` (joint states, platform state) and the
+    reference and the command of steps 0..``steps`` - 1 must be there: a recorder
+    that falls behind on a busy machine loses messages (Fast DDS drops what a
+    stalled reader's shared-memory port cannot hold; the recorder counts them
+    as dropped), and the figures of an incomplete run would differ.
+    """
+    import numpy as np
+
+    from redpar_ros.recording import REQUIRED_TOPICS, TOPIC_PLATFORM_STATE, read_run
+    run = read_run(record, require=(*REQUIRED_TOPICS, TOPIC_PLATFORM_STATE))
+    out = []
+    for topic, stamps, last in (("/redpar/joint_states", run.t_js_ns, steps),
+                                (TOPIC_PLATFORM_STATE, run.t_state_ns, steps),
+                                ("/redpar/reference", run.t_ref_ns, steps - 1),
+                                ("/redpar/command", run.t_cmd_ns, steps - 1)):
+        want = np.arange(last + 1, dtype=np.int64) * dt_ns
+        missing = len(np.setdiff1d(want, stamps))
+        if missing:
+            out.append(f"{topic}: {missing} of {len(want)} stamps missing")
+    return out
+
+
 def main(argv=None):
     """Entry point of the demo."""
     p = argparse.ArgumentParser(prog="redpar-demo", description=__doc__,
@@ -63,6 +92,7 @@ def main(argv=None):
     from redpar_ros.trajectory import Trajectory
     traj = Trajectory.default()
     duration = traj.duration + 0.05
+    steps = round(duration / traj.dt)  # the plant's steps: states 0..steps
     args.out.mkdir(parents=True, exist_ok=True)
     env = dict(os.environ)
     env.setdefault("ROS_DOMAIN_ID", str(20 + os.getpid() % 80))
@@ -77,11 +107,24 @@ def main(argv=None):
         print(f"[{i}/{len(runs)}] bring-up with {strategy.upper()}, {redundancy}, recording")
         record = args.out / f"{strategy}_{redundancy}.mcap"
         log = args.out / f"{strategy}_{redundancy}.log"
-        if record.exists():
-            record.unlink()
-        rc = _bringup(strategy, redundancy, args.mode, duration, record, env, log)
-        if rc != 0 or not record.exists():
-            print(f"redpar-demo: error: the {strategy} run failed (exit {rc}); see {log}",
+        for attempt in range(1, ATTEMPTS + 1):
+            if record.exists():
+                record.unlink()
+            rc = _bringup(strategy, redundancy, args.mode, duration, record, env, log)
+            if rc != 0 or not record.exists():
+                print(f"redpar-demo: error: the {strategy} run failed (exit {rc}); see {log}",
+                      file=sys.stderr)
+                return 1
+            lacking = gaps(record, steps) if args.mode == "lockstep" else []
+            if not lacking:
+                break
+            print(f"    the recording is incomplete ({'; '.join(lacking)}): the recorder "
+                  f"fell behind on a busy machine (see {log})"
+                  + (f"; running the case again ({attempt + 1}/{ATTEMPTS})"
+                     if attempt < ATTEMPTS else ""), flush=True)
+        else:
+            print(f"redpar-demo: error: the {strategy}/{redundancy} recording was incomplete "
+                  f"in {ATTEMPTS} runs; the machine is too busy to record every message",
                   file=sys.stderr)
             return 1
         files.append(record)

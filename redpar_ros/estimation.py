@@ -14,9 +14,13 @@ class EncoderStateEstimator:
 
     The pose is the least-squares forward kinematics over the redundant
     measurement (:meth:`RobotModel.platform_pose`), warm-started from the last
-    two estimates extrapolated to the next sample (``2 y(k-1) - y(k-2)``: the
-    start is then off by about yddot dt^2, ~1e-6 m, instead of ydot dt, ~2e-4 m,
-    which saves one Gauss-Newton iteration of about four); the velocity the
+    three estimates extrapolated to the next sample (``3 y(k-1) - 3 y(k-2) +
+    y(k-3)``, exact for a pose quadratic in time: the start is then off by about
+    the jerk times dt^3 instead of yddot dt^2, ~1e-6 m, for the linear
+    ``2 y(k-1) - y(k-2)`` of the second sample, or ydot dt, ~2e-4 m, for the
+    last estimate alone; on the default trajectory without encoder noise the
+    update then evaluates the kinematics 1.0 times instead of 1.8 after
+    :meth:`prepare`, with 1e-7 m of noise 2.0 times either way); the velocity the
     least-squares solution of ``J_q ydot = qdot`` with the Jacobian of the fit's
     last iteration (its step was below 1e-13: the pose's own to ~1e-13).
     :meth:`prepare` computes the kinematics at the next start pose ahead (the
@@ -37,15 +41,17 @@ class EncoderStateEstimator:
     def reset(self, pose=None):
         """Forget the last estimates; ``pose`` (3,) becomes the next first guess."""
         self._guess = None if pose is None else _floats(pose, 3, "pose")
-        self._before = None
+        self._before = self._third = None
         self._ahead = None
 
     def _start(self):
         """The next fit's start pose (3 floats), or None (the home pose)."""
-        last, before = self._guess, self._before
+        last, before, third = self._guess, self._before, self._third
         if last is None or before is None:
             return last
-        return [2.0 * a - b for a, b in zip(last, before)]
+        if third is None:
+            return [2.0 * a - b for a, b in zip(last, before)]
+        return [3.0 * (a - b) + c for a, b, c in zip(last, before, third)]
 
     def prepare(self):
         """Compute ahead the kinematics at the next update's start pose; True if done.
@@ -87,5 +93,5 @@ class EncoderStateEstimator:
         if J is None:  # ended on the iteration limit: the Jacobian at the pose itself
             J = model._fast_kin(pose)[1]
         vel = model._velocity_fit(J, qdot)
-        self._before, self._guess = self._guess, pose
+        self._third, self._before, self._guess = self._before, self._guess, pose
         return np.array([*pose, *vel])

@@ -89,6 +89,31 @@ def test_prepare_gives_the_same_estimate_with_one_evaluation_fewer():
                                       noisy.q[0], noisy.qdot[0]))
 
 
+@pytest.mark.parametrize("noise, most", [(0.0, 1.05), (1e-7, 2.05)])
+def test_the_quadratic_start_leaves_one_evaluation_on_the_path(noise, most):
+    """Started from the last three estimates extrapolated (exact for a pose quadratic in
+    time) and prepared: without encoder noise the fit's first step lands within ~1e-9 m,
+    so an update evaluates the kinematics once (the check of the step); the linear start
+    of two estimates needed 1.8 on this path. With 1e-7 m of noise the noise sets the
+    start's error: twice. The estimates stay the plant's pose."""
+    res = run(SimConfig(strategy="idc", noise=noise, seed=3))
+    model = RobotModel.default()
+    calls, real = [], model._fast_kin
+    model._fast_kin = lambda pose: (calls.append(1), real(pose))[1]
+    est, on_path, worst = EncoderStateEstimator(model), 0, 0.0
+    for k, (q, qd) in enumerate(zip(res.q, res.qdot)):
+        n = len(calls)
+        X = est.update(q, qd)
+        on_path += len(calls) - n
+        est.prepare()
+        if noise == 0.0:
+            worst = max(worst, float(np.abs(X[:3] - res.pose[k]).max()))
+    per_update = on_path / len(res.q)
+    print(f"noise {noise:g} m: {per_update:.3f} evaluations an update on the path")
+    assert per_update <= most, per_update
+    assert worst < 1e-12, worst
+
+
 def test_velocity_uses_the_fits_last_jacobian(model, motion):
     """The velocity from the Jacobian of the fit's last iteration equals the one at the
     pose itself (platform_velocity) to round-off."""

@@ -4,6 +4,7 @@ Exit code 0, no traceback, signals forwarded (the nodes run in their own
 sessions, so only bringup sees the terminal's Ctrl-C and passes it on).
 """
 
+import os
 import signal
 import subprocess
 import sys
@@ -176,6 +177,25 @@ def test_priorities_of_the_nodes():
     plain = bringup.build_parser().parse_args([])
     assert bringup.priorities(plain) == {}
     assert "REDPAR_RT_PRIORITY" not in bringup.node_env("plant_simulator", plain)
+
+
+def test_the_recorder_runs_ahead_of_the_nodes_in_lockstep_only(tmp_path):
+    """Lockstep: the recorder's process starts with nice -5 (where permitted: a lockstep
+    loop takes both cores, and a stalled recorder loses messages); real time: the normal
+    policy, below the loop."""
+    from redpar_ros.nodes import bringup
+    expected = bringup.RECORDER_NICE if os.geteuid() == 0 else os.nice(0)
+    for mode, nice in (("lockstep", expected), ("realtime", os.nice(0))):
+        args = bringup.build_parser().parse_args(
+            ["--mode", mode, "--record", str(tmp_path / f"{mode}.mcap")])
+        proc = bringup._recorder(args)
+        try:
+            with open(f"/proc/{proc.pid}/stat") as f:
+                got = int(f.read().rsplit(")", 1)[1].split()[16])  # field 19: nice
+        finally:
+            proc.kill()
+            proc.wait()
+        assert got == nice, (mode, got)
 
 
 def test_set_priority_falls_back_to_nice_then_nothing():

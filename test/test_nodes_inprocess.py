@@ -262,6 +262,37 @@ def test_an_unprepared_cycle_reads_no_new_reference_while_the_old_one_covers(ctx
         ctrl.destroy_node()
 
 
+def test_the_lockstep_plant_starts_when_its_readers_have_matched_its_writers(ctx):
+    """With wait_for_subscribers, the counted subscriptions (the writer's side of the
+    matches) are not enough: the /clock of step 0 goes out alone, and the first state
+    only once every reliable /clock reader has acknowledged it (the readers' side);
+    /clock is not sent twice."""
+    from redpar_ros.nodes.plant_simulator import PlantSimulator
+    plant = PlantSimulator(context=ctx, parameter_overrides=[
+        Parameter("mode", value="lockstep"), Parameter("use_sim_time", value=True),
+        Parameter("wait_for_subscribers", value=1)])
+    sent, acked = [], []
+    try:
+        for topic, pub in zip(plant.topics, plant.pubs):
+            pub.publish = lambda msg, topic=topic: sent.append(topic)
+        plant.pubs[0].wait_for_all_acked = lambda timeout: bool(acked)
+        plant.state_pub.get_subscription_count = lambda: 0
+        plant._send()
+        assert sent == []                                  # nobody subscribed yet
+        plant.state_pub.get_subscription_count = lambda: 1
+        plant._send()
+        plant._send()
+        assert sent == ["/clock"]                          # counted, not acknowledged
+        acked.append(True)
+        plant._send()
+        assert sent == ["/clock", "/redpar/joint_states", "/redpar/platform_state"]
+        assert plant.wait_subs == 0
+        plant._send()                                      # a re-send: all three again
+        assert sent[3:] == ["/clock", "/redpar/joint_states", "/redpar/platform_state"]
+    finally:
+        plant.destroy_node()
+
+
 def test_the_real_time_controller_bounds_its_qp_and_lockstep_does_not(ctx):
     """Real time: the loop's controllers are real-time ones (GPC's QP gets
     gpc.qp_time_limit, also after a change of it); lockstep (sim time): exact steps."""

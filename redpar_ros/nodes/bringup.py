@@ -124,7 +124,24 @@ def _recorder(args):
     if args.mode == "lockstep":
         ros += ["-p", "use_sim_time:=true"]
     return subprocess.Popen([sys.executable, "-m", "redpar_ros.nodes.recorder", *ros],
-                            start_new_session=True, env=node_env("recorder", args))
+                            start_new_session=True, env=node_env("recorder", args),
+                            preexec_fn=_recorder_ahead if args.mode == "lockstep" else None)
+
+
+RECORDER_NICE = -5  # lockstep: the recorder's nice value (where permitted), the nodes' 0
+
+
+def _recorder_ahead():
+    """In the recorder's process before it starts (lockstep): schedule it ahead of the
+    nodes. A lockstep loop runs as fast as the CPU allows, its three nodes take both
+    cores, and a recorder that stalls loses messages: Fast DDS drops what a stalled
+    reader's shared-memory port cannot hold (20-226 stamps of a run, in 2 demo runs
+    of 12 here). The loop can wait; the recording must not. In real time the
+    recorder stays below the loop (``--rt-priority``). Not permitted: unchanged."""
+    try:
+        os.nice(RECORDER_NICE)
+    except OSError:
+        pass
 
 
 def _stop(procs, sig=signal.SIGINT, timeout=10.0):

@@ -20,6 +20,7 @@ import sys
 import time
 
 import numpy as np
+from rclpy.duration import Duration
 from rclpy.node import Node
 from rclpy.task import Future
 from rosgraph_msgs.msg import Clock as ClockMsg
@@ -39,6 +40,8 @@ from redpar_ros.nodes.common import (CLOCK_QOS, COORDINATE_NAMES, DEADLINES_MISS
 from redpar_ros.nodes.parameters import MODES, PLANT
 from redpar_ros.plant import Plant
 from redpar_ros.trajectory import Trajectory
+
+READERS_TIMEOUT = 10.0  # [s] lockstep: the longest wait for the readers' side of the match
 
 
 class PlantSimulator(Node):
@@ -67,6 +70,7 @@ class PlantSimulator(Node):
         self.finished = Future()  # done at the end of ``duration``
         self.origin, self.stamp, self.msgs, self.sent_at, self.latency = 0, None, (), 0.0, []
         self.retries = self.fresh = 0
+        self.probe_at = None  # lockstep: when the /clock of step 0 went out alone
         self.delivered = 0.0  # [s] spent in in-process listeners this tick (not the plant's)
         self.accepted = None  # (stamp, torque) of the last command taken: duplicates dropped
         self.listeners = {}  # topic -> callables given each state sent (in-process delivery)
@@ -253,19 +257,49 @@ class PlantSimulator(Node):
         self._send()
 
     def _send(self):
+        first = 0
         if self.wait_subs:  # before the first state: the retry timer tries again
             if self.state_pub.get_subscription_count() < self.wait_subs:
                 return
+            if not self._readers_matched():
+                return
             self.get_logger().info(f"{self.wait_subs} subscription(s) on {TOPIC_JOINT_STATES}: "
                                    "starting")
-            self.wait_subs = 0
+            self.wait_subs, first = 0, 1  # the /clock of step 0 is out already
         self.sent_at = self._now()
-        for topic, pub, msg in zip(self.topics, self.pubs, self.msgs):
+        for topic, pub, msg in list(zip(self.topics, self.pubs, self.msgs))[first:]:
             pub.publish(msg)
             for deliver in self.listeners.get(topic, ()):  # in-process: the controller now
                 t0 = time.perf_counter()
                 deliver(msg)
                 self.delivered += time.perf_counter() - t0
+
+    def _readers_matched(self):
+        """Lockstep, before the first state: have the readers matched this plant's writers?
+
+        A subscription count is the writer's side of a match. A reader that has not
+        yet matched the writer (discovery is done by each side) drops what it is
+        sent: a recorder started beside three nodes, which starved its discovery,
+        matched the plant's writers 0.8 s after the plant had counted it, and lost
+        the first 226 states of a demo run (1 run in ~6 here). So the /clock of
+        step 0 goes out first, alone (reliable), and the states wait until every
+        reliable /clock reader has acknowledged it: the recorder's reader can do
+        that only once it has matched the /clock writer, which this node created
+        after its state writers, and discovery announces a participant's writers
+        in order. At most :data:`READERS_TIMEOUT` s, then it starts with a warning.
+        """
+        clock = self.pubs[0]
+        now = self._now()
+        if self.probe_at is None:
+            clock.publish(self.msgs[0])
+            self.probe_at = now
+        if clock.wait_for_all_acked(Duration(seconds=0)):
+            return True
+        if now - self.probe_at > READERS_TIMEOUT:
+            self.get_logger().warning(f"/clock of step 0 not acknowledged by every reader "
+                                      f"after {READERS_TIMEOUT:g} s: starting anyway")
+            return True
+        return False
 
     def _publish_diagnostics(self):
         now, loop, lockstep = self._now(), self.loop, self.lockstep
