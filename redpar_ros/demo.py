@@ -53,6 +53,18 @@ def _bringup(strategy, redundancy, mode, duration, record, env, log):
 
 
 ATTEMPTS = 3  # runs of a case whose recording came out incomplete
+DEMO_DOMAINS = range(20, 50)  # claimed when ROS_DOMAIN_ID is not set (the tests use 50-99)
+
+
+def demo_domain(environ):
+    """The demo's ROS_DOMAIN_ID: the one set in ``environ``, else one of
+    :data:`DEMO_DOMAINS` that no other run of this package holds
+    (:func:`redpar_ros.domains.claim_domain`, held until this process ends), so that
+    a demo beside a test session or another demo never sees their topics."""
+    if environ.get("ROS_DOMAIN_ID", "").strip():
+        return int(environ["ROS_DOMAIN_ID"])
+    from redpar_ros.domains import claim_domain
+    return claim_domain(DEMO_DOMAINS[0], ids=DEMO_DOMAINS)
 
 
 def gaps(record, steps, dt_ns=1_000_000):
@@ -95,7 +107,7 @@ def main(argv=None):
     steps = round(duration / traj.dt)  # the plant's steps: states 0..steps
     args.out.mkdir(parents=True, exist_ok=True)
     env = dict(os.environ)
-    env.setdefault("ROS_DOMAIN_ID", str(20 + os.getpid() % 80))
+    env["ROS_DOMAIN_ID"] = str(demo_domain(env))
     env.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
     runs = RUNS[1:2] if args.quick else RUNS
     print(f"redpar_ros demo: {len(runs)} runs of the default trajectory "

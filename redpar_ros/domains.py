@@ -8,7 +8,8 @@ and a benchmark) on one machine never see each other's topics: it takes a
 or until the process ends (the kernel drops the lock of a killed process, so
 a crashed run never blocks a domain).
 
-Ranges in use: 50-79 node tests (``test/test_nodes_*``), 80-89 recorder and
+Ranges in use: 20-49 ``redpar-demo`` (``make demo``) when ROS_DOMAIN_ID is not
+set, 50-79 node tests (``test/test_nodes_*``), 80-89 recorder and
 replay tests, 90-99 fault tests, the network-namespace test and
 ``redpar_ros.nodes.bench_loop``.
 

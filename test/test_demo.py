@@ -1,7 +1,11 @@
 """The demo's check of its recordings (redpar_ros.demo.gaps), on recordings of the offline
 loop: complete, and with messages lost as a recorder that falls behind loses them."""
 
-from redpar_ros.demo import gaps
+import subprocess
+import sys
+
+from redpar_ros.demo import DEMO_DOMAINS, demo_domain, gaps
+from redpar_ros.domains import release_domain
 from redpar_ros.sim import SimConfig, run
 from redpar_ros.simrecord import SimRecorder
 from redpar_ros.trajectory import Trajectory
@@ -40,3 +44,20 @@ def test_lost_messages_are_found_on_every_topic(tmp_path):
         "/redpar/platform_state: 20 of 201 stamps missing",
         "/redpar/reference: 20 of 200 stamps missing",
         "/redpar/command: 20 of 200 stamps missing"]
+
+
+def test_the_demo_claims_a_domain_of_its_own():
+    """ROS_DOMAIN_ID set: that one. Not set: one of 20-49 that no other process of this
+    package holds (a child holds the first free one; the demo then takes another)."""
+    assert demo_domain({"ROS_DOMAIN_ID": "7"}) == 7
+    code = ("import sys, time; from redpar_ros.demo import demo_domain; "
+            "print(demo_domain({}), flush=True); time.sleep(30)")
+    child = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
+    try:
+        held = int(child.stdout.readline())
+        mine = demo_domain({"ROS_DOMAIN_ID": ""})
+        assert held in DEMO_DOMAINS and mine in DEMO_DOMAINS and mine != held
+        release_domain(mine)
+    finally:
+        child.kill()
+        child.wait()
