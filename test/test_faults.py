@@ -231,9 +231,16 @@ def test_plant_killed_then_restarted(faults):
     procs.procs["plant_simulator"].kill()
     procs.procs["plant_simulator"].wait(5)
     killed = time.monotonic()
-    assert wait_for(lambda: "feedback stale" in diag_of(diag, "controller")[2], 5), \
+    # Only the controller's reports from after the kill (a report in flight at the kill
+    # arrives within milliseconds): Fast DDS's start-up stall of the shared-memory
+    # transport (~325 ms, ~3 s after a participant starts; docs/realtime.md) once made
+    # the feedback stale just before the kill, the report said so, and the cycles after
+    # the stall, up to the kill, then looked like cycles without a plant (2308 -> 2651).
+    time.sleep(0.05)
+    after = len(diag)
+    assert wait_for(lambda: "feedback stale" in diag_of(diag, "controller", after)[2], 5), \
         diag_of(diag, "controller")
-    values, level, message = diag_of(diag, "controller")
+    values, level, message = diag_of(diag, "controller", after)
     assert level == ERROR_LEVEL and "not commanding" in message
     cycles = int(values["cycles"])
     time.sleep(1.0)
