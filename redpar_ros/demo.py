@@ -67,11 +67,12 @@ def demo_domain(environ):
     return claim_domain(DEMO_DOMAINS[0], ids=DEMO_DOMAINS)
 
 
-def gaps(record, steps, dt_ns=1_000_000):
+def gaps(record, steps, dt_ns):
     """What an (otherwise readable) recording of a lockstep run lacks: a list of
     "topic: N of M stamps missing" (empty when complete).
 
-    Every state of steps 0..``steps`` (joint states, platform state) and the
+    ``dt_ns``: the period [ns]. Every state of steps 0..``steps`` (joint states,
+    platform state) and the
     reference and the command of steps 0..``steps`` - 1 must be there: a recorder
     that falls behind on a busy machine loses messages (Fast DDS drops what a
     stalled reader's shared-memory port cannot hold; the recorder counts them
@@ -79,13 +80,14 @@ def gaps(record, steps, dt_ns=1_000_000):
     """
     import numpy as np
 
-    from redpar_ros.recording import REQUIRED_TOPICS, TOPIC_PLATFORM_STATE, read_run
+    from redpar_ros.recording import (REQUIRED_TOPICS, TOPIC_COMMAND, TOPIC_JOINT_STATES,
+                                      TOPIC_PLATFORM_STATE, TOPIC_REFERENCE, read_run)
     run = read_run(record, require=(*REQUIRED_TOPICS, TOPIC_PLATFORM_STATE))
     out = []
-    for topic, stamps, last in (("/redpar/joint_states", run.t_js_ns, steps),
+    for topic, stamps, last in ((TOPIC_JOINT_STATES, run.t_js_ns, steps),
                                 (TOPIC_PLATFORM_STATE, run.t_state_ns, steps),
-                                ("/redpar/reference", run.t_ref_ns, steps - 1),
-                                ("/redpar/command", run.t_cmd_ns, steps - 1)):
+                                (TOPIC_REFERENCE, run.t_ref_ns, steps - 1),
+                                (TOPIC_COMMAND, run.t_cmd_ns, steps - 1)):
         want = np.arange(last + 1, dtype=np.int64) * dt_ns
         missing = len(np.setdiff1d(want, stamps))
         if missing:
@@ -105,6 +107,7 @@ def main(argv=None):
     traj = Trajectory.default()
     duration = traj.duration + 0.05
     steps = round(duration / traj.dt)  # the plant's steps: states 0..steps
+    dt_ns = round(traj.dt * 1e9)
     args.out.mkdir(parents=True, exist_ok=True)
     env = dict(os.environ)
     env["ROS_DOMAIN_ID"] = str(demo_domain(env))
@@ -127,7 +130,7 @@ def main(argv=None):
                 print(f"redpar-demo: error: the {strategy} run failed (exit {rc}); see {log}",
                       file=sys.stderr)
                 return 1
-            lacking = gaps(record, steps) if args.mode == "lockstep" else []
+            lacking = gaps(record, steps, dt_ns) if args.mode == "lockstep" else []
             if not lacking:
                 break
             print(f"    the recording is incomplete ({'; '.join(lacking)}): the recorder "

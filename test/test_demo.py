@@ -11,6 +11,8 @@ from redpar_ros.simrecord import SimRecorder
 from redpar_ros.trajectory import Trajectory
 from test_replay import SHORT_LINE
 
+DT_NS = 1_000_000  # [ns] the period of the runs (the robot's 1 kHz, SHORT_LINE's samples)
+
 
 def record(path, lose=range(0)):
     """A 0.2 s idc run recorded to ``path``, without the steps in ``lose`` (call
@@ -30,16 +32,16 @@ def record(path, lose=range(0)):
 def test_a_complete_recording_lacks_nothing(tmp_path):
     steps = record(tmp_path / "full.mcap")
     assert steps == 200
-    assert gaps(tmp_path / "full.mcap", steps) == []
+    assert gaps(tmp_path / "full.mcap", steps, DT_NS) == []
     # one state more than the run made: said by topic
-    assert gaps(tmp_path / "full.mcap", steps + 1) == [
+    assert gaps(tmp_path / "full.mcap", steps + 1, DT_NS) == [
         "/redpar/joint_states: 1 of 202 stamps missing",
         "/redpar/platform_state: 1 of 202 stamps missing"]
 
 
 def test_lost_messages_are_found_on_every_topic(tmp_path):
     steps = record(tmp_path / "lossy.mcap", lose=range(100, 120))
-    assert gaps(tmp_path / "lossy.mcap", steps) == [
+    assert gaps(tmp_path / "lossy.mcap", steps, DT_NS) == [
         "/redpar/joint_states: 20 of 201 stamps missing",
         "/redpar/platform_state: 20 of 201 stamps missing",
         "/redpar/reference: 20 of 200 stamps missing",

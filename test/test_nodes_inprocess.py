@@ -246,7 +246,7 @@ def test_an_unprepared_cycle_reads_no_new_reference_while_the_old_one_covers(ctx
     queue, takers = [], []
 
     def take():
-        takers.append(inspect.stack()[1].function)
+        takers.append(inspect.stack()[2].function)  # who called _read_reference
         return queue.pop(0) if queue else None
     ctrl.ref_input.take = take
     n = 40

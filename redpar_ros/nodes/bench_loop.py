@@ -428,7 +428,7 @@ def run_nodes(names, executor="single", strategy=None, params_files=(), stats=No
     from rclpy.executors import ExternalShutdownException
 
     from redpar_ros.nodes import bringup
-    from redpar_ros.nodes.common import bounded_teardown, shutdown_executor
+    from redpar_ros.nodes.common import teardown
     from redpar_ros.nodes.controller import ControllerNode
     from redpar_ros.nodes.plant_simulator import PlantSimulator
     from redpar_ros.nodes.trajectory_publisher import TrajectoryPublisher
@@ -458,11 +458,7 @@ def run_nodes(names, executor="single", strategy=None, params_files=(), stats=No
         if stats:  # first: a teardown that hangs ends the process (below)
             Path(stats).write_text(json.dumps({"executor": executor, "nodes": list(names),
                                                "gc": watch.summary(wall)}, indent=1))
-        with bounded_teardown():
-            shutdown_executor(ex)
-            for node in nodes:
-                node.destroy_node()
-            rclpy.try_shutdown()
+        teardown(ex, nodes)
     return 0
 
 

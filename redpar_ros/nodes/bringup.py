@@ -135,8 +135,8 @@ def _recorder_ahead():
     """In the recorder's process before it starts (lockstep): schedule it ahead of the
     nodes. A lockstep loop runs as fast as the CPU allows, its three nodes take both
     cores, and a recorder that stalls loses messages: Fast DDS drops what a stalled
-    reader's shared-memory port cannot hold (20-226 stamps of a run, in 2 demo runs
-    of 12 here). The loop can wait; the recording must not. In real time the
+    reader's shared-memory port cannot hold (20 stamps of every topic in one demo
+    run here, the recorder's "192 dropped"). The loop can wait; the recording must not. In real time the
     recorder stays below the loop (``--rt-priority``). Not permitted: unchanged."""
     try:
         os.nice(RECORDER_NICE)
@@ -182,11 +182,10 @@ def run_processes(args):
 
 def run_composed(args):
     """The three nodes in this process, on one executor (the nodes' ``EventsExecutor``)."""
-    import rclpy
     from rclpy.executors import ExternalShutdownException
 
-    from redpar_ros.nodes.common import (bounded_teardown, drive_ticks, freeze_heap, init,
-                                         make_executor, set_priority, shutdown_executor, spin)
+    from redpar_ros.nodes.common import (drive_ticks, freeze_heap, init, make_executor,
+                                         set_priority, spin, teardown)
     from redpar_ros.nodes.controller import ControllerNode
     from redpar_ros.nodes.plant_simulator import PlantSimulator
     from redpar_ros.nodes.trajectory_publisher import TrajectoryPublisher
@@ -214,11 +213,7 @@ def run_composed(args):
         print(f"redpar-bringup: cannot start: {exc}", file=sys.stderr)
         return 1
     finally:
-        with bounded_teardown():
-            shutdown_executor(executor)
-            for node in nodes:
-                node.destroy_node()
-            rclpy.try_shutdown()
+        teardown(executor, nodes)
         if recorder is not None:
             _stop([recorder])
     return 0

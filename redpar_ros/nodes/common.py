@@ -358,10 +358,7 @@ def run_node(cls, name, args=None, until=None, linger=0.25):
         if rclpy.ok():  # not a callback caught by a shutdown: a real error
             raise
     finally:
-        with bounded_teardown():
-            shutdown_executor(executor)
-            node.destroy_node()
-            rclpy.try_shutdown()
+        teardown(executor, [node])
     return 0
 
 
@@ -392,6 +389,18 @@ def bounded_teardown(timeout=None):
         yield
     finally:
         faulthandler.cancel_dump_traceback_later()
+
+
+def teardown(executor, nodes):
+    """The end of a process's nodes: stop ``executor`` (None: none to stop), destroy
+    ``nodes`` in order, shut the default context down, all within
+    :func:`bounded_teardown`. Whatever the process had to send or write must be done."""
+    import rclpy
+    with bounded_teardown():
+        shutdown_executor(executor)
+        for node in nodes:
+            node.destroy_node()
+        rclpy.try_shutdown()
 
 
 def drive_ticks(*nodes):

@@ -205,10 +205,14 @@ class ControllerNode(Node):
                 window = self.ref.window(stamp, rows, count=False)
                 if window is not None and len(window.t) >= rows:
                     return window
-            raw = self.ref_input.take()
-            if raw is not None:
-                self.ref.put(raw)
+            self._read_reference()
         return self.ref.window(stamp, rows, self.strict)
+
+    def _read_reference(self):
+        """Real time: hand the newest reference message, if one came, to the input."""
+        raw = self.ref_input.take()
+        if raw is not None:
+            self.ref.put(raw)
 
     def _prepare(self, stamp, law=True):
         """After the command is out: the next cycle's reference window and the law's preparation.
@@ -222,9 +226,7 @@ class ControllerNode(Node):
         by the next cycle's preparation (at most one period later). Without
         ``law`` (the command was late) the law does not prepare.
         """
-        raw = self.ref_input.take()
-        if raw is not None:
-            self.ref.put(raw)
+        self._read_reference()
         rows = self.loop.rows_needed
         window = self.ref.window(stamp, rows, count=False)
         if window is None:

@@ -16,6 +16,7 @@ is deterministic and equals ``redpar-sim``'s.
 """
 
 import math
+from itertools import islice
 import sys
 import time
 
@@ -267,7 +268,7 @@ class PlantSimulator(Node):
                                    "starting")
             self.wait_subs, first = 0, 1  # the /clock of step 0 is out already
         self.sent_at = self._now()
-        for topic, pub, msg in list(zip(self.topics, self.pubs, self.msgs))[first:]:
+        for topic, pub, msg in islice(zip(self.topics, self.pubs, self.msgs), first, None):
             pub.publish(msg)
             for deliver in self.listeners.get(topic, ()):  # in-process: the controller now
                 t0 = time.perf_counter()

@@ -19,7 +19,7 @@ from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.signals import SignalHandlerOptions
 from rosgraph_msgs.msg import Clock
 
-from redpar_ros.nodes.common import bounded_teardown
+from redpar_ros.nodes.common import teardown
 from redpar_ros.nodes.recorder import message_class
 from redpar_ros.recording import TOPIC_CLOCK
 from redpar_ros.replay import playback_qos
@@ -109,9 +109,5 @@ def play(channels, events, *, loop=False, delay=0.0, wait_for_subscribers=None, 
     finally:
         for sig, handler in previous.items():
             signal.signal(sig, handler)
-        with bounded_teardown():  # played (or stopped): nothing is left to publish
-            if node is not None:
-                node.destroy_node()
-            if rclpy.ok():
-                rclpy.shutdown()
+        teardown(None, [] if node is None else [node])  # played or stopped: all sent
     return 0

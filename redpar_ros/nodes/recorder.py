@@ -57,8 +57,7 @@ from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.signals import SignalHandlerOptions
 
-from redpar_ros.nodes.common import (bounded_teardown, freeze_heap, make_executor,
-                                     shutdown_executor)
+from redpar_ros.nodes.common import freeze_heap, make_executor, shutdown_executor, teardown
 from redpar_ros.recording import (DEFAULT_CHUNK_SIZE, TOPIC_CLOCK, TOPIC_DIAGNOSTICS, TOPIC_QOS,
                                   TOPIC_TYPES, McapRecorder, RecordingError,
                                   message_definition, qos_profile)
@@ -354,12 +353,7 @@ def main(args=None):
         shutdown_executor(executor)
         if node is not None:
             node.close()  # the file is complete before the DDS teardown starts
-        with bounded_teardown():
-            if node is not None:
-                node.sub_node.destroy_node()
-                node.destroy_node()
-            if rclpy.ok():
-                rclpy.shutdown()
+        teardown(None, [] if node is None else [node.sub_node, node])
 
 
 if __name__ == "__main__":
