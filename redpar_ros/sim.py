@@ -64,6 +64,13 @@ class SimConfig:
         :meth:`ControlLoop.prepare` with the window of k+1 (GPC's real-time
         iteration); ``step_time`` is then the step alone, the part that
         needs the state.
+    changes : tuple of (int, dict)
+        Parameter changes during the run, ``(k, changes)``: staged with
+        :meth:`ControlLoop.request` before step k, so step k applies them, as
+        the controller node applies a ``ros2 param set`` in its next cycle. Keys
+        as :meth:`ControlLoop.request` takes them: ``"strategy"``, the common
+        parameters (``"redundancy"``, ``"preload"``, ...) and ``(law, name)``
+        for a gain, e.g. ``((600, {"strategy": "smc"}),)``. Steps k in 1..n-1.
     """
 
     strategy: str = "idc"
@@ -77,6 +84,7 @@ class SimConfig:
     params: dict = field(default_factory=dict)
     ground_truth: bool = False
     prepare: bool = False
+    changes: tuple = ()
 
 
 @dataclass
@@ -178,6 +186,12 @@ def run(config: SimConfig, model: RobotModel | None = None,
     y0 = traj.initial_pose
     plant.reset(y0)
     n = traj.n_samples
+    schedule = {}
+    for k, changes in config.changes:
+        if not (isinstance(k, (int, np.integer)) and 1 <= k < n):
+            raise ParameterError(f"a parameter change at step {k!r}: steps are 1..{n - 1}")
+        loop.validate(dict(changes))  # (a bad change fails before the run, naming it)
+        schedule.setdefault(int(k), {}).update(changes)
     t = np.arange(n) * dt
     pose = np.empty((n, 3))
     vel = np.empty((n, 3))
@@ -195,7 +209,10 @@ def run(config: SimConfig, model: RobotModel | None = None,
     for k in range(n):
         q, qd = plant.encoders()
         X = plant.state if config.ground_truth else loop.estimate(q, qd)
-        ref = traj.window(k, loop.horizon) if prepared is None else prepared
+        if k in schedule:  # staged between two steps, like a request to the node
+            loop.request(schedule[k])
+            prepared = None  # (the window's length may change with the law)
+        ref = traj.window(k, loop.next_horizon) if prepared is None else prepared
         t0 = time.perf_counter()
         # The first step resets the law with X; later ones learn the torque the
         # plant applied over the last period (as the node does from its feedback).
@@ -261,6 +278,10 @@ def build_parser():
                    help="robot YAML (default: config/robot.yaml)")
     p.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
                    help="controller parameter, e.g. kp=18000 or horizon=20 (repeatable)")
+    p.add_argument("--change", action="append", default=[], metavar="K:NAME=VALUE",
+                   help="a parameter change staged before step K, as a `ros2 param set` "
+                        "of the controller node: strategy=smc, preload=2.0, idc.kp=18000 "
+                        "(repeatable)")
     p.add_argument("--ground-truth", action="store_true",
                    help="feed the controller the true state instead of the encoder estimate")
     p.add_argument("--no-record", action="store_true", help="do not write run.mcap")
@@ -282,6 +303,24 @@ def _parse_params(items):
     return out
 
 
+def _parse_changes(items):
+    """``--change K:NAME=VALUE`` items -> :attr:`SimConfig.changes` (node names: a
+    gain ``law.name`` becomes the key ``(law, name)``)."""
+    out = []
+    for item in items:
+        step, sep, assignment = item.partition(":")
+        try:
+            k = int(step)
+        except ValueError:
+            raise ParameterError(f"--change takes K:NAME=VALUE, got {item!r}") from None
+        if not sep or "=" not in assignment:
+            raise ParameterError(f"--change takes K:NAME=VALUE, got {item!r}")
+        (name, value), = _parse_params([assignment]).items()
+        law, dot, gain = name.partition(".")
+        out.append((k, {(law, gain) if dot else name: value}))
+    return tuple(out)
+
+
 def main(argv=None):
     """Entry point of ``redpar-sim``."""
     args = build_parser().parse_args(argv)
@@ -293,7 +332,8 @@ def main(argv=None):
         config = SimConfig(strategy=args.strategy, redundancy=args.redundancy,
                            preload=args.preload, noise=args.noise, mismatch=args.mismatch,
                            friction=args.friction, seed=args.seed, backlash=args.backlash,
-                           params=_parse_params(args.param), ground_truth=args.ground_truth)
+                           params=_parse_params(args.param), ground_truth=args.ground_truth,
+                           changes=_parse_changes(args.change))
         args.out.mkdir(parents=True, exist_ok=True)
         recorder = None
         writer = None

@@ -363,7 +363,8 @@ def run_metadata(config: Any, trajectory: Any, *, robot_file: Any = None,
         [N m], ``noise`` [m], ``mismatch``, ``friction`` [N m s/rad], ``backlash``
         [rad], ``seed``, ``ground_truth``, ``params`` (JSON of the extra
         controller parameters), ``dt`` [s], ``steps``, ``robot_file``,
-        ``trajectory_file`` (and ``robot``, the robot's name, when given).
+        ``trajectory_file`` (and ``robot``, the robot's name, when given;
+        ``changes``, JSON ``[[k, {name: value}], ...]``, when the run had any).
         Numbers are ``repr`` strings, so ``float(value)`` is exact.
     """
     meta = {
@@ -385,6 +386,12 @@ def run_metadata(config: Any, trajectory: Any, *, robot_file: Any = None,
     }
     if robot_name:
         meta["robot"] = str(robot_name)
+    changes = getattr(config, "changes", ())
+    if changes:  # JSON [[k, {name: value}], ...], a gain named "law.name" as the node does
+        meta["changes"] = json.dumps(
+            [[int(k), {".".join(key) if isinstance(key, tuple) else key: value
+                       for key, value in dict(change).items()}] for k, change in changes],
+            default=_json_default)
     return meta
 
 

@@ -208,6 +208,7 @@ class Probe:
         self.executor.add_node(self.node)
         self.lock = threading.Lock()
         self.deferred = []
+        self._parameter_clients = {}
         self._stop = False
         self.thread = threading.Thread(target=self._spin, daemon=True)
         self.thread.start()
@@ -262,24 +263,33 @@ class Probe:
         from redpar_ros.nodes.common import LOOP_QOS
         return self.node.create_publisher(msg_type, topic, LOOP_QOS)
 
+    def parameter_client(self, node_name, timeout=10.0):
+        """The probe's parameter client of ``node_name``, made (and its services
+        matched) on the first call, then kept: a new client's six service clients take
+        hundreds of ms to be matched on a loaded machine, which a request made at a
+        chosen moment of a running loop cannot wait for."""
+        from rclpy.parameter_client import AsyncParameterClient
+        client = self._parameter_clients.get(node_name)
+        if client is None:
+            client = AsyncParameterClient(self.node, node_name)
+            self._parameter_clients[node_name] = client
+        assert client.wait_for_services(timeout_sec=timeout), f"{node_name}: no services"
+        return client
+
     def set_parameters(self, node_name, values, timeout=10.0):
         """Set parameters ``values`` (dict) of ``node_name`` with the set_parameters service.
 
         Returns the list of SetParametersResult (successful, reason).
         """
         from rclpy.parameter import Parameter
-        from rclpy.parameter_client import AsyncParameterClient
-        client = AsyncParameterClient(self.node, node_name)
-        assert client.wait_for_services(timeout_sec=timeout), f"{node_name}: no services"
+        client = self.parameter_client(node_name, timeout)
         future = client.set_parameters([Parameter(k, value=v) for k, v in values.items()])
         assert wait_for(future.done, timeout), f"{node_name}: set_parameters timed out"
         return future.result().results
 
     def get_parameters(self, node_name, names, timeout=10.0):
         from rclpy.parameter import parameter_value_to_python
-        from rclpy.parameter_client import AsyncParameterClient
-        client = AsyncParameterClient(self.node, node_name)
-        assert client.wait_for_services(timeout_sec=timeout)
+        client = self.parameter_client(node_name, timeout)
         future = client.get_parameters(list(names))
         assert wait_for(future.done, timeout)
         return [parameter_value_to_python(v) for v in future.result().values]

@@ -99,3 +99,47 @@ def test_cli_reports_bad_input_without_traceback(tmp_path, capsys):
     assert "redpar-sim: error:" in err and "Traceback" not in err
     assert main(["--param", "kp=-3", "--out", str(tmp_path), "--no-record"]) == 2
     assert "kp must be in" in capsys.readouterr().err
+
+
+def test_a_change_applies_from_its_step_like_a_param_set():
+    """SimConfig.changes: before step k nothing differs; from k on the run is the new
+    law's (its torque at k is the new law's, the tracking stays sub-micrometre)."""
+    base = run(SimConfig(strategy="idc"))
+    switched = run(SimConfig(strategy="idc", changes=((900, {"strategy": "smc"}),)))
+    assert np.array_equal(switched.command[:900], base.command[:900])
+    assert not np.array_equal(switched.command[900], base.command[900])
+    smc = run(SimConfig(strategy="smc"))
+    # bumpless: the new law's first torque is near the old one's, far from a restart's
+    assert np.abs(switched.command[900] - base.command[900]).max() < 0.01
+    assert (switched.metrics["max_position_error_m"]
+            <= 1.1 * max(base.metrics["max_position_error_m"], smc.metrics["max_position_error_m"]))
+    # the same changes give the same run (deterministic), and a gain change applies too
+    again = run(SimConfig(strategy="idc", changes=((900, {"strategy": "smc"}),)))
+    assert np.array_equal(again.pose, switched.pose)
+    stiff = run(SimConfig(strategy="idc", changes=((900, {("idc", "kp"): 2 * 18000.0}),)))
+    assert np.array_equal(stiff.command[:900], base.command[:900])
+    assert not np.array_equal(stiff.command[901:], base.command[901:])
+    assert not np.array_equal(smc.command[900:], switched.command[900:])  # not a fresh start
+
+
+def test_bad_changes_fail_before_the_run(tmp_path, capsys):
+    with pytest.raises(Exception, match="unknown strategy 'pid'"):
+        run(SimConfig(changes=((10, {"strategy": "pid"}),)))
+    with pytest.raises(Exception, match="steps are 1.."):
+        run(SimConfig(changes=((0, {"strategy": "smc"}),)))
+    with pytest.raises(Exception, match="preload"):
+        run(SimConfig(changes=((10, {"preload": -1.0}),)))
+    for bad in ("x:strategy=smc", "10strategy=smc", "10:strategy"):
+        assert main(["--change", bad, "--out", str(tmp_path), "--no-record"]) == 2
+        err = capsys.readouterr().err
+        assert "--change takes K:NAME=VALUE" in err and "Traceback" not in err
+    assert main(["--change", "10:idc.kp=-3", "--out", str(tmp_path), "--no-record"]) == 2
+    assert "kp must be in" in capsys.readouterr().err
+
+
+def test_cli_change_is_recorded(tmp_path):
+    from redpar_ros.recording import read_run
+    assert main(["--change", "900:strategy=smc", "--change", "1200:smc.P=30",
+                 "--out", str(tmp_path)]) == 0
+    meta = read_run(tmp_path / "run.mcap").metadata
+    assert json.loads(meta["changes"]) == [[900, {"strategy": "smc"}], [1200, {"smc.P": 30}]]
