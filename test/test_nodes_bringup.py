@@ -5,6 +5,7 @@ sessions, so only bringup sees the terminal's Ctrl-C and passes it on).
 """
 
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -198,6 +199,76 @@ def test_the_recorder_runs_ahead_of_the_nodes_in_lockstep_only(tmp_path):
         assert got == nice, (mode, got)
 
 
+def test_composed_real_time_publishes_asynchronously_unless_told_otherwise():
+    """Only composed, real time, with in-process delivery: there the loop does not wait
+    for DDS. A mode the user set is kept; the loop writers then queue 16 samples."""
+    from redpar_ros.nodes.bringup import build_parser, publication_mode
+    from redpar_ros.nodes.common import ASYNC_WRITER_DEPTH, loop_publisher_qos
+
+    def mode(*argv, **env):
+        return publication_mode(build_parser().parse_args(argv), environ=env)
+    assert mode("--composed") == "ASYNCHRONOUS"
+    assert mode("--composed", "--rt-priority", "10", "--record", "x.mcap") == "ASYNCHRONOUS"
+    assert mode() is None                                   # separate: over DDS, synchronous
+    assert mode("--composed", "--mode", "lockstep") is None  # the lockstep loop is DDS's
+    assert mode("--composed", "--no-intra-process") is None
+    assert mode("--composed", RMW_FASTRTPS_PUBLICATION_MODE="SYNCHRONOUS") is None
+    sync, queued = loop_publisher_qos({}), loop_publisher_qos(
+        {"RMW_FASTRTPS_PUBLICATION_MODE": "ASYNCHRONOUS"})
+    assert (sync.depth, queued.depth) == (1, ASYNC_WRITER_DEPTH)
+    assert (queued.reliability, queued.durability, queued.deadline) == (
+        sync.reliability, sync.durability, sync.deadline)
+
+
+BURST_WRITER = """
+import sys, time
+import rclpy
+from sensor_msgs.msg import JointState
+from redpar_ros.nodes.common import loop_publisher
+bursts, size = int(sys.argv[1]), int(sys.argv[2])
+rclpy.init()
+node = rclpy.create_node("burst_writer", start_parameter_services=False)
+pub = loop_publisher(node, JointState, "/redpar/burst")
+end = time.monotonic() + 30.0
+while pub.get_subscription_count() < 1 and time.monotonic() < end:
+    time.sleep(0.01)
+time.sleep(1.0)  # the reader's side of the match too
+for b in range(bursts):
+    for i in range(size):  # back to back, as the loop's topics leave one cycle
+        msg = JointState()
+        msg.header.stamp.sec, msg.header.stamp.nanosec = b, i
+        pub.publish(msg)
+    time.sleep(0.02)
+time.sleep(0.5)
+print("sent", bursts * size, flush=True)
+"""
+
+
+@pytest.mark.parametrize("mode", ["ASYNCHRONOUS", "SYNCHRONOUS"])
+def test_asynchronous_loop_writers_queue_a_burst(domain, mode):
+    """A loop writer under rmw_fastrtps's asynchronous publication (composed real
+    time's mode) keeps what it has not sent yet: bursts of 8 samples written back to
+    back all arrive. With a writer history of 1 a sample still queued was replaced by
+    the next (a composed run's recorder lost 12 of ~31 000 messages in 10 s)."""
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    bursts, size = 50, 8
+    probe = Probe(domain)
+    try:
+        box = probe.record(JointState, "/redpar/burst", QoSProfile(
+            depth=1000, reliability=ReliabilityPolicy.BEST_EFFORT))
+        env = dict(ros_env(domain), RMW_FASTRTPS_PUBLICATION_MODE=mode)
+        out = subprocess.run([sys.executable, "-c", BURST_WRITER, str(bursts), str(size)],
+                             env=env, capture_output=True, text=True, timeout=120)
+        assert out.returncode == 0 and "sent" in out.stdout, out.stderr
+        time.sleep(0.3)
+        got = {(m.header.stamp.sec, m.header.stamp.nanosec) for _, m in list(box)}
+    finally:
+        probe.close()
+    lost = bursts * size - len(got)
+    print(f"\n{mode}: {len(got)} of {bursts * size} received, {lost} lost")
+    assert lost <= 0.01 * bursts * size
+
+
 def test_set_priority_falls_back_to_nice_then_nothing():
     """In a child process (not this one): SCHED_FIFO where permitted, else nice, else
     nothing, and the text says which."""
@@ -221,8 +292,9 @@ def test_set_priority_falls_back_to_nice_then_nothing():
 
 
 def test_composed_real_time_delivers_in_process_and_tracks(domain, tmp_path):
-    """--composed in real time: states and commands go in-process (and still over DDS);
-    the plant installs the step it prepared when the answer came; the motion tracks."""
+    """--composed in real time: states and commands go in-process (and still over DDS,
+    published asynchronously); the plant installs the step it prepared when the answer
+    came; the motion tracks."""
     from redpar_ros.nodes.bench_loop import Observer
     from redpar_ros.sim import SimConfig, run
     params = tmp_path / "start.yaml"  # the motion after start-up (test_nodes_realtime.py)
@@ -231,7 +303,8 @@ def test_composed_real_time_delivers_in_process_and_tracks(domain, tmp_path):
                                    "/redpar/joint_states": False, "/redpar/command": False})
     try:
         proc = bringup(domain, tmp_path, "--composed", "--strategy", "idc", "--duration", "6",
-                       "--params-file", str(params), "--rt-priority", "10")
+                       "--params-file", str(params), "--rt-priority", "10",
+                       "--record", str(tmp_path / "run.mcap"))
         code, text = finish(proc, tmp_path)
         time.sleep(0.3)
         plant = obs.diagnostics("plant_simulator")[3]
@@ -242,11 +315,14 @@ def test_composed_real_time_delivers_in_process_and_tracks(domain, tmp_path):
     finally:
         obs.close()
     assert code == 0, text
-    assert "states and commands delivered in-process" in text
+    assert "states and commands delivered in-process, DDS publication asynchronous" in text
+    written, dropped = map(int, re.search(r"(\d+) messages written, (\d+) dropped",
+                                          text).groups())
     steps, prepared = int(plant["steps"]), int(plant["prepared steps"])
     figures = (f"{steps} steps, {prepared} prepared, {plant['answers in time']} answers in "
                f"time, {plant['skipped periods']} skipped periods, {plant['command timeouts']} "
-               f"command timeouts; {len(answered)} of {len(fed)} states answered")
+               f"command timeouts; {len(answered)} of {len(fed)} states answered; recorder: "
+               f"{written} messages written, {dropped} dropped")
     print("\n" + figures)
     stalled = int(plant["skipped periods"]) or int(plant["command timeouts"])
     # every command published answers a state published (its stamp)
@@ -256,6 +332,10 @@ def test_composed_real_time_delivers_in_process_and_tracks(domain, tmp_path):
     if 0.2 * len(fed) < len(answered) <= 0.8 * len(fed) and stalled:
         pytest.xfail(f"the loop stalled: {figures}")
     assert len(answered) > 0.8 * len(fed), figures  # nearly all are answered
+    # (the recorder's figures are printed, not asserted: in real time it starts with the
+    # loop, not before it, and Fast DDS's start-up stall can hit its participant and cost
+    # it ~380 periods of every topic, seen once; the asynchronous writers' queue is
+    # tested on its own: test_asynchronous_loop_writers_queue_a_burst)
     assert prepared > 0.5 * steps
     stamps, pose, _ = platform_states(states)
     tau = (stamps - origin) * 1e-9

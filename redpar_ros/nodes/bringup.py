@@ -39,6 +39,8 @@ from redpar_ros import config_path
 
 NODES = ("plant_simulator", "controller", "trajectory_publisher")
 PRIORITY_ENV = "REDPAR_RT_PRIORITY"  # common.PRIORITY_ENV (not imported: no rclpy here)
+#: rmw_fastrtps's choice of publication mode (SYNCHRONOUS, its default, or ASYNCHRONOUS).
+PUBLICATION_MODE_ENV = "RMW_FASTRTPS_PUBLICATION_MODE"
 
 
 def build_parser():
@@ -180,6 +182,29 @@ def run_processes(args):
     return 0 if all(c == 0 for c in codes) else 1
 
 
+def publication_mode(args, environ=os.environ):
+    """The ``RMW_FASTRTPS_PUBLICATION_MODE`` to set for a composed run, or None.
+
+    Composed in real time with in-process delivery, the loop does not wait for
+    DDS: the controller gets each state from the plant's own call, so each
+    ``publish`` only feeds the other readers (the recorder, tools). Then the
+    asynchronous mode, in which ``publish`` queues the sample and Fast DDS's
+    own thread sends it, takes the sending off the loop's one thread (A/B,
+    2026-12-15, 20 s runs, composed idc: latency p99 0.249-0.304 against
+    0.254-0.320 ms in 5 pairs, median 0.125-0.132 against 0.130-0.151 ms;
+    docs/realtime.md, Seventh round). Separate processes, whose states and
+    commands go over DDS, keep the synchronous mode: there the queueing adds a
+    thread hop to the path (separate idc p99 0.72 against 0.63 ms). A mode
+    the user set is left as it is, and so is lockstep, whose loop goes over
+    DDS.
+    """
+    if not args.composed or args.mode != "realtime" or args.no_intra_process:
+        return None
+    if environ.get(PUBLICATION_MODE_ENV):
+        return None
+    return "ASYNCHRONOUS"
+
+
 def run_composed(args):
     """The three nodes in this process, on one executor (the nodes' ``EventsExecutor``)."""
     from rclpy.executors import ExternalShutdownException
@@ -190,7 +215,10 @@ def run_composed(args):
     from redpar_ros.nodes.plant_simulator import PlantSimulator
     from redpar_ros.nodes.trajectory_publisher import TrajectoryPublisher
 
-    recorder = _recorder(args)
+    recorder = _recorder(args)  # (before the mode is set: the recorder's own is the default)
+    mode = publication_mode(args)
+    if mode is not None:  # read when rclpy initialises rmw_fastrtps
+        os.environ[PUBLICATION_MODE_ENV] = mode
     priority = None
     if priorities(args):  # before rclpy starts its threads
         priority = set_priority(*map(int, priorities(args)["plant_simulator"].split(":")))
@@ -202,7 +230,9 @@ def run_composed(args):
             nodes.append(cls(cli_args=node_arguments(name, args)))
             executor.add_node(nodes[-1])
         if not args.no_intra_process and nodes[1].use_intra_process(nodes[0]):
-            nodes[0].get_logger().info("composed: states and commands delivered in-process")
+            nodes[0].get_logger().info(
+                "composed: states and commands delivered in-process"
+                + (", DDS publication asynchronous" if mode is not None else ""))
         if priority is not None:
             nodes[0].get_logger().info(f"priority of the composed process: {priority}")
         freeze_heap()

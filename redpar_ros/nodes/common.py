@@ -90,6 +90,14 @@ _LOOP_PUB_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
                            reliability=ReliabilityPolicy.BEST_EFFORT,
                            durability=DurabilityPolicy.VOLATILE,
                            deadline=Duration(seconds=LOOP_DEADLINE))
+ASYNC_WRITER_DEPTH = 16
+"""Writer history of a loop publisher when rmw_fastrtps publishes asynchronously
+(``RMW_FASTRTPS_PUBLICATION_MODE=ASYNCHRONOUS``, the composed layout's default:
+``bringup.publication_mode``). ``publish`` then only queues the sample in the
+writer's history and Fast DDS's own thread sends it; with keep last 1 a sample the
+thread had not sent yet was replaced by the next (a composed run's recorder lost 12
+of ~31 000 messages in 10 s, 0 with 16, in 2 runs). The readers keep their depth of 1:
+it is theirs that makes the newest state or command supersede an older one."""
 CLOCK_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
                        reliability=ReliabilityPolicy.RELIABLE,
                        durability=DurabilityPolicy.VOLATILE)
@@ -443,7 +451,17 @@ def loop_publisher(node, msg_type, topic):
         incompatible_qos=lambda info: node.get_logger().warn(
             f"{topic}: a subscription requests an incompatible QoS "
             f"(policy {info.last_policy_kind})", throttle_duration_sec=5.0))
-    return node.create_publisher(msg_type, topic, _LOOP_PUB_QOS, event_callbacks=events)
+    return node.create_publisher(msg_type, topic, loop_publisher_qos(), event_callbacks=events)
+
+
+def loop_publisher_qos(environ=os.environ):
+    """The QoS of a loop publisher: best effort, volatile, the loop's deadline, keep last
+    1 (keep last :data:`ASYNC_WRITER_DEPTH` when rmw_fastrtps publishes asynchronously)."""
+    if environ.get("RMW_FASTRTPS_PUBLICATION_MODE", "").upper() != "ASYNCHRONOUS":
+        return _LOOP_PUB_QOS
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=ASYNC_WRITER_DEPTH,
+                      reliability=_LOOP_PUB_QOS.reliability,
+                      durability=_LOOP_PUB_QOS.durability, deadline=_LOOP_PUB_QOS.deadline)
 
 
 def loop_subscription(node, msg_type, topic, callback, raw=False, errors=None):
