@@ -70,10 +70,12 @@ def test_lockstep_run_ends_cleanly_and_equals_the_offline_loop(domain, tmp_path,
     # platform_state reader may be matched a few steps later: the first stamp there was
     # 2 ms once) to the end; the last may be in flight. The probe reads best effort in
     # the test's own thread: it may lose a few percent when the lockstep loop outruns it
-    # (2839 of 3001 once); the lockstep loop itself loses nothing (it retries).
+    # (2839 of 3001 once; in CI once the last 32, up to 2968 ms); the lockstep loop
+    # itself loses nothing (it retries), and the plant says where it ended.
     first = min(stamp_ns(m.header.stamp) for _, m in decoded(drives, JointState))
     assert first == 0
-    assert len(stamps) > 2700 and stamps[0] <= 10_000_000 and stamps[-1] >= 2_990_000_000
+    assert "duration reached after 3000 steps" in text, text
+    assert len(stamps) > 2700 and stamps[0] <= 10_000_000 and stamps[-1] >= 2_900_000_000
     k = stamps // 1_000_000
     assert np.abs(pose - run(SimConfig(strategy="smc")).pose[k]).max() <= 1e-9
 

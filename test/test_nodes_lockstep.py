@@ -50,7 +50,11 @@ def lockstep(procs, probe, strategy, steps, trajectory=None, timeout=120.0):
     t0 = time.monotonic()
     assert procs.procs["plant_simulator"].wait(timeout) == 0
     wall = time.monotonic() - t0
-    time.sleep(0.7)  # a last diagnostics report of the controller
+    # a last diagnostics report of the controller (2 Hz, on the steady clock; a probe
+    # that matched the controller's diagnostics writer late, on a loaded machine, had
+    # none after 0.7 s in a CI run: wait for one)
+    time.sleep(0.7)
+    wait_for(lambda: diagnostics_values(diag, "controller")[0] is not None, 15)
     return states, diag, wall
 
 
@@ -70,6 +74,7 @@ def test_lockstep_equals_the_offline_loop(ros, short_trajectory, strategy, domai
           f"{len(k)} states received, max |ROS - sim.run| = {err:.3g} m")
     assert err <= EQUAL
     values, level, message = diagnostics_values(diag, "controller")
+    assert values is not None, "no diagnostics report of the controller reached the probe"
     assert values["strategy"] == strategy and int(values["rejected total"]) == 0
     for name in ("plant_simulator", "controller", "trajectory_publisher"):
         assert "Traceback" not in procs.stderr(name)
