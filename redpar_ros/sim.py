@@ -359,7 +359,8 @@ def main(argv=None):
     with open(args.out / "metrics.json", "w") as fh:
         json.dump(result.metrics, fh, indent=2)
     m = result.metrics
-    print(f"{m['strategy']}/{m['redundancy']}: {m['steps']} steps, "
+    changed = f" ({len(config.changes)} parameter change(s))" if config.changes else ""
+    print(f"{m['strategy']}/{m['redundancy']}{changed}: {m['steps']} steps, "
           f"RMS {m['rms_position_error_m'] * 1e6:.4f} um, "
           f"max {m['max_position_error_m'] * 1e6:.4f} um, "
           f"effort {m['torque_effort']:.4f} N^2 m^2 s, "

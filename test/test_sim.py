@@ -137,9 +137,10 @@ def test_bad_changes_fail_before_the_run(tmp_path, capsys):
     assert "kp must be in" in capsys.readouterr().err
 
 
-def test_cli_change_is_recorded(tmp_path):
+def test_cli_change_is_recorded(tmp_path, capsys):
     from redpar_ros.recording import read_run
     assert main(["--change", "900:strategy=smc", "--change", "1200:smc.P=30",
                  "--out", str(tmp_path)]) == 0
     meta = read_run(tmp_path / "run.mcap").metadata
+    assert "idc/min_energy (2 parameter change(s)):" in capsys.readouterr().out
     assert json.loads(meta["changes"]) == [[900, {"strategy": "smc"}], [1200, {"smc.P": 30}]]
