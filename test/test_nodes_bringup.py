@@ -204,8 +204,12 @@ def test_the_recorder_runs_ahead_of_the_nodes_in_lockstep_only(tmp_path):
 def test_composed_real_time_publishes_asynchronously_unless_told_otherwise():
     """Only composed, real time, with in-process delivery: there the loop does not wait
     for DDS. A mode the user set is kept; the loop writers then queue 16 samples."""
+    from redpar_ros.nodes import bringup, common
     from redpar_ros.nodes.bringup import build_parser, publication_mode
     from redpar_ros.nodes.common import ASYNC_WRITER_DEPTH, loop_publisher_qos
+    # bringup names the variable itself (it imports no rclpy at the top)
+    assert bringup.PUBLICATION_MODE_ENV == common.PUBLICATION_MODE_ENV
+    assert bringup.PRIORITY_ENV == common.PRIORITY_ENV
 
     def mode(*argv, **env):
         return publication_mode(build_parser().parse_args(argv), environ=env)
@@ -318,8 +322,9 @@ def test_composed_real_time_delivers_in_process_and_tracks(domain, tmp_path):
         obs.close()
     assert code == 0, text
     assert "states and commands delivered in-process, DDS publication asynchronous" in text
-    written, dropped = map(int, re.search(r"(\d+) messages written, (\d+) dropped",
-                                          text).groups())
+    counts = re.search(r"(\d+) messages written, (\d+) dropped", text)
+    assert counts, text  # the recorder's last line
+    written, dropped = map(int, counts.groups())
     steps, prepared = int(plant["steps"]), int(plant["prepared steps"])
     figures = (f"{steps} steps, {prepared} prepared, {plant['answers in time']} answers in "
                f"time, {plant['skipped periods']} skipped periods, {plant['command timeouts']} "

@@ -39,8 +39,7 @@ from redpar_ros import config_path
 
 NODES = ("plant_simulator", "controller", "trajectory_publisher")
 PRIORITY_ENV = "REDPAR_RT_PRIORITY"  # common.PRIORITY_ENV (not imported: no rclpy here)
-#: rmw_fastrtps's choice of publication mode (SYNCHRONOUS, its default, or ASYNCHRONOUS).
-PUBLICATION_MODE_ENV = "RMW_FASTRTPS_PUBLICATION_MODE"
+PUBLICATION_MODE_ENV = "RMW_FASTRTPS_PUBLICATION_MODE"  # common.PUBLICATION_MODE_ENV (idem)
 
 
 def build_parser():

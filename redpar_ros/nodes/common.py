@@ -90,6 +90,9 @@ _LOOP_PUB_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
                            reliability=ReliabilityPolicy.BEST_EFFORT,
                            durability=DurabilityPolicy.VOLATILE,
                            deadline=Duration(seconds=LOOP_DEADLINE))
+PUBLICATION_MODE_ENV = "RMW_FASTRTPS_PUBLICATION_MODE"
+"""rmw_fastrtps's choice of publication mode: ``SYNCHRONOUS`` (its default),
+``ASYNCHRONOUS`` or ``AUTO``, read when rclpy initialises it."""
 ASYNC_WRITER_DEPTH = 16
 """Writer history of a loop publisher when rmw_fastrtps publishes asynchronously
 (``RMW_FASTRTPS_PUBLICATION_MODE=ASYNCHRONOUS``, the composed layout's default:
@@ -457,7 +460,7 @@ def loop_publisher(node, msg_type, topic):
 def loop_publisher_qos(environ=os.environ):
     """The QoS of a loop publisher: best effort, volatile, the loop's deadline, keep last
     1 (keep last :data:`ASYNC_WRITER_DEPTH` when rmw_fastrtps publishes asynchronously)."""
-    if environ.get("RMW_FASTRTPS_PUBLICATION_MODE", "").upper() != "ASYNCHRONOUS":
+    if environ.get(PUBLICATION_MODE_ENV) != "ASYNCHRONOUS":  # (rmw_fastrtps's own spelling)
         return _LOOP_PUB_QOS
     return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=ASYNC_WRITER_DEPTH,
                       reliability=_LOOP_PUB_QOS.reliability,

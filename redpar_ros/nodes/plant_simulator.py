@@ -16,9 +16,9 @@ is deterministic and equals ``redpar-sim``'s.
 """
 
 import math
-from itertools import islice
 import sys
 import time
+from itertools import islice
 
 import numpy as np
 from rclpy.duration import Duration
