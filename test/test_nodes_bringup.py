@@ -297,6 +297,30 @@ def test_set_priority_falls_back_to_nice_then_nothing():
     assert out.stdout.startswith("none False")
 
 
+def unseen_answers(answered, fed, period_ns=1_000_000):
+    """The command stamps (ns) that answer no state the observer received, each checked
+    to lie in a gap of more than 1.5 periods between received states (a state the
+    observer lost): an answer to a stamp that was never published fails."""
+    got = np.array(sorted(fed), dtype=np.int64)
+    unseen = sorted(set(answered) - fed)
+    for s in unseen:
+        k = int(np.searchsorted(got, s))
+        assert 0 < k < len(got), f"answer {s} outside the states received"
+        assert got[k] - got[k - 1] > 1.5 * period_ns, (
+            f"answer {s} names no state published: the states received around it are "
+            f"{got[k - 1]} and {got[k]}, one period apart")
+    return unseen
+
+
+def test_unseen_answers_are_the_states_the_observer_lost():
+    fed = {0, 1_000_000, 2_000_000, 4_000_000, 5_000_000}  # 3 ms lost
+    assert unseen_answers([1_000_000, 3_000_000, 4_000_000], fed) == [3_000_000]
+    with pytest.raises(AssertionError, match="names no state published"):
+        unseen_answers([1_500_000], fed)
+    with pytest.raises(AssertionError, match="outside"):
+        unseen_answers([9_000_000], fed)
+
+
 def test_composed_real_time_delivers_in_process_and_tracks(domain, tmp_path):
     """--composed in real time: states and commands go in-process (and still over DDS,
     published asynchronously); the plant installs the step it prepared when the answer
@@ -332,8 +356,12 @@ def test_composed_real_time_delivers_in_process_and_tracks(domain, tmp_path):
                f"{written} messages written, {dropped} dropped")
     print("\n" + figures)
     stalled = int(plant["skipped periods"]) or int(plant["command timeouts"])
-    # every command published answers a state published (its stamp)
-    assert set(answered) <= fed and len(fed) > 3000, figures
+    # every command published answers a state published (its stamp); the observer reads
+    # best effort, so a state it lost (seen once in CI, in a run whose recorder dropped
+    # 710) may be answered: such a stamp must lie in a gap of the states it did receive
+    assert len(fed) > 3000, figures
+    unseen = unseen_answers(answered, fed)
+    assert len(unseen) <= 0.01 * len(answered), f"{len(unseen)} unseen; {figures}"
     # a stalled minute of this VM (seen in CI: 1849 of 5790 answered, after 392 skipped
     # periods); a controller that answers hardly anything fails all the same
     if 0.2 * len(fed) < len(answered) <= 0.8 * len(fed) and stalled:
