@@ -55,11 +55,20 @@ def generate_launch_description():
     ] + [DeclareLaunchArgument(arg, default_value=os.path.join(config, f"{name}.yaml"),
                                description=f"params file of {name}")
          for name, arg in NODES.items()]
+    recording = ["'", record, "' != ''"]
     overrides = {
-        "plant_simulator": {"mode": mode, "duration": LaunchConfiguration("duration")},
+        # with record:=FILE the plant's step 0 waits for the controller's and the
+        # recorder's readers, and in real time the trajectory's time line too
+        # (wait_for_subscribers, as redpar-bringup --record): the file has the whole run
+        "plant_simulator": {"mode": mode, "duration": LaunchConfiguration("duration"),
+                            "wait_for_subscribers": PythonExpression(
+                                ["2 if ", *recording, " else 0"])},
         "controller": {"strategy": LaunchConfiguration("strategy")},
-        "trajectory_publisher": {"start_delay": PythonExpression(
-            ["0.0 if '", mode, "' == 'lockstep' else ", LaunchConfiguration("start_delay")])},
+        "trajectory_publisher": {
+            "start_delay": PythonExpression(
+                ["0.0 if '", mode, "' == 'lockstep' else ", LaunchConfiguration("start_delay")]),
+            "wait_for_subscribers": PythonExpression(
+                ["2 if ", *recording, " and '", mode, "' != 'lockstep' else 0"])},
     }
     prio = LaunchConfiguration("rt_priority")
     # $REDPAR_RT_PRIORITY of each node ("N:NICE", "0": normal; redpar_ros.nodes.common)
@@ -75,5 +84,5 @@ def generate_launch_description():
              for name, arg in NODES.items()]
     nodes.append(Node(package="redpar_ros", executable="recorder", name="recorder",
                       output="screen", parameters=[{"output": record, "use_sim_time": lockstep}],
-                      condition=IfCondition(PythonExpression(["'", record, "' != ''"]))))
+                      condition=IfCondition(PythonExpression(recording))))
     return LaunchDescription(arguments + nodes)

@@ -153,3 +153,38 @@ def test_launch_overrides_are_declared(description):
             continue
         overrides = set(node.kwargs["parameters"][1]) - {"use_sim_time"}
         assert overrides <= _declared(node.kwargs["name"])
+
+
+def _perform(value, config):
+    """What launch makes of a (stub) substitution: LaunchConfiguration -> its value;
+    PythonExpression -> the expression of its parts' values, evaluated (launch's
+    default namespace is the math module's)."""
+    kind = type(value).__name__
+    if kind == "LaunchConfiguration":
+        return config[value.args[0]]
+    if kind == "PythonExpression":
+        import math
+        return eval("".join(str(_perform(v, config)) for v in value.args[0]),  # noqa: S307
+                    vars(math))
+    return value
+
+
+@pytest.mark.parametrize("mode,record,plant_wait,traj_wait,delay", [
+    ("realtime", "", 0, 0, 1.5), ("realtime", "run.mcap", 2, 2, 1.5),
+    ("lockstep", "", 0, 0, 0.0), ("lockstep", "run.mcap", 2, 0, 0.0)])
+def test_launch_record_makes_the_loop_wait_for_the_recorder(description, mode, record,
+                                                             plant_wait, traj_wait, delay):
+    """record:=FILE sets wait_for_subscribers as redpar-bringup --record does: the plant's
+    step 0 waits for the controller and the recorder, and in real time the trajectory's
+    time line too (on /clock it follows the plant); lockstep starts the motion at 0."""
+    config = {"mode": mode, "record": record, "duration": "0.0", "start_delay": "1.5",
+              "strategy": "idc"}
+    nodes = {n.kwargs["name"]: n for n in description.args[0] if type(n).__name__ == "Node"}
+    over = {name: {k: _perform(v, config) for k, v in nodes[name].kwargs["parameters"][1].items()}
+            for name in ("plant_simulator", "trajectory_publisher")}
+    assert over["plant_simulator"]["wait_for_subscribers"] == plant_wait
+    assert over["trajectory_publisher"]["wait_for_subscribers"] == traj_wait
+    assert over["trajectory_publisher"]["start_delay"] == delay
+    assert over["plant_simulator"]["use_sim_time"] is (mode == "lockstep")
+    recorder = nodes["recorder"].kwargs["condition"].args[0]
+    assert _perform(recorder, config) is bool(record)

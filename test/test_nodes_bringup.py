@@ -107,6 +107,60 @@ def test_record_writes_a_recording(domain, tmp_path):
     assert out.is_file() and out.stat().st_size > 1000
 
 
+@pytest.mark.parametrize("composed", [False, True], ids=["processes", "composed"])
+def test_real_time_recording_has_the_whole_run(domain, tmp_path, composed):
+    """--record in real time: the plant's step 0 and the trajectory's time line wait for
+    the recorder's readers (wait_for_subscribers, ReadersGate), so the recording has
+    every state from step 0 to the last (without the wait, 3 of 7 runs here recorded
+    only 2713-5681 of 6000 states: the recorder matched the nodes 0.5-3.5 s late), the
+    reference from its first message and the commands from the first."""
+    pytest.importorskip("redpar_ros.nodes.recorder")
+    from diagnostic_msgs.msg import DiagnosticArray
+    from mcap.reader import make_reader
+    from rclpy.serialization import deserialize_message
+
+    from redpar_ros.nodes.recorder import leading_stamp_ns
+    out = tmp_path / "run.mcap"
+    proc = bringup(domain, tmp_path, "--strategy", "idc", "--duration", "3",
+                   "--record", str(out), *(["--composed"] if composed else []))
+    code, text = finish(proc, tmp_path)
+    assert code == 0, text
+    assert "matched: starting" in text, text
+    stamps, plant = {}, {}
+    with open(out, "rb") as f:
+        for _, channel, msg in make_reader(f).iter_messages():
+            if channel.topic == "/diagnostics":
+                for st in deserialize_message(msg.data, DiagnosticArray).status:
+                    if st.name.endswith("plant_simulator"):
+                        plant = {kv.key: kv.value for kv in st.values}
+            elif channel.topic.startswith("/redpar/"):
+                stamps.setdefault(channel.topic, []).append(leading_stamp_ns(msg.data))
+    states = np.array(sorted(stamps["/redpar/joint_states"]))
+    commands = np.array(sorted(stamps["/redpar/command"]))
+    refs = np.array(sorted(stamps["/redpar/reference"]))
+    origin = int(plant["start stamp [ns]"])  # of step 0, the plant's own
+    counts = re.search(r"(\d+) messages written, (\d+) dropped", text)
+    assert counts, text  # the recorder's last line
+    figures = (f"{len(states)} states from {(states[0] - origin) * 1e-6:.1f} to "
+               f"{(states[-1] - origin) * 1e-6:.1f} ms, recorder: {counts[0]}; "
+               f"{len(commands)} commands from "
+               f"{(commands[0] - states[0]) * 1e-6:.1f} ms, {len(refs)} references from "
+               f"{(refs[0] - states[0]) * 1e-6:.1f} ms; waited for readers "
+               f"{plant['waited for readers [s]']} s")
+    print("\n" + figures)
+    # from step 0 (nothing missing at the start) to the end of the run
+    assert "duration reached after 3000 steps" in text, text
+    assert states[0] == origin and states[-1] >= origin + 2_990_000_000, figures
+    assert len(states) >= 0.95 * 3001, figures  # (a few may be lost on the way)
+    assert float(plant["waited for readers [s]"]) > 0.0, figures
+    # the controller answers once it has a reference: its first answer and the first
+    # reference are recorded, within a few periods of each other
+    assert set(commands.tolist()) <= set(states.tolist()), figures
+    assert abs(commands[0] - max(refs[0], states[0])) <= 20_000_000, figures
+    late = states[states >= commands[0]]
+    assert len(commands) >= 0.95 * len(late), figures
+
+
 def test_trajectory_publisher_parameters(tmp_path):
     """preview and loop change while it runs; the range is enforced; start_delay read-only."""
     from trajectory_msgs.msg import JointTrajectory

@@ -23,7 +23,7 @@ from redpar_ros.domains import claim_domain
 from redpar_ros.loop import ControlLoop, reference_window
 from redpar_ros.model import RobotModel
 from redpar_ros.nodes.common import (DRIVE_NAMES, ERROR, CallbackErrors, DrivenTick,
-                                     drive_ticks, joint_state, loop_publisher,
+                                     ReadersGate, drive_ticks, joint_state, loop_publisher,
                                      loop_subscription, make_executor, reference_msg, spin)
 from redpar_ros.plant import Plant
 from redpar_ros.trajectory import Trajectory
@@ -286,11 +286,99 @@ def test_the_lockstep_plant_starts_when_its_readers_have_matched_its_writers(ctx
         acked.append(True)
         plant._send()
         assert sent == ["/clock", "/redpar/joint_states", "/redpar/platform_state"]
-        assert plant.wait_subs == 0
+        assert plant.gate.open
         plant._send()                                      # a re-send: all three again
         assert sent[3:] == ["/clock", "/redpar/joint_states", "/redpar/platform_state"]
     finally:
         plant.destroy_node()
+
+
+class _Writer:
+    """A publisher's surface that ReadersGate uses: counts, publishes, acknowledgements."""
+
+    def __init__(self, topic="/probe"):
+        self.topic_name, self.subs, self.sent, self.acked = topic, 0, [], False
+
+    def get_subscription_count(self):
+        return self.subs
+
+    def publish(self, msg):
+        self.sent.append(msg)
+
+    def wait_for_all_acked(self, timeout):
+        assert timeout.nanoseconds == 0  # never blocks the loop
+        return self.acked
+
+
+def test_readers_gate_opens_when_counted_and_acknowledged():
+    """The count first (no time limit), then the probe goes out (again every repeat s)
+    and the gate opens when it is acknowledged, or timeout s after it with a warning."""
+    node = _Node()
+    node.logger.info = node.logger.warning = node.logger.error
+    writer, probe = _Writer("/redpar/joint_states"), _Writer("/diagnostics")
+    gate = ReadersGate(node, writer, 2, writer.topic_name, probe, lambda: "probe", repeat=0.05,
+                       timeout=1.0)
+    assert not gate.ready(0.0) and not gate.ready(100.0) and probe.sent == []  # uncounted
+    writer.subs = 2
+    assert not gate.ready(100.0) and probe.sent == ["probe"]
+    assert not gate.ready(100.02) and len(probe.sent) == 1       # not yet repeat s later
+    assert not gate.ready(100.06) and len(probe.sent) == 2       # again: a heartbeat
+    probe.acked = True
+    assert gate.ready(100.07) and gate.open and gate.waited == pytest.approx(100.07)
+    assert "matched: starting" in node.logger.lines[-1]
+    assert gate.ready(200.0) and len(probe.sent) == 2            # open: no more probes
+    once = ReadersGate(node, writer, 1, "/t", probe, lambda: "clock")  # repeat=None
+    probe.acked, probe.sent = False, []
+    assert not once.ready(0.0) and not once.ready(5.0) and probe.sent == ["clock"]
+    assert once.ready(10.5) and "not acknowledged" in node.logger.lines[-1]  # timeout
+    assert ReadersGate(node, writer, 0, "/t", probe, lambda: 1).ready(0.0)  # nothing to wait
+
+
+def test_the_real_time_plant_and_trajectory_wait_for_their_readers(ctx):
+    """Real time with wait_for_subscribers: the plant's first tick (step 0, the origin of
+    its time line) and the trajectory's first message (its time line, the motion
+    start_delay after it) come only once the counted readers have acknowledged the
+    /diagnostics probe; until then they publish nothing else and step nothing."""
+    from redpar_ros.nodes.plant_simulator import PlantSimulator
+    from redpar_ros.nodes.trajectory_publisher import TrajectoryPublisher
+    plant = PlantSimulator(context=ctx, parameter_overrides=[
+        Parameter("wait_for_subscribers", value=2)])
+    traj = TrajectoryPublisher(context=ctx, parameter_overrides=[
+        Parameter("wait_for_subscribers", value=2), Parameter("start_delay", value=0.0)])
+    sent, acked = [], []
+    try:
+        for node, pubs in ((plant, plant.pubs), (traj, [traj.pub])):
+            for pub in pubs:
+                pub.publish = lambda msg, topic=pub.topic_name: sent.append(topic)
+            probe = node.diagnose.publisher
+            probe.publish = lambda msg, name=node.get_name(): sent.append(
+                (name, msg.status[0].message))
+            probe.wait_for_all_acked = lambda timeout: bool(acked)
+        counts = {"/redpar/joint_states": 1, "/redpar/reference": 1}
+        plant.state_pub.get_subscription_count = lambda: counts["/redpar/joint_states"]
+        traj.pub.get_subscription_count = lambda: counts["/redpar/reference"]
+        for _ in range(3):
+            plant._on_tick()
+            traj._on_tick()
+        assert sent == [] and plant.origin is None and traj.origin is None
+        counts.update({t: 2 for t in counts})
+        plant._on_tick()
+        traj._on_tick()
+        assert sent == [("plant_simulator", "waiting for 2 subscription(s) on "
+                         "/redpar/joint_states before the first step"),
+                        ("trajectory_publisher", "waiting for 2 subscription(s) on "
+                         "/redpar/reference")]
+        assert plant.origin is None and plant.loop.k == 0 and traj.origin is None
+        acked.append(True)
+        plant._on_tick()
+        traj._on_tick()
+        assert sent[2:] == ["/redpar/joint_states", "/redpar/platform_state",
+                            "/redpar/reference"]
+        assert plant.origin is not None and traj.origin is not None and traj.k == 0
+        assert plant.gate.open and traj.gate.open
+    finally:
+        plant.destroy_node()
+        traj.destroy_node()
 
 
 def test_the_real_time_controller_bounds_its_qp_and_lockstep_does_not(ctx):

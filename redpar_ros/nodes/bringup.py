@@ -11,7 +11,10 @@ plant then hands each state straight to the controller and the controller each
 command to the plant, in the same thread (like rclcpp's intra-process
 communication; every message is still published), unless
 ``--no-intra-process``. ``--record FILE`` also
-starts the ``recorder`` (always as a process) when it is installed. Every
+starts the ``recorder`` (always as a process) when it is installed, and the
+loop waits for it: the plant's step 0 and (real time) the trajectory's time
+line start once the recorder's readers have matched their writers
+(``wait_for_subscribers``), so the recording has the whole run. Every
 node spins rclpy's ``EventsExecutor`` (``REDPAR_EXECUTOR=single`` for the
 ``SingleThreadedExecutor``).
 
@@ -60,9 +63,12 @@ def build_parser():
                         "delivered in-process too, like rclcpp's intra-process "
                         "communication, still published for every other reader)")
     p.add_argument("--wait-for-subscribers", type=int, default=None, metavar="N",
-                   help="lockstep: the plant takes its first step once /redpar/joint_states "
-                        "has N subscriptions (default: 2 with --record, the controller and "
-                        "the recorder, so that the recording starts at step 0; else 0)")
+                   help="the plant takes its first step once /redpar/joint_states has N "
+                        "subscriptions and their readers have matched (default with --record: "
+                        "2, the controller and the recorder, so that the recording starts at "
+                        "step 0, or 1 composed in real time, where the controller hears its "
+                        "plant in-process; else 0); in real time the trajectory publisher "
+                        "waits for its 2 with --record")
     p.add_argument("--rt-priority", type=int, default=0, metavar="N",
                    help="SCHED_FIFO priority 2-99 of the plant and the controller (the "
                         "trajectory publisher N-1; nice -10/-5 where not permitted; "
@@ -102,14 +108,18 @@ def node_arguments(name, args):
         if args.duration is not None:
             params.append(f"duration:={float(args.duration)}")
         wait = args.wait_for_subscribers
-        if wait is None:
-            wait = 2 if args.record else 0  # the controller and the recorder
-        if args.mode == "lockstep" and wait > 0:
+        if wait is None and args.record:  # the controller and the recorder; composed in
+            in_process = (args.composed and args.mode == "realtime"  # real time, the
+                          and not args.no_intra_process)  # controller hears its plant only
+            wait = 1 if in_process else 2
+        if wait:
             params.append(f"wait_for_subscribers:={int(wait)}")
     elif name == "controller" and args.strategy:
         params.append(f"strategy:={args.strategy}")
     elif name == "trajectory_publisher" and args.mode == "lockstep":
         params.append("start_delay:=0.0")  # lockstep runs equal redpar-sim's
+    elif name == "trajectory_publisher" and args.record:  # real time: the time line waits
+        params.append("wait_for_subscribers:=2")  # for the controller and the recorder
     for p in params:
         ros += ["-p", p]
     return ros
@@ -120,6 +130,7 @@ def _recorder(args):
         return None
     if importlib.util.find_spec("redpar_ros.nodes.recorder") is None:
         print("redpar-bringup: no recorder installed, not recording", file=sys.stderr)
+        args.record = None  # the nodes do not wait for it
         return None
     ros = ["--ros-args", "-p", f"output:={os.path.abspath(args.record)}"]
     if args.mode == "lockstep":

@@ -966,12 +966,88 @@ def diagnostic_array(node, statuses):
 
 
 def diagnostics_publisher(node):
-    """``publish(level, message, values)`` of the node's status on /diagnostics."""
+    """``publish(level, message, values)`` of the node's status on /diagnostics
+    (its ``publisher`` attribute: the rclpy publisher, for :class:`ReadersGate`)."""
     pub = node.create_publisher(DiagnosticArray, TOPIC_DIAGNOSTICS, DIAGNOSTICS_QOS)
 
     def publish(level, message, values):
         pub.publish(diagnostic_array(node, [diagnostic_status(node, level, message, values)]))
+    publish.publisher = pub
     return publish
+
+
+READERS_TIMEOUT = 10.0  # [s] the longest wait for the readers' side of the matches
+PROBE_REPEAT = 0.05  # [s] real time: a ReadersGate's probe is sent again this often
+
+
+class ReadersGate:
+    """Holds a node's start until the readers of its writers have matched them.
+
+    ``writer``: the writer whose subscriptions are counted (the writer's side
+    of each match), until it has ``count``. That is not enough: a reader that
+    has not matched the writer yet (discovery is done by each side) drops what
+    it is sent. In lockstep, a recorder started beside three nodes, which
+    starved its discovery, matched the plant's writers 0.8 s after the plant
+    had counted it and lost the first 226 states of a demo run (1 run in ~6);
+    in real time the recorder matched the nodes 0.5-3.5 s after their start
+    (2026-12-15: 3 of 7 runs recorded only 2713-5681 of 6000 states). So then
+    one sample of ``probe``, a
+    reliable writer that the node created after the writers to be recorded,
+    goes out (``probe_msg()``), and the gate opens once every reliable reader
+    of it has acknowledged it. A reader can only do that once its side has
+    matched the probe's writer, and discovery announces a participant's
+    writers in the order they were created: the readers have then matched
+    the earlier writers too. The recorder subscribes to its reliable topics
+    (``/diagnostics``, ``/clock``) before the loop's, so that by the time the
+    count includes its loop readers, the probe's match with it has been made
+    on the writer's side. ``repeat`` [s]: the probe is sent again this often
+    (a new sample carries a heartbeat: a reader that missed the first sample,
+    not matched yet, asks for it at once instead of at the writer's next
+    periodic heartbeat, 3 s in Fast DDS: real time waited 3.2-3.4 s without
+    it); None: once (lockstep's /clock of step 0, which must not be doubled).
+    At most ``timeout`` s after the probe, then it opens with a warning; the
+    count has no time limit (bringup starts the recorder itself).
+
+    :meth:`ready` is called from the node's timer or tick: no blocking.
+    """
+
+    def __init__(self, node, writer, count, topic, probe, probe_msg, repeat=None,
+                 timeout=READERS_TIMEOUT):
+        self.node, self.writer, self.count, self.topic = node, writer, int(count), topic
+        self.probe, self.probe_msg, self.timeout = probe, probe_msg, float(timeout)
+        self.repeat = repeat
+        self.probe_at = self.sent_at = None  # [s] when the probe went out first, last
+        self.open = self.count <= 0
+        self.waited = 0.0  # [s] from the first call to the opening
+        self.first = None
+        if not self.open:
+            node.get_logger().info(f"waiting for {self.count} subscription(s) on {topic} "
+                                   "before the first step")
+
+    def ready(self, now):
+        """Whether the node may start; ``now``: a monotonic time [s]."""
+        if self.open:
+            return True
+        if self.first is None:
+            self.first = now
+        if self.writer.get_subscription_count() < self.count:
+            return False
+        if self.probe_at is None or (self.repeat is not None
+                                     and now - self.sent_at >= self.repeat):
+            self.probe.publish(self.probe_msg())
+            self.sent_at = now
+            self.probe_at = now if self.probe_at is None else self.probe_at
+        if self.probe.wait_for_all_acked(Duration(seconds=0)):
+            self.node.get_logger().info(f"{self.count} subscription(s) on {self.topic}, "
+                                        "matched: starting")
+        elif now - self.probe_at > self.timeout:
+            self.node.get_logger().warning(
+                f"{self.probe.topic_name} probe not acknowledged by every reader after "
+                f"{self.timeout:g} s: starting anyway")
+        else:
+            return False
+        self.open, self.waited = True, now - self.first
+        return True
 
 
 def worst(conditions):

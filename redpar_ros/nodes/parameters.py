@@ -46,9 +46,11 @@ PLANT = (
      "(0: run until stopped)", dict(lo=0.0, hi=1e6, **_RO)),
     ("lockstep_retry", 0.05, "lockstep: re-publish the state (and /clock) when no answer came "
      "within this [s]", dict(lo=1e-3, hi=10.0, **_RO)),
-    ("wait_for_subscribers", 0, "lockstep: publish the first state only once "
-     "/redpar/joint_states has this many subscriptions (2: the controller and a recorder, "
-     "so that a recording starts at step 0)", dict(lo=0, hi=100, integer=True, **_RO)),
+    ("wait_for_subscribers", 0, "take step 0 (publish the first state) only once "
+     "/redpar/joint_states has this many subscriptions and their readers have matched (2: "
+     "the controller and a recorder, so that a recording starts at step 0; real time, "
+     "composed with in-process delivery: 1, the recorder)",
+     dict(lo=0, hi=100, integer=True, **_RO)),
 )
 
 CONTROLLER = (
@@ -75,6 +77,10 @@ TRAJECTORY = (
     ("loop", False, "repeat: forward, then backward (time reversed), and again", {}),
     ("start_delay", 1.0, "rest at the start pose before the motion [s] (sim time in lockstep)",
      dict(lo=0.0, hi=3600.0, **_RO)),
+    ("wait_for_subscribers", 0, "real time: start the time line (the first message; the "
+     "motion start_delay after it) only once /redpar/reference has this many subscriptions "
+     "and their readers have matched (2: the controller and a recorder)",
+     dict(lo=0, hi=100, integer=True, **_RO)),
 )
 
 TABLES = {"plant_simulator": PLANT, "controller": CONTROLLER,

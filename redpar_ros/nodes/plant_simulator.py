@@ -21,7 +21,6 @@ import time
 from itertools import islice
 
 import numpy as np
-from rclpy.duration import Duration
 from rclpy.node import Node
 from rclpy.task import Future
 from rosgraph_msgs.msg import Clock as ClockMsg
@@ -30,19 +29,18 @@ from sensor_msgs.msg import JointState
 from redpar_ros.loop import CycleStats, PlantLoop
 from redpar_ros.model import RobotModel
 from redpar_ros.nodes.common import (CLOCK_QOS, COORDINATE_NAMES, DEADLINES_MISSED,
-                                     DIAGNOSTICS_PERIOD, DRIVE_NAMES, ERROR, TOPIC_CLOCK,
-                                     TOPIC_COMMAND, TOPIC_JOINT_STATES, TOPIC_PLATFORM_STATE,
-                                     WARN, CallbackErrors, DrivenTick, LogThrottle, MessageError,
-                                     PolledInput, Rejections, run_node, command_decoder,
-                                     command_from_raw, cycle_values, declare_all,
-                                     diagnostics_publisher, joint_state_encoder,
-                                     latency_values, loop_publisher, loop_subscription,
-                                     steady_clock, time_msg, worst)
+                                     DIAGNOSTICS_PERIOD, DRIVE_NAMES, ERROR, PROBE_REPEAT,
+                                     TOPIC_CLOCK, TOPIC_COMMAND, TOPIC_JOINT_STATES,
+                                     TOPIC_PLATFORM_STATE, WARN, CallbackErrors, DrivenTick,
+                                     LogThrottle, MessageError, PolledInput, ReadersGate,
+                                     Rejections, run_node, command_decoder, command_from_raw,
+                                     cycle_values, declare_all, diagnostic_array,
+                                     diagnostic_status, diagnostics_publisher,
+                                     joint_state_encoder, latency_values, loop_publisher,
+                                     loop_subscription, steady_clock, time_msg, worst)
 from redpar_ros.nodes.parameters import MODES, PLANT
 from redpar_ros.plant import Plant
 from redpar_ros.trajectory import Trajectory
-
-READERS_TIMEOUT = 10.0  # [s] lockstep: the longest wait for the readers' side of the match
 
 
 class PlantSimulator(Node):
@@ -71,7 +69,6 @@ class PlantSimulator(Node):
         self.finished = Future()  # done at the end of ``duration``
         self.origin, self.stamp, self.msgs, self.sent_at, self.latency = 0, None, (), 0.0, []
         self.retries = self.fresh = 0
-        self.probe_at = None  # lockstep: when the /clock of step 0 went out alone
         self.delivered = 0.0  # [s] spent in in-process listeners this tick (not the plant's)
         self.accepted = None  # (stamp, torque) of the last command taken: duplicates dropped
         self.listeners = {}  # topic -> callables given each state sent (in-process delivery)
@@ -80,9 +77,7 @@ class PlantSimulator(Node):
                        joint_state_encoder(COORDINATE_NAMES, ("position", "velocity")))
         self.topics = [TOPIC_JOINT_STATES, TOPIC_PLATFORM_STATE]
         self.pubs = [loop_publisher(self, JointState, t) for t in self.topics]
-        # lockstep: hold the first state until this many readers (controller, recorder)
-        self.wait_subs, self.state_pub = (p.wait_for_subscribers if self.lockstep else 0,
-                                          self.pubs[0])
+        self.state_pub = self.pubs[0]
         self.diagnose = diagnostics_publisher(self)
         self.decode = command_decoder()  # the controller's layout, else by name
         self.command_sub = loop_subscription(self, JointState, TOPIC_COMMAND, self._on_command,
@@ -91,6 +86,14 @@ class PlantSimulator(Node):
         if self.lockstep:  # /clock first: the reference is then on its way
             self.pubs.insert(0, self.create_publisher(ClockMsg, TOPIC_CLOCK, CLOCK_QOS))
             self.topics.insert(0, TOPIC_CLOCK)
+        # hold the first state until this many readers (controller, recorder) have matched
+        # the state writers: lockstep, the /clock of step 0 is the probe (sent alone first);
+        # real time, a /diagnostics status (the first tick, and with it step 0, waits)
+        self.gate = ReadersGate(
+            self, self.state_pub, p.wait_for_subscribers, TOPIC_JOINT_STATES,
+            *((self.pubs[0], lambda: self.msgs[0]) if self.lockstep else
+              (self.diagnose.publisher, self._waiting_status, PROBE_REPEAT)))
+        if self.lockstep:
             self.create_timer(self.retry / 2, self.errors.guard("retry", self._on_retry),
                               clock=self.clock)
             self._publish()
@@ -103,9 +106,6 @@ class PlantSimulator(Node):
                           clock=self.clock)
         self.get_logger().info(f"{self.mode} at {p.rate_hz:g} Hz from pose "
                                f"{np.round(self.plant.pose, 6).tolist()}")
-        if self.wait_subs:
-            self.get_logger().info(f"waiting for {self.wait_subs} subscription(s) on "
-                                   f"{TOPIC_JOINT_STATES} before the first step")
 
     def _now(self):
         return time.monotonic()  # = self.clock (CLOCK_MONOTONIC), without rclpy's Time objects
@@ -186,6 +186,8 @@ class PlantSimulator(Node):
         if self.finished.done():  # lingering before exit: nothing more to send
             return
         now = self._now()
+        if self.origin is None and not self.gate.ready(now):
+            return  # step 0 waits for the readers (wait_for_subscribers)
         self.stats.start(now)
         t0 = time.perf_counter()
         first, k = self.origin is None, self.loop.k
@@ -229,7 +231,7 @@ class PlantSimulator(Node):
         now = self._now()
         self.loop.state = self.loop.hold.torque(now)[1]
         if self.msgs and now - self.sent_at > self.retry and not self.finished.done():
-            self.retries += not self.wait_subs
+            self.retries += self.gate.open
             self._send()
 
     def _advance(self, u):
@@ -259,14 +261,10 @@ class PlantSimulator(Node):
 
     def _send(self):
         first = 0
-        if self.wait_subs:  # before the first state: the retry timer tries again
-            if self.state_pub.get_subscription_count() < self.wait_subs:
+        if not self.gate.open:  # lockstep, before the first state: the retry timer tries again
+            if not self.gate.ready(self._now()):
                 return
-            if not self._readers_matched():
-                return
-            self.get_logger().info(f"{self.wait_subs} subscription(s) on {TOPIC_JOINT_STATES}: "
-                                   "starting")
-            self.wait_subs, first = 0, 1  # the /clock of step 0 is out already
+            first = 1  # the /clock of step 0 is out already (the probe)
         self.sent_at = self._now()
         for topic, pub, msg in islice(zip(self.topics, self.pubs, self.msgs), first, None):
             pub.publish(msg)
@@ -275,32 +273,11 @@ class PlantSimulator(Node):
                 deliver(msg)
                 self.delivered += time.perf_counter() - t0
 
-    def _readers_matched(self):
-        """Lockstep, before the first state: have the readers matched this plant's writers?
-
-        A subscription count is the writer's side of a match. A reader that has not
-        yet matched the writer (discovery is done by each side) drops what it is
-        sent: a recorder started beside three nodes, which starved its discovery,
-        matched the plant's writers 0.8 s after the plant had counted it, and lost
-        the first 226 states of a demo run (1 run in ~6 here). So the /clock of
-        step 0 goes out first, alone (reliable), and the states wait until every
-        reliable /clock reader has acknowledged it: the recorder's reader can do
-        that only once it has matched the /clock writer, which this node created
-        after its state writers, and discovery announces a participant's writers
-        in order. At most :data:`READERS_TIMEOUT` s, then it starts with a warning.
-        """
-        clock = self.pubs[0]
-        now = self._now()
-        if self.probe_at is None:
-            clock.publish(self.msgs[0])
-            self.probe_at = now
-        if clock.wait_for_all_acked(Duration(seconds=0)):
-            return True
-        if now - self.probe_at > READERS_TIMEOUT:
-            self.get_logger().warning(f"/clock of step 0 not acknowledged by every reader "
-                                      f"after {READERS_TIMEOUT:g} s: starting anyway")
-            return True
-        return False
+    def _waiting_status(self):
+        """The /diagnostics status that probes the readers' matches (real time)."""
+        return diagnostic_array(self, [diagnostic_status(
+            self, WARN, f"waiting for {self.gate.count} subscription(s) on "
+            f"{TOPIC_JOINT_STATES} before the first step", {"mode": self.mode, "steps": 0})])
 
     def _publish_diagnostics(self):
         now, loop, lockstep = self._now(), self.loop, self.lockstep
@@ -312,6 +289,8 @@ class PlantSimulator(Node):
             self.errors.status(),
             (ERROR, f"no valid command for {loop.hold.watchdog.age(now) * 1e3:.0f} ms: {action}")
             if state == "timeout" else None,
+            (WARN, f"waiting for {self.gate.count} subscription(s) on {TOPIC_JOINT_STATES}")
+            if not self.gate.open else
             (WARN, f"waiting for the first command: {action}") if state == "waiting" else None,
             (WARN, f"{s['late']} late cycles") if s["late"] else None])
         values = {"mode": self.mode, "sim time [s]": loop.k * self.dt, "steps": loop.k,
@@ -319,6 +298,8 @@ class PlantSimulator(Node):
                   "applied torque [N m]": np.round(loop.applied, 4).tolist(),
                   "saturated steps": loop.saturated, **cycle_values(s),
                   "answers in time": self.fresh, "prepared steps": loop.prepared_used,
+                  "waited for readers [s]": self.gate.waited,
+                  "start stamp [ns]": self.origin if self.origin is not None else "-",
                   **latency, "deadline missed":
                   DEADLINES_MISSED[TOPIC_JOINT_STATES] + DEADLINES_MISSED[TOPIC_PLATFORM_STATE],
                   **self.rejected.values(), **self.errors.values()}

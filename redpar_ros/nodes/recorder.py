@@ -12,7 +12,9 @@ its first field is a ``Header`` or a ``Time``.
 QoS: the topics of :data:`~redpar_ros.recording.TOPIC_TYPES` are subscribed at
 start, before their publishers exist (so the first messages of a run started
 after the recorder are not missed), with what the nodes offer: best effort for
-the loop topics, reliable for the others. Other topics are subscribed when a
+the loop topics, reliable for the others; ``/diagnostics`` and ``/clock``
+first, the probes of the nodes' ``wait_for_subscribers``
+(:class:`~redpar_ros.nodes.common.ReadersGate`). Other topics are subscribed when a
 graph check (every 0.5 s) finds publishers, reliable (transient local) only if
 every publisher offers it. A subscription a publisher's QoS cannot match is
 re-made that way. A channel's ``offered_qos_profiles`` are read from the graph
@@ -67,6 +69,7 @@ SUBSCRIPTION_DEPTH = 1000  # keep_last depth of the subscriptions: > 1 s of a 1 
 DRAIN_PERIOD = 0.015  # [s] default of ``drain_period``: the batches' period
 DISCOVERY_PERIOD = 0.5  # [s] graph check for new topics
 DIAGNOSTICS_PERIOD = 1.0  # [s]
+RELIABLE_FIRST = (TOPIC_DIAGNOSTICS, TOPIC_CLOCK)  # subscribed before the others (the probes)
 EXPECTED_QOS = {**TOPIC_QOS, **OFFERED_QOS}  # what the nodes (and rcl) offer, per topic
 _STAMP_TYPES = ("std_msgs/Header", "Header", "std_msgs/msg/Header", "builtin_interfaces/Time",
                 "builtin_interfaces/msg/Time")
@@ -155,7 +158,9 @@ class Recorder(Node):
                                           start_parameter_services=False)
         steady = Clock(clock_type=ClockType.STEADY_TIME)
         self.diag_pub = self.create_publisher(DiagnosticArray, TOPIC_DIAGNOSTICS, 10)
-        for topic in self.wanted:
+        # the reliable topics first: a node's ReadersGate counts this recorder's loop
+        # readers, and then needs its reliable probe's match with it made already
+        for topic in sorted(self.wanted, key=lambda t: t not in RELIABLE_FIRST):
             if topic in TOPIC_TYPES:
                 self.subscribe(topic, TOPIC_TYPES[topic], EXPECTED_QOS[topic])
         self.create_timer(drain, self.drain, clock=steady)

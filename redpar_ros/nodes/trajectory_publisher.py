@@ -4,7 +4,8 @@ Each /redpar/reference message carries the current sample (``points[0]``) and
 the next ``preview`` samples, ``dt`` apart, with positions, velocities and
 accelerations; ``header.stamp`` is the time of the current sample. In real
 time it publishes on a steady timer at ``rate_hz`` / ``publish_every``, the
-trajectory starting ``start_delay`` after the node; with ``publish_every``
+trajectory starting ``start_delay`` after its first message (which waits, with
+``wait_for_subscribers`` N, until N readers have matched: ``ReadersGate``); with ``publish_every``
 n > 1 a message carries ``preview + n - 1`` samples after its current one (the
 controller re-samples the newest reference at each feedback stamp, so it
 still sees ``preview`` samples ahead at every period, and parses a message
@@ -23,9 +24,10 @@ from trajectory_msgs.msg import JointTrajectory
 
 from redpar_ros.loop import CycleStats, reference_window
 from redpar_ros.model import RobotModel
-from redpar_ros.nodes.common import (DEADLINES_MISSED, DIAGNOSTICS_PERIOD, OK, TOPIC_CLOCK,
-                                     TOPIC_REFERENCE, WARN, CallbackErrors, DrivenTick, run_node,
-                                     cycle_values, declare_all, diagnostics_publisher,
+from redpar_ros.nodes.common import (DEADLINES_MISSED, DIAGNOSTICS_PERIOD, OK, PROBE_REPEAT,
+                                     TOPIC_CLOCK, TOPIC_REFERENCE, WARN, CallbackErrors,
+                                     DrivenTick, ReadersGate, run_node, cycle_values, declare_all,
+                                     diagnostic_array, diagnostic_status, diagnostics_publisher,
                                      loop_publisher, loop_subscription, reference_encoder,
                                      stamp_ns, steady_clock, worst)
 from redpar_ros.nodes.parameters import TRAJECTORY
@@ -52,6 +54,10 @@ class TrajectoryPublisher(Node):
         self.stats = CycleStats(self.dt * self.every)
         self.pub = loop_publisher(self, JointTrajectory, TOPIC_REFERENCE)
         self.diagnose = diagnostics_publisher(self)
+        # real time: the time line starts once the readers (controller, recorder) matched
+        self.gate = ReadersGate(self, self.pub, 0 if self.sim_time else p.wait_for_subscribers,
+                                TOPIC_REFERENCE, self.diagnose.publisher, self._waiting_status,
+                                PROBE_REPEAT)
         self.errors = CallbackErrors(self)  # an unexpected exception: ERROR, not a deaf node
         self.timer = None  # real time: the tick's rclpy timer, until drive_ticks()
         if self.sim_time:
@@ -85,6 +91,8 @@ class TrajectoryPublisher(Node):
         return [tick]
 
     def _on_tick(self):
+        if self.origin is None and not self.gate.ready(time.monotonic()):
+            return
         now = self.get_clock().now().nanoseconds
         if self.origin is None:
             self.origin = now + self.delay_ns
@@ -105,11 +113,20 @@ class TrajectoryPublisher(Node):
                                                       w.yddot.ravel()])))
         self.stats.work(time.perf_counter() - t0)
 
+    def _waiting_text(self):
+        return f"{self.gate.count} subscription(s) on {TOPIC_REFERENCE}"
+
+    def _waiting_status(self):
+        """The /diagnostics status that probes the readers' matches (real time)."""
+        return diagnostic_array(self, [diagnostic_status(
+            self, WARN, "waiting for " + self._waiting_text(), {"state": "waiting"})])
+
     def _publish_diagnostics(self):
         s = self.stats.snapshot(time.monotonic())
         k, n = self.k, self.traj.n_samples
         if k is None:
-            state = "waiting for " + ("/clock" if self.sim_time else "the first tick")
+            state = "waiting for " + ("/clock" if self.sim_time else "the first tick"
+                                      if self.gate.open else self._waiting_text())
         elif k < 0:
             state = f"at rest, motion starts in {-k * self.dt:.3f} s"
         elif k < n or self.loop:
