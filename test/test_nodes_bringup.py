@@ -126,13 +126,19 @@ def test_real_time_recording_has_the_whole_run(domain, tmp_path, composed):
     code, text = finish(proc, tmp_path)
     assert code == 0, text
     assert "matched: starting" in text, text
-    stamps, plant = {}, {}
+    stamps, plant, traj, cycles = {}, {}, {}, []
     with open(out, "rb") as f:
         for _, channel, msg in make_reader(f).iter_messages():
             if channel.topic == "/diagnostics":
-                for st in deserialize_message(msg.data, DiagnosticArray).status:
+                arr = deserialize_message(msg.data, DiagnosticArray)
+                for st in arr.status:
+                    values = {kv.key: kv.value for kv in st.values}
                     if st.name.endswith("plant_simulator"):
-                        plant = {kv.key: kv.value for kv in st.values}
+                        plant = values
+                    elif st.name.endswith("trajectory_publisher"):
+                        traj = values
+                    elif st.name.endswith("controller") and "cycles" in values:
+                        cycles.append((stamp_ns(arr.header.stamp), int(values["cycles"])))
             elif channel.topic.startswith("/redpar/"):
                 stamps.setdefault(channel.topic, []).append(leading_stamp_ns(msg.data))
     states = np.array(sorted(stamps["/redpar/joint_states"]))
@@ -151,14 +157,20 @@ def test_real_time_recording_has_the_whole_run(domain, tmp_path, composed):
     # from step 0 (nothing missing at the start) to the end of the run
     assert "duration reached after 3000 steps" in text, text
     assert states[0] == origin and states[-1] >= origin + 2_990_000_000, figures
-    assert len(states) >= 0.95 * 3001, figures  # (a few may be lost on the way)
+    # and on the way: the recorder's own count of the gaps in each writer's sequence
+    # numbers (a period the plant skipped, seen in CI, publishes no state: not a loss)
+    written, dropped = map(int, counts.groups())
+    assert dropped <= 0.01 * written, figures
     assert float(plant["waited for readers [s]"]) > 0.0, figures
-    # the controller answers once it has a reference: its first answer and the first
-    # reference are recorded, within a few periods of each other
+    # every command answers a recorded state, and the commands are there from the
+    # controller's first: by its last report (its own count of cycles, one command
+    # each) the recording has (nearly) as many
     assert set(commands.tolist()) <= set(states.tolist()), figures
-    assert abs(commands[0] - max(refs[0], states[0])) <= 20_000_000, figures
-    late = states[states >= commands[0]]
-    assert len(commands) >= 0.95 * len(late), figures
+    at, count = cycles[-1]
+    recorded = int((commands <= at).sum())
+    assert count > 500 and 0.97 * count <= recorded <= count, (recorded, count, figures)
+    # the reference from its first message: stamped start_delay (1 s) before sample 0
+    assert refs[0] == int(traj["start stamp [ns]"]) - 1_000_000_000, figures
 
 
 def test_trajectory_publisher_parameters(tmp_path):
@@ -386,9 +398,11 @@ def test_composed_real_time_delivers_in_process_and_tracks(domain, tmp_path):
     obs = Observer(domain, topics={"/redpar/platform_state": True,
                                    "/redpar/joint_states": False, "/redpar/command": False})
     try:
+        # the plant's step 0 waits for 2 readers: this test's observer and the recorder
+        # (bringup's 1, composed, would be the observer's alone)
         proc = bringup(domain, tmp_path, "--composed", "--strategy", "idc", "--duration", "6",
                        "--params-file", str(params), "--rt-priority", "10",
-                       "--record", str(tmp_path / "run.mcap"))
+                       "--record", str(tmp_path / "run.mcap"), "--wait-for-subscribers", "2")
         code, text = finish(proc, tmp_path)
         time.sleep(0.3)
         plant = obs.diagnostics("plant_simulator")[3]
@@ -408,24 +422,34 @@ def test_composed_real_time_delivers_in_process_and_tracks(domain, tmp_path):
                f"time, {plant['skipped periods']} skipped periods, {plant['command timeouts']} "
                f"command timeouts; {len(answered)} of {len(fed)} states answered; recorder: "
                f"{written} messages written, {dropped} dropped")
-    print("\n" + figures)
     stalled = int(plant["skipped periods"]) or int(plant["command timeouts"])
     # every command published answers a state published (its stamp); the observer reads
     # best effort, so a state it lost (seen once in CI, in a run whose recorder dropped
     # 710) may be answered: such a stamp must lie in a gap of the states it did receive
-    assert len(fed) > 3000, figures
+    assert len(fed) > 3000 and answered, figures
     unseen = unseen_answers(answered, fed)
     assert len(unseen) <= 0.01 * len(answered), f"{len(unseen)} unseen; {figures}"
+    # The controller answers once it has a reference, and the trajectory publisher
+    # waits for the recorder's reference reader itself (up to ~3 s under load, a lost
+    # discovery message repaired at Fast DDS's heartbeat): the states are counted from
+    # the first answer on.
+    first = min(answered)
+    since = {s for s in fed if s >= first}
+    figures += (f"; first answer {(first - min(fed)) * 1e-6:.0f} ms after the first state, "
+                f"{len(answered)} of the {len(since)} states since")
+    print("\n" + figures)
+    assert len(since) > 2500, figures
     # a stalled minute of this VM (seen in CI: 1849 of 5790 answered, after 392 skipped
     # periods); a controller that answers hardly anything fails all the same
-    if 0.2 * len(fed) < len(answered) <= 0.8 * len(fed) and stalled:
+    if 0.2 * len(since) < len(answered) <= 0.8 * len(since) and stalled:
         pytest.xfail(f"the loop stalled: {figures}")
-    assert len(answered) > 0.8 * len(fed), figures  # nearly all are answered
-    # (the recorder's figures are printed, not asserted: in real time it starts with the
-    # loop, not before it, and Fast DDS's start-up stall can hit its participant and cost
-    # it ~380 periods of every topic, seen once; the asynchronous writers' queue is
-    # tested on its own: test_asynchronous_loop_writers_queue_a_burst)
-    assert prepared > 0.5 * steps
+    assert len(answered) > 0.8 * len(since), figures  # nearly all are answered
+    # (the recorder's figures are printed, not asserted: the plant's wait may have
+    # counted this test's observer instead of the recorder, and Fast DDS's start-up
+    # stall can hit the recorder's participant and cost it ~380 periods of every topic,
+    # seen once; the whole recording is test_real_time_recording_has_the_whole_run, the
+    # asynchronous writers' queue test_asynchronous_loop_writers_queue_a_burst)
+    assert prepared > 0.5 * len(since), figures
     stamps, pose, _ = platform_states(states)
     tau = (stamps - origin) * 1e-9
     m = (tau >= 0.0) & (tau <= 1.5)
