@@ -19,7 +19,7 @@ from rclpy.qos import QoSProfile
 from sensor_msgs.msg import JointState
 from trajectory_msgs.msg import JointTrajectory
 
-from redpar_ros.nodes.common import DRIVE_NAMES, ERROR, joint_state, reference_msg
+from redpar_ros.nodes.common import DRIVE_NAMES, ERROR, joint_state, reference_msg, stamp_ns
 from redpar_ros.trajectory import Trajectory
 from test_nodes_harness import (claim_domain, decoded, diagnostics_values,  # noqa: F401
                                 efforts, fastdds_teardown_failure, release_domain, ros, ros_env,
@@ -178,20 +178,26 @@ def test_stale_feedback_stops_commanding_until_it_is_fresh(ros):
     assert wait_for(lambda: len(commands) > 10, 20)
     cycles = int(diagnostics_values(diag, "controller")[0]["cycles"])
     plant.send_signal(signal.SIGSTOP)
+    # A state published before the freeze is answered within feedback_timeout (0.1 s
+    # here) of its stamp or rejected as stale: the controller's reports stamped 0.15 s
+    # after the freeze must all show the same count. (An earlier report can say
+    # "feedback stale" too, from a stall before the freeze: seen in CI, cycles 2412, then
+    # 2482.)
+    frozen = time.time_ns() + 150_000_000
 
-    def controller_reports():  # (cycles, level, message) of every controller status so far
+    def controller_reports():  # (cycles, level, message) of the statuses after the freeze
         return [(int(kv["cycles"]), level, text) for kv, level, text in (
-            diagnostics_values([m], "controller") for m in list(diag)) if kv is not None]
+            diagnostics_values([m], "controller") for m in list(diag)
+            if stamp_ns(m[1].header.stamp) >= frozen) if kv is not None]
     try:
         assert wait_for(lambda: "feedback stale" in (diagnostics_values(diag, "controller")[2]
                                                      or ""), 5)
         assert diagnostics_values(diag, "controller")[1] == ERROR
-        seen = len(controller_reports())
         # The controller's own count, not the probe's reception: the probe (one
         # executor thread in the loaded test process) may get commands that were
         # published before the freeze a few hundred ms late.
-        assert wait_for(lambda: len(controller_reports()) >= seen + 2, 5)
-        reports = controller_reports()[seen - 1:]
+        assert wait_for(lambda: len(controller_reports()) >= 3, 5)
+        reports = controller_reports()
         assert all(level == ERROR and "feedback stale" in text for _, level, text in reports)
         assert len({c for c, _, _ in reports}) == 1, \
             f"the controller commanded without feedback: cycles {[c for c, _, _ in reports]}"
