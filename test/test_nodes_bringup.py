@@ -173,6 +173,23 @@ def test_real_time_recording_has_the_whole_run(domain, tmp_path, composed):
     assert refs[0] == int(traj["start stamp [ns]"]) - 1_000_000_000, figures
 
 
+@pytest.mark.parametrize("composed", [False, True], ids=["processes", "composed"])
+def test_a_recorder_that_cannot_record_stops_the_run(domain, tmp_path, composed):
+    """--record to a file that cannot be made: the recorder says why and exits 1 (no
+    traceback); the nodes, which wait for its subscriptions, would wait for ever, so
+    bringup stops them and exits 1, saying so."""
+    pytest.importorskip("redpar_ros.nodes.recorder")
+    blocker = tmp_path / "file"
+    blocker.write_text("")  # a file where the recording's folder should be
+    proc = bringup(domain, tmp_path, "--strategy", "idc", "--duration", "3",
+                   "--record", str(blocker / "run.mcap"), *(["--composed"] if composed else []))
+    code, text = finish(proc, tmp_path, timeout=60)
+    assert code == 1, text
+    assert "recorder: cannot record:" in text, text
+    assert "the recorder exited with 1 before the run ended: stopping" in text, text
+    assert "duration reached" not in text, text
+
+
 def test_trajectory_publisher_parameters(tmp_path):
     """preview and loop change while it runs; the range is enforced; start_delay read-only."""
     from trajectory_msgs.msg import JointTrajectory

@@ -14,7 +14,9 @@ communication; every message is still published), unless
 starts the ``recorder`` (always as a process) when it is installed, and the
 loop waits for it: the plant's step 0 and (real time) the trajectory's time
 line start once the recorder's readers have matched their writers
-(``wait_for_subscribers``), so the recording has the whole run. Every
+(``wait_for_subscribers``), so the recording has the whole run; a recorder
+that exits before the run ends (it cannot write its file) stops the run, exit
+code 1. Every
 node spins rclpy's ``EventsExecutor`` (``REDPAR_EXECUTOR=single`` for the
 ``SingleThreadedExecutor``).
 
@@ -181,15 +183,41 @@ def run_processes(args):
                                *node_arguments(n, args)], start_new_session=True,
                               env=node_env(n, args))
              for n in NODES]
-    while not got and all(p.poll() is None for p in procs):
+    while not got and all(p.poll() is None for p in procs) and not _recorder_died(recorder):
         time.sleep(0.05)  # until a signal, the end of the plant's duration, or a failure
     codes = _stop(procs, got[0] if got else signal.SIGINT)
     if recorder is not None:
         codes += _stop([recorder], got[0] if got else signal.SIGINT)
-    for name, code in zip(NODES, codes):
+    for name, code in zip(NODES + ("recorder",), codes):
         if code != 0:
             print(f"redpar-bringup: {name} exited with {code}", file=sys.stderr)
     return 0 if all(c == 0 for c in codes) else 1
+
+
+def _recorder_died(recorder):
+    """Whether the recorder asked for has exited while the nodes run (the nodes would
+    wait for its subscriptions for ever, and the run be lost): said, and the run ends."""
+    if recorder is None or recorder.poll() is None:
+        return False
+    print(f"redpar-bringup: the recorder exited with {recorder.returncode} before the run "
+          "ended: stopping (nothing is recorded; the nodes wait for the recorder with "
+          "--record)", file=sys.stderr)
+    return True
+
+
+def _watch_recorder(recorder, stop, finished, period=0.1):
+    """Composed: a thread that appends to ``stop`` (ends the spin) once the recorder has
+    died before ``finished`` (the plant's future) is done."""
+    import threading
+
+    def watch():
+        while not stop and not finished.done():
+            if _recorder_died(recorder):
+                stop.append("recorder")
+                return
+            time.sleep(period)
+    if recorder is not None:
+        threading.Thread(target=watch, name="recorder-watch", daemon=True).start()
 
 
 def publication_mode(args, environ=os.environ):
@@ -245,6 +273,7 @@ def run_composed(args):
                 + (", DDS publication asynchronous" if mode is not None else ""))
         if priority is not None:
             nodes[0].get_logger().info(f"priority of the composed process: {priority}")
+        _watch_recorder(recorder, stop, nodes[0].finished)
         freeze_heap()
         spin(executor, stop, nodes[0].finished, ticks=drive_ticks(*nodes))
     except (KeyboardInterrupt, ExternalShutdownException):
@@ -254,9 +283,10 @@ def run_composed(args):
         return 1
     finally:
         teardown(executor, nodes)
-        if recorder is not None:
-            _stop([recorder])
-    return 0
+        code = _stop([recorder])[0] if recorder is not None else 0
+    if code != 0:
+        print(f"redpar-bringup: recorder exited with {code}", file=sys.stderr)
+    return 0 if code == 0 and "recorder" not in stop else 1
 
 
 def main(argv=None):

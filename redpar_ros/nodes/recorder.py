@@ -45,6 +45,7 @@ from __future__ import annotations
 import importlib
 import signal
 import struct
+import sys
 import time
 from pathlib import Path
 
@@ -345,7 +346,11 @@ def main(args=None):
         signal.signal(sig, lambda signum, frame: stop.append(signum))
     node = executor = None
     try:
-        node = Recorder()
+        try:
+            node = Recorder()
+        except (OSError, ValueError, RecordingError) as exc:  # a bad output or parameter
+            print(f"recorder: cannot record: {exc}", file=sys.stderr)
+            return 1
         executor = make_executor()
         executor.add_node(node)
         freeze_heap()
@@ -362,4 +367,4 @@ def main(args=None):
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())
