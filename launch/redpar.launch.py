@@ -15,14 +15,16 @@ the normal policy.
 Each node reads its params file (by default the package's share/config/<node>.yaml),
 then the launch arguments as overrides. In lockstep every node runs on the
 plant's /clock (use_sim_time) and the trajectory starts at sim time 0, so that
-the run equals ``redpar-sim``'s.
+the run equals ``redpar-sim``'s. With ``record:=FILE`` the plant's step 0 (and in
+real time the trajectory's time line) waits for the recorder's readers
+(``wait_for_subscribers``), and a recorder that exits ends the launch.
 """
 
 import os
 
 from ament_index_python.packages import get_package_share_directory
 from launch import LaunchDescription
-from launch.actions import DeclareLaunchArgument
+from launch.actions import DeclareLaunchArgument, Shutdown
 from launch.conditions import IfCondition
 from launch.substitutions import LaunchConfiguration, PythonExpression
 from launch_ros.actions import Node
@@ -82,7 +84,10 @@ def generate_launch_description():
                                                 {**overrides[name], "use_sim_time": lockstep}],
                   additional_env={"REDPAR_RT_PRIORITY": priority[name]})
              for name, arg in NODES.items()]
+    # the recorder is required (launch's on_exit=Shutdown()): the nodes wait for it, so a
+    # recorder that exits (it cannot write its file) ends the launch, as in redpar-bringup
     nodes.append(Node(package="redpar_ros", executable="recorder", name="recorder",
                       output="screen", parameters=[{"output": record, "use_sim_time": lockstep}],
-                      condition=IfCondition(PythonExpression(recording))))
+                      condition=IfCondition(PythonExpression(recording)),
+                      on_exit=Shutdown(reason="the recorder exited: the nodes wait for it")))
     return LaunchDescription(arguments + nodes)

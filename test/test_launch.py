@@ -22,7 +22,7 @@ ALLOWED_IMPORTS = {
     "os": None,
     "ament_index_python.packages": {"get_package_share_directory"},
     "launch": {"LaunchDescription"},
-    "launch.actions": {"DeclareLaunchArgument"},
+    "launch.actions": {"DeclareLaunchArgument", "Shutdown"},
     "launch.conditions": {"IfCondition"},
     "launch.substitutions": {"LaunchConfiguration", "PythonExpression"},
     "launch_ros.actions": {"Node"},
@@ -53,6 +53,7 @@ def stub_modules():
         mods[name] = types.ModuleType(name)
     mods["launch"].LaunchDescription = type("LaunchDescription", (Recorded,), {})
     mods["launch.actions"].DeclareLaunchArgument = type("DeclareLaunchArgument", (Recorded,), {})
+    mods["launch.actions"].Shutdown = type("Shutdown", (Recorded,), {})
     mods["launch.conditions"].IfCondition = type("IfCondition", (Recorded,), {})
     mods["launch.substitutions"].LaunchConfiguration = type("LaunchConfiguration",
                                                             (Substitution,), {})
@@ -188,3 +189,5 @@ def test_launch_record_makes_the_loop_wait_for_the_recorder(description, mode, r
     assert over["plant_simulator"]["use_sim_time"] is (mode == "lockstep")
     recorder = nodes["recorder"].kwargs["condition"].args[0]
     assert _perform(recorder, config) is bool(record)
+    # a recorder that exits ends the launch (the nodes would wait for it for ever)
+    assert type(nodes["recorder"].kwargs["on_exit"]).__name__ == "Shutdown"
