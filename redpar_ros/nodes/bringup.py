@@ -150,8 +150,9 @@ def _recorder_ahead():
     nodes. A lockstep loop runs as fast as the CPU allows, its three nodes take both
     cores, and a recorder that stalls loses messages: Fast DDS drops what a stalled
     reader's shared-memory port cannot hold (20 stamps of every topic in one demo
-    run here, the recorder's "192 dropped"). The loop can wait; the recording must not. In real time the
-    recorder stays below the loop (``--rt-priority``). Not permitted: unchanged."""
+    run here, the recorder's "192 dropped"). The loop can wait; the recording must
+    not. In real time the recorder stays below the loop (``--rt-priority``). Not
+    permitted: unchanged."""
     try:
         os.nice(RECORDER_NICE)
     except OSError:

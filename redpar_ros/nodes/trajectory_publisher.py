@@ -5,8 +5,8 @@ the next ``preview`` samples, ``dt`` apart, with positions, velocities and
 accelerations; ``header.stamp`` is the time of the current sample. In real
 time it publishes on a steady timer at ``rate_hz`` / ``publish_every``, the
 trajectory starting ``start_delay`` after its first message (which waits, with
-``wait_for_subscribers`` N, until N readers have matched: ``ReadersGate``); with ``publish_every``
-n > 1 a message carries ``preview + n - 1`` samples after its current one (the
+``wait_for_subscribers`` N, until N readers have matched: ``ReadersGate``); with
+``publish_every`` n > 1 a message carries ``preview + n - 1`` samples after its current one (the
 controller re-samples the newest reference at each feedback stamp, so it
 still sees ``preview`` samples ahead at every period, and parses a message
 only when the preview of the last one runs out). With ``use_sim_time``
