@@ -167,3 +167,21 @@ def test_machine_busy_time_is_not_aliased_by_a_1khz_loop(busy_ms):
     assert mine > 80.0 * busy_ms  # the loop did load the machine as meant
     assert busy >= mine - 5.0
     assert abs(busy - procs) < 15.0
+
+
+def test_the_floors_report_what_they_measured():
+    """The bare floor and the floor with fixed work per period: every figure is there,
+    in range and consistent with the others (not their values: wall-clock times)."""
+    from redpar_ros.nodes.bench_loop import floor_text, timer_floor
+    bare = timer_floor(0.2)
+    work = timer_floor(0.2, work=2e-4)
+    for f in (bare, work):
+        assert 0.0 <= f["late_fraction"] <= 1.0 and f["priority"] == "none"
+        lat = f["lateness_ms"]
+        assert lat["median"] <= lat["p99"] <= lat["p99.9"] <= lat["max"]
+    assert "work_ms" not in bare and "the on-time share cannot exceed" in floor_text(bare)
+    w = work["work_ms"]
+    assert 0.0 < w["median"] <= w["p99"] <= w["max"] and work["work_iterations"] >= 1
+    assert 0.0 <= work["slow_fraction"] <= 0.5  # above 1.5x the median: not half of them
+    text = floor_text(work)
+    assert f"{w['median']:.2f} ms of fixed Python work" in text and "cannot be on time" in text

@@ -156,8 +156,12 @@ FLOOR_LATE_S = 0.5e-3
 """A wake-up later than this misses the loop's on-time rule (a period > 1.5 dt)."""
 
 
-def timer_floor(duration=10.0, rt_priority=0, dt=1e-3):
-    """What this machine allows a 1 kHz loop: a bare sleep loop, nothing else in it.
+FLOOR_WORK_S = 0.5e-3
+"""[s] the fixed work per period of the second floor (about the composed idc loop's)."""
+
+
+def timer_floor(duration=10.0, rt_priority=0, dt=1e-3, work=0.0):
+    """What this machine allows a 1 kHz loop: a sleep loop, nothing else in it.
 
     A child process (with ``rt_priority`` as the plant gets it, SCHED_FIFO
     when permitted) sleeps to absolute deadlines ``dt`` apart for
@@ -167,41 +171,80 @@ def timer_floor(duration=10.0, rt_priority=0, dt=1e-3):
     for the loop's on-time share. Returns ``late_fraction`` (wake-ups more
     than 0.5 ms late), ``lateness_ms`` (median, p99, p99.9, max), the
     priority set and the load average.
+
+    ``work`` [s] > 0: after each wake-up the loop also does a fixed piece of
+    pure-Python work, calibrated in the child to take ``work`` s (median),
+    so that it is the floor of a CPU-bound loop: a wake-up is then also late
+    when the work before it overran, which the bare loop cannot see. The
+    hypervisor can slow the vCPU down for seconds: the same work took twice
+    its time in a composed run's slow seconds (docs/realtime.md, Eighth
+    round). Adds ``work_ms`` (median, p99, max), ``slow_fraction`` (periods
+    whose work took more than 1.5 times its median) and ``work_iterations``.
     """
     code = (
         "import json, sys, time\n"
         "from redpar_ros.nodes.common import set_priority\n"
         f"prio = set_priority({int(rt_priority)}) if {int(rt_priority)} else 'none'\n"
-        f"dt, n = {dt!r}, {max(int(duration / dt), 100)}\n"
-        "late = []\n"
+        f"dt, n, work = {dt!r}, {max(int(duration / dt), 100)}, {float(work)!r}\n"
+        "def spin(m):\n"
+        "    s = 0.0\n"
+        "    for i in range(m):\n"
+        "        s += i * 0.5\n"
+        "    return s\n"
+        "m = 1000 if work > 0 else 0\n"
+        "for _ in range(3 if m else 0):  # calibrate: iterations that take work s\n"
+        "    ts = []\n"
+        "    for _ in range(21):\n"
+        "        t0 = time.perf_counter(); spin(m); ts.append(time.perf_counter() - t0)\n"
+        "    m = max(1, int(m * work / sorted(ts)[10]))\n"
+        "late, works = [], []\n"
         "t = time.monotonic() + dt\n"
         "for _ in range(n):\n"
         "    r = t - time.monotonic()\n"
         "    if r > 0:\n"
         "        time.sleep(r)\n"
         "    late.append(time.monotonic() - t)\n"
+        "    if m:\n"
+        "        t0 = time.perf_counter(); spin(m); works.append(time.perf_counter() - t0)\n"
         "    t += dt\n"
-        "print(json.dumps({'late': late, 'priority': prio}))\n")
+        "print(json.dumps({'late': late, 'works': works, 'm': m, 'priority': prio}))\n")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          check=True, timeout=duration * 3 + 30)
     data = json.loads(out.stdout)
     late = np.sort(np.asarray(data["late"]))
     q = lambda p: round(float(np.quantile(late, p)) * 1e3, 3)  # noqa: E731
-    return {"duration_s": duration, "priority": data["priority"],
-            "late_fraction": round(float(np.mean(late > FLOOR_LATE_S)), 5),
-            "lateness_ms": {"median": q(0.5), "p99": q(0.99), "p99.9": q(0.999),
-                            "max": round(float(late[-1]) * 1e3, 3)},
-            "load_average": [round(x, 2) for x in os.getloadavg()]}
+    result = {"duration_s": duration, "priority": data["priority"],
+              "late_fraction": round(float(np.mean(late > FLOOR_LATE_S)), 5),
+              "lateness_ms": {"median": q(0.5), "p99": q(0.99), "p99.9": q(0.999),
+                              "max": round(float(late[-1]) * 1e3, 3)},
+              "load_average": [round(x, 2) for x in os.getloadavg()]}
+    if data["works"]:
+        w = np.asarray(data["works"])
+        med = float(np.median(w))
+        result.update(work_ms={"median": round(med * 1e3, 3),
+                               "p99": round(float(np.quantile(w, 0.99)) * 1e3, 3),
+                               "max": round(float(w.max()) * 1e3, 3)},
+                      slow_fraction=round(float(np.mean(w > 1.5 * med)), 5),
+                      work_iterations=int(data["m"]))
+    return result
 
 
 def floor_text(f):
     """One line on :func:`timer_floor`'s result."""
     lat = f["lateness_ms"]
-    return (f"machine floor (bare 1 kHz sleep loop, priority {f['priority']}, "
+    what = "bare 1 kHz sleep loop"
+    if "work_ms" in f:
+        what = f"1 kHz loop with {f['work_ms']['median']:.2f} ms of fixed Python work"
+    text = (f"machine floor ({what}, priority {f['priority']}, "
             f"{f['duration_s']:g} s): {100 * f['late_fraction']:.2f} % of wake-ups > 0.5 ms "
             f"late (lateness median {lat['median']:.3f}, p99 {lat['p99']:.3f}, p99.9 "
-            f"{lat['p99.9']:.3f}, max {lat['max']:.2f} ms): the on-time share cannot exceed "
-            f"{100 * (1 - f['late_fraction']):.2f} %")
+            f"{lat['p99.9']:.3f}, max {lat['max']:.2f} ms)")
+    if "work_ms" in f:
+        return text + (f"; the work took > 1.5x its median in {100 * f['slow_fraction']:.2f} "
+                       f"% of periods (p99 {f['work_ms']['p99']:.3f}, max "
+                       f"{f['work_ms']['max']:.2f} ms): a loop with this work cannot be on "
+                       f"time more than {100 * (1 - f['late_fraction']):.2f} %")
+    return text + f": the on-time share cannot exceed {100 * (1 - f['late_fraction']):.2f} %"
 
 
 def wait_quiet(limit_percent, max_wait, log=print, sample=2.0):
@@ -1091,8 +1134,10 @@ def bench(strategies=STRATEGIES, layouts=LAYOUTS, duration=20.0, warmup=2.0, wor
     executors = [executor] if isinstance(executor, str) else list(executor)
     results = {e: {} for e in executors}
     floor_result = timer_floor(FLOOR_S, rt_priority) if floor else None
+    work_floor = timer_floor(FLOOR_S, rt_priority, work=FLOOR_WORK_S) if floor else None
     if floor_result is not None:
         log(floor_text(floor_result))
+        log(floor_text(work_floor))
     domain = claim_domain(ids=DOMAINS)
     base = Path(workdir or tempfile.mkdtemp(prefix="redpar_bench_"))
     try:
@@ -1126,8 +1171,10 @@ def bench(strategies=STRATEGIES, layouts=LAYOUTS, duration=20.0, warmup=2.0, wor
         log(table(results[ex]))
         if floor_result is not None:
             results[ex]["floor"] = floor_result
+            results[ex]["floor_work"] = work_floor
     if floor_result is not None:
         log(floor_text(floor_result))
+        log(floor_text(work_floor))
     return results[executors[0]] if isinstance(executor, str) else results
 
 
@@ -1312,7 +1359,8 @@ def build_parser():
                         "of a non-stock executor go to ros_loop_<executor>")
     p.add_argument("--floor", type=float, default=None, metavar="S",
                    help="instead: the machine's timer floor only (a bare 1 kHz sleep loop for "
-                        "S s at --rt-priority) -> ros_floor[_rt]")
+                        "S s at --rt-priority, then one with 0.5 ms of fixed work per period) "
+                        "-> ros_floor[_rt], ros_floor[_rt]_work")
     p.add_argument("--costs", action="store_true",
                    help="instead: the costs of one cycle's pieces (conversion, work, "
                         "allocation, executor) -> ros_costs")
@@ -1362,7 +1410,10 @@ def main(argv=None):
     if args.floor is not None:
         f = timer_floor(args.floor, args.rt_priority)
         print(floor_text(f))
-        write_results(args.out, {"ros_floor" + ("_rt" if args.rt_priority else ""): f})
+        w = timer_floor(args.floor, args.rt_priority, work=FLOOR_WORK_S)
+        print(floor_text(w))
+        key = "ros_floor" + ("_rt" if args.rt_priority else "")
+        write_results(args.out, {key: f, key + "_work": w})
         return 0
     if args.costs:
         write_results(args.out, {"ros_costs": costs()})
