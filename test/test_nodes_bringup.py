@@ -111,9 +111,9 @@ def test_record_writes_a_recording(domain, tmp_path):
 def test_real_time_recording_has_the_whole_run(domain, tmp_path, composed):
     """--record in real time: the plant's step 0 and the trajectory's time line wait for
     the recorder's readers (wait_for_subscribers, ReadersGate), so the recording has
-    every state from step 0 to the last (without the wait, 3 of 7 runs here recorded
-    only 2713-5681 of 6000 states: the recorder matched the nodes 0.5-3.5 s late), the
-    reference from its first message and the commands from the first."""
+    every state from step 0 to the last (without the wait, each of 7 runs here missed
+    some: 2713-5998 of 6000 states recorded; the recorder matched the nodes 0.5-3.5 s
+    late), the reference from its first message and the commands from the first."""
     pytest.importorskip("redpar_ros.nodes.recorder")
     from diagnostic_msgs.msg import DiagnosticArray
     from mcap.reader import make_reader

@@ -990,7 +990,7 @@ class ReadersGate:
     starved its discovery, matched the plant's writers 0.8 s after the plant
     had counted it and lost the first 226 states of a demo run (1 run in ~6);
     in real time the recorder matched the nodes 0.5-3.5 s after their start
-    (2026-12-15: 3 of 7 runs recorded only 2713-5681 of 6000 states). So then
+    (2026-12-15: 7 runs of 6000 states recorded 2713-5998 of them). So then
     one sample of ``probe``, a
     reliable writer that the node created after the writers to be recorded,
     goes out (``probe_msg()``), and the gate opens once every reliable reader
