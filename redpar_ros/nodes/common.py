@@ -991,9 +991,9 @@ class ReadersGate:
     had counted it and lost the first 226 states of a demo run (1 run in ~6);
     in real time the recorder matched the nodes 0.5-3.5 s after their start
     (2026-12-15: 7 runs of 6000 states recorded 2713-5998 of them). So then
-    one sample of ``probe``, a
-    reliable writer that the node created after the writers to be recorded,
-    goes out (``probe_msg()``), and the gate opens once every reliable reader
+    one sample of ``probe``, a reliable writer that the node created after
+    the writers to be recorded, goes out (``probe_msg()``), and the gate opens
+    once every reliable reader
     of it has acknowledged it. A reader can only do that once its side has
     matched the probe's writer, and discovery announces a participant's
     writers in the order they were created: the readers have then matched
@@ -1009,6 +1009,28 @@ class ReadersGate:
     count has no time limit (bringup starts the recorder itself).
 
     :meth:`ready` is called from the node's timer or tick: no blocking.
+
+    Parameters
+    ----------
+    node : rclpy.node.Node
+        For its logger.
+    writer : rclpy.publisher.Publisher
+        Whose subscriptions are counted.
+    count : int
+        Subscriptions to wait for; 0: open from the start.
+    topic : str
+        ``writer``'s topic, for the log lines.
+    probe : rclpy.publisher.Publisher
+        A reliable writer created after the writers to be recorded.
+    probe_msg : callable
+        ``probe_msg()`` -> the message to send on ``probe``.
+    repeat : float or None
+        [s] how often the probe is sent again; None: once.
+    timeout : float
+        [s] the longest wait after the first probe.
+
+    Attributes: ``open`` (bool), ``waited`` [s] from the first :meth:`ready` to
+    the opening.
     """
 
     def __init__(self, node, writer, count, topic, probe, probe_msg, repeat=None,
