@@ -60,12 +60,15 @@ def generate_launch_description():
     recording = ["'", record, "' != ''"]
     overrides = {
         # with record:=FILE the plant's step 0 waits for the controller's and the
-        # recorder's readers, and in real time the trajectory's time line too
+        # recorder's readers, and in real time the trajectory's time line and the
+        # controller's first answer too
         # (wait_for_subscribers, as redpar-bringup --record): the file has the whole run
         "plant_simulator": {"mode": mode, "duration": LaunchConfiguration("duration"),
                             "wait_for_subscribers": PythonExpression(
                                 ["2 if ", *recording, " else 0"])},
-        "controller": {"strategy": LaunchConfiguration("strategy")},
+        "controller": {"strategy": LaunchConfiguration("strategy"),
+                       "wait_for_subscribers": PythonExpression(
+                           ["2 if ", *recording, " and '", mode, "' != 'lockstep' else 0"])},
         "trajectory_publisher": {
             "start_delay": PythonExpression(
                 ["0.0 if '", mode, "' == 'lockstep' else ", LaunchConfiguration("start_delay")]),

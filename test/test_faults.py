@@ -462,9 +462,13 @@ def test_recorder_killed_then_recovered(faults, tmp_path):
     diag = probe.record(DiagnosticArray, "/diagnostics", QoSProfile(depth=1000))
     procs.start("recorder", module="recorder", args=("--ros-args", "-p", f"output:={path}"))
     assert wait_for(lambda: diag_of(diag, "recorder")[1] is not None, 30)
-    procs.start("plant_simulator")
-    procs.start("controller", "feedback_timeout:=0.1")
-    procs.start("trajectory_publisher", "start_delay:=0.2")
+    # as redpar-bringup --record starts them: each waits for the recorder's readers
+    # (without, a lost discovery message once left the commands unrecorded for the 3 s
+    # until Fast DDS's heartbeat repaired it: 0 of ~2900 recorded, seen in CI)
+    wait = "wait_for_subscribers:=2"
+    procs.start("plant_simulator", wait)
+    procs.start("controller", "feedback_timeout:=0.1", wait)
+    procs.start("trajectory_publisher", "start_delay:=0.2", wait)
     wait_running(diag)
     time.sleep(2.0)  # chunks are written every 0.5 s
     procs.procs["recorder"].kill()

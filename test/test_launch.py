@@ -177,14 +177,16 @@ def test_launch_record_makes_the_loop_wait_for_the_recorder(description, mode, r
                                                              plant_wait, traj_wait, delay):
     """record:=FILE sets wait_for_subscribers as redpar-bringup --record does: the plant's
     step 0 waits for the controller and the recorder, and in real time the trajectory's
-    time line too (on /clock it follows the plant); lockstep starts the motion at 0."""
+    time line and the controller's first answer too (on /clock they follow the plant);
+    lockstep starts the motion at 0."""
     config = {"mode": mode, "record": record, "duration": "0.0", "start_delay": "1.5",
               "strategy": "idc"}
     nodes = {n.kwargs["name"]: n for n in description.args[0] if type(n).__name__ == "Node"}
     over = {name: {k: _perform(v, config) for k, v in nodes[name].kwargs["parameters"][1].items()}
-            for name in ("plant_simulator", "trajectory_publisher")}
+            for name in ("plant_simulator", "trajectory_publisher", "controller")}
     assert over["plant_simulator"]["wait_for_subscribers"] == plant_wait
     assert over["trajectory_publisher"]["wait_for_subscribers"] == traj_wait
+    assert over["controller"]["wait_for_subscribers"] == traj_wait  # real time, recording
     assert over["trajectory_publisher"]["start_delay"] == delay
     assert over["plant_simulator"]["use_sim_time"] is (mode == "lockstep")
     recorder = nodes["recorder"].kwargs["condition"].args[0]

@@ -381,6 +381,29 @@ def test_the_real_time_plant_and_trajectory_wait_for_their_readers(ctx):
         traj.destroy_node()
 
 
+def test_the_real_time_controller_answers_once_its_readers_have_matched(ctx):
+    """Real time with wait_for_subscribers: a state before the gate opens is not even
+    read (here bytes that are no message: not rejected either); once the command writer
+    counts its readers and the /diagnostics probe is acknowledged, it is (rejected)."""
+    from redpar_ros.nodes.controller import ControllerNode
+    ctrl = ControllerNode(context=ctx, parameter_overrides=[
+        Parameter("wait_for_subscribers", value=2)])
+    sent, acked = [], []
+    try:
+        probe = ctrl.diagnose.publisher
+        probe.publish = lambda msg: sent.append(msg.status[0].message)
+        probe.wait_for_all_acked = lambda timeout: bool(acked)
+        ctrl.pub.get_subscription_count = lambda: 2
+        ctrl._on_feedback(b"not a JointState")
+        assert sent == ["waiting for 2 subscription(s) on /redpar/command"]
+        assert ctrl.rejected.total == 0 and not ctrl.gate.open
+        acked.append(True)
+        ctrl._on_feedback(b"not a JointState")
+        assert ctrl.gate.open and ctrl.rejected.total == 1
+    finally:
+        ctrl.destroy_node()
+
+
 def test_the_real_time_controller_bounds_its_qp_and_lockstep_does_not(ctx):
     """Real time: the loop's controllers are real-time ones (GPC's QP gets
     gpc.qp_time_limit, also after a change of it); lockstep (sim time): exact steps."""

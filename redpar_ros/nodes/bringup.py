@@ -13,7 +13,8 @@ communication; every message is still published), unless
 ``--no-intra-process``. ``--record FILE`` also
 starts the ``recorder`` (always as a process) when it is installed, and the
 loop waits for it: the plant's step 0 and (real time) the trajectory's time
-line start once the recorder's readers have matched their writers
+line and the controller's first answer wait until the recorder's readers have
+matched their writers
 (``wait_for_subscribers``), so the recording has the whole run; a recorder
 that exits before the run ends (it cannot write its file) stops the run, exit
 code 1. Every
@@ -116,8 +117,11 @@ def node_arguments(name, args):
             wait = 1 if in_process else 2
         if wait:
             params.append(f"wait_for_subscribers:={int(wait)}")
-    elif name == "controller" and args.strategy:
-        params.append(f"strategy:={args.strategy}")
+    elif name == "controller":
+        if args.strategy:
+            params.append(f"strategy:={args.strategy}")
+        if args.record and args.mode == "realtime":  # the first answer waits for the
+            params.append("wait_for_subscribers:=2")  # plant and the recorder
     elif name == "trajectory_publisher" and args.mode == "lockstep":
         params.append("start_delay:=0.0")  # lockstep runs equal redpar-sim's
     elif name == "trajectory_publisher" and args.record:  # real time: the time line waits

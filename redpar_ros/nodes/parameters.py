@@ -63,6 +63,10 @@ CONTROLLER = (
      dict(lo=1e-4, hi=10.0)),
     ("strategy", "idc", "control law, switched at the next cycle (bumpless)",
      dict(choices=tuple(sorted(CONTROLLERS)))),
+    ("wait_for_subscribers", 0, "real time: answer the first state only once "
+     "/redpar/command has this many subscriptions and their readers have matched (2: the "
+     "plant and a recorder, so that a recording has the commands from the first)",
+     dict(lo=0, hi=100, integer=True, **_RO)),
 )
 
 TRAJECTORY = (
