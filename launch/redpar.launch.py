@@ -16,8 +16,9 @@ Each node reads its params file (by default the package's share/config/<node>.ya
 then the launch arguments as overrides. In lockstep every node runs on the
 plant's /clock (use_sim_time) and the trajectory starts at sim time 0, so that
 the run equals ``redpar-sim``'s. With ``record:=FILE`` the plant's step 0 (and in
-real time the trajectory's time line) waits for the recorder's readers
-(``wait_for_subscribers``), and a recorder that exits ends the launch.
+real time the trajectory's time line and the controller's first answer) waits
+for the recorder's readers (``wait_for_subscribers``), and a recorder that exits
+ends the launch.
 """
 
 import os
@@ -58,22 +59,22 @@ def generate_launch_description():
                                description=f"params file of {name}")
          for name, arg in NODES.items()]
     recording = ["'", record, "' != ''"]
+    real_time_wait = PythonExpression(
+        ["2 if ", *recording, " and '", mode, "' != 'lockstep' else 0"])
     overrides = {
         # with record:=FILE the plant's step 0 waits for the controller's and the
         # recorder's readers, and in real time the trajectory's time line and the
-        # controller's first answer too
-        # (wait_for_subscribers, as redpar-bringup --record): the file has the whole run
+        # controller's first answer too (wait_for_subscribers, as redpar-bringup
+        # --record): the file has the whole run
         "plant_simulator": {"mode": mode, "duration": LaunchConfiguration("duration"),
                             "wait_for_subscribers": PythonExpression(
                                 ["2 if ", *recording, " else 0"])},
         "controller": {"strategy": LaunchConfiguration("strategy"),
-                       "wait_for_subscribers": PythonExpression(
-                           ["2 if ", *recording, " and '", mode, "' != 'lockstep' else 0"])},
+                       "wait_for_subscribers": real_time_wait},
         "trajectory_publisher": {
             "start_delay": PythonExpression(
                 ["0.0 if '", mode, "' == 'lockstep' else ", LaunchConfiguration("start_delay")]),
-            "wait_for_subscribers": PythonExpression(
-                ["2 if ", *recording, " and '", mode, "' != 'lockstep' else 0"])},
+            "wait_for_subscribers": real_time_wait},
     }
     prio = LaunchConfiguration("rt_priority")
     # $REDPAR_RT_PRIORITY of each node ("N:NICE", "0": normal; redpar_ros.nodes.common)

@@ -365,7 +365,7 @@ def test_the_real_time_plant_and_trajectory_wait_for_their_readers(ctx):
         plant._on_tick()
         traj._on_tick()
         assert sent == [("plant_simulator", "waiting for 2 subscription(s) on "
-                         "/redpar/joint_states before the first step"),
+                         "/redpar/joint_states"),
                         ("trajectory_publisher", "waiting for 2 subscription(s) on "
                          "/redpar/reference")]
         assert plant.origin is None and plant.loop.k == 0 and traj.origin is None

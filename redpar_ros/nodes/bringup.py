@@ -14,10 +14,9 @@ communication; every message is still published), unless
 starts the ``recorder`` (always as a process) when it is installed, and the
 loop waits for it: the plant's step 0 and (real time) the trajectory's time
 line and the controller's first answer wait until the recorder's readers have
-matched their writers
-(``wait_for_subscribers``), so the recording has the whole run; a recorder
-that exits before the run ends (it cannot write its file) stops the run, exit
-code 1. Every
+matched their writers (``wait_for_subscribers``), so the recording has the
+whole run; a recorder that exits before the run ends (it cannot write its
+file) stops the run, exit code 1. Every
 node spins rclpy's ``EventsExecutor`` (``REDPAR_EXECUTOR=single`` for the
 ``SingleThreadedExecutor``).
 
@@ -71,7 +70,7 @@ def build_parser():
                         "2, the controller and the recorder, so that the recording starts at "
                         "step 0, or 1 composed in real time, where the controller hears its "
                         "plant in-process; else 0); in real time the trajectory publisher "
-                        "waits for its 2 with --record")
+                        "and the controller wait for their 2 with --record")
     p.add_argument("--rt-priority", type=int, default=0, metavar="N",
                    help="SCHED_FIFO priority 2-99 of the plant and the controller (the "
                         "trajectory publisher N-1; nice -10/-5 where not permitted; "
@@ -111,10 +110,8 @@ def node_arguments(name, args):
         if args.duration is not None:
             params.append(f"duration:={float(args.duration)}")
         wait = args.wait_for_subscribers
-        if wait is None and args.record:  # the controller and the recorder; composed in
-            in_process = (args.composed and args.mode == "realtime"  # real time, the
-                          and not args.no_intra_process)  # controller hears its plant only
-            wait = 1 if in_process else 2
+        if wait is None and args.record:  # the controller and the recorder; in-process,
+            wait = 1 if in_process(args) else 2  # the controller hears its plant only
         if wait:
             params.append(f"wait_for_subscribers:={int(wait)}")
     elif name == "controller":
@@ -225,6 +222,12 @@ def _watch_recorder(recorder, stop, finished, period=0.1):
         threading.Thread(target=watch, name="recorder-watch", daemon=True).start()
 
 
+def in_process(args):
+    """Whether the options deliver states and commands in-process: composed, real
+    time, not ``--no-intra-process``."""
+    return args.composed and args.mode == "realtime" and not args.no_intra_process
+
+
 def publication_mode(args, environ=os.environ):
     """The ``RMW_FASTRTPS_PUBLICATION_MODE`` to set for a composed run, or None.
 
@@ -241,9 +244,7 @@ def publication_mode(args, environ=os.environ):
     the user set is left as it is, and so is lockstep, whose loop goes over
     DDS.
     """
-    if not args.composed or args.mode != "realtime" or args.no_intra_process:
-        return None
-    if environ.get(PUBLICATION_MODE_ENV):
+    if not in_process(args) or environ.get(PUBLICATION_MODE_ENV):
         return None
     return "ASYNCHRONOUS"
 

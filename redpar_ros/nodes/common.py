@@ -1022,20 +1022,27 @@ class ReadersGate:
         ``writer``'s topic, for the log lines.
     probe : rclpy.publisher.Publisher
         A reliable writer created after the writers to be recorded.
-    probe_msg : callable
-        ``probe_msg()`` -> the message to send on ``probe``.
+    probe_msg : callable, optional
+        ``probe_msg()`` -> the message to send on ``probe``; default: a
+        /diagnostics status of ``node``, WARN :attr:`text` (for a ``probe``
+        that is the node's diagnostics writer).
     repeat : float or None
         [s] how often the probe is sent again; None: once.
     timeout : float
         [s] the longest wait after the first probe.
 
     Attributes: ``open`` (bool), ``waited`` [s] from the first :meth:`ready` to
-    the opening.
+    the opening, ``text`` ("waiting for N subscription(s) on TOPIC", for the
+    node's diagnostics).
     """
 
-    def __init__(self, node, writer, count, topic, probe, probe_msg, repeat=None,
+    def __init__(self, node, writer, count, topic, probe, probe_msg=None, repeat=None,
                  timeout=READERS_TIMEOUT):
         self.node, self.writer, self.count, self.topic = node, writer, int(count), topic
+        self.text = f"waiting for {self.count} subscription(s) on {topic}"
+        if probe_msg is None:
+            def probe_msg():
+                return diagnostic_array(node, [diagnostic_status(node, WARN, self.text, {})])
         self.probe, self.probe_msg, self.timeout = probe, probe_msg, float(timeout)
         self.repeat = repeat
         self.probe_at = self.sent_at = None  # [s] when the probe went out first, last
@@ -1043,8 +1050,7 @@ class ReadersGate:
         self.waited = 0.0  # [s] from the first call to the opening
         self.first = None
         if not self.open:
-            node.get_logger().info(f"waiting for {self.count} subscription(s) on {topic} "
-                                   "before the first step")
+            node.get_logger().info(f"{self.text} before the first step")
 
     def ready(self, now):
         """Whether the node may start; ``now``: a monotonic time [s]."""

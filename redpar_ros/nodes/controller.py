@@ -26,11 +26,10 @@ from redpar_ros.nodes.common import (DEADLINES_MISSED, DIAGNOSTICS_PERIOD, DRIVE
                                      TOPIC_PLATFORM_STATE, TOPIC_REFERENCE, WARN, CallbackErrors,
                                      LogThrottle, MessageError, PolledInput, ReadersGate,
                                      ReferenceInput, Rejections, cycle_values, declare,
-                                     declare_all, declare_strategy_parameters, diagnostic_array,
-                                     diagnostic_status, diagnostics_publisher, feedback_decoder,
-                                     feedback_from_raw, joint_state_encoder, loop_publisher,
-                                     loop_subscription, run_node, steady_clock, switch_values,
-                                     worst)
+                                     declare_all, declare_strategy_parameters,
+                                     diagnostics_publisher, feedback_decoder, feedback_from_raw,
+                                     joint_state_encoder, loop_publisher, loop_subscription,
+                                     run_node, steady_clock, switch_values, worst)
 from redpar_ros.nodes.parameters import CONTROLLER, SOURCES
 
 STATE_TOPIC = dict(zip(SOURCES, (TOPIC_JOINT_STATES, TOPIC_PLATFORM_STATE)))
@@ -68,8 +67,7 @@ class ControllerNode(Node):
         # real time: the first answer waits until the readers (plant, recorder) have
         # matched the command writer (the probe: a /diagnostics status, created after it)
         self.gate = ReadersGate(self, self.pub, 0 if self.strict else p.wait_for_subscribers,
-                                TOPIC_COMMAND, self.diagnose.publisher, self._waiting_status,
-                                PROBE_REPEAT)
+                                TOPIC_COMMAND, self.diagnose.publisher, repeat=PROBE_REPEAT)
         self.decode = feedback_decoder(self.source)  # the plant's layout, else by name
         self.listeners = []  # callables given each command sent (in-process delivery)
         self.feedback_sub = loop_subscription(self, JointState, STATE_TOPIC[self.source],
@@ -247,12 +245,6 @@ class ControllerNode(Node):
             # (bound now: ``exc`` is unbound once the except clause ends)
             self.log("warn", "prepare", lambda exc=exc: f"preparation failed, full cycles: {exc}")
 
-    def _waiting_status(self):
-        """The /diagnostics status that probes the readers' matches (real time)."""
-        return diagnostic_array(self, [diagnostic_status(
-            self, WARN, f"waiting for {self.gate.count} subscription(s) on {TOPIC_COMMAND}",
-            {"cycles": 0})])
-
     def _publish_diagnostics(self):
         now = self._now()
         loop, age = self.loop, self.loop.feedback.age(now)
@@ -262,8 +254,7 @@ class ControllerNode(Node):
             (ERROR, f"controller fault: {self.fault}") if self.fault else None,
             self.errors.status(),
             (ERROR, f"feedback stale ({age * 1e3:.0f} ms): not commanding") if stale else None,
-            (WARN, f"waiting for {self.gate.count} subscription(s) on {TOPIC_COMMAND}")
-            if not self.gate.open else
+            (WARN, self.gate.text) if not self.gate.open else
             (WARN, "waiting for feedback and reference") if loop.cycles == 0 else None,
             (WARN, f"{s['late']} late cycles") if s["late"] else None])
         law = loop.ctrl.params

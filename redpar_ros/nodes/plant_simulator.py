@@ -34,8 +34,7 @@ from redpar_ros.nodes.common import (CLOCK_QOS, COORDINATE_NAMES, DEADLINES_MISS
                                      TOPIC_PLATFORM_STATE, WARN, CallbackErrors, DrivenTick,
                                      LogThrottle, MessageError, PolledInput, ReadersGate,
                                      Rejections, run_node, command_decoder, command_from_raw,
-                                     cycle_values, declare_all, diagnostic_array,
-                                     diagnostic_status, diagnostics_publisher,
+                                     cycle_values, declare_all, diagnostics_publisher,
                                      joint_state_encoder, latency_values, loop_publisher,
                                      loop_subscription, steady_clock, time_msg, worst)
 from redpar_ros.nodes.parameters import MODES, PLANT
@@ -92,7 +91,7 @@ class PlantSimulator(Node):
         self.gate = ReadersGate(
             self, self.state_pub, p.wait_for_subscribers, TOPIC_JOINT_STATES,
             *((self.pubs[0], lambda: self.msgs[0]) if self.lockstep else
-              (self.diagnose.publisher, self._waiting_status, PROBE_REPEAT)))
+              (self.diagnose.publisher, None, PROBE_REPEAT)))
         if self.lockstep:
             self.create_timer(self.retry / 2, self.errors.guard("retry", self._on_retry),
                               clock=self.clock)
@@ -273,12 +272,6 @@ class PlantSimulator(Node):
                 deliver(msg)
                 self.delivered += time.perf_counter() - t0
 
-    def _waiting_status(self):
-        """The /diagnostics status that probes the readers' matches (real time)."""
-        return diagnostic_array(self, [diagnostic_status(
-            self, WARN, f"waiting for {self.gate.count} subscription(s) on "
-            f"{TOPIC_JOINT_STATES} before the first step", {"mode": self.mode, "steps": 0})])
-
     def _publish_diagnostics(self):
         now, loop, lockstep = self._now(), self.loop, self.lockstep
         state = loop.state
@@ -289,8 +282,7 @@ class PlantSimulator(Node):
             self.errors.status(),
             (ERROR, f"no valid command for {loop.hold.watchdog.age(now) * 1e3:.0f} ms: {action}")
             if state == "timeout" else None,
-            (WARN, f"waiting for {self.gate.count} subscription(s) on {TOPIC_JOINT_STATES}")
-            if not self.gate.open else
+            (WARN, self.gate.text) if not self.gate.open else
             (WARN, f"waiting for the first command: {action}") if state == "waiting" else None,
             (WARN, f"{s['late']} late cycles") if s["late"] else None])
         values = {"mode": self.mode, "sim time [s]": loop.k * self.dt, "steps": loop.k,

@@ -6,10 +6,10 @@ accelerations; ``header.stamp`` is the time of the current sample. In real
 time it publishes on a steady timer at ``rate_hz`` / ``publish_every``, the
 trajectory starting ``start_delay`` after its first message (which waits, with
 ``wait_for_subscribers`` N, until N readers have matched: ``ReadersGate``); with
-``publish_every`` n > 1 a message carries ``preview + n - 1`` samples after its current one (the
-controller re-samples the newest reference at each feedback stamp, so it
-still sees ``preview`` samples ahead at every period, and parses a message
-only when the preview of the last one runs out). With ``use_sim_time``
+``publish_every`` n > 1 a message carries ``preview + n - 1`` samples after its
+current one (the controller re-samples the newest reference at each feedback
+stamp, so it still sees ``preview`` samples ahead at every period, and parses a
+message only when the preview of the last one runs out). With ``use_sim_time``
 (lockstep) it publishes the sample of each /clock tick (``publish_every`` is
 not used), the trajectory starting at sim time ``start_delay``.
 """
@@ -27,7 +27,7 @@ from redpar_ros.model import RobotModel
 from redpar_ros.nodes.common import (DEADLINES_MISSED, DIAGNOSTICS_PERIOD, OK, PROBE_REPEAT,
                                      TOPIC_CLOCK, TOPIC_REFERENCE, WARN, CallbackErrors,
                                      DrivenTick, ReadersGate, run_node, cycle_values, declare_all,
-                                     diagnostic_array, diagnostic_status, diagnostics_publisher,
+                                     diagnostics_publisher,
                                      loop_publisher, loop_subscription, reference_encoder,
                                      stamp_ns, steady_clock, worst)
 from redpar_ros.nodes.parameters import TRAJECTORY
@@ -56,8 +56,7 @@ class TrajectoryPublisher(Node):
         self.diagnose = diagnostics_publisher(self)
         # real time: the time line starts once the readers (controller, recorder) matched
         self.gate = ReadersGate(self, self.pub, 0 if self.sim_time else p.wait_for_subscribers,
-                                TOPIC_REFERENCE, self.diagnose.publisher, self._waiting_status,
-                                PROBE_REPEAT)
+                                TOPIC_REFERENCE, self.diagnose.publisher, repeat=PROBE_REPEAT)
         self.errors = CallbackErrors(self)  # an unexpected exception: ERROR, not a deaf node
         self.timer = None  # real time: the tick's rclpy timer, until drive_ticks()
         if self.sim_time:
@@ -113,20 +112,12 @@ class TrajectoryPublisher(Node):
                                                       w.yddot.ravel()])))
         self.stats.work(time.perf_counter() - t0)
 
-    def _waiting_text(self):
-        return f"{self.gate.count} subscription(s) on {TOPIC_REFERENCE}"
-
-    def _waiting_status(self):
-        """The /diagnostics status that probes the readers' matches (real time)."""
-        return diagnostic_array(self, [diagnostic_status(
-            self, WARN, "waiting for " + self._waiting_text(), {"state": "waiting"})])
-
     def _publish_diagnostics(self):
         s = self.stats.snapshot(time.monotonic())
         k, n = self.k, self.traj.n_samples
         if k is None:
-            state = "waiting for " + ("/clock" if self.sim_time else "the first tick"
-                                      if self.gate.open else self._waiting_text())
+            state = (self.gate.text if not self.gate.open else
+                     "waiting for " + ("/clock" if self.sim_time else "the first tick"))
         elif k < 0:
             state = f"at rest, motion starts in {-k * self.dt:.3f} s"
         elif k < n or self.loop:
