@@ -332,6 +332,14 @@ def test_readers_gate_opens_when_counted_and_acknowledged():
     assert not once.ready(0.0) and not once.ready(5.0) and probe.sent == ["clock"]
     assert once.ready(10.5) and "not acknowledged" in node.logger.lines[-1]  # timeout
     assert ReadersGate(node, writer, 0, "/t", probe, lambda: 1).ready(0.0)  # nothing to wait
+    # counted, probed, then the count drops (a reader re-made): no start by the
+    # acknowledgement of the readers left, no more probes, but the timeout still runs
+    flap = ReadersGate(node, writer, 2, "/t", probe, lambda: "flap", repeat=0.05, timeout=1.0)
+    writer.subs, probe.acked, probe.sent = 2, False, []
+    assert not flap.ready(0.0) and probe.sent == ["flap"]
+    writer.subs, probe.acked = 1, True
+    assert not flap.ready(0.5) and probe.sent == ["flap"]
+    assert flap.ready(1.1) and "not acknowledged" in node.logger.lines[-1]
 
 
 def test_the_real_time_plant_and_trajectory_wait_for_their_readers(ctx):

@@ -1058,14 +1058,18 @@ class ReadersGate:
             return True
         if self.first is None:
             self.first = now
-        if self.writer.get_subscription_count() < self.count:
+        counted = self.writer.get_subscription_count() >= self.count
+        if not counted and self.probe_at is None:
             return False
-        if self.probe_at is None or (self.repeat is not None
-                                     and now - self.sent_at >= self.repeat):
+        if counted and (self.probe_at is None or (self.repeat is not None
+                                                  and now - self.sent_at >= self.repeat)):
             self.probe.publish(self.probe_msg())
             self.sent_at = now
             self.probe_at = now if self.probe_at is None else self.probe_at
-        if self.probe.wait_for_all_acked(Duration(seconds=0)):
+        # (the timeout runs from the first probe even if the count drops again after
+        # it, as a reader re-made or lost by discovery can make it: a CI run's controller
+        # waited its whole 60 s so, the timeout checked only while counted)
+        if counted and self.probe.wait_for_all_acked(Duration(seconds=0)):
             self.node.get_logger().info(f"{self.count} subscription(s) on {self.topic}, "
                                         "matched: starting")
         elif now - self.probe_at > self.timeout:
