@@ -94,8 +94,13 @@ def diag_of(diag, node, since=0):
 
 
 def wait_running(diag, timeout=60):
+    def last(node):  # what the node said last, for the failure message
+        values, level, message = diag_of(diag, node)
+        return f"{node}: level {level}, {message!r}, callback errors " \
+            f"{values.get('callback errors')}, {values.get('last callback error')!r}"
     assert wait_for(lambda: diag_of(diag, "plant_simulator")[0].get("command") == "ok",
-                    timeout), "the plant got no commands"
+                    timeout), "the plant got no commands; " + "; ".join(
+        last(n) for n in ("plant_simulator", "controller", "trajectory_publisher"))
     assert wait_for(lambda: int(diag_of(diag, "controller")[0].get("cycles", 0)) > 0, 10)
 
 
