@@ -162,13 +162,16 @@ def test_real_time_recording_has_the_whole_run(domain, tmp_path, composed):
     written, dropped = map(int, counts.groups())
     assert dropped <= 0.01 * written, figures
     assert float(plant["waited for readers [s]"]) > 0.0, figures
-    # every command answers a recorded state, and the commands are there from the
-    # controller's first: by its last report (its own count of cycles, one command
-    # each) the recording has (nearly) as many
+    # every command answers a recorded state, once, and the commands are there from
+    # the controller's first: each of the cycles its last report counts (one command
+    # each) answered a state stamped before that report, so the recording has (nearly)
+    # as many commands stamped up to it. Not at most as many: a state due before the
+    # report but answered after it is stamped before it too (CI: 2456 against 2455)
     assert set(commands.tolist()) <= set(states.tolist()), figures
+    assert len(np.unique(commands)) == len(commands), figures
     at, count = cycles[-1]
     recorded = int((commands <= at).sum())
-    assert count > 500 and 0.97 * count <= recorded <= count, (recorded, count, figures)
+    assert count > 500 and recorded >= 0.97 * count, (recorded, count, figures)
     # the reference from its first message: stamped start_delay (1 s) before sample 0
     assert refs[0] == int(traj["start stamp [ns]"]) - 1_000_000_000, figures
 

@@ -22,6 +22,23 @@ MOTION = 1.5  # [s] of the default trajectory: start ramp, lead-in line, into th
 RMS_BOUND = 50e-6  # [m] against lockstep
 
 
+def now_ns(probe):
+    return probe.node.get_clock().now().nanoseconds
+
+
+def start_stamp(diag, other):
+    """The trajectory publisher's last reported start stamp [ns] if not ``other``, else None."""
+    values = diagnostics_values(diag, "trajectory_publisher")[0]
+    stamp = values and values["start stamp [ns]"]
+    return int(stamp) if stamp and stamp != "-" and int(stamp) != other else None
+
+
+def answering(diag):
+    """Whether the controller's last report counts cycles (it has feedback and a reference)."""
+    values = diagnostics_values(diag, "controller")[0]
+    return values is not None and int(values["cycles"]) > 0
+
+
 def test_realtime_tracks_like_lockstep(ros):
     from redpar_ros.nodes.bench_loop import Observer
     procs, probe = ros(60)
@@ -40,11 +57,23 @@ def test_realtime_tracks_like_lockstep(ros):
     # The motion starts 3 s after the trajectory publisher: in the first ~2 s of a
     # new participant a plant on Fast DDS's shared-memory transport stalls once for
     # ~325 ms (docs/realtime.md, Notes), which a motion started earlier ran into.
-    procs.start("trajectory_publisher", "start_delay:=3.0")
+    # The controller must answer before the motion: it answers once it has a reference,
+    # and a discovery message lost under load is repaired only at Fast DDS's next 3 s
+    # announcement (CI once: the reference came > 3 s late, the controller began in the
+    # motion, RMS 62 um). Then the time line is started again, by a new publisher.
+    origin = None
+    for attempt in range(2):
+        procs.start("trajectory_publisher", "start_delay:=3.0")
+        origin = wait_for(lambda: start_stamp(diag, origin), 30)
+        if wait_for(lambda: answering(diag), max(0.0, (origin - now_ns(probe)) * 1e-9 - 0.3)):
+            break
+        print(f"\nthe controller did not answer before the motion (attempt {attempt + 1}): "
+              f"{diagnostics_values(diag, 'controller')[2]}")
+        assert procs.stop("trajectory_publisher") == 0
+    else:
+        pytest.fail("the controller had no reference 2.7 s after the trajectory publisher, twice")
     procs.env.pop("REDPAR_RT_PRIORITY")
-    origin = wait_for(lambda: diagnostics_values(diag, "trajectory_publisher")[0], 30)
-    origin = int(origin["start stamp [ns]"])
-    now = probe.node.get_clock().now().nanoseconds
+    now = now_ns(probe)
     time.sleep(max(0.0, (origin - now) * 1e-9) + MOTION + 0.3)
     time.sleep(0.6)  # one more diagnostics report
     plant, _, _ = diagnostics_values(diag, "plant_simulator")
