@@ -27,6 +27,17 @@ class EncoderStateEstimator:
     first iteration's), so that an update after it does one ``_fast_kin``
     fewer on the path from the encoders to the torque (the same result).
 
+    The first guess (``initial_pose``, :meth:`reset`) only starts the first
+    fit: it is not an estimate, and the extrapolation uses estimates only.
+    (It once was taken for the estimate before the first, so that a guess
+    far from the robot, such as the reference of a controller that starts
+    mid-motion on a robot at rest, extrapolated the second start to twice
+    that distance: out of the workspace there, and since a failed update
+    keeps the history, every later reading failed too.) When a fit from
+    the extrapolated start fails, it is tried again from the last estimate,
+    then from the first guess and the home pose, before the reading is
+    refused: a start that left the workspace cannot block the estimator.
+
     Parameters
     ----------
     model : RobotModel
@@ -40,14 +51,20 @@ class EncoderStateEstimator:
 
     def reset(self, pose=None):
         """Forget the last estimates; ``pose`` (3,) becomes the next first guess."""
-        self._guess = None if pose is None else _floats(pose, 3, "pose")
-        self._before = self._third = None
+        self._seed = None if pose is None else _floats(pose, 3, "pose")
+        self._guess = self._before = self._third = None
         self._ahead = None
 
     def _start(self):
-        """The next fit's start pose (3 floats), or None (the home pose)."""
+        """The next fit's start pose (3 floats), or None (the home pose).
+
+        The first guess before the first estimate, then the last estimate,
+        extrapolated linearly from two and quadratically from three.
+        """
         last, before, third = self._guess, self._before, self._third
-        if last is None or before is None:
+        if last is None:
+            return self._seed
+        if before is None:
             return last
         if third is None:
             return [2.0 * a - b for a, b in zip(last, before)]
@@ -89,9 +106,25 @@ class EncoderStateEstimator:
         if start is None:
             start = model.home_pose.tolist()
         kin = ahead[1] if ahead is not None and ahead[0] == start else None
-        pose, J = model._pose_fit(q, start, kin=kin)
+        try:
+            pose, J = model._pose_fit(q, start, kin=kin)
+        except ModelError as exc:
+            pose, J = self._fit_again(q, start, exc)
         if J is None:  # ended on the iteration limit: the Jacobian at the pose itself
             J = model._fast_kin(pose)[1]
         vel = model._velocity_fit(J, qdot)
         self._third, self._before, self._guess = self._before, self._guess, pose
         return np.array([*pose, *vel])
+
+    def _fit_again(self, q, tried, exc):
+        """The fit from the other starts (the last estimate, the first guess, the home
+        pose) after the one from ``tried`` failed with ``exc``; ``exc`` if all fail."""
+        for start in (self._guess, self._seed, self.model.home_pose.tolist()):
+            if start is None or start == tried:
+                continue
+            tried = start
+            try:
+                return self.model._pose_fit(q, start)
+            except ModelError:
+                pass
+        raise exc

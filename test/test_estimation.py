@@ -122,3 +122,38 @@ def test_velocity_uses_the_fits_last_jacobian(model, motion):
         X = est.update(motion.q[k], motion.qdot[k])
         ref = model.platform_velocity(X[:3], motion.qdot[k])
         np.testing.assert_allclose(X[3:], ref, rtol=0, atol=1e-12)
+
+
+def test_a_first_guess_far_from_the_robot_is_not_taken_for_an_estimate(model):
+    """A controller that starts mid-motion on a robot at rest seeds the fit with the
+    reference pose there: the fit finds the robot, and the next fits start from what
+    it found. (The guess used to count as the estimate before the first, so that the
+    second start was extrapolated to twice the distance, out of the workspace; the
+    failed update kept the history, and every later reading failed: seen in CI, the
+    controller answered one state of the run.)"""
+    at_rest = np.array([0.07, 0.042, 0.0])               # the default trajectory's start
+    reference = np.array([-0.0796492, 0.01861552, 0.07906615])  # ~1 s into its motion
+    with pytest.raises(ModelError):                      # the old second start: 2 a - b
+        model._fast_kin((2 * at_rest - reference).tolist())
+    q = model.drive_angles(at_rest)
+    est = EncoderStateEstimator(model, initial_pose=reference)
+    for _ in range(5):
+        X = est.update(q, np.zeros(4))
+        assert np.abs(X[:3] - at_rest).max() < 1e-12 and np.abs(X[3:]).max() < 1e-12
+
+
+def test_a_start_outside_the_workspace_is_fitted_again_from_the_last_estimate(model):
+    """The extrapolated start of a fit can leave the workspace (estimates far apart, a
+    jump of the readings): the fit is tried again from the last estimate, and then
+    from the first guess and the home pose, before the reading is refused."""
+    at_rest = np.array([0.07, 0.042, 0.0])
+    far = np.array([-0.0796492, 0.01861552, 0.07906615])
+    est = EncoderStateEstimator(model)
+    est.update(model.drive_angles(far), np.zeros(4))
+    est.update(model.drive_angles(at_rest), np.zeros(4))   # next start 2 a - b: outside
+    assert not est.prepare()                               # (its kinematics fail)
+    X = est.update(model.drive_angles(at_rest), np.zeros(4))
+    assert np.abs(X[:3] - at_rest).max() < 1e-12
+    # readings of no pose are still refused, whatever the start
+    with pytest.raises(ModelError):
+        est.update(model.drive_angles(at_rest) + np.array([0.3, -0.3, 0.3, -0.3]), np.zeros(4))

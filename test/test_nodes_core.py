@@ -381,3 +381,28 @@ def test_prepared_steps_equal_the_ticks_own_bit_for_bit(model, traj, extra):
             plain.hold.accept(u, when)
             ahead.prepare(ahead.hold.u, after=ahead.plant.encoders)
     assert used > 250 and {"ok", "timeout"} <= seen  # the prepared path did the work
+
+
+@pytest.mark.parametrize("strategy", STRATEGIES)
+def test_a_controller_started_mid_motion_catches_the_reference(model, traj, strategy):
+    """The controller's first cycle comes 1.04 s into the motion, with the robot still
+    at rest at the trajectory's start, 15 cm away (as the node's first answer after its
+    readers' wait, seen in CI): the loop estimates from the encoders every cycle (the
+    first fit seeded with the reference pose, ``guess``) and brings the robot onto the
+    reference, within 10 um in 1.5 s. (Before the estimator's fix its second fit
+    started out of the workspace, and every reading after the first was refused.)"""
+    plant = Plant(model, dt=DT)
+    plant.reset(traj.initial_pose)
+    loop = ControlLoop(model, DT, strategy)
+    k0, err = 1040, []
+    for k in range(k0, traj.n_samples + 300):
+        q, qd = plant.encoders()
+        window = traj.window(min(k, traj.n_samples - 1), loop.next_horizon)
+        u = loop.step(loop.estimate(q, qd, guess=window.y[0]), window)
+        assert np.all(np.isfinite(u)) and np.all(np.abs(u) <= model.torque_limit + 1e-9)
+        plant.step(u)
+        ref = traj.window(min(k + 1, traj.n_samples - 1), 0).y[0]
+        err.append(np.linalg.norm(plant.pose[:2] - ref[:2]))
+    err = np.array(err)
+    assert err[0] > 0.1                                   # it did start far away
+    assert err[1500:].max() < 10e-6, err[1500:].max()     # [m]
