@@ -18,7 +18,8 @@ plant's /clock (use_sim_time) and the trajectory starts at sim time 0, so that
 the run equals ``redpar-sim``'s. With ``record:=FILE`` the plant's step 0 (and in
 real time the trajectory's time line and the controller's first answer) waits
 for the recorder's readers (``wait_for_subscribers``), and a recorder that exits
-ends the launch.
+ends the launch. In real time the motion starts only ``start_delay`` after the
+controller's first answer (the trajectory publisher's ``wait_for_controller``).
 """
 
 import os
@@ -74,7 +75,9 @@ def generate_launch_description():
         "trajectory_publisher": {
             "start_delay": PythonExpression(
                 ["0.0 if '", mode, "' == 'lockstep' else ", LaunchConfiguration("start_delay")]),
-            "wait_for_subscribers": real_time_wait},
+            "wait_for_subscribers": real_time_wait,
+            # real time: the motion only once the controller answers (no effect on /clock)
+            "wait_for_controller": "controller"},
     }
     prio = LaunchConfiguration("rt_priority")
     # $REDPAR_RT_PRIORITY of each node ("N:NICE", "0": normal; redpar_ros.nodes.common)

@@ -484,11 +484,10 @@ def test_recorder_killed_then_recovered(faults, tmp_path):
     wait = "wait_for_subscribers:=2"
     procs.start("plant_simulator", wait)
     procs.start("controller", "feedback_timeout:=0.1", wait)
-    # and the motion once the controller's own wait is over: CI once saw the recorder
-    # match its command writer 1.3 s after the plant started, past the motion's start
-    assert wait_for(lambda: diag_of(diag, "controller")[2] == "waiting for feedback and "
-                    "reference", 30), diag_of(diag, "controller")
-    procs.start("trajectory_publisher", "start_delay:=0.2", wait)
+    # and the motion only once the controller answers: CI once saw the recorder match
+    # its command writer 1.3 s after the plant started, past the motion's start
+    procs.start("trajectory_publisher", "start_delay:=0.2", wait,
+                "wait_for_controller:=controller")
     wait_running(diag)
     time.sleep(2.0)  # chunks are written every 0.5 s
     procs.procs["recorder"].kill()

@@ -172,8 +172,12 @@ def test_real_time_recording_has_the_whole_run(domain, tmp_path, composed):
     at, count = cycles[-1]
     recorded = int((commands <= at).sum())
     assert count > 500 and recorded >= 0.97 * count, (recorded, count, figures)
-    # the reference from its first message: stamped start_delay (1 s) before sample 0
-    assert refs[0] == int(traj["start stamp [ns]"]) - 1_000_000_000, figures
+    # the reference from its first message, and the motion (sample 0) only start_delay
+    # (1 s) after the controller's first answer (wait_for_controller)
+    assert refs[0] == int(traj["first stamp [ns]"]), figures
+    assert int(traj["start stamp [ns]"]) - commands[0] >= 0.9e9, (
+        f"the motion started {(int(traj['start stamp [ns]']) - commands[0]) * 1e-6:.0f} ms "
+        f"after the first command recorded; " + figures)
 
 
 @pytest.mark.parametrize("composed", [False, True], ids=["processes", "composed"])

@@ -212,6 +212,20 @@ def test_real_time_controller_prepares_its_next_cycle(ctx):
         ctrl.destroy_node()
 
 
+def test_the_real_time_controller_reports_its_first_answer_at_once(ctx):
+    """The first command is followed by a /diagnostics report counting it (what a
+    trajectory publisher's wait_for_controller waits for), the later ones are not (the
+    report's timer is not spun here)."""
+    ctrl = _gpc_controller(ctx)
+    reports = []
+    ctrl.diagnose = lambda level, text, values: reports.append(values["cycles"])
+    try:
+        _drive_real_time_gpc(ctrl, 3)
+        assert ctrl.loop.cycles == 3 and reports == [1]
+    finally:
+        ctrl.destroy_node()
+
+
 def test_after_a_late_command_the_controller_prepares_the_window_not_the_law(ctx):
     """Every command after its deadline: the law never prepares (its preparation assumes
     the command applied from the next sample on), but the next cycle's reference window
@@ -386,6 +400,57 @@ def test_the_real_time_plant_and_trajectory_wait_for_their_readers(ctx):
         assert plant.gate.open and traj.gate.open
     finally:
         plant.destroy_node()
+        traj.destroy_node()
+
+
+def test_the_real_time_motion_waits_for_the_controllers_first_answer(ctx):
+    """Real time with wait_for_controller: the reference rests at the start pose, and
+    the motion's start keeps moving on start_delay ahead (by whole periods, the stamps
+    stay on one grid), until the controller's /diagnostics status counts cycles; the
+    motion then starts start_delay later. Another node's status, or the controller's
+    before it answers, changes nothing. And the controller reports at once on its first
+    answer, not at its next diagnostics period."""
+    from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+
+    from redpar_ros.nodes.recorder import leading_stamp_ns
+    from redpar_ros.nodes.trajectory_publisher import TrajectoryPublisher
+    traj = TrajectoryPublisher(context=ctx, parameter_overrides=[
+        Parameter("wait_for_controller", value="controller"),
+        Parameter("start_delay", value=0.05)])
+    dt_ns, delay_ns = traj.dt_ns, 50 * traj.dt_ns
+
+    def status(name, cycles):
+        return DiagnosticArray(status=[DiagnosticStatus(name=name, values=[
+            KeyValue(key="cycles", value=str(cycles))])])
+    stamps = []
+    try:
+        traj.pub.publish = lambda raw: stamps.append(leading_stamp_ns(bytes(raw)))
+        traj._on_tick()
+        first = traj.origin
+        assert first is not None and traj.k == -50 and traj.diag_sub is not None
+        for msg in (status("redpar/plant_simulator", 7), status("redpar/controller", 0)):
+            traj._on_diagnostics(msg)
+            time.sleep(0.01)
+            traj._on_tick()
+        assert traj.awaited == "controller" and traj.k <= -50          # still at rest
+        assert traj.origin > first and (traj.origin - first) % dt_ns == 0
+        values = {}
+        traj.diagnose = lambda level, text, v: values.update(v, text=text)
+        traj._publish_diagnostics()
+        assert values["text"].startswith("at rest until controller answers, then 0.05 s")
+        traj._on_diagnostics(status("redpar/controller", 1))
+        traj._on_tick()
+        start, answered = traj.origin, traj.get_clock().now().nanoseconds
+        assert traj.diag_sub is None and traj.waited >= 0.02
+        assert 0 <= start - answered <= delay_ns, (start - answered, delay_ns)
+        while traj.k < 1:                                              # into the motion
+            time.sleep(0.005)
+            traj._on_tick()
+        assert traj.origin == start                                    # fixed from then on
+        assert all((s - first) % dt_ns == 0 for s in stamps) and stamps[0] == first - delay_ns
+        traj._publish_diagnostics()
+        assert values["first stamp [ns]"] == stamps[0] and values["state"] == "running"
+    finally:
         traj.destroy_node()
 
 

@@ -15,8 +15,10 @@ starts the ``recorder`` (always as a process) when it is installed, and the
 loop waits for it: the plant's step 0 and (real time) the trajectory's time
 line and the controller's first answer wait until the recorder's readers have
 matched their writers (``wait_for_subscribers``), so the recording has the
-whole run; a recorder that exits before the run ends (it cannot write its
-file) stops the run, exit code 1. Every
+whole run (and in real time, recording or not, the motion starts only
+``start_delay`` after the controller's first answer: ``wait_for_controller``);
+a recorder that exits before the run ends (it cannot write its file) stops the
+run, exit code 1. Every
 node spins rclpy's ``EventsExecutor`` (``REDPAR_EXECUTOR=single`` for the
 ``SingleThreadedExecutor``).
 
@@ -121,8 +123,10 @@ def node_arguments(name, args):
             params.append("wait_for_subscribers:=2")  # plant and the recorder
     elif name == "trajectory_publisher" and args.mode == "lockstep":
         params.append("start_delay:=0.0")  # lockstep runs equal redpar-sim's
-    elif name == "trajectory_publisher" and args.record:  # real time: the time line waits
-        params.append("wait_for_subscribers:=2")  # for the controller and the recorder
+    elif name == "trajectory_publisher":  # real time: the motion waits for the
+        params.append("wait_for_controller:=controller")  # controller's first answer
+        if args.record:  # and the time line for the controller's and the recorder's readers
+            params.append("wait_for_subscribers:=2")
     for p in params:
         ros += ["-p", p]
     return ros

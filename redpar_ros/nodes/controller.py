@@ -184,6 +184,8 @@ class ControllerNode(Node):
         self.answered, self.fault = stamp, ""
         for deliver in self.listeners:
             deliver(self.last_cmd)
+        if self.loop.cycles == 1 and not self.strict:
+            self._publish_diagnostics()  # at once: a trajectory's wait_for_controller reads it
         if not self.strict:
             self._prepare(stamp + self.dt_ns, law=time.time_ns() <= stamp + self.dt_ns)
         # (the law prepares only after a command in time: one after its deadline is

@@ -85,6 +85,9 @@ TRAJECTORY = (
      "motion start_delay after it) only once /redpar/reference has this many subscriptions "
      "and their readers have matched (2: the controller and a recorder)",
      dict(lo=0, hi=100, integer=True, **_RO)),
+    ("wait_for_controller", "", "real time: hold the motion at the start pose until the "
+     "controller of this node name answers (its /diagnostics status counts cycles), and "
+     "start it start_delay after that; empty: no wait", _RO),
 )
 
 TABLES = {"plant_simulator": PLANT, "controller": CONTROLLER,

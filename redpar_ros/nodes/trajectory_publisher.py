@@ -6,6 +6,12 @@ accelerations; ``header.stamp`` is the time of the current sample. In real
 time it publishes on a steady timer at ``rate_hz`` / ``publish_every``, the
 trajectory starting ``start_delay`` after its first message (which waits, with
 ``wait_for_subscribers`` N, until N readers have matched: ``ReadersGate``); with
+``wait_for_controller`` NAME the motion rests at the start pose (its start keeps
+moving on, ``start_delay`` ahead) until the controller NAME answers, as its
+/diagnostics status says (``cycles`` > 0), so that it never starts before the
+loop is closed (the controller's own wait for its readers can end after the
+trajectory's: CI once saw it 1.3 s later, and the robot then had to catch up a
+reference 15 cm away at full torque); with
 ``publish_every`` n > 1 a message carries ``preview + n - 1`` samples after its
 current one (the controller re-samples the newest reference at each feedback
 stamp, so it still sees ``preview`` samples ahead at every period, and parses a
@@ -19,13 +25,15 @@ import time
 
 import numpy as np
 from rclpy.node import Node
+from diagnostic_msgs.msg import DiagnosticArray
 from rosgraph_msgs.msg import Clock as ClockMsg
 from trajectory_msgs.msg import JointTrajectory
 
 from redpar_ros.loop import CycleStats, reference_window
 from redpar_ros.model import RobotModel
-from redpar_ros.nodes.common import (DEADLINES_MISSED, DIAGNOSTICS_PERIOD, OK, PROBE_REPEAT,
-                                     TOPIC_CLOCK, TOPIC_REFERENCE, WARN, CallbackErrors,
+from redpar_ros.nodes.common import (DEADLINES_MISSED, DIAGNOSTICS_PERIOD, DIAGNOSTICS_QOS,
+                                     OK, PROBE_REPEAT, TOPIC_CLOCK, TOPIC_DIAGNOSTICS,
+                                     TOPIC_REFERENCE, WARN, CallbackErrors,
                                      DrivenTick, ReadersGate, run_node, cycle_values, declare_all,
                                      diagnostics_publisher,
                                      loop_publisher, loop_subscription, reference_encoder,
@@ -58,6 +66,16 @@ class TrajectoryPublisher(Node):
         self.gate = ReadersGate(self, self.pub, 0 if self.sim_time else p.wait_for_subscribers,
                                 TOPIC_REFERENCE, self.diagnose.publisher, repeat=PROBE_REPEAT)
         self.errors = CallbackErrors(self)  # an unexpected exception: ERROR, not a deaf node
+        # real time: the motion waits for the controller's first answer (its diagnostics)
+        self.awaited = "" if self.sim_time else p.wait_for_controller.strip()
+        self.first = None        # stamp [ns] of the first message
+        self.held_since = None   # [s] steady: the first message, while the motion waits
+        self.waited = 0.0        # [s] the motion waited for the controller
+        self.diag_sub = None
+        if self.awaited:
+            self.diag_sub = self.create_subscription(
+                DiagnosticArray, TOPIC_DIAGNOSTICS,
+                self.errors.guard("diagnostics in", self._on_diagnostics), DIAGNOSTICS_QOS)
         self.timer = None  # real time: the tick's rclpy timer, until drive_ticks()
         if self.sim_time:
             loop_subscription(self, ClockMsg, TOPIC_CLOCK, self._on_clock, errors=self.errors)
@@ -89,12 +107,34 @@ class TrajectoryPublisher(Node):
         self.timer = None
         return [tick]
 
+    def _on_diagnostics(self, msg):
+        """Real time, ``wait_for_controller``: the controller answers once its status
+        counts cycles; the motion then starts ``start_delay`` later (:meth:`_on_tick`)."""
+        name = f"redpar/{self.awaited}"
+        for st in msg.status:
+            if st.name == name and any(kv.key == "cycles" and kv.value.isdigit()
+                                       and int(kv.value) > 0 for kv in st.values):
+                self.awaited = ""  # the subscription goes in the next tick
+                return
+
     def _on_tick(self):
-        if self.origin is None and not self.gate.ready(time.monotonic()):
+        mono = time.monotonic()
+        if self.origin is None and not self.gate.ready(mono):
             return
         now = self.get_clock().now().nanoseconds
         if self.origin is None:
             self.origin = now + self.delay_ns
+            self.first, self.held_since = now, mono
+        elif self.awaited:  # the motion waits: its start moves on, by whole periods
+            behind = now + self.delay_ns - self.origin
+            if behind > 0:
+                self.origin += -(-behind // self.dt_ns) * self.dt_ns
+        elif self.diag_sub is not None:
+            self.destroy_subscription(self.diag_sub)
+            self.diag_sub = None
+            self.waited = mono - self.held_since
+            self.get_logger().info(f"the controller answers after {self.waited:.3f} s: the "
+                                   f"motion starts in {self.delay_ns * 1e-9:g} s")
         self._publish_at(now)
 
     def _on_clock(self, msg):
@@ -118,17 +158,22 @@ class TrajectoryPublisher(Node):
         if k is None:
             state = (self.gate.text if not self.gate.open else
                      "waiting for " + ("/clock" if self.sim_time else "the first tick"))
+        elif self.awaited:
+            state = f"at rest until {self.awaited} answers, then {self.delay_ns * 1e-9:g} s"
         elif k < 0:
             state = f"at rest, motion starts in {-k * self.dt:.3f} s"
         elif k < n or self.loop:
             state = "looping" if self.loop and k >= n else "running"
         else:
             state = "finished: holding the final pose"
-        level, text = worst([self.errors.status(), (WARN, state) if k is None else None,
+        level, text = worst([self.errors.status(),
+                             (WARN, state) if k is None or self.awaited else None,
                              (WARN, f"{s['late']} late cycles") if s["late"] else None])
         values = {"state": state, "sample": k if k is not None else "-", "samples": n,
                   "trajectory time [s]": (k or 0) * self.dt,
                   "start stamp [ns]": self.origin if self.origin is not None else "-",
+                  "first stamp [ns]": self.first if self.first is not None else "-",
+                  "waited for the controller [s]": self.waited,
                   "preview": self.preview, "publish every": self.every, "loop": self.loop,
                   **cycle_values(s),
                   "deadline missed": DEADLINES_MISSED[TOPIC_REFERENCE], **self.errors.values()}
