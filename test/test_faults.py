@@ -200,9 +200,13 @@ def test_controller_killed_then_restarted(faults):
         procs.stop_clean(name, after_peer_kill=True)
     states = observed(obs, "/redpar/platform_state")
     after = efforts(observed(obs, "/redpar/joint_states"))
-    held = [e for s, e in after if s <= killed]
-    assert held and held[-1] >= preload - 1e-6, \
-        f"no preload held before the kill: max |torque| {held[-1:]} N m"
+    # the 0.3 s before the kill (the sleep after wait_running): a state at zero torque
+    # there, a command timeout in a short stall, is not the kill's doing (CI once: the
+    # last state observed before the kill carried none)
+    held = sorted((s, e) for s, e in after if killed - 300_000_000 < s <= killed)
+    assert held and max(e for _, e in held) >= preload - 1e-6, (
+        f"no preload held before the kill: (ms before the kill, max |torque| [N m]) "
+        f"{[(round((killed - s) * 1e-6, 1), e) for s, e in held[-5:]]}, {len(held)} states")
     before = [(s, e) for s, e in after if s < restarted_ns]
     applied, zero, stall = torque_after_kill(before, killed)  # the new commands come after
     if zero is None:
