@@ -188,6 +188,8 @@ def test_launch_record_makes_the_loop_wait_for_the_recorder(description, mode, r
     assert over["trajectory_publisher"]["wait_for_subscribers"] == traj_wait
     assert over["controller"]["wait_for_subscribers"] == traj_wait  # real time, recording
     assert over["trajectory_publisher"]["start_delay"] == delay
+    # the motion waits for the controller's first answer (the node ignores it on /clock)
+    assert over["trajectory_publisher"]["wait_for_controller"] == "controller"
     assert over["plant_simulator"]["use_sim_time"] is (mode == "lockstep")
     recorder = nodes["recorder"].kwargs["condition"].args[0]
     assert _perform(recorder, config) is bool(record)
