@@ -27,6 +27,7 @@ from rclpy.qos import QoSProfile
 from sensor_msgs.msg import JointState
 
 from redpar_ros import recording as R
+from redpar_ros.nodes.common import stamp_ns
 from redpar_ros.trajectory import Trajectory
 from test_nodes_harness import (PARAMS_FILES, SHORT_TRAJECTORY, Probe, Processes, claim_domain,
                                 diagnostics_values, efforts, platform_states, release_domain,
@@ -175,10 +176,15 @@ def test_controller_killed_then_restarted(faults):
     killed = probe.node.get_clock().now().nanoseconds
     procs.procs["controller"].kill()
     procs.procs["controller"].wait(5)
-    assert wait_for(lambda: "no valid command" in diag_of(diag, "plant_simulator")[2], 5), \
-        diag_of(diag, "plant_simulator")
-    assert diag_of(diag, "plant_simulator")[1] == ERROR_LEVEL
-    assert diag_of(diag, "plant_simulator")[0]["command"] == "timeout"
+
+    def since_kill():  # the plant's reports stamped after the kill: a report of a command
+        # timeout in a stall just before it is not the kill's (CI once: the restart then
+        # came 8 ms after the kill, before the plant's 10 ms timeout)
+        return diag_of([(t, a) for t, a in list(diag) if stamp_ns(a.header.stamp) > killed],
+                       "plant_simulator")
+    assert wait_for(lambda: "no valid command" in since_kill()[2], 5), since_kill()
+    assert since_kill()[1] == ERROR_LEVEL
+    assert since_kill()[0]["command"] == "timeout"
 
     restarted, restarted_ns = time.monotonic(), probe.node.get_clock().now().nanoseconds
     procs.start("controller_restarted", module="controller",
