@@ -183,8 +183,8 @@ def test_controller_killed_then_restarted(faults):
         return diag_of([(t, a) for t, a in list(diag) if stamp_ns(a.header.stamp) > killed],
                        "plant_simulator")
     assert wait_for(lambda: "no valid command" in since_kill()[2], 5), since_kill()
-    assert since_kill()[1] == ERROR_LEVEL
-    assert since_kill()[0]["command"] == "timeout"
+    values, level, _ = since_kill()
+    assert level == ERROR_LEVEL and values["command"] == "timeout"
 
     restarted, restarted_ns = time.monotonic(), probe.node.get_clock().now().nanoseconds
     procs.start("controller_restarted", module="controller",

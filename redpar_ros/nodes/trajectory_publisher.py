@@ -24,8 +24,8 @@ import sys
 import time
 
 import numpy as np
-from rclpy.node import Node
 from diagnostic_msgs.msg import DiagnosticArray
+from rclpy.node import Node
 from rosgraph_msgs.msg import Clock as ClockMsg
 from trajectory_msgs.msg import JointTrajectory
 
@@ -69,7 +69,6 @@ class TrajectoryPublisher(Node):
         # real time: the motion waits for the controller's first answer (its diagnostics)
         self.awaited = "" if self.sim_time else p.wait_for_controller.strip()
         self.first = None        # stamp [ns] of the first message
-        self.held_since = None   # [s] steady: the first message, while the motion waits
         self.waited = 0.0        # [s] the motion waited for the controller
         self.diag_sub = None
         if self.awaited:
@@ -118,13 +117,12 @@ class TrajectoryPublisher(Node):
                 return
 
     def _on_tick(self):
-        mono = time.monotonic()
-        if self.origin is None and not self.gate.ready(mono):
+        if self.origin is None and not self.gate.ready(time.monotonic()):
             return
         now = self.get_clock().now().nanoseconds
         if self.origin is None:
             self.origin = now + self.delay_ns
-            self.first, self.held_since = now, mono
+            self.first = now
         elif self.awaited:  # the motion waits: its start moves on, by whole periods
             behind = now + self.delay_ns - self.origin
             if behind > 0:
@@ -132,7 +130,7 @@ class TrajectoryPublisher(Node):
         elif self.diag_sub is not None:
             self.destroy_subscription(self.diag_sub)
             self.diag_sub = None
-            self.waited = mono - self.held_since
+            self.waited = (now - self.first) * 1e-9
             self.get_logger().info(f"the controller answers after {self.waited:.3f} s: the "
                                    f"motion starts in {self.delay_ns * 1e-9:g} s")
         self._publish_at(now)
