@@ -13,6 +13,10 @@ run does: same estimator, same controller, same reference window, same order.
   hold of the last valid command with its timeout (zero torque once the
   command is older than the timeout), :class:`StepSchedule`, the periods a
   real-time plant owes at a late tick, faults and the end of a run.
+* :class:`Takeover` -- a law (re)started with the robot off the reference (a
+  controller started mid-motion, or restarted after stale feedback) tracks a
+  smooth blend from the state it finds onto the reference, instead of closing
+  the whole gap at full torque.
 * :class:`Watchdog`, :class:`CycleStats` -- ages and rate / compute-time
   statistics of a periodic loop, for diagnostics.
 * :func:`reference_window`, :func:`shift_window` -- the reference window of
@@ -34,12 +38,21 @@ from redpar_ros.estimation import EncoderStateEstimator
 from redpar_ros.trajectory import ReferenceWindow
 
 __all__ = ["ControlLoop", "CommandHold", "CycleStats", "PlantLoop", "StepSchedule",
-           "SwitchRecord", "Watchdog", "WindowShifter", "reference_window", "shift_window"]
+           "SwitchRecord", "Takeover", "Watchdog", "WindowShifter", "check_takeover_time",
+           "reference_window", "shift_window"]
 
 #: Cycles after a switch before the new law counts as tracking steadily.
 SWITCH_SETTLE = 50
 #: Cycles over which the steady torque step of the new law is measured.
 SWITCH_WINDOW = 200
+#: A (re)started law takes over along a blend (:class:`Takeover`) when its first
+#: state is further than this from the reference in any coordinate: (position
+#: [m or rad], velocity [m/s or rad/s]), the scale of ``GPC.PREPARED_MAX_DEVIATION``.
+#: Closer, it tracks the reference at once (every offline and lockstep run starts
+#: on the reference, with the estimate within ~1e-15 m of it).
+TAKEOVER_DEVIATION = (1e-4, 1e-2)
+#: Default blend time [s] of a take-over (the controller's ``takeover_time``).
+TAKEOVER_TIME = 1.0
 
 
 # --------------------------------------------------------------------------- reference
@@ -212,6 +225,123 @@ def _fit_window(window, rows):
         return window, n < rows
     return ReferenceWindow(window.t[:rows], window.y[:rows], window.ydot[:rows],
                            window.yddot[:rows]), False
+
+
+# --------------------------------------------------------------------------- take-over
+def check_takeover_time(value):
+    """``value`` as a take-over's blend time [s] in [0, 60]; ParameterError otherwise."""
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        raise ParameterError(f"takeover_time must be a number of seconds, got {value!r}") from None
+    if not 0.0 <= v <= 60.0:  # (also rejects NaN)
+        raise ParameterError(f"takeover_time must be in [0, 60] s, got {value!r}")
+    return v
+
+
+class Takeover:
+    """The reference of a law that takes over a robot off the reference: a blend onto it.
+
+    At the take-over (time ``t0`` [s]) the state X (6,) differs from the
+    reference's row 0 by ``e_p = X[:3] - y(t0)`` [m, m, rad] and ``e_v = X[3:] -
+    ydot(t0)`` [m/s, m/s, rad/s]. Until ``t0 + T`` the law tracks
+
+        y_b(t) = y(t) + e_p h(s) + e_v T g(s),   s = (t - t0) / T,
+
+    with the quintic Hermite blends ``h(s) = 1 - 10 s^3 + 15 s^4 - 6 s^5`` and
+    ``g(s) = s - 6 s^3 + 8 s^4 - 3 s^5`` (``ydot_b``, ``yddot_b``: their time
+    derivatives added to the reference's). At ``s = 0`` the blended reference
+    has the state's pose and velocity and the reference's acceleration, so the
+    first torque is the reference's feedforward with no feedback kick; at ``s =
+    1`` h, g and their first two derivatives vanish: it joins the reference with
+    its pose, velocity and acceleration, and rows from ``t0 + T`` on are the
+    reference's, bit for bit. From rest, the offset's peak speed is 1.875
+    ``|e_p| / T`` and its peak acceleration 5.77 ``|e_p| / T^2`` (15 cm in 1 s:
+    0.28 m/s, 0.87 m/s^2, on top of the reference's).
+
+    Parameters
+    ----------
+    t0 : float [s]
+        Time of the state that starts it, on the loop's time axis.
+    e_p, e_v : (3,) array_like
+        Pose [m, m, rad] and velocity [m/s, m/s, rad/s] of the state minus the reference's.
+    duration : float [s]
+        T, > 0.
+    """
+
+    def __init__(self, t0, e_p, e_v, duration):
+        self.t0, self.T = float(t0), float(duration)
+        self.e_p = np.array(e_p, float)
+        self.e_v = np.array(e_v, float)
+        T = self.T
+        self._scaled = self._BASIS * np.array([1.0, T, 1.0 / T, 1.0, 1.0 / (T * T), 1.0 / T])
+        self._e = np.array([self.e_p, self.e_v])  # (2, 3)
+
+    @classmethod
+    def needed(cls, X, window, t, duration):
+        """The take-over of state X (6,) at ``t`` [s] against ``window``'s row 0, or None.
+
+        None when ``duration`` is 0 or X is within :data:`TAKEOVER_DEVIATION` of
+        the reference in every coordinate.
+        """
+        if not duration > 0.0:
+            return None
+        e_p = np.asarray(X[:3], float) - window.y[0]
+        e_v = np.asarray(X[3:6], float) - window.ydot[0]
+        if (float(np.max(np.abs(e_p))) <= TAKEOVER_DEVIATION[0]
+                and float(np.max(np.abs(e_v))) <= TAKEOVER_DEVIATION[1]):
+            return None
+        return cls(t, e_p, e_v, duration)
+
+    def over(self, t):
+        """True from ``t0 + T`` on (the reference is tracked as it is)."""
+        return t - self.t0 >= self.T
+
+    def left(self, t):
+        """Seconds of the blend left at ``t`` [s] (0 when over)."""
+        return max(self.T - (t - self.t0), 0.0)
+
+    #: Coefficients of s^0..s^5 (rows) of h, g/T, T h', g', T^2 h'', T g'' (columns).
+    _BASIS = np.array([
+        [1.0, 0.0, 0.0, 1.0, 0.0, 0.0],
+        [0.0, 1.0, 0.0, 0.0, -60.0, -36.0],
+        [0.0, 0.0, -30.0, -18.0, 180.0, 96.0],
+        [-10.0, -6.0, 60.0, 32.0, -120.0, -60.0],
+        [15.0, 8.0, -30.0, -15.0, 0.0, 0.0],
+        [-6.0, -3.0, 0.0, 0.0, 0.0, 0.0]])
+
+    def offset(self, t):
+        """The blend's offset at times ``t`` (n,) [s]: (n, 3) pose, velocity, acceleration.
+
+        (Each a (n, 3) array: ``e_p h + e_v T g``, its first and its second time
+        derivative; s clipped to [0, 1].)
+        """
+        T = self.T
+        s = np.clip((np.asarray(t, float) - self.t0) / T, 0.0, 1.0)
+        powers = np.cumprod(np.broadcast_to(s[:, None], (len(s), 6)), axis=1)
+        powers = np.concatenate([np.ones((len(s), 1)), powers[:, :5]], axis=1)
+        basis = powers @ self._scaled  # (n, 6): h, g, h', g', h'', g''
+        out = basis.reshape(len(s), 3, 2) @ self._e  # (n, 3 derivatives, 3 coordinates)
+        return out[:, 0], out[:, 1], out[:, 2]
+
+    def apply(self, window, t, dt):
+        """``window`` (row 0 at ``t`` [s], rows ``dt`` [s] apart) with the blend added.
+
+        Returns the window itself when the blend is over for every row. (The rows'
+        times are taken from ``t`` and ``dt``, not from ``window.t``: a real-time
+        window is stamped in seconds since the epoch, whose differences carry
+        only ~0.2 us of resolution.)
+        """
+        times = t + dt * np.arange(len(window.t))
+        rows = int(np.searchsorted(times - self.t0, self.T, side="left"))
+        if rows == 0:
+            return window
+        dy, dyd, dydd = self.offset(times[:rows])
+        y, yd, ydd = window.y.copy(), window.ydot.copy(), window.yddot.copy()
+        y[:rows] += dy
+        yd[:rows] += dyd
+        ydd[:rows] += dydd
+        return ReferenceWindow(window.t, y, yd, ydd)
 
 
 # --------------------------------------------------------------------------- timing
@@ -579,7 +709,11 @@ class ControlLoop:
     perturbation estimate or GPC's last input, predicts the current cycle
     right), then ``step(X(k))``; changed gains of the running law are followed
     by the same reset. After stale feedback the law restarts cold from the
-    state it finds, ``reset(X(k))``, as at the first cycle.
+    state it finds, ``reset(X(k))``, as at the first cycle. A first or restarted
+    step whose state is off the reference (:data:`TAKEOVER_DEVIATION`) starts a
+    :class:`Takeover`: for ``takeover_time`` the law tracks a blend from that
+    state onto the reference (every law, through switches), instead of closing
+    the gap at once with the torque it takes.
 
     Parameters
     ----------
@@ -597,6 +731,10 @@ class ControlLoop:
         ``guess`` given to the first :meth:`estimate`.
     feedback_timeout : float [s]
         Feedback older than this is stale (:meth:`feedback_stale`).
+    takeover_time : float [s]
+        Blend time of a take-over (:class:`Takeover`), in [0, 60]; 0: none, the
+        law closes the gap at once. Settable (:attr:`takeover_time`) between
+        steps; it applies to the next take-over.
     **common
         Further parameters every strategy shares (``COMMON_PARAMS``).
 
@@ -607,7 +745,8 @@ class ControlLoop:
     """
 
     def __init__(self, model, dt, strategy="idc", params=None, redundancy="min_energy",
-                 preload=1.0, initial_pose=None, feedback_timeout=math.inf, **common):
+                 preload=1.0, initial_pose=None, feedback_timeout=math.inf,
+                 takeover_time=TAKEOVER_TIME, **common):
         unknown = sorted(set(common) - set(COMMON_PARAMS))
         if unknown:
             raise ParameterError(f"unknown parameter(s) {unknown}; known: "
@@ -637,6 +776,18 @@ class ControlLoop:
         self._last_X = None
         self._prepared = None
         self.prepared = 0
+        self.takeover_time = takeover_time
+        self.takeover = None  # the running Takeover, or None
+        self.takeovers = 0    # take-overs started
+
+    @property
+    def takeover_time(self):
+        """Blend time [s] of the next take-over (0: none); see :class:`Takeover`."""
+        return self._takeover_time
+
+    @takeover_time.setter
+    def takeover_time(self, value):
+        self._takeover_time = check_takeover_time(value)
 
     # ------------------------------------------------------------ controllers
     def controller(self, name):
@@ -802,7 +953,7 @@ class ControlLoop:
         self._has_guess = True
         return X
 
-    def prepare(self, window, estimate=True, law=True):
+    def prepare(self, window, estimate=True, law=True, t=None):
         """Prepare the next step, whose reference window is ``window`` (real time).
 
         Call after :meth:`step`, before the next state is measured; the next
@@ -814,7 +965,9 @@ class ControlLoop:
         (``EncoderStateEstimator.prepare``: the same estimate, sooner).
         Without ``law`` only the window is fitted to the horizon ahead, the
         law does not prepare (its preparation assumes the last command is
-        applied from the next sample on).
+        applied from the next sample on). ``t`` [s]: the time of ``window``'s
+        row 0 on the time axis of :meth:`step` (default: the next step's,
+        ``cycles * dt``); a running take-over's blend is added at it.
 
         Returns
         -------
@@ -827,10 +980,13 @@ class ControlLoop:
         if not self._started or self._restart or self._pending:
             return False
         fitted, short = _fit_window(window, self.horizon + 1)
+        if self.takeover is not None:
+            fitted = self.takeover.apply(fitted, self.cycles * self.dt if t is None else t,
+                                         self.dt)
         self._prepared = (window, fitted, short)
         return bool(law) and self.ctrl.prepare(fitted)
 
-    def step(self, X, window, u_applied=None):
+    def step(self, X, window, u_applied=None, t=None):
         """Torques u (4,) [N m] for the state X (6,) and the reference window.
 
         Parameters
@@ -843,7 +999,13 @@ class ControlLoop:
             Torque applied over the last period (the plant's report), the
             starting torque of a bumpless switch; by default the last output
             clipped to the torque limits.
+        t : float [s], optional
+            Time of X on a fixed time axis, for a take-over's blend (the node:
+            its stamp); by default ``cycles * dt``, one period per step (the
+            offline loop's ``k dt``).
         """
+        if t is None:
+            t = self.cycles * self.dt
         u_old = None
         if self._pending:
             if self.last_u is None:
@@ -854,24 +1016,27 @@ class ControlLoop:
                 lim = self.model.torque_limit
                 u_prev = np.clip(self.last_u, -lim, lim)
             if self._started and self._pending.get("strategy", self.strategy) != self.strategy:
-                u_old = self.ctrl.step(X, _fit_window(window, self.horizon + 1)[0])
+                u_old = self.ctrl.step(X, self._blend(_fit_window(window, self.horizon + 1)[0],
+                                                      t))
             self._apply_pending(X, u_prev)
-        if not self._started:
+        if not self._started or self._restart:
             self.ctrl.reset(X)
             self._started = True
             self._restart = False
-        elif self._restart:
-            self.ctrl.reset(X)
-            self._restart = False
+            self.takeover = Takeover.needed(X, window, t, self._takeover_time)
+            self.takeovers += self.takeover is not None
         elif u_applied is not None:
             # The torque the drives really applied (saturated, or recorded in a
             # what-if replay): SMC's Psi (26) and GPC's linearisation use it.
             self.ctrl.applied(u_applied)
+        if self.takeover is not None and self.takeover.over(t):
+            self.takeover = None
         prepared, self._prepared = self._prepared, None
         if prepared is not None and prepared[0] is window and u_old is None:
-            window, short = prepared[1:]
+            window, short = prepared[1:]  # (a running take-over's blend added: prepare)
         else:
             window, short = _fit_window(window, self.horizon + 1)
+            window = self._blend(window, t)
         self.short += short
         u = self.ctrl.step(X, window)
         self.prepared += bool(self.ctrl.last_info.get("prepared", False))
@@ -881,6 +1046,10 @@ class ControlLoop:
         self.last_u, self._last_X = u, X
         self.cycles += 1
         return u
+
+    def _blend(self, window, t):
+        """``window`` (row 0 at ``t`` [s]) with the running take-over's blend."""
+        return window if self.takeover is None else self.takeover.apply(window, t, self.dt)
 
     def _track_jump(self, u):
         if self.last_u is None or not self.switches:

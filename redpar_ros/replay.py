@@ -506,6 +506,7 @@ def what_if(path: str | Path, strategy: str, out: str | Path, *,
     commands: dict[int, tuple[int, np.ndarray]] = {}  # joint-state index -> (stamp, u)
     skipped = 0
     answered = last = None
+    t0 = rec.js[0][0] if rec.js else 0  # the time axis of take-overs, as the node's
     for i, (stamp, log, q, qd, effort) in enumerate(rec.js):
         if stamp == answered:  # a state the plant re-sent: answered with the same command
             commands[i] = (stamp, last)
@@ -522,7 +523,8 @@ def what_if(path: str | Path, strategy: str, out: str | Path, *,
         except (ModelError, KeyError):
             skipped += 1
             continue
-        u = np.array(loop.step(X, window, u_applied=effort), dtype=float)
+        u = np.array(loop.step(X, window, u_applied=effort, t=(stamp - t0) * 1e-9),
+                     dtype=float)
         commands[i] = (stamp, u)
         answered, last = stamp, u
     ctrl = loop.ctrl

@@ -390,10 +390,12 @@ def test_a_controller_started_mid_motion_catches_the_reference(model, traj, stra
     readers' wait, seen in CI): the loop estimates from the encoders every cycle (the
     first fit seeded with the reference pose, ``guess``) and brings the robot onto the
     reference, within 10 um in 1.5 s. (Before the estimator's fix its second fit
-    started out of the workspace, and every reading after the first was refused.)"""
+    started out of the workspace, and every reading after the first was refused.)
+    Without a take-over (``takeover_time`` 0: the laws close the gap at once, the
+    hardest case for the estimator; the take-over itself: test_takeover.py)."""
     plant = Plant(model, dt=DT)
     plant.reset(traj.initial_pose)
-    loop = ControlLoop(model, DT, strategy)
+    loop = ControlLoop(model, DT, strategy, takeover_time=0.0)
     k0, err = 1040, []
     for k in range(k0, traj.n_samples + 300):
         q, qd = plant.encoders()

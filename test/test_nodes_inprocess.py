@@ -151,7 +151,7 @@ def test_the_nodes_report_an_error_in_their_loop_callbacks(ctx):
         plant.destroy_node()
 
 
-def _drive_real_time_gpc(ctrl, n, k0=800, ahead=2.0, every=1, queue=None):
+def _drive_real_time_gpc(ctrl, n, k0=800, ahead=2.0, every=1, queue=None, rest=False):
     """Feed ``ctrl`` (a real-time ControllerNode, GPC) n states of a plant under its own
     commands and the references, directly; compare each torque with the offline loop's
     full steps. The stamps start ``ahead`` s ahead of the clock (> 0: every command
@@ -159,6 +159,8 @@ def _drive_real_time_gpc(ctrl, n, k0=800, ahead=2.0, every=1, queue=None):
     a period skipped each time, so no cycle was prepared for its state; the plant
     holds the torque meanwhile). References: put into the controller's reference
     input, or with ``queue`` (a list) appended there for its ``ref_input`` to take.
+    ``rest``: the robot starts at rest at the trajectory's start instead of on the
+    reference (a take-over; the offline loop's time axis is the stamps').
     Returns the largest difference [N m]."""
     model = RobotModel.default()
     dt = model.dt_default
@@ -167,7 +169,10 @@ def _drive_real_time_gpc(ctrl, n, k0=800, ahead=2.0, every=1, queue=None):
     start = traj.window(k0, 0)            # from sample 800 on: moving
     offline = ControlLoop(model, dt, "gpc", initial_pose=start.y[0])
     plant = Plant(model, dt=dt)
-    plant.reset(start.y[0], start.ydot[0])
+    if rest:
+        plant.reset(traj.initial_pose)
+    else:
+        plant.reset(start.y[0], start.ydot[0])
     base = time.time_ns() + round(ahead * 1e9)
     applied, worst = np.zeros(4), 0.0
     for i in range(n):
@@ -182,7 +187,8 @@ def _drive_real_time_gpc(ctrl, n, k0=800, ahead=2.0, every=1, queue=None):
             stamp, DRIVE_NAMES, position=q, velocity=qd, effort=applied)))
         u = ctrl.loop.last_u
         X = offline.estimate(q, qd)
-        u_off = offline.step(X, traj.window(k, 10), u_applied=applied if i else None)
+        u_off = offline.step(X, traj.window(k, 10), u_applied=applied if i else None,
+                             t=every * i * dt)
         worst = max(worst, float(np.abs(u - u_off).max()))
         for _ in range(every):
             applied = plant.step(u).applied
@@ -208,6 +214,51 @@ def test_real_time_controller_prepares_its_next_cycle(ctx):
         print(f"prepared {ctrl.loop.prepared} of {n} cycles, worst {worst:.2g} N m")
         assert ctrl.loop.prepared >= n - 2, ctrl.loop.prepared
         assert ctrl.prepare_failures == 0 and ctrl.errors.count == 0
+    finally:
+        ctrl.destroy_node()
+
+
+@pytest.mark.parametrize("every", [1, 2])
+def test_a_real_time_controller_started_off_the_reference_takes_over(ctx, every):
+    """The node's first state 15 cm off the reference (the robot at rest at the start,
+    the reference 1.04 s into the motion): the node takes over along the blend on the
+    time axis of its stamps, as the offline loop with the same times does (its
+    prepared cycles to second order; with a period skipped at every state, full
+    steps), with torques far from the limit, and its diagnostics count the take-over."""
+    ctrl = _gpc_controller(ctx)
+    reports = []
+    ctrl.diagnose = lambda level, text, values: reports.append(values)
+    n = 200
+    try:
+        worst = _drive_real_time_gpc(ctrl, n, k0=1040, every=every, rest=True)
+        assert worst < 1e-6, worst                                   # [N m]
+        assert ctrl.loop.takeovers == 1 and ctrl.loop.takeover is not None
+        assert np.abs(ctrl.loop.last_u).max() < 5.0                  # [N m] (limit 20)
+        left = 1.0 - (n - 1) * every * 1e-3                           # [s] of the blend
+        assert abs(ctrl.loop.takeover.left((ctrl.answered - ctrl.t0_ns) * 1e-9) - left) < 1e-9
+        if every == 1:
+            assert ctrl.loop.prepared >= n - 2, ctrl.loop.prepared
+        ctrl._publish_diagnostics()
+        assert reports[-1]["take-overs"] == 1
+        assert abs(reports[-1]["take-over left [s]"] - left) < 1e-9
+    finally:
+        ctrl.destroy_node()
+
+
+def test_the_takeover_time_is_set_at_run_time_and_checked(ctx):
+    """``ros2 param set /controller takeover_time``: a value in [0, 60] s applies to the
+    next take-over; one outside is refused and changes nothing."""
+    from redpar_ros.nodes.controller import ControllerNode
+    ctrl = ControllerNode(context=ctx)
+    try:
+        assert ctrl.loop.takeover_time == 1.0
+        ok = ctrl.set_parameters([Parameter("takeover_time", value=0.25)])[0]
+        assert ok.successful and ctrl.loop.takeover_time == 0.25
+        for bad in (-1.0, 61.0, float("nan")):
+            res = ctrl.set_parameters([Parameter("takeover_time", value=bad)])[0]
+            assert not res.successful, bad
+            assert ctrl.loop.takeover_time == 0.25
+            assert ctrl.get_parameter("takeover_time").value == 0.25
     finally:
         ctrl.destroy_node()
 

@@ -13,13 +13,15 @@ no longer covers the horizon. Strategy and gains change at run time.
 import sys
 import time
 
+import numpy as np
+
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
 from trajectory_msgs.msg import JointTrajectory
 
 from redpar_ros.controllers import COMMON_PARAMS, ParameterError
-from redpar_ros.loop import ControlLoop, CycleStats
+from redpar_ros.loop import ControlLoop, CycleStats, check_takeover_time
 from redpar_ros.model import ModelError, RobotModel
 from redpar_ros.nodes.common import (DEADLINES_MISSED, DIAGNOSTICS_PERIOD, DRIVE_NAMES, ERROR,
                                      PROBE_REPEAT, TOPIC_COMMAND, TOPIC_JOINT_STATES,
@@ -48,7 +50,8 @@ class ControllerNode(Node):
             raise ValueError(f"state_source must be one of {list(SOURCES)}, got {self.source!r}")
         self.dt = 1.0 / p.rate_hz
         self.loop = ControlLoop(RobotModel.default(), self.dt, p.strategy, **common,
-                                feedback_timeout=p.feedback_timeout)
+                                feedback_timeout=p.feedback_timeout,
+                                takeover_time=p.takeover_time)
         self.gains = declare_strategy_parameters(self, self.loop)  # idc.kp, gpc.lambda, ...
         self.add_on_set_parameters_callback(self._on_set)
         self.strict = bool(self.get_parameter("use_sim_time").value)
@@ -60,6 +63,8 @@ class ControllerNode(Node):
         self.ref = ReferenceInput(self.dt, self.rejected)
         self.fb = self.last_cmd = self.answered = self.next = None
         self.dt_ns = round(self.dt * 1e9)
+        self.t0_ns = None  # the first state's stamp: origin of the loop's time axis (take-overs)
+        self.takeovers_logged = 0
         self.fault, self.saturated, self.prepare_failures = "", 0, 0
         self.encode = joint_state_encoder(DRIVE_NAMES, ("effort",))
         self.pub = loop_publisher(self, JointState, TOPIC_COMMAND)
@@ -94,12 +99,16 @@ class ControllerNode(Node):
             elif p.name == "strategy" or p.name in COMMON_PARAMS:
                 changes[p.name] = p.value
         try:
+            takeover = [check_takeover_time(p.value) for p in params
+                        if p.name == "takeover_time"]
             self.loop.request(changes)
         except ParameterError as exc:
             return SetParametersResult(successful=False, reason=str(exc))
         for p in params:
             if p.name == "feedback_timeout":
                 self.loop.feedback.timeout = p.value
+        if takeover:
+            self.loop.takeover_time = takeover[-1]  # (the next take-over's)
         if changes:
             self.get_logger().info(f"staged for the next cycle: {changes}")
         return SetParametersResult(successful=True)
@@ -166,6 +175,8 @@ class ControllerNode(Node):
         if window is None:
             return
         self.fb = None
+        if self.t0_ns is None:
+            self.t0_ns = stamp
         self.stats.start(self._now())
         t0 = time.perf_counter()
         try:
@@ -173,12 +184,15 @@ class ControllerNode(Node):
         except ModelError as exc:  # well-formed, but the four angles fit no pose
             return self.rejected(STATE_TOPIC[self.source], str(exc))
         try:
-            u = self.loop.step(X, window, u_applied=effort)
+            u = self.loop.step(X, window, u_applied=effort, t=(stamp - self.t0_ns) * 1e-9)
         except Exception as exc:  # noqa: BLE001 - a failing law must not stop the node
             self.fault = f"{type(exc).__name__}: {exc}"
             return self.log("error", "no command", lambda: f"no command: {self.fault}")
         self.stats.work(time.perf_counter() - t0)
         self.saturated += bool(self.loop.last_info.get("saturated", False))
+        if self.loop.takeovers != self.takeovers_logged:  # started by this cycle (rare)
+            self.takeovers_logged = self.loop.takeovers
+            self._log_takeover(self.loop.takeover)
         self.last_cmd = self.encode(stamp, u)
         self.pub.publish(self.last_cmd)
         self.answered, self.fault = stamp, ""
@@ -241,11 +255,20 @@ class ControllerNode(Node):
             return
         self.next = (stamp, rows, window)  # (a change of horizon staged since: not used)
         try:
-            self.loop.prepare(window, estimate=self.source == "encoders", law=law)
+            self.loop.prepare(window, estimate=self.source == "encoders", law=law,
+                              t=(stamp - self.t0_ns) * 1e-9)
         except Exception as exc:  # noqa: BLE001 - a failed preparation leaves the full cycle
             self.prepare_failures += 1
             # (bound now: ``exc`` is unbound once the except clause ends)
             self.log("warn", "prepare", lambda exc=exc: f"preparation failed, full cycles: {exc}")
+
+    def _log_takeover(self, takeover):
+        """A take-over started (rare: the first cycle or a restart): say how far off."""
+        self.get_logger().info(
+            f"taking over {np.linalg.norm(takeover.e_p[:2]) * 1e3:.3g} mm, "
+            f"{abs(takeover.e_p[2]) * 1e3:.3g} mrad, "
+            f"{np.linalg.norm(takeover.e_v[:2]) * 1e3:.3g} mm/s off the reference: "
+            f"blending onto it in {takeover.T:g} s (takeover_time)")
 
     def _publish_diagnostics(self):
         now = self._now()
@@ -266,6 +289,9 @@ class ControllerNode(Node):
                   "feedback age [ms]": age * 1e3, "reference stale": self.ref.stale,
                   "references superseded unread": self.ref.unread,
                   "preview short": loop.short, "prepared cycles": loop.prepared,
+                  "take-overs": loop.takeovers,
+                  "take-over left [s]": (0.0 if loop.takeover is None else loop.takeover.left(
+                      (self.answered - self.t0_ns) * 1e-9 if self.answered is not None else 0.0)),
                   "preparations failed": self.prepare_failures,
                   "deadline missed": DEADLINES_MISSED[TOPIC_COMMAND],
                   **switch_values(loop.switches), **self.rejected.values(),
