@@ -8,6 +8,7 @@
     state_source: encoders       # encoders (estimated from the 4 drives) | ground_truth (read-only)
     feedback_timeout: 0.01       # [s] older feedback is stale: stop commanding (real time)
     strategy: idc                # gpc | idc | smc
+    takeover_time: 1.0           # [s] a (re)start off the reference blends onto it (0: at once)
     redundancy: min_energy       # min_energy | anti_backlash
     preload: 1.0                 # [N m] least |torque| of every drive in anti_backlash
     preload_pattern: null_space  # null_space | opposite: anti-backlash sign pattern
