@@ -190,14 +190,14 @@ class ControllerNode(Node):
             return self.log("error", "no command", lambda: f"no command: {self.fault}")
         self.stats.work(time.perf_counter() - t0)
         self.saturated += bool(self.loop.last_info.get("saturated", False))
-        if self.loop.takeovers != self.takeovers_logged:  # started by this cycle (rare)
-            self.takeovers_logged = self.loop.takeovers
-            self._log_takeover(self.loop.takeover)
         self.last_cmd = self.encode(stamp, u)
         self.pub.publish(self.last_cmd)
         self.answered, self.fault = stamp, ""
         for deliver in self.listeners:
             deliver(self.last_cmd)
+        if self.loop.takeovers != self.takeovers_logged:  # started by this cycle (rare;
+            self.takeovers_logged = self.loop.takeovers      # said after the command is out)
+            self._log_takeover(self.loop.takeover)
         if self.loop.cycles == 1 and not self.strict:
             self._publish_diagnostics()  # at once: a trajectory's wait_for_controller reads it
         if not self.strict:
