@@ -713,7 +713,9 @@ class ControlLoop:
     step whose state is off the reference (:data:`TAKEOVER_DEVIATION`) starts a
     :class:`Takeover`: for ``takeover_time`` the law tracks a blend from that
     state onto the reference (every law, through switches), instead of closing
-    the gap at once with the torque it takes.
+    the gap at once with the torque it takes. While the drives report exactly
+    zero torque applied against a command that was not (they do not apply this
+    loop's commands yet), the take-over starts again from each state.
 
     Parameters
     ----------
@@ -779,6 +781,7 @@ class ControlLoop:
         self.takeover_time = takeover_time
         self.takeover = None  # the running Takeover, or None
         self.takeovers = 0    # take-overs started
+        self.takeover_holds = 0  # cycles a take-over started again: the drives applied nothing
 
     @property
     def takeover_time(self):
@@ -1029,6 +1032,15 @@ class ControlLoop:
             # The torque the drives really applied (saturated, or recorded in a
             # what-if replay): SMC's Psi (26) and GPC's linearisation use it.
             self.ctrl.applied(u_applied)
+            if self.takeover is not None and self._drives_idle(u_applied):
+                # The drives applied no torque while the law commanded some (a plant
+                # before its first command, e.g. one restarted whose command reader the
+                # controller's writer has not matched yet, or after its timeout): the
+                # blend would run away from a robot that does not move. It starts
+                # again from the state found, until the drives apply the torques.
+                self.takeover = Takeover.needed(X, window, t, self._takeover_time)
+                self.takeover_holds += 1
+                self._prepared = None  # (prepared with the blend it replaces)
         if self.takeover is not None and self.takeover.over(t):
             self.takeover = None
         prepared, self._prepared = self._prepared, None
@@ -1046,6 +1058,11 @@ class ControlLoop:
         self.last_u, self._last_X = u, X
         self.cycles += 1
         return u
+
+    def _drives_idle(self, u_applied):
+        """True when the drives applied exactly zero torque and the last command was not."""
+        return (self.last_u is not None and not np.any(u_applied)
+                and bool(np.any(self.last_u)))
 
     def _blend(self, window, t):
         """``window`` (row 0 at ``t`` [s]) with the running take-over's blend."""

@@ -261,7 +261,10 @@ def test_controller_killed_then_restarted(faults):
 # --------------------------------------------------------------------------- plant
 def test_plant_killed_then_restarted(faults):
     """SIGKILL of the plant: the controller reports stale feedback and publishes no
-    command; a new plant: the controller commands it again from its state."""
+    command; a new plant, which starts 5 cm from the pose the reference holds: the
+    controller commands it again from its state, taking over along a blend (no torque
+    near the limit; closing 5 cm at once takes IDC's limit), and brings it onto the
+    reference."""
     procs, probe, _, obs = faults("/redpar/platform_state")
     diag = probe.record(DiagnosticArray, "/diagnostics", QoSProfile(depth=1000))
     commands = probe.record(JointState, "/redpar/command", raw=True)
@@ -291,11 +294,15 @@ def test_plant_killed_then_restarted(faults):
     assert not quiet, f"{len(quiet)} commands without a plant"
     assert int(diag_of(diag, "controller")[0]["cycles"]) == cycles
 
-    restarted, since = time.monotonic(), len(diag)
-    procs.start("plant_restarted", module="plant_simulator", args=node_args("plant_simulator"))
+    restarted, restarted_ns, since = time.monotonic(), time.time_ns(), len(diag)
+    start = Trajectory.default().initial_pose
+    off = [float(v) for v in start + np.array([-0.05, 0.0, 0.0])]  # in the working region
+    procs.start("plant_restarted", module="plant_simulator", args=node_args(
+        "plant_simulator", f"initial_pose:=[{off[0]!r}, {off[1]!r}, {off[2]!r}]"))
     assert wait_for(lambda: diag_of(diag, "plant_simulator", since)[0].get("command") == "ok",
                     60), diag_of(diag, "plant_simulator", since)
     took = time.monotonic() - restarted
+    commanded = time.monotonic()
     recovered = wait_for(lambda: diag_of(diag, "controller")[1] != ERROR_LEVEL and int(
         diag_of(diag, "controller")[0]["cycles"]) > cycles + 200, 10)
     if not recovered:
@@ -304,20 +311,36 @@ def test_plant_killed_then_restarted(faults):
                            f"after the plant's restart: controller {diag_of(diag, 'controller')}"
                            f", plant {plant}")
     assert recovered, diag_of(diag, "controller")
-    time.sleep(0.5)
+    # the take-over (1 s; again after a stall, which restarts the law: Fast DDS's
+    # shared-memory stall of a new participant can fall here), then 0.4 s at rest
+    wait_for(lambda: time.monotonic() > commanded + 1.2 and float(diag_of(diag, "controller")[
+        0].get("take-over left [s]", 1.0)) == 0.0, 8)
+    time.sleep(0.4)
     ctrl, level, message = diag_of(diag, "controller")
     plant = diag_of(diag, "plant_simulator", since)[0]
     for name in ("trajectory_publisher", "controller", "plant_restarted"):
         procs.stop_clean(name, after_peer_kill=True)
     stamps, pose, _ = platform_states(observed(obs, "/redpar/platform_state"))
-    later = stamps > stamps.max() - 500 * DT_NS
-    drift = float(np.abs(pose[later, :2] - Trajectory.default().initial_pose[:2]).max())
+    later = stamps > stamps.max() - 300 * DT_NS
+    drift = float(np.abs(pose[later, :2] - start[:2]).max())
+    torques = [u for stamp, u in efforts(commands) if stamp > restarted_ns]
+    peak = float(max(torques)) if torques else math.nan
     print(f"\nstale feedback reported after SIGKILL of the plant, no command for "
-          f"{restarted - killed:.1f} s; new plant commanded after {took:.1f} s; controller: "
-          f"{ctrl['cycles']} cycles, level {level!r} {message!r}; new plant: "
-          f"{plant.get('answers in time')} answers in time of {plant.get('steps')} steps; "
-          f"the platform holds the start pose within {drift * 1e6:.2f} um")
-    assert drift < 1e-3
+          f"{restarted - killed:.1f} s; new plant, 50 mm off, commanded after {took:.1f} s; "
+          f"controller: {ctrl['cycles']} cycles, {ctrl.get('take-overs')} take-over(s) "
+          f"({ctrl.get('take-over holds')} cycles held for the drives), level "
+          f"{level!r} {message!r}; new plant: {plant.get('answers in time')} answers in time "
+          f"of {plant.get('steps')} steps; largest torque after the restart {peak:.2f} N m; "
+          f"the platform on the start pose within {drift * 1e6:.2f} um")
+    assert "taking over 50 mm" in procs.stderr("controller")
+    assert int(ctrl["take-overs"]) >= 1 and float(ctrl["take-over left [s]"]) == 0.0, ctrl
+    # (the drives apply no torque until the new plant's command reader is matched, up to
+    # a second after its states reach the controller: the take-over waits for them,
+    # ``take-over holds``; before that rule the torque ran up to the limit here)
+    big = [((stamp - restarted_ns) * 1e-9, round(float(u), 2)) for stamp, u in efforts(commands)
+           if stamp > restarted_ns and u >= 5.0]
+    assert len(torques) > 500 and peak < 5.0, (peak, big[:10], len(big), ctrl, plant)
+    assert drift < 20e-6, drift                                   # [m]
     no_traceback(procs, "controller", "plant_restarted", "trajectory_publisher")
 
 

@@ -355,3 +355,26 @@ def test_a_hung_teardown_ends_the_node_with_its_stacks():
     assert proc.returncode == 1, proc.stderr
     assert "Timeout (0:00:01)!" in proc.stderr, proc.stderr
     assert "in destroy_node" in proc.stderr and "redpar_ros/nodes/common.py" in proc.stderr
+
+
+@pytest.mark.parametrize("node, override, says", [
+    ("controller", "takeover_time:=-1.0", "takeover_time out of range"),
+    ("controller", "feedback_timeout:=fast", "expecting type 'DOUBLE'"),
+    ("plant_simulator", "initial_pose:=['a','b','c']", "expecting type 'DOUBLE_ARRAY'"),
+    ("trajectory_publisher", "preview:=2.5", "expecting type 'INTEGER'"),
+], ids=["out-of-range", "controller-type", "plant-type", "trajectory-type"])
+def test_a_bad_parameter_at_start_is_one_line_and_exit_1(tmp_path, node, override, says):
+    """``ros2 run redpar_ros NODE --ros-args -p NAME:=VALUE`` with a value of the wrong
+    type or out of its range: one FATAL line naming it, exit code 1, no traceback
+    (rclpy raises its ParameterException while the node declares it)."""
+    d = claim_domain(74)
+    try:
+        proc = subprocess.run([sys.executable, "-m", f"redpar_ros.nodes.{node}", "--ros-args",
+                               "-p", override], env=ros_env(d), capture_output=True,
+                              text=True, timeout=60)
+    finally:
+        release_domain(d)
+    text = proc.stdout + proc.stderr
+    assert proc.returncode == 1, text
+    assert "Traceback" not in text, text
+    assert f"[{node}]: cannot start: " in text and says in text, text

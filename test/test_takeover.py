@@ -107,12 +107,14 @@ def test_a_bad_takeover_time_is_refused(model, bad):
 
 # --------------------------------------------------------------- closed loop
 def started_mid_motion(model, traj, strategy, takeover_time=1.0, n=1800, prepare=False,
-                       restart_at=None, gap=0):
+                       restart_at=None, gap=0, idle=0):
     """The robot at rest at the trajectory's start, the loop's first cycle at sample K0
     (1.04 s into the motion, 15 cm away). ``restart_at``: a cycle after which the
     feedback stops for ``gap`` periods (the plant coasts at zero torque, as it does
     after its command timeout), then the loop restarts. Returns (loop, error to the
-    reference (n,) [m], error to the reference the law tracked (n,) [m], torques (n, 4))."""
+    reference (n,) [m], error to the reference the law tracked (n,) [m], torques (n, 4)).
+    ``idle``: the drives apply nothing for the first ``idle`` cycles (and report zero
+    torque applied), as a plant before its first command does."""
     plant = Plant(model, dt=DT)
     plant.reset(traj.initial_pose)
     loop = ControlLoop(model, DT, strategy, takeover_time=takeover_time, feedback_timeout=0.01)
@@ -129,11 +131,11 @@ def started_mid_motion(model, traj, strategy, takeover_time=1.0, n=1800, prepare
         q, qd = plant.encoders()
         window = traj.window(k, loop.next_horizon) if prepared is None else prepared
         X = loop.estimate(q, qd, guess=window.y[0])
-        u = loop.step(X, window, t=t)
+        u = loop.step(X, window, u_applied=plant.last_applied if i else None, t=t)
         tracked = window.y[0] if loop.takeover is None else loop.takeover.apply(window, t, DT).y[0]
         err_tracked.append(np.linalg.norm(X[:2] - tracked[:2]))
         assert np.all(np.isfinite(u)) and np.all(np.abs(u) <= model.torque_limit + 1e-9)
-        plant.step(u)
+        plant.step(np.zeros(4) if i < idle else u)
         us.append(u)
         err.append(np.linalg.norm(plant.pose[:2] - traj.window(k + 1, 0).y[0][:2]))
         if prepare:
@@ -235,3 +237,17 @@ def test_a_switch_during_a_takeover_keeps_the_blend(model, traj):
         plant.step(u)
     assert loop.takeovers == 1 and max(tracked) < 2e-6, max(tracked)
     assert loop.switches[0].bump < 1.0, loop.switches[0].bump       # [N m]
+
+
+@pytest.mark.parametrize("strategy", STRATEGIES)
+def test_the_takeover_waits_for_drives_that_apply_nothing(model, traj, strategy):
+    """The drives apply (and report) zero torque for the first 300 cycles, as a plant
+    does before the controller's commands reach it: the take-over starts again from
+    each state meanwhile (the torque stays at the reference's feedforward), then runs
+    as without the wait. Without that, the blend would run away from the robot at rest
+    and the torque grow to the limit."""
+    loop, err, tracked, u = started_mid_motion(model, traj, strategy, idle=300)
+    assert loop.takeovers == 1 and loop.takeover_holds == 300, loop.takeover_holds  # 1..300
+    assert np.abs(u).max() < float(np.max(model.torque_limit)) / 8, np.abs(u).max()
+    assert tracked[300:].max() < 2e-6, tracked[300:].max()          # [m]
+    assert err[1400:].max() < 1e-6, err[1400:].max()                # [m]

@@ -119,17 +119,20 @@ def create(cls, name, **kwargs):
     """Build the node ``cls(**kwargs)`` for a ``main()``.
 
     Returns ``(node, None)``, or ``(None, exit code)``: 1 with a one-line
-    fatal log for a bad parameter or file (ValueError, OSError), 0 when
+    fatal log for a bad parameter or file (ValueError, OSError, and rclpy's
+    ParameterException: a ``-p`` override of the wrong type or out of its
+    range, e.g. ``initial_pose:=[a, b, c]`` or ``takeover_time:=-1.0``), 0 when
     SIGINT/SIGTERM came while it was starting. Other errors propagate.
     """
     import rclpy
+    from rclpy.exceptions import ParameterException
     from rclpy.executors import ExternalShutdownException
     try:
         return cls(**kwargs), None
     except (KeyboardInterrupt, ExternalShutdownException):
         code = 0
     except Exception as exc:  # noqa: BLE001 - sorted below
-        if rclpy.ok() and not isinstance(exc, (ValueError, OSError)):
+        if rclpy.ok() and not isinstance(exc, (ValueError, OSError, ParameterException)):
             raise
         code = 1 if rclpy.ok() else 0
         if code:

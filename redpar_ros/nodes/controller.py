@@ -289,7 +289,7 @@ class ControllerNode(Node):
                   "feedback age [ms]": age * 1e3, "reference stale": self.ref.stale,
                   "references superseded unread": self.ref.unread,
                   "preview short": loop.short, "prepared cycles": loop.prepared,
-                  "take-overs": loop.takeovers,
+                  "take-overs": loop.takeovers, "take-over holds": loop.takeover_holds,
                   "take-over left [s]": (0.0 if loop.takeover is None else loop.takeover.left(
                       (self.answered - self.t0_ns) * 1e-9 if self.answered is not None else 0.0)),
                   "preparations failed": self.prepare_failures,
