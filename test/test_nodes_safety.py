@@ -378,3 +378,48 @@ def test_a_bad_parameter_at_start_is_one_line_and_exit_1(tmp_path, node, overrid
     assert proc.returncode == 1, text
     assert "Traceback" not in text, text
     assert f"[{node}]: cannot start: " in text and says in text, text
+
+
+def _loaded(pid, library):
+    """True once the process ``pid`` has mapped a shared library whose path contains
+    ``library`` (its import has begun)."""
+    try:
+        with open(f"/proc/{pid}/maps") as fh:
+            return library in fh.read()
+    except OSError:
+        return False
+
+
+@pytest.mark.parametrize("moment", ["importing", "started"])
+def test_a_sigint_during_start_up_ends_the_node_quietly(tmp_path, moment):
+    """SIGINT while a node is still importing (numpy mapped, rclpy still to come: before
+    its main() installs its handlers), or 1.5 s after its start: exit code 0 and no
+    traceback, for each node. (CI once saw a KeyboardInterrupt traceback from a node
+    that ``redpar-bringup`` stopped right after starting it, its recorder having
+    failed. A SIGINT in the interpreter's own first ~50 ms, before it has imported
+    this package, still gets Python's default.)"""
+    d = claim_domain(74)
+    names = ("plant_simulator", "controller", "trajectory_publisher")
+    def start(name):
+        return subprocess.Popen([sys.executable, "-m", f"redpar_ros.nodes.{name}"],
+                                env=ros_env(d), stdout=subprocess.PIPE,
+                                stderr=subprocess.STDOUT, text=True)
+    try:
+        if moment == "importing":  # one at a time, each signalled in its imports
+            procs = {}
+            for name in names:
+                procs[name] = proc = start(name)
+                assert wait_for(lambda: _loaded(proc.pid, "_multiarray_umath"), 30, 0.001)
+                proc.send_signal(signal.SIGINT)
+                proc.wait(30)
+        else:
+            procs = {name: start(name) for name in names}
+            time.sleep(1.5)
+            for proc in procs.values():
+                proc.send_signal(signal.SIGINT)
+        for name, proc in procs.items():
+            out, _ = proc.communicate(timeout=30)
+            assert proc.returncode == 0, (name, out)
+            assert "Traceback" not in out and "Exception ignored" not in out, (name, out)
+    finally:
+        release_domain(d)
