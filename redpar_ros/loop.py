@@ -33,7 +33,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from redpar_ros.controllers import CONTROLLERS, COMMON_PARAMS, ParameterError, make_controller
+from redpar_ros.controllers import (CONTROLLERS, COMMON_PARAMS, ParameterError, ParamSpec,
+                                    make_controller)
 from redpar_ros.estimation import EncoderStateEstimator
 from redpar_ros.trajectory import ReferenceWindow
 
@@ -53,6 +54,9 @@ SWITCH_WINDOW = 200
 TAKEOVER_DEVIATION = (1e-4, 1e-2)
 #: Default blend time [s] of a take-over (the controller's ``takeover_time``).
 TAKEOVER_TIME = 1.0
+#: The controller's ``takeover_time`` [s]: its default and range (0: no take-over).
+TAKEOVER_SPEC = ParamSpec(TAKEOVER_TIME, "blend time of a take-over [s] (0: none)",
+                          lo=0.0, hi=60.0)
 
 
 # --------------------------------------------------------------------------- reference
@@ -229,14 +233,9 @@ def _fit_window(window, rows):
 
 # --------------------------------------------------------------------------- take-over
 def check_takeover_time(value):
-    """``value`` as a take-over's blend time [s] in [0, 60]; ParameterError otherwise."""
-    try:
-        v = float(value)
-    except (TypeError, ValueError):
-        raise ParameterError(f"takeover_time must be a number of seconds, got {value!r}") from None
-    if not 0.0 <= v <= 60.0:  # (also rejects NaN)
-        raise ParameterError(f"takeover_time must be in [0, 60] s, got {value!r}")
-    return v
+    """``value`` as a take-over's blend time [s] (:data:`TAKEOVER_SPEC`); ParameterError
+    otherwise (not a number, not finite, outside [0, 60])."""
+    return TAKEOVER_SPEC.validate("takeover_time", value)
 
 
 class Takeover:
@@ -983,9 +982,7 @@ class ControlLoop:
         if not self._started or self._restart or self._pending:
             return False
         fitted, short = _fit_window(window, self.horizon + 1)
-        if self.takeover is not None:
-            fitted = self.takeover.apply(fitted, self.cycles * self.dt if t is None else t,
-                                         self.dt)
+        fitted = self._blend(fitted, self.cycles * self.dt if t is None else t)
         self._prepared = (window, fitted, short)
         return bool(law) and self.ctrl.prepare(fitted)
 

@@ -14,7 +14,6 @@ import sys
 import time
 
 import numpy as np
-
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
@@ -184,7 +183,7 @@ class ControllerNode(Node):
         except ModelError as exc:  # well-formed, but the four angles fit no pose
             return self.rejected(STATE_TOPIC[self.source], str(exc))
         try:
-            u = self.loop.step(X, window, u_applied=effort, t=(stamp - self.t0_ns) * 1e-9)
+            u = self.loop.step(X, window, u_applied=effort, t=self._loop_time(stamp))
         except Exception as exc:  # noqa: BLE001 - a failing law must not stop the node
             self.fault = f"{type(exc).__name__}: {exc}"
             return self.log("error", "no command", lambda: f"no command: {self.fault}")
@@ -256,11 +255,16 @@ class ControllerNode(Node):
         self.next = (stamp, rows, window)  # (a change of horizon staged since: not used)
         try:
             self.loop.prepare(window, estimate=self.source == "encoders", law=law,
-                              t=(stamp - self.t0_ns) * 1e-9)
+                              t=self._loop_time(stamp))
         except Exception as exc:  # noqa: BLE001 - a failed preparation leaves the full cycle
             self.prepare_failures += 1
             # (bound now: ``exc`` is unbound once the except clause ends)
             self.log("warn", "prepare", lambda exc=exc: f"preparation failed, full cycles: {exc}")
+
+    def _loop_time(self, stamp):
+        """The loop's time [s] of a feedback ``stamp`` [ns]: since the first state's (the
+        time axis of ControlLoop.step and prepare, for take-overs)."""
+        return (stamp - self.t0_ns) * 1e-9
 
     def _log_takeover(self, takeover):
         """A take-over started (rare: the first cycle or a restart): say how far off."""
@@ -290,8 +294,9 @@ class ControllerNode(Node):
                   "references superseded unread": self.ref.unread,
                   "preview short": loop.short, "prepared cycles": loop.prepared,
                   "take-overs": loop.takeovers, "take-over holds": loop.takeover_holds,
-                  "take-over left [s]": (0.0 if loop.takeover is None else loop.takeover.left(
-                      (self.answered - self.t0_ns) * 1e-9 if self.answered is not None else 0.0)),
+                  "take-over left [s]": (
+                      0.0 if loop.takeover is None or self.answered is None else
+                      loop.takeover.left(self._loop_time(self.answered))),
                   "preparations failed": self.prepare_failures,
                   "deadline missed": DEADLINES_MISSED[TOPIC_COMMAND],
                   **switch_values(loop.switches), **self.rejected.values(),

@@ -16,6 +16,7 @@ from rclpy.parameter import Parameter
 
 from redpar_ros import config_path
 from redpar_ros.controllers import CONTROLLERS
+from redpar_ros.loop import TAKEOVER_SPEC
 
 __all__ = ["MODES", "SOURCES", "PLANT", "CONTROLLER", "TRAJECTORY", "TABLES"]
 
@@ -63,11 +64,12 @@ CONTROLLER = (
      dict(lo=1e-4, hi=10.0)),
     ("strategy", "idc", "control law, switched at the next cycle (bumpless)",
      dict(choices=tuple(sorted(CONTROLLERS)))),
-    ("takeover_time", 1.0, "a law started (or restarted after stale feedback) with the robot "
-     "off the reference (1e-4 m or rad, 1e-2 m/s or rad/s) tracks a smooth blend from the "
-     "state it finds onto the reference, joining it after this [s]; 0: it closes the gap at "
-     "once, with the torque that takes (applies to the next take-over)",
-     dict(lo=0.0, hi=60.0)),
+    ("takeover_time", TAKEOVER_SPEC.default, "a law started (or restarted after stale "
+     "feedback) with the robot off the reference (1e-4 m or rad, 1e-2 m/s or rad/s) tracks "
+     "a smooth blend from the state it finds onto the reference, joining it after this [s]; "
+     "0: it closes the gap at once, with the torque that takes (applies to the next "
+     "take-over)",
+     dict(lo=TAKEOVER_SPEC.lo, hi=TAKEOVER_SPEC.hi)),
     ("wait_for_subscribers", 0, "real time: answer the first state only once "
      "/redpar/command has this many subscriptions and their readers have matched (2: the "
      "plant and a recorder, so that a recording has the commands from the first)",
