@@ -66,14 +66,17 @@ def test_lockstep_run_ends_cleanly_and_equals_the_offline_loop(domain, tmp_path,
         probe.close()
     assert code == 0, text
     stamps, pose, _ = platform_states(states)
-    # From step 0: the plant waited for the probe's /redpar/joint_states reader (its
-    # platform_state reader may be matched a few steps later: the first stamp there was
-    # 2 ms once) to the end; the last may be in flight. The probe reads best effort in
-    # the test's own thread: it may lose a few percent when the lockstep loop outruns it
-    # (2839 of 3001 once; in CI once the last 32, up to 2968 ms); the lockstep loop
-    # itself loses nothing (it retries), and the plant says where it ended.
+    # From (nearly) step 0: the plant waited for the probe's /redpar/joint_states reader
+    # to the end; the last may be in flight. Nearly: the plant counts the probe's reader
+    # once its participant has discovered it, and a best-effort reader drops what comes
+    # before its own side has matched the writer (first stamp 3 ms once in CI; its
+    # platform_state reader 2 ms once). The probe reads best effort in the test's own
+    # thread: it may lose a few percent when the lockstep loop outruns it (2839 of 3001
+    # once; in CI once the last 32, up to 2968 ms); the lockstep loop itself loses
+    # nothing (it retries), and the plant says where it ended. That a recording has step
+    # 0 is test_recorder_node's (a reliable reader).
     first = min(stamp_ns(m.header.stamp) for _, m in decoded(drives, JointState))
-    assert first == 0
+    assert first <= 10_000_000, first
     assert "duration reached after 3000 steps" in text, text
     assert len(stamps) > 2700 and stamps[0] <= 10_000_000 and stamps[-1] >= 2_900_000_000
     k = stamps // 1_000_000
