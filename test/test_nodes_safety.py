@@ -390,23 +390,31 @@ def _loaded(pid, library):
         return False
 
 
-@pytest.mark.parametrize("moment", ["importing", "started"])
-def test_a_sigint_during_start_up_ends_the_node_quietly(tmp_path, moment):
+@pytest.mark.parametrize("moment,inherited", [
+    ("importing", signal.SIG_DFL), ("importing", signal.SIG_IGN), ("started", signal.SIG_DFL),
+    ("started", signal.SIG_IGN)], ids=["importing", "importing-ignored", "started",
+                                        "started-ignored"])
+def test_a_sigint_during_start_up_ends_the_node_quietly(tmp_path, moment, inherited):
     """SIGINT while a node is still importing (numpy mapped, rclpy still to come: before
     its main() installs its handlers), or 1.5 s after its start: exit code 0 and no
     traceback, for each node. (CI once saw a KeyboardInterrupt traceback from a node
     that ``redpar-bringup`` stopped right after starting it, its recorder having
     failed. A SIGINT in the interpreter's own first ~50 ms, before it has imported
-    this package, still gets Python's default.)"""
+    this package, still gets Python's default.) Also with SIGINT inherited ignored, as
+    a background job of a non-interactive shell has it (kept across exec): the node
+    honours SIGINT from its start, as its main() does (before, the signal was lost
+    in the imports and the node ran on: a 30 s hang of this test, run so)."""
     d = claim_domain(74)
     names = ("plant_simulator", "controller", "trajectory_publisher")
+
     def start(name):
         return subprocess.Popen([sys.executable, "-m", f"redpar_ros.nodes.{name}"],
                                 env=ros_env(d), stdout=subprocess.PIPE,
-                                stderr=subprocess.STDOUT, text=True)
+                                stderr=subprocess.STDOUT, text=True,
+                                preexec_fn=lambda: signal.signal(signal.SIGINT, inherited))
+    procs = {}
     try:
         if moment == "importing":  # one at a time, each signalled in its imports
-            procs = {}
             for name in names:
                 procs[name] = proc = start(name)
                 assert wait_for(lambda: _loaded(proc.pid, "_multiarray_umath"), 30, 0.001)
@@ -422,4 +430,8 @@ def test_a_sigint_during_start_up_ends_the_node_quietly(tmp_path, moment):
             assert proc.returncode == 0, (name, out)
             assert "Traceback" not in out and "Exception ignored" not in out, (name, out)
     finally:
+        for proc in procs.values():  # none left running (a failed run's node held a core)
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
         release_domain(d)

@@ -11,7 +11,8 @@ SIGINT that comes before the node's ``main()`` has installed its own handling
 stopping its nodes when its recorder fails sends it there, seen in CI) ends the
 process at once with exit code 0, instead of a ``KeyboardInterrupt`` traceback
 from whatever module was being imported. ``main()`` replaces the handler
-(``common.init``), so it acts only during the start-up. In any other process
+(``common.init``), so it acts only during the start-up. It is installed also when
+the process inherited SIGINT ignored, since ``main()`` honours it then too. In any other process
 (pytest, a user's script importing these modules) nothing is changed.
 """
 
@@ -35,5 +36,11 @@ def _started_as_a_node():
     return os.path.basename(sys.argv[0] if sys.argv else "") in _MAINS.values()
 
 
-if _started_as_a_node() and signal.getsignal(signal.SIGINT) is signal.default_int_handler:
+# Also when SIGINT came ignored (a background job of a non-interactive shell has it
+# so, and keeps it across exec): main() honours SIGINT whatever the parent had, as
+# rclpy's own handling does, so the start-up does too - else a SIGINT sent before
+# main() would be lost and the node would run on. A handler of someone else's
+# (neither Python's default nor ignored) is left alone.
+if _started_as_a_node() and signal.getsignal(signal.SIGINT) in (signal.default_int_handler,
+                                                               signal.SIG_IGN):
     signal.signal(signal.SIGINT, lambda _signum, _frame: os._exit(0))
