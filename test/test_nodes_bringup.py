@@ -31,10 +31,32 @@ def domain():
         release_domain(d)
 
 
+_STARTED = []  # every bringup a test started, stopped after it (a failed test's too)
+
+
+@pytest.fixture(autouse=True)
+def _stop_what_the_test_started():
+    """A test that fails before its bringup has ended (a real-time run goes on until a
+    signal) would leave the nodes running at 1 kHz through the rest of the suite:
+    SIGTERM (bringup stops its nodes), then SIGKILL."""
+    yield
+    while _STARTED:
+        proc = _STARTED.pop()
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGTERM)
+            try:
+                proc.wait(20)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+
+
 def bringup(domain, tmp_path, *args):
     err = open(tmp_path / "bringup.err", "w")
-    return subprocess.Popen([sys.executable, "-m", "redpar_ros.nodes.bringup", *args],
+    proc = subprocess.Popen([sys.executable, "-m", "redpar_ros.nodes.bringup", *args],
                             env=ros_env(domain), stdout=err, stderr=subprocess.STDOUT)
+    _STARTED.append(proc)
+    return proc
 
 
 def finish(proc, tmp_path, timeout=90.0):
