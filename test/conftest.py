@@ -12,6 +12,7 @@ import pytest
 
 from redpar_ros import config_path
 from redpar_ros.model import RobotModel
+from redpar_ros.trajectory import Trajectory
 
 # --------------------------------------------------------------- tolerances
 TOL = SimpleNamespace(
@@ -98,3 +99,18 @@ def robot_yaml_path():
 @pytest.fixture(scope="session")
 def tol():
     return TOL
+
+
+# ------------------------------------------------- the robot and its trajectory
+# Module-scoped: each test file gets its own (a test that changes one changes
+# nothing in another file), built once per file.
+@pytest.fixture(scope="module")
+def model():
+    """The reference robot, ``config/robot.yaml``."""
+    return RobotModel.default()
+
+
+@pytest.fixture(scope="module")
+def traj():
+    """The default trajectory, ``config/trajectory.yaml``, sampled at 1 ms."""
+    return Trajectory.default(dt=0.001)

@@ -10,11 +10,6 @@ from redpar_ros.sim import SimConfig, run
 UM = 1e-6
 
 
-@pytest.fixture(scope="module")
-def model():
-    return RobotModel.default()
-
-
 def test_open_gap_transmits_no_torque(model):
     """From the centre of the gap, a torque turns the motor but not the arm."""
     plant = Plant(model, backlash=2e-3)

@@ -6,18 +6,6 @@ import scipy.linalg
 
 from redpar_ros.controllers import CONTROLLERS, ParameterError, make_controller
 from redpar_ros.controllers.redundancy import RedundancyResolver, min_norm_and_null
-from redpar_ros.model import RobotModel
-from redpar_ros.trajectory import Trajectory
-
-
-@pytest.fixture(scope="module")
-def model():
-    return RobotModel.default()
-
-
-@pytest.fixture(scope="module")
-def traj(model):
-    return Trajectory.default(dt=model.dt_default)
 
 
 def test_registry_has_the_paper_strategies():

@@ -9,11 +9,6 @@ from redpar_ros.sim import SimConfig, run
 
 
 @pytest.fixture(scope="module")
-def model():
-    return RobotModel.default()
-
-
-@pytest.fixture(scope="module")
 def motion():
     return run(SimConfig(strategy="idc"))  # noise-free encoders along the default path
 

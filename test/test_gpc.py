@@ -15,14 +15,8 @@ from redpar_ros.controllers.gpc import (GPC, _Predictor, discretize, discretize_
 from redpar_ros.controllers.redundancy import min_norm_and_null
 from redpar_ros.plant import Plant
 from redpar_ros.sim import SimConfig, run
-from redpar_ros.trajectory import Trajectory
 
 DT = 0.001
-
-
-@pytest.fixture(scope="module")
-def traj():
-    return Trajectory.default(dt=DT)
 
 
 def _ref_state(traj, k, dy=(0.0, 0.0, 0.0), dv=(0.0, 0.0, 0.0)):

@@ -14,22 +14,10 @@ from redpar_ros.controllers import CONTROLLERS, ParameterError, make_controller
 from redpar_ros.estimation import EncoderStateEstimator
 from redpar_ros.loop import (CommandHold, ControlLoop, CycleStats, StepSchedule, Watchdog,
                              reference_window, shift_window)
-from redpar_ros.model import RobotModel
 from redpar_ros.plant import Plant
-from redpar_ros.trajectory import Trajectory
 
 DT = 0.001
 STRATEGIES = sorted(CONTROLLERS)
-
-
-@pytest.fixture(scope="module")
-def model():
-    return RobotModel.default()
-
-
-@pytest.fixture(scope="module")
-def traj():
-    return Trajectory.default(dt=DT)
 
 
 def closed_loop(model, traj, strategy, n, switch=None, noise=0.0):

@@ -7,15 +7,9 @@ from scipy.integrate import solve_ivp
 
 from conftest import TOL
 from redpar_ros.plant import Plant, PlantError, StepResult
-from redpar_ros.trajectory import Trajectory
 
 DT = 0.001
 LIMIT = 20.0
-
-
-@pytest.fixture(scope="module")
-def traj():
-    return Trajectory.default()
 
 
 @pytest.fixture(scope="module")

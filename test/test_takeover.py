@@ -15,23 +15,11 @@ import pytest
 
 from redpar_ros.controllers import CONTROLLERS, ParameterError
 from redpar_ros.loop import TAKEOVER_DEVIATION, ControlLoop, Takeover
-from redpar_ros.model import RobotModel
 from redpar_ros.plant import Plant
-from redpar_ros.trajectory import Trajectory
 
 DT = 0.001
 STRATEGIES = sorted(CONTROLLERS)
 K0 = 1040  # a sample 1.04 s into the motion: the reference 15 cm from the start pose
-
-
-@pytest.fixture(scope="module")
-def model():
-    return RobotModel.default()
-
-
-@pytest.fixture(scope="module")
-def traj():
-    return Trajectory.default(dt=DT)
 
 
 # --------------------------------------------------------------- the blend itself

@@ -22,11 +22,6 @@ SPEED_TOL = 1e-9        # [m/s]
 V_DEFAULT = 0.2         # [m/s]
 
 
-@pytest.fixture(scope="module")
-def traj():
-    return Trajectory.default()
-
-
 @pytest.fixture()
 def desc():
     with open(CONFIG) as fh:
