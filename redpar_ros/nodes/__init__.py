@@ -12,8 +12,8 @@ stopping its nodes when its recorder fails sends it there, seen in CI) ends the
 process at once with exit code 0, instead of a ``KeyboardInterrupt`` traceback
 from whatever module was being imported. ``main()`` replaces the handler
 (``common.init``), so it acts only during the start-up. It is installed also when
-the process inherited SIGINT ignored, since ``main()`` honours it then too. In any other process
-(pytest, a user's script importing these modules) nothing is changed.
+the process inherited SIGINT ignored, since ``main()`` honours it then too. In any
+other process (pytest, a user's script importing these modules) nothing is changed.
 """
 
 import os
