@@ -16,6 +16,7 @@ import pytest
 from sensor_msgs.msg import JointState
 from trajectory_msgs.msg import JointTrajectory
 
+from redpar_ros.nodes.bringup import _stop
 from redpar_ros.nodes.common import stamp_ns
 from redpar_ros.sim import SimConfig, run
 from test_nodes_harness import claim_domain, platform_states, release_domain, ros_env
@@ -40,15 +41,8 @@ def _stop_what_the_test_started():
     signal) would leave the nodes running at 1 kHz through the rest of the suite:
     SIGTERM (bringup stops its nodes), then SIGKILL."""
     yield
-    while _STARTED:
-        proc = _STARTED.pop()
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGTERM)
-            try:
-                proc.wait(20)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
+    _stop(_STARTED, signal.SIGTERM, timeout=20.0)  # (bringup's own: signal, wait, SIGKILL)
+    _STARTED.clear()
 
 
 def bringup(domain, tmp_path, *args):

@@ -19,6 +19,7 @@ from rclpy.qos import QoSProfile
 from sensor_msgs.msg import JointState
 from trajectory_msgs.msg import JointTrajectory
 
+from redpar_ros.nodes.bringup import _stop
 from redpar_ros.nodes.common import DRIVE_NAMES, ERROR, joint_state, reference_msg, stamp_ns
 from redpar_ros.trajectory import Trajectory
 from test_nodes_harness import (claim_domain, decoded, diagnostics_values,  # noqa: F401
@@ -430,8 +431,6 @@ def test_a_sigint_during_start_up_ends_the_node_quietly(tmp_path, moment, inheri
             assert proc.returncode == 0, (name, out)
             assert "Traceback" not in out and "Exception ignored" not in out, (name, out)
     finally:
-        for proc in procs.values():  # none left running (a failed run's node held a core)
-            if proc.poll() is None:
-                proc.kill()
-                proc.wait()
+        # none left running (a failed run's node held a core through the suite)
+        _stop(list(procs.values()), signal.SIGKILL)
         release_domain(d)
