@@ -263,6 +263,39 @@ def test_the_takeover_time_is_set_at_run_time_and_checked(ctx):
         ctrl.destroy_node()
 
 
+def test_a_storm_of_parameter_sets_logs_one_line_a_second(ctx):
+    """100 ``set_parameters`` a second (test_faults' storm): each is staged, and the log
+    says so at most once a second, counting the sets it did not print. rclpy's logger
+    costs ~0.3-0.5 ms a call in the loop's thread; one line per set cost the storm
+    ~3 times the late cycles (docs/realtime.md, Twelfth round)."""
+    from redpar_ros.nodes.controller import ControllerNode
+    ctrl = ControllerNode(context=ctx)
+    lines, now = [], [100.0]
+
+    class Logger:
+        def info(self, text):
+            lines.append(text)
+
+    ctrl.log.logger, ctrl.log.clock = Logger(), lambda: now[0]
+    try:
+        for i in range(100):  # one second's storm: all within the throttle's period
+            value = 18000.0 + i
+            assert ctrl.set_parameters([Parameter("idc.kp", value=value)])[0].successful
+            now[0] += 0.0099
+        assert lines == ["staged for the next cycle: {'idc.kp': 18000.0}"]
+        assert not ctrl.set_parameters([Parameter("idc.kp", value=-1.0)])[0].successful
+        now[0] += 0.02  # past the second: the next set is said, with the count
+        assert ctrl.set_parameters([Parameter("idc.kp", value=20000.0)])[0].successful
+        assert lines[1:] == ["staged for the next cycle: {'idc.kp': 20000.0} (99 more since "
+                             "the last such line: /parameter_events has them all)"]
+        assert ctrl.get_parameter("idc.kp").value == 20000.0  # the last valid one
+        pending = ctrl.loop.pending  # staged for the next cycle (kp per coordinate)
+        assert list(pending) == [("idc", "kp")]
+        assert np.all(np.asarray(pending["idc", "kp"]) == 20000.0)
+    finally:
+        ctrl.destroy_node()
+
+
 def test_the_real_time_controller_reports_its_first_answer_at_once(ctx):
     """The first command is followed by a /diagnostics report counting it (what a
     trajectory publisher's wait_for_controller waits for), the later ones are not (the

@@ -64,6 +64,7 @@ class ControllerNode(Node):
         self.dt_ns = round(self.dt * 1e9)
         self.t0_ns = None  # the first state's stamp: origin of the loop's time axis (take-overs)
         self.takeovers_logged = 0
+        self.staged_sets = 0  # parameter sets staged since the last line about them
         self.fault, self.saturated, self.prepare_failures = "", 0, 0
         self.encode = joint_state_encoder(DRIVE_NAMES, ("effort",))
         self.pub = loop_publisher(self, JointState, TOPIC_COMMAND)
@@ -91,12 +92,12 @@ class ControllerNode(Node):
         return time.monotonic()  # = self.clock (CLOCK_MONOTONIC), without rclpy's Time objects
 
     def _on_set(self, params):
-        changes = {}
+        changes, named = {}, {}  # (the loop's keys; the parameters' names, for the log)
         for p in params:
             if p.name in self.gains:
-                changes[self.gains[p.name]] = p.value
+                changes[self.gains[p.name]] = named[p.name] = p.value
             elif p.name == "strategy" or p.name in COMMON_PARAMS:
-                changes[p.name] = p.value
+                changes[p.name] = named[p.name] = p.value
         try:
             takeover = [check_takeover_time(p.value) for p in params
                         if p.name == "takeover_time"]
@@ -108,8 +109,14 @@ class ControllerNode(Node):
                 self.loop.feedback.timeout = p.value
         if takeover:
             self.loop.takeover_time = takeover[-1]  # (the next take-over's)
-        if changes:
-            self.get_logger().info(f"staged for the next cycle: {changes}")
+        if changes:  # throttled: rclpy's logger costs ~0.3-0.5 ms a call, in the loop's
+            # thread (a storm of 100 sets a second took ~5 % of the loop's periods with
+            # one line each); every change is on /parameter_events all the same
+            self.staged_sets += 1
+            if self.log("info", "staged", lambda: f"staged for the next cycle: {named}" + (
+                    f" ({self.staged_sets - 1} more since the last such line: "
+                    f"/parameter_events has them all)" if self.staged_sets > 1 else "")):
+                self.staged_sets = 0
         return SetParametersResult(successful=True)
 
     def use_intra_process(self, plant):
