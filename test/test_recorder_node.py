@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -227,6 +228,42 @@ def rosbags_messages(path):
     return out
 
 
+def recorder_counts(out):
+    """(written, dropped, dropped per topic) from the recorder's last line:
+    ``PATH: N messages written, M dropped (TOPIC n, ...)``."""
+    found = re.findall(r"(\d+) messages written, (\d+) dropped(?: \(([^)]*)\))?", out)
+    assert found, out
+    written, dropped, detail = found[-1]
+    by_topic = {t: int(n) for t, n in (x.rsplit(" ", 1) for x in detail.split(", ") if x)}
+    assert sum(by_topic.values()) == int(dropped), out
+    return int(written), int(dropped), by_topic
+
+
+def periods_of(by_topic, topic):
+    """The periods (stamp / 1 ms) of ``topic``'s recorded messages, in file order."""
+    return [stamp_of(topic, m) // MS for m in by_topic.get(topic, [])]
+
+
+TAIL = 50  # periods: the last 50 ms before the stop, which the stop itself must not lose
+
+
+def check_losses(by_topic, out, n=N_PERIODS):
+    """Each package topic in order, once each, with its last ``TAIL`` periods (the stop
+    loses nothing); any other message missing was lost on the way, and the recorder
+    reported it (its count per topic is the gaps after its first message: no loss
+    counted twice). Returns the missing periods per topic."""
+    _, _, reported = recorder_counts(out)
+    missing = {}
+    for topic in PACKAGE_TOPICS:
+        got = periods_of(by_topic, topic)
+        assert got == sorted(set(got)) and got, topic  # in order, once each
+        missing[topic] = sorted(set(range(n)) - set(got))
+        assert not set(missing[topic]) & set(range(n - TAIL, n)), (topic, missing[topic][-5:])
+        after_first = [k for k in missing[topic] if k > got[0]]
+        assert len(after_first) == reported.get(topic, 0), (topic, len(after_first), out)
+    return {t: m for t, m in missing.items() if m}
+
+
 def stamp_of(topic, msg):
     from redpar_ros.nodes.common import stamp_ns
     return stamp_ns(msg.clock if topic == R.TOPIC_CLOCK else msg.header.stamp)
@@ -258,9 +295,10 @@ def test_clean_stop_loses_nothing(ros, tmp_path, sig):
     by_topic = {}
     for topic, _t, msg in msgs:
         by_topic.setdefault(topic, []).append(msg)
-    for topic in PACKAGE_TOPICS:  # nothing lost, in order
-        assert [stamp_of(topic, m) for m in by_topic[topic]] == \
-            [k * MS for k in range(N_PERIODS)], topic
+    # nothing lost, in order; a recorder that the machine starves for more than ~0.1 s
+    # loses messages before they reach it (Fast DDS's shared-memory buffers, seen once
+    # in CI: 55 of 800): those must be reported, and not the last ones
+    lost = check_losses(by_topic, out)
     assert [m.data for m in by_topic[LATCHED]] == ["hello"]
     # publish time = header stamp; log time = receive time (system clock here)
     from mcap.reader import make_reader
@@ -270,7 +308,7 @@ def test_clean_stop_loses_nothing(ros, tmp_path, sig):
         summary = reader.get_summary()
         js = [(m.publish_time, m.log_time) for _, c, m in reader.iter_messages(
             topics=[R.TOPIC_JOINT_STATES])]
-    assert [p for p, _ in js] == [k * MS for k in range(N_PERIODS)]
+    assert [p for p, _ in js] == [k * MS for k in periods_of(by_topic, R.TOPIC_JOINT_STATES)]
     assert all(log > 1_600_000_000 * 10**9 for _, log in js)
     channels = {c.topic: c for c in summary.channels.values()}
     qos = {t: R.parse_qos_profiles_yaml(c.metadata["offered_qos_profiles"])
@@ -287,9 +325,56 @@ def test_clean_stop_loses_nothing(ros, tmp_path, sig):
             if s.name == "redpar/recorder"]
     assert diag, out
     values = {kv.key: kv.value for kv in diag[-1].values}
-    assert int(values["messages dropped"]) == 0 and int(values["messages written"]) > 0
+    assert int(values["messages dropped"]) <= recorder_counts(out)[1]
+    assert int(values["messages written"]) > 0
     rc, errors = doctor_errors(path)
     assert rc == 0 and errors == []
+    if lost:  # the stop lost nothing, the losses were reported: the machine stalled
+        pytest.xfail("the recorder was starved and lost messages on the way, all reported: "
+                     + ", ".join(f"{t} {len(m)} (periods {m[0]}-{m[-1]})"
+                                 for t, m in lost.items()))
+
+
+@pytest.mark.skipif(not hasattr(signal, "SIGSTOP"), reason="needs SIGSTOP")
+def test_a_starved_recorder_reports_exactly_what_it_lost(ros, tmp_path):
+    """The recorder stopped (SIGSTOP) for 0.3 s in the middle of a run, as a scheduler
+    that starves it would: what Fast DDS's buffers could not hold is lost before it
+    reaches the recorder (with the wheels' defaults ~0.1 s of these five 1 kHz topics
+    is kept). The recorder counts each such message once, per topic, and loses none
+    of the rest. Before, every loss was counted twice (DDS's ``message_lost`` event
+    and the sequence-number gap saw the same samples)."""
+    path = tmp_path / "starved.mcap"
+    recorder = Recorder(path)
+    source = Synthetic(ros, "synthetic_source")
+
+    def starve():
+        time.sleep(0.2)
+        os.kill(recorder.proc.pid, signal.SIGSTOP)
+        try:
+            time.sleep(0.3)
+        finally:
+            os.kill(recorder.proc.pid, signal.SIGCONT)
+
+    try:
+        source.wait_matched()
+        recorder.wait_matched(PACKAGE_TOPICS)
+        stall = threading.Thread(target=starve)
+        stall.start()
+        source.run(N_PERIODS)
+        stall.join()
+        rc, out = recorder.stop(signal.SIGINT)
+    finally:
+        recorder.kill()
+        source.close()
+    assert rc == 0, out
+    by_topic = {}
+    for topic, _t, msg in rosbags_messages(path):
+        by_topic.setdefault(topic, []).append(msg)
+    lost = check_losses(by_topic, out)  # the tail there, each loss reported once
+    print("\nlost while stopped: " + ", ".join(
+        f"{t} {len(m)} (periods {m[0]}-{m[-1]})" for t, m in lost.items()))
+    # the stall was felt: the losses lie in it (0.2-0.5 s, plus the source's own lag)
+    assert lost and all(150 <= m[0] and m[-1] <= 650 for m in lost.values()), lost
 
 
 @pytest.mark.skipif(not hasattr(signal, "SIGKILL"), reason="needs SIGKILL")

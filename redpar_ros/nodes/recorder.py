@@ -150,7 +150,12 @@ class Recorder(Node):
         self.subs, self.types, self.cids, self.last_seq = {}, {}, {}, {}
         self.stamped, self.events = {}, {}
         self.skipped, self.remake, self.matched = set(), set(), {}
-        self.received = self.dropped = self.flushed_at = self.batches = 0
+        self.received = self.flushed_at = self.batches = 0
+        # lost samples per topic, as DDS reports them (message_lost) and as the gaps in
+        # the only publisher's sequence numbers show them: mostly the same losses, seen
+        # twice, so a topic's count is the larger of the two (dropped); plus the
+        # messages that could not be written
+        self.lost_reported, self.lost_gaps, self.unwritten = {}, {}, {}
         self.sim_time = bool(self.get_parameter("use_sim_time").value)
         self.sim_now = None  # lockstep: the newest /clock received [ns]
         # the subscriptions' node: never spun (no wake-up per message), drained by a timer
@@ -211,7 +216,7 @@ class Recorder(Node):
                     status = handle.take_event()
                 change = getattr(status, "total_count_change", 0) if status else 0
                 if change and kind == lost:
-                    self.dropped += change
+                    self.lost_reported[topic] = self.lost_reported.get(topic, 0) + change
                 elif change:
                     self.remake.add(topic)
 
@@ -248,7 +253,7 @@ class Recorder(Node):
         for row in rows:
             seq = row[3].get("publication_sequence_number")
             if single and seq and last and seq > last + 1:
-                self.dropped += seq - last - 1
+                self.lost_gaps[topic] = self.lost_gaps.get(topic, 0) + seq - last - 1
             last = seq if single else None
         self.last_seq[topic] = last
 
@@ -267,7 +272,7 @@ class Recorder(Node):
                 cid = self.channel(topic) if cid is None else cid
                 self.rec.write(cid, data, log_ns, log_ns if pub_ns is None else pub_ns)
             except RecordingError as exc:
-                self.dropped += 1
+                self.unwritten[topic] = self.unwritten.get(topic, 0) + 1
                 self.get_logger().error(f"{topic}: {exc}", throttle_duration_sec=5.0)
 
     def discover(self):
@@ -298,6 +303,23 @@ class Recorder(Node):
         self.cids[topic] = cid = self.rec.add_channel(topic, self.types[topic], profiles)
         return cid
 
+    def dropped_by_topic(self) -> dict[str, int]:
+        """Messages lost per topic (topics with none left out): the larger of DDS's
+        ``message_lost`` count and the sequence-number gaps (the same losses, seen
+        both ways, are not counted twice), plus those that could not be written."""
+        out = {}
+        for topic in {*self.lost_reported, *self.lost_gaps, *self.unwritten}:
+            n = max(self.lost_reported.get(topic, 0), self.lost_gaps.get(topic, 0)) \
+                + self.unwritten.get(topic, 0)
+            if n:
+                out[topic] = n
+        return dict(sorted(out.items()))
+
+    @property
+    def dropped(self) -> int:
+        """Messages lost in all (:meth:`dropped_by_topic`)."""
+        return sum(self.dropped_by_topic().values())
+
     def flush(self):
         """Write the chunk in progress (bounds the loss on SIGKILL)."""
         self.drain()
@@ -306,13 +328,15 @@ class Recorder(Node):
             self.flushed_at = self.rec.message_count
 
     def publish_diagnostics(self):
-        written = self.rec.message_count
+        written, by_topic = self.rec.message_count, self.dropped_by_topic()
+        dropped = sum(by_topic.values())
         status = DiagnosticStatus(
-            level=DiagnosticStatus.WARN if self.dropped else DiagnosticStatus.OK,
+            level=DiagnosticStatus.WARN if dropped else DiagnosticStatus.OK,
             name="redpar/recorder", hardware_id="redpar",
-            message=f"{written} messages written, {self.dropped} dropped",
+            message=f"{written} messages written, {dropped} dropped",
             values=[KeyValue(key=k, value=str(v)) for k, v in (
-                ("messages written", written), ("messages dropped", self.dropped),
+                ("messages written", written), ("messages dropped", dropped),
+                ("dropped per topic", " ".join(f"{t}:{n}" for t, n in by_topic.items())),
                 ("topics", " ".join(sorted(self.cids))), ("file", self.path))])
         msg = DiagnosticArray(status=[status])
         msg.header.stamp = self.get_clock().now().to_msg()
@@ -334,8 +358,11 @@ class Recorder(Node):
         except Exception as exc:  # noqa: BLE001 - the context is gone: the file still closes
             self.get_logger().warn(f"last drain failed: {exc}")
         self.rec.close()
+        by_topic = self.dropped_by_topic()
         self.get_logger().info(
-            f"{self.path}: {self.rec.message_count} messages written, {self.dropped} dropped")
+            f"{self.path}: {self.rec.message_count} messages written, "
+            f"{sum(by_topic.values())} dropped" + (" (" + ", ".join(
+                f"{t} {n}" for t, n in by_topic.items()) + ")" if by_topic else ""))
 
 
 def main(args=None):
