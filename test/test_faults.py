@@ -171,7 +171,15 @@ def test_controller_killed_then_restarted(faults):
     procs.start("trajectory_publisher", f"start_delay:={rest}")
     wait_running(diag)
     origin = trajectory_origin(diag)
-    time.sleep(0.3)
+
+    def holding():  # the states of the last 0.3 s carry the preload: the loop is settled
+        last = efforts([(0.0, m) for m in obs.messages("/redpar/joint_states")[-300:]])
+        return (len(last) >= 250 and last[-1][0] - last[0][0] >= 250_000_000
+                and min(e for _, e in last) >= preload - 1e-6)
+    # (not a fixed 0.3 s: CI once killed it in a stall of the first seconds, when the
+    # plant had timed out the commands and the controller was rejecting stale states)
+    assert wait_for(holding, 5.0), "the loop does not hold the preload before the kill: " + \
+        str(diag_of(diag, "plant_simulator"))
 
     killed = probe.node.get_clock().now().nanoseconds
     procs.procs["controller"].kill()
