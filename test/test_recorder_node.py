@@ -76,6 +76,7 @@ class Synthetic:
 
     def __init__(self, ctx, name):
         self.node = node = rclpy.create_node(name, context=ctx)
+        self.sent = 0
         try:
             self.pubs = {
                 R.TOPIC_CLOCK: node.create_publisher(Clock, R.TOPIC_CLOCK, CLOCK_QOS),
@@ -119,6 +120,7 @@ class Synthetic:
         start = time.monotonic()
         for k in range(n):
             self.publish(k)
+            self.sent = k + 1  # (read by a thread: how far the run is)
             delay = start + (k + 1) * period - time.monotonic()
             if delay > 0:
                 time.sleep(delay)
@@ -347,12 +349,16 @@ def test_a_starved_recorder_reports_exactly_what_it_lost(ros, tmp_path):
     recorder = Recorder(path)
     source = Synthetic(ros, "synthetic_source")
 
+    window = []  # the periods published when the recorder was stopped, and resumed
+
     def starve():
         time.sleep(0.2)
         os.kill(recorder.proc.pid, signal.SIGSTOP)
+        window.append(source.sent)
         try:
             time.sleep(0.3)
         finally:
+            window.append(source.sent)
             os.kill(recorder.proc.pid, signal.SIGCONT)
 
     try:
@@ -371,10 +377,15 @@ def test_a_starved_recorder_reports_exactly_what_it_lost(ros, tmp_path):
     for topic, _t, msg in rosbags_messages(path):
         by_topic.setdefault(topic, []).append(msg)
     lost = check_losses(by_topic, out)  # the tail there, each loss reported once
-    print("\nlost while stopped: " + ", ".join(
+    print(f"\nrecorder stopped from period {window[0]} to {window[1]}; lost: " + ", ".join(
         f"{t} {len(m)} (periods {m[0]}-{m[-1]})" for t, m in lost.items()))
-    # the stall was felt: the losses lie in it (0.2-0.5 s, plus the source's own lag)
-    assert lost and all(150 <= m[0] and m[-1] <= 650 for m in lost.values()), lost
+    # the losses lie in the stop (give or take the periods around each end: the source
+    # publishes between its readings of the window, the recorder resumes with a full
+    # port); and a stop that spans more than the ~100 periods the buffers hold is felt
+    # (unless this process, the source, was itself held up then)
+    assert all(window[0] - 5 <= m[0] and m[-1] <= window[1] + 20 for m in lost.values()), \
+        (window, lost)
+    assert lost or window[1] - window[0] < 150, window
 
 
 @pytest.mark.skipif(not hasattr(signal, "SIGKILL"), reason="needs SIGKILL")
