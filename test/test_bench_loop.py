@@ -164,9 +164,13 @@ def test_machine_busy_time_is_not_aliased_by_a_1khz_loop(busy_ms):
     mine = 100.0 * (c1[me] - c0[me]) / wall
     print(f"\nthis process {mine:.1f} %, every process {procs:.1f} %, machine busy "
           f"{busy:.1f} % (of one core)")
-    assert mine > 80.0 * busy_ms  # the loop did load the machine as meant
     assert busy >= mine - 5.0
     assert abs(busy - procs) < 15.0
+    if not mine > 80.0 * busy_ms:  # the loop did not load the machine as meant: other
+        # processes took the cores (seen with two busy loops: 47.9 % for the 0.6 ms loop)
+        pytest.skip(f"this process got {mine:.1f} % of a core, not the {100 * busy_ms:.0f} % "
+                    f"of its duty: the machine is loaded (load {os.getloadavg()[0]:.1f}); "
+                    f"every process {procs:.1f} %, machine busy {busy:.1f} %")
 
 
 def test_the_floors_report_what_they_measured():
