@@ -109,9 +109,9 @@ class ControllerNode(Node):
                 self.loop.feedback.timeout = p.value
         if takeover:
             self.loop.takeover_time = takeover[-1]  # (the next take-over's)
-        if changes:  # throttled: rclpy's logger costs ~0.3-0.5 ms a call, in the loop's
-            # thread (a storm of 100 sets a second took ~5 % of the loop's periods with
-            # one line each); every change is on /parameter_events all the same
+        if changes:  # throttled: rclpy's logger costs ~0.3-0.7 ms a call, in the loop's
+            # thread (with a line per set, CI's storm of 100 sets a second made 5 % of the
+            # periods late); every change is on /parameter_events all the same
             self.staged_sets += 1
             if self.log("info", "staged", lambda: f"staged for the next cycle: {named}" + (
                     f" ({self.staged_sets - 1} more since the last such line: "

@@ -315,11 +315,6 @@ class Recorder(Node):
                 out[topic] = n
         return dict(sorted(out.items()))
 
-    @property
-    def dropped(self) -> int:
-        """Messages lost in all (:meth:`dropped_by_topic`)."""
-        return sum(self.dropped_by_topic().values())
-
     def flush(self):
         """Write the chunk in progress (bounds the loss on SIGKILL)."""
         self.drain()
