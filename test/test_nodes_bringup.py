@@ -5,7 +5,6 @@ sessions, so only bringup sees the terminal's Ctrl-C and passes it on).
 """
 
 import os
-import re
 import signal
 import subprocess
 import sys
@@ -19,7 +18,8 @@ from trajectory_msgs.msg import JointTrajectory
 from redpar_ros.nodes.bringup import _stop
 from redpar_ros.nodes.common import stamp_ns
 from redpar_ros.sim import SimConfig, run
-from test_nodes_harness import claim_domain, platform_states, release_domain, ros_env
+from test_nodes_harness import (claim_domain, platform_states, recorder_counts,
+                                release_domain, ros_env)
 from test_nodes_harness import Probe, decoded, wait_for
 
 
@@ -164,10 +164,10 @@ def test_real_time_recording_has_the_whole_run(domain, tmp_path, composed):
     commands = np.array(sorted(stamps["/redpar/command"]))
     refs = np.array(sorted(stamps["/redpar/reference"]))
     origin = int(plant["start stamp [ns]"])  # of step 0, the plant's own
-    counts = re.search(r"(\d+) messages written, (\d+) dropped", text)
-    assert counts, text  # the recorder's last line
+    written, dropped, _ = recorder_counts(text)
     figures = (f"{len(states)} states from {(states[0] - origin) * 1e-6:.1f} to "
-               f"{(states[-1] - origin) * 1e-6:.1f} ms, recorder: {counts[0]}; "
+               f"{(states[-1] - origin) * 1e-6:.1f} ms, recorder: {written} messages "
+               f"written, {dropped} dropped; "
                f"{len(commands)} commands from "
                f"{(commands[0] - states[0]) * 1e-6:.1f} ms, {len(refs)} references from "
                f"{(refs[0] - states[0]) * 1e-6:.1f} ms; waited for readers "
@@ -178,7 +178,6 @@ def test_real_time_recording_has_the_whole_run(domain, tmp_path, composed):
     assert states[0] == origin and states[-1] >= origin + 2_990_000_000, figures
     # and on the way: the recorder's own count of the gaps in each writer's sequence
     # numbers (a period the plant skipped, seen in CI, publishes no state: not a loss)
-    written, dropped = map(int, counts.groups())
     assert dropped <= 0.01 * written, figures
     assert float(plant["waited for readers [s]"]) > 0.0, figures
     # every command answers a recorded state, once, and the commands are there from
@@ -457,9 +456,7 @@ def test_composed_real_time_delivers_in_process_and_tracks(domain, tmp_path):
         obs.close()
     assert code == 0, text
     assert "states and commands delivered in-process, DDS publication asynchronous" in text
-    counts = re.search(r"(\d+) messages written, (\d+) dropped", text)
-    assert counts, text  # the recorder's last line
-    written, dropped = map(int, counts.groups())
+    written, dropped, _ = recorder_counts(text)
     steps, prepared = int(plant["steps"]), int(plant["prepared steps"])
     figures = (f"{steps} steps, {prepared} prepared, {plant['answers in time']} answers in "
                f"time, {plant['skipped periods']} skipped periods, {plant['command timeouts']} "

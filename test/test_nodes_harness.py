@@ -389,6 +389,17 @@ def platform_states(box):
     return stamps, pose, vel
 
 
+def recorder_counts(out):
+    """(written, dropped, dropped per topic) from the recorder's last line in ``out``:
+    ``PATH: N messages written, M dropped (TOPIC n, ...)``."""
+    found = re.findall(r"(\d+) messages written, (\d+) dropped(?: \(([^)]*)\))?", out)
+    assert found, out  # the recorder's last line
+    written, dropped, detail = found[-1]
+    by_topic = {t: int(n) for t, n in (x.rsplit(" ", 1) for x in detail.split(", ") if x)}
+    assert sum(by_topic.values()) == int(dropped), out
+    return int(written), int(dropped), by_topic
+
+
 def diagnostics_values(box, node_name, before=None):
     """Key/values of the last /diagnostics status of ``node_name``, and its level/message.
 

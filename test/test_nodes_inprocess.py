@@ -266,7 +266,7 @@ def test_the_takeover_time_is_set_at_run_time_and_checked(ctx):
 def test_a_storm_of_parameter_sets_logs_one_line_a_second(ctx):
     """100 ``set_parameters`` a second (test_faults' storm): each is staged, and the log
     says so at most once a second, counting the sets it did not print. rclpy's logger
-    costs ~0.3-0.5 ms a call in the loop's thread; one line per set cost the storm
+    costs ~0.3-0.7 ms a call in the loop's thread; one line per set cost the storm
     ~3 times the late cycles (docs/realtime.md, Twelfth round)."""
     from redpar_ros.nodes.controller import ControllerNode
     ctrl = ControllerNode(context=ctx)

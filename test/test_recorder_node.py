@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import json
 import os
-import re
 import shutil
 import signal
 import subprocess
@@ -35,7 +34,7 @@ from sensor_msgs.msg import JointState  # noqa: E402
 from std_msgs.msg import String  # noqa: E402
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint  # noqa: E402
 
-from test_nodes_harness import rclpy_context  # noqa: E402
+from test_nodes_harness import rclpy_context, recorder_counts  # noqa: E402
 
 MS = 1_000_000
 N_PERIODS = 800  # ~1 s at 1 kHz
@@ -228,17 +227,6 @@ def rosbags_messages(path):
             for topic, (n, extra, err) in sorted(bad.items()))
         assert len(out) == reader.message_count
     return out
-
-
-def recorder_counts(out):
-    """(written, dropped, dropped per topic) from the recorder's last line:
-    ``PATH: N messages written, M dropped (TOPIC n, ...)``."""
-    found = re.findall(r"(\d+) messages written, (\d+) dropped(?: \(([^)]*)\))?", out)
-    assert found, out
-    written, dropped, detail = found[-1]
-    by_topic = {t: int(n) for t, n in (x.rsplit(" ", 1) for x in detail.split(", ") if x)}
-    assert sum(by_topic.values()) == int(dropped), out
-    return int(written), int(dropped), by_topic
 
 
 def periods_of(by_topic, topic):
