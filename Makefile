@@ -79,7 +79,7 @@ $(STAMP): requirements.txt setup.py setup.cfg
 	@touch "$@"
 
 test: $(STAMP)
-	"$(VPY)" -m pytest -q -rfEx test
+	"$(VPY)" -m pytest -q -rfExR test
 
 demo: $(STAMP)
 	"$(VPY)" -m redpar_ros.demo --out out/demo

@@ -5,6 +5,7 @@ ulps of the quantities compared) or the truncation error of a finite-difference
 formula at the step given next to it.
 """
 
+import os
 from types import SimpleNamespace
 
 import numpy as np
@@ -114,3 +115,46 @@ def model():
 def traj():
     """The default trajectory, ``config/trajectory.yaml``, sampled at 1 ms."""
     return Trajectory.default(dt=0.001)
+
+
+# ------------------------------------------------- tests of the loop's timing
+# A test marked ``realtime`` judges how this shared machine runs a 1 kHz loop of
+# separate processes: rates, latencies, stalls, what the transport loses. Its
+# failure is run once more, as ``colcon test --retest-until-pass 2`` does
+# (colcon passes it to pytest-rerunfailures as ``--reruns``); the summary names
+# every rerun (``R``, ``-rR``), with the first failure's figures. A defect of the
+# package fails both runs; a stall of the VM (a bare 1 kHz sleep loop here wakes
+# late in 0.03-9 % of its periods, minute to minute) seldom hits both.
+# REDPAR_REALTIME_RERUNS=0 runs each once (to hunt for what fails).
+REALTIME_RERUNS = int(os.environ.get("REDPAR_REALTIME_RERUNS", "1"))
+
+
+def pytest_configure(config):
+    config.addinivalue_line(
+        "markers", "realtime: judges the shared machine's 1 kHz loop (rates, latencies, "
+        "stalls, transport losses); rerun once on failure (REDPAR_REALTIME_RERUNS)")
+
+
+def pytest_collection_modifyitems(config, items):
+    if REALTIME_RERUNS <= 0 or not config.pluginmanager.hasplugin("rerunfailures"):
+        return
+    for item in items:
+        if item.get_closest_marker("realtime") and not item.get_closest_marker("flaky"):
+            item.add_marker(pytest.mark.flaky(reruns=REALTIME_RERUNS, reruns_delay=2))
+
+
+_RERUNS = []
+
+
+def pytest_runtest_logreport(report):
+    """Keep why a ``realtime`` test failed before its rerun (its figures)."""
+    if report.outcome == "rerun":
+        crash = getattr(report.longrepr, "reprcrash", None)
+        _RERUNS.append((report.nodeid, crash.message if crash else str(report.longrepr)))
+
+
+def pytest_terminal_summary(terminalreporter):
+    if _RERUNS:
+        terminalreporter.section("why the reruns ran (the first run's failure)")
+        for nodeid, message in _RERUNS:
+            terminalreporter.line(f"{nodeid}: {' '.join(message.split())[:2000]}")

@@ -145,6 +145,7 @@ def all_processes_cpu():
     return out
 
 
+@pytest.mark.realtime
 @pytest.mark.parametrize("busy_ms", [0.3, 0.6])
 def test_machine_busy_time_is_not_aliased_by_a_1khz_loop(busy_ms):
     """This process busy ``busy_ms`` of every 1 ms for 3 s, sampling the machine around

@@ -169,6 +169,7 @@ def wait_steady(obs, topics, seconds, fraction=0.9, timeout=20.0):
 
 
 # --------------------------------------------------------------------------- controller
+@pytest.mark.realtime
 def test_controller_killed_then_restarted(faults):
     """SIGKILL of the controller: zero torque within command_timeout, ERROR; a new
     controller takes over from the current state and the platform tracks the motion.
@@ -288,6 +289,7 @@ def test_controller_killed_then_restarted(faults):
 
 
 # --------------------------------------------------------------------------- plant
+@pytest.mark.realtime
 def test_plant_killed_then_restarted(faults):
     """SIGKILL of the plant: the controller reports stale feedback and publishes no
     command; a new plant, which starts 5 cm from the pose the reference holds: the
@@ -447,6 +449,7 @@ class LossyRelay:
         self.forwarded, self.dropped = counts["forwarded"], counts["dropped"]
 
 
+@pytest.mark.realtime
 def test_lossy_link_degrades_tracking_gracefully(faults):
     """10 % of the commands dropped (seeded) by a relay between the controller and the
     plant: the plant holds the last command over a lost one; tracking degrades a little.
@@ -543,6 +546,7 @@ def rosbags_read(path):
     return n, refused
 
 
+@pytest.mark.realtime
 def test_recorder_killed_then_recovered(faults, tmp_path):
     """SIGKILL of the recorder while the loop runs: ``redpar-replay --recover IN OUT``
     gives a valid MCAP file that rosbags, read_run and redpar-analyze read."""
@@ -644,6 +648,7 @@ def test_damaged_file_gives_exit_code_2_and_one_line(good_recording, tmp_path, k
 
 
 # --------------------------------------------------------------------------- parameters
+@pytest.mark.realtime
 def test_parameter_storm_keeps_the_rate(faults):
     """~100 set_parameters requests a second for 2 s (idc.kp alternating between two
     valid values, every tenth invalid): the loop keeps its rate. The storm starts once the

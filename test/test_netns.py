@@ -149,6 +149,7 @@ def node_args(name, *params):
     return out
 
 
+@pytest.mark.realtime
 def test_loop_closes_across_network_namespaces(namespaces, tmp_path):
     ns = namespaces
     traj_file = tmp_path / "short.yaml"

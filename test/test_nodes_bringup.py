@@ -126,6 +126,7 @@ def test_record_writes_a_recording(domain, tmp_path):
     assert out.is_file() and out.stat().st_size > 1000
 
 
+@pytest.mark.realtime
 @pytest.mark.parametrize("composed", [False, True], ids=["processes", "composed"])
 def test_real_time_recording_has_the_whole_run(domain, tmp_path, composed):
     """--record in real time: the plant's step 0 and the trajectory's time line wait for
@@ -429,6 +430,7 @@ def test_unseen_answers_are_the_states_the_observer_lost():
         unseen_answers([9_000_000], fed)
 
 
+@pytest.mark.realtime
 def test_composed_real_time_delivers_in_process_and_tracks(domain, tmp_path):
     """--composed in real time: states and commands go in-process (and still over DDS,
     published asynchronously); the plant installs the step it prepared when the answer

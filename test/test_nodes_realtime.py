@@ -39,6 +39,7 @@ def answering(diag):
     return values is not None and int(values["cycles"]) > 0
 
 
+@pytest.mark.realtime
 def test_realtime_tracks_like_lockstep(ros):
     from redpar_ros.nodes.bench_loop import Observer
     procs, probe = ros(60)

@@ -259,6 +259,7 @@ def stamp_of(topic, msg):
     return stamp_ns(msg.clock if topic == R.TOPIC_CLOCK else msg.header.stamp)
 
 
+@pytest.mark.realtime
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
 def test_clean_stop_loses_nothing(ros, tmp_path, sig):
     path = tmp_path / "run.mcap"
@@ -325,6 +326,7 @@ def test_clean_stop_loses_nothing(ros, tmp_path, sig):
                                  for t, m in lost.items()))
 
 
+@pytest.mark.realtime
 @pytest.mark.skipif(not hasattr(signal, "SIGSTOP"), reason="needs SIGSTOP")
 def test_a_starved_recorder_reports_exactly_what_it_lost(ros, tmp_path):
     """The recorder stopped (SIGSTOP) for 0.3 s in the middle of a run, as a scheduler
