@@ -395,19 +395,22 @@ from rclpy.executors import ExternalShutdownException
 from rclpy.experimental import EventsExecutor
 from sensor_msgs.msg import JointState
 from redpar_ros.nodes.common import LOOP_QOS, priority_from_env
-drop, seed = float(sys.argv[1]), int(sys.argv[2])
+drop, seed, topics = float(sys.argv[1]), int(sys.argv[2]), sys.argv[3:]
 priority_from_env()  # in the loop's path: the plant's and the controller's priority
-rng, count = np.random.default_rng(seed), {"forwarded": 0, "dropped": 0}
 rclpy.init()
 node = rclpy.create_node("lossy_relay", start_parameter_services=False)
-pub = node.create_publisher(JointState, "/redpar/command", LOOP_QOS)
-def forward(raw):
-    if rng.random() < drop:
-        count["dropped"] += 1
-    else:
-        count["forwarded"] += 1
-        pub.publish(raw)
-node.create_subscription(JointState, "/redpar/command_raw", forward, LOOP_QOS, raw=True)
+count = {t: {"forwarded": 0, "dropped": 0} for t in topics}
+def relay(topic, rng):  # TOPIC_raw -> TOPIC, dropping a seeded share (its own stream)
+    pub, n = node.create_publisher(JointState, topic, LOOP_QOS), count[topic]
+    def forward(raw):
+        if rng.random() < drop:
+            n["dropped"] += 1
+        else:
+            n["forwarded"] += 1
+            pub.publish(raw)
+    node.create_subscription(JointState, topic + "_raw", forward, LOOP_QOS, raw=True)
+for i, topic in enumerate(topics):
+    relay(topic, np.random.default_rng([seed, i]))
 executor = EventsExecutor()
 executor.add_node(node)
 print("relaying", flush=True)
@@ -421,18 +424,20 @@ print(json.dumps(count), flush=True)
 
 
 class LossyRelay:
-    """A relay node, its own process: /redpar/command_raw -> /redpar/command, dropping a
-    seeded ``drop`` share. Raw bytes, the nodes' loop QoS, rclpy's EventsExecutor (a
-    SingleThreadedExecutor costs ~0.3 ms of CPU per message here; in the test process the
-    relay would also share the GIL with the test's own threads)."""
+    """A relay node, its own process: ``TOPIC_raw`` -> ``TOPIC`` for each of ``topics``,
+    dropping a seeded ``drop`` share of each (its own random stream per topic). Raw
+    bytes, the nodes' loop QoS, rclpy's EventsExecutor (a SingleThreadedExecutor costs
+    ~0.3 ms of CPU per message here; in the test process the relay would also share the
+    GIL with the test's own threads). After :meth:`close`, ``counts`` is
+    {topic: {"forwarded": n, "dropped": m}}."""
 
-    def __init__(self, env, logdir, drop, seed=20240611):
+    def __init__(self, env, logdir, drop, topics, seed=20240611):
         self.out = Path(logdir) / f"relay_{drop:g}.out"
-        self.proc = subprocess.Popen([sys.executable, "-c", RELAY, str(drop), str(seed)],
-                                     env=env, stdout=open(self.out, "w"),
+        self.proc = subprocess.Popen([sys.executable, "-c", RELAY, str(drop), str(seed),
+                                      *topics], env=env, stdout=open(self.out, "w"),
                                      stderr=subprocess.STDOUT, start_new_session=True)
         assert wait_for(lambda: "relaying" in self.out.read_text(), 60), self.out.read_text()
-        self.forwarded = self.dropped = 0
+        self.counts = {}
 
     def close(self):
         if self.proc.poll() is None:
@@ -445,30 +450,47 @@ class LossyRelay:
         output = self.out.read_text()
         lines = [ln for ln in output.splitlines() if ln.startswith("{")]
         assert lines, f"the relay ended without its counts: {output}"
-        counts = json.loads(lines[-1])
-        self.forwarded, self.dropped = counts["forwarded"], counts["dropped"]
+        self.counts = json.loads(lines[-1])
+
+    def share(self, topic):
+        """The share of ``topic``'s messages the relay dropped."""
+        n = self.counts[topic]
+        return n["dropped"] / max(n["dropped"] + n["forwarded"], 1)
+
+
+RELAYED = {"commands": ("/redpar/command",),
+           "commands+states": ("/redpar/command", "/redpar/joint_states")}
 
 
 @pytest.mark.realtime
-def test_lossy_link_degrades_tracking_gracefully(faults):
-    """10 % of the commands dropped (seeded) by a relay between the controller and the
-    plant: the plant holds the last command over a lost one; tracking degrades a little.
-    Against the same relay dropping nothing, over the same 1.5 s of motion."""
-    traj = Trajectory.default(dt=0.001)
+@pytest.mark.parametrize("relayed", list(RELAYED))
+def test_lossy_link_degrades_tracking_gracefully(faults, relayed):
+    """10 % of the loop's messages dropped (seeded) by a relay between the controller and
+    the plant: of the commands, or of the commands and of the drives' states (each its
+    own stream). The plant holds the last command over a lost one, and over a state the
+    controller never saw (it answers the next; the estimate uses the drives' measured
+    velocities, so a gap of one sample costs nothing but the fit's warm start, and GPC's
+    step prepared for the lost stamp is not used); tracking degrades a little. Against
+    the same relay dropping nothing, over the same 1.5 s of motion."""
+    traj, topics = Trajectory.default(dt=0.001), RELAYED[relayed]
     motion, out = 1.5, {}
     for drop in (0.0, 0.1):
         procs, probe, domain, obs = faults("/redpar/platform_state")
         # as redpar-bringup --rt-priority 10 runs the loop; the relay is part of it
         procs.env["REDPAR_RT_PRIORITY"] = "10:-10"
-        relay = LossyRelay(procs.env, procs.logdir, drop)
+        relay = LossyRelay(procs.env, procs.logdir, drop, topics)
         try:
             diag = probe.record(DiagnosticArray, "/diagnostics", QoSProfile(depth=1000))
             # 100 periods before a timeout: the loss is held; the relay's extra hop on the
             # shared cores must not time the commands out either (the controller has the same)
-            procs.start("plant_simulator", "command_timeout:=0.1")
-            procs.start("controller", module="controller", args=(
-                "--ros-args", "-r", "/redpar/command:=/redpar/command_raw")
-                + node_args("controller", "feedback_timeout:=0.1")[1:])
+            remap = {"plant_simulator": "/redpar/joint_states", "controller": "/redpar/command"}
+            for name in ("plant_simulator", "controller"):
+                timeout = {"plant_simulator": "command_timeout:=0.1",
+                           "controller": "feedback_timeout:=0.1"}[name]
+                args = ("--ros-args", "-r", f"{remap[name]}:={remap[name]}_raw") \
+                    if remap[name] in topics else ()
+                procs.start(name, module=name, args=args + node_args(name, timeout)
+                            [int(bool(args)):])
             procs.env["REDPAR_RT_PRIORITY"] = "9:-5"
             # the motion after the start-up stall of Fast DDS's SHM transport (~2 s after
             # a participant starts: docs/realtime.md, Third round)
@@ -489,29 +511,30 @@ def test_lossy_link_degrades_tracking_gracefully(faults):
         except AssertionError:  # the plant stopped (left the workspace): it diverged
             rms = worst = math.inf
             rate = len(platform_states(states)[0]) / motion
-        share = relay.dropped / max(relay.dropped + relay.forwarded, 1)
-        out[drop] = (rms, worst, share, plant, rate)
+        out[drop] = (rms, worst, {t: relay.share(t) for t in topics}, plant, rate)
         no_traceback(procs, "plant_simulator", "controller", "trajectory_publisher")
-    (rms0, max0, _, p0, r0), (rms1, max1, share, p1, r1) = out[0.0], out[0.1]
+    (rms0, max0, _, p0, r0), (rms1, max1, shares, p1, r1) = out[0.0], out[0.1]
+    dropped = ", ".join(f"{100 * v:.1f} % of {t}" for t, v in shares.items())
     figures = (f"relay dropping nothing: tracking RMS {rms0 * 1e6:.2f} um, max "
                f"{max0 * 1e6:.2f} um ({p0.get('answers in time')} answers in time / "
-               f"{p0.get('steps')} steps, {r0:.0f} states/s); relay dropping "
-               f"{100 * share:.1f} %: tracking RMS {rms1 * 1e6:.2f} um, max {max1 * 1e6:.2f} um "
+               f"{p0.get('steps')} steps, {r0:.0f} states/s); relay dropping {dropped}: "
+               f"tracking RMS {rms1 * 1e6:.2f} um, max {max1 * 1e6:.2f} um "
                f"({p1.get('answers in time')} answers in time / {p1.get('steps')} steps, "
                f"{r1:.0f} states/s); RMS x {rms1 / rms0:.2f}")
     print("\n" + figures)
-    assert 0.07 < share < 0.13
+    assert all(0.07 < v < 0.13 for v in shares.values()), shares
     skip_if_overloaded(min(r0, r1), figures)
     if max0 > 20e-3:  # the loop with the relay's extra hop diverged without any loss
         pytest.skip("the loop through the relay (one more process on the shared cores, every "
-                    "command later) is unstable on this machine even without loss: " + figures)
+                    "relayed message later) is unstable on this machine even without loss: "
+                    + figures)
     graceful = rms1 < 5 * rms0 + 50e-6 and max1 < 5e-3  # same order, no divergence
     if not graceful and (int(p1.get("command timeouts", 0)) or int(p1.get("skipped periods", 0))):
-        # a lost command is held: 10 % random loss does not leave the plant 100 ms without
-        # one (0.1^100); a timeout or skipped periods are a stall of the loop (seen on this
-        # VM: docs/realtime.md), reported with the figures
+        # a lost message is held over: 10 % random loss does not leave the plant 100 ms
+        # without a command (0.19^100); a timeout or skipped periods are a stall of the
+        # loop (seen on this VM: docs/realtime.md), reported with the figures
         pytest.xfail("the loop stalled in the lossy run: " + figures)
-    assert graceful
+    assert graceful, figures
 
 
 # --------------------------------------------------------------------------- recorder
