@@ -488,9 +488,8 @@ def test_lossy_link_degrades_tracking_gracefully(faults, relayed):
                 timeout = {"plant_simulator": "command_timeout:=0.1",
                            "controller": "feedback_timeout:=0.1"}[name]
                 args = ("--ros-args", "-r", f"{remap[name]}:={remap[name]}_raw") \
-                    if remap[name] in topics else ()
-                procs.start(name, module=name, args=args + node_args(name, timeout)
-                            [int(bool(args)):])
+                    if remap[name] in topics else ()  # (ROS args may come in sections)
+                procs.start(name, module=name, args=args + node_args(name, timeout))
             procs.env["REDPAR_RT_PRIORITY"] = "9:-5"
             # the motion after the start-up stall of Fast DDS's SHM transport (~2 s after
             # a participant starts: docs/realtime.md, Third round)
