@@ -45,6 +45,8 @@
   <exec_depend>python3-mcap-pip</exec_depend>
 
   <test_depend>python3-pytest</test_depend>
+  <!-- reruns a failed test of the loop's timing once (test/conftest.py, realtime) -->
+  <test_depend>python3-pytest-rerunfailures</test_depend>
 
   <export>
     <build_type>ament_python</build_type>
