@@ -147,6 +147,13 @@ def trajectory_origin(diag, timeout=30):
     return int(values["start stamp [ns]"])
 
 
+def published_rate(rows, a, b):
+    """Messages (distinct stamps) of Observer ``rows`` sent in [a, b) [ns, DDS source
+    timestamps], per second."""
+    stamps = np.unique(rows[(rows[:, 1] >= a) & (rows[:, 1] < b), 0])
+    return len(stamps) / ((b - a) * 1e-9)
+
+
 def wait_steady(obs, topics, seconds, fraction=0.9, timeout=20.0):
     """Wait until each of ``topics`` was published at ``fraction`` of nominal or more over
     the last ``seconds`` [s] (DDS source timestamps). Returns (end of that window [ns,
@@ -154,12 +161,8 @@ def wait_steady(obs, topics, seconds, fraction=0.9, timeout=20.0):
     deadline, best = time.monotonic() + timeout, [0.0] * len(topics)
     while time.monotonic() < deadline:
         now = time.time_ns()
-        lo = now - int(seconds * 1e9)
-        rates = []
-        for topic in topics:
-            rows = obs.take(topic)  # as the tests' rate(): messages (stamps) sent in the window
-            rates.append(len(np.unique(rows[(rows[:, 1] >= lo) & (rows[:, 1] < now), 0]))
-                         / seconds)
+        rates = [published_rate(obs.take(topic), now - round(seconds * 1e9), now)
+                 for topic in topics]
         if min(rates) >= fraction * NOMINAL_HZ:
             return now, rates
         if min(rates) > min(best):
@@ -355,7 +358,8 @@ def test_plant_killed_then_restarted(faults):
     stamps, pose, _ = platform_states(observed(obs, "/redpar/platform_state"))
     later = stamps > stamps.max() - 300 * DT_NS
     drift = float(np.abs(pose[later, :2] - start[:2]).max())
-    torques = [u for stamp, u in efforts(commands) if stamp > restarted_ns]
+    answered = [(stamp, u) for stamp, u in efforts(commands) if stamp > restarted_ns]
+    torques = [u for _, u in answered]
     peak = float(max(torques)) if torques else math.nan
     print(f"\nstale feedback reported after SIGKILL of the plant, no command for "
           f"{restarted - killed:.1f} s; new plant, 50 mm off, commanded after {took:.1f} s; "
@@ -369,8 +373,8 @@ def test_plant_killed_then_restarted(faults):
     # (the drives apply no torque until the new plant's command reader is matched, up to
     # a second after its states reach the controller: the take-over waits for them,
     # ``take-over holds``; before that rule the torque ran up to the limit here)
-    big = [((stamp - restarted_ns) * 1e-9, round(float(u), 2)) for stamp, u in efforts(commands)
-           if stamp > restarted_ns and u >= 5.0]
+    large = [(stamp, u) for stamp, u in answered if u >= 5.0]
+    big = [((stamp - restarted_ns) * 1e-9, round(float(u), 2)) for stamp, u in large]
     stalled = {key: int(plant.get(key, 0)) - int(at_commanded.get(key, 0))
                for key in ("skipped periods", "command timeouts")}
     # The gap before each large torque: the longest [ms] between the new plant's states,
@@ -379,15 +383,14 @@ def test_plant_killed_then_restarted(faults):
     # it (up to a second later): a hunt with both cores loaded failed on 20 N m 1.01 s
     # after the restart, with no stall counted since "commanded" (1.8 s).
     new_states = stamps[stamps > restarted_ns]
-    new_commands = np.array([stamp for stamp, _ in efforts(commands) if stamp > restarted_ns])
+    new_commands = np.array([stamp for stamp, _ in answered])
 
-    def gap_before(line, stamp):  # (stamp: to within rounding, so up to half a period on)
-        stamp += DT_NS // 2
+    def gap_before(line, stamp):
         inside = line[(line > stamp - 50 * DT_NS) & (line <= stamp)]
         earlier = line[line <= stamp - 50 * DT_NS][-1:]
         return float(np.diff(np.concatenate([earlier, inside])).max(initial=0)) * 1e-6
-    held = [max(gap_before(new_states, restarted_ns + round(t * 1e9)),
-                gap_before(new_commands, restarted_ns + round(t * 1e9))) for t, _ in big]
+    held = [max(gap_before(new_states, stamp), gap_before(new_commands, stamp))
+            for stamp, _ in large]
     if big and (any(stalled.values()) or min(held) > 3.0):
         # The loop stalled while commanded (Fast DDS's start-up stall of the new
         # participant, ~3 s after its start, can fall in the take-over): the plant held
@@ -503,12 +506,11 @@ def test_lossy_link_degrades_tracking_gracefully(faults, relayed):
             diag = probe.record(DiagnosticArray, "/diagnostics", QoSProfile(depth=1000))
             # 100 periods before a timeout: the loss is held; the relay's extra hop on the
             # shared cores must not time the commands out either (the controller has the same)
-            remap = {"plant_simulator": "/redpar/joint_states", "controller": "/redpar/command"}
-            for name in ("plant_simulator", "controller"):
-                timeout = {"plant_simulator": "command_timeout:=0.1",
-                           "controller": "feedback_timeout:=0.1"}[name]
-                args = ("--ros-args", "-r", f"{remap[name]}:={remap[name]}_raw") \
-                    if remap[name] in topics else ()  # (ROS args may come in sections)
+            for name, writes, timeout in (
+                    ("plant_simulator", "/redpar/joint_states", "command_timeout:=0.1"),
+                    ("controller", "/redpar/command", "feedback_timeout:=0.1")):
+                args = ("--ros-args", "-r", f"{writes}:={writes}_raw") \
+                    if writes in topics else ()  # (ROS args may come in sections)
                 procs.start(name, module=name, args=args + node_args(name, timeout))
             procs.env["REDPAR_RT_PRIORITY"] = "9:-5"
             # the motion after the start-up stall of Fast DDS's SHM transport (~2 s after
@@ -718,11 +720,7 @@ def test_parameter_storm_keeps_the_rate(faults):
     # "requests unanswered" (this process runs below the nodes' SCHED_FIFO priority).
     client = AsyncParameterClient(probe.node, "controller", qos_profile=qos_profile_parameters)
     assert client.wait_for_services(timeout_sec=10)
-    topics = ("/redpar/joint_states", "/redpar/command")
-
-    def rate(rows, a, b):  # messages published per second in [a, b) (source timestamps)
-        stamps = np.unique(rows[(rows[:, 1] >= a) & (rows[:, 1] < b), 0])
-        return len(stamps) / ((b - a) * 1e-9)
+    topics, steady = ("/redpar/joint_states", "/redpar/command"), 2.0  # [s] "before"
 
     def storm():
         """One storm; None when the loop never held its rate before it, else (before,
@@ -731,11 +729,12 @@ def test_parameter_storm_keeps_the_rate(faults):
         # 90 % of nominal. A CI run that measured the 2 s right after start-up had 770
         # states/s and 644 commands/s before the storm (the new participants' start-up
         # stall, or other people's jobs): no verdict on the storm can be drawn from that.
-        t1, rates = wait_steady(obs, topics, 2.0)
+        t1, rates = wait_steady(obs, topics, steady)
         if t1 is None:
-            return None, (f"the loop did not hold 90 % of its rate for 2 s in 20 s (best 2 s: "
-                          f"{rates[0]:.0f} states/s, {rates[1]:.0f} commands/s)")
-        t0 = t1 - 2_000_000_000
+            return None, (f"the loop did not hold 90 % of its rate for {steady:g} s in 20 s "
+                          f"(best {steady:g} s: {rates[0]:.0f} states/s, {rates[1]:.0f} "
+                          f"commands/s)")
+        t0 = t1 - round(steady * 1e9)
         futures, start, last_valid = [], time.monotonic(), None
         for i in range(200):  # 2 s at 100 a second
             value = -1.0 if i % 10 == 9 else (20000.0 if i % 2 else 18000.0)
@@ -756,9 +755,8 @@ def test_parameter_storm_keeps_the_rate(faults):
         ctrl = diag_of(diag, "controller")
         kp = probe.get_parameters("controller", ["idc.kp"])[0]
         js, cmd = obs.take(topics[0]), obs.take(topics[1])
-        before, during = (rate(js, t0, t1), rate(cmd, t0, t1)), (rate(js, t1, t2),
-                                                                 rate(cmd, t1, t2))
-        after = (rate(js, t3, t4), rate(cmd, t3, t4))
+        before, during, after = ((published_rate(js, a, b), published_rate(cmd, a, b))
+                                 for a, b in ((t0, t1), (t1, t2), (t3, t4)))
         ok = [v for v, f in futures if f.result().results[0].successful]
         bad = [v for v, f in futures if not f.result().results[0].successful]
         figures = (f"{len(futures)} requests at {sent_rate:.0f}/s: {len(ok)} accepted, "
@@ -787,7 +785,7 @@ def test_parameter_storm_keeps_the_rate(faults):
         tries.append(figures)
         if rates is None:
             continue
-        before, during, after = rates
+        before, during, _ = rates  # (after: in the figures only)
         lowest.append(min(*before, *during))
         if during[1] > 0.85 * min(NOMINAL_HZ, before[1]):
             break
