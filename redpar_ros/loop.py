@@ -8,7 +8,9 @@ run does: same estimator, same controller, same reference window, same order.
 * :class:`ControlLoop` -- state estimate from the encoders, the active control
   law, strategy and gain changes staged to the next cycle boundary (bumpless:
   the new law starts from the current state and the torque applied last),
-  restart after stale feedback, and the torque jump at every switch.
+  restart after stale feedback, the gap fallback (a state after skipped
+  periods answered by IDC with its gains scaled to the gap), and the torque
+  jump at every switch.
 * :class:`PlantLoop` -- the plant's side: :class:`CommandHold`, the zero-order
   hold of the last valid command with its timeout (zero torque once the
   command is older than the timeout), :class:`StepSchedule`, the periods a
@@ -57,6 +59,10 @@ TAKEOVER_TIME = 1.0
 #: The controller's ``takeover_time`` [s]: its default and range (0: no take-over).
 TAKEOVER_SPEC = ParamSpec(TAKEOVER_TIME, "blend time of a take-over [s] (0: none)",
                           lo=0.0, hi=60.0)
+#: A state more than this many periods after the last one answered came after
+#: skipped periods (the drives held the last torque over them): the gap fallback
+#: of :class:`ControlLoop` answers it.
+GAP_PERIODS = 1.5
 
 
 # --------------------------------------------------------------------------- reference
@@ -716,6 +722,27 @@ class ControlLoop:
     zero torque applied against a command that was not (they do not apply this
     loop's commands yet), the take-over starts again from each state.
 
+    **Gap fallback.** The paper's laws are designed for one period between a
+    state and the next, with the torque applied over the period after the
+    state: SMC's perturbation estimate (26) and GPC's prediction compare the
+    state with a one-period prediction, SMC's law (25) and GPC's plan reach
+    the next samples' reference with that torque, and IDC's gains are stable
+    only while K_D T < 2 for a torque held T. A real-time loop that skips
+    periods (the plant or the controller late: the drives hold the last
+    torque over them), or answers after the period has begun (``late``: the
+    torque comes a period late), breaks that: offline, with the controller answering only
+    every 10th state for 0.1 s, GPC and SMC saturate at the torque limit (4 mm
+    off the path), IDC at 6-10 ms holds too (0.02-0.86 mm), and SMC with 2 % of
+    the states missed at random tracks at 35 um RMS. With ``gap_fallback`` (the
+    default), a state whose time ``t`` is more than :data:`GAP_PERIODS`
+    periods after the last one answered, or answered ``late``, is answered by IDC
+    (:meth:`IDC.held_step`: its gains scaled to the gap, the take-over's blend
+    tracked if one runs), and the active law resumes at the next regular
+    period, bumpless from that cycle, ``reset(X, u)`` as at a switch. The same
+    stall costs then 10 um and 1.3 N m in every law. Steps without a gap (every
+    offline and lockstep run: ``t`` one period apart) are the law's, bit for
+    bit.
+
     Parameters
     ----------
     model : RobotModel
@@ -736,6 +763,9 @@ class ControlLoop:
         Blend time of a take-over (:class:`Takeover`), in [0, 60]; 0: none, the
         law closes the gap at once. Settable (:attr:`takeover_time`) between
         steps; it applies to the next take-over.
+    gap_fallback : bool
+        Answer a state after skipped periods by the gap fallback (above).
+        Settable (:attr:`gap_fallback`) between steps.
     **common
         Further parameters every strategy shares (``COMMON_PARAMS``).
 
@@ -747,7 +777,7 @@ class ControlLoop:
 
     def __init__(self, model, dt, strategy="idc", params=None, redundancy="min_energy",
                  preload=1.0, initial_pose=None, feedback_timeout=math.inf,
-                 takeover_time=TAKEOVER_TIME, **common):
+                 takeover_time=TAKEOVER_TIME, gap_fallback=True, **common):
         unknown = sorted(set(common) - set(COMMON_PARAMS))
         if unknown:
             raise ParameterError(f"unknown parameter(s) {unknown}; known: "
@@ -781,6 +811,13 @@ class ControlLoop:
         self.takeover = None  # the running Takeover, or None
         self.takeovers = 0    # take-overs started
         self.takeover_holds = 0  # cycles a take-over started again: the drives applied nothing
+        self.gap_fallback = gap_fallback
+        self.fallbacks = 0       # cycles answered by the gap fallback
+        self.late_steps = 0      # steps told ``late`` (the torque a period late)
+        self.longest_gap = 0.0   # [s] between two states answered
+        self._last_t = None      # time of the last state answered [s]
+        self._resume = False     # the active law resumes (bumpless) at the next regular step
+        self._fallback_info = None  # last_info of the last step, when the fallback answered it
 
     @property
     def takeover_time(self):
@@ -790,6 +827,17 @@ class ControlLoop:
     @takeover_time.setter
     def takeover_time(self, value):
         self._takeover_time = check_takeover_time(value)
+
+    @property
+    def gap_fallback(self):
+        """True: a state after skipped periods is answered by the gap fallback (class doc)."""
+        return self._gap_fallback
+
+    @gap_fallback.setter
+    def gap_fallback(self, value):
+        if not isinstance(value, (bool, np.bool_)):
+            raise ParameterError(f"gap_fallback must be true or false, got {value!r}")
+        self._gap_fallback = bool(value)
 
     # ------------------------------------------------------------ controllers
     def controller(self, name):
@@ -834,8 +882,9 @@ class ControlLoop:
 
     @property
     def last_info(self):
-        """``last_info`` of the active law."""
-        return self.ctrl.last_info
+        """``last_info`` of the law that answered the last step (the active one, or the
+        gap fallback's IDC, with ``"fallback": True``)."""
+        return self.ctrl.last_info if self._fallback_info is None else self._fallback_info
 
     def params(self, name=None):
         """Current (applied) parameters of the controller ``name`` (default: active)."""
@@ -962,7 +1011,8 @@ class ControlLoop:
         :meth:`step` with this same ``window`` object then does only the
         work that needs the state (the law's :meth:`Controller.prepare`; GPC
         prepares, the others do not). Nothing is prepared before the first
-        step, after a :meth:`request_restart` or while changes are staged.
+        step, after a :meth:`request_restart`, while changes are staged or
+        after a step the gap fallback answered (the law resumes cold of it).
         With ``estimate`` the estimator prepares its next :meth:`estimate`
         (``EncoderStateEstimator.prepare``: the same estimate, sooner).
         Without ``law`` only the window is fitted to the horizon ahead, the
@@ -979,14 +1029,14 @@ class ControlLoop:
         self._prepared = None
         if estimate:
             self.estimator.prepare()
-        if not self._started or self._restart or self._pending:
+        if not self._started or self._restart or self._pending or self._resume:
             return False
         fitted, short = _fit_window(window, self.horizon + 1)
         fitted = self._blend(fitted, self.cycles * self.dt if t is None else t)
         self._prepared = (window, fitted, short)
         return bool(law) and self.ctrl.prepare(fitted)
 
-    def step(self, X, window, u_applied=None, t=None):
+    def step(self, X, window, u_applied=None, t=None, late=False):
         """Torques u (4,) [N m] for the state X (6,) and the reference window.
 
         Parameters
@@ -1000,21 +1050,24 @@ class ControlLoop:
             starting torque of a bumpless switch; by default the last output
             clipped to the torque limits.
         t : float [s], optional
-            Time of X on a fixed time axis, for a take-over's blend (the node:
-            its stamp); by default ``cycles * dt``, one period per step (the
-            offline loop's ``k dt``).
+            Time of X on a fixed time axis, for a take-over's blend and the
+            gap fallback (the node: its stamp); by default ``cycles * dt``, one
+            period per step (the offline loop's ``k dt``).
+        late : bool
+            The torque cannot be applied over the period it is computed for
+            (real time: the period after X's stamp has begun before this step,
+            so the drives hold the last torque over it and apply this one a
+            period late): with ``gap_fallback`` the gap fallback answers it.
         """
         if t is None:
             t = self.cycles * self.dt
+        gap = None if self._last_t is None else t - self._last_t
+        self.late_steps += bool(late)
+        skipped = (self._gap_fallback and self._started and gap is not None
+                   and (late or gap > GAP_PERIODS * self.dt))
         u_old = None
         if self._pending:
-            if self.last_u is None:
-                u_prev = np.zeros(4)
-            elif u_applied is not None:
-                u_prev = np.asarray(u_applied, float)
-            else:
-                lim = self.model.torque_limit
-                u_prev = np.clip(self.last_u, -lim, lim)
+            u_prev = np.zeros(4) if self.last_u is None else self._applied_or_last(u_applied)
             if self._started and self._pending.get("strategy", self.strategy) != self.strategy:
                 u_old = self.ctrl.step(X, self._blend(_fit_window(window, self.horizon + 1)[0],
                                                       t))
@@ -1022,7 +1075,8 @@ class ControlLoop:
         if not self._started or self._restart:
             self.ctrl.reset(X)
             self._started = True
-            self._restart = False
+            self._restart = self._resume = False
+            self._fallback_info = None
             self.takeover = Takeover.needed(X, window, t, self._takeover_time)
             self.takeovers += self.takeover is not None
         elif u_applied is not None:
@@ -1047,13 +1101,42 @@ class ControlLoop:
             window, short = _fit_window(window, self.horizon + 1)
             window = self._blend(window, t)
         self.short += short
-        u = self.ctrl.step(X, window)
-        self.prepared += bool(self.ctrl.last_info.get("prepared", False))
+        if gap is not None and gap > self.longest_gap:
+            self.longest_gap = gap
+        if skipped:
+            u = self._fallback(X, window, gap)
+        else:
+            if self._resume:  # bumpless, from the fallback's cycle, as at a switch
+                self._resume, self._fallback_info = False, None
+                self.ctrl.reset(self._last_X, self._applied_or_last(u_applied))
+            u = self.ctrl.step(X, window)
+            self.prepared += bool(self.ctrl.last_info.get("prepared", False))
         if u_old is not None:
             self.switches[-1].bump = float(np.max(np.abs(u - u_old)))
         self._track_jump(u)
-        self.last_u, self._last_X = u, X
+        self.last_u, self._last_X, self._last_t = u, X, t
         self.cycles += 1
+        return u
+
+    def _applied_or_last(self, u_applied):
+        """The torque applied over the last period: the drives' report, else the last
+        output clipped to the torque limits (zeros before the first)."""
+        if u_applied is not None:
+            return np.asarray(u_applied, float)
+        if self.last_u is None:
+            return np.zeros(4)
+        lim = self.model.torque_limit
+        return np.clip(self.last_u, -lim, lim)
+
+    def _fallback(self, X, window, gap):
+        """The gap fallback's torques (4,) [N m] for X after ``gap`` [s] (class doc)."""
+        idc = self.controller("idc")
+        if idc.resolver.signs is None:
+            idc.reset(X)  # (anti-backlash: the signs from the null space, as the law's)
+        u = idc.held_step(X, window, gap)
+        self._fallback_info = {**idc.last_info, "fallback": True}
+        self._resume = True
+        self.fallbacks += 1
         return u
 
     def _drives_idle(self, u_applied):

@@ -13,6 +13,11 @@ Each period k (time t_k = k dt):
    returns u(k);
 3. the plant applies u(k) (saturated) for one period, zero-order hold.
 
+A state the controller misses (``SimConfig.miss_fraction`` and ``stalls``: a
+real-time loop that skips periods) is not estimated nor answered: the plant
+holds the last torque over it, and the next state answered comes after a gap
+(the controller's gap fallback, :class:`redpar_ros.loop.ControlLoop`).
+
 The aberration at t_k compares the true pose at t_k with the desired one.
 """
 
@@ -34,7 +39,7 @@ from redpar_ros.model import ModelError, RobotModel
 from redpar_ros.plant import Plant, PlantError
 from redpar_ros.trajectory import Trajectory, TrajectoryError
 
-__all__ = ["SimConfig", "SimResult", "run", "main"]
+__all__ = ["SimConfig", "SimResult", "answered_steps", "run", "main"]
 
 
 @dataclass
@@ -71,6 +76,17 @@ class SimConfig:
         as :meth:`ControlLoop.request` takes them: ``"strategy"``, the common
         parameters (``"redundancy"``, ``"preload"``, ...) and ``(law, name)``
         for a gain, e.g. ``((600, {"strategy": "smc"}),)``. Steps k in 1..n-1.
+        A change at a missed step is staged at the next state answered.
+    miss_fraction : float
+        Fraction of the states the controller misses, at random (seeded by
+        ``seed``, its own stream), in [0, 0.9]: each is answered by no one and
+        the plant holds the last torque over it. Step 0 is always answered.
+    stalls : tuple of (int, int, int)
+        ``(k, n, every)``: from step k for n steps the controller answers only
+        every ``every``-th state (k, k + every, ...), as a real-time loop at
+        1/every of its rate does; k >= 1, n >= 1, every >= 1.
+    gap_fallback : bool
+        The controller's gap fallback (:class:`redpar_ros.loop.ControlLoop`).
     """
 
     strategy: str = "idc"
@@ -85,6 +101,9 @@ class SimConfig:
     ground_truth: bool = False
     prepare: bool = False
     changes: tuple = ()
+    miss_fraction: float = 0.0
+    stalls: tuple = ()
+    gap_fallback: bool = True
 
 
 @dataclass
@@ -105,9 +124,13 @@ class SimResult:
     command, applied : (n, 4) [N m]
         Controller output and the torque the plant applied over [t_k, t_k+1).
     step_time : (n,) [s]
-        Controller compute time.
+        Controller compute time (0 at a missed step).
     saturated : (n,) bool
     metrics : dict
+    answered : (n,) bool
+        The states the controller answered (all of them unless states were
+        missed); at a missed one ``estimate`` and ``command`` repeat the last
+        answered step's.
     """
 
     config: SimConfig
@@ -127,6 +150,7 @@ class SimResult:
     saturated: np.ndarray
     wall_time: float
     metrics: dict
+    answered: np.ndarray = None
 
 
 class _Progress:
@@ -156,6 +180,30 @@ class _Progress:
             self.stream.flush()
 
 
+def answered_steps(config: SimConfig, n):
+    """The steps (n,) bool whose state the controller answers (``miss_fraction``,
+    ``stalls``); ParameterError for a bad value."""
+    frac = config.miss_fraction
+    if isinstance(frac, bool) or not isinstance(frac, (int, float)) or not 0 <= frac <= 0.9:
+        raise ParameterError(f"miss_fraction must be a number in [0, 0.9], got {frac!r}")
+    out = np.ones(n, bool)
+    if frac:
+        out &= np.random.default_rng([int(config.seed), 1]).random(n) >= frac
+    for stall in config.stalls:
+        try:
+            k0, length, every = (int(v) for v in stall)
+            valid = (len(stall) == 3 and all(float(v) == int(v) for v in stall)
+                     and k0 >= 1 and length >= 1 and every >= 1)
+        except (TypeError, ValueError):
+            valid = False
+        if not valid:
+            raise ParameterError(f"a stall is (k >= 1, n >= 1, every >= 1), got {stall!r}")
+        ks = np.arange(k0, min(n, k0 + length))
+        out[ks] = (ks - k0) % every == 0
+    out[0] = True
+    return out
+
+
 def run(config: SimConfig, model: RobotModel | None = None,
         trajectory: Trajectory | None = None, progress=False, recorder=None):
     """Run the offline closed loop and return a :class:`SimResult`.
@@ -179,13 +227,15 @@ def run(config: SimConfig, model: RobotModel | None = None,
     traj = trajectory or Trajectory.default(dt=dt)
     dt = traj.dt
     loop = ControlLoop(model, dt, config.strategy, config.params, redundancy=config.redundancy,
-                       preload=config.preload, initial_pose=traj.initial_pose)
+                       preload=config.preload, initial_pose=traj.initial_pose,
+                       gap_fallback=config.gap_fallback)
     plant = Plant(model, dt=dt, noise_std_m=config.noise, seed=config.seed,
                   payload_fraction=config.mismatch, joint_friction=config.friction,
                   backlash=config.backlash)
     y0 = traj.initial_pose
     plant.reset(y0)
     n = traj.n_samples
+    answered = answered_steps(config, n)
     schedule = {}
     for k, changes in config.changes:
         if not (isinstance(k, (int, np.integer)) and 1 <= k < n):
@@ -206,31 +256,42 @@ def run(config: SimConfig, model: RobotModel | None = None,
     wall0 = time.perf_counter()
     prepared = None
     prepare_time = []
+    staged = {}
+    ref = None
     for k in range(n):
         q, qd = plant.encoders()
-        X = plant.state if config.ground_truth else loop.estimate(q, qd)
-        if k in schedule:  # staged between two steps, like a request to the node
-            loop.request(schedule[k])
-            prepared = None  # (the window's length may change with the law)
-        ref = traj.window(k, loop.next_horizon) if prepared is None else prepared
-        t0 = time.perf_counter()
-        # The first step resets the law with X; later ones learn the torque the
-        # plant applied over the last period (as the node does from its feedback).
-        u = loop.step(X, ref, u_applied=applied[k - 1] if k else None)
-        step_time[k] = time.perf_counter() - t0
+        if k in schedule:
+            staged.update(schedule[k])
+        if answered[k]:
+            X = plant.state if config.ground_truth else loop.estimate(q, qd)
+            if staged:  # staged between two steps, like a request to the node
+                loop.request(staged)
+                staged = {}
+                prepared = None  # (the window's length may change with the law)
+            ref = traj.window(k, loop.next_horizon) if prepared is None else prepared
+            t0 = time.perf_counter()
+            # The first step resets the law with X; later ones learn the torque the
+            # plant applied over the last period (as the node does from its feedback).
+            u = loop.step(X, ref, u_applied=applied[k - 1] if k else None, t=k * dt)
+            step_time[k] = time.perf_counter() - t0
+        else:  # missed: the plant holds the last torque over this period
+            step_time[k] = 0.0
         pose[k] = plant.pose
         vel[k] = plant.velocity
         res = plant.step(u)
         estimate[k], qs[k], qds[k], cmd[k], applied[k] = X, q, qd, u, res.applied
-        if config.prepare and k + 1 < n:
-            prepared = traj.window(k + 1, loop.horizon)
+        later = np.flatnonzero(answered[k + 1:]) if config.prepare and answered[k] else ()
+        if len(later):  # for the next state answered (k + 1 unless states are missed)
+            j = k + 1 + int(later[0])
+            prepared = traj.window(j, loop.horizon)
             t0 = time.perf_counter()
-            loop.prepare(prepared, estimate=not config.ground_truth)
+            loop.prepare(prepared, estimate=not config.ground_truth, t=j * dt)
             prepare_time.append(time.perf_counter() - t0)
         sat[k] = bool(res.saturated.any() or loop.last_info.get("saturated", False))
         if recorder is not None:
-            recorder(k, t[k], dict(ref=ref, pose=pose[k], velocity=vel[k], q=q, qdot=qd,
-                                   command=u, applied=res.applied))
+            recorder(k, t[k], dict(ref=ref if answered[k] else None, pose=pose[k],
+                                   velocity=vel[k], q=q, qdot=qd,
+                                   command=u if answered[k] else None, applied=res.applied))
         if bar is not None:
             bar.update(k)
     wall = time.perf_counter() - wall0
@@ -238,8 +299,10 @@ def run(config: SimConfig, model: RobotModel | None = None,
         bar.close()
     ref_y = traj.positions[:n]
     metrics = run_metrics(pose, ref_y, applied, dt, config.strategy, config.redundancy,
-                          step_time)
+                          step_time[answered])
     metrics["saturated_steps"] = int(sat.sum())
+    metrics["missed_steps"] = int(n - answered.sum())
+    metrics["fallback_steps"] = int(loop.fallbacks)
     metrics["prepared_steps"] = int(loop.prepared)
     if prepare_time:  # [us] of ControlLoop.prepare, off the path from state to torque
         metrics["prepare_time_us"] = {"median": float(np.median(prepare_time) * 1e6),
@@ -248,7 +311,8 @@ def run(config: SimConfig, model: RobotModel | None = None,
     metrics.update(noise_m=config.noise, mismatch=config.mismatch, preload_nm=config.preload,
                    backlash_rad=config.backlash, friction=config.friction)
     return SimResult(config, dt, t, ref_y, traj.velocities[:n], traj.accelerations[:n],
-                     pose, vel, estimate, qs, qds, cmd, applied, step_time, sat, wall, metrics)
+                     pose, vel, estimate, qs, qds, cmd, applied, step_time, sat, wall, metrics,
+                     answered)
 
 
 def build_parser():
@@ -282,6 +346,15 @@ def build_parser():
                    help="a parameter change staged before step K, as a `ros2 param set` "
                         "of the controller node: strategy=smc, preload=2.0, idc.kp=18000 "
                         "(repeatable)")
+    p.add_argument("--miss-fraction", type=float, default=0.0, metavar="F",
+                   help="fraction of the states the controller misses at random (seeded; "
+                        "the plant holds the last torque over each), in [0, 0.9]")
+    p.add_argument("--stall", action="append", default=[], metavar="K:N:EVERY",
+                   help="from step K for N steps the controller answers only every EVERY-th "
+                        "state, as a real-time loop at 1/EVERY of its rate (repeatable)")
+    p.add_argument("--no-gap-fallback", action="store_true",
+                   help="the active law answers every state, also after missed ones (by "
+                        "default IDC with its gains scaled to the gap does)")
     p.add_argument("--ground-truth", action="store_true",
                    help="feed the controller the true state instead of the encoder estimate")
     p.add_argument("--no-record", action="store_true", help="do not write run.mcap")
@@ -321,6 +394,20 @@ def _parse_changes(items):
     return tuple(out)
 
 
+def _parse_stalls(items):
+    """``--stall K:N:EVERY`` items -> :attr:`SimConfig.stalls`."""
+    out = []
+    for item in items:
+        parts = item.split(":")
+        try:
+            out.append(tuple(int(v) for v in parts))
+        except ValueError:
+            raise ParameterError(f"--stall takes K:N:EVERY (integers), got {item!r}") from None
+        if len(parts) != 3:
+            raise ParameterError(f"--stall takes K:N:EVERY (integers), got {item!r}")
+    return tuple(out)
+
+
 def main(argv=None):
     """Entry point of ``redpar-sim``."""
     args = build_parser().parse_args(argv)
@@ -333,7 +420,10 @@ def main(argv=None):
                            preload=args.preload, noise=args.noise, mismatch=args.mismatch,
                            friction=args.friction, seed=args.seed, backlash=args.backlash,
                            params=_parse_params(args.param), ground_truth=args.ground_truth,
-                           changes=_parse_changes(args.change))
+                           changes=_parse_changes(args.change),
+                           miss_fraction=args.miss_fraction, stalls=_parse_stalls(args.stall),
+                           gap_fallback=not args.no_gap_fallback)
+        answered_steps(config, 1)  # (a bad --miss-fraction or --stall fails before the run)
         args.out.mkdir(parents=True, exist_ok=True)
         recorder = None
         writer = None
@@ -360,6 +450,9 @@ def main(argv=None):
         json.dump(result.metrics, fh, indent=2)
     m = result.metrics
     changed = f" ({len(config.changes)} parameter change(s))" if config.changes else ""
+    if m["missed_steps"]:
+        changed += (f" ({m['missed_steps']} states missed, {m['fallback_steps']} answered by "
+                    f"the gap fallback)")
     print(f"{m['strategy']}/{m['redundancy']}{changed}: {m['steps']} steps, "
           f"RMS {m['rms_position_error_m'] * 1e6:.4f} um, "
           f"max {m['max_position_error_m'] * 1e6:.4f} um, "

@@ -364,7 +364,9 @@ def run_metadata(config: Any, trajectory: Any, *, robot_file: Any = None,
         [rad], ``seed``, ``ground_truth``, ``params`` (JSON of the extra
         controller parameters), ``dt`` [s], ``steps``, ``robot_file``,
         ``trajectory_file`` (and ``robot``, the robot's name, when given;
-        ``changes``, JSON ``[[k, {name: value}], ...]``, when the run had any).
+        ``changes``, JSON ``[[k, {name: value}], ...]``, when the run had any;
+        ``miss_fraction``, ``stalls`` (JSON ``[[k, n, every], ...]``) and
+        ``gap_fallback`` when states were missed or the fallback is off).
         Numbers are ``repr`` strings, so ``float(value)`` is exact.
     """
     meta = {
@@ -392,6 +394,11 @@ def run_metadata(config: Any, trajectory: Any, *, robot_file: Any = None,
             [[int(k), {".".join(key) if isinstance(key, tuple) else key: value
                        for key, value in dict(change).items()}] for k, change in changes],
             default=_json_default)
+    missed = getattr(config, "miss_fraction", 0.0) or getattr(config, "stalls", ())
+    if missed or not getattr(config, "gap_fallback", True):
+        meta["miss_fraction"] = repr(float(getattr(config, "miss_fraction", 0.0)))
+        meta["stalls"] = json.dumps([[int(v) for v in s] for s in getattr(config, "stalls", ())])
+        meta["gap_fallback"] = "true" if getattr(config, "gap_fallback", True) else "false"
     return meta
 
 
@@ -453,7 +460,7 @@ class SimRecorder:
         self._pose = JointStateEncoder(COORDINATE_NAMES)
         self._ref = ReferenceEncoder(int(round(dt * 1e9)))
         self._prev_applied = np.zeros(len(DRIVE_NAMES))
-        self._steps = 0
+        self._steps = self._cycles = 0  # (periods; states the controller answered)
         self._saturated = 0
         self._rec = McapRecorder(path, chunk_size=chunk_size,
                                  flush_interval_ns=DEFAULT_FLUSH_INTERVAL_NS)
@@ -491,13 +498,15 @@ class SimRecorder:
             ``ref`` (ReferenceWindow), ``pose`` (3,) and ``velocity`` (3,) ground
             truth, ``q`` (4,) and ``qdot`` (4,) encoder readings, ``command`` (4,)
             and ``applied`` (4,) torques [N m] (applied over ``[t_k, t_k+1)``).
+            A state the controller missed has ``command`` None (no command is
+            written) and may have ``ref`` None (the trajectory's window of k).
         """
         stamp = stamp_ns(k, self.dt)
         rec, cid = self._rec, self._cid
         ref = fields["ref"]
-        if len(ref.t) < self.preview + 1:  # the trajectory publisher's longer preview
+        if ref is None or len(ref.t) < self.preview + 1:  # the publisher's longer preview
             ref = self._traj.window(k, self.preview)
-        command = np.asarray(fields["command"], dtype=float)
+        command = fields["command"]
         applied = np.asarray(fields["applied"], dtype=float)
         rec.write(cid[TOPIC_CLOCK], clock_bytes(stamp), stamp, stamp)
         rec.write(cid[TOPIC_REFERENCE], self._ref.encode(stamp, ref.y, ref.ydot, ref.yddot),
@@ -507,16 +516,20 @@ class SimRecorder:
                   stamp, stamp)
         rec.write(cid[TOPIC_PLATFORM_STATE],
                   self._pose.encode(stamp, fields["pose"], fields["velocity"]), stamp, stamp)
-        rec.write(cid[TOPIC_COMMAND], self._js.encode(stamp, (), (), command), stamp, stamp)
+        if command is not None:
+            command = np.asarray(command, dtype=float)
+            rec.write(cid[TOPIC_COMMAND], self._js.encode(stamp, (), (), command), stamp,
+                      stamp)
+            self._saturated += int(np.any(command != applied))
+            self._cycles += 1
         self._prev_applied = applied.copy()
         self._steps += 1
-        self._saturated += int(np.any(command != applied))
         if k % self._diag_every == 0:
             rec.write(cid[TOPIC_DIAGNOSTICS], self._diagnostics(stamp), stamp, stamp)
 
     def _diagnostics(self, stamp: int) -> bytes:
         controller = {"strategy": self.strategy, "redundancy": self.redundancy,
-                      "cycles": self._steps}
+                      "cycles": self._cycles}
         plant = {"mode": "redpar-sim", "sim time [s]": stamp * 1e-9, "steps": self._steps,
                  "saturated steps": self._saturated}
         status = [

@@ -152,6 +152,8 @@ def test_the_nodes_report_an_error_in_their_loop_callbacks(ctx):
 
 
 def _drive_real_time_gpc(ctrl, n, k0=800, ahead=2.0, every=1, queue=None, rest=False):
+    # (the offline loop has the node's gap_fallback, and is told ``late`` when the
+    # stamps are behind the clock, as the node finds them)
     """Feed ``ctrl`` (a real-time ControllerNode, GPC) n states of a plant under its own
     commands and the references, directly; compare each torque with the offline loop's
     full steps. The stamps start ``ahead`` s ahead of the clock (> 0: every command
@@ -167,7 +169,8 @@ def _drive_real_time_gpc(ctrl, n, k0=800, ahead=2.0, every=1, queue=None, rest=F
     dt_ns = round(dt * 1e9)
     traj = Trajectory.default(dt=dt)
     start = traj.window(k0, 0)            # from sample 800 on: moving
-    offline = ControlLoop(model, dt, "gpc", initial_pose=start.y[0])
+    offline = ControlLoop(model, dt, "gpc", initial_pose=start.y[0],
+                          gap_fallback=ctrl.loop.gap_fallback)
     plant = Plant(model, dt=dt)
     if rest:
         plant.reset(traj.initial_pose)
@@ -188,17 +191,18 @@ def _drive_real_time_gpc(ctrl, n, k0=800, ahead=2.0, every=1, queue=None, rest=F
         u = ctrl.loop.last_u
         X = offline.estimate(q, qd)
         u_off = offline.step(X, traj.window(k, 10), u_applied=applied if i else None,
-                             t=every * i * dt)
+                             t=every * i * dt, late=ahead < 0)
         worst = max(worst, float(np.abs(u - u_off).max()))
         for _ in range(every):
             applied = plant.step(u).applied
     return worst
 
 
-def _gpc_controller(ctx):
+def _gpc_controller(ctx, gap_fallback=True):
     from redpar_ros.nodes.controller import ControllerNode
     return ControllerNode(context=ctx, parameter_overrides=[
-        Parameter("strategy", value="gpc"), Parameter("feedback_timeout", value=5.0)])
+        Parameter("strategy", value="gpc"), Parameter("feedback_timeout", value=5.0),
+        Parameter("gap_fallback", value=gap_fallback)])
 
 
 def test_real_time_controller_prepares_its_next_cycle(ctx):
@@ -310,12 +314,16 @@ def test_the_real_time_controller_reports_its_first_answer_at_once(ctx):
         ctrl.destroy_node()
 
 
-def test_after_a_late_command_the_controller_prepares_the_window_not_the_law(ctx):
+@pytest.mark.parametrize("gap_fallback", [True, False])
+def test_after_a_late_command_the_controller_prepares_the_window_not_the_law(ctx,
+                                                                            gap_fallback):
     """Every command after its deadline: the law never prepares (its preparation assumes
     the command applied from the next sample on), but the next cycle's reference window
     is still read and re-sampled after the command, off the next cycle's path: after
-    the first cycle no cycle re-samples the reference itself. Torques as offline."""
-    ctrl = _gpc_controller(ctx)
+    the first cycle no cycle re-samples the reference itself. Torques as offline: with
+    the gap fallback (default), each late state after the first is the fallback's
+    (IDC), as the offline loop told ``late`` answers it; without, GPC's full steps."""
+    ctrl = _gpc_controller(ctx, gap_fallback)
     on_path = []
     window = ctrl.ref.window
 
@@ -328,6 +336,8 @@ def test_after_a_late_command_the_controller_prepares_the_window_not_the_law(ctx
         worst = _drive_real_time_gpc(ctrl, n, ahead=-2.0)  # 2 s old: late, not stale (5 s)
         assert worst < 1e-9, worst                                   # full steps [N m]
         assert ctrl.loop.cycles == n and ctrl.loop.prepared == 0
+        assert ctrl.loop.late_steps == n
+        assert ctrl.loop.fallbacks == (n - 1 if gap_fallback else 0)
         assert on_path.count(True) == 1 and on_path.count(False) == n, on_path[:5]
         assert ctrl.next is not None and ctrl.prepare_failures == 0 and ctrl.errors.count == 0
     finally:

@@ -30,6 +30,10 @@ class IDC(Controller):
     ``feedforward`` chooses the desired acceleration over the held sample:
     ``sample`` uses yddot_d(k); ``zoh`` the mean of samples k and k+1, which
     removes the half-period lag of the zero-order hold.
+
+    :meth:`held_step` is the same law with the gains scaled to a longer hold
+    (the loop's answer to a state that comes after skipped periods,
+    :class:`redpar_ros.loop.ControlLoop`).
     """
 
     name = "idc"
@@ -55,6 +59,28 @@ class IDC(Controller):
         state : (6,) array_like -- X = (y, ydot) [m, m, rad, m/s, m/s, rad/s]
         reference : ReferenceWindow -- y, ydot, yddot (n, 3), sample 0 = now
         """
+        return self._law(state, reference, self._kp, self._kd)
+
+    def held_step(self, state, reference, hold):
+        r"""Torques (4,) [N m] for a torque the drives will hold for ``hold`` [s].
+
+        Eq. (14)'s aberration dynamics, sampled with a zero-order hold of
+        period T, are stable only while :math:`K_D T < 2` (T = 5 ms at Tab. 1's
+        :math:`K_D` = 400/s; at 10 ms the aberration grows 3.5 times per
+        sample). For ``hold`` = T longer than :math:`1 / \max K_D` the gains
+        are scaled, :math:`K_D s` and :math:`K_P s^2` with
+        :math:`s = 1 / (T \max K_D)`: the damping ratio is kept, and the
+        sampled loop's spectral radius is 0.88 at any T (Tab. 1's ratio
+        :math:`K_P / K_D^2`). Shorter holds: :meth:`step`, bit for bit.
+        """
+        kd = max(self._kd)
+        if not kd * hold > 1.0:
+            return self._law(state, reference, self._kp, self._kd)
+        s = 1.0 / (kd * hold)
+        return self._law(state, reference, tuple(v * s * s for v in self._kp),
+                         tuple(v * s for v in self._kd))
+
+    def _law(self, state, reference, kp, kd):
         y0, y1, y2, v0, v1, v2 = self._state_floats(state)
         ry, rv, ra = reference.y[0], reference.ydot[0], reference.yddot[0]
         a0, a1, a2 = ra.tolist()
@@ -63,7 +89,6 @@ class IDC(Controller):
             a0, a1, a2 = 0.5 * (a0 + n0), 0.5 * (a1 + n1), 0.5 * (a2 + n2)
         p0, p1, p2 = ry.tolist()
         w0, w1, w2 = rv.tolist()
-        kp, kd = self._kp, self._kd
         q0 = a0 + kd[0] * (w0 - v0) + kp[0] * (p0 - y0)                 # eq. (11), (13)
         q1 = a1 + kd[1] * (w1 - v1) + kp[1] * (p1 - y1)
         q2 = a2 + kd[2] * (w2 - v2) + kp[2] * (p2 - y2)

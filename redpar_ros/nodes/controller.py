@@ -36,6 +36,7 @@ from redpar_ros.nodes.parameters import CONTROLLER, SOURCES
 STATE_TOPIC = dict(zip(SOURCES, (TOPIC_JOINT_STATES, TOPIC_PLATFORM_STATE)))
 
 
+
 class ControllerNode(Node):
     """Estimator + control law between /redpar/joint_states and /redpar/command."""
 
@@ -50,7 +51,7 @@ class ControllerNode(Node):
         self.dt = 1.0 / p.rate_hz
         self.loop = ControlLoop(RobotModel.default(), self.dt, p.strategy, **common,
                                 feedback_timeout=p.feedback_timeout,
-                                takeover_time=p.takeover_time)
+                                takeover_time=p.takeover_time, gap_fallback=p.gap_fallback)
         self.gains = declare_strategy_parameters(self, self.loop)  # idc.kp, gpc.lambda, ...
         self.add_on_set_parameters_callback(self._on_set)
         self.strict = bool(self.get_parameter("use_sim_time").value)
@@ -107,6 +108,8 @@ class ControllerNode(Node):
         for p in params:
             if p.name == "feedback_timeout":
                 self.loop.feedback.timeout = p.value
+            elif p.name == "gap_fallback":  # (a bool: rclpy rejects another type)
+                self.loop.gap_fallback = bool(p.value)
         if takeover:
             self.loop.takeover_time = takeover[-1]  # (the next take-over's)
         if changes:  # throttled: rclpy's logger costs ~0.3-0.7 ms a call, in the loop's
@@ -190,7 +193,10 @@ class ControllerNode(Node):
         except ModelError as exc:  # well-formed, but the four angles fit no pose
             return self.rejected(STATE_TOPIC[self.source], str(exc))
         try:
-            u = self.loop.step(X, window, u_applied=effort, t=self._loop_time(stamp))
+            # (late: the period this torque is for began before the step: the drives
+            # apply it a period late, and the gap fallback answers)
+            u = self.loop.step(X, window, u_applied=effort, t=self._loop_time(stamp),
+                               late=not self.strict and time.time_ns() > stamp + self.dt_ns)
         except Exception as exc:  # noqa: BLE001 - a failing law must not stop the node
             self.fault = f"{type(exc).__name__}: {exc}"
             return self.log("error", "no command", lambda: f"no command: {self.fault}")
@@ -304,6 +310,8 @@ class ControllerNode(Node):
                   "take-over left [s]": (
                       0.0 if loop.takeover is None or self.answered is None else
                       loop.takeover.left(self._loop_time(self.answered))),
+                  "gap fallbacks": loop.fallbacks, "late answers": loop.late_steps,
+                  "longest feedback gap [ms]": loop.longest_gap * 1e3,
                   "preparations failed": self.prepare_failures,
                   "deadline missed": DEADLINES_MISSED[TOPIC_COMMAND],
                   **switch_values(loop.switches), **self.rejected.values(),

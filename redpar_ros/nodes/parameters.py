@@ -70,6 +70,11 @@ CONTROLLER = (
      "0: it closes the gap at once, with the torque that takes (applies to the next "
      "take-over)",
      dict(lo=TAKEOVER_SPEC.lo, hi=TAKEOVER_SPEC.hi)),
+    ("gap_fallback", True, "real time: a state more than 1.5 periods after the last one "
+     "answered (periods skipped: the drives held the last torque over them) is answered by "
+     "IDC with its gains scaled to the gap, and the active law resumes bumpless at the next "
+     "period; false: the active law answers every state (GPC's and SMC's one-period models "
+     "then span the gap)", {}),
     ("wait_for_subscribers", 0, "real time: answer the first state only once "
      "/redpar/command has this many subscriptions and their readers have matched (2: the "
      "plant and a recorder, so that a recording has the commands from the first)",

@@ -1,0 +1,197 @@
+"""Skipped periods and late answers: the gap fallback of ControlLoop (IDC.held_step).
+
+A real-time loop that skips periods holds the last torque over them; the paper's
+laws assume one period between two states. Offline runs miss states on purpose
+(``SimConfig.stalls``, ``miss_fraction``) and compare the loop with and without
+its gap fallback: torques, tracking, and that nothing changes without a gap.
+"""
+
+import json
+
+import numpy as np
+import pytest
+
+from redpar_ros.controllers import CONTROLLERS, ParameterError, make_controller
+from redpar_ros.loop import GAP_PERIODS, ControlLoop
+from redpar_ros.model import RobotModel
+from redpar_ros.sim import SimConfig, answered_steps, main, run
+from redpar_ros.trajectory import Trajectory
+
+MODEL = RobotModel.default()
+DT = MODEL.dt_default
+LIMIT = float(np.max(MODEL.torque_limit))
+#: From step 1500 (accelerating into the lead-in line) for 0.1 s the controller answers
+#: every 10th state only: the drives hold each torque for 10 ms.
+STALL = ((1500, 100, 10),)
+
+
+@pytest.fixture(scope="module")
+def traj():
+    return Trajectory.default(dt=DT)
+
+
+def near_state(traj, k, seed=0):
+    """A state (6,) near the reference of sample k, and the window there."""
+    w = traj.window(k, 10)
+    rng = np.random.default_rng(seed)
+    X = np.concatenate([w.y[0] + rng.normal(0, 2e-5, 3), w.ydot[0] + rng.normal(0, 1e-3, 3)])
+    return X, w
+
+
+def test_held_step_is_the_law_for_holds_up_to_one_over_kd(traj):
+    """Up to T = 1 / max K_D (2.5 ms at Tab. 1's gains) held_step is step, bit for bit;
+    for a 10 ms hold it is the law with K_D / 4 and K_P / 16 (a second IDC built so)."""
+    idc = make_controller("idc", MODEL, DT)
+    X, w = near_state(traj, 1500)
+    for hold in (DT, 2 * DT, 1.0 / 400.0):
+        assert np.array_equal(idc.held_step(X, w, hold), idc.step(X, w)), hold
+    scaled = make_controller("idc", MODEL, DT, kp=18000.0 / 16, kd=400.0 / 4)
+    u = idc.held_step(X, w, 0.010)
+    np.testing.assert_allclose(u, scaled.step(X, w), rtol=1e-12, atol=1e-12)
+    assert not np.allclose(u, idc.step(X, w), rtol=1e-3)
+
+
+@pytest.mark.parametrize("strategy", sorted(CONTROLLERS))
+def test_a_stall_costs_micrometres_with_the_fallback_and_saturates_without(strategy):
+    """0.1 s at a tenth of the rate: without the fallback every law drives the robot at
+    the torque limit, 0.5 mm or more off the path (SMC 5 mm, and it does not recover
+    in the run); with it, every law stays within 20 um and far from the limit."""
+    on = run(SimConfig(strategy=strategy, stalls=STALL)).metrics
+    off = run(SimConfig(strategy=strategy, stalls=STALL, gap_fallback=False)).metrics
+    print(f"\n{strategy}: with the fallback RMS {on['rms_position_error_m'] * 1e6:.2f} um, max "
+          f"{on['max_position_error_m'] * 1e6:.2f} um, |u| {on['max_abs_torque_nm']:.2f} N m; "
+          f"without RMS {off['rms_position_error_m'] * 1e6:.1f} um, max "
+          f"{off['max_position_error_m'] * 1e6:.1f} um, |u| {off['max_abs_torque_nm']:.2f} N m")
+    assert on["missed_steps"] == off["missed_steps"] == 90
+    assert on["fallback_steps"] == 10 and off["fallback_steps"] == 0
+    assert on["max_position_error_m"] < 20e-6
+    assert on["rms_position_error_m"] < 5e-6
+    assert on["max_abs_torque_nm"] < 0.2 * LIMIT
+    assert on["saturated_steps"] == 0
+    assert off["max_abs_torque_nm"] == pytest.approx(LIMIT)
+    assert off["max_position_error_m"] > 500e-6
+
+
+@pytest.mark.parametrize("strategy", sorted(CONTROLLERS))
+def test_states_missed_at_random_leave_every_law_at_its_accuracy(strategy):
+    """10 % of the states missed at random (seeded): with the fallback every law tracks
+    within 0.5 um RMS (paper-level); SMC without it tracks at ~0.1 mm (its perturbation
+    estimate (26) compares the state with a one-period prediction)."""
+    on = run(SimConfig(strategy=strategy, miss_fraction=0.1)).metrics
+    assert 300 < on["missed_steps"] < 400
+    assert on["fallback_steps"] > 0.8 * on["missed_steps"]  # (two missed in a row: one)
+    assert on["rms_position_error_m"] < 0.5e-6, on["rms_position_error_m"]
+    if strategy == "smc":
+        off = run(SimConfig(strategy=strategy, miss_fraction=0.1, gap_fallback=False)).metrics
+        assert off["rms_position_error_m"] > 20e-6, off["rms_position_error_m"]
+
+
+@pytest.mark.parametrize("strategy", sorted(CONTROLLERS))
+def test_without_a_gap_the_fallback_changes_nothing(strategy):
+    """Every state answered (every offline and lockstep run): the same torques and
+    poses, bit for bit, with the fallback on and off, and it never answers."""
+    on = run(SimConfig(strategy=strategy))
+    off = run(SimConfig(strategy=strategy, gap_fallback=False))
+    assert on.metrics["fallback_steps"] == 0 and on.metrics["missed_steps"] == 0
+    assert np.array_equal(on.command, off.command)
+    assert np.array_equal(on.pose, off.pose)
+    assert on.answered.all()
+
+
+def test_the_law_resumes_bumpless_after_the_fallback(traj):
+    """GPC at k = 0, 1, 2; the state of k = 5 (3 periods skipped) is the fallback's
+    (IDC with the gap's gains, last_info says so, nothing prepared after it); k = 6 is
+    GPC again, started from the fallback's cycle: the torque a fresh GPC computes after
+    reset(X(5), u applied), as at a switch."""
+    loop = ControlLoop(MODEL, DT, "gpc", initial_pose=traj.initial_pose)
+    idc = make_controller("idc", MODEL, DT)
+    fresh = make_controller("gpc", MODEL, DT)
+    for k in (0, 1, 2):
+        X, w = near_state(traj, 1000 + k, seed=k)
+        loop.step(X, w, t=k * DT)
+        assert not loop.last_info.get("fallback")
+    X5, w5 = near_state(traj, 1005, seed=5)
+    u5 = loop.step(X5, w5, t=5 * DT)
+    assert loop.last_info["fallback"] and loop.fallbacks == 1
+    np.testing.assert_array_equal(u5, idc.held_step(X5, w5, 3 * DT))
+    assert loop.longest_gap == pytest.approx(3 * DT)
+    assert loop.prepare(traj.window(1006, 10), t=6 * DT) is False
+    X6, w6 = near_state(traj, 1006, seed=6)
+    applied = np.clip(u5, -LIMIT, LIMIT) * 0.9  # (the drives' report, say)
+    u6 = loop.step(X6, w6, u_applied=applied, t=6 * DT)
+    assert not loop.last_info.get("fallback") and loop.fallbacks == 1
+    fresh.reset(X5, applied)
+    np.testing.assert_allclose(u6, fresh.step(X6, w6), rtol=1e-12, atol=1e-12)
+    assert loop.prepare(traj.window(1007, 10), t=7 * DT) is True  # (prepared again)
+
+
+def test_a_late_step_is_the_fallbacks_and_counted(traj):
+    """``late`` (the torque a period late): the fallback answers, also without a gap;
+    with gap_fallback off the law does, and the late step is counted either way."""
+    for on in (True, False):
+        loop = ControlLoop(MODEL, DT, "smc", initial_pose=traj.initial_pose, gap_fallback=on)
+        X, w = near_state(traj, 1000)
+        loop.step(X, w, t=0.0, late=True)  # (the first step is the law's: it starts it)
+        X, w = near_state(traj, 1001, seed=1)
+        loop.step(X, w, t=DT, late=True)
+        assert loop.late_steps == 2
+        assert bool(loop.last_info.get("fallback")) is on
+        assert loop.fallbacks == int(on)
+
+
+def test_the_fallback_keeps_the_anti_backlash_preload():
+    """Anti-backlash SMC through a stall: the fallback resolves the redundancy as the
+    law does, so every drive keeps at least the preload all along."""
+    m = run(SimConfig(strategy="smc", redundancy="anti_backlash", preload=1.0,
+                      stalls=STALL)).metrics
+    assert m["fallback_steps"] == 10
+    assert min(m["min_abs_torque_nm"]) >= 1.0 - 1e-9, m["min_abs_torque_nm"]
+    assert m["max_position_error_m"] < 20e-6
+
+
+def test_gap_fallback_is_a_bool():
+    with pytest.raises(ParameterError, match="gap_fallback"):
+        ControlLoop(MODEL, DT, "idc", gap_fallback="yes")
+    loop = ControlLoop(MODEL, DT, "idc")
+    with pytest.raises(ParameterError, match="gap_fallback"):
+        loop.gap_fallback = 1
+    assert loop.gap_fallback is True
+    loop.gap_fallback = False
+    assert loop.gap_fallback is False
+    assert GAP_PERIODS == 1.5
+
+
+def test_answered_steps_are_seeded_and_checked():
+    a = answered_steps(SimConfig(miss_fraction=0.2, seed=3), 1000)
+    assert np.array_equal(a, answered_steps(SimConfig(miss_fraction=0.2, seed=3), 1000))
+    assert not np.array_equal(a, answered_steps(SimConfig(miss_fraction=0.2, seed=4), 1000))
+    assert a[0] and 150 < (~a).sum() < 250
+    s = answered_steps(SimConfig(stalls=((10, 7, 3),)), 30)
+    assert np.flatnonzero(~s).tolist() == [11, 12, 14, 15]
+    for bad in (dict(miss_fraction=0.95), dict(miss_fraction=-0.1), dict(miss_fraction="x"),
+                dict(stalls=((0, 5, 2),)), dict(stalls=((5, 0, 2),)), dict(stalls=((5, 5, 0),)),
+                dict(stalls=((5, 5),)), dict(stalls=((5, 5, 2.5),))):
+        with pytest.raises(ParameterError):
+            answered_steps(SimConfig(**bad), 100)
+
+
+def test_redpar_sim_stall_options_and_the_recording(tmp_path, capsys):
+    """``redpar-sim --stall``: the summary and metrics.json count the missed states and
+    the fallback's answers; the MCAP has a state for every period and a command for
+    every state answered (read back by rosbags, an independent reader); a bad --stall
+    is an error before the run."""
+    from rosbags.highlevel import AnyReader
+    out = tmp_path / "run"
+    assert main(["--strategy", "smc", "--stall", "1500:100:10", "--out", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "90 states missed, 10 answered by the gap fallback" in text
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["missed_steps"] == 90 and m["fallback_steps"] == 10
+    with AnyReader([out / "run.mcap"]) as reader:
+        counts = {c.topic: c.msgcount for c in reader.connections}
+    assert counts["/redpar/joint_states"] == m["steps"]
+    assert counts["/redpar/command"] == m["steps"] - 90
+    assert main(["--stall", "1:2", "--no-record", "--out", str(tmp_path / "bad")]) == 2
+    assert "--stall takes K:N:EVERY" in capsys.readouterr().err
+    assert main(["--miss-fraction", "2", "--no-record", "--out", str(tmp_path / "bad")]) == 2
+    assert "miss_fraction must be" in capsys.readouterr().err
