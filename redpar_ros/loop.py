@@ -1011,8 +1011,11 @@ class ControlLoop:
         :meth:`step` with this same ``window`` object then does only the
         work that needs the state (the law's :meth:`Controller.prepare`; GPC
         prepares, the others do not). Nothing is prepared before the first
-        step, after a :meth:`request_restart`, while changes are staged or
-        after a step the gap fallback answered (the law resumes cold of it).
+        step, after a :meth:`request_restart` or while changes are staged.
+        After a step the gap fallback answered, the law resumes here
+        (:meth:`Controller.resume` from that cycle's state and torque), so that
+        it can prepare; without ``law`` (that torque came late) it resumes at
+        the step instead, from the torque the drives report.
         With ``estimate`` the estimator prepares its next :meth:`estimate`
         (``EncoderStateEstimator.prepare``: the same estimate, sooner).
         Without ``law`` only the window is fitted to the horizon ahead, the
@@ -1029,12 +1032,22 @@ class ControlLoop:
         self._prepared = None
         if estimate:
             self.estimator.prepare()
-        if not self._started or self._restart or self._pending or self._resume:
+        if not self._started or self._restart or self._pending:
             return False
+        if self._resume:  # after the gap fallback's step: the law resumes from it here
+            if not law:   # (its torque late: the law resumes at the step, from what the
+                return False  # drives report)
+            self._resume = False
+            self.ctrl.resume(self._last_X, self._applied_or_last(None))
         fitted, short = _fit_window(window, self.horizon + 1)
         fitted = self._blend(fitted, self.cycles * self.dt if t is None else t)
-        self._prepared = (window, fitted, short)
-        return bool(law) and self.ctrl.prepare(fitted)
+        ready = bool(law) and self.ctrl.prepare(fitted)
+        self._prepared = (window, fitted, short, ready)
+        return ready
+
+    def prepared_for(self, window):
+        """True when :meth:`prepare` prepared the law's step for this ``window`` object."""
+        return self._prepared is not None and self._prepared[0] is window and self._prepared[3]
 
     def step(self, X, window, u_applied=None, t=None, late=False):
         """Torques u (4,) [N m] for the state X (6,) and the reference window.
@@ -1096,7 +1109,7 @@ class ControlLoop:
             self.takeover = None
         prepared, self._prepared = self._prepared, None
         if prepared is not None and prepared[0] is window and u_old is None:
-            window, short = prepared[1:]  # (a running take-over's blend added: prepare)
+            window, short = prepared[1:3]  # (a running take-over's blend added: prepare)
         else:
             window, short = _fit_window(window, self.horizon + 1)
             window = self._blend(window, t)
@@ -1106,8 +1119,9 @@ class ControlLoop:
         if skipped:
             u = self._fallback(X, window, gap)
         else:
+            self._fallback_info = None
             if self._resume:  # bumpless, from the fallback's cycle, as at a switch
-                self._resume, self._fallback_info = False, None
+                self._resume = False
                 self.ctrl.reset(self._last_X, self._applied_or_last(u_applied))
             u = self.ctrl.step(X, window)
             self.prepared += bool(self.ctrl.last_info.get("prepared", False))

@@ -14,6 +14,7 @@ import pytest
 from redpar_ros.controllers import CONTROLLERS, ParameterError, make_controller
 from redpar_ros.loop import GAP_PERIODS, ControlLoop
 from redpar_ros.model import RobotModel
+from redpar_ros.plant import Plant
 from redpar_ros.sim import SimConfig, answered_steps, main, run
 from redpar_ros.trajectory import Trajectory
 
@@ -98,31 +99,58 @@ def test_without_a_gap_the_fallback_changes_nothing(strategy):
     assert on.answered.all()
 
 
-def test_the_law_resumes_bumpless_after_the_fallback(traj):
-    """GPC at k = 0, 1, 2; the state of k = 5 (3 periods skipped) is the fallback's
-    (IDC with the gap's gains, last_info says so, nothing prepared after it); k = 6 is
-    GPC again, started from the fallback's cycle: the torque a fresh GPC computes after
-    reset(X(5), u applied), as at a switch."""
+def _gpc_through_a_gap(traj):
+    """A GPC loop stepped at k = 0, 1, 2 and then at k = 5 (3 periods skipped)."""
     loop = ControlLoop(MODEL, DT, "gpc", initial_pose=traj.initial_pose)
-    idc = make_controller("idc", MODEL, DT)
-    fresh = make_controller("gpc", MODEL, DT)
     for k in (0, 1, 2):
         X, w = near_state(traj, 1000 + k, seed=k)
         loop.step(X, w, t=k * DT)
         assert not loop.last_info.get("fallback")
     X5, w5 = near_state(traj, 1005, seed=5)
-    u5 = loop.step(X5, w5, t=5 * DT)
+    return loop, X5, w5, loop.step(X5, w5, t=5 * DT)
+
+
+def test_the_law_resumes_bumpless_after_the_fallback(traj):
+    """The state of k = 5, after 3 skipped periods, is the fallback's (IDC with the
+    gap's gains; last_info says so). k = 6 is GPC again, from the fallback's cycle: with
+    the drives reporting another torque than the fallback's (it came late, say), the
+    torque a fresh GPC computes after reset(X(5), u applied), as at a switch."""
+    loop, X5, w5, u5 = _gpc_through_a_gap(traj)
     assert loop.last_info["fallback"] and loop.fallbacks == 1
-    np.testing.assert_array_equal(u5, idc.held_step(X5, w5, 3 * DT))
+    np.testing.assert_array_equal(u5, make_controller("idc", MODEL, DT).held_step(X5, w5,
+                                                                                   3 * DT))
     assert loop.longest_gap == pytest.approx(3 * DT)
-    assert loop.prepare(traj.window(1006, 10), t=6 * DT) is False
     X6, w6 = near_state(traj, 1006, seed=6)
-    applied = np.clip(u5, -LIMIT, LIMIT) * 0.9  # (the drives' report, say)
+    applied = np.clip(u5, -LIMIT, LIMIT) * 0.9
     u6 = loop.step(X6, w6, u_applied=applied, t=6 * DT)
     assert not loop.last_info.get("fallback") and loop.fallbacks == 1
+    fresh = make_controller("gpc", MODEL, DT)
     fresh.reset(X5, applied)
     np.testing.assert_allclose(u6, fresh.step(X6, w6), rtol=1e-12, atol=1e-12)
-    assert loop.prepare(traj.window(1007, 10), t=7 * DT) is True  # (prepared again)
+
+
+def test_after_the_fallback_the_law_prepares_its_next_step(traj):
+    """Prepared after the fallback's step (its torque in time), GPC resumes there from
+    that cycle (Controller.resume: linearised at its state and torque) and prepares:
+    the next step, the drives having applied the fallback's torque, is a prepared one,
+    the full step's to second order (a fresh GPC reset to the same cycle, full step).
+    Without ``law`` (the torque late) nothing is prepared, and the step resumes."""
+    loop, X5, w5, u5 = _gpc_through_a_gap(traj)
+    w6 = traj.window(1006, 10)
+    assert loop.prepare(w6, t=6 * DT) is True and loop.prepared_for(w6)
+    plant = Plant(MODEL, dt=DT)  # (X(6): the robot one period on from X(5) under u(5))
+    plant.reset(X5[:3], X5[3:])
+    plant.step(u5)
+    X6 = plant.state
+    u6 = loop.step(X6, w6, u_applied=u5, t=6 * DT)
+    assert loop.last_info["prepared"] and not loop.last_info.get("fallback")
+    fresh = make_controller("gpc", MODEL, DT)
+    fresh.reset(X5, u5)
+    np.testing.assert_allclose(u6, fresh.step(X6, w6), atol=1e-6)   # [N m]
+    loop, X5, w5, u5 = _gpc_through_a_gap(traj)
+    assert loop.prepare(w6, t=6 * DT, law=False) is False and not loop.prepared_for(w6)
+    loop.step(X6, w6, u_applied=u5, t=6 * DT)
+    assert not loop.last_info["prepared"] and not loop.last_info.get("fallback")
 
 
 def test_a_late_step_is_the_fallbacks_and_counted(traj):

@@ -221,6 +221,13 @@ class Controller:
             self.resolver.fix_signs(self.model.null_space(X[:3]))
         self.last_u = np.zeros(4) if u_prev is None else np.asarray(u_prev, float).copy()
 
+    def resume(self, state, u):
+        """Take over again after a cycle another law answered (``ControlLoop``'s gap
+        fallback): ``state`` (6,) was that cycle's, ``u`` (4,) [N m] its torque,
+        applied from then on. As ``reset(state, u)``, and ready to :meth:`prepare`
+        the next step (GPC: its linearisation at ``state``, ``u``)."""
+        self.reset(state, u)
+
     def step(self, state, reference):
         """Torques (4,) [N m] for the state (6,) and the reference window."""
         raise NotImplementedError

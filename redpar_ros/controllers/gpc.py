@@ -1092,6 +1092,18 @@ class GPC(Controller):
         self._ff_tau = None
         self._lin = self._prep = None
 
+    def resume(self, state, u):
+        """``reset(state, u)``, and eq. (2)-(3) linearised at ``state`` and ``u`` (as a
+        step from ``state`` that commanded ``u``), so that :meth:`prepare` can prepare
+        the next step: the cycle after a fallback is then a prepared one (off its path,
+        the discretisation; the real-time loop has no time for a full step there)."""
+        self.reset(state, u)
+        Xl = _floats(state, 6, "state")
+        ul = _floats(self.last_u, 4, "u")
+        dA, dV, Bl, acc = self.model._linearize_terms(Xl, ul)
+        Phi, W = self._discretize(Xl, dA, dV, Bl, acc, ul)
+        self._lin = (np.asarray(state, float), Phi, W)
+
     @property
     def formulation(self):
         """The QP formulation in use: "dense", "null" or "sparse"."""

@@ -34,6 +34,11 @@ from redpar_ros.nodes.common import (DEADLINES_MISSED, DIAGNOSTICS_PERIOD, DRIVE
 from redpar_ros.nodes.parameters import CONTROLLER, SOURCES
 
 STATE_TOPIC = dict(zip(SOURCES, (TOPIC_JOINT_STATES, TOPIC_PLATFORM_STATE)))
+#: Weight of a new step time in the active law's running estimate of it (an EWMA).
+LAW_TIME_GAIN = 0.1
+#: Factor of the law's estimates at each cycle the gap fallback answers: a law the
+#: estimate keeps out (a slow minute) is tried again once it has decayed.
+LAW_TIME_DECAY = 0.98
 
 
 
@@ -64,6 +69,7 @@ class ControllerNode(Node):
         self.fb = self.last_cmd = self.answered = self.next = None
         self.dt_ns = round(self.dt * 1e9)
         self.t0_ns = None  # the first state's stamp: origin of the loop's time axis (take-overs)
+        self.law_ns = {}  # (strategy, prepared step) -> its step time [ns], running estimate
         self.takeovers_logged = 0
         self.staged_sets = 0  # parameter sets staged since the last line about them
         self.fault, self.saturated, self.prepare_failures = "", 0, 0
@@ -193,10 +199,12 @@ class ControllerNode(Node):
         except ModelError as exc:  # well-formed, but the four angles fit no pose
             return self.rejected(STATE_TOPIC[self.source], str(exc))
         try:
-            # (late: the period this torque is for began before the step: the drives
-            # apply it a period late, and the gap fallback answers)
+            late, key = self._deadline(stamp, window)
+            t1 = time.perf_counter_ns()
             u = self.loop.step(X, window, u_applied=effort, t=self._loop_time(stamp),
-                               late=not self.strict and time.time_ns() > stamp + self.dt_ns)
+                               late=late)
+            if not self.strict:
+                self._time_law(key, time.perf_counter_ns() - t1)
         except Exception as exc:  # noqa: BLE001 - a failing law must not stop the node
             self.fault = f"{type(exc).__name__}: {exc}"
             return self.log("error", "no command", lambda: f"no command: {self.fault}")
@@ -222,6 +230,27 @@ class ControllerNode(Node):
         # kinematics do not depend on the command: prepared anyway, they leave
         # the next cycle's path, which would do them otherwise: there the reference
         # re-sampled took 29 us median, 119 us with a new message to read, composed)
+
+    def _deadline(self, stamp, window):
+        """Real time: (late, key). ``late``: the active law's torque would come after the
+        period it is for has begun (``stamp`` + dt), at the rate its steps took lately
+        (prepared or full, as this one will be): the drives would apply it a period late,
+        so the gap fallback answers (ControlLoop.step). ``key``: the estimate's."""
+        if self.strict:
+            return False, None
+        key = (self.loop.strategy, self.loop.prepared_for(window))
+        return time.time_ns() + self.law_ns.get(key, 0.0) > stamp + self.dt_ns, key
+
+    def _time_law(self, key, ns):
+        """Learn the step time ``ns`` of the law under ``key``; a fallback's cycle
+        decays the law's estimates instead."""
+        if self.loop.last_info.get("fallback"):
+            for k in self.law_ns:
+                self.law_ns[k] *= LAW_TIME_DECAY
+        else:
+            key = (key[0], bool(self.loop.last_info.get("prepared", False)))
+            old = self.law_ns.get(key, float(ns))
+            self.law_ns[key] = old + LAW_TIME_GAIN * (ns - old)
 
     def _window(self, stamp):
         """The reference window at ``stamp`` in a cycle that was not prepared for it.
