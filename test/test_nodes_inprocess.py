@@ -151,9 +151,8 @@ def test_the_nodes_report_an_error_in_their_loop_callbacks(ctx):
         plant.destroy_node()
 
 
-def _drive_real_time_gpc(ctrl, n, k0=800, ahead=2.0, every=1, queue=None, rest=False):
-    # (the offline loop has the node's gap_fallback, and is told ``late`` when the
-    # stamps are behind the clock, as the node finds them)
+def _drive_real_time_gpc(ctrl, n, k0=800, ahead=2.0, every=1, queue=None, rest=False,
+                         late=None):
     """Feed ``ctrl`` (a real-time ControllerNode, GPC) n states of a plant under its own
     commands and the references, directly; compare each torque with the offline loop's
     full steps. The stamps start ``ahead`` s ahead of the clock (> 0: every command
@@ -162,7 +161,9 @@ def _drive_real_time_gpc(ctrl, n, k0=800, ahead=2.0, every=1, queue=None, rest=F
     holds the torque meanwhile). References: put into the controller's reference
     input, or with ``queue`` (a list) appended there for its ``ref_input`` to take.
     ``rest``: the robot starts at rest at the trajectory's start instead of on the
-    reference (a take-over; the offline loop's time axis is the stamps').
+    reference (a take-over; the offline loop's time axis is the stamps'). The offline
+    loop has the node's ``gap_fallback`` and is told ``late`` (default: ``ahead`` < 0,
+    the node's finding).
     Returns the largest difference [N m]."""
     model = RobotModel.default()
     dt = model.dt_default
@@ -191,7 +192,7 @@ def _drive_real_time_gpc(ctrl, n, k0=800, ahead=2.0, every=1, queue=None, rest=F
         u = ctrl.loop.last_u
         X = offline.estimate(q, qd)
         u_off = offline.step(X, traj.window(k, 10), u_applied=applied if i else None,
-                             t=every * i * dt, late=ahead < 0)
+                             t=every * i * dt, late=ahead < 0 if late is None else late)
         worst = max(worst, float(np.abs(u - u_off).max()))
         for _ in range(every):
             applied = plant.step(u).applied
@@ -242,8 +243,12 @@ def test_a_real_time_controller_started_off_the_reference_takes_over(ctx, every)
         assert abs(ctrl.loop.takeover.left((ctrl.answered - ctrl.t0_ns) * 1e-9) - left) < 1e-9
         if every == 1:
             assert ctrl.loop.prepared >= n - 2, ctrl.loop.prepared
+        # a period skipped at every state: after the first, the gap fallback's (IDC's)
+        assert ctrl.loop.fallbacks == (n - 1 if every == 2 else 0)
         ctrl._publish_diagnostics()
         assert reports[-1]["take-overs"] == 1
+        assert reports[-1]["gap fallbacks"] == ctrl.loop.fallbacks
+        assert reports[-1]["longest feedback gap [ms]"] == pytest.approx(every * 1.0)
         assert abs(reports[-1]["take-over left [s]"] - left) < 1e-9
     finally:
         ctrl.destroy_node()
@@ -263,6 +268,54 @@ def test_the_takeover_time_is_set_at_run_time_and_checked(ctx):
             assert not res.successful, bad
             assert ctrl.loop.takeover_time == 0.25
             assert ctrl.get_parameter("takeover_time").value == 0.25
+    finally:
+        ctrl.destroy_node()
+
+
+def test_the_gap_fallback_is_set_at_run_time(ctx):
+    """``ros2 param set /controller gap_fallback false``: the active law answers every
+    state from the next one; a value of another type is refused and changes nothing."""
+    from redpar_ros.nodes.controller import ControllerNode
+    ctrl = ControllerNode(context=ctx)
+    try:
+        assert ctrl.loop.gap_fallback is True
+        assert ctrl.set_parameters([Parameter("gap_fallback", value=False)])[0].successful
+        assert ctrl.loop.gap_fallback is False
+        for bad in ("no", 0, 1.0):
+            assert not ctrl.set_parameters([Parameter("gap_fallback", value=bad)])[0].successful
+            assert ctrl.loop.gap_fallback is False
+            assert ctrl.get_parameter("gap_fallback").value is False
+    finally:
+        ctrl.destroy_node()
+
+
+def test_the_controller_sends_the_fallback_what_its_law_would_answer_late(ctx):
+    """The deadline: with the law's recent steps taking 0.5 s (its estimate), a state
+    stamped 0.2 s ahead of the clock would be answered after its period began: the gap
+    fallback answers it. A fallback's cycle decays the estimates (x 0.98), a law's step
+    moves its own toward the time it took (EWMA, weight 0.1); a new law starts at none."""
+    from redpar_ros.nodes.controller import LAW_TIME_DECAY, LAW_TIME_GAIN
+    ctrl = _gpc_controller(ctx)
+    ctrl.law_ns[("gpc", False)] = ctrl.law_ns[("gpc", True)] = 0.5e9
+    try:
+        # (the first state starts the law whatever the time; after it the fallback's
+        # torques came in time, so the law resumed and prepared: its prepared steps'
+        # estimate is what keeps it out)
+        worst = _drive_real_time_gpc(ctrl, 5, ahead=0.2, late=True)
+        assert worst < 1e-9, worst  # (the offline loop told late: its fallback, the same)
+        assert ctrl.loop.fallbacks == 4 and ctrl.loop.late_steps == 5
+        est = 0.5e9 * LAW_TIME_DECAY ** 4
+        assert ctrl.law_ns[("gpc", True)] == pytest.approx(est)
+        assert ctrl.law_ns[("gpc", False)] < est * (1 - LAW_TIME_GAIN) * 1.001  # (its step)
+        late, key = ctrl._deadline(time.time_ns() + 10**9, None)
+        assert not late and key == ("gpc", False)
+        ctrl.loop._fallback_info = None  # (as after a step of the law's, prepared, 1 ms)
+        ctrl.loop.ctrl.last_info = {"prepared": True}
+        ctrl._time_law(key, 1e6)
+        key = ("gpc", True)
+        assert ctrl.law_ns[key] == pytest.approx(est + LAW_TIME_GAIN * (1e6 - est))
+        ctrl.loop.strategy = "idc"  # (another law: no estimate, never late for it)
+        assert ctrl._deadline(time.time_ns() + 10**6, None) == (False, ("idc", False))
     finally:
         ctrl.destroy_node()
 

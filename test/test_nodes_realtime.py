@@ -40,7 +40,13 @@ def answering(diag):
 
 
 @pytest.mark.realtime
-def test_realtime_tracks_like_lockstep(ros):
+@pytest.mark.parametrize("strategy", ["idc", "smc", "gpc"])
+def test_realtime_tracks_like_lockstep(ros, strategy):
+    """Every law in real time, against its own lockstep run. SMC and GPC need the gap
+    fallback here (a state after skipped periods, or one the law would answer after its
+    period began, answered by IDC with gains scaled to the gap): without it, 6 s runs
+    on this VM tracked at 40-90 um RMS (SMC) and 0.04 um to 30 mm (GPC) when quiet,
+    and at millimetres when loaded (docs/realtime.md, Fourteenth round)."""
     from redpar_ros.nodes.bench_loop import Observer
     procs, probe = ros(60)
     # drained by a thread every 0.2 s: a deferred reader keeps at most 5000 samples (Fast
@@ -52,7 +58,7 @@ def test_realtime_tracks_like_lockstep(ros):
     # of the answers late, and a stall of the loop then can make it diverge
     procs.env["REDPAR_RT_PRIORITY"] = "10:-10"
     procs.start("plant_simulator")
-    procs.start("controller", "strategy:=idc")
+    procs.start("controller", f"strategy:={strategy}")
     assert wait_for(lambda: probe.node.count_publishers("/redpar/command") > 0, 30)
     procs.env["REDPAR_RT_PRIORITY"] = "9:-5"
     # The motion starts 3 s after the trajectory publisher: in the first ~2 s of a
@@ -95,7 +101,7 @@ def test_realtime_tracks_like_lockstep(ros):
         pytest.skip(f"the machine is overloaded by other processes (load {load:.1f} on "
                     f"{os.cpu_count()} cores): {int(m.sum())} states recorded in the motion")
     assert m.sum() > 0.5 * MOTION * 1000, "too few states recorded"
-    lockstep = run(SimConfig(strategy="idc"))
+    lockstep = run(SimConfig(strategy=strategy))
     ls = np.column_stack([np.interp(tau[m], lockstep.t, lockstep.pose[:, i]) for i in range(3)])
     ref = np.column_stack([np.interp(tau[m], lockstep.t, lockstep.ref[:, i]) for i in range(3)])
     e_ls = np.linalg.norm(pose[m, :2] - ls[:, :2], axis=1)
@@ -108,8 +114,9 @@ def test_realtime_tracks_like_lockstep(ros):
           f"plant: {plant['steps']} steps, {plant['answers in time']} answers in time, latency "
           f"median {plant['latency median [ms]']} ms, {plant['command timeouts']} command "
           f"timeouts, {plant['skipped periods']} skipped periods, tick rate "
-          f"{plant['rate achieved [Hz]']} Hz; controller: {ctrl['cycles']} cycles, compute "
-          f"median {ctrl['compute median [ms]']} ms; load average {load:.2f}")
+          f"{plant['rate achieved [Hz]']} Hz; controller ({strategy}): {ctrl['cycles']} cycles, "
+          f"compute median {ctrl['compute median [ms]']} ms, {ctrl['gap fallbacks']} gap "
+          f"fallbacks, {ctrl['late answers']} late answers; load average {load:.2f}")
     # The plant's counters from its last report before the motion to the one read after
     # it: what happened in and around the motion (not the start-up before it).
     start = diagnostics_values(diag, "plant_simulator", before=origin)[0] or {
