@@ -9,6 +9,8 @@
     feedback_timeout: 0.01       # [s] older feedback is stale: stop commanding (real time)
     strategy: idc                # gpc | idc | smc
     takeover_time: 1.0           # [s] a (re)start off the reference blends onto it (0: at once)
+    gap_fallback: true           # a state after skipped periods (or one the law would answer
+                                 # late): IDC, gains scaled to the gap (real time)
     redundancy: min_energy       # min_energy | anti_backlash
     preload: 1.0                 # [N m] least |torque| of every drive in anti_backlash
     preload_pattern: null_space  # null_space | opposite: anti-backlash sign pattern
