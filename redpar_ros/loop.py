@@ -730,18 +730,20 @@ class ControlLoop:
     only while K_D T < 2 for a torque held T. A real-time loop that skips
     periods (the plant or the controller late: the drives hold the last
     torque over them), or answers after the period has begun (``late``: the
-    torque comes a period late), breaks that: offline, with the controller answering only
-    every 10th state for 0.1 s, GPC and SMC saturate at the torque limit (4 mm
-    off the path), IDC at 6-10 ms holds too (0.02-0.86 mm), and SMC with 2 % of
-    the states missed at random tracks at 35 um RMS. With ``gap_fallback`` (the
-    default), a state whose time ``t`` is more than :data:`GAP_PERIODS`
-    periods after the last one answered, or answered ``late``, is answered by IDC
-    (:meth:`IDC.held_step`: its gains scaled to the gap, the take-over's blend
-    tracked if one runs), and the active law resumes at the next regular
-    period, bumpless from that cycle, ``reset(X, u)`` as at a switch. The same
-    stall costs then 10 um and 1.3 N m in every law. Steps without a gap (every
-    offline and lockstep run: ``t`` one period apart) are the law's, bit for
-    bit.
+    torque comes a period late), breaks that. Offline (``redpar-sim --stall
+    1500:100:10``: the controller answers every 10th state for 0.1 s) every law
+    drives the robot at the torque limit, GPC / SMC / IDC 4.7 / 5.1 / 1.1 mm off
+    the path, and SMC with 2 % of the states missed at random tracks at 47 um
+    RMS. With ``gap_fallback`` (the default), a state whose time ``t`` is more
+    than :data:`GAP_PERIODS` periods after the last one answered, or one told
+    ``late``, is answered by IDC (:meth:`IDC.held_step`: its gains scaled to
+    the gap; the take-over's blend tracked if one runs), and the active law
+    resumes from that cycle, bumpless as at a switch: in :meth:`prepare` when
+    the fallback's torque came in time (:meth:`Controller.resume`, so that the
+    law can prepare its next step), else at the next step, ``reset(X, u)``
+    with the torque the drives report. The same stall then costs every law
+    10-12 um at 1.42 N m. Steps without a gap (every offline and lockstep run:
+    ``t`` one period apart) are the law's, bit for bit.
 
     Parameters
     ----------

@@ -1071,7 +1071,7 @@ def measure(strategy, composed, duration=20.0, warmup=2.0, workdir=None, domain=
     if ctrl:
         out["controller_diagnostics"] = {k: ctrl[3].get(k) for k in (
             "cycles", "prepared cycles", "compute median [ms]", "compute max [ms]",
-            "late cycles")}
+            "late cycles", "gap fallbacks", "late answers", "longest feedback gap [ms]")}
     if gc_stats:
         out["runner"] = gc_stats
     out["recording"] = str(run.record) if record else None
