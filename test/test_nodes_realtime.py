@@ -8,6 +8,7 @@ with the lockstep run (which equals ``sim.run``) and with the reference.
 """
 
 import os
+import signal
 import time
 
 import numpy as np
@@ -39,14 +40,39 @@ def answering(diag):
     return values is not None and int(values["cycles"]) > 0
 
 
+STALL = (0.006, 0.040)  # [s] the plant stopped (SIGSTOP) for 6 ms in every 40 ms
+
+
+def stall_plant(proc, until, log):
+    """SIGSTOP ``proc`` for STALL[0] in every STALL[1] s until the monotonic ``until``
+    (it owes the periods at its next tick and takes them with the torque it holds: the
+    controller's next state comes ~6 periods after the last); counts them in ``log``."""
+    try:
+        while time.monotonic() < until:
+            os.kill(proc.pid, signal.SIGSTOP)
+            time.sleep(STALL[0])
+            os.kill(proc.pid, signal.SIGCONT)
+            log.append(time.monotonic())
+            time.sleep(STALL[1] - STALL[0])
+    finally:
+        os.kill(proc.pid, signal.SIGCONT)
+
+
 @pytest.mark.realtime
-@pytest.mark.parametrize("strategy", ["idc", "smc", "gpc"])
-def test_realtime_tracks_like_lockstep(ros, strategy):
+@pytest.mark.parametrize("strategy, stalls", [("idc", False), ("smc", False), ("gpc", False),
+                                              ("smc", True)],
+                         ids=["idc", "smc", "gpc", "smc-plant-stalls"])
+def test_realtime_tracks_like_lockstep(ros, strategy, stalls):
     """Every law in real time, against its own lockstep run. SMC and GPC need the gap
     fallback here (a state after skipped periods, or one the law would answer after its
     period began, answered by IDC with gains scaled to the gap): without it, 6 s runs
     on this VM tracked at 40-90 um RMS (SMC) and 0.04 um to 30 mm (GPC) when quiet,
-    and at millimetres when loaded (docs/realtime.md, Fourteenth round)."""
+    and at millimetres when loaded (docs/realtime.md, Fourteenth round).
+
+    ``smc-plant-stalls``: the plant stopped for 6 ms in every 40 ms through the motion
+    (the drives hold a torque 6-8 ms at a time): SMC with the fallback 6.9 um RMS against
+    the reference in a trial run, without it 0.93 mm (GPC 0.15 against 5.5 mm, IDC 1.6
+    against 2.0 um)."""
     from redpar_ros.nodes.bench_loop import Observer
     procs, probe = ros(60)
     # drained by a thread every 0.2 s: a deferred reader keeps at most 5000 samples (Fast
@@ -57,7 +83,7 @@ def test_realtime_tracks_like_lockstep(ros, strategy):
     # else nothing): without it, other processes on the two shared cores make about half
     # of the answers late, and a stall of the loop then can make it diverge
     procs.env["REDPAR_RT_PRIORITY"] = "10:-10"
-    procs.start("plant_simulator")
+    plant_proc = procs.start("plant_simulator")
     procs.start("controller", f"strategy:={strategy}")
     assert wait_for(lambda: probe.node.count_publishers("/redpar/command") > 0, 30)
     procs.env["REDPAR_RT_PRIORITY"] = "9:-5"
@@ -80,8 +106,14 @@ def test_realtime_tracks_like_lockstep(ros, strategy):
     else:
         pytest.fail("the controller had no reference 2.7 s after the trajectory publisher, twice")
     procs.env.pop("REDPAR_RT_PRIORITY")
-    now = now_ns(probe)
-    time.sleep(max(0.0, (origin - now) * 1e-9) + MOTION + 0.3)
+    to_motion = max(0.0, (origin - now_ns(probe)) * 1e-9)
+    stalled = []
+    if stalls:  # from the motion's start to its end
+        time.sleep(to_motion)
+        stall_plant(plant_proc, time.monotonic() + MOTION, stalled)
+        time.sleep(0.3)
+    else:
+        time.sleep(to_motion + MOTION + 0.3)
     time.sleep(0.6)  # one more diagnostics report
     plant, _, _ = diagnostics_values(diag, "plant_simulator")
     ctrl, _, _ = diagnostics_values(diag, "controller")
@@ -125,7 +157,8 @@ def test_realtime_tracks_like_lockstep(ros, strategy):
              ("command timeouts", "skipped periods", "answers in time", "steps")}
     in_time = delta["answers in time"] / max(delta["steps"], 1)
     print(f"in and around the motion: {delta}; before it: {start['skipped periods']} skipped "
-          f"periods, {start['command timeouts']} command timeouts")
+          f"periods, {start['command timeouts']} command timeouts"
+          + (f"; {len(stalled)} stalls of the plant in the motion" if stalls else ""))
     # (no "overloaded" skip here: the loop itself makes a load of ~1.5 on two cores)
     if rms >= RMS_BOUND and (delta["command timeouts"] > 0 or delta["skipped periods"] > 0):
         # a stall of the loop in the motion (tens to hundreds of ms): reported with the
@@ -144,3 +177,7 @@ def test_realtime_tracks_like_lockstep(ros, strategy):
     # VM's own wake-ups come tens of ms late at times, docs/realtime.md) is printed
     # above; what is asserted is the tracking.
     assert rms < RMS_BOUND, f"RMS against lockstep {rms * 1e6:.1f} um"
+    if stalls:
+        assert len(stalled) > 0.5 * MOTION / STALL[1]
+        assert int(ctrl["gap fallbacks"]) >= 0.5 * len(stalled), ctrl["gap fallbacks"]
+        assert float(ctrl["longest feedback gap [ms]"]) >= 5.0
