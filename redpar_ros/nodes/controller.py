@@ -203,8 +203,6 @@ class ControllerNode(Node):
             t1 = time.perf_counter_ns()
             u = self.loop.step(X, window, u_applied=effort, t=self._loop_time(stamp),
                                late=late)
-            if not self.strict:
-                self._time_law(key, time.perf_counter_ns() - t1)
         except Exception as exc:  # noqa: BLE001 - a failing law must not stop the node
             self.fault = f"{type(exc).__name__}: {exc}"
             return self.log("error", "no command", lambda: f"no command: {self.fault}")
@@ -215,6 +213,8 @@ class ControllerNode(Node):
         self.answered, self.fault = stamp, ""
         for deliver in self.listeners:
             deliver(self.last_cmd)
+        if not self.strict:  # (the law's step to its command handed on: what the deadline
+            self._time_law(key, time.perf_counter_ns() - t1)  # waits for)
         if self.loop.takeovers != self.takeovers_logged:  # started by this cycle (rare;
             self.takeovers_logged = self.loop.takeovers      # said after the command is out)
             self._log_takeover(self.loop.takeover)
@@ -233,9 +233,10 @@ class ControllerNode(Node):
 
     def _deadline(self, stamp, window):
         """Real time: (late, key). ``late``: the active law's torque would come after the
-        period it is for has begun (``stamp`` + dt), at the rate its steps took lately
-        (prepared or full, as this one will be): the drives would apply it a period late,
-        so the gap fallback answers (ControlLoop.step). ``key``: the estimate's."""
+        period it is for has begun (``stamp`` + dt), at the rate its cycles took lately
+        from here to the command published and handed on (prepared or full steps, as this
+        one will be): the drives would apply it a period late, so the gap fallback answers
+        (ControlLoop.step). ``key``: the estimate's."""
         if self.strict:
             return False, None
         key = (self.loop.strategy, self.loop.prepared_for(window))
