@@ -1082,7 +1082,7 @@ class ControlLoop:
                    and (late or gap > GAP_PERIODS * self.dt))
         u_old = None
         if self._pending:
-            u_prev = np.zeros(4) if self.last_u is None else self._applied_or_last(u_applied)
+            u_prev = self._applied_or_last(u_applied)  # (used only once started)
             if self._started and self._pending.get("strategy", self.strategy) != self.strategy:
                 u_old = self.ctrl.step(X, self._blend(_fit_window(window, self.horizon + 1)[0],
                                                       t))

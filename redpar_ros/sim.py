@@ -236,6 +236,7 @@ def run(config: SimConfig, model: RobotModel | None = None,
     plant.reset(y0)
     n = traj.n_samples
     answered = answered_steps(config, n)
+    answered_at = np.flatnonzero(answered)  # (the steps answered, for the next one after k)
     schedule = {}
     for k, changes in config.changes:
         if not (isinstance(k, (int, np.integer)) and 1 <= k < n):
@@ -280,9 +281,9 @@ def run(config: SimConfig, model: RobotModel | None = None,
         vel[k] = plant.velocity
         res = plant.step(u)
         estimate[k], qs[k], qds[k], cmd[k], applied[k] = X, q, qd, u, res.applied
-        later = np.flatnonzero(answered[k + 1:]) if config.prepare and answered[k] else ()
-        if len(later):  # for the next state answered (k + 1 unless states are missed)
-            j = k + 1 + int(later[0])
+        i = int(np.searchsorted(answered_at, k, side="right"))
+        if config.prepare and answered[k] and i < len(answered_at):
+            j = int(answered_at[i])  # the next state answered (k + 1 unless states are missed)
             prepared = traj.window(j, loop.horizon)
             t0 = time.perf_counter()
             loop.prepare(prepared, estimate=not config.ground_truth, t=j * dt)

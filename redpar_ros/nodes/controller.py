@@ -34,12 +34,11 @@ from redpar_ros.nodes.common import (DEADLINES_MISSED, DIAGNOSTICS_PERIOD, DRIVE
 from redpar_ros.nodes.parameters import CONTROLLER, SOURCES
 
 STATE_TOPIC = dict(zip(SOURCES, (TOPIC_JOINT_STATES, TOPIC_PLATFORM_STATE)))
-#: Weight of a new step time in the active law's running estimate of it (an EWMA).
+#: Weight of a new cycle time in the active law's running estimate of it (an EWMA).
 LAW_TIME_GAIN = 0.1
 #: Factor of the law's estimates at each cycle the gap fallback answers: a law the
 #: estimate keeps out (a slow minute) is tried again once it has decayed.
 LAW_TIME_DECAY = 0.98
-
 
 
 class ControllerNode(Node):
@@ -69,7 +68,7 @@ class ControllerNode(Node):
         self.fb = self.last_cmd = self.answered = self.next = None
         self.dt_ns = round(self.dt * 1e9)
         self.t0_ns = None  # the first state's stamp: origin of the loop's time axis (take-overs)
-        self.law_ns = {}  # (strategy, prepared step) -> its step time [ns], running estimate
+        self.law_ns = {}  # (strategy, prepared step) -> its cycle time [ns], running estimate
         self.takeovers_logged = 0
         self.staged_sets = 0  # parameter sets staged since the last line about them
         self.fault, self.saturated, self.prepare_failures = "", 0, 0
@@ -243,8 +242,8 @@ class ControllerNode(Node):
         return time.time_ns() + self.law_ns.get(key, 0.0) > stamp + self.dt_ns, key
 
     def _time_law(self, key, ns):
-        """Learn the step time ``ns`` of the law under ``key``; a fallback's cycle
-        decays the law's estimates instead."""
+        """Learn the cycle time ``ns`` (step to command handed on) of the law under
+        ``key``; a fallback's cycle decays the law's estimates instead."""
         if self.loop.last_info.get("fallback"):
             for k in self.law_ns:
                 self.law_ns[k] *= LAW_TIME_DECAY
