@@ -54,6 +54,17 @@ SWITCH_WINDOW = 200
 #: Closer, it tracks the reference at once (every offline and lockstep run starts
 #: on the reference, with the estimate within ~1e-15 m of it).
 TAKEOVER_DEVIATION = (1e-4, 1e-2)
+#: [m/s^2, or rad/s^2 for psi] The acceleration a take-over's blend spends on the
+#: velocity error (:class:`Takeover`), about twice the default trajectory's
+#: largest (1.1 m/s^2): the robot at rest under the reference at 0.2 m/s is
+#: brought up to speed over 0.39 s (2.4 N m at most, against 2.4 with the
+#: whole second), one 0.06 m/s off after a stall over 0.12 s.
+TAKEOVER_ACCELERATION = 2.0
+#: [s] The shortest time a take-over blends a velocity error out over.
+TAKEOVER_MIN_VELOCITY_TIME = 0.02
+#: max over s in [0, 1] of |g"(s)| = |-36 s + 96 s^2 - 60 s^3| (at s = 0.2427):
+#: the blend's peak acceleration for a velocity error is G_PEAK |e_v| / T_v.
+G_PEAK = 3.9402
 #: Default blend time [s] of a take-over (the controller's ``takeover_time``).
 TAKEOVER_TIME = 1.0
 #: The controller's ``takeover_time`` [s]: its default and range (0: no take-over).
@@ -251,18 +262,29 @@ class Takeover:
     reference's row 0 by ``e_p = X[:3] - y(t0)`` [m, m, rad] and ``e_v = X[3:] -
     ydot(t0)`` [m/s, m/s, rad/s]. Until ``t0 + T`` the law tracks
 
-        y_b(t) = y(t) + e_p h(s) + e_v T g(s),   s = (t - t0) / T,
+        y_b(t) = y(t) + e_p h(s) + e_v T_v g(s_v),   s = (t - t0) / T,  s_v = (t - t0) / T_v,
 
     with the quintic Hermite blends ``h(s) = 1 - 10 s^3 + 15 s^4 - 6 s^5`` and
     ``g(s) = s - 6 s^3 + 8 s^4 - 3 s^5`` (``ydot_b``, ``yddot_b``: their time
-    derivatives added to the reference's). At ``s = 0`` the blended reference
-    has the state's pose and velocity and the reference's acceleration, so the
-    first torque is the reference's feedforward with no feedback kick; at ``s =
-    1`` h, g and their first two derivatives vanish: it joins the reference with
-    its pose, velocity and acceleration, and rows from ``t0 + T`` on are the
-    reference's, bit for bit. From rest, the offset's peak speed is 1.875
-    ``|e_p| / T`` and its peak acceleration 5.77 ``|e_p| / T^2`` (15 cm in 1 s:
-    0.28 m/s, 0.87 m/s^2, on top of the reference's).
+    derivatives added to the reference's; s and s_v clipped to [0, 1]). At
+    ``t0`` the blended reference has the state's pose and velocity and the
+    reference's acceleration, so the first torque is the reference's
+    feedforward with no feedback kick; at ``s = 1`` h, g and their first two
+    derivatives vanish: it joins the reference with its pose, velocity and
+    acceleration, and rows from ``t0 + T`` on are the reference's, bit for bit.
+    From rest, the offset's peak speed is 1.875 ``|e_p| / T`` and its peak
+    acceleration 5.77 ``|e_p| / T^2`` (15 cm in 1 s: 0.28 m/s, 0.87 m/s^2, on
+    top of the reference's).
+
+    The velocity error is blended out over ``T_v <= T``, the shortest time in
+    which the blend's acceleration for it, at most :data:`G_PEAK` ``|e_v| /
+    T_v``, stays within :data:`TAKEOVER_ACCELERATION` (at least
+    :data:`TAKEOVER_MIN_VELOCITY_TIME`). The blend carries the robot on along its
+    velocity error for a while: ``e_v T_v g`` peaks at 0.1975 ``|e_v| T_v`` (s_v = 1/3).
+    Over the whole T (until 2026-12-16) that was the largest error of a
+    recovery: after 60 ms without feedback in the motion (the drives at zero
+    torque after their timeout, 1.9 mm and ~0.06 m/s off) the robot drifted
+    10.3 mm away before the blend brought it back.
 
     Parameters
     ----------
@@ -279,8 +301,11 @@ class Takeover:
         self.e_p = np.array(e_p, float)
         self.e_v = np.array(e_v, float)
         T = self.T
-        self._scaled = self._BASIS * np.array([1.0, T, 1.0 / T, 1.0, 1.0 / (T * T), 1.0 / T])
-        self._e = np.array([self.e_p, self.e_v])  # (2, 3)
+        need = G_PEAK * float(np.max(np.abs(self.e_v))) / TAKEOVER_ACCELERATION
+        self.Tv = Tv = min(T, max(need, TAKEOVER_MIN_VELOCITY_TIME))
+        # columns h, T_v g, h', (T_v g)', h'', (T_v g)'' of the two time scales
+        self._scaled_h = self._BASIS[:, 0::2] * np.array([1.0, 1.0 / T, 1.0 / (T * T)])
+        self._scaled_g = self._BASIS[:, 1::2] * np.array([Tv, 1.0, 1.0 / Tv])
 
     @classmethod
     def needed(cls, X, window, t, duration):
@@ -318,16 +343,21 @@ class Takeover:
     def offset(self, t):
         """The blend's offset at times ``t`` (n,) [s]: (n, 3) pose, velocity, acceleration.
 
-        (Each a (n, 3) array: ``e_p h + e_v T g``, its first and its second time
-        derivative; s clipped to [0, 1].)
+        (Each a (n, 3) array: ``e_p h(s) + e_v T_v g(s_v)``, its first and its
+        second time derivative; s and s_v clipped to [0, 1].)
         """
-        T = self.T
-        s = np.clip((np.asarray(t, float) - self.t0) / T, 0.0, 1.0)
-        powers = np.cumprod(np.broadcast_to(s[:, None], (len(s), 6)), axis=1)
-        powers = np.concatenate([np.ones((len(s), 1)), powers[:, :5]], axis=1)
-        basis = powers @ self._scaled  # (n, 6): h, g, h', g', h'', g''
-        out = basis.reshape(len(s), 3, 2) @ self._e  # (n, 3 derivatives, 3 coordinates)
+        dt = np.asarray(t, float) - self.t0
+        h = self._powers(dt / self.T) @ self._scaled_h    # (n, 3): h, h', h''
+        g = self._powers(dt / self.Tv) @ self._scaled_g   # (n, 3): T_v g, g', g'' / T_v
+        out = h[:, :, None] * self.e_p + g[:, :, None] * self.e_v  # (n, 3 derivatives, 3)
         return out[:, 0], out[:, 1], out[:, 2]
+
+    @staticmethod
+    def _powers(s):
+        """(n, 6): s^0..s^5 of s (n,) clipped to [0, 1]."""
+        s = np.clip(s, 0.0, 1.0)
+        powers = np.cumprod(np.broadcast_to(s[:, None], (len(s), 6)), axis=1)
+        return np.concatenate([np.ones((len(s), 1)), powers[:, :5]], axis=1)
 
     def apply(self, window, t, dt):
         """``window`` (row 0 at ``t`` [s], rows ``dt`` [s] apart) with the blend added.
@@ -433,6 +463,20 @@ class CycleStats:
         return out
 
 
+MAX_CATCH_UP = 1.0
+"""[s] The longest time a late plant tick catches up (:class:`StepSchedule`).
+
+A drive does not stop while its computer is late: a plant that owes periods
+takes every one of them, each with the torque its drives held at that time
+(:meth:`PlantLoop.tick`), so that the robot moves on with the reference's time
+line. Only a longer stall (a debugger, a suspended VM) skips the rest. Until
+2026-12-16 the limit was 10 periods: a stall of the plant's process froze the
+robot while the reference moved on (0.2 m/s x 42 ms = 8 mm), and every law then
+tracked at millimetres for the take-over's second (composed GPC: 1.1-3.8 mm RMS
+in 3 of 6 runs with one or two stalls of ~50 ms, 0.03-0.08 um in the others).
+"""
+
+
 class StepSchedule:
     """How many periods a real-time plant owes at each tick of its timer.
 
@@ -444,12 +488,14 @@ class StepSchedule:
     Parameters
     ----------
     dt : float [s]
-    max_catch_up : int
+    max_catch_up : int or None
+        Periods; None: :data:`MAX_CATCH_UP` seconds' worth.
     """
 
-    def __init__(self, dt, max_catch_up=10):
+    def __init__(self, dt, max_catch_up=None):
         self.dt = float(dt)
-        self.max_catch_up = int(max_catch_up)
+        self.max_catch_up = (max(round(MAX_CATCH_UP / self.dt), 1) if max_catch_up is None
+                             else int(max_catch_up))
         self.start = None
         self.steps = 0
         self.skipped = 0
@@ -535,8 +581,8 @@ class PlantLoop:
         Command timeout (:class:`CommandHold`).
     steps : int
         Stop after this many steps (0: never).
-    max_catch_up : int
-        See :class:`StepSchedule`.
+    max_catch_up : int or None
+        See :class:`StepSchedule` (None: :data:`MAX_CATCH_UP` seconds' worth).
 
     Attributes
     ----------
@@ -550,7 +596,7 @@ class PlantLoop:
         Why the plant stopped ("" while it runs), e.g. it left the workspace.
     """
 
-    def __init__(self, plant, timeout, steps=0, max_catch_up=10):
+    def __init__(self, plant, timeout, steps=0, max_catch_up=None):
         self.plant = plant
         self.hold = CommandHold(timeout)
         self.schedule = StepSchedule(plant.dt, max_catch_up)
@@ -637,6 +683,11 @@ class PlantLoop:
     def tick(self, now):
         """Real time: take the steps owed at ``now`` [s] with the held command.
 
+        Each step owed takes the torque the hold gives at its own time, ``now``
+        less a period for each step after it: a tick that catches up more than
+        the command timeout applies the last command until it timed out and
+        zero torque after, as the drives would have.
+
         A step made ready by :meth:`prepare` is installed instead of computed
         when it is still valid (see there); :attr:`prepared_result` is then its
         ``after()`` result when it was the tick's only step, else None.
@@ -650,7 +701,7 @@ class PlantLoop:
         prepared, self.prepared, self.prepared_result = self.prepared, None, None
         n = self.schedule.due(now)
         for i in range(n):
-            u, state = self.hold.torque(now)
+            u, state = self.hold.torque(now - (n - 1 - i) * self.plant.dt)
             entered |= state == "timeout" and self.state != "timeout"
             self.state = state
             if (i == 0 and prepared is not None and prepared[0] is u and state == "ok"

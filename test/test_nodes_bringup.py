@@ -226,7 +226,8 @@ def test_trajectory_publisher_parameters(tmp_path):
         refs = probe.record(JointTrajectory, "/redpar/reference", raw=True)
         procs.start("trajectory_publisher")  # config: preview 10, publish_every 5
         assert wait_for(lambda: len(refs) > 10, 30)
-        assert len(decoded(refs[-1:], JointTrajectory)[0][1].points) == 11 + 4
+        # the current sample, the preview, 4 more up to the next message, 2 to spare
+        assert len(decoded(refs[-1:], JointTrajectory)[0][1].points) == 11 + 4 + 2
         n, t0 = len(refs), time.monotonic()
         time.sleep(1.0)
         rate = (len(refs) - n) / (time.monotonic() - t0)
@@ -235,7 +236,7 @@ def test_trajectory_publisher_parameters(tmp_path):
         assert result.successful
         n = len(refs)
         assert wait_for(lambda: len(refs) > n + 10, 10)
-        assert len(decoded(refs[-1:], JointTrajectory)[0][1].points) == 16 + 4
+        assert len(decoded(refs[-1:], JointTrajectory)[0][1].points) == 16 + 4 + 2
         for values, reason in (({"preview": -1}, "out of range"),
                                ({"start_delay": 0.0}, "read-only"),
                                ({"publish_every": 1}, "read-only")):

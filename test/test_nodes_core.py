@@ -278,6 +278,38 @@ def test_step_schedule_catches_up_and_skips():
     assert math.isclose(s.offset, 0.095)
 
 
+def test_a_late_tick_catches_up_as_the_drives_would_have_held(model, traj):
+    """A plant tick 40 ms late takes every period owed, each with the torque the hold
+    gave at its own time (the command until it timed out, then zero): the same
+    states, bit for bit, as a plant ticked on time through the stall; 1 s is caught
+    up (MAX_CATCH_UP), and only beyond it are periods skipped."""
+    from redpar_ros.loop import MAX_CATCH_UP, PlantLoop
+
+    def run(ticks):
+        plant = Plant(model, dt=DT)
+        plant.reset(traj.initial_pose)
+        loop = PlantLoop(plant, timeout=0.01)
+        loop.tick(0.0)
+        loop.hold.accept([0.5, -0.2, 0.1, 0.0], 0.0)
+        applied, timed_out = [], []
+        for t in ticks:
+            timed_out.append(loop.tick(t))
+            applied.append(loop.applied.copy())
+        return loop, applied, timed_out
+
+    late, _, late_out = run([0.0005 + 0.001, 0.0005 + 0.041])  # one step, then 40 owed
+    on_time, applied, out = run([0.0005 + 0.001 * i for i in range(1, 42)])
+    assert late.k == on_time.k == 41 and late.schedule.skipped == 0
+    assert np.array_equal(late.plant.state, on_time.plant.state)
+    # the steps at 1.5-9.5 ms (within 10 ms of the command) held it, the rest zero
+    assert sum(a.any() for a in applied) == 9 and not applied[-1].any()
+    assert late_out == [False, True] and sum(out) == 1 and late.hold.timeouts == 1
+    assert late.state == on_time.state == "timeout"
+    assert MAX_CATCH_UP == 1.0 and late.schedule.max_catch_up == 1000
+    loop, _, _ = run([2.5])  # a longer stall: 1 s caught up, the rest skipped
+    assert loop.k == 1000 and loop.schedule.skipped == 1500
+
+
 def test_watchdog_and_cycle_stats():
     w = Watchdog(0.1)
     assert w.expired(0.0) and w.age(0.0) == math.inf
@@ -311,9 +343,10 @@ def test_plant_loop_holds_times_out_and_stops(model, traj):
     assert not loop.tick(0.0131)
     loop.hold.accept([0.1, 0.0, 0.0, 0.0], 0.014)
     assert not loop.tick(0.0141) and loop.state == "ok" and loop.applied[0] == 0.1
-    # Late (a plant process stalled for 1 s, e.g. in a DDS write): at most 10 periods
-    # caught up, the rest skipped, and the command held from before timed out: the
-    # steps caught up apply zero torque.
+    # Late (a plant process stalled for 1 s, e.g. in a DDS write), with at most 10
+    # periods caught up: the rest skipped, and the command held from before timed out:
+    # the steps caught up apply zero torque.
+    loop.schedule.max_catch_up = 10
     assert loop.tick(1.0)
     assert loop.k == 24 and loop.schedule.skipped == 1000 - 24
     assert loop.state == "timeout" and not loop.applied.any()

@@ -93,6 +93,49 @@ def test_a_bad_takeover_time_is_refused(model, bad):
     assert loop.takeover_time == 0.5                        # unchanged
 
 
+def test_the_velocity_error_is_blended_out_within_the_acceleration_budget(traj):
+    """A velocity error is blended out over T_v = G_PEAK |e_v|max / TAKEOVER_ACCELERATION
+    (<= T, >= TAKEOVER_MIN_VELOCITY_TIME): its part of the offset is e_v T_v g(s_v) with
+    s_v = (t - t0) / T_v, whose acceleration peaks at the budget, and the position's
+    part keeps the whole T. Checked against the closed forms and against finite
+    differences (an independent check of the two time scales)."""
+    from redpar_ros.loop import G_PEAK, TAKEOVER_ACCELERATION, TAKEOVER_MIN_VELOCITY_TIME
+    s = np.linspace(0.0, 1.0, 200001)
+    assert abs(np.abs(-36 * s + 96 * s**2 - 60 * s**3).max() - G_PEAK) < 1e-4
+    T, t0 = 1.0, 2.0
+    e_p, e_v = np.array([2e-3, -1e-3, 5e-3]), np.array([0.06, -0.03, 0.02])
+    tk = Takeover(t0, e_p, e_v, T)
+    Tv = G_PEAK * 0.06 / TAKEOVER_ACCELERATION
+    assert 0.1 < Tv < T and tk.Tv == pytest.approx(Tv, rel=1e-12)
+    t = t0 + np.linspace(0.0, T, 20001)
+    p, v, a = tk.offset(t)
+    sp = ((t - t0) / T)[:, None]
+    sv = np.clip((t - t0) / Tv, 0.0, 1.0)[:, None]
+    h = 1 - 10 * sp**3 + 15 * sp**4 - 6 * sp**5
+    g = Tv * (sv - 6 * sv**3 + 8 * sv**4 - 3 * sv**5)
+    np.testing.assert_allclose(p, e_p * h + e_v * g, rtol=0, atol=1e-15)
+    hh = 1e-6
+    inner = t[1:-1]
+    pp, vp, _ = tk.offset(inner + hh)
+    pm, vm, _ = tk.offset(inner - hh)
+    np.testing.assert_allclose((pp - pm) / (2 * hh), v[1:-1], rtol=0, atol=1e-8)
+    np.testing.assert_allclose((vp - vm) / (2 * hh), a[1:-1], rtol=0, atol=1e-5)
+    # the velocity's part of the acceleration peaks at the budget; none of it after T_v
+    _, _, a_v = Takeover(t0, np.zeros(3), e_v, T).offset(t)
+    assert abs(np.abs(a_v[:, 0]).max() - TAKEOVER_ACCELERATION) < 1e-3
+    assert np.abs(a_v[t - t0 > Tv + 1e-9]).max() < 1e-12  # (to rounding: s_v clipped at 1)
+    # the start: the state's pose and velocity, the reference's acceleration
+    w = traj.window(K0, 10)
+    b = tk.apply(w, t0, DT)
+    np.testing.assert_allclose(b.y[0], w.y[0] + e_p, rtol=0, atol=1e-15)
+    np.testing.assert_allclose(b.ydot[0], w.ydot[0] + e_v, rtol=0, atol=1e-15)
+    np.testing.assert_array_equal(b.yddot[0], w.yddot[0])
+    # a small velocity error: the shortest time; a large one: never longer than T
+    assert Takeover(t0, e_p, [1e-4, 0.0, 0.0], T).Tv == TAKEOVER_MIN_VELOCITY_TIME
+    assert Takeover(t0, e_p, [5.0, 0.0, 0.0], T).Tv == T
+    assert Takeover(t0, e_p, e_v, 0.01).Tv == 0.01
+
+
 # --------------------------------------------------------------- closed loop
 def started_mid_motion(model, traj, strategy, takeover_time=1.0, n=1800, prepare=False,
                        restart_at=None, gap=0, idle=0):
@@ -143,6 +186,9 @@ def test_a_controller_started_mid_motion_takes_over_gently(model, traj, strategy
     lim = float(np.max(model.torque_limit))
     assert err[0] > 0.1 and loop.takeovers == 1 and loop.takeover is None
     assert np.abs(u).max() < lim / 8, np.abs(u).max()               # [N m]
+    # the robot at rest, the reference at 0.2 m/s: brought up to speed over 0.39 s, it
+    # lags by at most 7 mm more than at the start (13 mm over the whole second)
+    assert err.max() < err[0] + 8e-3, (err.max(), err[0])           # [m]
     assert tracked.max() < 2e-6, tracked.max()                      # [m]
     assert err[1100:].max() < 1e-6, err[1100:].max()                # [m]
     _, err0, _, u0 = started_mid_motion(model, traj, strategy, takeover_time=0.0)
@@ -178,6 +224,10 @@ def test_a_restart_after_stale_feedback_takes_over_from_where_the_robot_is(model
     assert loop.takeovers == 2
     assert err[1500] > 1e-4, err[1500]                       # the coast left it off
     assert np.abs(u[1500:]).max() < lim / 2, np.abs(u[1500:]).max()
+    # the blend does not carry the robot on along its velocity error: it never gets much
+    # farther off than the coast left it (1.9 mm; 2.6 mm at most; with the velocity error
+    # blended out over the whole second, as until 2026-12-16, 10.3 mm)
+    assert err[1500:].max() < 1.5 * err[1500], (err[1500:].max(), err[1500])
     assert tracked[1500:].max() < 2e-6, tracked[1500:].max()
     assert err[2600:].max() < 1e-6, err[2600:].max()
 

@@ -87,8 +87,9 @@ TRAJECTORY = (
     ("preview", 10, "samples after the current one in each message (>= the GPC horizon)",
      dict(lo=0, hi=1000, integer=True)),
     ("publish_every", 1, "real time: publish every n-th sample only (a timer every n "
-     "periods); each message then carries preview + n - 1 samples after its current one, so "
-     "the newest covers the preview after every sample until the next (lockstep: 1)",
+     "periods); each message then carries preview + n + 1 samples after its current one, so "
+     "the newest covers the preview after every sample until the next, with two to spare "
+     "(lockstep: 1)",
      dict(lo=1, hi=100, integer=True, **_RO)),
     ("loop", False, "repeat: forward, then backward (time reversed), and again", {}),
     ("start_delay", 1.0, "rest at the start pose before the motion [s] (sim time in lockstep)",

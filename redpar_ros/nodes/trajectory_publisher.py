@@ -12,10 +12,11 @@ moving on, ``start_delay`` ahead) until the controller NAME answers, as its
 loop is closed (the controller's own wait for its readers can end after the
 trajectory's: CI once saw it 1.3 s later, and the robot then had to catch up a
 reference 15 cm away at full torque); with
-``publish_every`` n > 1 a message carries ``preview + n - 1`` samples after its
-current one (the controller re-samples the newest reference at each feedback
-stamp, so it still sees ``preview`` samples ahead at every period, and parses a
-message only when the preview of the last one runs out). With ``use_sim_time``
+``publish_every`` n a message carries ``preview + n - 1`` samples after its
+current one, plus :data:`PREVIEW_SPARE` (the controller re-samples the newest
+reference at each feedback stamp, so it still sees ``preview`` samples ahead at
+every period, and parses a message only when the preview of the last one runs
+out). With ``use_sim_time``
 (lockstep) it publishes the sample of each /clock tick (``publish_every`` is
 not used), the trajectory starting at sim time ``start_delay``.
 """
@@ -42,6 +43,17 @@ from redpar_ros.nodes.parameters import TRAJECTORY
 from redpar_ros.trajectory import Trajectory
 
 
+PREVIEW_SPARE = 2
+"""Real time: samples a message carries beyond ``preview + publish_every - 1``.
+
+The controller prepares the next period's window from the message in use right
+after its command, before the message of that period is out (one sample), and a
+message can reach it after the state of its period (one more). Without them GPC
+found its preview short, and extrapolated it, in a third of its real-time cycles
+(2056 of 5601, 2026-12-16). Lockstep: none (each message is used at its stamp).
+"""
+
+
 class TrajectoryPublisher(Node):
     """Samples a trajectory file and publishes it with a preview window."""
 
@@ -57,6 +69,7 @@ class TrajectoryPublisher(Node):
         self.origin = self.delay_ns if self.sim_time else None
         self.k, self.encoder = None, None
         self.every = 1 if self.sim_time else p.publish_every
+        self.spare = 0 if self.sim_time else PREVIEW_SPARE
         self.add_post_set_parameters_callback(self._on_set)
         self.clock = steady_clock()
         self.stats = CycleStats(self.dt * self.every)
@@ -142,7 +155,8 @@ class TrajectoryPublisher(Node):
         self.stats.start(time.monotonic())  # the steady clock's time base
         t0 = time.perf_counter()
         self.k = (t_ns - self.origin) // self.dt_ns
-        w = reference_window(self.traj, self.k, self.preview + self.every - 1, self.loop)
+        w = reference_window(self.traj, self.k, self.preview + self.every - 1 + self.spare,
+                              self.loop)
         if self.encoder is None or self.encoder.n != w.y.size * 3:
             self.encoder = reference_encoder(len(w.t), self.dt)
         self.pub.publish(self.encoder(self.origin + self.k * self.dt_ns,
