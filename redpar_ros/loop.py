@@ -57,8 +57,8 @@ TAKEOVER_DEVIATION = (1e-4, 1e-2)
 #: [m/s^2, or rad/s^2 for psi] The acceleration a take-over's blend spends on the
 #: velocity error (:class:`Takeover`), about twice the default trajectory's
 #: largest (1.1 m/s^2): the robot at rest under the reference at 0.2 m/s is
-#: brought up to speed over 0.39 s (2.4 N m at most, against 2.4 with the
-#: whole second), one 0.06 m/s off after a stall over 0.12 s.
+#: brought up to speed over 0.39 s (2.41 N m at most; 2.36 with the whole
+#: second), one 0.06 m/s off after a stall over 0.12 s.
 TAKEOVER_ACCELERATION = 2.0
 #: [s] The shortest time a take-over blends a velocity error out over.
 TAKEOVER_MIN_VELOCITY_TIME = 0.02
@@ -294,6 +294,11 @@ class Takeover:
         Pose [m, m, rad] and velocity [m/s, m/s, rad/s] of the state minus the reference's.
     duration : float [s]
         T, > 0.
+
+    Attributes
+    ----------
+    T, Tv : float [s]
+        The blend's time and the velocity error's (``Tv <= T``).
     """
 
     def __init__(self, t0, e_p, e_v, duration):

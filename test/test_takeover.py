@@ -14,7 +14,8 @@ import numpy as np
 import pytest
 
 from redpar_ros.controllers import CONTROLLERS, ParameterError
-from redpar_ros.loop import TAKEOVER_DEVIATION, ControlLoop, Takeover
+from redpar_ros.loop import (G_PEAK, TAKEOVER_ACCELERATION, TAKEOVER_DEVIATION,
+                             TAKEOVER_MIN_VELOCITY_TIME, ControlLoop, Takeover)
 from redpar_ros.plant import Plant
 
 DT = 0.001
@@ -99,7 +100,6 @@ def test_the_velocity_error_is_blended_out_within_the_acceleration_budget(traj):
     s_v = (t - t0) / T_v, whose acceleration peaks at the budget, and the position's
     part keeps the whole T. Checked against the closed forms and against finite
     differences (an independent check of the two time scales)."""
-    from redpar_ros.loop import G_PEAK, TAKEOVER_ACCELERATION, TAKEOVER_MIN_VELOCITY_TIME
     s = np.linspace(0.0, 1.0, 200001)
     assert abs(np.abs(-36 * s + 96 * s**2 - 60 * s**3).max() - G_PEAK) < 1e-4
     T, t0 = 1.0, 2.0
