@@ -468,6 +468,52 @@ class CycleStats:
         return out
 
 
+#: Weight of a new cycle time in a law's running estimate of it (an EWMA, :class:`LawTimes`).
+LAW_TIME_GAIN = 0.1
+#: Factor of the laws' estimates at each cycle the gap fallback answers: a law the
+#: estimate keeps out (a slow minute) is tried again once it has decayed.
+LAW_TIME_DECAY = 0.98
+
+
+class LawTimes:
+    """A real-time controller's estimate of each law's cycle time, and its deadline.
+
+    The gap fallback's second trigger (:class:`ControlLoop`, ``late``): at the
+    start of a cycle, the state's answer would come after the period it is for
+    has begun when ``now`` plus the cycle time expected of the law exceeds the
+    state's stamp plus a period; the drives would then apply it a period late.
+    The estimate of each key (the controller node: ``(strategy, prepared)``) is
+    an EWMA of the cycle times measured (from the check to the command handed
+    on) with weight :data:`LAW_TIME_GAIN`; a cycle the fallback answered
+    multiplies every estimate by :data:`LAW_TIME_DECAY` instead. Times in one
+    unit throughout (the node: ns; ``redpar-sim``'s answer times: s).
+
+    Attributes
+    ----------
+    times : dict
+        key -> the estimate; a key not yet measured counts as 0 (in time).
+    """
+
+    def __init__(self, gain=LAW_TIME_GAIN, decay=LAW_TIME_DECAY):
+        self.gain, self.decay = float(gain), float(decay)
+        self.times = {}
+
+    def late(self, now, stamp, period, key):
+        """True when the law under ``key``, starting at ``now``, would answer the state
+        stamped ``stamp`` after ``stamp + period``."""
+        return now + self.times.get(key, 0.0) > stamp + period
+
+    def learn(self, key, cycle, fallback=False):
+        """A cycle of ``cycle`` (time) by the law under ``key``; with ``fallback`` the
+        fallback answered it: every estimate decays instead."""
+        if fallback:
+            for k in self.times:
+                self.times[k] *= self.decay
+        else:
+            old = self.times.get(key, float(cycle))
+            self.times[key] = old + self.gain * (cycle - old)
+
+
 MAX_CATCH_UP = 1.0
 """[s] The longest time a late plant tick catches up (:class:`StepSchedule`).
 

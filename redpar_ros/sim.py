@@ -18,6 +18,16 @@ real-time loop that skips periods) is not estimated nor answered: the plant
 holds the last torque over it, and the next state answered comes after a gap
 (the controller's gap fallback, :class:`redpar_ros.loop.ControlLoop`).
 
+With ``SimConfig.answer_times`` the run emulates the real-time loop's timing
+instead of lockstep, event by event: the plant's state k is out at t_k; the
+controller, when free, takes the newest state out and answers it after a time
+drawn for the law that answers (seeded); the plant's step over [t_m, t_m+1)
+applies the newest command that arrived before t_m+1 (held otherwise). An
+answer within its period is thus applied as in lockstep, a later one a period
+(or more) late, and the states that come while the controller is busy are
+skipped. The controller judges ``late`` as the node does
+(:class:`redpar_ros.loop.LawTimes`, from the answer times it has seen).
+
 The aberration at t_k compares the true pose at t_k with the desired one.
 """
 
@@ -25,21 +35,23 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 import time
+from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from redpar_ros.controllers import CONTROLLERS, ParameterError
-from redpar_ros.loop import ControlLoop
+from redpar_ros.loop import ControlLoop, LawTimes
 from redpar_ros.metrics import run_metrics
 from redpar_ros.model import ModelError, RobotModel
 from redpar_ros.plant import Plant, PlantError
 from redpar_ros.trajectory import Trajectory, TrajectoryError
 
-__all__ = ["SimConfig", "SimResult", "answered_steps", "run", "main"]
+__all__ = ["SimConfig", "SimResult", "answer_time_draws", "answered_steps", "run", "main"]
 
 
 @dataclass
@@ -87,6 +99,13 @@ class SimConfig:
         1/every of its rate does; k >= 1, n >= 1, every >= 1.
     gap_fallback : bool
         The controller's gap fallback (:class:`redpar_ros.loop.ControlLoop`).
+    answer_times : dict
+        ``{strategy: (median, p99)}`` [s]: emulate the real-time loop's timing
+        (module docstring) with each law's answer time, from its state's stamp
+        to the command at the drives, drawn log-normal with that median and 99th
+        percentile (seeded by ``seed``, its own stream; equal: a fixed time). A
+        law not given answers at once. Empty (the default): lockstep. Not with
+        ``miss_fraction``, ``stalls`` or ``prepare``.
     """
 
     strategy: str = "idc"
@@ -104,6 +123,7 @@ class SimConfig:
     miss_fraction: float = 0.0
     stalls: tuple = ()
     gap_fallback: bool = True
+    answer_times: dict = field(default_factory=dict)
 
 
 @dataclass
@@ -204,6 +224,109 @@ def answered_steps(config: SimConfig, n):
     return out
 
 
+#: The standard normal's 99th percentile: a log-normal's p99 is median exp(2.3263 sigma).
+_Z99 = 2.3263478740408408
+
+
+def answer_time_draws(config: SimConfig):
+    """``draw(strategy) -> seconds`` for :attr:`SimConfig.answer_times`, or None when
+    empty; ParameterError for a bad value (an unknown law, a time that is not finite,
+    negative or 1 s or more, a p99 below its median) or a combination not emulated."""
+    times = config.answer_times
+    if not times:
+        return None
+    if not isinstance(times, dict):
+        raise ParameterError(f"answer_times is {{law: (median, p99)}}, got {times!r}")
+    if config.miss_fraction or config.stalls or config.prepare:
+        raise ParameterError("answer times emulate the loop's timing: not with missed "
+                             "states, stalls or prepare")
+    params = {}
+    for law, value in times.items():
+        if law not in CONTROLLERS:
+            raise ParameterError(f"answer time of an unknown law {law!r} "
+                                 f"(laws: {', '.join(sorted(CONTROLLERS))})")
+        try:
+            median, p99 = (float(v) for v in value)
+        except (TypeError, ValueError):
+            raise ParameterError(f"answer time of {law}: (median, p99) [s], "
+                                 f"got {value!r}") from None
+        if not (math.isfinite(median) and math.isfinite(p99) and 0.0 <= median <= p99 < 1.0):
+            raise ParameterError(f"answer time of {law}: 0 <= median <= p99 < 1 s, "
+                                 f"got {value!r}")
+        sigma = math.log(p99 / median) / _Z99 if median > 0.0 else 0.0
+        params[law] = (median, sigma)
+    rng = np.random.default_rng([int(config.seed), 2])
+
+    def draw(law):
+        median, sigma = params.get(law, (0.0, 0.0))
+        return median * math.exp(sigma * rng.standard_normal()) if sigma else median
+    return draw
+
+
+class _Timing:
+    """The emulated real-time loop's clock (:attr:`SimConfig.answer_times`).
+
+    :meth:`cycles` yields the controller's cycles that start before the plant's
+    tick k + 1: each takes the newest state out when the controller is free;
+    :meth:`answered` queues its command at the time it reaches the drives;
+    :meth:`applied` is the torque of the plant's step over [t_k, t_k+1), the
+    newest command that arrived before t_k+1.
+    """
+
+    _EPS = 1e-9  # [periods] (a time on a tick is on it, not before it)
+
+    def __init__(self, draw, dt, fallback):
+        self.draw, self.dt, self.fallback = draw, dt, fallback
+        self.times = LawTimes()
+        self.free = 0.0       # [s] when the controller is free again
+        self.next = 0         # the first state it may take
+        self.queue = deque()  # (the step it is applied from, the state it answers, u)
+        self.u = np.zeros(4)
+        self.answering = None  # (state, start) of the cycle in progress
+        self.late_commands = self.superseded = 0
+
+    def cycles(self, k):
+        """(j, start [s]) of each cycle that starts before t_k+1, on the newest state j
+        out at its start: j = k (a cycle that started before t_k was yielded at an
+        earlier tick)."""
+        dt = self.dt
+        while True:
+            start = max(self.free, self.next * dt)
+            if start >= (k + 1 - self._EPS) * dt:
+                return
+            j = min(int(math.floor(start / dt + self._EPS)), k)
+            self.answering = (j, start)
+            yield j, start
+
+    def late(self, law, start, j):
+        """The node's judgement: the law would answer state j after its period began."""
+        return self.fallback and self.times.late(start, j * self.dt, self.dt, law)
+
+    def answered(self, u, law, fallback):
+        """The cycle in progress answered ``u`` (4,) by ``law`` (the fallback's: IDC)."""
+        j, start = self.answering
+        cycle = self.draw("idc" if fallback else law)
+        self.times.learn(law, cycle, fallback)
+        arrival = start + cycle
+        m = max(int(math.floor(arrival / self.dt + self._EPS)), j)
+        self.queue.append((m, j, np.array(u, float)))
+        self.free, self.next = arrival, j + 1
+
+    def applied(self, k):
+        """The torque (4,) [N m] the drives hold over [t_k, t_k+1): the newest command
+        arrived before t_k+1 (one that a newer one overtook before a tick is never
+        applied: :attr:`superseded`; one applied from a later period than its state's
+        counts in :attr:`late_commands`)."""
+        newest = None
+        while self.queue and self.queue[0][0] <= k:
+            self.superseded += newest is not None
+            newest = self.queue.popleft()
+        if newest is not None:
+            m, j, self.u = newest
+            self.late_commands += m > j
+        return self.u
+
+
 def run(config: SimConfig, model: RobotModel | None = None,
         trajectory: Trajectory | None = None, progress=False, recorder=None):
     """Run the offline closed loop and return a :class:`SimResult`.
@@ -235,7 +358,8 @@ def run(config: SimConfig, model: RobotModel | None = None,
     y0 = traj.initial_pose
     plant.reset(y0)
     n = traj.n_samples
-    answered = answered_steps(config, n)
+    draw = answer_time_draws(config)
+    answered = answered_steps(config, n) if draw is None else np.zeros(n, bool)
     answered_at = np.flatnonzero(answered)  # (the steps answered, for the next one after k)
     schedule = {}
     for k, changes in config.changes:
@@ -259,10 +383,43 @@ def run(config: SimConfig, model: RobotModel | None = None,
     prepare_time = []
     staged = {}
     ref = None
+    if draw is not None:  # the real-time loop's timing, emulated (module docstring)
+        timing = _Timing(draw, dt, config.gap_fallback)
+        truth = np.empty((n, 6))
     for k in range(n):
         q, qd = plant.encoders()
         if k in schedule:
             staged.update(schedule[k])
+        if draw is not None:
+            qs[k], qds[k], truth[k], pose[k], vel[k] = q, qd, plant.state, plant.pose, \
+                plant.velocity
+            step_time[k] = 0.0
+            for j, start in timing.cycles(k):  # the controller's cycles before tick k + 1
+                X = truth[j] if config.ground_truth else loop.estimate(qs[j], qds[j])
+                if staged:
+                    loop.request(staged)
+                    staged = {}
+                ref = traj.window(j, loop.next_horizon)
+                t0 = time.perf_counter()
+                u = loop.step(X, ref, u_applied=applied[j - 1] if j else None, t=j * dt,
+                              late=timing.late(loop.strategy, start, j))
+                step_time[j] = time.perf_counter() - t0
+                timing.answered(u, loop.strategy, bool(loop.last_info.get("fallback")))
+                answered[j], estimate[j], cmd[j] = True, X, u
+            if not answered[k]:  # missed (the controller busy): as at a missed step below
+                estimate[k], cmd[k] = estimate[k - 1], cmd[k - 1]  # (state 0 is answered)
+            res = plant.step(timing.applied(k))
+            applied[k] = res.applied
+            sat[k] = bool(res.saturated.any() or (answered[k] and
+                                                  loop.last_info.get("saturated", False)))
+            if recorder is not None:
+                recorder(k, t[k], dict(ref=ref if answered[k] else None, pose=pose[k],
+                                       velocity=vel[k], q=q, qdot=qd,
+                                       command=cmd[k] if answered[k] else None,
+                                       applied=res.applied))
+            if bar is not None:
+                bar.update(k)
+            continue
         if answered[k]:
             X = plant.state if config.ground_truth else loop.estimate(q, qd)
             if staged:  # staged between two steps, like a request to the node
@@ -304,6 +461,10 @@ def run(config: SimConfig, model: RobotModel | None = None,
     metrics["saturated_steps"] = int(sat.sum())
     metrics["missed_steps"] = int(n - answered.sum())
     metrics["fallback_steps"] = int(loop.fallbacks)
+    if draw is not None:  # answers applied a period or more after their own
+        metrics["late_commands"] = int(timing.late_commands)
+        metrics["superseded_commands"] = int(timing.superseded)
+        metrics["late_steps"] = int(loop.late_steps)
     metrics["prepared_steps"] = int(loop.prepared)
     if prepare_time:  # [us] of ControlLoop.prepare, off the path from state to torque
         metrics["prepare_time_us"] = {"median": float(np.median(prepare_time) * 1e6),
@@ -353,6 +514,13 @@ def build_parser():
     p.add_argument("--stall", action="append", default=[], metavar="K:N:EVERY",
                    help="from step K for N steps the controller answers only every EVERY-th "
                         "state, as a real-time loop at 1/EVERY of its rate (repeatable)")
+    p.add_argument("--answer-time", action="append", default=[], metavar="LAW=MS[:P99_MS]",
+                   help="emulate the real-time loop's timing: LAW answers each state this "
+                        "long after its stamp (median [ms], and its 99th percentile: "
+                        "log-normal, seeded), the plant applies the newest command that "
+                        "arrived before each tick, states that come while the controller "
+                        "is busy are skipped; a law not given answers at once (repeatable; "
+                        "e.g. gpc=0.9:2 idc=0.3:0.6)")
     p.add_argument("--no-gap-fallback", action="store_true",
                    help="the active law answers every state, also after missed ones (by "
                         "default IDC with its gains scaled to the gap does)")
@@ -409,6 +577,21 @@ def _parse_stalls(items):
     return tuple(out)
 
 
+def _parse_answer_times(items):
+    """``--answer-time LAW=MS[:P99_MS]`` items -> :attr:`SimConfig.answer_times` [s]."""
+    out = {}
+    for item in items:
+        law, sep, value = item.partition("=")
+        try:
+            times = [float(v) * 1e-3 for v in value.split(":")]
+        except ValueError:
+            times = []
+        if not sep or len(times) not in (1, 2):
+            raise ParameterError(f"--answer-time takes LAW=MS[:P99_MS], got {item!r}")
+        out[law.strip()] = (times[0], times[-1])
+    return out
+
+
 def main(argv=None):
     """Entry point of ``redpar-sim``."""
     args = build_parser().parse_args(argv)
@@ -423,8 +606,10 @@ def main(argv=None):
                            params=_parse_params(args.param), ground_truth=args.ground_truth,
                            changes=_parse_changes(args.change),
                            miss_fraction=args.miss_fraction, stalls=_parse_stalls(args.stall),
-                           gap_fallback=not args.no_gap_fallback)
+                           gap_fallback=not args.no_gap_fallback,
+                           answer_times=_parse_answer_times(args.answer_time))
         answered_steps(config, 1)  # (a bad --miss-fraction or --stall fails before the run)
+        answer_time_draws(config)  # (and a bad --answer-time)
         args.out.mkdir(parents=True, exist_ok=True)
         recorder = None
         writer = None
@@ -451,9 +636,12 @@ def main(argv=None):
         json.dump(result.metrics, fh, indent=2)
     m = result.metrics
     changed = f" ({len(config.changes)} parameter change(s))" if config.changes else ""
-    if m["missed_steps"]:
+    if m["missed_steps"] or m["fallback_steps"]:
         changed += (f" ({m['missed_steps']} states missed, {m['fallback_steps']} answered by "
                     f"the gap fallback)")
+    if "late_commands" in m:
+        changed += (f" ({m['late_commands']} commands applied a period or more late, "
+                    f"{m['superseded_commands']} overtaken by a newer one)")
     print(f"{m['strategy']}/{m['redundancy']}{changed}: {m['steps']} steps, "
           f"RMS {m['rms_position_error_m'] * 1e6:.4f} um, "
           f"max {m['max_position_error_m'] * 1e6:.4f} um, "

@@ -366,7 +366,9 @@ def run_metadata(config: Any, trajectory: Any, *, robot_file: Any = None,
         ``trajectory_file`` (and ``robot``, the robot's name, when given;
         ``changes``, JSON ``[[k, {name: value}], ...]``, when the run had any;
         ``miss_fraction``, ``stalls`` (JSON ``[[k, n, every], ...]``) and
-        ``gap_fallback`` when states were missed or the fallback is off).
+        ``gap_fallback`` when states were missed or the fallback is off;
+        ``answer_times``, JSON ``{law: [median, p99]}`` [s], and ``gap_fallback``
+        when the run emulated the real-time loop's timing).
         Numbers are ``repr`` strings, so ``float(value)`` is exact.
     """
     meta = {
@@ -398,6 +400,11 @@ def run_metadata(config: Any, trajectory: Any, *, robot_file: Any = None,
     if missed or not getattr(config, "gap_fallback", True):
         meta["miss_fraction"] = repr(float(getattr(config, "miss_fraction", 0.0)))
         meta["stalls"] = json.dumps([[int(v) for v in s] for s in getattr(config, "stalls", ())])
+        meta["gap_fallback"] = "true" if getattr(config, "gap_fallback", True) else "false"
+    answer_times = getattr(config, "answer_times", None)
+    if answer_times:
+        meta["answer_times"] = json.dumps({str(law): [float(v) for v in value]
+                                           for law, value in sorted(answer_times.items())})
         meta["gap_fallback"] = "true" if getattr(config, "gap_fallback", True) else "false"
     return meta
 

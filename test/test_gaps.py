@@ -223,3 +223,134 @@ def test_redpar_sim_stall_options_and_the_recording(tmp_path, capsys):
     assert "--stall takes K:N:EVERY" in capsys.readouterr().err
     assert main(["--miss-fraction", "2", "--no-record", "--out", str(tmp_path / "bad")]) == 2
     assert "miss_fraction must be" in capsys.readouterr().err
+
+
+# ------------------------------------------------- the real-time loop's timing, emulated
+#: Every answer 1.1 ms after its state's stamp: after the plant's next tick, so that each
+#: is applied a period late (the real-time failure of SMC and GPC on this VM).
+LATE = 0.0011
+
+
+def schedule(n, answer, dt=DT):
+    """The emulation's schedule re-derived here, independently of sim._Timing, for a
+    fixed answer time with no fallback: (states answered, the step each one's command
+    is applied from)."""
+    free, states, applied_from = 0.0, [], []
+    j = 0
+    while True:
+        start = max(free, j * dt)
+        j = int(np.floor(start / dt + 1e-9))
+        if j >= n:
+            return states, applied_from
+        states.append(j)
+        free = start + answer
+        applied_from.append(max(int(np.floor(free / dt + 1e-9)), j))
+        j += 1
+
+
+@pytest.mark.parametrize("strategy", sorted(CONTROLLERS))
+def test_answers_within_the_period_are_lockstep_bit_for_bit(strategy):
+    """Each answer 0.6 ms after its stamp (in time, the fallback's IDC at 0.3 ms): the
+    emulated real-time loop is the lockstep run, bit for bit."""
+    lock = run(SimConfig(strategy=strategy))
+    timed = run(SimConfig(strategy=strategy, answer_times={strategy: (6e-4, 6e-4),
+                                                            "idc": (3e-4, 3e-4)}))
+    assert np.array_equal(lock.pose, timed.pose) and np.array_equal(lock.applied, timed.applied)
+    m = timed.metrics
+    assert m["missed_steps"] == m["fallback_steps"] == m["late_commands"] == 0
+
+
+def test_the_emulated_schedule_is_the_one_derived_by_hand():
+    """Every answer 1.1 ms late, no fallback: the controller skips one state in 11 (it is
+    busy when it comes), each command is applied from the period after its state's, and
+    the plant holds each from the step it arrived before until the next: against the
+    schedule re-derived in this test and the commands the run recorded."""
+    r = run(SimConfig(strategy="idc", answer_times={"idc": (LATE, LATE)}, gap_fallback=False))
+    n = len(r.t)
+    states, applied_from = schedule(n, LATE)
+    assert np.flatnonzero(r.answered).tolist() == states
+    assert r.metrics["missed_steps"] == n - len(states) and n // 12 < n - len(states) < n // 10
+    applied = sum(m < n for m in applied_from)  # (the last may come after the run)
+    assert r.metrics["late_commands"] == applied              # every one a period late
+    assert r.metrics["superseded_commands"] == 0
+    held = np.zeros(4)
+    expected = np.empty((n, 4))
+    by_step = dict(zip(applied_from, states))
+    for m in range(n):
+        if m in by_step:
+            held = r.command[by_step[m]]
+        expected[m] = held
+    np.testing.assert_array_equal(r.applied, np.clip(expected, -LIMIT, LIMIT))
+
+
+@pytest.mark.parametrize("strategy", ["smc", "gpc"])
+def test_late_answers_cost_micrometres_with_the_fallback(strategy):
+    """Every answer of the law 1.1 ms late (IDC's in time): without the fallback SMC and GPC
+    track 20 um RMS or worse (GPC at the torque limit: its near dead-beat plan applied a
+    period late rings); with it, within 1 um RMS and 0.2 x the limit, the active law
+    judged late by the node's own estimate (loop.LawTimes) and tried again as it decays.
+    (A law always late is then always overtaken: the fallback's answer to the next state
+    reaches the drives before the same tick, and the plant applies the newest.)"""
+    times = {strategy: (LATE, LATE), "idc": (3e-4, 3e-4)}
+    on = run(SimConfig(strategy=strategy, answer_times=times)).metrics
+    off = run(SimConfig(strategy=strategy, answer_times=times, gap_fallback=False)).metrics
+    print(f"{strategy}: {on['rms_position_error_m'] * 1e6:.3f} um RMS with the fallback "
+          f"({on['fallback_steps']} of its answers), {off['rms_position_error_m'] * 1e6:.1f} "
+          f"um without ({off['max_abs_torque_nm']:.2f} N m)")
+    assert off["rms_position_error_m"] > 20e-6
+    if strategy == "gpc":
+        assert off["max_abs_torque_nm"] >= LIMIT - 1e-9
+    assert on["rms_position_error_m"] < 1e-6 and on["max_abs_torque_nm"] < 0.2 * LIMIT
+    assert on["late_steps"] > 0 and on["fallback_steps"] >= on["late_steps"]
+    assert on["late_commands"] < 10 < on["superseded_commands"]
+    assert off["late_commands"] > 0.8 * off["steps"] and off["superseded_commands"] == 0
+
+
+def test_answer_times_are_seeded_and_checked():
+    """The draws are the seed's (the same run twice is the same; another seed, another
+    run); a bad answer time, or one combined with missed states, stalls or prepare, is
+    refused before the run."""
+    times = {"smc": (6e-4, 1.6e-3)}
+    a = run(SimConfig(strategy="smc", answer_times=times, seed=3))
+    b = run(SimConfig(strategy="smc", answer_times=times, seed=3))
+    c = run(SimConfig(strategy="smc", answer_times=times, seed=4))
+    assert np.array_equal(a.pose, b.pose) and np.array_equal(a.answered, b.answered)
+    assert not np.array_equal(a.answered, c.answered)
+    assert a.metrics["late_commands"] > 0
+    for bad in ({"foo": (1e-3, 1e-3)}, {"idc": (1e-3, 5e-4)}, {"idc": (float("nan"),) * 2},
+                {"idc": (-1e-3, 1e-3)}, {"idc": (0.5, 1.0)}, {"idc": 1e-3}):
+        with pytest.raises(ParameterError):
+            run(SimConfig(answer_times=bad))
+    for extra in ({"stalls": STALL}, {"miss_fraction": 0.1}, {"prepare": True}):
+        with pytest.raises(ParameterError, match="not with"):
+            run(SimConfig(answer_times={"idc": (1e-3, 1e-3)}, **extra))
+
+
+def test_redpar_sim_answer_time_option_and_the_recording(tmp_path, capsys):
+    """``redpar-sim --answer-time``: the summary counts the late commands; the MCAP (read
+    back by rosbags) has a command for every state answered and the answer times in its
+    metadata; a bad option is an error before the run."""
+    from rosbags.highlevel import AnyReader
+    out = tmp_path / "run"
+    assert main(["--strategy", "smc", "--answer-time", "smc=1.1", "--answer-time",
+                 "idc=0.3:0.3", "--no-gap-fallback", "--out", str(out)]) == 0
+    text = capsys.readouterr().out
+    m = json.loads((out / "metrics.json").read_text())
+    assert (f"({m['late_commands']} commands applied a period or more late, "
+            f"{m['superseded_commands']} overtaken by a newer one)") in text
+    assert m["late_commands"] > 0 and m["missed_steps"] > 0
+    with AnyReader([out / "run.mcap"]) as reader:
+        counts = {c.topic: c.msgcount for c in reader.connections}
+    assert counts["/redpar/joint_states"] == m["steps"]
+    assert counts["/redpar/command"] == m["steps"] - m["missed_steps"]
+    from mcap.reader import make_reader
+    with open(out / "run.mcap", "rb") as fh:
+        meta = {r.name: r.metadata for r in make_reader(fh).iter_metadata()}["redpar"]
+    assert json.loads(meta["answer_times"]) == {"idc": [3e-4, 3e-4], "smc": [1.1e-3, 1.1e-3]}
+    assert meta["gap_fallback"] == "false"
+    for bad, why in ((["--answer-time", "idc"], "--answer-time takes"),
+                     (["--answer-time", "idc=x"], "--answer-time takes"),
+                     (["--answer-time", "idc=2:1"], "0 <= median <= p99"),
+                     (["--answer-time", "idc=1", "--stall", "10:5:2"], "not with")):
+        assert main(bad + ["--no-record", "--out", str(tmp_path / "bad")]) == 2
+        assert why in capsys.readouterr().err

@@ -294,7 +294,7 @@ def test_the_controller_sends_the_fallback_what_its_law_would_answer_late(ctx):
     stamped 0.2 s ahead of the clock would be answered after its period began: the gap
     fallback answers it. A fallback's cycle decays the estimates (x 0.98), a law's step
     moves its own toward the time it took (EWMA, weight 0.1); a new law starts at none."""
-    from redpar_ros.nodes.controller import LAW_TIME_DECAY, LAW_TIME_GAIN
+    from redpar_ros.loop import LAW_TIME_DECAY, LAW_TIME_GAIN
     ctrl = _gpc_controller(ctx)
     ctrl.law_ns[("gpc", False)] = ctrl.law_ns[("gpc", True)] = 0.5e9
     try:

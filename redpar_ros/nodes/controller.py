@@ -20,7 +20,7 @@ from sensor_msgs.msg import JointState
 from trajectory_msgs.msg import JointTrajectory
 
 from redpar_ros.controllers import COMMON_PARAMS, ParameterError
-from redpar_ros.loop import ControlLoop, CycleStats, check_takeover_time
+from redpar_ros.loop import ControlLoop, CycleStats, LawTimes, check_takeover_time
 from redpar_ros.model import ModelError, RobotModel
 from redpar_ros.nodes.common import (DEADLINES_MISSED, DIAGNOSTICS_PERIOD, DRIVE_NAMES, ERROR,
                                      PROBE_REPEAT, TOPIC_COMMAND, TOPIC_JOINT_STATES,
@@ -34,11 +34,6 @@ from redpar_ros.nodes.common import (DEADLINES_MISSED, DIAGNOSTICS_PERIOD, DRIVE
 from redpar_ros.nodes.parameters import CONTROLLER, SOURCES
 
 STATE_TOPIC = dict(zip(SOURCES, (TOPIC_JOINT_STATES, TOPIC_PLATFORM_STATE)))
-#: Weight of a new cycle time in the active law's running estimate of it (an EWMA).
-LAW_TIME_GAIN = 0.1
-#: Factor of the law's estimates at each cycle the gap fallback answers: a law the
-#: estimate keeps out (a slow minute) is tried again once it has decayed.
-LAW_TIME_DECAY = 0.98
 
 
 class ControllerNode(Node):
@@ -68,7 +63,8 @@ class ControllerNode(Node):
         self.fb = self.last_cmd = self.answered = self.next = None
         self.dt_ns = round(self.dt * 1e9)
         self.t0_ns = None  # the first state's stamp: origin of the loop's time axis (take-overs)
-        self.law_ns = {}  # (strategy, prepared step) -> its cycle time [ns], running estimate
+        self.law_times = LawTimes()  # (strategy, prepared step) -> its cycle time [ns]
+        self.law_ns = self.law_times.times  # (the estimates themselves)
         self.takeovers_logged = 0
         self.staged_sets = 0  # parameter sets staged since the last line about them
         self.fault, self.saturated, self.prepare_failures = "", 0, 0
@@ -239,18 +235,14 @@ class ControllerNode(Node):
         if self.strict:
             return False, None
         key = (self.loop.strategy, self.loop.prepared_for(window))
-        return time.time_ns() + self.law_ns.get(key, 0.0) > stamp + self.dt_ns, key
+        return self.law_times.late(time.time_ns(), stamp, self.dt_ns, key), key
 
     def _time_law(self, key, ns):
         """Learn the cycle time ``ns`` (step to command handed on) of the law under
         ``key``; a fallback's cycle decays the law's estimates instead."""
-        if self.loop.last_info.get("fallback"):
-            for k in self.law_ns:
-                self.law_ns[k] *= LAW_TIME_DECAY
-        else:
-            key = (key[0], bool(self.loop.last_info.get("prepared", False)))
-            old = self.law_ns.get(key, float(ns))
-            self.law_ns[key] = old + LAW_TIME_GAIN * (ns - old)
+        info = self.loop.last_info
+        self.law_times.learn((key[0], bool(info.get("prepared", False))), ns,
+                             fallback=bool(info.get("fallback")))
 
     def _window(self, stamp):
         """The reference window at ``stamp`` in a cycle that was not prepared for it.
