@@ -294,7 +294,7 @@ class _Timing:
             start = max(self.free, self.next * dt)
             if start >= (k + 1 - self._EPS) * dt:
                 return
-            j = min(int(math.floor(start / dt + self._EPS)), k)
+            j = min(math.floor(start / dt + self._EPS), k)
             self.answering = (j, start)
             yield j, start
 
@@ -308,7 +308,7 @@ class _Timing:
         cycle = self.draw("idc" if fallback else law)
         self.times.learn(law, cycle, fallback)
         arrival = start + cycle
-        m = max(int(math.floor(arrival / self.dt + self._EPS)), j)
+        m = max(math.floor(arrival / self.dt + self._EPS), j)
         self.queue.append((m, j, np.array(u, float)))
         self.free, self.next = arrival, j + 1
 
