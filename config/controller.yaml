@@ -8,7 +8,7 @@
     state_source: encoders       # encoders (estimated from the 4 drives) | ground_truth (read-only)
     feedback_timeout: 0.01       # [s] older feedback is stale: stop commanding (real time)
     strategy: idc                # gpc | idc | smc
-    takeover_time: 1.0           # [s] a (re)start off the reference blends onto it (0: at once)
+    takeover_time: 1.0           # [s] a (re)start off the reference blends onto it, at most this long (0: at once)
     gap_fallback: true           # a state after skipped periods (or one the law would answer
                                  # late): IDC, gains scaled to the gap (real time)
     redundancy: min_energy       # min_energy | anti_backlash

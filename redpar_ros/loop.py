@@ -56,19 +56,28 @@ SWITCH_WINDOW = 200
 TAKEOVER_DEVIATION = (1e-4, 1e-2)
 #: [m/s^2, or rad/s^2 for psi] The acceleration a take-over's blend spends on the
 #: velocity error (:class:`Takeover`), about twice the default trajectory's
-#: largest (1.1 m/s^2): the robot at rest under the reference at 0.2 m/s is
-#: brought up to speed over 0.39 s (2.41 N m at most; 2.36 with the whole
-#: second), one 0.06 m/s off after a stall over 0.12 s.
+#: largest (1.2 m/s^2): the robot at rest under the reference (0.18 m/s in its
+#: largest coordinate) is brought up to speed over 0.35 s (2.41 N m at most; 2.36
+#: with the whole second), one 0.06 m/s off after a stall over 0.12 s.
 TAKEOVER_ACCELERATION = 2.0
-#: [s] The shortest time a take-over blends a velocity error out over.
-TAKEOVER_MIN_VELOCITY_TIME = 0.02
+#: [m/s^2, or rad/s^2 for psi] The acceleration a take-over's blend spends on the
+#: pose error (:class:`Takeover`), two thirds of the default trajectory's largest
+#: (1.2 m/s^2): the robot at rest 15 cm off the reference keeps the whole second of
+#: the default ``takeover_time`` (it would need 1.04 s), one 1.9 mm off after a stall
+#: is blended onto it over 0.12 s.
+TAKEOVER_POSITION_ACCELERATION = 0.8
+#: [s] The shortest time a take-over blends an error out over.
+TAKEOVER_MIN_TIME = 0.02
 #: max over s in [0, 1] of |g"(s)| = |-36 s + 96 s^2 - 60 s^3| (at s = 0.2427):
 #: the blend's peak acceleration for a velocity error is G_PEAK |e_v| / T_v.
 G_PEAK = 3.9402
+#: max over s in [0, 1] of |h"(s)| = |-60 s + 180 s^2 - 120 s^3| = 10 / sqrt(3) (at
+#: s = 0.2113): the blend's peak acceleration for a pose error is H_PEAK |e_p| / T_p^2.
+H_PEAK = 10.0 / math.sqrt(3.0)
 #: Default blend time [s] of a take-over (the controller's ``takeover_time``).
 TAKEOVER_TIME = 1.0
 #: The controller's ``takeover_time`` [s]: its default and range (0: no take-over).
-TAKEOVER_SPEC = ParamSpec(TAKEOVER_TIME, "blend time of a take-over [s] (0: none)",
+TAKEOVER_SPEC = ParamSpec(TAKEOVER_TIME, "longest blend time of a take-over [s] (0: none)",
                           lo=0.0, hi=60.0)
 #: A state more than this many periods after the last one answered came after
 #: skipped periods (the drives held the last torque over them): the gap fallback
@@ -262,29 +271,34 @@ class Takeover:
     reference's row 0 by ``e_p = X[:3] - y(t0)`` [m, m, rad] and ``e_v = X[3:] -
     ydot(t0)`` [m/s, m/s, rad/s]. Until ``t0 + T`` the law tracks
 
-        y_b(t) = y(t) + e_p h(s) + e_v T_v g(s_v),   s = (t - t0) / T,  s_v = (t - t0) / T_v,
+        y_b(t) = y(t) + e_p h(s) + e_v T_v g(s_v),   s = (t - t0) / T_p,  s_v = (t - t0) / T_v,
 
     with the quintic Hermite blends ``h(s) = 1 - 10 s^3 + 15 s^4 - 6 s^5`` and
     ``g(s) = s - 6 s^3 + 8 s^4 - 3 s^5`` (``ydot_b``, ``yddot_b``: their time
     derivatives added to the reference's; s and s_v clipped to [0, 1]). At
     ``t0`` the blended reference has the state's pose and velocity and the
     reference's acceleration, so the first torque is the reference's
-    feedforward with no feedback kick; at ``s = 1`` h, g and their first two
-    derivatives vanish: it joins the reference with its pose, velocity and
-    acceleration, and rows from ``t0 + T`` on are the reference's, bit for bit.
-    From rest, the offset's peak speed is 1.875 ``|e_p| / T`` and its peak
-    acceleration 5.77 ``|e_p| / T^2`` (15 cm in 1 s: 0.28 m/s, 0.87 m/s^2, on
-    top of the reference's).
+    feedforward with no feedback kick; at ``s = s_v = 1`` h, g and their first
+    two derivatives vanish: it joins the reference with its pose, velocity and
+    acceleration, and rows from ``t0 + T``, ``T = max(T_p, T_v)``, on are the
+    reference's, bit for bit. From rest, the offset's peak speed is 1.875
+    ``|e_p| / T_p`` and its peak acceleration :data:`H_PEAK` ``|e_p| / T_p^2``
+    (15 cm in 1 s: 0.28 m/s, 0.87 m/s^2, on top of the reference's).
 
-    The velocity error is blended out over ``T_v <= T``, the shortest time in
-    which the blend's acceleration for it, at most :data:`G_PEAK` ``|e_v| /
-    T_v``, stays within :data:`TAKEOVER_ACCELERATION` (at least
-    :data:`TAKEOVER_MIN_VELOCITY_TIME`). The blend carries the robot on along its
-    velocity error for a while: ``e_v T_v g`` peaks at 0.1975 ``|e_v| T_v`` (s_v = 1/3).
-    Over the whole T (until 2026-12-16) that was the largest error of a
+    Each error is blended out over the shortest time in which its part of the
+    blend's acceleration stays within a budget, at least
+    :data:`TAKEOVER_MIN_TIME` and at most ``duration`` (``takeover_time``): the
+    pose error over ``T_p`` within :data:`TAKEOVER_POSITION_ACCELERATION` (the
+    largest coordinate of ``H_PEAK |e_p| / T_p^2``), the velocity error over
+    ``T_v`` within :data:`TAKEOVER_ACCELERATION` (of :data:`G_PEAK` ``|e_v| /
+    T_v``). The blend carries the robot on along its velocity error for a while:
+    ``e_v T_v g`` peaks at 0.1975 ``|e_v| T_v`` (s_v = 1/3). Over the whole
+    ``duration`` (until 2026-12-16, both errors) that was the largest error of a
     recovery: after 60 ms without feedback in the motion (the drives at zero
     torque after their timeout, 1.9 mm and ~0.06 m/s off) the robot drifted
-    10.3 mm away before the blend brought it back.
+    10.3 mm away before the blend brought it back; and a small pose error took
+    the whole second to go (1.9 mm: 0.12 s now). A large one keeps it: 15 cm
+    needs 1.04 s at the budget.
 
     Parameters
     ----------
@@ -293,23 +307,26 @@ class Takeover:
     e_p, e_v : (3,) array_like
         Pose [m, m, rad] and velocity [m/s, m/s, rad/s] of the state minus the reference's.
     duration : float [s]
-        T, > 0.
+        The longest the blend takes (``takeover_time``), > 0.
 
     Attributes
     ----------
-    T, Tv : float [s]
-        The blend's time and the velocity error's (``Tv <= T``).
+    T, Tp, Tv : float [s]
+        The blend's time, ``max(Tp, Tv)``, the pose error's and the velocity error's.
     """
 
     def __init__(self, t0, e_p, e_v, duration):
-        self.t0, self.T = float(t0), float(duration)
+        self.t0, longest = float(t0), float(duration)
         self.e_p = np.array(e_p, float)
         self.e_v = np.array(e_v, float)
-        T = self.T
-        need = G_PEAK * float(np.max(np.abs(self.e_v))) / TAKEOVER_ACCELERATION
-        self.Tv = Tv = min(T, max(need, TAKEOVER_MIN_VELOCITY_TIME))
+        need_p = math.sqrt(H_PEAK * float(np.max(np.abs(self.e_p)))
+                           / TAKEOVER_POSITION_ACCELERATION)
+        need_v = G_PEAK * float(np.max(np.abs(self.e_v))) / TAKEOVER_ACCELERATION
+        self.Tp = Tp = min(longest, max(need_p, TAKEOVER_MIN_TIME))
+        self.Tv = Tv = min(longest, max(need_v, TAKEOVER_MIN_TIME))
+        self.T = max(Tp, Tv)
         # columns h, T_v g, h', (T_v g)', h'', (T_v g)'' of the two time scales
-        self._scaled_h = self._BASIS[:, 0::2] * np.array([1.0, 1.0 / T, 1.0 / (T * T)])
+        self._scaled_h = self._BASIS[:, 0::2] * np.array([1.0, 1.0 / Tp, 1.0 / (Tp * Tp)])
         self._scaled_g = self._BASIS[:, 1::2] * np.array([Tv, 1.0, 1.0 / Tv])
 
     @classmethod
@@ -352,7 +369,7 @@ class Takeover:
         second time derivative; s and s_v clipped to [0, 1].)
         """
         dt = np.asarray(t, float) - self.t0
-        h = self._powers(dt / self.T) @ self._scaled_h    # (n, 3): h, h', h''
+        h = self._powers(dt / self.Tp) @ self._scaled_h   # (n, 3): h, h', h''
         g = self._powers(dt / self.Tv) @ self._scaled_g   # (n, 3): T_v g, g', g'' / T_v
         out = h[:, :, None] * self.e_p + g[:, :, None] * self.e_v  # (n, 3 derivatives, 3)
         return out[:, 0], out[:, 1], out[:, 2]

@@ -14,8 +14,9 @@ import numpy as np
 import pytest
 
 from redpar_ros.controllers import CONTROLLERS, ParameterError
-from redpar_ros.loop import (G_PEAK, TAKEOVER_ACCELERATION, TAKEOVER_DEVIATION,
-                             TAKEOVER_MIN_VELOCITY_TIME, ControlLoop, Takeover)
+from redpar_ros.loop import (G_PEAK, H_PEAK, TAKEOVER_ACCELERATION, TAKEOVER_DEVIATION,
+                             TAKEOVER_MIN_TIME, TAKEOVER_POSITION_ACCELERATION, ControlLoop,
+                             Takeover)
 from redpar_ros.plant import Plant
 
 DT = 0.001
@@ -94,22 +95,26 @@ def test_a_bad_takeover_time_is_refused(model, bad):
     assert loop.takeover_time == 0.5                        # unchanged
 
 
-def test_the_velocity_error_is_blended_out_within_the_acceleration_budget(traj):
-    """A velocity error is blended out over T_v = G_PEAK |e_v|max / TAKEOVER_ACCELERATION
-    (<= T, >= TAKEOVER_MIN_VELOCITY_TIME): its part of the offset is e_v T_v g(s_v) with
-    s_v = (t - t0) / T_v, whose acceleration peaks at the budget, and the position's
-    part keeps the whole T. Checked against the closed forms and against finite
-    differences (an independent check of the two time scales)."""
+def test_each_error_is_blended_out_within_its_acceleration_budget(traj):
+    """The pose error is blended out over T_p = sqrt(H_PEAK |e_p|max /
+    TAKEOVER_POSITION_ACCELERATION), the velocity error over T_v = G_PEAK |e_v|max /
+    TAKEOVER_ACCELERATION (each >= TAKEOVER_MIN_TIME, <= takeover_time), the blend ends
+    at T = max(T_p, T_v): its offset is e_p h(s_p) + e_v T_v g(s_v), each part's
+    acceleration peaks at its budget. Checked against the closed forms and against
+    finite differences (an independent check of the two time scales)."""
     s = np.linspace(0.0, 1.0, 200001)
     assert abs(np.abs(-36 * s + 96 * s**2 - 60 * s**3).max() - G_PEAK) < 1e-4
+    assert abs(np.abs(-60 * s + 180 * s**2 - 120 * s**3).max() - H_PEAK) < 1e-4
     T, t0 = 1.0, 2.0
     e_p, e_v = np.array([2e-3, -1e-3, 5e-3]), np.array([0.06, -0.03, 0.02])
     tk = Takeover(t0, e_p, e_v, T)
+    Tp = math.sqrt(H_PEAK * 5e-3 / TAKEOVER_POSITION_ACCELERATION)
     Tv = G_PEAK * 0.06 / TAKEOVER_ACCELERATION
-    assert 0.1 < Tv < T and tk.Tv == pytest.approx(Tv, rel=1e-12)
+    assert 0.1 < Tv < Tp < T and tk.Tp == pytest.approx(Tp, rel=1e-12)
+    assert tk.Tv == pytest.approx(Tv, rel=1e-12) and tk.T == tk.Tp
     t = t0 + np.linspace(0.0, T, 20001)
     p, v, a = tk.offset(t)
-    sp = ((t - t0) / T)[:, None]
+    sp = np.clip((t - t0) / Tp, 0.0, 1.0)[:, None]
     sv = np.clip((t - t0) / Tv, 0.0, 1.0)[:, None]
     h = 1 - 10 * sp**3 + 15 * sp**4 - 6 * sp**5
     g = Tv * (sv - 6 * sv**3 + 8 * sv**4 - 3 * sv**5)
@@ -120,20 +125,28 @@ def test_the_velocity_error_is_blended_out_within_the_acceleration_budget(traj):
     pm, vm, _ = tk.offset(inner - hh)
     np.testing.assert_allclose((pp - pm) / (2 * hh), v[1:-1], rtol=0, atol=1e-8)
     np.testing.assert_allclose((vp - vm) / (2 * hh), a[1:-1], rtol=0, atol=1e-5)
-    # the velocity's part of the acceleration peaks at the budget; none of it after T_v
+    # each part's acceleration peaks at its budget; none of it after its time
     _, _, a_v = Takeover(t0, np.zeros(3), e_v, T).offset(t)
     assert abs(np.abs(a_v[:, 0]).max() - TAKEOVER_ACCELERATION) < 1e-3
     assert np.abs(a_v[t - t0 > Tv + 1e-9]).max() < 1e-12  # (to rounding: s_v clipped at 1)
-    # the start: the state's pose and velocity, the reference's acceleration
+    _, _, a_p = Takeover(t0, e_p, np.zeros(3), T).offset(t)
+    assert abs(np.abs(a_p[:, 2]).max() - TAKEOVER_POSITION_ACCELERATION) < 1e-3
+    # the start: the state's pose and velocity, the reference's acceleration; from
+    # t0 + T on the reference's rows, bit for bit
     w = traj.window(K0, 10)
     b = tk.apply(w, t0, DT)
     np.testing.assert_allclose(b.y[0], w.y[0] + e_p, rtol=0, atol=1e-15)
     np.testing.assert_allclose(b.ydot[0], w.ydot[0] + e_v, rtol=0, atol=1e-15)
     np.testing.assert_array_equal(b.yddot[0], w.yddot[0])
-    # a small velocity error: the shortest time; a large one: never longer than T
-    assert Takeover(t0, e_p, [1e-4, 0.0, 0.0], T).Tv == TAKEOVER_MIN_VELOCITY_TIME
-    assert Takeover(t0, e_p, [5.0, 0.0, 0.0], T).Tv == T
-    assert Takeover(t0, e_p, e_v, 0.01).Tv == 0.01
+    assert tk.apply(w, t0 + tk.T, DT) is w and not tk.over(t0 + tk.T - 1e-9)
+    # small errors: the shortest time; large ones: never longer than takeover_time
+    small = Takeover(t0, [1e-6, 0.0, 0.0], [1e-4, 0.0, 0.0], T)
+    assert small.Tp == small.Tv == small.T == TAKEOVER_MIN_TIME
+    assert Takeover(t0, [0.5, 0.0, 0.0], [5.0, 0.0, 0.0], T).T == T
+    assert Takeover(t0, e_p, e_v, 0.01).T == 0.01
+    # the 15 cm start keeps the whole second (it would need 1.04 s at the budget)
+    start = Takeover(0.0, traj.initial_pose - w.y[0], -w.ydot[0], 1.0)
+    assert start.Tp == 1.0 and 0.3 < start.Tv < 0.4  # (0.35 s: 0.18 m/s off)
 
 
 # --------------------------------------------------------------- closed loop
@@ -186,7 +199,7 @@ def test_a_controller_started_mid_motion_takes_over_gently(model, traj, strategy
     lim = float(np.max(model.torque_limit))
     assert err[0] > 0.1 and loop.takeovers == 1 and loop.takeover is None
     assert np.abs(u).max() < lim / 8, np.abs(u).max()               # [N m]
-    # the robot at rest, the reference at 0.2 m/s: brought up to speed over 0.39 s, it
+    # the robot at rest, the reference at 0.2 m/s: brought up to speed over 0.35 s, it
     # lags by at most 7 mm more than at the start (13 mm over the whole second)
     assert err.max() < err[0] + 8e-3, (err.max(), err[0])           # [m]
     assert tracked.max() < 2e-6, tracked.max()                      # [m]
@@ -225,9 +238,12 @@ def test_a_restart_after_stale_feedback_takes_over_from_where_the_robot_is(model
     assert err[1500] > 1e-4, err[1500]                       # the coast left it off
     assert np.abs(u[1500:]).max() < lim / 2, np.abs(u[1500:]).max()
     # the blend does not carry the robot on along its velocity error: it never gets much
-    # farther off than the coast left it (1.9 mm; 2.6 mm at most; with the velocity error
-    # blended out over the whole second, as until 2026-12-16, 10.3 mm)
+    # farther off than the coast left it (1.9 mm; 2.5 mm at most; with the velocity error
+    # blended out over the whole second, as until 2026-12-16, 10.3 mm), and the pose
+    # error is blended out in a tenth of a second, not the whole one (0.12 s at the
+    # budget: 29 um left 0.1 s after the restart; before, 1.8 mm)
     assert err[1500:].max() < 1.5 * err[1500], (err[1500:].max(), err[1500])
+    assert err[1600] < 0.05 * err[1500], (err[1600], err[1500])
     assert tracked[1500:].max() < 2e-6, tracked[1500:].max()
     assert err[2600:].max() < 1e-6, err[2600:].max()
 

@@ -66,7 +66,9 @@ CONTROLLER = (
      dict(choices=tuple(sorted(CONTROLLERS)))),
     ("takeover_time", TAKEOVER_SPEC.default, "a law started (or restarted after stale "
      "feedback) with the robot off the reference (1e-4 m or rad, 1e-2 m/s or rad/s) tracks "
-     "a smooth blend from the state it finds onto the reference, joining it after this [s]; "
+     "a smooth blend from the state it finds onto the reference, joining it after at most "
+     "this [s] (sooner for a small error: within 0.8 m/s^2 for the pose, 2 m/s^2 for the "
+     "velocity); "
      "0: it closes the gap at once, with the torque that takes (applies to the next "
      "take-over)",
      dict(lo=TAKEOVER_SPEC.lo, hi=TAKEOVER_SPEC.hi)),
