@@ -504,3 +504,80 @@ def test_composed_real_time_delivers_in_process_and_tracks(domain, tmp_path):
     if rms >= 50e-6 and stalled:
         pytest.xfail(f"the loop stalled: RMS against lockstep {rms * 1e6:.1f} um; {figures}")
     assert rms < 50e-6
+
+
+#: [s] The composed process stopped (SIGSTOP) this long, at these times after the
+#: motion's start (both in an arc at 0.2 m/s, 0.95 and 1.2 m/s^2 of acceleration).
+PROCESS_STALL, STALLS_AT = 0.05, (1.2, 2.0)
+
+
+@pytest.mark.realtime
+def test_a_stalled_composed_process_recovers_within_half_a_second(domain, tmp_path):
+    """The composed process (plant, controller, trajectory publisher) stopped for 50 ms
+    twice in the motion, as a stall of the machine stops it: its plant catches up every
+    period owed when it runs again (the drives held the last command until
+    command_timeout, then no torque: the robot coasted), its controller finds the
+    feedback stale and takes over from the state it finds, each error blended out within
+    its acceleration budget. The robot is never more than 5 mm off the reference and is
+    within 50 um of it 0.5 s after each stall. (Before the fifteenth round the plant
+    froze the robot for all but 10 of the periods owed, and the take-over's blend of the
+    velocity error carried it 10-20 mm away, then took the whole second back.)"""
+    from redpar_ros.nodes.bench_loop import Observer
+    from redpar_ros.trajectory import Trajectory
+    params = tmp_path / "start.yaml"
+    params.write_text("trajectory_publisher:\n  ros__parameters:\n    start_delay: 3.0\n")
+    obs = Observer(domain, topics={"/redpar/platform_state": True,
+                                   "/redpar/joint_states": False})
+    try:
+        # (the plant's step 0 waits for 2 readers of its states: the observer, the recorder)
+        proc = bringup(domain, tmp_path, "--composed", "--strategy", "idc", "--duration", "8",
+                       "--params-file", str(params), "--rt-priority", "10",
+                       "--record", str(tmp_path / "run.mcap"), "--wait-for-subscribers", "2")
+
+        def origin():
+            d = obs.diagnostics("trajectory_publisher")
+            running = d is not None and d[3].get("state") == "running"
+            return int(d[3]["start stamp [ns]"]) if running else None
+        assert wait_for(lambda: origin() is not None, 30), obs.diagnostics("trajectory_publisher")
+        start = origin() * 1e-9                       # [s] on the system clock (real time)
+        stalls = []
+        for at in STALLS_AT:
+            time.sleep(max(start + at - time.time(), 0.0))
+            stalls.append(time.time())
+            os.kill(proc.pid, signal.SIGSTOP)
+            time.sleep(PROCESS_STALL)
+            os.kill(proc.pid, signal.SIGCONT)
+        code, text = finish(proc, tmp_path)
+        time.sleep(0.3)
+        ctrl = obs.diagnostics("controller")[3]
+        states = [(0.0, m) for m in obs.messages("/redpar/platform_state")]
+    finally:
+        obs.close()
+    assert code == 0, text
+    stamps, pose, _ = platform_states(states)
+    tau = stamps * 1e-9 - start
+    traj = Trajectory.default(dt=1e-3)
+    ref = np.column_stack([np.interp(tau, traj.times, traj.positions[:, i]) for i in range(2)])
+    err = np.linalg.norm(pose[:, :2] - ref, axis=1)
+    gaps = np.flatnonzero(np.diff(tau) > 0.02)           # the states' gaps over 20 ms
+    ours = [g for g in gaps if any(abs(tau[g] - (s - start)) < 0.1 for s in stalls)]
+    figures = (f"{len(tau)} states, {tau.min():.3f} to {tau.max():.3f} s; "
+               f"state gaps over 20 ms at {np.round(tau[gaps], 3).tolist()} s of the motion "
+               f"(stalls at {[round(s - start, 3) for s in stalls]}); controller: "
+               f"{ctrl.get('take-overs')} take-overs, {ctrl.get('gap fallbacks')} gap "
+               f"fallbacks, longest feedback gap {ctrl.get('longest feedback gap [ms]')} ms")
+    after = []
+    for g in ours:
+        window = (tau > tau[g]) & (tau <= tau[g] + 0.5)
+        settled = (tau > tau[g] + 0.5) & (tau <= tau[g] + 0.6)
+        after.append((float(err[window].max()),
+                      float(err[settled].max()) if settled.any() else np.inf))
+    figures += "; per stall (max, 0.5-0.6 s after) [um]: " + ", ".join(
+        f"({a * 1e6:.0f}, {b * 1e6:.1f})" for a, b in after)
+    print("\n" + figures)
+    assert len(ours) == len(STALLS_AT), figures
+    if len(gaps) > len(ours) and any(b >= 50e-6 for _, b in after):
+        pytest.xfail(f"the machine stalled the loop too: {figures}")
+    for worst, settled in after:
+        assert worst < 5e-3 and settled < 50e-6, figures
+    assert int(ctrl["take-overs"]) >= 1, figures  # (a stall off the reference: stale, taken over)
