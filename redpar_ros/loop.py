@@ -942,7 +942,7 @@ class ControlLoop:
 
     @property
     def takeover_time(self):
-        """Blend time [s] of the next take-over (0: none); see :class:`Takeover`."""
+        """Longest blend time [s] of the next take-over (0: none); see :class:`Takeover`."""
         return self._takeover_time
 
     @takeover_time.setter

@@ -306,7 +306,7 @@ class ControllerNode(Node):
             f"taking over {np.linalg.norm(takeover.e_p[:2]) * 1e3:.3g} mm, "
             f"{abs(takeover.e_p[2]) * 1e3:.3g} mrad, "
             f"{np.linalg.norm(takeover.e_v[:2]) * 1e3:.3g} mm/s off the reference: "
-            f"blending onto it in {takeover.T:g} s (takeover_time)")
+            f"blending onto it in {takeover.T:.3g} s (takeover_time {self.loop.takeover_time:g})")
 
     def _publish_diagnostics(self):
         now = self._now()
