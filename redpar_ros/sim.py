@@ -212,7 +212,7 @@ def answered_steps(config: SimConfig, n):
     for stall in config.stalls:
         try:
             k0, length, every = (int(v) for v in stall)
-            valid = (len(stall) == 3 and all(float(v) == int(v) for v in stall)
+            valid = (all(float(v) == int(v) for v in stall)  # (3 of them: the unpacking)
                      and k0 >= 1 and length >= 1 and every >= 1)
         except (TypeError, ValueError):
             valid = False
@@ -385,17 +385,15 @@ def run(config: SimConfig, model: RobotModel | None = None,
     ref = None
     if draw is not None:  # the real-time loop's timing, emulated (module docstring)
         timing = _Timing(draw, dt, config.gap_fallback)
-        truth = np.empty((n, 6))
     for k in range(n):
         q, qd = plant.encoders()
+        qs[k], qds[k], pose[k], vel[k] = q, qd, plant.pose, plant.velocity
         if k in schedule:
             staged.update(schedule[k])
         if draw is not None:
-            qs[k], qds[k], truth[k], pose[k], vel[k] = q, qd, plant.state, plant.pose, \
-                plant.velocity
             step_time[k] = 0.0
-            for j, start in timing.cycles(k):  # the controller's cycles before tick k + 1
-                X = truth[j] if config.ground_truth else loop.estimate(qs[j], qds[j])
+            for j, start in timing.cycles(k):  # the cycles before tick k + 1 (on state k)
+                X = plant.state if config.ground_truth else loop.estimate(q, qd)
                 if staged:
                     loop.request(staged)
                     staged = {}
@@ -405,47 +403,39 @@ def run(config: SimConfig, model: RobotModel | None = None,
                               late=timing.late(loop.strategy, start, j))
                 step_time[j] = time.perf_counter() - t0
                 timing.answered(u, loop.strategy, bool(loop.last_info.get("fallback")))
-                answered[j], estimate[j], cmd[j] = True, X, u
-            if not answered[k]:  # missed (the controller busy): as at a missed step below
-                estimate[k], cmd[k] = estimate[k - 1], cmd[k - 1]  # (state 0 is answered)
-            res = plant.step(timing.applied(k))
-            applied[k] = res.applied
-            sat[k] = bool(res.saturated.any() or (answered[k] and
-                                                  loop.last_info.get("saturated", False)))
-            if recorder is not None:
-                recorder(k, t[k], dict(ref=ref if answered[k] else None, pose=pose[k],
-                                       velocity=vel[k], q=q, qdot=qd,
-                                       command=cmd[k] if answered[k] else None,
-                                       applied=res.applied))
-            if bar is not None:
-                bar.update(k)
-            continue
-        if answered[k]:
-            X = plant.state if config.ground_truth else loop.estimate(q, qd)
-            if staged:  # staged between two steps, like a request to the node
-                loop.request(staged)
-                staged = {}
-                prepared = None  # (the window's length may change with the law)
-            ref = traj.window(k, loop.next_horizon) if prepared is None else prepared
-            t0 = time.perf_counter()
-            # The first step resets the law with X; later ones learn the torque the
-            # plant applied over the last period (as the node does from its feedback).
-            u = loop.step(X, ref, u_applied=applied[k - 1] if k else None, t=k * dt)
-            step_time[k] = time.perf_counter() - t0
-        else:  # missed: the plant holds the last torque over this period
-            step_time[k] = 0.0
-        pose[k] = plant.pose
-        vel[k] = plant.velocity
-        res = plant.step(u)
-        estimate[k], qs[k], qds[k], cmd[k], applied[k] = X, q, qd, u, res.applied
-        i = int(np.searchsorted(answered_at, k, side="right"))
-        if config.prepare and answered[k] and i < len(answered_at):
-            j = int(answered_at[i])  # the next state answered (k + 1 unless states are missed)
-            prepared = traj.window(j, loop.horizon)
-            t0 = time.perf_counter()
-            loop.prepare(prepared, estimate=not config.ground_truth, t=j * dt)
-            prepare_time.append(time.perf_counter() - t0)
-        sat[k] = bool(res.saturated.any() or loop.last_info.get("saturated", False))
+                answered[j] = True
+            torque = timing.applied(k)  # the newest command that arrived before tick k + 1
+        else:
+            if answered[k]:
+                X = plant.state if config.ground_truth else loop.estimate(q, qd)
+                if staged:  # staged between two steps, like a request to the node
+                    loop.request(staged)
+                    staged = {}
+                    prepared = None  # (the window's length may change with the law)
+                ref = traj.window(k, loop.next_horizon) if prepared is None else prepared
+                t0 = time.perf_counter()
+                # The first step resets the law with X; later ones learn the torque the
+                # plant applied over the last period (as the node does from its feedback).
+                u = loop.step(X, ref, u_applied=applied[k - 1] if k else None, t=k * dt)
+                step_time[k] = time.perf_counter() - t0
+            else:  # missed: the plant holds the last torque over this period
+                step_time[k] = 0.0
+            torque = u
+        # (a missed state: the last answered step's; state 0 is always answered)
+        estimate[k], cmd[k] = X, u
+        res = plant.step(torque)
+        applied[k] = res.applied
+        if config.prepare and answered[k]:  # (lockstep only)
+            i = int(np.searchsorted(answered_at, k, side="right"))
+            if i < len(answered_at):
+                j = int(answered_at[i])  # the next state answered (k + 1 unless missed)
+                prepared = traj.window(j, loop.horizon)
+                t0 = time.perf_counter()
+                loop.prepare(prepared, estimate=not config.ground_truth, t=j * dt)
+                prepare_time.append(time.perf_counter() - t0)
+        # the law's saturation counts at its own steps, and in lockstep over a missed one
+        law_saturated = (draw is None or answered[k]) and loop.last_info.get("saturated", False)
+        sat[k] = bool(res.saturated.any() or law_saturated)
         if recorder is not None:
             recorder(k, t[k], dict(ref=ref if answered[k] else None, pose=pose[k],
                                    velocity=vel[k], q=q, qdot=qd,

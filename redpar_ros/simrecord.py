@@ -397,15 +397,16 @@ def run_metadata(config: Any, trajectory: Any, *, robot_file: Any = None,
                        for key, value in dict(change).items()}] for k, change in changes],
             default=_json_default)
     missed = getattr(config, "miss_fraction", 0.0) or getattr(config, "stalls", ())
-    if missed or not getattr(config, "gap_fallback", True):
+    fallback = getattr(config, "gap_fallback", True)
+    answer_times = getattr(config, "answer_times", None)
+    if missed or not fallback:
         meta["miss_fraction"] = repr(float(getattr(config, "miss_fraction", 0.0)))
         meta["stalls"] = json.dumps([[int(v) for v in s] for s in getattr(config, "stalls", ())])
-        meta["gap_fallback"] = "true" if getattr(config, "gap_fallback", True) else "false"
-    answer_times = getattr(config, "answer_times", None)
     if answer_times:
         meta["answer_times"] = json.dumps({str(law): [float(v) for v in value]
                                            for law, value in sorted(answer_times.items())})
-        meta["gap_fallback"] = "true" if getattr(config, "gap_fallback", True) else "false"
+    if missed or not fallback or answer_times:
+        meta["gap_fallback"] = "true" if fallback else "false"
     return meta
 
 
