@@ -1,4 +1,5 @@
-"""Launch the plant simulator, the controller and the trajectory publisher.
+"""
+Launch the plant simulator, the controller and the trajectory publisher.
 
     ros2 launch redpar_ros redpar.launch.py
     ros2 launch redpar_ros redpar.launch.py mode:=lockstep strategy:=smc duration:=3.4
@@ -31,70 +32,70 @@ from launch.conditions import IfCondition
 from launch.substitutions import LaunchConfiguration, PythonExpression
 from launch_ros.actions import Node
 
-NODES = {"plant_simulator": "plant_params", "controller": "controller_params",
-         "trajectory_publisher": "trajectory_params"}
+NODES = {'plant_simulator': 'plant_params', 'controller': 'controller_params',
+         'trajectory_publisher': 'trajectory_params'}
 
 
 def generate_launch_description():
     """Launch arguments, one Node action per node, and the recorder on request."""
-    config = os.path.join(get_package_share_directory("redpar_ros"), "config")
-    mode = LaunchConfiguration("mode")
-    record = LaunchConfiguration("record")
+    config = os.path.join(get_package_share_directory('redpar_ros'), 'config')
+    mode = LaunchConfiguration('mode')
+    record = LaunchConfiguration('record')
     lockstep = PythonExpression(["'", mode, "' == 'lockstep'"])
     arguments = [
-        DeclareLaunchArgument("mode", default_value="realtime",
-                              choices=["realtime", "lockstep"],
-                              description="plant mode; lockstep runs every node on /clock"),
-        DeclareLaunchArgument("strategy", default_value="idc",
-                              choices=["gpc", "idc", "smc"], description="control law"),
-        DeclareLaunchArgument("duration", default_value="0.0",
-                              description="simulated seconds, then the plant exits (0: run)"),
-        DeclareLaunchArgument("start_delay", default_value="1.0",
-                              description="real time: rest before the motion [s]"),
-        DeclareLaunchArgument("record", default_value="",
-                              description="MCAP file to record to (empty: no recording)"),
-        DeclareLaunchArgument("rt_priority", default_value="0",
-                              description="SCHED_FIFO priority of the plant and the controller "
-                                          "(trajectory publisher: one less); 0: normal"),
-    ] + [DeclareLaunchArgument(arg, default_value=os.path.join(config, f"{name}.yaml"),
-                               description=f"params file of {name}")
+        DeclareLaunchArgument('mode', default_value='realtime',
+                              choices=['realtime', 'lockstep'],
+                              description='plant mode; lockstep runs every node on /clock'),
+        DeclareLaunchArgument('strategy', default_value='idc',
+                              choices=['gpc', 'idc', 'smc'], description='control law'),
+        DeclareLaunchArgument('duration', default_value='0.0',
+                              description='simulated seconds, then the plant exits (0: run)'),
+        DeclareLaunchArgument('start_delay', default_value='1.0',
+                              description='real time: rest before the motion [s]'),
+        DeclareLaunchArgument('record', default_value='',
+                              description='MCAP file to record to (empty: no recording)'),
+        DeclareLaunchArgument('rt_priority', default_value='0',
+                              description='SCHED_FIFO priority of the plant and the controller '
+                                          '(trajectory publisher: one less); 0: normal'),
+    ] + [DeclareLaunchArgument(arg, default_value=os.path.join(config, f'{name}.yaml'),
+                               description=f'params file of {name}')
          for name, arg in NODES.items()]
     recording = ["'", record, "' != ''"]
     real_time_wait = PythonExpression(
-        ["2 if ", *recording, " and '", mode, "' != 'lockstep' else 0"])
+        ['2 if ', *recording, " and '", mode, "' != 'lockstep' else 0"])
     overrides = {
         # with record:=FILE the plant's step 0 waits for the controller's and the
         # recorder's readers, and in real time the trajectory's time line and the
         # controller's first answer too (wait_for_subscribers, as redpar-bringup
         # --record): the file has the whole run
-        "plant_simulator": {"mode": mode, "duration": LaunchConfiguration("duration"),
-                            "wait_for_subscribers": PythonExpression(
-                                ["2 if ", *recording, " else 0"])},
-        "controller": {"strategy": LaunchConfiguration("strategy"),
-                       "wait_for_subscribers": real_time_wait},
-        "trajectory_publisher": {
-            "start_delay": PythonExpression(
-                ["0.0 if '", mode, "' == 'lockstep' else ", LaunchConfiguration("start_delay")]),
-            "wait_for_subscribers": real_time_wait,
+        'plant_simulator': {'mode': mode, 'duration': LaunchConfiguration('duration'),
+                            'wait_for_subscribers': PythonExpression(
+                                ['2 if ', *recording, ' else 0'])},
+        'controller': {'strategy': LaunchConfiguration('strategy'),
+                       'wait_for_subscribers': real_time_wait},
+        'trajectory_publisher': {
+            'start_delay': PythonExpression(
+                ["0.0 if '", mode, "' == 'lockstep' else ", LaunchConfiguration('start_delay')]),
+            'wait_for_subscribers': real_time_wait,
             # real time: the motion only once the controller answers (no effect on /clock)
-            "wait_for_controller": "controller"},
+            'wait_for_controller': 'controller'},
     }
-    prio = LaunchConfiguration("rt_priority")
+    prio = LaunchConfiguration('rt_priority')
     # $REDPAR_RT_PRIORITY of each node ("N:NICE", "0": normal; redpar_ros.nodes.common)
     priority = {name: PythonExpression([
-        "'%d:%d' % (max(int(", prio, ") - ", str(less), ", 1), ", str(nice), ") if int(", prio,
-        ") > 0 else '0'"]) for name, less, nice in (("plant_simulator", 0, -10),
-                                                    ("controller", 0, -10),
-                                                    ("trajectory_publisher", 1, -5))}
-    nodes = [Node(package="redpar_ros", executable=name, name=name, output="screen",
+        "'%d:%d' % (max(int(", prio, ') - ', str(less), ', 1), ', str(nice), ') if int(', prio,
+        ") > 0 else '0'"]) for name, less, nice in (('plant_simulator', 0, -10),
+                                                    ('controller', 0, -10),
+                                                    ('trajectory_publisher', 1, -5))}
+    nodes = [Node(package='redpar_ros', executable=name, name=name, output='screen',
                   emulate_tty=True, parameters=[LaunchConfiguration(arg),
-                                                {**overrides[name], "use_sim_time": lockstep}],
-                  additional_env={"REDPAR_RT_PRIORITY": priority[name]})
+                                                {**overrides[name], 'use_sim_time': lockstep}],
+                  additional_env={'REDPAR_RT_PRIORITY': priority[name]})
              for name, arg in NODES.items()]
     # the recorder is required (launch's on_exit=Shutdown()): the nodes wait for it, so a
     # recorder that exits (it cannot write its file) ends the launch, as in redpar-bringup
-    nodes.append(Node(package="redpar_ros", executable="recorder", name="recorder",
-                      output="screen", parameters=[{"output": record, "use_sim_time": lockstep}],
+    nodes.append(Node(package='redpar_ros', executable='recorder', name='recorder',
+                      output='screen', parameters=[{'output': record, 'use_sim_time': lockstep}],
                       condition=IfCondition(PythonExpression(recording)),
-                      on_exit=Shutdown(reason="the recorder exited: the nodes wait for it")))
+                      on_exit=Shutdown(reason='the recorder exited: the nodes wait for it')))
     return LaunchDescription(arguments + nodes)

@@ -1,4 +1,5 @@
-"""``redpar-bench``: timing of the model, the plant and the controllers.
+"""
+``redpar-bench``: timing of the model, the plant and the controllers.
 
 A separate command, not a test (``make bench``). It prints microseconds per
 call (median and 99th percentile, every call timed on its own with
@@ -46,22 +47,22 @@ from __future__ import annotations
 import argparse
 import json
 import os
+from pathlib import Path
 import platform
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
 
-__all__ = ["main", "time_calls", "bench_model", "bench_controllers", "bench_horizon"]
+__all__ = ['main', 'time_calls', 'bench_model', 'bench_controllers', 'bench_horizon']
 # ``ros`` (the real-time ROS loop) is in redpar_ros.nodes.bench_loop: rclpy only there.
 
 PERIOD_US = 1000.0
-TARGETS_US = {"forward_dynamics": 30.0, "plant_step": 100.0}
+TARGETS_US = {'forward_dynamics': 30.0, 'plant_step': 100.0}
 #: Issue 3 section 6: controller step targets [us], (median, p99 or None).
-STEP_TARGETS_US = {"idc": (50.0, None), "smc": (50.0, None), "gpc": (300.0, 600.0)}
+STEP_TARGETS_US = {'idc': (50.0, None), 'smc': (50.0, None), 'gpc': (300.0, 600.0)}
 HORIZONS = (5, 10, 20, 40)
-REDUNDANCY = ("min_energy", "anti_backlash")
+REDUNDANCY = ('min_energy', 'anti_backlash')
 SEED = 12345
 N_STATES = 256
 RESET_EVERY = 100
@@ -75,11 +76,12 @@ MAX_PSI = 0.15
 def _stats(ns):
     """Median and 99th percentile [us] of per-call times [ns]."""
     us = np.asarray(ns, float) * 1e-3
-    return {"median": float(np.median(us)), "p99": float(np.percentile(us, 99))}
+    return {'median': float(np.median(us)), 'p99': float(np.percentile(us, 99))}
 
 
 def time_calls(fn, args_list, n_calls, warmup=200):
-    """Time ``fn(*args)`` call by call, cycling through ``args_list``.
+    """
+    Time ``fn(*args)`` call by call, cycling through ``args_list``.
 
     Returns the per-call times [ns] (n_calls,).
     """
@@ -97,8 +99,10 @@ def time_calls(fn, args_list, n_calls, warmup=200):
 
 
 def bench_states(model, n=N_STATES, seed=SEED):
-    """Fixed seeded states: poses (|E| <= 0.08, |psi| <= 0.15), velocities, torques,
-    accelerations; every pose checked reachable by the model."""
+    """
+    Fixed seeded states: poses (|E| <= 0.08, |psi| <= 0.15), velocities, torques,
+    accelerations; every pose checked reachable by the model.
+    """
     rng = np.random.default_rng(seed)
     r = MAX_RADIUS * np.sqrt(rng.uniform(0.0, 1.0, n))
     a = rng.uniform(-np.pi, np.pi, n)
@@ -112,7 +116,8 @@ def bench_states(model, n=N_STATES, seed=SEED):
 
 
 def bench_model(model, n_calls):
-    """Per-call times of the model's dynamics and of one plant step.
+    """
+    Per-call times of the model's dynamics and of one plant step.
 
     Returns (model_us, plant_step_us).
     """
@@ -121,11 +126,11 @@ def bench_model(model, n_calls):
     poses, vel, torque, acc = bench_states(model)
     states = list(zip(poses, vel, torque, acc))
     model_us = {
-        "forward_dynamics": _stats(time_calls(
+        'forward_dynamics': _stats(time_calls(
             model.forward_dynamics, [(p, v, u) for p, v, u, _ in states], n_calls)),
-        "inverse_dynamics": _stats(time_calls(
+        'inverse_dynamics': _stats(time_calls(
             model.inverse_dynamics, [(p, v, a) for p, v, _, a in states], n_calls)),
-        "linearisation": _stats(time_calls(
+        'linearisation': _stats(time_calls(
             model.linearize, [(np.concatenate([p, v]), u) for p, v, u, _ in states], n_calls)),
     }
     # Plant: hold the torque that keeps the reset state's velocity (no acceleration),
@@ -154,7 +159,8 @@ def bench_model(model, n_calls):
 
 
 class _FirstSamples:
-    """The first ``n`` samples of a trajectory, for a shorter offline run.
+    """
+    The first ``n`` samples of a trajectory, for a shorter offline run.
 
     Everything but ``n_samples`` is the trajectory's own (the reference windows
     look ahead into the rest of it, as in the full run).
@@ -169,24 +175,25 @@ class _FirstSamples:
 
 
 def _run_sim(strategy, redundancy, params=None, max_steps=None, prepare=False):
-    from redpar_ros.sim import SimConfig, run
+    from redpar_ros.sim import run, SimConfig
     from redpar_ros.trajectory import Trajectory
     traj = None
     if max_steps:
         traj = _FirstSamples(Trajectory.default(), max_steps)
     res = run(SimConfig(strategy=strategy, redundancy=redundancy, params=dict(params or {}),
                         prepare=prepare), trajectory=traj)
-    st = res.metrics["step_time_us"]
-    out = {"median": float(st["median"]), "p99": float(st["p99"])}
+    st = res.metrics['step_time_us']
+    out = {'median': float(st['median']), 'p99': float(st['p99'])}
     if prepare:
-        out["prepare_median"] = round(res.metrics["prepare_time_us"]["median"], 3)
-        out["prepare_p99"] = round(res.metrics["prepare_time_us"]["p99"], 3)
-        out["prepared_steps"] = res.metrics["prepared_steps"]
-    return out, float(res.metrics["realtime_factor"])
+        out['prepare_median'] = round(res.metrics['prepare_time_us']['median'], 3)
+        out['prepare_p99'] = round(res.metrics['prepare_time_us']['p99'], 3)
+        out['prepared_steps'] = res.metrics['prepared_steps']
+    return out, float(res.metrics['realtime_factor'])
 
 
 def bench_controllers(strategies, log=print):
-    """Controller step times and real-time factors from offline closed-loop runs.
+    """
+    Controller step times and real-time factors from offline closed-loop runs.
 
     Returns (controller_step_us, offline_realtime_factor, skipped) where skipped
     maps a strategy/redundancy to the error that stopped its run.
@@ -194,40 +201,41 @@ def bench_controllers(strategies, log=print):
     steps, rtf, skipped = {}, {}, {}
     for strategy in strategies:
         for redundancy in REDUNDANCY:
-            log(f"  running {strategy}/{redundancy} ...")
+            log(f'  running {strategy}/{redundancy} ...')
             try:
                 st, factor = _run_sim(strategy, redundancy)
             except Exception as exc:  # noqa: BLE001 - reported, the bench goes on
-                skipped[f"{strategy}/{redundancy}"] = f"{type(exc).__name__}: {exc}"
+                skipped[f'{strategy}/{redundancy}'] = f'{type(exc).__name__}: {exc}'
                 continue
             steps.setdefault(strategy, {})[redundancy] = st
-            if redundancy == "min_energy":
+            if redundancy == 'min_energy':
                 rtf[strategy] = factor
-    if "gpc" in strategies:  # the real-time node's split: the step after GPC.prepare
+    if 'gpc' in strategies:  # the real-time node's split: the step after GPC.prepare
         for redundancy in REDUNDANCY:
-            log(f"  running gpc/{redundancy}, prepared ...")
+            log(f'  running gpc/{redundancy}, prepared ...')
             try:
-                st, _ = _run_sim("gpc", redundancy, prepare=True)
+                st, _ = _run_sim('gpc', redundancy, prepare=True)
             except Exception as exc:  # noqa: BLE001 - reported, the bench goes on
-                skipped[f"gpc_prepared/{redundancy}"] = f"{type(exc).__name__}: {exc}"
+                skipped[f'gpc_prepared/{redundancy}'] = f'{type(exc).__name__}: {exc}'
                 continue
-            steps.setdefault("gpc_prepared", {})[redundancy] = st
+            steps.setdefault('gpc_prepared', {})[redundancy] = st
     return steps, rtf, skipped
 
 
 def bench_horizon(horizons=HORIZONS, max_steps=None, log=print):
-    """GPC step time against the horizon N (anti_backlash), over the first
+    """
+    GPC step time against the horizon N (anti_backlash), over the first
     ``max_steps`` periods of the default trajectory (all when None or 0).
 
     Returns (results, skipped).
     """
     out, skipped = {}, {}
     for n in horizons:
-        log(f"  running gpc/anti_backlash, horizon {n} ...")
+        log(f'  running gpc/anti_backlash, horizon {n} ...')
         try:
-            st, _ = _run_sim("gpc", "anti_backlash", {"horizon": int(n)}, max_steps)
+            st, _ = _run_sim('gpc', 'anti_backlash', {'horizon': int(n)}, max_steps)
         except Exception as exc:  # noqa: BLE001
-            skipped[f"gpc horizon {n}"] = f"{type(exc).__name__}: {exc}"
+            skipped[f'gpc horizon {n}'] = f'{type(exc).__name__}: {exc}'
             continue
         out[str(n)] = st
     return out, skipped
@@ -236,14 +244,14 @@ def bench_horizon(horizons=HORIZONS, max_steps=None, log=print):
 def machine_info():
     import numpy
     return {
-        "processor": platform.processor(),
-        "machine": platform.machine(),
-        "cpu_count": os.cpu_count(),
-        "python": platform.python_version(),
-        "numpy": numpy.__version__,
-        "openblas_coretype": os.environ.get("OPENBLAS_CORETYPE"),
+        'processor': platform.processor(),
+        'machine': platform.machine(),
+        'cpu_count': os.cpu_count(),
+        'python': platform.python_version(),
+        'numpy': numpy.__version__,
+        'openblas_coretype': os.environ.get('OPENBLAS_CORETYPE'),
         # Other processes compete for the CPUs: the p99 figures depend on it.
-        "load_average_1min": (os.getloadavg()[0] if hasattr(os, "getloadavg") else None),
+        'load_average_1min': (os.getloadavg()[0] if hasattr(os, 'getloadavg') else None),
     }
 
 
@@ -270,23 +278,23 @@ def write_results(path, results):
         if not isinstance(old, dict):
             old = {}
     merged = merge(old, results)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(merged, indent=2, sort_keys=True) + "\n")
+    tmp = path.with_name(path.name + '.tmp')
+    tmp.write_text(json.dumps(merged, indent=2, sort_keys=True) + '\n')
     tmp.replace(path)
     return merged
 
 
 def _row(name, st, target=None, target_p99=None):
     if target is None:
-        tgt = " " * 11
+        tgt = ' ' * 11
     elif target_p99 is None:
-        tgt = f"<= {target:8.0f}"
+        tgt = f'<= {target:8.0f}'
     else:
-        tgt = f"<= {target:3.0f} / {target_p99:3.0f}"
-    ok = ""
+        tgt = f'<= {target:3.0f} / {target_p99:3.0f}'
+    ok = ''
     if target is not None:
-        met = st["median"] <= target and (target_p99 is None or st["p99"] <= target_p99)
-        ok = "ok" if met else "MISSED"
+        met = st['median'] <= target and (target_p99 is None or st['p99'] <= target_p99)
+        ok = 'ok' if met else 'MISSED'
     return (f"  {name:<36} {st['median']:10.1f} {st['p99']:10.1f}   {tgt}  "
             f"{100.0 * st['median'] / PERIOD_US:6.1f} %  {ok}")
 
@@ -298,35 +306,35 @@ def _header(title):
 
 def build_parser():
     p = argparse.ArgumentParser(
-        prog="redpar-bench",
-        description="Time the model, the plant and the controllers (us per call, median "
-                    "and p99) and merge the results into bench-results.json.")
-    p.add_argument("--quick", action="store_true",
-                   help="fewer calls, model and plant only")
-    p.add_argument("--only", choices=("model", "controllers", "horizon", "ros"), default=None,
-                   help="run one part only")
-    p.add_argument("--calls", type=int, default=None, metavar="N",
-                   help="timed calls per model function and plant (default 10000; "
-                        "2000 with --quick)")
-    p.add_argument("--horizon-steps", type=int, default=HORIZON_STEPS, metavar="K",
-                   help="periods of the default trajectory in each GPC horizon run "
-                        f"(default {HORIZON_STEPS}, 0 = the whole trajectory; long "
-                        "horizons are slow)")
-    p.add_argument("--ros-duration", type=float, default=20.0, metavar="S",
-                   help="seconds of each real-time ROS loop run (default 20; 6 runs)")
-    p.add_argument("--ros-quiet", type=float, default=None, metavar="PCT",
-                   help="before each ROS loop run wait (up to 10 min) until other processes "
-                        "keep the machine below PCT %% busy")
-    p.add_argument("--rt-priority", type=int, default=0, metavar="N",
-                   help="ROS loop and soak: run the nodes as redpar-bringup --rt-priority N "
-                        "(SCHED_FIFO where permitted, else nice; default 0: normal)")
-    p.add_argument("--soak", type=float, default=None, metavar="S",
-                   help="instead of the benchmarks: run the ROS loop S seconds (>= 600 for "
-                        "the soak; separate processes, idc), RSS of each node every 10 s and "
-                        "the rate per minute; merged as ros_soak")
-    p.add_argument("--out", type=Path, default=Path("bench-results.json"), metavar="FILE",
-                   help="results file, merged into when it exists (default "
-                        "./bench-results.json)")
+        prog='redpar-bench',
+        description='Time the model, the plant and the controllers (us per call, median '
+                    'and p99) and merge the results into bench-results.json.')
+    p.add_argument('--quick', action='store_true',
+                   help='fewer calls, model and plant only')
+    p.add_argument('--only', choices=('model', 'controllers', 'horizon', 'ros'), default=None,
+                   help='run one part only')
+    p.add_argument('--calls', type=int, default=None, metavar='N',
+                   help='timed calls per model function and plant (default 10000; '
+                        '2000 with --quick)')
+    p.add_argument('--horizon-steps', type=int, default=HORIZON_STEPS, metavar='K',
+                   help='periods of the default trajectory in each GPC horizon run '
+                        f'(default {HORIZON_STEPS}, 0 = the whole trajectory; long '
+                        'horizons are slow)')
+    p.add_argument('--ros-duration', type=float, default=20.0, metavar='S',
+                   help='seconds of each real-time ROS loop run (default 20; 6 runs)')
+    p.add_argument('--ros-quiet', type=float, default=None, metavar='PCT',
+                   help='before each ROS loop run wait (up to 10 min) until other processes '
+                        'keep the machine below PCT %% busy')
+    p.add_argument('--rt-priority', type=int, default=0, metavar='N',
+                   help='ROS loop and soak: run the nodes as redpar-bringup --rt-priority N '
+                        '(SCHED_FIFO where permitted, else nice; default 0: normal)')
+    p.add_argument('--soak', type=float, default=None, metavar='S',
+                   help='instead of the benchmarks: run the ROS loop S seconds (>= 600 for '
+                        'the soak; separate processes, idc), RSS of each node every 10 s and '
+                        'the rate per minute; merged as ros_soak')
+    p.add_argument('--out', type=Path, default=Path('bench-results.json'), metavar='FILE',
+                   help='results file, merged into when it exists (default '
+                        './bench-results.json)')
     return p
 
 
@@ -335,10 +343,10 @@ def main(argv=None):
     args = build_parser().parse_args(argv)
     n_calls = args.calls if args.calls is not None else (2000 if args.quick else 10000)
     if n_calls < 1:
-        print("redpar-bench: error: --calls must be >= 1", file=sys.stderr)
+        print('redpar-bench: error: --calls must be >= 1', file=sys.stderr)
         return 2
     parts = {args.only} if args.only else (
-        {"model"} if args.quick else {"model", "controllers", "horizon", "ros"})
+        {'model'} if args.quick else {'model', 'controllers', 'horizon', 'ros'})
     if args.soak is not None:
         return _soak(args)
 
@@ -347,88 +355,89 @@ def main(argv=None):
 
     model = RobotModel.default()
     info = machine_info()
-    coretype = info["openblas_coretype"]
-    print("redpar-bench")
+    coretype = info['openblas_coretype']
+    print('redpar-bench')
     print(f"  machine: {info['processor'] or info['machine']}, {info['cpu_count']} CPUs, "
           f"Python {info['python']}, numpy {info['numpy']}, "
           f"load average {info['load_average_1min']}")
-    print("  OPENBLAS_CORETYPE: " + (f"set ({coretype})" if coretype is not None else "not set"))
-    print(f"  sampling period: {PERIOD_US:.0f} us; {n_calls} timed calls per function over "
-          f"{N_STATES} seeded states (|E| <= {MAX_RADIUS} m, |psi| <= {MAX_PSI} rad)")
+    print('  OPENBLAS_CORETYPE: ' + (f'set ({coretype})' if coretype is not None else 'not set'))
+    print(f'  sampling period: {PERIOD_US:.0f} us; {n_calls} timed calls per function over '
+          f'{N_STATES} seeded states (|E| <= {MAX_RADIUS} m, |psi| <= {MAX_PSI} rad)')
 
-    results = {"machine": info}
+    results = {'machine': info}
     skipped = {}
 
-    if "model" in parts:
+    if 'model' in parts:
         model_us, plant_us = bench_model(model, n_calls)
-        results["model_us"] = model_us
-        results["plant_step_us"] = plant_us
-        print(_header("Model and plant"))
-        print(_row("period (for scale)", {"median": PERIOD_US, "p99": PERIOD_US}))
+        results['model_us'] = model_us
+        results['plant_step_us'] = plant_us
+        print(_header('Model and plant'))
+        print(_row('period (for scale)', {'median': PERIOD_US, 'p99': PERIOD_US}))
         for name, st in model_us.items():
-            print(_row(f"model.{name}", st, TARGETS_US.get(name)))
-        print(_row("plant step (RK4, 1 ms)", plant_us, TARGETS_US["plant_step"]))
+            print(_row(f'model.{name}', st, TARGETS_US.get(name)))
+        print(_row('plant step (RK4, 1 ms)', plant_us, TARGETS_US['plant_step']))
 
-    if "controllers" in parts:
-        strategies = [s for s in ("idc", "smc", "gpc") if s in CONTROLLERS]
+    if 'controllers' in parts:
+        strategies = [s for s in ('idc', 'smc', 'gpc') if s in CONTROLLERS]
         strategies += sorted(set(CONTROLLERS) - set(strategies))
-        print("\nController step (offline closed loop over the default trajectory)")
+        print('\nController step (offline closed loop over the default trajectory)')
         steps, rtf, sk = bench_controllers(strategies, log=lambda m: print(m, flush=True))
         skipped.update(sk)
-        if "gpc" not in CONTROLLERS:
-            skipped["gpc"] = "not registered in redpar_ros.controllers.CONTROLLERS"
-        results["controller_step_us"] = steps
-        results["offline_realtime_factor"] = rtf
-        print(_header("Controller step"))
+        if 'gpc' not in CONTROLLERS:
+            skipped['gpc'] = 'not registered in redpar_ros.controllers.CONTROLLERS'
+        results['controller_step_us'] = steps
+        results['offline_realtime_factor'] = rtf
+        print(_header('Controller step'))
         for strategy, modes in steps.items():
             for redundancy, st in modes.items():
-                print(_row(f"{strategy}/{redundancy}", st,
-                           *STEP_TARGETS_US.get(strategy.split("_")[0], (PERIOD_US, None))))
-                if "prepare_median" in st:
+                print(_row(f'{strategy}/{redundancy}', st,
+                           *STEP_TARGETS_US.get(strategy.split('_')[0], (PERIOD_US, None))))
+                if 'prepare_median' in st:
                     print(f"  {'  its prepare (off the path)':<36} {st['prepare_median']:10.1f} "
                           f"{st['prepare_p99']:10.1f}   ({st['prepared_steps']} steps prepared)")
-        print("\n  offline real-time factor (min_energy runs, simulated s per wall s)")
+        print('\n  offline real-time factor (min_energy runs, simulated s per wall s)')
         for strategy, factor in rtf.items():
-            print(f"  {strategy:<36} {factor:10.2f} x")
+            print(f'  {strategy:<36} {factor:10.2f} x')
 
-    if "horizon" in parts:
-        span = (f"first {args.horizon_steps} periods" if args.horizon_steps
-                else "whole trajectory")
-        print(f"\nGPC horizon scaling (anti_backlash, {span} of the default trajectory)")
-        if "gpc" in CONTROLLERS:
+    if 'horizon' in parts:
+        span = (f'first {args.horizon_steps} periods' if args.horizon_steps
+                else 'whole trajectory')
+        print(f'\nGPC horizon scaling (anti_backlash, {span} of the default trajectory)')
+        if 'gpc' in CONTROLLERS:
             hor, sk = bench_horizon(max_steps=args.horizon_steps,
                                     log=lambda m: print(m, flush=True))
             skipped.update(sk)
             if hor:
-                results["gpc_horizon_us"] = hor
-                print(_header("GPC step against the horizon N"))
+                results['gpc_horizon_us'] = hor
+                print(_header('GPC step against the horizon N'))
                 for n, st in hor.items():
-                    print(_row(f"gpc N = {n}", st, *STEP_TARGETS_US["gpc"]))
+                    print(_row(f'gpc N = {n}', st, *STEP_TARGETS_US['gpc']))
         else:
-            skipped["gpc horizon"] = "gpc not registered in redpar_ros.controllers.CONTROLLERS"
-            print("  skipped: gpc is not registered")
+            skipped['gpc horizon'] = 'gpc not registered in redpar_ros.controllers.CONTROLLERS'
+            print('  skipped: gpc is not registered')
 
-    if "ros" in parts:
+    if 'ros' in parts:
         print(flush=True)
         try:
-            from redpar_ros.nodes import bench_loop
             import signal
+
+            from redpar_ros.nodes import bench_loop
             signal.signal(signal.SIGTERM, bench_loop._terminate)  # children stopped on exit
         except ImportError as exc:  # no rclpy or message packages
-            skipped["ros loop"] = f"needs rclpy ({exc})"
+            skipped['ros loop'] = f'needs rclpy ({exc})'
         else:
-            results["ros_costs"] = bench_loop.costs(log=lambda m: print(m, flush=True))
+            results['ros_costs'] = bench_loop.costs(log=lambda m: print(m, flush=True))
             print(flush=True)
             loop = bench_loop.bench(duration=args.ros_duration, quiet=args.ros_quiet,
                                     log=lambda m: print(m, flush=True),
                                     rt_priority=args.rt_priority)
-            results["ros_loop"] = {**loop, "machine": bench_loop.machine_facts(),
-                                   "targets": bench_loop.TARGETS}
+            results['ros_loop'] = {**loop, 'machine': bench_loop.machine_facts(),
+                                   'targets': bench_loop.TARGETS}
 
     for what, why in skipped.items():
-        print(f"  skipped {what}: {why}")
+        print(f'  skipped {what}: {why}')
     write_results(args.out, results)
-    print(f"\nresults merged into {args.out.resolve()}")
+    print(f'\nresults merged into {args.out.resolve()}')
     return 0
 
 
@@ -437,16 +446,16 @@ def _soak(args):
     try:
         from redpar_ros.nodes import bench_loop
     except ImportError as exc:
-        print(f"redpar-bench: error: the soak needs rclpy ({exc})", file=sys.stderr)
+        print(f'redpar-bench: error: the soak needs rclpy ({exc})', file=sys.stderr)
         return 2
     import signal
     signal.signal(signal.SIGTERM, bench_loop._terminate)  # children stopped on exit
     out = bench_loop.soak(args.soak, log=lambda m: print(m, flush=True),
                           rt_priority=args.rt_priority)
-    write_results(args.out, {"ros_soak": out})
-    print(f"\nresults merged into {args.out.resolve()}")
+    write_results(args.out, {'ros_soak': out})
+    print(f'\nresults merged into {args.out.resolve()}')
     return 0
 
 
-if __name__ == "__main__":  # pragma: no cover
+if __name__ == '__main__':  # pragma: no cover
     sys.exit(main())

@@ -1,4 +1,5 @@
-"""ROS domain claims between processes on one machine, and children that die with us.
+"""
+ROS domain claims between processes on one machine, and children that die with us.
 
 The node tests and the ROS loop benchmark start real node processes. Each run
 needs a ROS graph of its own, so that two test sessions (or a test session
@@ -19,32 +20,33 @@ No ROS import: this module is part of the core.
 from __future__ import annotations
 
 import fcntl
+from pathlib import Path
 import sys
 import tempfile
-from pathlib import Path
 
-__all__ = ["claim_domain", "release_domain", "lock_path", "DIE_WITH_PARENT",
-           "DIE_WITH_PARENT_CODE"]
+__all__ = ['claim_domain', 'release_domain', 'lock_path', 'DIE_WITH_PARENT',
+           'DIE_WITH_PARENT_CODE']
 
 _LOCKS: dict[int, object] = {}
 
 #: ``python -c DIE_WITH_PARENT_CODE ARGS...`` runs ``python ARGS...`` in a
 #: process that gets SIGTERM when its parent dies (``prctl(PR_SET_PDEATHSIG)``,
 #: Linux): a killed test run leaves no orphan node holding a domain.
-DIE_WITH_PARENT_CODE = ("import ctypes, os, signal, sys; "
-                        "ctypes.CDLL(None).prctl(1, signal.SIGTERM); "
-                        "os.execv(sys.executable, [sys.executable] + sys.argv[1:])")
+DIE_WITH_PARENT_CODE = ('import ctypes, os, signal, sys; '
+                        'ctypes.CDLL(None).prctl(1, signal.SIGTERM); '
+                        'os.execv(sys.executable, [sys.executable] + sys.argv[1:])')
 #: Command prefix: ``DIE_WITH_PARENT + ["-m", module, ...]``.
-DIE_WITH_PARENT = [sys.executable, "-c", DIE_WITH_PARENT_CODE]
+DIE_WITH_PARENT = [sys.executable, '-c', DIE_WITH_PARENT_CODE]
 
 
 def lock_path(domain: int) -> Path:
     """The lock file of ``domain``."""
-    return Path(tempfile.gettempdir()) / f"redpar_ros_test_domain_{int(domain)}.lock"
+    return Path(tempfile.gettempdir()) / f'redpar_ros_test_domain_{int(domain)}.lock'
 
 
 def claim_domain(preferred: int | None = None, ids=range(50, 100)) -> int:
-    """A ROS_DOMAIN_ID of ``ids`` that no other process holds, ``preferred`` first.
+    """
+    A ROS_DOMAIN_ID of ``ids`` that no other process holds, ``preferred`` first.
 
     Parameters
     ----------
@@ -63,6 +65,7 @@ def claim_domain(preferred: int | None = None, ids=range(50, 100)) -> int:
     ------
     RuntimeError
         When every candidate is held.
+
     """
     ids = list(ids)
     candidates = ([preferred] if preferred is not None else []) + \
@@ -70,7 +73,7 @@ def claim_domain(preferred: int | None = None, ids=range(50, 100)) -> int:
     for domain in candidates:
         if domain in _LOCKS:
             continue
-        lock = open(lock_path(domain), "w")
+        lock = open(lock_path(domain), 'w')
         try:
             fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except OSError:
@@ -78,8 +81,8 @@ def claim_domain(preferred: int | None = None, ids=range(50, 100)) -> int:
             continue
         _LOCKS[domain] = lock
         return domain
-    raise RuntimeError(f"no free ROS domain in {candidates} (held by other processes: "
-                       f"see {lock_path(0).parent}/redpar_ros_test_domain_*.lock)")
+    raise RuntimeError(f'no free ROS domain in {candidates} (held by other processes: '
+                       f'see {lock_path(0).parent}/redpar_ros_test_domain_*.lock)')
 
 
 def release_domain(domain: int) -> None:

@@ -3,14 +3,14 @@
 from __future__ import annotations
 
 import numpy as np
+from redpar_ros.model import _floats, ModelError
 
-from redpar_ros.model import ModelError, _floats
-
-__all__ = ["EncoderStateEstimator"]
+__all__ = ['EncoderStateEstimator']
 
 
 class EncoderStateEstimator:
-    """Platform state X = (y, ydot) (6,) from the four drive encoders.
+    """
+    Platform state X = (y, ydot) (6,) from the four drive encoders.
 
     The pose is the least-squares forward kinematics over the redundant
     measurement (:meth:`RobotModel.platform_pose`), warm-started from the last
@@ -43,6 +43,7 @@ class EncoderStateEstimator:
     model : RobotModel
     initial_pose : (3,) array_like [m, m, rad], optional
         First guess for the forward kinematics (the home pose by default).
+
     """
 
     def __init__(self, model, initial_pose=None):
@@ -51,12 +52,13 @@ class EncoderStateEstimator:
 
     def reset(self, pose=None):
         """Forget the last estimates; ``pose`` (3,) becomes the next first guess."""
-        self._seed = None if pose is None else _floats(pose, 3, "pose")
+        self._seed = None if pose is None else _floats(pose, 3, 'pose')
         self._guess = self._before = self._third = None
         self._ahead = None
 
     def _start(self):
-        """The next fit's start pose (3 floats), or None (the home pose).
+        """
+        The next fit's start pose (3 floats), or None (the home pose).
 
         The first guess before the first estimate, then the last estimate,
         extrapolated linearly from two and quadratically from three.
@@ -71,7 +73,8 @@ class EncoderStateEstimator:
         return [3.0 * (a - b) + c for a, b, c in zip(last, before, third)]
 
     def prepare(self):
-        """Compute ahead the kinematics at the next update's start pose; True if done.
+        """
+        Compute ahead the kinematics at the next update's start pose; True if done.
 
         Nothing changes but the time the next :meth:`update` takes (one
         inverse-kinematics evaluation fewer); :meth:`reset` drops it.
@@ -87,20 +90,22 @@ class EncoderStateEstimator:
         return True
 
     def update(self, q, qdot):
-        """Estimate X (6,) from drive angles q (4,) [rad] and velocities qdot (4,) [rad/s].
+        """
+        Estimate X (6,) from drive angles q (4,) [rad] and velocities qdot (4,) [rad/s].
 
         Raises
         ------
         ModelError
             When the angles fit no pose, or a reading is not 4 finite numbers
             (the estimate is left unchanged).
+
         """
         try:
-            q = _floats(q, 4, "drive angles")
-            qdot = _floats(qdot, 4, "drive velocities")
+            q = _floats(q, 4, 'drive angles')
+            qdot = _floats(qdot, 4, 'drive velocities')
         except ModelError as exc:
-            raise ModelError(f"encoders must give 4 finite angles and 4 finite velocities: "
-                             f"{exc}") from None
+            raise ModelError(f'encoders must give 4 finite angles and 4 finite velocities: '
+                             f'{exc}') from None
         model, ahead, self._ahead = self.model, self._ahead, None
         start = self._start()
         if start is None:
@@ -117,8 +122,10 @@ class EncoderStateEstimator:
         return np.array([*pose, *vel])
 
     def _fit_again(self, q, tried, exc):
-        """The fit from the other starts (the last estimate, the first guess, the home
-        pose) after the one from ``tried`` failed with ``exc``; ``exc`` if all fail."""
+        """
+        The fit from the other starts (the last estimate, the first guess, the home
+        pose) after the one from ``tried`` failed with ``exc``; ``exc`` if all fail.
+        """
         for start in (self._guess, self._seed, self.model.home_pose.tolist()):
             if start is None or start == tried:
                 continue

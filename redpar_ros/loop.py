@@ -1,4 +1,5 @@
-"""The per-cycle logic of the control loop, shared by ``sim.run`` and the ROS nodes.
+"""
+The per-cycle logic of the control loop, shared by ``sim.run`` and the ROS nodes.
 
 No ROS here: plain floats and numpy arrays, times in seconds. The offline loop
 (:func:`redpar_ros.sim.run`) and the controller node both run a
@@ -30,19 +31,23 @@ run does: same estimator, same controller, same reference window, same order.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
+import math
 
 import numpy as np
-
-from redpar_ros.controllers import (CONTROLLERS, COMMON_PARAMS, ParameterError, ParamSpec,
-                                    make_controller)
+from redpar_ros.controllers import (
+    COMMON_PARAMS,
+    CONTROLLERS,
+    make_controller,
+    ParameterError,
+    ParamSpec,
+)
 from redpar_ros.estimation import EncoderStateEstimator
 from redpar_ros.trajectory import ReferenceWindow
 
-__all__ = ["ControlLoop", "CommandHold", "CycleStats", "PlantLoop", "StepSchedule",
-           "SwitchRecord", "Takeover", "Watchdog", "WindowShifter", "check_takeover_time",
-           "reference_window", "shift_window"]
+__all__ = ['ControlLoop', 'CommandHold', 'CycleStats', 'PlantLoop', 'StepSchedule',
+           'SwitchRecord', 'Takeover', 'Watchdog', 'WindowShifter', 'check_takeover_time',
+           'reference_window', 'shift_window']
 
 #: Cycles after a switch before the new law counts as tracking steadily.
 SWITCH_SETTLE = 50
@@ -77,7 +82,7 @@ H_PEAK = 10.0 / math.sqrt(3.0)
 #: Default blend time [s] of a take-over (the controller's ``takeover_time``).
 TAKEOVER_TIME = 1.0
 #: The controller's ``takeover_time`` [s]: its default and range (0: no take-over).
-TAKEOVER_SPEC = ParamSpec(TAKEOVER_TIME, "longest blend time of a take-over [s] (0: none)",
+TAKEOVER_SPEC = ParamSpec(TAKEOVER_TIME, 'longest blend time of a take-over [s] (0: none)',
                           lo=0.0, hi=60.0)
 #: A state more than this many periods after the last one answered came after
 #: skipped periods (the drives held the last torque over them): the gap fallback
@@ -87,7 +92,8 @@ GAP_PERIODS = 1.5
 
 # --------------------------------------------------------------------------- reference
 def reference_window(traj, k, n, loop=False):
-    """Reference window of sample ``k`` with ``n`` preview samples (``n + 1`` rows).
+    """
+    Reference window of sample ``k`` with ``n`` preview samples (``n + 1`` rows).
 
     Parameters
     ----------
@@ -106,6 +112,7 @@ def reference_window(traj, k, n, loop=False):
     -------
     ReferenceWindow
         ``traj.window(k, n)`` itself for ``k >= 0`` without looping.
+
     """
     if k >= 0 and not loop:
         return traj.window(k, n)
@@ -126,7 +133,8 @@ def reference_window(traj, k, n, loop=False):
 
 
 def shift_window(window, offset, dt):
-    """The window re-sampled at ``offset`` [s] after its row 0, rows ``dt`` apart.
+    """
+    The window re-sampled at ``offset`` [s] after its row 0, rows ``dt`` apart.
 
     Whole periods of ``offset`` drop leading rows; the remaining fraction
     ``tau`` is a Taylor step on each row with the jerk ``j`` estimated from
@@ -149,6 +157,7 @@ def shift_window(window, offset, dt):
     ReferenceWindow or None
         The remaining rows, or None when ``offset`` is past the last row (the
         reference is stale).
+
     """
     if offset == 0.0:
         return window
@@ -166,7 +175,8 @@ def shift_window(window, offset, dt):
 
 
 class WindowShifter:
-    """:func:`shift_window` of one window, fast, for a controller re-sampling it every cycle.
+    """
+    :func:`shift_window` of one window, fast, for a controller re-sampling it every cycle.
 
     The rows and the jerk estimate are stacked once, ``Z = [y, ydot, yddot, j]``
     (n, 12), and each shift is one product ``Z[j0:j0 + rows] @ T(tau)`` with the
@@ -181,6 +191,7 @@ class WindowShifter:
     window : ReferenceWindow
         Rows ``dt`` apart.
     dt : float [s]
+
     """
 
     _CACHE = 64  # Taylor matrices kept (one per distinct fraction; usually one per run)
@@ -211,7 +222,8 @@ class WindowShifter:
         return m
 
     def at(self, offset, rows=None):
-        """The window at ``offset`` [s] after its row 0 (as :func:`shift_window`).
+        """
+        The window at ``offset`` [s] after its row 0 (as :func:`shift_window`).
 
         ``rows``: at most this many rows (all that remain by default). None
         when ``offset`` is past the last row.
@@ -223,7 +235,8 @@ class WindowShifter:
         return self._at(j, offset - j * dt, rows)
 
     def at_ns(self, offset_ns, dt_ns, rows=None):
-        """:meth:`at` for an offset of ``offset_ns`` [ns] on a period of ``dt_ns`` [ns].
+        """
+        :meth:`at` for an offset of ``offset_ns`` [ns] on a period of ``dt_ns`` [ns].
 
         The row index and the fraction come from the integers, so that every
         offset with the same fraction of a period uses the very same Taylor
@@ -245,7 +258,8 @@ class WindowShifter:
 
 
 def _fit_window(window, rows):
-    """The first ``rows`` rows of ``window`` and whether it has fewer (then as it is).
+    """
+    The first ``rows`` rows of ``window`` and whether it has fewer (then as it is).
 
     A short window goes to the law unchanged: each law extends a short preview
     its own way (IDC and SMC hold the last row; GPC extrapolates).
@@ -259,13 +273,16 @@ def _fit_window(window, rows):
 
 # --------------------------------------------------------------------------- take-over
 def check_takeover_time(value):
-    """``value`` as a take-over's blend time [s] (:data:`TAKEOVER_SPEC`); ParameterError
-    otherwise (not a number, not finite, outside [0, 60])."""
-    return TAKEOVER_SPEC.validate("takeover_time", value)
+    """
+    ``value`` as a take-over's blend time [s] (:data:`TAKEOVER_SPEC`); ParameterError
+    otherwise (not a number, not finite, outside [0, 60]).
+    """
+    return TAKEOVER_SPEC.validate('takeover_time', value)
 
 
 class Takeover:
-    """The reference of a law that takes over a robot off the reference: a blend onto it.
+    """
+    The reference of a law that takes over a robot off the reference: a blend onto it.
 
     At the take-over (time ``t0`` [s]) the state X (6,) differs from the
     reference's row 0 by ``e_p = X[:3] - y(t0)`` [m, m, rad] and ``e_v = X[3:] -
@@ -313,6 +330,7 @@ class Takeover:
     ----------
     T, Tp, Tv : float [s]
         The blend's time, ``max(Tp, Tv)``, the pose error's and the velocity error's.
+
     """
 
     def __init__(self, t0, e_p, e_v, duration):
@@ -331,7 +349,8 @@ class Takeover:
 
     @classmethod
     def needed(cls, X, window, t, duration):
-        """The take-over of state X (6,) at ``t`` [s] against ``window``'s row 0, or None.
+        """
+        The take-over of state X (6,) at ``t`` [s] against ``window``'s row 0, or None.
 
         None when ``duration`` is 0 or X is within :data:`TAKEOVER_DEVIATION` of
         the reference in every coordinate.
@@ -363,7 +382,8 @@ class Takeover:
         [-6.0, -3.0, 0.0, 0.0, 0.0, 0.0]])
 
     def offset(self, t):
-        """The blend's offset at times ``t`` (n,) [s]: (n, 3) pose, velocity, acceleration.
+        """
+        The blend's offset at times ``t`` (n,) [s]: (n, 3) pose, velocity, acceleration.
 
         (Each a (n, 3) array: ``e_p h(s) + e_v T_v g(s_v)``, its first and its
         second time derivative; s and s_v clipped to [0, 1].)
@@ -382,7 +402,8 @@ class Takeover:
         return np.concatenate([np.ones((len(s), 1)), powers[:, :5]], axis=1)
 
     def apply(self, window, t, dt):
-        """``window`` (row 0 at ``t`` [s], rows ``dt`` [s] apart) with the blend added.
+        """
+        ``window`` (row 0 at ``t`` [s], rows ``dt`` [s] apart) with the blend added.
 
         Returns the window itself when the blend is over for every row. (The rows'
         times are taken from ``t`` and ``dt``, not from ``window.t``: a real-time
@@ -390,7 +411,7 @@ class Takeover:
         only ~0.2 us of resolution.)
         """
         times = t + dt * np.arange(len(window.t))
-        rows = int(np.searchsorted(times - self.t0, self.T, side="left"))
+        rows = int(np.searchsorted(times - self.t0, self.T, side='left'))
         if rows == 0:
             return window
         dy, dyd, dydd = self.offset(times[:rows])
@@ -423,7 +444,8 @@ class Watchdog:
 
 
 class CycleStats:
-    """Rate, compute time and late cycles of a periodic loop over a window.
+    """
+    Rate, compute time and late cycles of a periodic loop over a window.
 
     Parameters
     ----------
@@ -432,6 +454,7 @@ class CycleStats:
     late_factor : float
         A cycle is late when it starts more than ``late_factor`` periods after
         the previous one, or its work takes longer than one period.
+
     """
 
     def __init__(self, period, late_factor=1.5):
@@ -466,19 +489,21 @@ class CycleStats:
         self._window_late += 1
 
     def snapshot(self, now):
-        """Statistics since the last snapshot (and totals); starts a new window.
+        """
+        Statistics since the last snapshot (and totals); starts a new window.
 
         Returns
         -------
         dict
             ``rate_hz``, ``compute_median_s``, ``compute_max_s``, ``late``
             (in the window), ``late_total``, ``cycles_total``.
+
         """
         span = None if self._window_start is None else now - self._window_start
         work = np.array(self._work) if self._work else np.zeros(1)
-        out = dict(rate_hz=(self._window_cycles / span) if span else 0.0,
-                   compute_median_s=float(np.median(work)), compute_max_s=float(work.max()),
-                   late=self._window_late, late_total=self.late, cycles_total=self.cycles)
+        out = {'rate_hz': (self._window_cycles / span) if span else 0.0,
+                   'compute_median_s': float(np.median(work)), 'compute_max_s': float(work.max()),
+                   'late': self._window_late, 'late_total': self.late, 'cycles_total': self.cycles}
         self._window_start = now
         self._window_cycles = self._window_late = 0
         self._work = []
@@ -493,7 +518,8 @@ LAW_TIME_DECAY = 0.98
 
 
 class LawTimes:
-    """A real-time controller's estimate of each law's cycle time, and its deadline.
+    """
+    A real-time controller's estimate of each law's cycle time, and its deadline.
 
     The gap fallback's second trigger (:class:`ControlLoop`, ``late``): at the
     start of a cycle, the state's answer would come after the period it is for
@@ -509,6 +535,7 @@ class LawTimes:
     ----------
     times : dict
         key -> the estimate; a key not yet measured counts as 0 (in time).
+
     """
 
     def __init__(self, gain=LAW_TIME_GAIN, decay=LAW_TIME_DECAY):
@@ -516,13 +543,17 @@ class LawTimes:
         self.times = {}
 
     def late(self, now, stamp, period, key):
-        """True when the law under ``key``, starting at ``now``, would answer the state
-        stamped ``stamp`` after ``stamp + period``."""
+        """
+        True when the law under ``key``, starting at ``now``, would answer the state
+        stamped ``stamp`` after ``stamp + period``.
+        """
         return now + self.times.get(key, 0.0) > stamp + period
 
     def learn(self, key, cycle, fallback=False):
-        """A cycle of ``cycle`` (time) by the law under ``key``; with ``fallback`` the
-        fallback answered it: every estimate decays instead."""
+        """
+        A cycle of ``cycle`` (time) by the law under ``key``; with ``fallback`` the
+        fallback answered it: every estimate decays instead.
+        """
         if fallback:
             for k in self.times:
                 self.times[k] *= self.decay
@@ -546,7 +577,8 @@ in 3 of 6 runs with one or two stalls of ~50 ms, 0.03-0.08 um in the others).
 
 
 class StepSchedule:
-    """How many periods a real-time plant owes at each tick of its timer.
+    """
+    How many periods a real-time plant owes at each tick of its timer.
 
     The plant's physics must keep pace with the wall clock: when a tick comes
     late it takes the periods it owes (with the held command), up to
@@ -558,6 +590,7 @@ class StepSchedule:
     dt : float [s]
     max_catch_up : int or None
         Periods; None: :data:`MAX_CATCH_UP` seconds' worth.
+
     """
 
     def __init__(self, dt, max_catch_up=None):
@@ -589,7 +622,8 @@ class StepSchedule:
 
 
 class CommandHold:
-    """Zero-order hold of the last valid torque command, with a timeout.
+    """
+    Zero-order hold of the last valid torque command, with a timeout.
 
     Parameters
     ----------
@@ -597,6 +631,7 @@ class CommandHold:
         A command older than this is no longer applied: zero torque.
     size : int
         Number of drives.
+
     """
 
     def __init__(self, timeout, size=4):
@@ -604,7 +639,7 @@ class CommandHold:
         self.size = int(size)
         self.u = np.zeros(self.size)
         self.timeouts = 0
-        self._state = "waiting"
+        self._state = 'waiting'
 
     @property
     def timeout(self):
@@ -621,25 +656,27 @@ class CommandHold:
         self.watchdog.feed(now)
 
     def torque(self, now):
-        """Torque to apply at ``now`` and the state: ``ok``, ``waiting`` or ``timeout``.
+        """
+        Torque to apply at ``now`` and the state: ``ok``, ``waiting`` or ``timeout``.
 
         ``waiting``: no command yet; ``timeout``: the last one is older than
         the timeout. In both cases the torque is zero.
         """
         if self.watchdog.last is None:
-            state = "waiting"
+            state = 'waiting'
         elif self.watchdog.expired(now):
-            state = "timeout"
+            state = 'timeout'
         else:
-            state = "ok"
-        if state == "timeout" and self._state != "timeout":
+            state = 'ok'
+        if state == 'timeout' and self._state != 'timeout':
             self.timeouts += 1
         self._state = state
-        return (self.u if state == "ok" else np.zeros(self.size)), state
+        return (self.u if state == 'ok' else np.zeros(self.size)), state
 
 
 class PlantLoop:
-    """The plant's side of the loop: zero-order hold with timeout, catch-up, faults, end.
+    """
+    The plant's side of the loop: zero-order hold with timeout, catch-up, faults, end.
 
     Parameters
     ----------
@@ -662,6 +699,7 @@ class PlantLoop:
         The hold's state at the last step: ``waiting``, ``ok`` or ``timeout``.
     fault : str
         Why the plant stopped ("" while it runs), e.g. it left the workspace.
+
     """
 
     def __init__(self, plant, timeout, steps=0, max_catch_up=None):
@@ -672,8 +710,8 @@ class PlantLoop:
         self.k = 0
         self.applied = np.zeros(4)
         self.saturated = 0
-        self.state = "waiting"
-        self.fault = ""
+        self.state = 'waiting'
+        self.fault = ''
         self.prepared = None  # (torque, plant steps, after the step, after ``after``, result)
         self.prepared_result = None
         self.prepared_used = 0
@@ -684,7 +722,8 @@ class PlantLoop:
         return bool(self.fault) or (self.steps > 0 and self.k >= self.steps)
 
     def advance(self, torque):
-        """One step with ``torque`` (4,) [N m]; False when stopped (fault or done).
+        """
+        One step with ``torque`` (4,) [N m]; False when stopped (fault or done).
 
         Raises PlantError (ValueError) for a non-finite or wrongly sized torque,
         which is not applied; leaving the workspace stops the plant (:attr:`fault`).
@@ -710,7 +749,8 @@ class PlantLoop:
         self.plant.restore(plant)
 
     def prepare(self, torque, after=None):
-        """Compute the next tick's step with ``torque`` (4,) [N m] now, ahead of the tick.
+        """
+        Compute the next tick's step with ``torque`` (4,) [N m] now, ahead of the tick.
 
         For a real-time plant whose command (the answer to its last state)
         arrives before its next tick: the tick then installs this step instead
@@ -749,7 +789,8 @@ class PlantLoop:
         return True
 
     def tick(self, now):
-        """Real time: take the steps owed at ``now`` [s] with the held command.
+        """
+        Real time: take the steps owed at ``now`` [s] with the held command.
 
         Each step owed takes the torque the hold gives at its own time, ``now``
         less a period for each step after it: a tick that catches up more than
@@ -764,15 +805,16 @@ class PlantLoop:
         -------
         bool
             True when the command timed out in this tick (zero torque from now on).
+
         """
         entered = False
         prepared, self.prepared, self.prepared_result = self.prepared, None, None
         n = self.schedule.due(now)
         for i in range(n):
             u, state = self.hold.torque(now - (n - 1 - i) * self.plant.dt)
-            entered |= state == "timeout" and self.state != "timeout"
+            entered |= state == 'timeout' and self.state != 'timeout'
             self.state = state
-            if (i == 0 and prepared is not None and prepared[0] is u and state == "ok"
+            if (i == 0 and prepared is not None and prepared[0] is u and state == 'ok'
                     and prepared[1] == self.plant.steps and not self.done):
                 self._restore(prepared[3] if n == 1 else prepared[2])
                 self.prepared_result = prepared[4] if n == 1 else None
@@ -785,7 +827,8 @@ class PlantLoop:
 # --------------------------------------------------------------------------- control
 @dataclass
 class SwitchRecord:
-    """One strategy switch and the torque discontinuity it caused.
+    """
+    One strategy switch and the torque discontinuity it caused.
 
     Attributes
     ----------
@@ -804,6 +847,7 @@ class SwitchRecord:
         Largest per-cycle torque step of the new law in steady tracking
         (cycles ``SWITCH_SETTLE`` .. ``SWITCH_SETTLE + SWITCH_WINDOW`` after the
         switch), the scale to judge the bump by; None until measured.
+
     """
 
     cycle: int
@@ -822,7 +866,8 @@ class SwitchRecord:
 
 
 class ControlLoop:
-    """Estimator, control law and switching of one control loop, per cycle.
+    """
+    Estimator, control law and switching of one control loop, per cycle.
 
     Each cycle: ``X = estimate(q, qdot)`` (or the true state), then
     ``u = step(X, window)``. The first step calls ``ctrl.reset(X)``; staged
@@ -894,18 +939,19 @@ class ControlLoop:
     ------
     ParameterError
         For an unknown strategy or a bad parameter.
+
     """
 
-    def __init__(self, model, dt, strategy="idc", params=None, redundancy="min_energy",
+    def __init__(self, model, dt, strategy='idc', params=None, redundancy='min_energy',
                  preload=1.0, initial_pose=None, feedback_timeout=math.inf,
                  takeover_time=TAKEOVER_TIME, gap_fallback=True, **common):
         unknown = sorted(set(common) - set(COMMON_PARAMS))
         if unknown:
-            raise ParameterError(f"unknown parameter(s) {unknown}; known: "
+            raise ParameterError(f'unknown parameter(s) {unknown}; known: '
                                  f"{', '.join(sorted(COMMON_PARAMS))} and the strategy's")
         self.model = model
         self.dt = float(dt)
-        self._common = {"redundancy": redundancy, "preload": preload, **common}
+        self._common = {'redundancy': redundancy, 'preload': preload, **common}
         self._gains = {name: {} for name in CONTROLLERS}
         if strategy in self._gains:
             self._gains[strategy].update(params or {})
@@ -957,7 +1003,7 @@ class ControlLoop:
     @gap_fallback.setter
     def gap_fallback(self, value):
         if not isinstance(value, (bool, np.bool_)):
-            raise ParameterError(f"gap_fallback must be true or false, got {value!r}")
+            raise ParameterError(f'gap_fallback must be true or false, got {value!r}')
         self._gap_fallback = bool(value)
 
     # ------------------------------------------------------------ controllers
@@ -973,9 +1019,11 @@ class ControlLoop:
 
     @property
     def realtime(self):
-        """True in a real-time loop (the controller node, not lockstep): the controllers
+        """
+        True in a real-time loop (the controller node, not lockstep): the controllers
         may bound a step's time (``Controller.realtime``; GPC's ``qp_time_limit``).
-        False (default): exact and deterministic steps."""
+        False (default): exact and deterministic steps.
+        """
         return self._realtime
 
     @realtime.setter
@@ -987,14 +1035,14 @@ class ControlLoop:
     @property
     def horizon(self):
         """Preview the active law uses (rows of its reference window minus one)."""
-        return int(self.ctrl.params.get("horizon", 1))
+        return int(self.ctrl.params.get('horizon', 1))
 
     @property
     def next_horizon(self):
         """Preview the law will use after the staged changes (>= 1)."""
-        name = self._pending.get("strategy", self.strategy)
-        default = self.controller(name).params.get("horizon", 1)
-        return int(self._pending.get((name, "horizon"), default))
+        name = self._pending.get('strategy', self.strategy)
+        default = self.controller(name).params.get('horizon', 1)
+        return int(self._pending.get((name, 'horizon'), default))
 
     @property
     def rows_needed(self):
@@ -1003,8 +1051,10 @@ class ControlLoop:
 
     @property
     def last_info(self):
-        """``last_info`` of the law that answered the last step (the active one, or the
-        gap fallback's IDC, with ``"fallback": True``)."""
+        """
+        ``last_info`` of the law that answered the last step (the active one, or the
+        gap fallback's IDC, with ``"fallback": True``).
+        """
         return self.ctrl.last_info if self._fallback_info is None else self._fallback_info
 
     def params(self, name=None):
@@ -1013,7 +1063,8 @@ class ControlLoop:
 
     # ------------------------------------------------------------ changes
     def validate(self, changes):
-        """Check ``changes`` together with those already staged; apply nothing.
+        """
+        Check ``changes`` together with those already staged; apply nothing.
 
         Parameters
         ----------
@@ -1030,15 +1081,16 @@ class ControlLoop:
         ------
         ParameterError
             Naming the parameter, its range and the value.
+
         """
         merged = {**self._pending, **changes}
         out = {}
-        strategy = merged.get("strategy", self.strategy)
-        if "strategy" in changes:
+        strategy = merged.get('strategy', self.strategy)
+        if 'strategy' in changes:
             if strategy not in CONTROLLERS:
-                raise ParameterError(f"unknown strategy {strategy!r}; known: "
+                raise ParameterError(f'unknown strategy {strategy!r}; known: '
                                      f"{', '.join(sorted(CONTROLLERS))}")
-            out["strategy"] = strategy
+            out['strategy'] = strategy
         common = {k: merged[k] for k in COMMON_PARAMS if k in merged}
         for name in CONTROLLERS:
             gains = {k[1]: v for k, v in merged.items() if isinstance(k, tuple) and k[0] == name}
@@ -1047,20 +1099,20 @@ class ControlLoop:
             try:
                 checked = self.controller(name).validate_params(**common, **gains)
             except ParameterError as exc:  # named by strategy when it is about its gains
-                raise ParameterError(f"{name}: {exc}" if gains else str(exc)) from None
+                raise ParameterError(f'{name}: {exc}' if gains else str(exc)) from None
             for key in gains:
                 if (name, key) in changes:
                     out[(name, key)] = checked[key]
             out.update({k: checked[k] for k in common if k in changes})
         staged = {**self._pending, **out}
         for name in CONTROLLERS:
-            if name != strategy and (name, "horizon") not in changes:
+            if name != strategy and (name, 'horizon') not in changes:
                 continue
-            horizon = staged.get((name, "horizon"),
-                                 self.controller(name).params.get("horizon", 1))
+            horizon = staged.get((name, 'horizon'),
+                                 self.controller(name).params.get('horizon', 1))
             if self.max_horizon is not None and horizon > self.max_horizon:
-                raise ParameterError(f"{name}: horizon {horizon} needs {horizon + 1} reference "
-                                     f"points, the reference carries {self.max_horizon + 1}")
+                raise ParameterError(f'{name}: horizon {horizon} needs {horizon + 1} reference '
+                                     f'points, the reference carries {self.max_horizon + 1}')
         return out
 
     def request(self, changes):
@@ -1083,7 +1135,7 @@ class ControlLoop:
                 self._ctrls[name].set_params(**common, **gains)
                 if name == self.strategy and self._started:
                     self._ctrls[name].reset(self._last_X, u_prev)
-        target = changes.get("strategy", self.strategy)
+        target = changes.get('strategy', self.strategy)
         if target != self.strategy:
             self.switches.append(SwitchRecord(self.cycles, self.strategy, target))
             self.strategy = target
@@ -1097,7 +1149,8 @@ class ControlLoop:
 
     # ------------------------------------------------------------ feedback
     def note_feedback(self, now, restart=True):
-        """Valid feedback arrived at ``now`` [s] (monotonic clock).
+        """
+        Valid feedback arrived at ``now`` [s] (monotonic clock).
 
         With ``restart``, a gap longer than the timeout since the previous
         feedback (the feedback went stale) restarts the law at the next step,
@@ -1114,7 +1167,8 @@ class ControlLoop:
 
     # ------------------------------------------------------------ cycle
     def estimate(self, q, qdot, guess=None):
-        """State X (6,) from drive angles q (4,) [rad] and velocities qdot (4,) [rad/s].
+        """
+        State X (6,) from drive angles q (4,) [rad] and velocities qdot (4,) [rad/s].
 
         ``guess`` (3,) seeds the forward kinematics when no estimate exists yet.
         Raises :class:`redpar_ros.model.ModelError` for readings that fit no pose.
@@ -1126,7 +1180,8 @@ class ControlLoop:
         return X
 
     def prepare(self, window, estimate=True, law=True, t=None):
-        """Prepare the next step, whose reference window is ``window`` (real time).
+        """
+        Prepare the next step, whose reference window is ``window`` (real time).
 
         Call after :meth:`step`, before the next state is measured; the next
         :meth:`step` with this same ``window`` object then does only the
@@ -1149,6 +1204,7 @@ class ControlLoop:
         -------
         bool
             True when the law prepared its step.
+
         """
         self._prepared = None
         if estimate:
@@ -1171,7 +1227,8 @@ class ControlLoop:
         return self._prepared is not None and self._prepared[0] is window and self._prepared[3]
 
     def step(self, X, window, u_applied=None, t=None, late=False):
-        """Torques u (4,) [N m] for the state X (6,) and the reference window.
+        """
+        Torques u (4,) [N m] for the state X (6,) and the reference window.
 
         Parameters
         ----------
@@ -1192,6 +1249,7 @@ class ControlLoop:
             (real time: the period after X's stamp has begun before this step,
             so the drives hold the last torque over it and apply this one a
             period late): with ``gap_fallback`` the gap fallback answers it.
+
         """
         if t is None:
             t = self.cycles * self.dt
@@ -1202,7 +1260,7 @@ class ControlLoop:
         u_old = None
         if self._pending:
             u_prev = self._applied_or_last(u_applied)  # (used only once started)
-            if self._started and self._pending.get("strategy", self.strategy) != self.strategy:
+            if self._started and self._pending.get('strategy', self.strategy) != self.strategy:
                 u_old = self.ctrl.step(X, self._blend(_fit_window(window, self.horizon + 1)[0],
                                                       t))
             self._apply_pending(X, u_prev)
@@ -1245,7 +1303,7 @@ class ControlLoop:
                 self._resume = False
                 self.ctrl.reset(self._last_X, self._applied_or_last(u_applied))
             u = self.ctrl.step(X, window)
-            self.prepared += bool(self.ctrl.last_info.get("prepared", False))
+            self.prepared += bool(self.ctrl.last_info.get('prepared', False))
         if u_old is not None:
             self.switches[-1].bump = float(np.max(np.abs(u - u_old)))
         self._track_jump(u)
@@ -1254,8 +1312,10 @@ class ControlLoop:
         return u
 
     def _applied_or_last(self, u_applied):
-        """The torque applied over the last period: the drives' report, else the last
-        output clipped to the torque limits (zeros before the first)."""
+        """
+        The torque applied over the last period: the drives' report, else the last
+        output clipped to the torque limits (zeros before the first).
+        """
         if u_applied is not None:
             return np.asarray(u_applied, float)
         if self.last_u is None:
@@ -1265,11 +1325,11 @@ class ControlLoop:
 
     def _fallback(self, X, window, gap):
         """The gap fallback's torques (4,) [N m] for X after ``gap`` [s] (class doc)."""
-        idc = self.controller("idc")
+        idc = self.controller('idc')
         if idc.resolver.signs is None:
             idc.reset(X)  # (anti-backlash: the signs from the null space, as the law's)
         u = idc.held_step(X, window, gap)
-        self._fallback_info = {**idc.last_info, "fallback": True}
+        self._fallback_info = {**idc.last_info, 'fallback': True}
         self._resume = True
         self.fallbacks += 1
         return u

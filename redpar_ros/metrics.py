@@ -1,4 +1,5 @@
-"""Figures of merit of a run: tracking aberration, torques, effort.
+"""
+Figures of merit of a run: tracking aberration, torques, effort.
 
 Shared by ``redpar-sim`` and ``redpar-analyze`` so that both report the same
 keys computed the same way.
@@ -8,16 +9,17 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["run_metrics", "METRIC_KEYS"]
+__all__ = ['run_metrics', 'METRIC_KEYS']
 
-METRIC_KEYS = ("strategy", "redundancy", "steps", "rms_position_error_m",
-               "max_position_error_m", "rms_psi_error_rad", "max_psi_error_rad",
-               "max_abs_torque_nm", "min_abs_torque_nm", "torque_sign_changes",
-               "torque_effort", "step_time_us")
+METRIC_KEYS = ('strategy', 'redundancy', 'steps', 'rms_position_error_m',
+               'max_position_error_m', 'rms_psi_error_rad', 'max_psi_error_rad',
+               'max_abs_torque_nm', 'min_abs_torque_nm', 'torque_sign_changes',
+               'torque_effort', 'step_time_us')
 
 
 def sign_changes(u, eps=0.0):
-    """Number of sign changes (4,) of each torque column of u (n, 4).
+    """
+    Number of sign changes (4,) of each torque column of u (n, 4).
 
     A change is counted when the sign of consecutive nonzero samples differs;
     samples with |u| <= eps are skipped.
@@ -29,8 +31,9 @@ def sign_changes(u, eps=0.0):
     return counts
 
 
-def run_metrics(pose, pose_ref, torque, dt, strategy="", redundancy="", step_time_s=None):
-    """Metrics of a run, with the keys of :data:`METRIC_KEYS`.
+def run_metrics(pose, pose_ref, torque, dt, strategy='', redundancy='', step_time_s=None):
+    """
+    Metrics of a run, with the keys of :data:`METRIC_KEYS`.
 
     Parameters
     ----------
@@ -42,6 +45,7 @@ def run_metrics(pose, pose_ref, torque, dt, strategy="", redundancy="", step_tim
         Sampling period (for the effort integral).
     step_time_s : (n,) array_like [s], optional
         Controller compute time per step.
+
     """
     pose = np.asarray(pose, float)
     pose_ref = np.asarray(pose_ref, float)
@@ -49,22 +53,22 @@ def run_metrics(pose, pose_ref, torque, dt, strategy="", redundancy="", step_tim
     err = np.hypot(pose[:, 0] - pose_ref[:, 0], pose[:, 1] - pose_ref[:, 1])
     epsi = np.abs(pose[:, 2] - pose_ref[:, 2])
     out = {
-        "strategy": strategy,
-        "redundancy": redundancy,
-        "steps": int(len(pose)),
-        "rms_position_error_m": float(np.sqrt(np.mean(err ** 2))),
-        "max_position_error_m": float(np.max(err)),
-        "rms_psi_error_rad": float(np.sqrt(np.mean(epsi ** 2))),
-        "max_psi_error_rad": float(np.max(epsi)),
-        "max_abs_torque_nm": float(np.max(np.abs(u))),
-        "min_abs_torque_nm": [float(v) for v in np.min(np.abs(u), axis=0)],
-        "torque_sign_changes": sign_changes(u),
-        "torque_effort": float(np.sum(u ** 2) * dt),
+        'strategy': strategy,
+        'redundancy': redundancy,
+        'steps': int(len(pose)),
+        'rms_position_error_m': float(np.sqrt(np.mean(err ** 2))),
+        'max_position_error_m': float(np.max(err)),
+        'rms_psi_error_rad': float(np.sqrt(np.mean(epsi ** 2))),
+        'max_psi_error_rad': float(np.max(epsi)),
+        'max_abs_torque_nm': float(np.max(np.abs(u))),
+        'min_abs_torque_nm': [float(v) for v in np.min(np.abs(u), axis=0)],
+        'torque_sign_changes': sign_changes(u),
+        'torque_effort': float(np.sum(u ** 2) * dt),
     }
     if step_time_s is not None and len(step_time_s):
         st = np.asarray(step_time_s, float) * 1e6
-        out["step_time_us"] = {"median": float(np.median(st)),
-                               "p99": float(np.percentile(st, 99))}
+        out['step_time_us'] = {'median': float(np.median(st)),
+                               'p99': float(np.percentile(st, 99))}
     else:
-        out["step_time_us"] = {"median": None, "p99": None}
+        out['step_time_us'] = {'median': None, 'p99': None}
     return out

@@ -1,4 +1,5 @@
-"""Rigid-body model of the redundantly actuated 4-RRR planar parallel robot.
+"""
+Rigid-body model of the redundantly actuated 4-RRR planar parallel robot.
 
 The robot has four drives at the corners of the frame; drive ``i`` turns a
 proximal arm (A_i -> B_i), a distal arm joins the elbow B_i to the platform
@@ -52,7 +53,7 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-__all__ = ["RobotModel", "ModelError", "SingularPoseError", "Geometry"]
+__all__ = ['RobotModel', 'ModelError', 'SingularPoseError', 'Geometry']
 
 
 class ModelError(ValueError):
@@ -72,9 +73,9 @@ def _as_vector(value, n, name):
     """Return ``value`` as a finite float array of shape (n,), or raise."""
     arr = np.asarray(value, dtype=float)
     if arr.shape != (n,):
-        raise ModelError(f"{name} must have shape ({n},), got {arr.shape}")
+        raise ModelError(f'{name} must have shape ({n},), got {arr.shape}')
     if not np.all(np.isfinite(arr)):
-        raise ModelError(f"{name} must be finite, got {arr.tolist()}")
+        raise ModelError(f'{name} must be finite, got {arr.tolist()}')
     return arr
 
 
@@ -83,18 +84,19 @@ def _floats(value, n, name):
     try:
         out = value.tolist() if isinstance(value, np.ndarray) else [float(v) for v in value]
     except (TypeError, ValueError):
-        raise ModelError(f"{name} must be {n} numbers, got {value!r}") from None
+        raise ModelError(f'{name} must be {n} numbers, got {value!r}') from None
     if len(out) != n or (isinstance(value, np.ndarray) and value.ndim != 1):
-        raise ModelError(f"{name} must have shape ({n},), got {np.shape(value)}")
+        raise ModelError(f'{name} must have shape ({n},), got {np.shape(value)}')
     for v in out:
         if not isfinite(v):
-            raise ModelError(f"{name} must be finite, got {out}")
+            raise ModelError(f'{name} must be finite, got {out}')
     return out
 
 
 @dataclass
 class Geometry:
-    """Position-level kinematics of all legs at one pose (arrays over legs).
+    """
+    Position-level kinematics of all legs at one pose (arrays over legs).
 
     Attributes
     ----------
@@ -108,6 +110,7 @@ class Geometry:
     e, ep : (4, 2) ndarray  unit distal direction and its +90 degree rotation
     phi : (4,) ndarray [rad]  distal arm angles
     den : (4,) ndarray [m^2]  l1 * w . up, the leg's velocity-ratio denominator
+
     """
 
     pose: np.ndarray
@@ -125,7 +128,8 @@ class Geometry:
 
 
 class RobotModel:
-    """Dynamics of the 4-RRR redundant planar parallel robot, eq. (1), (2), (8).
+    """
+    Dynamics of the 4-RRR redundant planar parallel robot, eq. (1), (2), (8).
 
     Parameters
     ----------
@@ -150,6 +154,7 @@ class RobotModel:
         In-plane gravity.
     assembly_mode : (4,) array_like of +1/-1
         Sign of the elbow angle in the inverse kinematics.
+
     """
 
     dof = 3
@@ -159,23 +164,23 @@ class RobotModel:
                  proximal_mass, proximal_inertia, distal_mass, distal_inertia,
                  platform_mass, platform_inertia, rotor_inertia=0.0,
                  torque_limit=20.0, gravity=(0.0, 0.0), assembly_mode=(1, 1, 1, 1),
-                 drive_names=("drive_1", "drive_2", "drive_3", "drive_4"),
-                 coordinate_names=("x_E", "y_E", "psi"), home_pose=(0.0, 0.0, 0.0),
+                 drive_names=('drive_1', 'drive_2', 'drive_3', 'drive_4'),
+                 coordinate_names=('x_E', 'y_E', 'psi'), home_pose=(0.0, 0.0, 0.0),
                  max_radius=0.10, max_abs_psi=0.20, sampling_period=0.001,
-                 controller_defaults=None, name="robot"):
+                 controller_defaults=None, name='robot'):
         self.A = np.array(drive_axes, dtype=float).reshape(4, 2)
         self.c = np.array(platform_joints, dtype=float).reshape(4, 2)
         self.l1 = float(proximal_length)
         self.l2 = float(distal_length)
-        scalars = dict(proximal_length=self.l1, distal_length=self.l2,
-                       proximal_mass=proximal_mass, distal_mass=distal_mass,
-                       platform_mass=platform_mass, platform_inertia=platform_inertia,
-                       proximal_inertia=proximal_inertia, distal_inertia=distal_inertia)
+        scalars = {'proximal_length': self.l1, 'distal_length': self.l2,
+                       'proximal_mass': proximal_mass, 'distal_mass': distal_mass,
+                       'platform_mass': platform_mass, 'platform_inertia': platform_inertia,
+                       'proximal_inertia': proximal_inertia, 'distal_inertia': distal_inertia}
         for key, val in scalars.items():
             if not np.isfinite(val) or val <= 0.0:
-                raise ModelError(f"{key} must be a positive finite number, got {val}")
+                raise ModelError(f'{key} must be a positive finite number, got {val}')
         if not np.isfinite(rotor_inertia) or rotor_inertia < 0.0:
-            raise ModelError(f"rotor_inertia must be >= 0, got {rotor_inertia}")
+            raise ModelError(f'rotor_inertia must be >= 0, got {rotor_inertia}')
         self.m_p = float(proximal_mass)
         self.I_p = float(proximal_inertia)
         self.m_d = float(distal_mass)
@@ -185,14 +190,14 @@ class RobotModel:
         self.J_r = float(rotor_inertia)
         self.torque_limit = np.broadcast_to(np.asarray(torque_limit, float), (4,)).copy()
         if np.any(~np.isfinite(self.torque_limit)) or np.any(self.torque_limit <= 0):
-            raise ModelError(f"torque_limit must be positive, got {self.torque_limit}")
-        self.gravity = _as_vector(gravity, 2, "gravity")
+            raise ModelError(f'torque_limit must be positive, got {self.torque_limit}')
+        self.gravity = _as_vector(gravity, 2, 'gravity')
         self.mode = np.asarray(assembly_mode, dtype=float).reshape(4)
         if not np.all(np.abs(self.mode) == 1.0):
-            raise ModelError(f"assembly_mode entries must be +1 or -1, got {self.mode}")
+            raise ModelError(f'assembly_mode entries must be +1 or -1, got {self.mode}')
         self.drive_names = tuple(drive_names)
         self.coordinate_names = tuple(coordinate_names)
-        self.home_pose = _as_vector(home_pose, 3, "home_pose")
+        self.home_pose = _as_vector(home_pose, 3, 'home_pose')
         self.max_radius = float(max_radius)
         self.max_abs_psi = float(max_abs_psi)
         self.dt_default = float(sampling_period)
@@ -232,24 +237,26 @@ class RobotModel:
     # ------------------------------------------------------------------ loading
     @classmethod
     def from_yaml(cls, path):
-        """Load a robot from a YAML file in the format of ``config/robot.yaml``.
+        """
+        Load a robot from a YAML file in the format of ``config/robot.yaml``.
 
         Raises
         ------
         ModelError
             When the file is missing keys or holds invalid values.
+
         """
         path = Path(path)
         try:
             data = yaml.safe_load(path.read_text())
         except (OSError, yaml.YAMLError) as exc:
-            raise ModelError(f"cannot read robot file {path}: {exc}") from exc
+            raise ModelError(f'cannot read robot file {path}: {exc}') from exc
         if not isinstance(data, dict):
-            raise ModelError(f"robot file {path} must hold a mapping")
+            raise ModelError(f'robot file {path} must hold a mapping')
         return cls.from_dict(data, source=str(path))
 
     @classmethod
-    def from_dict(cls, data, source="<dict>"):
+    def from_dict(cls, data, source='<dict>'):
         """Build a robot from a mapping in the format of ``config/robot.yaml``."""
         def section(name):
             sec = data.get(name)
@@ -259,81 +266,81 @@ class RobotModel:
 
         def number(sec, where, key, default=None, minimum=0.0, strict=True):
             value = sec.get(key, default)
-            name = f"{where}.{key}" if where else key
+            name = f'{where}.{key}' if where else key
             if value is None:
                 raise ModelError(f"robot description {source} lacks key '{name}'")
             try:
                 v = float(value)
             except (TypeError, ValueError):
-                raise ModelError(f"robot description {source}: {name} must be a number, "
-                                 f"got {value!r}") from None
+                raise ModelError(f'robot description {source}: {name} must be a number, '
+                                 f'got {value!r}') from None
             if not np.isfinite(v) or v < minimum or (strict and v == minimum):
-                bound = ">" if strict else ">="
-                raise ModelError(f"robot description {source}: {name} must be finite and "
-                                 f"{bound} {minimum:g}, got {value!r}")
+                bound = '>' if strict else '>='
+                raise ModelError(f'robot description {source}: {name} must be finite and '
+                                 f'{bound} {minimum:g}, got {value!r}')
             return v
 
         def array(sec, where, key, shape, default=None):
             value = sec.get(key, default)
-            name = f"{where}.{key}" if where else key
+            name = f'{where}.{key}' if where else key
             if value is None:
                 raise ModelError(f"robot description {source} lacks key '{name}'")
             try:
                 arr = np.asarray(value, dtype=float)
             except (TypeError, ValueError):
-                raise ModelError(f"robot description {source}: {name} must be numbers, "
-                                 f"got {value!r}") from None
+                raise ModelError(f'robot description {source}: {name} must be numbers, '
+                                 f'got {value!r}') from None
             if arr.shape != shape:
-                raise ModelError(f"robot description {source}: {name} must have shape "
-                                 f"{shape}, got {arr.shape}")
+                raise ModelError(f'robot description {source}: {name} must have shape '
+                                 f'{shape}, got {arr.shape}')
             if not np.all(np.isfinite(arr)):
-                raise ModelError(f"robot description {source}: {name} must be finite, "
-                                 f"got {value!r}")
+                raise ModelError(f'robot description {source}: {name} must be finite, '
+                                 f'got {value!r}')
             return arr
 
-        geo = section("geometry")
-        ine = section("inertia")
-        region = data.get("working_region") or {}
-        angles = np.deg2rad(array(geo, "geometry", "platform_joint_angles_deg", (4,)))
-        radius = number(geo, "geometry", "platform_joint_radius")
+        geo = section('geometry')
+        ine = section('inertia')
+        region = data.get('working_region') or {}
+        angles = np.deg2rad(array(geo, 'geometry', 'platform_joint_angles_deg', (4,)))
+        radius = number(geo, 'geometry', 'platform_joint_radius')
         joints = radius * np.stack([np.cos(angles), np.sin(angles)], axis=1)
-        mode = array(geo, "geometry", "assembly_mode", (4,), [1, 1, 1, 1])
+        mode = array(geo, 'geometry', 'assembly_mode', (4,), [1, 1, 1, 1])
         if not np.all(np.abs(mode) == 1.0):
-            raise ModelError(f"robot description {source}: geometry.assembly_mode entries "
-                             f"must be +1 or -1, got {mode.tolist()}")
-        limit = data.get("torque_limit", 20.0)
-        limit = (array(data, "", "torque_limit", (4,)) if isinstance(limit, (list, tuple))
-                 else number(data, "", "torque_limit", 20.0))
+            raise ModelError(f'robot description {source}: geometry.assembly_mode entries '
+                             f'must be +1 or -1, got {mode.tolist()}')
+        limit = data.get('torque_limit', 20.0)
+        limit = (array(data, '', 'torque_limit', (4,)) if isinstance(limit, (list, tuple))
+                 else number(data, '', 'torque_limit', 20.0))
         return cls(
-            drive_axes=array(geo, "geometry", "drive_axes", (4, 2)), platform_joints=joints,
-            proximal_length=number(geo, "geometry", "proximal_length"),
-            distal_length=number(geo, "geometry", "distal_length"),
-            proximal_mass=number(ine, "inertia", "proximal_mass"),
-            proximal_inertia=number(ine, "inertia", "proximal_inertia"),
-            distal_mass=number(ine, "inertia", "distal_mass"),
-            distal_inertia=number(ine, "inertia", "distal_inertia"),
-            platform_mass=number(ine, "inertia", "platform_mass"),
-            platform_inertia=number(ine, "inertia", "platform_inertia"),
-            rotor_inertia=number(ine, "inertia", "rotor_inertia", 0.0, strict=False),
+            drive_axes=array(geo, 'geometry', 'drive_axes', (4, 2)), platform_joints=joints,
+            proximal_length=number(geo, 'geometry', 'proximal_length'),
+            distal_length=number(geo, 'geometry', 'distal_length'),
+            proximal_mass=number(ine, 'inertia', 'proximal_mass'),
+            proximal_inertia=number(ine, 'inertia', 'proximal_inertia'),
+            distal_mass=number(ine, 'inertia', 'distal_mass'),
+            distal_inertia=number(ine, 'inertia', 'distal_inertia'),
+            platform_mass=number(ine, 'inertia', 'platform_mass'),
+            platform_inertia=number(ine, 'inertia', 'platform_inertia'),
+            rotor_inertia=number(ine, 'inertia', 'rotor_inertia', 0.0, strict=False),
             torque_limit=limit,
-            gravity=array(data, "", "gravity", (2,), [0.0, 0.0]),
+            gravity=array(data, '', 'gravity', (2,), [0.0, 0.0]),
             assembly_mode=mode,
-            drive_names=tuple(data.get("drive_names", ("drive_1", "drive_2", "drive_3",
-                                                       "drive_4"))),
-            coordinate_names=tuple(data.get("coordinate_names", ("x_E", "y_E", "psi"))),
-            home_pose=array(data, "", "home_pose", (3,), [0.0, 0.0, 0.0]),
-            max_radius=number(region, "working_region", "max_radius", 0.10),
-            max_abs_psi=number(region, "working_region", "max_abs_psi", 0.20),
-            sampling_period=number(data, "", "sampling_period", 0.001),
-            controller_defaults=data.get("controllers") or {},
-            name=str(data.get("name", "robot")),
+            drive_names=tuple(data.get('drive_names', ('drive_1', 'drive_2', 'drive_3',
+                                                       'drive_4'))),
+            coordinate_names=tuple(data.get('coordinate_names', ('x_E', 'y_E', 'psi'))),
+            home_pose=array(data, '', 'home_pose', (3,), [0.0, 0.0, 0.0]),
+            max_radius=number(region, 'working_region', 'max_radius', 0.10),
+            max_abs_psi=number(region, 'working_region', 'max_abs_psi', 0.20),
+            sampling_period=number(data, '', 'sampling_period', 0.001),
+            controller_defaults=data.get('controllers') or {},
+            name=str(data.get('name', 'robot')),
         )
 
     @classmethod
     def default(cls):
         """Load the reference robot, ``config/robot.yaml`` of the package."""
         from redpar_ros import config_path
-        return cls.from_yaml(config_path("robot.yaml"))
+        return cls.from_yaml(config_path('robot.yaml'))
 
     def with_payload(self, extra_mass=0.0, extra_inertia=0.0):
         """Return a copy with extra payload mass [kg] and inertia [kg m^2] at E."""
@@ -356,7 +363,7 @@ class RobotModel:
     def with_gravity(self, gravity):
         """Return a copy with another in-plane gravity vector [m/s^2]."""
         other = self.with_payload()
-        other.gravity = _as_vector(gravity, 2, "gravity")
+        other.gravity = _as_vector(gravity, 2, 'gravity')
         other._gravity_xy = (float(other.gravity[0]), float(other.gravity[1]))
         other._init_linearize_buffers()
         return other
@@ -369,12 +376,14 @@ class RobotModel:
 
     # ------------------------------------------------------------ kinematics
     def geometry(self, pose, check=True):
-        """Position-level kinematics of all legs at ``pose`` (3,) [m, m, rad].
+        """
+        Position-level kinematics of all legs at ``pose`` (3,) [m, m, rad].
 
         Raises
         ------
         SingularPoseError
             When a leg cannot reach the pose or is stretched/folded (singular).
+
         """
         x, y, psi = pose[0], pose[1], pose[2]
         cs, sn = np.cos(psi), np.sin(psi)
@@ -395,9 +404,9 @@ class RobotModel:
         if check and not abs(cosarg).max() < 1.0:
             leg = int(np.argmax(np.abs(cosarg))) + 1
             raise SingularPoseError(
-                f"pose {np.asarray(pose).tolist()} is outside the reachable set: "
-                f"leg {leg} ({self.drive_names[leg - 1]}) would need a distance of "
-                f"{D[leg - 1]:.4f} m between drive axis and platform joint")
+                f'pose {np.asarray(pose).tolist()} is outside the reachable set: '
+                f'leg {leg} ({self.drive_names[leg - 1]}) would need a distance of '
+                f'{D[leg - 1]:.4f} m between drive axis and platform joint')
         if not check:
             cosarg = np.minimum(np.maximum(cosarg, -1.0), 1.0)
         q = np.arctan2(d[:, 1], d[:, 0]) + self.mode * np.arccos(cosarg)
@@ -419,28 +428,30 @@ class RobotModel:
             if not abs(sin_rel).min() > _LEG_SINGULAR_SIN:
                 leg = int(np.argmin(np.abs(sin_rel))) + 1
                 raise SingularPoseError(
-                    f"pose {np.asarray(pose).tolist()} is singular: leg {leg} "
-                    f"({self.drive_names[leg - 1]}) is stretched or folded")
+                    f'pose {np.asarray(pose).tolist()} is singular: leg {leg} '
+                    f'({self.drive_names[leg - 1]}) is stretched or folded')
         return Geometry(pose, r, rp, C, q, u, up, w, e, ep, phi, den)
 
     def drive_angles(self, pose):
-        """Inverse kinematics: drive angles (4,) [rad] at ``pose`` (3,) [m, m, rad].
+        """
+        Inverse kinematics: drive angles (4,) [rad] at ``pose`` (3,) [m, m, rad].
 
         Raises
         ------
         SingularPoseError
             For a pose outside the reachable set or a singular one; the message
             names the pose and the leg.
+
         """
-        pose = _as_vector(pose, 3, "pose")
+        pose = _as_vector(pose, 3, 'pose')
         geo = self.geometry(pose)
         Jq = self._drive_jacobian(geo)
         # Type-2 (platform) singularity: the four legs no longer span the 3 DOF.
         sv = np.linalg.svd(Jq, compute_uv=False)
         if sv[-1] < 1e-6 * sv[0]:
             raise SingularPoseError(
-                f"pose {pose.tolist()} is singular: legs 1-4 cannot control all of "
-                f"x_E, y_E, psi (smallest singular value {sv[-1]:.3g})")
+                f'pose {pose.tolist()} is singular: legs 1-4 cannot control all of '
+                f'x_E, y_E, psi (smallest singular value {sv[-1]:.3g})')
         return geo.q.copy()
 
     def _drive_jacobian(self, geo):
@@ -455,14 +466,15 @@ class RobotModel:
 
     def drive_jacobian(self, pose):
         """The drive Jacobian dq/dy (4, 3) [rad/m, rad/m, rad/rad] at ``pose``."""
-        return np.array(self._fast_kin(_as_vector(pose, 3, "pose"))[1])
+        return np.array(self._fast_kin(_as_vector(pose, 3, 'pose'))[1])
 
     def drive_velocities(self, pose, velocity):
         """Drive velocities (4,) [rad/s] for platform velocity (3,) at ``pose``."""
-        return self.drive_jacobian(pose) @ _as_vector(velocity, 3, "velocity")
+        return self.drive_jacobian(pose) @ _as_vector(velocity, 3, 'velocity')
 
     def platform_pose(self, drive_angles, guess=None, tol=1e-13, max_iter=30):
-        """Forward kinematics from the four drive angles (4,) [rad].
+        """
+        Forward kinematics from the four drive angles (4,) [rad].
 
         A Gauss-Newton least-squares fit of the pose over the redundant
         measurement: it minimises ``sum_i wrap(q_i(y) - q_meas_i)^2``.
@@ -482,13 +494,15 @@ class RobotModel:
         ModelError
             When the fit does not converge, or the residual shows that the
             angles belong to no pose (inconsistent by more than 1e-3 rad RMS).
+
         """
-        qm = _floats(drive_angles, 4, "drive_angles")
-        y = self.home_pose.tolist() if guess is None else _floats(guess, 3, "guess")
+        qm = _floats(drive_angles, 4, 'drive_angles')
+        y = self.home_pose.tolist() if guess is None else _floats(guess, 3, 'guess')
         return np.array(self._pose_fit(qm, y, tol, max_iter)[0])
 
     def _pose_fit(self, qm, y, tol=1e-13, max_iter=30, kin=None):
-        """:meth:`platform_pose` on floats: (pose, Jq) from angles ``qm`` and start ``y``.
+        """
+        :meth:`platform_pose` on floats: (pose, Jq) from angles ``qm`` and start ``y``.
 
         ``kin``: ``_fast_kin(y)`` if the caller has it already (computed ahead).
         Jq (4 tuples of 3 floats) is the Jacobian at the start of the last
@@ -503,8 +517,8 @@ class RobotModel:
                 q, J = self._fast_kin(y) if kin is None else kin
             except SingularPoseError as exc:
                 raise ModelError(
-                    f"forward kinematics of drive angles {qm} did not converge: "
-                    f"the iteration left the workspace ({exc})") from exc
+                    f'forward kinematics of drive angles {qm} did not converge: '
+                    f'the iteration left the workspace ({exc})') from exc
             kin = None
             res = [((a - b + pi) % two_pi) - pi for a, b in zip(q, qm)]
             d0, d1, d2 = _lstsq3(J, res)  # Gauss-Newton step: (J^T J) step = J^T res
@@ -515,19 +529,19 @@ class RobotModel:
         else:
             if step_max > 1e-9:
                 raise ModelError(
-                    f"forward kinematics of drive angles {qm} did not converge "
-                    f"in {max_iter} iterations")
+                    f'forward kinematics of drive angles {qm} did not converge '
+                    f'in {max_iter} iterations')
         rms = sqrt(sum(r * r for r in res) / 4.0)
         if rms > 1e-3:
             raise ModelError(
-                f"drive angles {qm} are inconsistent: no pose matches them "
-                f"(RMS residual {rms:.3g} rad)")
+                f'drive angles {qm} are inconsistent: no pose matches them '
+                f'(RMS residual {rms:.3g} rad)')
         return y, (J if step_max < tol else None)
 
     def platform_velocity(self, pose, drive_velocities):
         """Least-squares platform velocity (3,) from drive velocities (4,) [rad/s]."""
-        qd = _floats(drive_velocities, 4, "drive_velocities")
-        _, J = self._fast_kin(_floats(pose, 3, "pose"))
+        qd = _floats(drive_velocities, 4, 'drive_velocities')
+        _, J = self._fast_kin(_floats(pose, 3, 'pose'))
         return np.array(self._velocity_fit(J, qd))
 
     @staticmethod
@@ -537,7 +551,8 @@ class RobotModel:
 
     # ------------------------------------------------------ body derivatives
     def _body_derivatives(self, geo, V, Acc=None, order=2):
-        """Leg body-coordinate derivatives for batches of (ydot, yddot), zero jerk.
+        """
+        Leg body-coordinate derivatives for batches of (ydot, yddot), zero jerk.
 
         Parameters
         ----------
@@ -567,6 +582,7 @@ class RobotModel:
           B_d3 = l1 (u_p q_d3 - 3 u qdot qddot - u_p qdot^3); w derivatives = C's - B's;
         * phi derivatives from e_p . w_dk / l2 (plus phidot^3 for the third);
         * P = A + (B - A)/2, D = (B + C)/2.
+
         """
         n = V.shape[0]
         l1, l2 = self.l1, self.l2
@@ -636,12 +652,13 @@ class RobotModel:
 
     # ------------------------------------------------- the paper's pieces
     def s(self, pose):
-        """Coordinates of all bodies s(y) (27,) from inverse kinematics.
+        """
+        Coordinates of all bodies s(y) (27,) from inverse kinematics.
 
         Per leg i: [P_x, P_y, q_i, D_x, D_y, phi_i] [m, m, rad, m, m, rad],
         then the platform [x_E, y_E, psi].
         """
-        pose = _as_vector(pose, 3, "pose")
+        pose = _as_vector(pose, 3, 'pose')
         geo = self.geometry(pose)
         B = self.A + self.l1 * geo.u
         legs = np.empty((4, 6))
@@ -653,14 +670,14 @@ class RobotModel:
 
     def R(self, pose):
         """R = ds/dy (27, 3) at ``pose``."""
-        geo = self.geometry(_as_vector(pose, 3, "pose"))
+        geo = self.geometry(_as_vector(pose, 3, 'pose'))
         (sd,) = self._body_derivatives(geo, self._eye3, order=1)
         return np.vstack([sd.reshape(3, 24).T, self._eye3])
 
     def Rdot_ydot(self, pose, velocity):
         """The convective acceleration Rdot ydot (27,) [m/s^2, rad/s^2]."""
-        geo = self.geometry(_as_vector(pose, 3, "pose"))
-        V = _as_vector(velocity, 3, "velocity")[None]
+        geo = self.geometry(_as_vector(pose, 3, 'pose'))
+        V = _as_vector(velocity, 3, 'velocity')[None]
         _, sdd = self._body_derivatives(geo, V, order=2)
         return np.concatenate([sdd[0].ravel(), np.zeros(3)])
 
@@ -687,7 +704,8 @@ class RobotModel:
 
     # ------------------------------------------------------------ hot path
     def _fast_terms(self, pose, velocity, legs_out=None):
-        """Scalar hot path of eq. (1): Jq, mass matrix, convective and gravity terms.
+        """
+        Scalar hot path of eq. (1): Jq, mass matrix, convective and gravity terms.
 
         Written leg by leg on Python floats: with arrays of only four legs,
         numpy's per-call overhead (about 0.4 us a call) costs more than the
@@ -707,6 +725,7 @@ class RobotModel:
 
         When ``legs_out`` is a list, each leg's (rx, ry, wx, wy, cos q, sin q, den)
         is appended to it (the position-level geometry, for linearize()).
+
         """
         x, y, psi = pose[0], pose[1], pose[2]
         xd, yd, psid = velocity[0], velocity[1], velocity[2]
@@ -794,12 +813,14 @@ class RobotModel:
         return Jq, (m00, m01, m02, m11, m12, m22), (h0, h1, h2), (G0, G1, G2)
 
     def _fast_kin(self, pose):
-        """Scalar inverse kinematics: drive angles and dq/dy rows at ``pose``.
+        """
+        Scalar inverse kinematics: drive angles and dq/dy rows at ``pose``.
 
         Returns
         -------
         q : list of 4 floats [rad]
         Jq : list of 4 tuples of 3 floats
+
         """
         x, y, psi = pose[0], pose[1], pose[2]
         cs, sn = cos(psi), sin(psi)
@@ -840,7 +861,8 @@ class RobotModel:
 
     # --------------------------------------------------------- dynamics core
     def _terms(self, pose, velocity):
-        """Jq (4,3), mass matrix (3,3), R^T M Rdot ydot (3,), R^T g (3,).
+        """
+        Jq (4,3), mass matrix (3,3), R^T M Rdot ydot (3,), R^T g (3,).
 
         The hot path of the dynamics: leg Jacobians and the convective terms
         written out on (4,) arrays without batching.
@@ -906,33 +928,36 @@ class RobotModel:
 
     def mass_matrix(self, pose):
         """The mass matrix R^T M R (3, 3) [kg, kg m, kg m^2] at ``pose``."""
-        return self._terms(_as_vector(pose, 3, "pose"), np.zeros(3))[1]
+        return self._terms(_as_vector(pose, 3, 'pose'), np.zeros(3))[1]
 
     def input_matrix(self, pose):
         """The input matrix R^T T = (dq/dy)^T (3, 4) at ``pose``."""
         return self.drive_jacobian(pose).T
 
     def forward_dynamics(self, pose, velocity, torque):
-        """Platform acceleration (3,) [m/s^2, m/s^2, rad/s^2], eq. (1) solved.
+        """
+        Platform acceleration (3,) [m/s^2, m/s^2, rad/s^2], eq. (1) solved.
 
         Parameters
         ----------
         pose : (3,) [m, m, rad]; velocity : (3,) [m/s, m/s, rad/s];
         torque : (4,) [N m] drive torques.
+
         """
-        return np.array(self._fast_accel(_floats(pose, 3, "pose"),
-                                         _floats(velocity, 3, "velocity"),
-                                         _floats(torque, 4, "torque")))
+        return np.array(self._fast_accel(_floats(pose, 3, 'pose'),
+                                         _floats(velocity, 3, 'velocity'),
+                                         _floats(torque, 4, 'torque')))
 
     def inverse_dynamics(self, pose, velocity, acceleration):
-        """Minimum-norm drive torques (4,) [N m] that give ``acceleration`` (3,).
+        """
+        Minimum-norm drive torques (4,) [N m] that give ``acceleration`` (3,).
 
         Solves the rank-deficient R^T T u = R^T M R yddot + R^T M Rdot ydot - R^T g
         by orthogonal-triangular decomposition (minimum norm, Lawson & Hanson).
         """
-        Jq, Mv, h, G = self._fast_terms(_floats(pose, 3, "pose"),
-                                        _floats(velocity, 3, "velocity"))
-        a0, a1, a2 = _floats(acceleration, 3, "acceleration")
+        Jq, Mv, h, G = self._fast_terms(_floats(pose, 3, 'pose'),
+                                        _floats(velocity, 3, 'velocity'))
+        a0, a1, a2 = _floats(acceleration, 3, 'acceleration')
         m00, m01, m02, m11, m12, m22 = Mv
         rhs = np.array([m00 * a0 + m01 * a1 + m02 * a2 + h[0] - G[0],
                         m01 * a0 + m11 * a1 + m12 * a2 + h[1] - G[1],
@@ -940,7 +965,8 @@ class RobotModel:
         return min_norm_solve(np.array(Jq).T, rhs)
 
     def null_space(self, pose):
-        """Unit torque vector (4,) in the null space of R^T T (moves nothing).
+        """
+        Unit torque vector (4,) in the null space of R^T T (moves nothing).
 
         The sign is fixed so that drive_1's entry is positive; the sign pattern
         over the four drives is what anti-backlash control keeps (it holds over
@@ -951,27 +977,28 @@ class RobotModel:
 
     def B(self, pose):
         """B(y) = (R^T M R)^{-1} R^T T (3, 4), eq. (8)."""
-        Jq, Mbar, _, _ = self._terms(_as_vector(pose, 3, "pose"), np.zeros(3))
+        Jq, Mbar, _, _ = self._terms(_as_vector(pose, 3, 'pose'), np.zeros(3))
         return np.linalg.solve(Mbar, Jq.T)
 
     def f(self, pose, velocity):
         """f(y, ydot) = (R^T M R)^{-1} (R^T g - R^T M Rdot ydot) (3,), eq. (8)."""
-        Jq, Mbar, h, G = self._terms(_as_vector(pose, 3, "pose"),
-                                     _as_vector(velocity, 3, "velocity"))
+        Jq, Mbar, h, G = self._terms(_as_vector(pose, 3, 'pose'),
+                                     _as_vector(velocity, 3, 'velocity'))
         return np.linalg.solve(Mbar, G - h)
 
     def f_X(self, X):
         """f(X) (6,) of eq. (2): (ydot, f(y, ydot))."""
-        X = _as_vector(X, 6, "X")
+        X = _as_vector(X, 6, 'X')
         return np.concatenate([X[3:], self.f(X[:3], X[3:])])
 
     def g_X(self, X):
         """g(X) (6, 4) of eq. (2): (0, B(y))."""
-        X = _as_vector(X, 6, "X")
+        X = _as_vector(X, 6, 'X')
         return np.vstack([np.zeros((3, 4)), self.B(X[:3])])
 
     def linearize(self, X, u):
-        """Analytic linearisation of eq. (2) at the state X (6,) and input u (4,).
+        """
+        Analytic linearisation of eq. (2) at the state X (6,) and input u (4,).
 
         The scalar leg-by-leg path :meth:`_linearize_terms` (Python floats, no
         numpy temporaries: ~4 times faster than the batched numpy formulation
@@ -986,9 +1013,10 @@ class RobotModel:
         xdot : (6,) ndarray
             f(X) + g(X) u, so that
             ``Xdot ~= xdot + A_c (X' - X) + B_c (u' - u)``.
+
         """
-        Xl = _floats(X, 6, "X")
-        ul = _floats(u, 4, "u")
+        Xl = _floats(X, 6, 'X')
+        ul = _floats(u, 4, 'u')
         dA, dV, Bl, a = self._linearize_terms(Xl, ul)
         A_c = np.zeros((6, 6))
         A_c[0, 3] = A_c[1, 4] = A_c[2, 5] = 1.0
@@ -999,7 +1027,8 @@ class RobotModel:
         return A_c, B_c, np.array(Xl[3:] + a)
 
     def _linearize_terms(self, X, u):
-        r"""Scalar core of :meth:`linearize`: the lower blocks of A_c and B_c, and a.
+        r"""
+        Scalar core of :meth:`linearize`: the lower blocks of A_c and B_c, and a.
 
         Parameters
         ----------
@@ -1051,6 +1080,7 @@ class RobotModel:
         :meth:`_linearize_numpy`, evaluated in closed form instead of along 22
         directions; the tests compare both (to round-off) and both against
         finite differences of the forward dynamics.
+
         """
         y, v = X[:3], X[3:]
         v0, v1, v2 = v
@@ -1236,7 +1266,8 @@ class RobotModel:
         return dA, dV, B, [a0, a1, a2]
 
     def _linearize_numpy(self, X, u):
-        """The batched numpy formulation of :meth:`linearize` (reference of the scalar path).
+        """
+        The batched numpy formulation of :meth:`linearize` (reference of the scalar path).
 
         Returns the same (A_c (6, 6), B_c (6, 4), xdot (6,)) as :meth:`linearize`.
 
@@ -1253,9 +1284,10 @@ class RobotModel:
         polarisation identities H(a, b) = (Q(a+b) - Q(a-b))/4 and
         T3(a, b, b) = (P(b+a) - P(b-a) - 2 P(a))/6, Q(v) and P(v) being s'' and
         s''' along y(t) with y' = v, y'' = y''' = 0.
+
         """
-        X = _as_vector(X, 6, "X")
-        u = _as_vector(u, 4, "u")
+        X = _as_vector(X, 6, 'X')
+        u = _as_vector(u, 4, 'u')
         y, yd = X[:3], X[3:]
         legs = []
         Jq_l, Mv, h, G = self._fast_terms(y.tolist(), yd.tolist(), legs)
@@ -1317,7 +1349,7 @@ class RobotModel:
 
     def kinetic_energy(self, pose, velocity):
         """Kinetic energy [J] of all bodies, 1/2 ydot^T R^T M R ydot."""
-        v = _as_vector(velocity, 3, "velocity")
+        v = _as_vector(velocity, 3, 'velocity')
         return 0.5 * v @ self.mass_matrix(pose) @ v
 
     def potential_energy(self, pose):
@@ -1332,7 +1364,7 @@ class RobotModel:
 class _LegArrays:
     """The parts of :class:`Geometry` that _body_derivatives reads, from scalars."""
 
-    __slots__ = ("r", "w", "u", "ep", "den")
+    __slots__ = ('r', 'w', 'u', 'ep', 'den')
 
     def __init__(self, legs, l2):
         # legs: (4, 7) rows (rx, ry, wx, wy, cos q, sin q, den)
@@ -1347,7 +1379,8 @@ class _LegArrays:
 
 
 def min_norm_solve(Bm, b):
-    """Minimum-norm solution u (n,) of the underdetermined B u = b, B (m, n), m < n.
+    """
+    Minimum-norm solution u (n,) of the underdetermined B u = b, B (m, n), m < n.
 
     Orthogonal-triangular decomposition (Lawson & Hanson, ch. 13): B^T = Q R,
     so B = R^T Q^T, u = Q z with R^T z = b. Raises ModelError when B is rank
@@ -1356,7 +1389,7 @@ def min_norm_solve(Bm, b):
     Q, Rt = np.linalg.qr(Bm.T)
     diag = np.abs(np.diag(Rt))
     if diag.min() <= 1e-12 * max(diag.max(), 1e-300):
-        raise ModelError("the input matrix is rank deficient: the pose is singular")
+        raise ModelError('the input matrix is rank deficient: the pose is singular')
     z = _solve_lower(Rt.T, b)
     return Q @ z
 
@@ -1371,12 +1404,13 @@ def _solve_lower(L, b):
 
 
 def null_vector(Bm):
-    """Unit vector (n,) spanning the null space of a full-rank B (n-1, n).
+    """
+    Unit vector (n,) spanning the null space of a full-rank B (n-1, n).
 
     Taken from the complete QR decomposition of B^T (its last column of Q);
     the sign makes the largest-magnitude entry positive.
     """
-    Q, _ = np.linalg.qr(Bm.T, mode="complete")
+    Q, _ = np.linalg.qr(Bm.T, mode='complete')
     n = Q[:, -1]
     if n[np.argmax(np.abs(n))] < 0:
         n = -n
@@ -1384,7 +1418,8 @@ def null_vector(Bm):
 
 
 def _chol3(Mv):
-    """Cholesky factor L (M = L L^T) of a symmetric positive definite 3x3 matrix.
+    """
+    Cholesky factor L (M = L L^T) of a symmetric positive definite 3x3 matrix.
 
     ``Mv`` = (m00, m01, m02, m11, m12, m22); returns (L00, L10, L20, L11, L21, L22).
     A matrix that is not positive definite raises ValueError (math domain error).
@@ -1411,8 +1446,10 @@ def _chol_solve3(L, r0, r1, r2):
 
 
 def _lstsq3(J, r):
-    """Least-squares x (3 floats) of ``J x = r`` (J: rows of 3 floats, r: as many floats),
-    from the normal equations ``(J^T J) x = J^T r`` (J of full column rank)."""
+    """
+    Least-squares x (3 floats) of ``J x = r`` (J: rows of 3 floats, r: as many floats),
+    from the normal equations ``(J^T J) x = J^T r`` (J of full column rank).
+    """
     n00 = n01 = n02 = n11 = n12 = n22 = g0 = g1 = g2 = 0.0
     for (a, b, c), v in zip(J, r):
         n00 += a * a; n01 += a * b; n02 += a * c  # noqa: E702
@@ -1422,7 +1459,8 @@ def _lstsq3(J, r):
 
 
 def _solve_sym3(Mv, r0, r1, r2):
-    """Solve the symmetric positive definite 3x3 system M x = r by Cholesky.
+    """
+    Solve the symmetric positive definite 3x3 system M x = r by Cholesky.
 
     ``Mv`` = (m00, m01, m02, m11, m12, m22); returns a tuple of 3 floats.
     """
@@ -1430,7 +1468,8 @@ def _solve_sym3(Mv, r0, r1, r2):
 
 
 def _inv_sym3(Mv):
-    """Inverse of the symmetric positive definite 3x3 ``Mv`` = (m00, m01, m02, m11, m12, m22).
+    """
+    Inverse of the symmetric positive definite 3x3 ``Mv`` = (m00, m01, m02, m11, m12, m22).
 
     By Cholesky, M = L L^T and M^{-1} = L^{-T} L^{-1}; returns the inverse's
     (i00, i01, i02, i11, i12, i22), floats. The mass matrix of the working

@@ -1,4 +1,5 @@
-"""The plant: the robot's true dynamics integrated over one sampling period.
+"""
+The plant: the robot's true dynamics integrated over one sampling period.
 
 :class:`Plant` stands in for the four drives and the mechanism. It advances the
 state X = (y, ydot) by one sampling period with the drive torques held
@@ -35,11 +36,11 @@ Gaussian noise.
 from __future__ import annotations
 
 from dataclasses import dataclass
+
 import numpy as np
+from redpar_ros.model import _solve_sym3, ModelError, RobotModel
 
-from redpar_ros.model import ModelError, RobotModel, _solve_sym3
-
-__all__ = ["Plant", "StepResult", "PlantError"]
+__all__ = ['Plant', 'StepResult', 'PlantError']
 
 
 class PlantError(ValueError):
@@ -48,7 +49,8 @@ class PlantError(ValueError):
 
 @dataclass
 class StepResult:
-    """What one plant step applied.
+    """
+    What one plant step applied.
 
     Attributes
     ----------
@@ -56,6 +58,7 @@ class StepResult:
         Torques applied after saturation.
     saturated : (4,) ndarray of bool
         Drives whose command exceeded the limit.
+
     """
 
     applied: np.ndarray
@@ -63,7 +66,8 @@ class StepResult:
 
 
 class Plant:
-    """The simulated robot: true dynamics, saturation, encoders with noise.
+    """
+    The simulated robot: true dynamics, saturation, encoders with noise.
 
     Parameters
     ----------
@@ -98,6 +102,7 @@ class Plant:
         Gear mesh damping once the gap is closed.
     backlash_substeps : int
         RK4 sub-steps per period when backlash is on.
+
     """
 
     def __init__(self, model: RobotModel, dt=0.001, noise_std_m=0.0, noise_std_rad=None,
@@ -105,21 +110,21 @@ class Plant:
                  substeps=1, backlash=0.0, gear_stiffness=20000.0, gear_damping=5.0,
                  backlash_substeps=8):
         if not (np.isfinite(dt) and dt > 0):
-            raise PlantError(f"dt must be a positive period in s, got {dt}")
+            raise PlantError(f'dt must be a positive period in s, got {dt}')
         if not (np.isfinite(payload_fraction) and payload_fraction > -1.0):
-            raise PlantError(f"payload_fraction must be > -1, got {payload_fraction}")
+            raise PlantError(f'payload_fraction must be > -1, got {payload_fraction}')
         if not (np.isfinite(joint_friction) and joint_friction >= 0.0):
-            raise PlantError(f"joint_friction must be >= 0 N m s/rad, got {joint_friction}")
+            raise PlantError(f'joint_friction must be >= 0 N m s/rad, got {joint_friction}')
         if int(substeps) < 1:
-            raise PlantError(f"substeps must be >= 1, got {substeps}")
-        for name, val in (("noise_std_m", noise_std_m), ("noise_std_rad", noise_std_rad),
-                          ("noise_std_rad_s", noise_std_rad_s)):
+            raise PlantError(f'substeps must be >= 1, got {substeps}')
+        for name, val in (('noise_std_m', noise_std_m), ('noise_std_rad', noise_std_rad),
+                          ('noise_std_rad_s', noise_std_rad_s)):
             if val is not None and not (np.isfinite(val) and val >= 0.0):
-                raise PlantError(f"{name} must be >= 0, got {val}")
-        for name, val in (("backlash", backlash), ("gear_stiffness", gear_stiffness),
-                          ("gear_damping", gear_damping)):
+                raise PlantError(f'{name} must be >= 0, got {val}')
+        for name, val in (('backlash', backlash), ('gear_stiffness', gear_stiffness),
+                          ('gear_damping', gear_damping)):
             if not (np.isfinite(val) and val >= 0.0):
-                raise PlantError(f"{name} must be >= 0, got {val}")
+                raise PlantError(f'{name} must be >= 0, got {val}')
         self.backlash = float(backlash)
         self.gear_stiffness = float(gear_stiffness)
         self.gear_damping = float(gear_damping)
@@ -131,7 +136,7 @@ class Plant:
             # The rotor is on the motor side of the gear: take it off the arm.
             self.motor_inertia = model.J_r
             if self.motor_inertia <= 0.0:
-                raise PlantError("backlash needs a rotor_inertia > 0 on the motor side")
+                raise PlantError('backlash needs a rotor_inertia > 0 on the motor side')
             self.arm_model = self.model.with_rotor_inertia(0.0)
         self.dt = float(dt)
         self.substeps = int(substeps)
@@ -157,9 +162,9 @@ class Plant:
         pose = np.asarray(pose, float)
         velocity = np.asarray(velocity, float)
         if pose.shape != (3,) or velocity.shape != (3,):
-            raise PlantError("pose and velocity must have shape (3,)")
+            raise PlantError('pose and velocity must have shape (3,)')
         if not (np.all(np.isfinite(pose)) and np.all(np.isfinite(velocity))):
-            raise PlantError("pose and velocity must be finite")
+            raise PlantError('pose and velocity must be finite')
         self.model.drive_angles(pose)  # raises for an unreachable pose
         self._y = [float(v) for v in pose]
         self._yd = [float(v) for v in velocity]
@@ -177,14 +182,15 @@ class Plant:
         self.last_applied = np.zeros(4)
 
     def snapshot(self):
-        """Everything a step and :meth:`encoders` change, for :meth:`restore`.
+        """
+        Everything a step and :meth:`encoders` change, for :meth:`restore`.
 
         An opaque tuple (positions, velocities, the drives' motor side with
         backlash, time, step count, last torque, the noise generator's state):
         cheap (~2 us), so that a step can be computed ahead and undone
         (:meth:`redpar_ros.loop.PlantLoop.prepare`).
         """
-        return (self._y, self._yd, getattr(self, "_th", None), getattr(self, "_thd", None),
+        return (self._y, self._yd, getattr(self, '_th', None), getattr(self, '_thd', None),
                 self.time, self.steps, self.last_applied, self._last_noise,
                 self._rng.bit_generator.state)
 
@@ -229,7 +235,8 @@ class Plant:
         return _solve_sym3(Mv, r[0], r[1], r[2])
 
     def saturate(self, torque):
-        """Validate and clip a torque command (4,) [N m] to the drive limits.
+        """
+        Validate and clip a torque command (4,) [N m] to the drive limits.
 
         Returns
         -------
@@ -240,18 +247,20 @@ class Plant:
         ------
         PlantError
             For a non-finite or wrongly sized command.
+
         """
         u = np.asarray(torque, dtype=float)
         if u.shape != (4,):
-            raise PlantError(f"torque must have shape (4,), got {u.shape}")
+            raise PlantError(f'torque must have shape (4,), got {u.shape}')
         if not np.all(np.isfinite(u)):
-            raise PlantError(f"torque must be finite, got {u.tolist()}")
+            raise PlantError(f'torque must be finite, got {u.tolist()}')
         lim = self.torque_limit
         applied = np.clip(u, -lim, lim)
         return StepResult(applied, np.abs(u) > lim)
 
     def step(self, torque):
-        """Advance one sampling period with ``torque`` (4,) [N m] held constant.
+        """
+        Advance one sampling period with ``torque`` (4,) [N m] held constant.
 
         Non-finite or wrongly sized torques raise :class:`PlantError` and leave
         the state untouched. Torques beyond the limit are clipped and reported
@@ -286,7 +295,7 @@ class Plant:
                 yd = [yd[i] + h / 6.0 * (a1[i] + 2.0 * a2[i] + 2.0 * a3[i] + a4[i])
                       for i in range(3)]
         except ModelError as exc:
-            raise PlantError(f"the plant left the workspace at t = {self.time:.4f} s: {exc}") \
+            raise PlantError(f'the plant left the workspace at t = {self.time:.4f} s: {exc}') \
                 from exc
         self._y, self._yd = y, yd
         self.steps += 1
@@ -333,7 +342,7 @@ class Plant:
                 x = [a + h / 6.0 * (b1 + 2.0 * b2 + 2.0 * b3 + b4)
                      for a, b1, b2, b3, b4 in zip(x, k1, k2, k3, k4)]
         except ModelError as exc:
-            raise PlantError(f"the plant left the workspace at t = {self.time:.4f} s: {exc}") \
+            raise PlantError(f'the plant left the workspace at t = {self.time:.4f} s: {exc}') \
                 from exc
         self._y, self._yd, self._th, self._thd = x[0:3], x[3:6], x[6:10], x[10:14]
 
@@ -346,7 +355,8 @@ class Plant:
 
     # ------------------------------------------------------------- encoders
     def encoders(self):
-        """What the four drive encoders read now.
+        """
+        What the four drive encoders read now.
 
         Returns
         -------
@@ -355,6 +365,7 @@ class Plant:
         qdot : (4,) ndarray [rad/s]
             Drive velocities: the difference of the angle noise over one
             period, or white noise of std ``noise_std_rad_s`` when given.
+
         """
         qs, J = self.model._fast_kin(self._y)
         q = np.array(qs)

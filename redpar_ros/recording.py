@@ -1,4 +1,5 @@
-"""Recording core: MCAP files in the ROS 2 (rosbag2) profile, without ROS imports.
+"""
+Recording core: MCAP files in the ROS 2 (rosbag2) profile, without ROS imports.
 
 This module writes and reads the recordings of the package. It is part of the
 numerical core: it never imports ``rclpy`` or a ROS message package. It deals in
@@ -84,6 +85,7 @@ the simulation for simulated time) unless said otherwise.
 
 from __future__ import annotations
 
+from collections.abc import Iterable, Iterator, Mapping, Sequence
 import dataclasses
 import functools
 import io
@@ -91,100 +93,99 @@ import json
 import math
 import operator
 import os
+from pathlib import Path
 import re
 import struct
 import sys
 import threading
-from collections.abc import Iterable, Iterator, Mapping, Sequence
-from pathlib import Path
 from typing import Any
 
-import numpy as np
-import yaml
+from mcap.data_stream import ReadDataStream
 from mcap.exceptions import McapError
 from mcap.opcode import Opcode
 from mcap.reader import make_reader
-from mcap.data_stream import ReadDataStream
 from mcap.records import Channel, Chunk, Message, Metadata, Schema
 from mcap.stream_reader import get_chunk_data_stream
 from mcap.writer import CompressionType, IndexType
 from mcap.writer import Writer as _McapWriter
 from mcap_ros2._dynamic import generate_dynamic
 from mcap_ros2.decoder import DecoderFactory
+import numpy as np
+import yaml
 
 __all__ = [
-    "COORDINATE_NAMES",
-    "DEFAULT_CHUNK_SIZE",
-    "DEFAULT_FLUSH_INTERVAL_NS",
-    "DEFAULT_QOS",
-    "DRIVE_NAMES",
-    "McapRecorder",
-    "METADATA_NAME",
-    "REQUIRED_TOPICS",
-    "ROS_DISTRO",
-    "RUN_TOPICS",
-    "RecordingError",
-    "RecoveryResult",
-    "Run",
-    "TOPIC_CLOCK",
-    "TOPIC_COMMAND",
-    "TOPIC_DIAGNOSTICS",
-    "TOPIC_JOINT_STATES",
-    "TOPIC_PARAMETER_EVENTS",
-    "TOPIC_PLATFORM_STATE",
-    "TOPIC_QOS",
-    "TOPIC_REFERENCE",
-    "TOPIC_ROSOUT",
-    "TOPIC_TYPES",
-    "clock_msg",
-    "decode",
-    "encode",
-    "iter_messages",
-    "joint_state_msg",
-    "message_definition",
-    "message_to_dict",
-    "parse_qos_profiles_yaml",
-    "qos_profile",
-    "qos_profiles_yaml",
-    "read_run",
-    "recover",
-    "reference_msg",
-    "stamp_to_ns",
-    "time_msg",
-    "type_hash",
+    'COORDINATE_NAMES',
+    'DEFAULT_CHUNK_SIZE',
+    'DEFAULT_FLUSH_INTERVAL_NS',
+    'DEFAULT_QOS',
+    'DRIVE_NAMES',
+    'McapRecorder',
+    'METADATA_NAME',
+    'REQUIRED_TOPICS',
+    'ROS_DISTRO',
+    'RUN_TOPICS',
+    'RecordingError',
+    'RecoveryResult',
+    'Run',
+    'TOPIC_CLOCK',
+    'TOPIC_COMMAND',
+    'TOPIC_DIAGNOSTICS',
+    'TOPIC_JOINT_STATES',
+    'TOPIC_PARAMETER_EVENTS',
+    'TOPIC_PLATFORM_STATE',
+    'TOPIC_QOS',
+    'TOPIC_REFERENCE',
+    'TOPIC_ROSOUT',
+    'TOPIC_TYPES',
+    'clock_msg',
+    'decode',
+    'encode',
+    'iter_messages',
+    'joint_state_msg',
+    'message_definition',
+    'message_to_dict',
+    'parse_qos_profiles_yaml',
+    'qos_profile',
+    'qos_profiles_yaml',
+    'read_run',
+    'recover',
+    'reference_msg',
+    'stamp_to_ns',
+    'time_msg',
+    'type_hash',
 ]
 
 # --------------------------------------------------------------------------------------
 # Names and constants
 # --------------------------------------------------------------------------------------
 
-TOPIC_REFERENCE = "/redpar/reference"
+TOPIC_REFERENCE = '/redpar/reference'
 """trajectory_msgs/msg/JointTrajectory; joint_names ``x_E, y_E, psi``; ``points[0]``
 is the current sample (positions/velocities/accelerations), further points are the
 preview; ``header.stamp`` = sample time."""
-TOPIC_JOINT_STATES = "/redpar/joint_states"
+TOPIC_JOINT_STATES = '/redpar/joint_states'
 """sensor_msgs/msg/JointState for ``drive_1..drive_4``: position [rad], velocity
 [rad/s], effort = applied torque [N m]."""
-TOPIC_COMMAND = "/redpar/command"
+TOPIC_COMMAND = '/redpar/command'
 """sensor_msgs/msg/JointState for ``drive_1..drive_4``: effort = commanded torque
 [N m]; ``header.stamp`` = the stamp of the feedback it answers."""
-TOPIC_PLATFORM_STATE = "/redpar/platform_state"
+TOPIC_PLATFORM_STATE = '/redpar/platform_state'
 """sensor_msgs/msg/JointState for ``x_E, y_E, psi`` ground truth: position [m, m,
 rad], velocity [m/s, m/s, rad/s]."""
-TOPIC_DIAGNOSTICS = "/diagnostics"
-TOPIC_CLOCK = "/clock"
-TOPIC_PARAMETER_EVENTS = "/parameter_events"
-TOPIC_ROSOUT = "/rosout"
+TOPIC_DIAGNOSTICS = '/diagnostics'
+TOPIC_CLOCK = '/clock'
+TOPIC_PARAMETER_EVENTS = '/parameter_events'
+TOPIC_ROSOUT = '/rosout'
 
 TOPIC_TYPES: dict[str, str] = {
-    TOPIC_REFERENCE: "trajectory_msgs/msg/JointTrajectory",
-    TOPIC_JOINT_STATES: "sensor_msgs/msg/JointState",
-    TOPIC_COMMAND: "sensor_msgs/msg/JointState",
-    TOPIC_PLATFORM_STATE: "sensor_msgs/msg/JointState",
-    TOPIC_DIAGNOSTICS: "diagnostic_msgs/msg/DiagnosticArray",
-    TOPIC_CLOCK: "rosgraph_msgs/msg/Clock",
-    TOPIC_PARAMETER_EVENTS: "rcl_interfaces/msg/ParameterEvent",
-    TOPIC_ROSOUT: "rcl_interfaces/msg/Log",
+    TOPIC_REFERENCE: 'trajectory_msgs/msg/JointTrajectory',
+    TOPIC_JOINT_STATES: 'sensor_msgs/msg/JointState',
+    TOPIC_COMMAND: 'sensor_msgs/msg/JointState',
+    TOPIC_PLATFORM_STATE: 'sensor_msgs/msg/JointState',
+    TOPIC_DIAGNOSTICS: 'diagnostic_msgs/msg/DiagnosticArray',
+    TOPIC_CLOCK: 'rosgraph_msgs/msg/Clock',
+    TOPIC_PARAMETER_EVENTS: 'rcl_interfaces/msg/ParameterEvent',
+    TOPIC_ROSOUT: 'rcl_interfaces/msg/Log',
 }
 """Message type of every topic the package records."""
 
@@ -194,13 +195,13 @@ REQUIRED_TOPICS = (TOPIC_REFERENCE, TOPIC_JOINT_STATES, TOPIC_COMMAND)
 """Topics :func:`read_run` requires by default (the ground truth
 :data:`TOPIC_PLATFORM_STATE` exists only in simulation)."""
 
-DRIVE_NAMES = ("drive_1", "drive_2", "drive_3", "drive_4")
-COORDINATE_NAMES = ("x_E", "y_E", "psi")
+DRIVE_NAMES = ('drive_1', 'drive_2', 'drive_3', 'drive_4')
+COORDINATE_NAMES = ('x_E', 'y_E', 'psi')
 
-ROS_DISTRO = "jazzy"
-METADATA_NAME = "redpar"
+ROS_DISTRO = 'jazzy'
+METADATA_NAME = 'redpar'
 """Name of the Metadata records holding the run description."""
-ROSBAG2_METADATA_NAME = "rosbag2"
+ROSBAG2_METADATA_NAME = 'rosbag2'
 ROSBAG2_METADATA_VERSION = 9
 
 DEFAULT_CHUNK_SIZE = 768 * 1024
@@ -209,14 +210,15 @@ by rosbag2."""
 DEFAULT_FLUSH_INTERVAL_NS = 500_000_000
 """Default longest log-time span of a chunk before it is written [ns]."""
 
-_MAGIC = b"\x89MCAP0\r\n"
+_MAGIC = b'\x89MCAP0\r\n'
 _FOOTER_AND_MAGIC = 1 + 8 + 20 + 8
-_LIBRARY = "redpar_ros.recording (mcap-python)"
+_LIBRARY = 'redpar_ros.recording (mcap-python)'
 _UINT64_MAX = 2**64 - 1
 
 
 class RecordingError(ValueError):
-    """A recording is unreadable, incomplete or not what the package expects.
+    """
+    A recording is unreadable, incomplete or not what the package expects.
 
     Also raised for message definitions that cannot be found and messages that
     cannot be encoded. The message is meant for the user (no traceback needed).
@@ -227,15 +229,15 @@ class RecordingError(ValueError):
 # Message definitions and type hashes
 # --------------------------------------------------------------------------------------
 
-_ROS_NAME = r"[A-Za-z][A-Za-z0-9_]*"
-_TYPE_NAME_RE = re.compile(rf"^({_ROS_NAME})/(?:({_ROS_NAME})/)?({_ROS_NAME})$")
+_ROS_NAME = r'[A-Za-z][A-Za-z0-9_]*'
+_TYPE_NAME_RE = re.compile(rf'^({_ROS_NAME})/(?:({_ROS_NAME})/)?({_ROS_NAME})$')
 # Same expressions as rosbag2's local_message_definition_source.cpp.
-_MSG_FIELD_TYPE_RE = re.compile(r"(?:^|\n)\s*([a-zA-Z0-9_/]+)(?:\[[^\]]*\])?\s+")
+_MSG_FIELD_TYPE_RE = re.compile(r'(?:^|\n)\s*([a-zA-Z0-9_/]+)(?:\[[^\]]*\])?\s+')
 _DEFINITION_PRIMITIVES = frozenset(
-    "bool byte char float32 float64 int8 uint8 int16 uint16 int32 uint32 int64 uint64 "
-    "string".split()
+    'bool byte char float32 float64 int8 uint8 int16 uint16 int32 uint32 int64 uint64 '
+    'string'.split()
 )
-_DELIMITER = "=" * 80
+_DELIMITER = '=' * 80
 
 
 def _split_type(type_name: str) -> tuple[str, str, str]:
@@ -245,19 +247,21 @@ def _split_type(type_name: str) -> tuple[str, str, str]:
         raise RecordingError(
             f"invalid message type name {type_name!r}: expected 'pkg/msg/Type' or 'pkg/Type'"
         )
-    return m.group(1), m.group(2) or "msg", m.group(3)
+    return m.group(1), m.group(2) or 'msg', m.group(3)
 
 
 def _normalize_type(type_name: str) -> str:
     pkg, ns, name = _split_type(type_name)
-    return f"{pkg}/{ns}/{name}"
+    return f'{pkg}/{ns}/{name}'
 
 
 def _search_prefixes() -> list[Path]:
-    """Install prefixes searched for ``share/<pkg>/``: AMENT_PREFIX_PATH, then this
-    interpreter's prefix (the venv, where the ROS wheels install the share files)."""
+    """
+    Install prefixes searched for ``share/<pkg>/``: AMENT_PREFIX_PATH, then this
+    interpreter's prefix (the venv, where the ROS wheels install the share files).
+    """
     prefixes: list[Path] = []
-    for entry in os.environ.get("AMENT_PREFIX_PATH", "").split(os.pathsep):
+    for entry in os.environ.get('AMENT_PREFIX_PATH', '').split(os.pathsep):
         if entry:
             prefixes.append(Path(entry))
     for extra in (sys.prefix, sys.base_prefix):
@@ -270,21 +274,21 @@ def _search_prefixes() -> list[Path]:
 def _find_share_file(pkg: str, namespace: str, filename: str) -> Path:
     prefixes = _search_prefixes()
     for prefix in prefixes:
-        candidate = prefix / "share" / pkg / namespace / filename
+        candidate = prefix / 'share' / pkg / namespace / filename
         if candidate.is_file():
             return candidate
-    searched = ", ".join(str(p) for p in prefixes) or "(none)"
+    searched = ', '.join(str(p) for p in prefixes) or '(none)'
     raise RecordingError(
-        f"cannot find share/{pkg}/{namespace}/{filename} under the install prefixes "
-        f"{searched} (set AMENT_PREFIX_PATH to the prefix holding the ROS message packages)"
+        f'cannot find share/{pkg}/{namespace}/{filename} under the install prefixes '
+        f'{searched} (set AMENT_PREFIX_PATH to the prefix holding the ROS message packages)'
     )
 
 
 @functools.lru_cache(maxsize=None)
 def _msg_text(type_name: str) -> str:
     pkg, ns, name = _split_type(type_name)
-    path = _find_share_file(pkg, ns, name + ".msg")
-    return path.read_text(encoding="utf-8")
+    path = _find_share_file(pkg, ns, name + '.msg')
+    return path.read_text(encoding='utf-8')
 
 
 def _definition_dependencies(text: str, package: str) -> set[str]:
@@ -293,13 +297,14 @@ def _definition_dependencies(text: str, package: str) -> set[str]:
         typ = m.group(1)
         if typ in _DEFINITION_PRIMITIVES:
             continue
-        deps.add(typ if "/" in typ else f"{package}/{typ}")
+        deps.add(typ if '/' in typ else f'{package}/{typ}')
     return deps
 
 
 @functools.lru_cache(maxsize=None)
 def message_definition(type_name: str) -> str:
-    """Full ``ros2msg`` definition of a message type, as rosbag2 stores it.
+    """
+    Full ``ros2msg`` definition of a message type, as rosbag2 stores it.
 
     Parameters
     ----------
@@ -325,19 +330,20 @@ def message_definition(type_name: str) -> str:
     Notes
     -----
     Cached per process (``message_definition.cache_clear()`` resets it).
+
     """
     root = _normalize_type(type_name)
     seen: set[str] = set()
 
     def append_recursive(name: str, depth: int) -> str:
         if depth <= 0:
-            raise RecordingError(f"max recursion depth reached resolving definition of {root}")
+            raise RecordingError(f'max recursion depth reached resolving definition of {root}')
         text = _msg_text(_normalize_type(name))
         result = text
         for dep in sorted(_definition_dependencies(text, _split_type(name)[0])):
             if dep not in seen:
                 seen.add(dep)
-                result += "\n" + _DELIMITER + "\nMSG: " + dep + "\n"
+                result += '\n' + _DELIMITER + '\nMSG: ' + dep + '\n'
                 result += append_recursive(dep, depth - 1)
         return result
 
@@ -346,7 +352,8 @@ def message_definition(type_name: str) -> str:
 
 @functools.lru_cache(maxsize=None)
 def type_hash(type_name: str) -> str:
-    """RIHS01 type hash of a message type.
+    """
+    RIHS01 type hash of a message type.
 
     Parameters
     ----------
@@ -363,18 +370,19 @@ def type_hash(type_name: str) -> str:
     ------
     RecordingError
         If the file or the entry is missing.
+
     """
     pkg, ns, name = _split_type(type_name)
-    full = f"{pkg}/{ns}/{name}"
-    path = _find_share_file(pkg, ns, name + ".json")
+    full = f'{pkg}/{ns}/{name}'
+    path = _find_share_file(pkg, ns, name + '.json')
     try:
-        data = json.loads(path.read_text(encoding="utf-8"))
-        for entry in data["type_hashes"]:
-            if entry["type_name"] == full:
-                return str(entry["hash_string"])
+        data = json.loads(path.read_text(encoding='utf-8'))
+        for entry in data['type_hashes']:
+            if entry['type_name'] == full:
+                return str(entry['hash_string'])
     except (ValueError, KeyError, TypeError) as exc:
-        raise RecordingError(f"{path}: unreadable type description ({exc})") from exc
-    raise RecordingError(f"{path}: no type hash for {full}")
+        raise RecordingError(f'{path}: unreadable type description ({exc})') from exc
+    raise RecordingError(f'{path}: no type hash for {full}')
 
 
 # --------------------------------------------------------------------------------------
@@ -384,28 +392,28 @@ def type_hash(type_name: str) -> str:
 _INFINITE_DURATION = (9223372036, 854775807)  # RMW_DURATION_INFINITE
 _QOS_NAMES = {
     # rmw_qos_*_policy_to_str names, indexed by the rmw enum values
-    "history": ("system_default", "keep_last", "keep_all", "unknown"),
-    "reliability": ("system_default", "reliable", "best_effort", "unknown", "best_available"),
-    "durability": ("system_default", "transient_local", "volatile", "unknown", "best_available"),
-    "liveliness": (
-        "system_default",
-        "automatic",
-        "manual_by_node",
-        "manual_by_topic",
-        "unknown",
-        "best_available",
+    'history': ('system_default', 'keep_last', 'keep_all', 'unknown'),
+    'reliability': ('system_default', 'reliable', 'best_effort', 'unknown', 'best_available'),
+    'durability': ('system_default', 'transient_local', 'volatile', 'unknown', 'best_available'),
+    'liveliness': (
+        'system_default',
+        'automatic',
+        'manual_by_node',
+        'manual_by_topic',
+        'unknown',
+        'best_available',
     ),
 }
 _QOS_KEYS = (
-    "history",
-    "depth",
-    "reliability",
-    "durability",
-    "deadline",
-    "lifespan",
-    "liveliness",
-    "liveliness_lease_duration",
-    "avoid_ros_namespace_conventions",
+    'history',
+    'depth',
+    'reliability',
+    'durability',
+    'deadline',
+    'lifespan',
+    'liveliness',
+    'liveliness_lease_duration',
+    'avoid_ros_namespace_conventions',
 )
 
 
@@ -413,19 +421,19 @@ def _qos_duration(value: Any, what: str) -> dict[str, int]:
     if value is None:
         sec, nsec = _INFINITE_DURATION
     elif isinstance(value, Mapping):
-        sec, nsec = int(value["sec"]), int(value["nsec"])
+        sec, nsec = int(value['sec']), int(value['nsec'])
     elif isinstance(value, (tuple, list)) and len(value) == 2:
         sec, nsec = int(value[0]), int(value[1])
     elif isinstance(value, (int, np.integer)) and not isinstance(value, bool):
         sec, nsec = divmod(int(value), 1_000_000_000)
     else:
         raise RecordingError(
-            f"QoS {what}: expected None (infinite), {{sec, nsec}}, (sec, nsec) or integer "
-            f"nanoseconds, got {value!r}"
+            f'QoS {what}: expected None (infinite), {{sec, nsec}}, (sec, nsec) or integer '
+            f'nanoseconds, got {value!r}'
         )
     if sec < 0 or not 0 <= nsec <= 0xFFFFFFFF:
-        raise RecordingError(f"QoS {what}: invalid duration sec={sec} nsec={nsec}")
-    return {"sec": sec, "nsec": nsec}
+        raise RecordingError(f'QoS {what}: invalid duration sec={sec} nsec={nsec}')
+    return {'sec': sec, 'nsec': nsec}
 
 
 def _qos_policy(value: Any, what: str) -> str:
@@ -435,22 +443,23 @@ def _qos_policy(value: Any, what: str) -> str:
             return names[int(value)]
     elif isinstance(value, str) and value.lower() in names:
         return value.lower()
-    raise RecordingError(f"QoS {what}: invalid value {value!r} (expected one of {names})")
+    raise RecordingError(f'QoS {what}: invalid value {value!r} (expected one of {names})')
 
 
 def qos_profile(
     *,
-    history: str | int = "keep_last",
+    history: str | int = 'keep_last',
     depth: int = 10,
-    reliability: str | int = "reliable",
-    durability: str | int = "volatile",
+    reliability: str | int = 'reliable',
+    durability: str | int = 'volatile',
     deadline: Any = None,
     lifespan: Any = None,
-    liveliness: str | int = "automatic",
+    liveliness: str | int = 'automatic',
     liveliness_lease_duration: Any = None,
     avoid_ros_namespace_conventions: bool = False,
 ) -> dict[str, Any]:
-    """One offered QoS profile in rosbag2's (metadata version 9) form.
+    """
+    One offered QoS profile in rosbag2's (metadata version 9) form.
 
     Parameters
     ----------
@@ -470,22 +479,23 @@ def qos_profile(
     dict
         Keys in rosbag2's order: history, depth, reliability, durability, deadline,
         lifespan, liveliness, liveliness_lease_duration, avoid_ros_namespace_conventions.
+
     """
     depth_i = operator.index(depth)
     if depth_i < 0:
-        raise RecordingError(f"QoS depth must be >= 0, got {depth}")
+        raise RecordingError(f'QoS depth must be >= 0, got {depth}')
     return {
-        "history": _qos_policy(history, "history"),
-        "depth": depth_i,
-        "reliability": _qos_policy(reliability, "reliability"),
-        "durability": _qos_policy(durability, "durability"),
-        "deadline": _qos_duration(deadline, "deadline"),
-        "lifespan": _qos_duration(lifespan, "lifespan"),
-        "liveliness": _qos_policy(liveliness, "liveliness"),
-        "liveliness_lease_duration": _qos_duration(
-            liveliness_lease_duration, "liveliness_lease_duration"
+        'history': _qos_policy(history, 'history'),
+        'depth': depth_i,
+        'reliability': _qos_policy(reliability, 'reliability'),
+        'durability': _qos_policy(durability, 'durability'),
+        'deadline': _qos_duration(deadline, 'deadline'),
+        'lifespan': _qos_duration(lifespan, 'lifespan'),
+        'liveliness': _qos_policy(liveliness, 'liveliness'),
+        'liveliness_lease_duration': _qos_duration(
+            liveliness_lease_duration, 'liveliness_lease_duration'
         ),
-        "avoid_ros_namespace_conventions": bool(avoid_ros_namespace_conventions),
+        'avoid_ros_namespace_conventions': bool(avoid_ros_namespace_conventions),
     }
 
 
@@ -494,7 +504,7 @@ DEFAULT_QOS = qos_profile()
 
 TOPIC_QOS: dict[str, list[dict[str, Any]]] = {
     TOPIC_ROSOUT: [
-        qos_profile(depth=1000, durability="transient_local", lifespan=(10, 0))
+        qos_profile(depth=1000, durability='transient_local', lifespan=(10, 0))
     ],  # rcl_qos_profile_rosout_default
     TOPIC_PARAMETER_EVENTS: [qos_profile(depth=1000)],  # rmw_qos_profile_parameter_events
 }
@@ -504,15 +514,16 @@ TOPIC_QOS: dict[str, list[dict[str, Any]]] = {
 
 def _normalize_qos_profile(item: Any) -> dict[str, Any]:
     if not isinstance(item, Mapping):
-        raise RecordingError(f"QoS profile must be a mapping, got {item!r}")
+        raise RecordingError(f'QoS profile must be a mapping, got {item!r}')
     missing = [k for k in _QOS_KEYS if k not in item]
     if missing:
-        raise RecordingError(f"QoS profile lacks the key(s) {missing}")
+        raise RecordingError(f'QoS profile lacks the key(s) {missing}')
     return qos_profile(**{k: item[k] for k in _QOS_KEYS})
 
 
 def parse_qos_profiles_yaml(text: str) -> list[dict[str, Any]]:
-    """Parse an ``offered_qos_profiles`` YAML string.
+    """
+    Parse an ``offered_qos_profiles`` YAML string.
 
     Parameters
     ----------
@@ -530,24 +541,26 @@ def parse_qos_profiles_yaml(text: str) -> list[dict[str, Any]]:
     ------
     RecordingError
         If the text is not such a list.
+
     """
     if text is None or not str(text).strip():
         return []
     try:
         data = yaml.safe_load(text)
     except yaml.YAMLError as exc:
-        raise RecordingError(f"offered_qos_profiles is not valid YAML: {exc}") from exc
+        raise RecordingError(f'offered_qos_profiles is not valid YAML: {exc}') from exc
     if data is None:
         return []
     if isinstance(data, Mapping):
         data = [data]
     if not isinstance(data, list):
-        raise RecordingError(f"offered_qos_profiles must be a YAML list, got {data!r}")
+        raise RecordingError(f'offered_qos_profiles must be a YAML list, got {data!r}')
     return [_normalize_qos_profile(item) for item in data]
 
 
 def qos_profiles_yaml(profiles: Any = None) -> str:
-    """Serialize offered QoS profiles as rosbag2 stores them in channel metadata.
+    """
+    Serialize offered QoS profiles as rosbag2 stores them in channel metadata.
 
     Parameters
     ----------
@@ -560,6 +573,7 @@ def qos_profiles_yaml(profiles: Any = None) -> str:
     str
         Block-style YAML as yaml-cpp's ``YAML::Dump`` prints it (no trailing
         newline; ``[]`` for no profile).
+
     """
     if profiles is None:
         items = [DEFAULT_QOS]
@@ -576,25 +590,25 @@ def qos_profiles_yaml(profiles: Any = None) -> str:
 # A tiny YAML emitter in yaml-cpp's block style (for rosbag2-identical metadata)
 # --------------------------------------------------------------------------------------
 
-_PLAIN_SAFE_RE = re.compile(r"^[A-Za-z_/][A-Za-z0-9_./+-]*$")
+_PLAIN_SAFE_RE = re.compile(r'^[A-Za-z_/][A-Za-z0-9_./+-]*$')
 _YAML_RESERVED = frozenset(
-    "true false yes no on off null y n ~".split()
+    'true false yes no on off null y n ~'.split()
 )
 
 
 def _yaml_scalar(value: Any) -> str:
     if value is None:
-        return "~"
+        return '~'
     if isinstance(value, (bool, np.bool_)):
-        return "true" if value else "false"
+        return 'true' if value else 'false'
     if isinstance(value, (int, np.integer)):
         return str(int(value))
     if isinstance(value, (float, np.floating)):
         v = float(value)
         if math.isnan(v):
-            return ".nan"
+            return '.nan'
         if math.isinf(v):
-            return ".inf" if v > 0 else "-.inf"
+            return '.inf' if v > 0 else '-.inf'
         return repr(v)
     s = str(value)
     if s and _PLAIN_SAFE_RE.match(s) and s.lower() not in _YAML_RESERVED:
@@ -603,39 +617,39 @@ def _yaml_scalar(value: Any) -> str:
 
 
 def _yaml_lines(obj: Any, indent: int) -> list[str]:
-    pad = " " * indent
+    pad = ' ' * indent
     lines: list[str] = []
     if isinstance(obj, Mapping):
         for key, value in obj.items():
             k = _yaml_scalar(key)
             if isinstance(value, (Mapping, list, tuple)) and len(value):
-                lines.append(f"{pad}{k}:")
+                lines.append(f'{pad}{k}:')
                 lines.extend(_yaml_lines(value, indent + 2))
             else:
-                lines.append(f"{pad}{k}: {_yaml_inline(value)}")
+                lines.append(f'{pad}{k}: {_yaml_inline(value)}')
     else:
         for item in obj:
             if isinstance(item, (Mapping, list, tuple)) and len(item):
                 sub = _yaml_lines(item, indent + 2)
-                sub[0] = f"{pad}- {sub[0][indent + 2:]}"
+                sub[0] = f'{pad}- {sub[0][indent + 2:]}'
                 lines.extend(sub)
             else:
-                lines.append(f"{pad}- {_yaml_inline(item)}")
+                lines.append(f'{pad}- {_yaml_inline(item)}')
     return lines
 
 
 def _yaml_inline(value: Any) -> str:
     if isinstance(value, Mapping):
-        return "{}"
+        return '{}'
     if isinstance(value, (list, tuple)):
-        return "[]"
+        return '[]'
     return _yaml_scalar(value)
 
 
 def _yaml_dump(obj: Any) -> str:
     if isinstance(obj, (Mapping, list, tuple)) and not len(obj):
         return _yaml_inline(obj)
-    return "\n".join(_yaml_lines(obj, 0))
+    return '\n'.join(_yaml_lines(obj, 0))
 
 
 # --------------------------------------------------------------------------------------
@@ -643,23 +657,23 @@ def _yaml_dump(obj: Any) -> str:
 # --------------------------------------------------------------------------------------
 
 _PRIM_FORMATS = {
-    "bool": ("?", 1, np.bool_),
-    "byte": ("B", 1, np.uint8),
-    "char": ("B", 1, np.uint8),
-    "int8": ("b", 1, np.int8),
-    "uint8": ("B", 1, np.uint8),
-    "int16": ("h", 2, np.dtype("<i2")),
-    "uint16": ("H", 2, np.dtype("<u2")),
-    "int32": ("i", 4, np.dtype("<i4")),
-    "uint32": ("I", 4, np.dtype("<u4")),
-    "int64": ("q", 8, np.dtype("<i8")),
-    "uint64": ("Q", 8, np.dtype("<u8")),
-    "float32": ("f", 4, np.dtype("<f4")),
-    "float64": ("d", 8, np.dtype("<f8")),
+    'bool': ('?', 1, np.bool_),
+    'byte': ('B', 1, np.uint8),
+    'char': ('B', 1, np.uint8),
+    'int8': ('b', 1, np.int8),
+    'uint8': ('B', 1, np.uint8),
+    'int16': ('h', 2, np.dtype('<i2')),
+    'uint16': ('H', 2, np.dtype('<u2')),
+    'int32': ('i', 4, np.dtype('<i4')),
+    'uint32': ('I', 4, np.dtype('<u4')),
+    'int64': ('q', 8, np.dtype('<i8')),
+    'uint64': ('Q', 8, np.dtype('<u8')),
+    'float32': ('f', 4, np.dtype('<f4')),
+    'float64': ('d', 8, np.dtype('<f8')),
 }
-_TIME_TYPES = ("builtin_interfaces/msg/Time", "builtin_interfaces/msg/Duration")
-_FIELD_TYPE_RE = re.compile(r"^([A-Za-z][A-Za-z0-9_/]*)(?:<=(\d+))?(?:\[(<=)?(\d*)\])?$")
-_CONSTANT_RE = re.compile(r"^[A-Za-z][A-Za-z0-9_]*\s*=")
+_TIME_TYPES = ('builtin_interfaces/msg/Time', 'builtin_interfaces/msg/Duration')
+_FIELD_TYPE_RE = re.compile(r'^([A-Za-z][A-Za-z0-9_/]*)(?:<=(\d+))?(?:\[(<=)?(\d*)\])?$')
+_CONSTANT_RE = re.compile(r'^[A-Za-z][A-Za-z0-9_]*\s*=')
 
 
 @dataclasses.dataclass(frozen=True)
@@ -675,36 +689,36 @@ def _fields(type_name: str) -> tuple[_Field, ...]:
     pkg, _, _ = _split_type(type_name)
     fields = []
     for raw in _msg_text(type_name).splitlines():
-        line = raw.split("#", 1)[0].strip()
+        line = raw.split('#', 1)[0].strip()
         if not line:
             continue
         parts = line.split(None, 1)
         if len(parts) < 2:
-            raise RecordingError(f"{type_name}: cannot parse definition line {raw!r}")
+            raise RecordingError(f'{type_name}: cannot parse definition line {raw!r}')
         type_tok, rest = parts
         if _CONSTANT_RE.match(rest):
             continue  # constant
         name = rest.split()[0]
         m = _FIELD_TYPE_RE.match(type_tok)
         if m is None:
-            raise RecordingError(f"{type_name}: cannot parse field type {type_tok!r}")
+            raise RecordingError(f'{type_name}: cannot parse field type {type_tok!r}')
         base, _strbound, bounded, count = m.groups()
-        if base in _PRIM_FORMATS or base in ("string", "wstring"):
+        if base in _PRIM_FORMATS or base in ('string', 'wstring'):
             pass
-        elif base == "Header":
-            base = "std_msgs/msg/Header"
-        elif "/" in base:
+        elif base == 'Header':
+            base = 'std_msgs/msg/Header'
+        elif '/' in base:
             base = _normalize_type(base)
         else:
-            base = f"{pkg}/msg/{base}"
-        if "[" not in type_tok:
+            base = f'{pkg}/msg/{base}'
+        if '[' not in type_tok:
             array, size = None, None
-        elif count == "":
-            array, size = "seq", None
+        elif count == '':
+            array, size = 'seq', None
         elif bounded:
-            array, size = "seq", int(count)
+            array, size = 'seq', int(count)
         else:
-            array, size = "fixed", int(count)
+            array, size = 'fixed', int(count)
         fields.append(_Field(name, base, array, size))
     return tuple(fields)
 
@@ -718,10 +732,10 @@ def _get(value: Any, name: str) -> Any:
 
 
 class _CdrWriter:
-    __slots__ = ("buf", "pad")
+    __slots__ = ('buf', 'pad')
 
     def __init__(self, pad: int = 0) -> None:
-        self.buf = bytearray(b"\x00\x01\x00\x00")  # CDR_LE encapsulation, options 0
+        self.buf = bytearray(b'\x00\x01\x00\x00')  # CDR_LE encapsulation, options 0
         self.pad = pad
 
     def align(self, size: int) -> None:
@@ -732,55 +746,55 @@ class _CdrWriter:
     def pack(self, fmt: str, size: int, *values: Any) -> None:
         if size > 1:
             self.align(size)
-        self.buf += struct.pack("<" + fmt, *values)
+        self.buf += struct.pack('<' + fmt, *values)
 
     def string(self, value: Any, where: str) -> None:
         if value is None:
-            value = ""
+            value = ''
         if isinstance(value, (bytes, bytearray)):
             data = bytes(value)
         elif isinstance(value, str):
-            data = value.encode("utf-8")
+            data = value.encode('utf-8')
         else:
-            raise RecordingError(f"{where}: expected a string, got {type(value).__name__}")
-        self.pack("I", 4, len(data) + 1)
-        self.buf += data + b"\x00"
+            raise RecordingError(f'{where}: expected a string, got {type(value).__name__}')
+        self.pack('I', 4, len(data) + 1)
+        self.buf += data + b'\x00'
 
 
 def _primitive_array(value: Any, base: str, where: str) -> np.ndarray:
     _, _, dtype = _PRIM_FORMATS[base]
     if value is None:
         return np.zeros(0, dtype=dtype)
-    if base in ("float64", "float32") and not isinstance(value, (bytes, bytearray, memoryview)):
+    if base in ('float64', 'float32') and not isinstance(value, (bytes, bytearray, memoryview)):
         try:  # fast path for the common case
             arr = np.asarray(value, dtype=dtype)
         except (TypeError, ValueError) as exc:
-            raise RecordingError(f"{where}: cannot convert to {base}[] ({exc})") from exc
+            raise RecordingError(f'{where}: cannot convert to {base}[] ({exc})') from exc
         if arr.ndim != 1:
-            raise RecordingError(f"{where}: expected a 1-D sequence, got shape {arr.shape}")
+            raise RecordingError(f'{where}: expected a 1-D sequence, got shape {arr.shape}')
         return arr
     if isinstance(value, (bytes, bytearray, memoryview)):
-        if base not in ("byte", "char", "uint8", "int8"):
-            raise RecordingError(f"{where}: bytes given for a {base}[] field")
+        if base not in ('byte', 'char', 'uint8', 'int8'):
+            raise RecordingError(f'{where}: bytes given for a {base}[] field')
         return np.frombuffer(bytes(value), dtype=dtype)
     if isinstance(value, (list, tuple)) and value and isinstance(value[0], (bytes, bytearray)):
-        return np.frombuffer(b"".join(bytes(v) for v in value), dtype=dtype)  # rclpy byte[]
+        return np.frombuffer(b''.join(bytes(v) for v in value), dtype=dtype)  # rclpy byte[]
     try:
         arr = np.asarray(value)
-        if arr.dtype.kind in "fc" and base not in ("float32", "float64"):
+        if arr.dtype.kind in 'fc' and base not in ('float32', 'float64'):
             if not np.all(np.isfinite(arr)) or not np.all(arr == np.round(arr)):
-                raise RecordingError(f"{where}: non-integer values for a {base}[] field")
-        if arr.size and arr.dtype.kind in "iu" and base not in ("float32", "float64", "bool"):
+                raise RecordingError(f'{where}: non-integer values for a {base}[] field')
+        if arr.size and arr.dtype.kind in 'iu' and base not in ('float32', 'float64', 'bool'):
             info = np.iinfo(dtype)
             if arr.min() < info.min or arr.max() > info.max:
-                raise RecordingError(f"{where}: values out of range for {base}")
+                raise RecordingError(f'{where}: values out of range for {base}')
         arr = arr.astype(dtype, copy=False)
     except (TypeError, ValueError) as exc:
         if isinstance(exc, RecordingError):
             raise
-        raise RecordingError(f"{where}: cannot convert to {base}[] ({exc})") from exc
+        raise RecordingError(f'{where}: cannot convert to {base}[] ({exc})') from exc
     if arr.ndim != 1:
-        raise RecordingError(f"{where}: expected a 1-D sequence, got shape {arr.shape}")
+        raise RecordingError(f'{where}: expected a 1-D sequence, got shape {arr.shape}')
     return arr
 
 
@@ -788,34 +802,34 @@ def _as_list(value: Any, where: str) -> list:
     if value is None:
         return []
     if isinstance(value, (str, bytes, Mapping)):
-        raise RecordingError(f"{where}: expected a sequence, got {type(value).__name__}")
+        raise RecordingError(f'{where}: expected a sequence, got {type(value).__name__}')
     try:
         return list(value)
     except TypeError as exc:
-        raise RecordingError(f"{where}: expected a sequence ({exc})") from exc
+        raise RecordingError(f'{where}: expected a sequence ({exc})') from exc
 
 
 def _encode_value(w: _CdrWriter, base: str, value: Any, where: str) -> None:
     if base in _PRIM_FORMATS:
         fmt, size, _ = _PRIM_FORMATS[base]
         if value is None:
-            value = False if base == "bool" else 0
+            value = False if base == 'bool' else 0
         if isinstance(value, (bytes, bytearray)) and len(value) == 1:
             value = value[0]  # rclpy byte / char fields
         try:
-            if fmt in "fd":
+            if fmt in 'fd':
                 value = float(value)
-            elif fmt == "?":
+            elif fmt == '?':
                 value = bool(value)
             else:
                 value = operator.index(value)
             w.pack(fmt, size, value)
         except (TypeError, struct.error, OverflowError) as exc:
-            raise RecordingError(f"{where}: invalid {base} value {value!r} ({exc})") from exc
-    elif base == "string":
+            raise RecordingError(f'{where}: invalid {base} value {value!r} ({exc})') from exc
+    elif base == 'string':
         w.string(value, where)
-    elif base == "wstring":
-        raise RecordingError(f"{where}: wstring fields are not supported")
+    elif base == 'wstring':
+        raise RecordingError(f'{where}: wstring fields are not supported')
     else:
         if base in _TIME_TYPES and isinstance(value, (int, np.integer)) and not isinstance(
             value, (bool, np.bool_)
@@ -823,7 +837,7 @@ def _encode_value(w: _CdrWriter, base: str, value: Any, where: str) -> None:
             value = time_msg(int(value))
         elif base in _TIME_TYPES and isinstance(value, float):
             raise RecordingError(
-                f"{where}: give times as integer nanoseconds or {{sec, nanosec}}, not float"
+                f'{where}: give times as integer nanoseconds or {{sec, nanosec}}, not float'
             )
         _encode_struct(w, base, value, where)
 
@@ -831,24 +845,24 @@ def _encode_value(w: _CdrWriter, base: str, value: Any, where: str) -> None:
 def _encode_struct(w: _CdrWriter, type_name: str, value: Any, where: str) -> None:
     fields = _fields(type_name)
     if not fields:
-        w.pack("B", 1, 0)  # structure_needs_at_least_one_member
+        w.pack('B', 1, 0)  # structure_needs_at_least_one_member
         return
     for f in fields:
         v = _get(value, f.name)
-        fw = f"{where}.{f.name}"
+        fw = f'{where}.{f.name}'
         if f.array is None:
             _encode_value(w, f.base, v, fw)
             continue
         if f.base in _PRIM_FORMATS:
             arr = _primitive_array(v, f.base, fw)
             n = arr.shape[0]
-            if f.array == "fixed":
+            if f.array == 'fixed':
                 if n != f.size:
-                    raise RecordingError(f"{fw}: expected {f.size} values, got {n}")
+                    raise RecordingError(f'{fw}: expected {f.size} values, got {n}')
             else:
                 if f.size is not None and n > f.size:
-                    raise RecordingError(f"{fw}: at most {f.size} values allowed, got {n}")
-                w.pack("I", 4, n)
+                    raise RecordingError(f'{fw}: at most {f.size} values allowed, got {n}')
+                w.pack('I', 4, n)
             if n:
                 size = _PRIM_FORMATS[f.base][1]
                 if size > 1:
@@ -856,28 +870,29 @@ def _encode_struct(w: _CdrWriter, type_name: str, value: Any, where: str) -> Non
                 w.buf += arr.tobytes()
         else:
             items = _as_list(v, fw)
-            if f.array == "fixed":
+            if f.array == 'fixed':
                 if len(items) != f.size:
-                    raise RecordingError(f"{fw}: expected {f.size} values, got {len(items)}")
+                    raise RecordingError(f'{fw}: expected {f.size} values, got {len(items)}')
             else:
                 if f.size is not None and len(items) > f.size:
                     raise RecordingError(
-                        f"{fw}: at most {f.size} values allowed, got {len(items)}"
+                        f'{fw}: at most {f.size} values allowed, got {len(items)}'
                     )
-                w.pack("I", 4, len(items))
+                w.pack('I', 4, len(items))
             for i, item in enumerate(items):
-                _encode_value(w, f.base, item, f"{fw}[{i}]")
+                _encode_value(w, f.base, item, f'{fw}[{i}]')
 
 
 def _encode(type_name: str, msg: Any, pad: int = 0) -> bytes:
     t = _normalize_type(type_name)
     w = _CdrWriter(pad)
-    _encode_struct(w, t, msg, t.rsplit("/", 1)[-1])
+    _encode_struct(w, t, msg, t.rsplit('/', 1)[-1])
     return bytes(w.buf)
 
 
 def encode(type_name: str, msg: Any) -> bytes:
-    """Serialize a message to CDR bytes without rclpy.
+    """
+    Serialize a message to CDR bytes without rclpy.
 
     Parameters
     ----------
@@ -903,6 +918,7 @@ def encode(type_name: str, msg: Any) -> bytes:
     ------
     RecordingError
         If the type is unknown or a value does not fit its field.
+
     """
     return _encode(type_name, msg)
 
@@ -915,7 +931,8 @@ def _decoder(type_name: str):
 
 
 def decode(type_name: str, data: bytes) -> Any:
-    """Deserialize CDR bytes (inverse of :func:`encode`).
+    """
+    Deserialize CDR bytes (inverse of :func:`encode`).
 
     Parameters
     ----------
@@ -935,18 +952,19 @@ def decode(type_name: str, data: bytes) -> Any:
     ------
     RecordingError
         If the bytes do not decode as that type.
+
     """
     try:
         return _decoder(type_name)(bytes(data))
     except RecordingError:
         raise
     except Exception as exc:  # struct.error, IndexError, UnicodeDecodeError...
-        raise RecordingError(f"cannot decode {len(data)} bytes as {type_name}: {exc}") from exc
+        raise RecordingError(f'cannot decode {len(data)} bytes as {type_name}: {exc}') from exc
 
 
 def message_to_dict(msg: Any) -> Any:
     """Convert a decoded message (nested objects) to plain dicts and lists."""
-    if hasattr(msg, "__slots__") and not isinstance(msg, (str, bytes)):
+    if hasattr(msg, '__slots__') and not isinstance(msg, (str, bytes)):
         return {k: message_to_dict(getattr(msg, k)) for k in msg.__slots__}
     if isinstance(msg, (list, tuple)):
         return [message_to_dict(v) for v in msg]
@@ -961,12 +979,12 @@ def message_to_dict(msg: Any) -> Any:
 def time_msg(ns: int) -> dict[str, int]:
     """``builtin_interfaces/msg/Time`` dict from integer nanoseconds (floor split)."""
     sec, nanosec = divmod(operator.index(ns), 1_000_000_000)
-    return {"sec": sec, "nanosec": nanosec}
+    return {'sec': sec, 'nanosec': nanosec}
 
 
 def stamp_to_ns(stamp: Any) -> int:
     """Integer nanoseconds of a Time/Duration (object or dict with sec, nanosec)."""
-    return int(_get(stamp, "sec")) * 1_000_000_000 + int(_get(stamp, "nanosec"))
+    return int(_get(stamp, 'sec')) * 1_000_000_000 + int(_get(stamp, 'nanosec'))
 
 
 def joint_state_msg(
@@ -975,9 +993,10 @@ def joint_state_msg(
     position: Any = (),
     velocity: Any = (),
     effort: Any = (),
-    frame_id: str = "",
+    frame_id: str = '',
 ) -> dict[str, Any]:
-    """``sensor_msgs/msg/JointState`` dict.
+    """
+    ``sensor_msgs/msg/JointState`` dict.
 
     Parameters
     ----------
@@ -988,13 +1007,14 @@ def joint_state_msg(
     position, velocity, effort : array_like
         Values per joint (or empty).
     frame_id : str
+
     """
     return {
-        "header": {"stamp": time_msg(stamp_ns), "frame_id": frame_id},
-        "name": list(names),
-        "position": np.asarray(position, dtype=float).ravel(),
-        "velocity": np.asarray(velocity, dtype=float).ravel(),
-        "effort": np.asarray(effort, dtype=float).ravel(),
+        'header': {'stamp': time_msg(stamp_ns), 'frame_id': frame_id},
+        'name': list(names),
+        'position': np.asarray(position, dtype=float).ravel(),
+        'velocity': np.asarray(velocity, dtype=float).ravel(),
+        'effort': np.asarray(effort, dtype=float).ravel(),
     }
 
 
@@ -1006,9 +1026,10 @@ def reference_msg(
     *,
     dt_ns: int | None = None,
     joint_names: Sequence[str] = COORDINATE_NAMES,
-    frame_id: str = "",
+    frame_id: str = '',
 ) -> dict[str, Any]:
-    """``trajectory_msgs/msg/JointTrajectory`` dict for :data:`TOPIC_REFERENCE`.
+    """
+    ``trajectory_msgs/msg/JointTrajectory`` dict for :data:`TOPIC_REFERENCE`.
 
     Parameters
     ----------
@@ -1023,37 +1044,38 @@ def reference_msg(
     joint_names : sequence of str
         Names of the columns (default ``x_E, y_E, psi``).
     frame_id : str
+
     """
     y2 = np.atleast_2d(np.asarray(y, dtype=float))
     yd2 = np.atleast_2d(np.asarray(ydot, dtype=float))
     ydd2 = np.atleast_2d(np.asarray(yddot, dtype=float))
     if not (y2.shape == yd2.shape == ydd2.shape) or y2.shape[1] != len(joint_names):
         raise RecordingError(
-            f"reference_msg: y, ydot, yddot must have the same shape (n, {len(joint_names)}), "
-            f"got {y2.shape}, {yd2.shape}, {ydd2.shape}"
+            f'reference_msg: y, ydot, yddot must have the same shape (n, {len(joint_names)}), '
+            f'got {y2.shape}, {yd2.shape}, {ydd2.shape}'
         )
     if y2.shape[0] > 1 and dt_ns is None:
-        raise RecordingError("reference_msg: dt_ns is required for more than one point")
+        raise RecordingError('reference_msg: dt_ns is required for more than one point')
     points = [
         {
-            "positions": y2[k],
-            "velocities": yd2[k],
-            "accelerations": ydd2[k],
-            "effort": (),
-            "time_from_start": time_msg(k * int(dt_ns or 0)),
+            'positions': y2[k],
+            'velocities': yd2[k],
+            'accelerations': ydd2[k],
+            'effort': (),
+            'time_from_start': time_msg(k * int(dt_ns or 0)),
         }
         for k in range(y2.shape[0])
     ]
     return {
-        "header": {"stamp": time_msg(stamp_ns), "frame_id": frame_id},
-        "joint_names": list(joint_names),
-        "points": points,
+        'header': {'stamp': time_msg(stamp_ns), 'frame_id': frame_id},
+        'joint_names': list(joint_names),
+        'points': points,
     }
 
 
 def clock_msg(ns: int) -> dict[str, Any]:
     """``rosgraph_msgs/msg/Clock`` dict from integer nanoseconds."""
-    return {"clock": time_msg(ns)}
+    return {'clock': time_msg(ns)}
 
 
 # --------------------------------------------------------------------------------------
@@ -1073,12 +1095,12 @@ class _ChannelInfo:
 
 
 def _compression(compression: str | None) -> CompressionType:
-    name = "none" if compression is None else str(compression).lower()
+    name = 'none' if compression is None else str(compression).lower()
     table = {
-        "zstd": CompressionType.ZSTD,
-        "lz4": CompressionType.LZ4,
-        "none": CompressionType.NONE,
-        "": CompressionType.NONE,
+        'zstd': CompressionType.ZSTD,
+        'lz4': CompressionType.LZ4,
+        'none': CompressionType.NONE,
+        '': CompressionType.NONE,
     }
     if name not in table:
         raise RecordingError(f"unknown compression {compression!r} (use 'zstd', 'lz4' or 'none')")
@@ -1087,27 +1109,28 @@ def _compression(compression: str | None) -> CompressionType:
 
 def _metadata_strings(name: str, data: Mapping[str, Any]) -> dict[str, str]:
     if not isinstance(name, str) or not name:
-        raise RecordingError("metadata name must be a non-empty string")
+        raise RecordingError('metadata name must be a non-empty string')
     out: dict[str, str] = {}
     for key, value in data.items():
         if not isinstance(key, str):
-            raise RecordingError(f"metadata {name!r}: key {key!r} is not a string")
+            raise RecordingError(f'metadata {name!r}: key {key!r} is not a string')
         if isinstance(value, str):
             out[key] = value
         elif isinstance(value, (bool, np.bool_)):
-            out[key] = "true" if value else "false"
+            out[key] = 'true' if value else 'false'
         elif isinstance(value, (int, float, np.integer, np.floating)):
-            out[key] = repr(value.item() if hasattr(value, "item") else value)
+            out[key] = repr(value.item() if hasattr(value, 'item') else value)
         else:
             raise RecordingError(
-                f"metadata {name!r}: value of {key!r} must be a string or a number, "
-                f"got {type(value).__name__}"
+                f'metadata {name!r}: value of {key!r} must be a string or a number, '
+                f'got {type(value).__name__}'
             )
     return out
 
 
 class McapRecorder:
-    """Write a ROS 2 MCAP recording (rosbag2 Jazzy layout) from serialized messages.
+    """
+    Write a ROS 2 MCAP recording (rosbag2 Jazzy layout) from serialized messages.
 
     Parameters
     ----------
@@ -1142,6 +1165,7 @@ class McapRecorder:
     >>> with McapRecorder("run.mcap") as rec:                      # doctest: +SKIP
     ...     cid = rec.add_channel(TOPIC_CLOCK, TOPIC_TYPES[TOPIC_CLOCK])
     ...     rec.write(cid, encode("rosgraph_msgs/msg/Clock", clock_msg(0)), 0)
+
     """
 
     def __init__(
@@ -1149,7 +1173,7 @@ class McapRecorder:
         path: str | os.PathLike,
         *,
         chunk_size: int = DEFAULT_CHUNK_SIZE,
-        compression: str | None = "zstd",
+        compression: str | None = 'zstd',
         flush_interval_ns: int | None = DEFAULT_FLUSH_INTERVAL_NS,
         fsync: bool = False,
         custom_data: Mapping[str, str] | None = None,
@@ -1158,14 +1182,14 @@ class McapRecorder:
     ) -> None:
         self._chunk_size = operator.index(chunk_size)
         if self._chunk_size <= 0:
-            raise RecordingError(f"chunk_size must be positive, got {chunk_size}")
+            raise RecordingError(f'chunk_size must be positive, got {chunk_size}')
         self._flush_interval = None if flush_interval_ns is None else operator.index(
             flush_interval_ns
         )
         comp = _compression(compression)
         self._fsync = bool(fsync)
         self._custom_data = (
-            None if not custom_data else _metadata_strings("custom_data", custom_data)
+            None if not custom_data else _metadata_strings('custom_data', custom_data)
         )
         self._ros_distro = str(ros_distro)
         self._path = Path(path)
@@ -1179,7 +1203,7 @@ class McapRecorder:
         self._start_ns: int | None = None
         self._end_ns: int | None = None
         self._closed = False
-        self._file = open(self._path, "wb")
+        self._file = open(self._path, 'wb')
         try:
             # The mcap writer's own size criterion is disabled: this class decides when
             # a chunk ends, so that it can flush the file right after writing it.
@@ -1197,7 +1221,7 @@ class McapRecorder:
                 use_summary_offsets=True,
                 enable_crcs=True,
             )
-            self._writer.start(profile="ros2", library=_LIBRARY)
+            self._writer.start(profile='ros2', library=_LIBRARY)
             if _initial_rosbag2_metadata:
                 self._write_rosbag2_metadata()
             self._file.flush()
@@ -1234,7 +1258,8 @@ class McapRecorder:
     def add_channel(
         self, topic: str, type_name: str, qos_profiles_yaml: Any = None
     ) -> int:
-        """Register a topic (and its message type's schema, once per type).
+        """
+        Register a topic (and its message type's schema, once per type).
 
         Parameters
         ----------
@@ -1258,9 +1283,10 @@ class McapRecorder:
         ------
         RecordingError
             Unknown type, bad QoS, or a topic already added with another type.
+
         """
         if not isinstance(topic, str) or not topic:
-            raise RecordingError(f"invalid topic name {topic!r}")
+            raise RecordingError(f'invalid topic name {topic!r}')
         full = _normalize_type(type_name)
         if qos_profiles_yaml is None:
             qos = [dict(p) for p in TOPIC_QOS.get(topic, [DEFAULT_QOS])]
@@ -1270,7 +1296,7 @@ class McapRecorder:
             qos = [_normalize_qos_profile(qos_profiles_yaml)]
         else:
             qos = [_normalize_qos_profile(p) for p in qos_profiles_yaml]
-        definition = message_definition(full).encode("utf-8")
+        definition = message_definition(full).encode('utf-8')
         thash = type_hash(full)
         with self._lock:
             self._check_open()
@@ -1279,15 +1305,15 @@ class McapRecorder:
                 info = self._channels[existing]
                 if info.type_name != full:
                     raise RecordingError(
-                        f"topic {topic} already recorded with type {info.type_name}, not {full}"
+                        f'topic {topic} already recorded with type {info.type_name}, not {full}'
                     )
                 return existing
             cid = self._register(
                 topic=topic,
-                schema=(full, "ros2msg", definition),
-                message_encoding="cdr",
-                metadata={"offered_qos_profiles": _yaml_dump(qos), "topic_type_hash": thash},
-                info=_ChannelInfo(topic, full, "cdr", qos, thash),
+                schema=(full, 'ros2msg', definition),
+                message_encoding='cdr',
+                metadata={'offered_qos_profiles': _yaml_dump(qos), 'topic_type_hash': thash},
+                info=_ChannelInfo(topic, full, 'cdr', qos, thash),
             )
             self._topic_ids[topic] = cid
             return cid
@@ -1326,7 +1352,7 @@ class McapRecorder:
         # registering them while the writer has no chunk builder (they are written
         # before the next chunk, or before DataEnd).
         w = self._writer
-        attr = "_Writer__chunk_builder"
+        attr = '_Writer__chunk_builder'
         builder = getattr(w, attr, None)
         if builder is None:
             return fn(*args, **kwargs)
@@ -1347,7 +1373,8 @@ class McapRecorder:
         *,
         sequence: int | None = None,
     ) -> None:
-        """Write one serialized message.
+        """
+        Write one serialized message.
 
         Parameters
         ----------
@@ -1368,20 +1395,21 @@ class McapRecorder:
         -----
         Ends and writes the current chunk (and flushes the file) when it reaches
         ``chunk_size`` or spans ``flush_interval_ns`` of log time.
+
         """
         log_time = operator.index(log_time_ns)
         publish_time = log_time if publish_time_ns is None else operator.index(publish_time_ns)
         if not (0 <= log_time <= _UINT64_MAX and 0 <= publish_time <= _UINT64_MAX):
             raise RecordingError(
-                f"message times must be in [0, 2**64) ns, got log {log_time}, "
-                f"publish {publish_time}"
+                f'message times must be in [0, 2**64) ns, got log {log_time}, '
+                f'publish {publish_time}'
             )
         payload = bytes(data)
         with self._lock:
             self._check_open()
             info = self._channels.get(channel_id)
             if info is None:
-                raise RecordingError(f"unknown channel id {channel_id!r}")
+                raise RecordingError(f'unknown channel id {channel_id!r}')
             if sequence is None:
                 info.sequence = (info.sequence + 1) & 0xFFFFFFFF
                 seq = info.sequence
@@ -1408,7 +1436,8 @@ class McapRecorder:
                 self._flush_locked()
 
     def add_metadata(self, name: str, data: Mapping[str, Any]) -> None:
-        """Write a Metadata record (key/value strings).
+        """
+        Write a Metadata record (key/value strings).
 
         Parameters
         ----------
@@ -1418,6 +1447,7 @@ class McapRecorder:
         data : mapping of str to str
             Values; ``int``/``float``/``bool`` are converted (``repr``,
             ``"true"``/``"false"``).
+
         """
         strings = _metadata_strings(name, data)
         if name == ROSBAG2_METADATA_NAME:
@@ -1441,7 +1471,8 @@ class McapRecorder:
         self._chunk_first_log = None
 
     def close(self) -> None:
-        """Write the last chunk, the rosbag2 metadata and the summary; close the file.
+        """
+        Write the last chunk, the rosbag2 metadata and the summary; close the file.
 
         Idempotent.
         """
@@ -1468,14 +1499,14 @@ class McapRecorder:
         # Empty groups only occur in a recording without channels or messages.
         w = self._writer
         if not self._channels:
-            for attr in ("_Writer__repeat_schemas", "_Writer__repeat_channels"):
+            for attr in ('_Writer__repeat_schemas', '_Writer__repeat_channels'):
                 if hasattr(w, attr):
                     setattr(w, attr, False)
         elif not self._schemas:
-            if hasattr(w, "_Writer__repeat_schemas"):
-                setattr(w, "_Writer__repeat_schemas", False)
-        if self._message_count == 0 and hasattr(w, "_Writer__index_types"):
-            setattr(w, "_Writer__index_types", IndexType.METADATA)
+            if hasattr(w, '_Writer__repeat_schemas'):
+                setattr(w, '_Writer__repeat_schemas', False)
+        if self._message_count == 0 and hasattr(w, '_Writer__index_types'):
+            setattr(w, '_Writer__index_types', IndexType.METADATA)
 
     def __enter__(self) -> McapRecorder:
         return self
@@ -1485,7 +1516,7 @@ class McapRecorder:
 
     def _check_open(self) -> None:
         if self._closed:
-            raise RecordingError(f"{self._path}: recorder is closed")
+            raise RecordingError(f'{self._path}: recorder is closed')
 
     # -- rosbag2 metadata --------------------------------------------------------------
 
@@ -1494,42 +1525,42 @@ class McapRecorder:
         duration = 0 if self._start_ns is None else self._end_ns - self._start_ns
         name = self._path.name
         return {
-            "version": ROSBAG2_METADATA_VERSION,
-            "storage_identifier": "mcap",
-            "duration": {"nanoseconds": duration},
-            "starting_time": {"nanoseconds_since_epoch": start},
-            "message_count": self._message_count,
-            "topics_with_message_count": [
+            'version': ROSBAG2_METADATA_VERSION,
+            'storage_identifier': 'mcap',
+            'duration': {'nanoseconds': duration},
+            'starting_time': {'nanoseconds_since_epoch': start},
+            'message_count': self._message_count,
+            'topics_with_message_count': [
                 {
-                    "topic_metadata": {
-                        "name": info.topic,
-                        "type": info.type_name,
-                        "serialization_format": info.serialization_format,
-                        "offered_qos_profiles": info.qos,
-                        "type_description_hash": info.type_hash,
+                    'topic_metadata': {
+                        'name': info.topic,
+                        'type': info.type_name,
+                        'serialization_format': info.serialization_format,
+                        'offered_qos_profiles': info.qos,
+                        'type_description_hash': info.type_hash,
                     },
-                    "message_count": info.count,
+                    'message_count': info.count,
                 }
                 for info in self._channels.values()
             ],
-            "compression_format": "",
-            "compression_mode": "",
-            "relative_file_paths": [name],
-            "files": [
+            'compression_format': '',
+            'compression_mode': '',
+            'relative_file_paths': [name],
+            'files': [
                 {
-                    "path": name,
-                    "starting_time": {"nanoseconds_since_epoch": start},
-                    "duration": {"nanoseconds": duration},
-                    "message_count": self._message_count,
+                    'path': name,
+                    'starting_time': {'nanoseconds_since_epoch': start},
+                    'duration': {'nanoseconds': duration},
+                    'message_count': self._message_count,
                 }
             ],
-            "custom_data": self._custom_data,
-            "ros_distro": self._ros_distro,
+            'custom_data': self._custom_data,
+            'ros_distro': self._ros_distro,
         }
 
     def _write_rosbag2_metadata(self) -> None:
         text = _yaml_dump(self._bag_metadata())
-        self._writer.add_metadata(ROSBAG2_METADATA_NAME, {"serialized_metadata": text})
+        self._writer.add_metadata(ROSBAG2_METADATA_NAME, {'serialized_metadata': text})
 
 
 # --------------------------------------------------------------------------------------
@@ -1541,24 +1572,24 @@ def _open_checked(path: str | os.PathLike) -> io.BufferedReader:
     """Open an MCAP file for reading after checking its start and end magic."""
     p = Path(path)
     if not p.is_file():
-        raise RecordingError(f"{p}: no such file")
+        raise RecordingError(f'{p}: no such file')
     size = p.stat().st_size
-    f = open(p, "rb")
+    f = open(p, 'rb')
     try:
         if f.read(8) != _MAGIC:
-            raise RecordingError(f"{p}: not an MCAP file (bad magic bytes at the start)")
+            raise RecordingError(f'{p}: not an MCAP file (bad magic bytes at the start)')
         if size < 8 + _FOOTER_AND_MAGIC:
             raise RecordingError(
-                f"{p}: truncated MCAP file ({size} bytes, no footer); "
-                "use redpar_ros.recording.recover() to salvage its complete chunks"
+                f'{p}: truncated MCAP file ({size} bytes, no footer); '
+                'use redpar_ros.recording.recover() to salvage its complete chunks'
             )
         f.seek(-_FOOTER_AND_MAGIC, io.SEEK_END)
         tail = f.read(_FOOTER_AND_MAGIC)
-        if tail[-8:] != _MAGIC or tail[0] != Opcode.FOOTER or tail[1:9] != struct.pack("<Q", 20):
+        if tail[-8:] != _MAGIC or tail[0] != Opcode.FOOTER or tail[1:9] != struct.pack('<Q', 20):
             raise RecordingError(
-                f"{p}: truncated or corrupt MCAP file (no footer at the end; the recording "
-                "was probably interrupted); use redpar_ros.recording.recover() to salvage "
-                "its complete chunks"
+                f'{p}: truncated or corrupt MCAP file (no footer at the end; the recording '
+                'was probably interrupted); use redpar_ros.recording.recover() to salvage '
+                'its complete chunks'
             )
         f.seek(0)
         return f
@@ -1569,8 +1600,8 @@ def _open_checked(path: str | os.PathLike) -> io.BufferedReader:
 
 def _read_error(path: Any, exc: BaseException) -> RecordingError:
     return RecordingError(
-        f"{path}: corrupt MCAP data ({type(exc).__name__}: {exc}); "
-        "use redpar_ros.recording.recover() to salvage its complete chunks"
+        f'{path}: corrupt MCAP data ({type(exc).__name__}: {exc}); '
+        'use redpar_ros.recording.recover() to salvage its complete chunks'
     )
 
 
@@ -1580,7 +1611,8 @@ def iter_messages(
     start_time_ns: int | None = None,
     end_time_ns: int | None = None,
 ) -> Iterator[tuple[str, str, int, Any]]:
-    """Iterate over the decoded messages of a recording, lazily, in log-time order.
+    """
+    Iterate over the decoded messages of a recording, lazily, in log-time order.
 
     Parameters
     ----------
@@ -1608,6 +1640,7 @@ def iter_messages(
         If the file is not an MCAP file, is truncated (no footer: see
         :func:`recover`) or corrupt. The file checks are done at the call; data
         errors are raised during iteration.
+
     """
     f = _open_checked(path)
     if isinstance(topics, str):
@@ -1633,8 +1666,8 @@ def iter_messages(
                         if decoder is None:
                             if topic_list is not None:
                                 raise RecordingError(
-                                    f"{path}: topic {channel.topic} has encoding "
-                                    f"{channel.message_encoding!r} / schema "
+                                    f'{path}: topic {channel.topic} has encoding '
+                                    f'{channel.message_encoding!r} / schema '
                                     f"{getattr(schema, 'encoding', None)!r}, not cdr/ros2msg"
                                 )
                             decoders[channel.id] = False
@@ -1669,7 +1702,8 @@ def _read_metadata_records(path: str | os.PathLike) -> list[Metadata]:
 
 @dataclasses.dataclass
 class Run:
-    """Arrays of one recorded run (see :func:`read_run`).
+    """
+    Arrays of one recorded run (see :func:`read_run`).
 
     Times ``t_*`` are ``header.stamp`` in seconds (float64), ``t_*_ns`` the same
     as integer nanoseconds; rows are in log-time order. Columns follow
@@ -1696,7 +1730,7 @@ class Run:
     qdot: np.ndarray  # (j, 4) drive velocities [rad/s]
     effort_applied: np.ndarray  # (j, 4) applied torque [N m]
     metadata: dict[str, str]  # merged "redpar" metadata records
-    path: str = ""
+    path: str = ''
 
 
 class _NameMatcher:
@@ -1718,13 +1752,13 @@ class _NameMatcher:
             if unknown or missing or dupes:
                 parts = []
                 if unknown:
-                    parts.append(f"unknown name(s) {unknown}")
+                    parts.append(f'unknown name(s) {unknown}')
                 if missing:
-                    parts.append(f"missing name(s) {missing}")
+                    parts.append(f'missing name(s) {missing}')
                 if dupes:
-                    parts.append(f"duplicate name(s) {dupes}")
+                    parts.append(f'duplicate name(s) {dupes}')
                 raise RecordingError(
-                    f"{self.path}: {self.topic}: message at stamp {t_ns} ns has "
+                    f'{self.path}: {self.topic}: message at stamp {t_ns} ns has '
                     f"{', '.join(parts)}; expected exactly {list(self.canonical)}"
                 )
             perm = np.array([key.index(n) for n in self.canonical], dtype=np.intp)
@@ -1737,8 +1771,8 @@ class _NameMatcher:
             return np.full(len(self.canonical), np.nan)
         if arr.shape != (len(perm),):
             raise RecordingError(
-                f"{self.path}: {self.topic}: message at stamp {t_ns} ns has {arr.size} "
-                f"{field} values for {len(perm)} names"
+                f'{self.path}: {self.topic}: message at stamp {t_ns} ns has {arr.size} '
+                f'{field} values for {len(perm)} names'
             )
         return arr[perm]
 
@@ -1752,7 +1786,8 @@ def _stack(rows: list, width: int) -> np.ndarray:
 def read_run(
     path: str | os.PathLike, *, require: Iterable[str] = REQUIRED_TOPICS
 ) -> Run:
-    """Load a recorded run into numpy arrays.
+    """
+    Load a recorded run into numpy arrays.
 
     Parameters
     ----------
@@ -1777,6 +1812,7 @@ def read_run(
         Not an MCAP file, truncated or corrupt (see :func:`recover`), a required
         topic missing or empty, a topic with an unexpected type, or joint names
         that are unknown, missing or duplicated.
+
     """
     required = list(require)
     metadata: dict[str, str] = {}
@@ -1798,40 +1834,40 @@ def read_run(
         expected = TOPIC_TYPES[topic]
         if type_name != expected:
             raise RecordingError(
-                f"{path}: topic {topic} has type {type_name}, expected {expected}"
+                f'{path}: topic {topic} has type {type_name}, expected {expected}'
             )
         counts[topic] += 1
         t_ns = stamp_to_ns(msg.header.stamp)
         if topic == TOPIC_REFERENCE:
             if not msg.points:
-                raise RecordingError(f"{path}: {topic}: message at stamp {t_ns} ns has no points")
+                raise RecordingError(f'{path}: {topic}: message at stamp {t_ns} ns has no points')
             p = ref_m.perm(msg.joint_names, t_ns)
             pt = msg.points[0]
             t_ref.append(t_ns)
-            ref_y.append(ref_m.values(p, pt.positions, "positions", t_ns))
-            ref_yd.append(ref_m.values(p, pt.velocities, "velocities", t_ns))
-            ref_ydd.append(ref_m.values(p, pt.accelerations, "accelerations", t_ns))
+            ref_y.append(ref_m.values(p, pt.positions, 'positions', t_ns))
+            ref_yd.append(ref_m.values(p, pt.velocities, 'velocities', t_ns))
+            ref_ydd.append(ref_m.values(p, pt.accelerations, 'accelerations', t_ns))
         elif topic == TOPIC_PLATFORM_STATE:
             p = state_m.perm(msg.name, t_ns)
             t_state.append(t_ns)
-            pose.append(state_m.values(p, msg.position, "position", t_ns))
-            vel.append(state_m.values(p, msg.velocity, "velocity", t_ns))
+            pose.append(state_m.values(p, msg.position, 'position', t_ns))
+            vel.append(state_m.values(p, msg.velocity, 'velocity', t_ns))
         elif topic == TOPIC_COMMAND:
             p = cmd_m.perm(msg.name, t_ns)
             t_cmd.append(t_ns)
-            torque.append(cmd_m.values(p, msg.effort, "effort", t_ns))
+            torque.append(cmd_m.values(p, msg.effort, 'effort', t_ns))
         else:  # TOPIC_JOINT_STATES
             p = js_m.perm(msg.name, t_ns)
             t_js.append(t_ns)
-            q.append(js_m.values(p, msg.position, "position", t_ns))
-            qdot.append(js_m.values(p, msg.velocity, "velocity", t_ns))
-            eff.append(js_m.values(p, msg.effort, "effort", t_ns))
+            q.append(js_m.values(p, msg.position, 'position', t_ns))
+            qdot.append(js_m.values(p, msg.velocity, 'velocity', t_ns))
+            eff.append(js_m.values(p, msg.effort, 'effort', t_ns))
 
     missing = [t for t in required if counts.get(t, 0) == 0]
     if missing:
         raise RecordingError(
-            f"{path}: missing or empty required topic(s) {missing} "
-            f"(message counts: { {t: counts[t] for t in RUN_TOPICS} })"
+            f'{path}: missing or empty required topic(s) {missing} '
+            f'(message counts: { {t: counts[t] for t in RUN_TOPICS} })'
         )
 
     def times(ns: list) -> tuple[np.ndarray, np.ndarray]:
@@ -1872,7 +1908,8 @@ def read_run(
 
 @dataclasses.dataclass(frozen=True)
 class RecoveryResult:
-    """Outcome of :func:`recover`.
+    """
+    Outcome of :func:`recover`.
 
     Attributes
     ----------
@@ -1890,6 +1927,7 @@ class RecoveryResult:
         File offset where reading stopped [bytes].
     detail : str
         Why reading stopped (empty when complete).
+
     """
 
     messages: int
@@ -1906,26 +1944,29 @@ class _Truncated(Exception):
 
 
 def _iter_records(data_reader: Any, end: int, offset: int) -> Iterator[tuple[int, int, bytes]]:
-    """Yield (offset, opcode, body) of the records in ``[offset, end)``; raise
-    _Truncated where a record does not fit."""
+    """
+    Yield (offset, opcode, body) of the records in ``[offset, end)``; raise
+    _Truncated where a record does not fit.
+    """
     while offset < end:
         head = data_reader(offset, 9)
         if len(head) < 9:
-            raise _Truncated(f"record header cut at offset {offset}")
-        opcode, length = struct.unpack("<BQ", head)
+            raise _Truncated(f'record header cut at offset {offset}')
+        opcode, length = struct.unpack('<BQ', head)
         if offset + 9 + length > end:
             raise _Truncated(
-                f"record (opcode 0x{opcode:02x}, {length} bytes) at offset {offset} cut by the end"
+                f'record (opcode 0x{opcode:02x}, {length} bytes) at offset {offset} cut by the end'
             )
         body = data_reader(offset + 9, length)
         if len(body) < length:
-            raise _Truncated(f"record at offset {offset} cut by the end")
+            raise _Truncated(f'record at offset {offset} cut by the end')
         yield offset, opcode, body
         offset += 9 + length
 
 
 def recover(path_in: str | os.PathLike, path_out: str | os.PathLike) -> RecoveryResult:
-    """Rewrite a truncated or interrupted recording as a valid indexed MCAP file.
+    """
+    Rewrite a truncated or interrupted recording as a valid indexed MCAP file.
 
     A recorder killed with SIGKILL (or a power cut) leaves a file without summary
     and footer, whose last chunk may be cut. This reads the file sequentially
@@ -1964,17 +2005,18 @@ def recover(path_in: str | os.PathLike, path_out: str | os.PathLike) -> Recovery
     >>> res = recover("killed.mcap", "killed_recovered.mcap")   # doctest: +SKIP
     >>> res.complete, res.messages, res.detail                     # doctest: +SKIP
     (False, 12345, 'damaged chunk at offset 4587520 (...)')
+
     """
     src = Path(path_in)
     dst = Path(path_out)
     if not src.is_file():
-        raise RecordingError(f"{src}: no such file")
+        raise RecordingError(f'{src}: no such file')
     if dst.exists() and dst.resolve() == src.resolve():
-        raise RecordingError("recover: the output file must differ from the input file")
+        raise RecordingError('recover: the output file must differ from the input file')
     size = src.stat().st_size
-    with open(src, "rb") as f:
+    with open(src, 'rb') as f:
         if f.read(8) != _MAGIC:
-            raise RecordingError(f"{src}: not an MCAP file (bad magic bytes at the start)")
+            raise RecordingError(f'{src}: not an MCAP file (bad magic bytes at the start)')
 
         def read_at(offset: int, n: int) -> bytes:
             f.seek(offset)
@@ -1986,7 +2028,7 @@ def recover(path_in: str | os.PathLike, path_out: str | os.PathLike) -> Recovery
         bag_info: dict[str, Any] = {}
         n_msgs = n_chunks = n_meta = 0
         complete = False
-        detail = ""
+        detail = ''
         stopped_at = 8
         rec = McapRecorder(dst, _initial_rosbag2_metadata=False)
         try:
@@ -2000,15 +2042,15 @@ def recover(path_in: str | os.PathLike, path_out: str | os.PathLike) -> Recovery
                     return
                 meta = dict(ch.metadata)
                 try:
-                    qos = parse_qos_profiles_yaml(meta.get("offered_qos_profiles", ""))
+                    qos = parse_qos_profiles_yaml(meta.get('offered_qos_profiles', ''))
                 except RecordingError:
                     qos = []
                 info = _ChannelInfo(
                     ch.topic,
-                    schema.name if schema is not None else "",
+                    schema.name if schema is not None else '',
                     ch.message_encoding,
                     qos,
-                    meta.get("topic_type_hash", ""),
+                    meta.get('topic_type_hash', ''),
                 )
                 with rec._lock:
                     channel_map[ch.id] = rec._register(
@@ -2051,13 +2093,13 @@ def recover(path_in: str | os.PathLike, path_out: str | os.PathLike) -> Recovery
                     md = Metadata.read(stream)
                     if md.name == ROSBAG2_METADATA_NAME:
                         try:
-                            parsed = yaml.safe_load(md.metadata.get("serialized_metadata", ""))
+                            parsed = yaml.safe_load(md.metadata.get('serialized_metadata', ''))
                         except yaml.YAMLError:
                             parsed = None
                         if isinstance(parsed, Mapping):
                             bag_info.update(parsed)
-                        if "ROS_DISTRO" in md.metadata:
-                            bag_info["ros_distro"] = md.metadata["ROS_DISTRO"]
+                        if 'ROS_DISTRO' in md.metadata:
+                            bag_info['ros_distro'] = md.metadata['ROS_DISTRO']
                     elif md.name:
                         rec.add_metadata(md.name, md.metadata)
                         n_meta += 1
@@ -2069,14 +2111,14 @@ def recover(path_in: str | os.PathLike, path_out: str | os.PathLike) -> Recovery
                         try:
                             stream, n = get_chunk_data_stream(chunk, validate_crc=True)
                             if n != chunk.uncompressed_size:
-                                raise _Truncated("chunk data shorter than declared")
-                            inner = stream.read(n) if n else b""
+                                raise _Truncated('chunk data shorter than declared')
+                            inner = stream.read(n) if n else b''
                             records = list(
                                 _iter_records(lambda o, k: inner[o : o + k], len(inner), 0)
                             )
                         except Exception as exc:
                             raise _Truncated(
-                                f"damaged chunk at offset {offset} ({type(exc).__name__}: {exc})"
+                                f'damaged chunk at offset {offset} ({type(exc).__name__}: {exc})'
                             ) from exc
                         for _, op, b in records:
                             handle(op, b, True)
@@ -2089,13 +2131,13 @@ def recover(path_in: str | os.PathLike, path_out: str | os.PathLike) -> Recovery
                         handle(opcode, body, False)
                     stopped_at = offset + 9 + len(body)
                 else:
-                    detail = f"file ends at offset {size} without a footer"
+                    detail = f'file ends at offset {size} without a footer'
             except _Truncated as exc:
                 detail = str(exc)
             except (McapError, struct.error, ValueError, UnicodeDecodeError) as exc:
                 detail = (
-                    f"unreadable record after offset {stopped_at} "
-                    f"({type(exc).__name__}: {exc})"
+                    f'unreadable record after offset {stopped_at} '
+                    f'({type(exc).__name__}: {exc})'
                 )
             for ch in list(pending_channels.values()):  # schema never seen: write schemaless
                 on_channel(
@@ -2107,9 +2149,9 @@ def recover(path_in: str | os.PathLike, path_out: str | os.PathLike) -> Recovery
                         schema_id=0,
                     )
                 )
-            if "ros_distro" in bag_info:
-                rec._ros_distro = str(bag_info["ros_distro"])
-            custom = bag_info.get("custom_data")
+            if 'ros_distro' in bag_info:
+                rec._ros_distro = str(bag_info['ros_distro'])
+            custom = bag_info.get('custom_data')
             if isinstance(custom, Mapping) and custom:
                 rec._custom_data = {str(k): str(v) for k, v in custom.items()}
         finally:

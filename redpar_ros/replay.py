@@ -1,4 +1,5 @@
-"""Replay of recordings, ``redpar-replay``: republish, what-if, recovery.
+"""
+Replay of recordings, ``redpar-replay``: republish, what-if, recovery.
 
 Three modes:
 
@@ -34,18 +35,16 @@ from __future__ import annotations
 
 import argparse
 import bisect
+from collections.abc import Iterable, Iterator, Mapping, Sequence
 import dataclasses
 import json
 import math
-import sys
-from collections.abc import Iterable, Iterator, Mapping, Sequence
 from pathlib import Path
+import sys
 from typing import Any
 
-import numpy as np
-import yaml
 from mcap.reader import make_reader
-
+import numpy as np
 from redpar_ros import recording as R
 from redpar_ros.controllers import COMMON_PARAMS, CONTROLLERS, ParameterError
 from redpar_ros.loop import ControlLoop, shift_window
@@ -53,33 +52,34 @@ from redpar_ros.model import ModelError, RobotModel
 from redpar_ros.recording import (
     COORDINATE_NAMES,
     DRIVE_NAMES,
+    McapRecorder,
     METADATA_NAME,
+    RecordingError,
     TOPIC_CLOCK,
     TOPIC_COMMAND,
     TOPIC_JOINT_STATES,
     TOPIC_PLATFORM_STATE,
     TOPIC_REFERENCE,
     TOPIC_TYPES,
-    McapRecorder,
-    RecordingError,
 )
-from redpar_ros.simrecord import OFFERED_QOS, JointStateEncoder, clock_bytes
+from redpar_ros.simrecord import clock_bytes, JointStateEncoder, OFFERED_QOS
 from redpar_ros.trajectory import ReferenceWindow
+import yaml
 
 __all__ = [
-    "DEFAULT_CLOCK_HZ",
-    "PlayChannel",
-    "TOPIC_RECORDED_COMMAND",
-    "WhatIfResult",
-    "build_parser",
-    "main",
-    "play_channels",
-    "playback_events",
-    "playback_qos",
-    "what_if",
+    'DEFAULT_CLOCK_HZ',
+    'PlayChannel',
+    'TOPIC_RECORDED_COMMAND',
+    'WhatIfResult',
+    'build_parser',
+    'main',
+    'play_channels',
+    'playback_events',
+    'playback_qos',
+    'what_if',
 ]
 
-TOPIC_RECORDED_COMMAND = "/redpar/recorded/command"
+TOPIC_RECORDED_COMMAND = '/redpar/recorded/command'
 """Where a what-if file keeps the commands of the recording it was made from."""
 DEFAULT_CLOCK_HZ = 100.0
 """``/clock`` rate of ``--clock`` without a value [Hz of recorded time]."""
@@ -95,7 +95,7 @@ _INFINITE_NS = 9223372036854775807
 
 
 def _corrupt(path: Any, exc: BaseException) -> RecordingError:
-    return RecordingError(f"{path}: corrupt MCAP data ({type(exc).__name__}: {exc})")
+    return RecordingError(f'{path}: corrupt MCAP data ({type(exc).__name__}: {exc})')
 
 
 def _summary(path: str | Path):
@@ -107,13 +107,14 @@ def _summary(path: str | Path):
     finally:
         f.close()
     if summary is None:
-        raise RecordingError(f"{path}: MCAP file without a summary section (not indexed)")
+        raise RecordingError(f'{path}: MCAP file without a summary section (not indexed)')
     return summary
 
 
 @dataclasses.dataclass(frozen=True)
 class PlayChannel:
-    """A recorded topic to republish.
+    """
+    A recorded topic to republish.
 
     Attributes
     ----------
@@ -124,6 +125,7 @@ class PlayChannel:
         The recorded offered profiles (:func:`redpar_ros.recording.qos_profile`).
     count : int
         Recorded messages.
+
     """
 
     topic: str
@@ -133,7 +135,8 @@ class PlayChannel:
 
 
 def play_channels(path: str | Path, topics: Iterable[str] | None = None) -> list[PlayChannel]:
-    """The ROS 2 (``cdr`` / ``ros2msg``) topics of a recording that have messages.
+    """
+    The ROS 2 (``cdr`` / ``ros2msg``) topics of a recording that have messages.
 
     Parameters
     ----------
@@ -146,16 +149,17 @@ def play_channels(path: str | Path, topics: Iterable[str] | None = None) -> list
     RecordingError
         Not an MCAP file, truncated, corrupt, no ROS 2 messages, or a topic of
         ``topics`` missing.
+
     """
     summary = _summary(path)
     counts = summary.statistics.channel_message_counts if summary.statistics else {}
     found: dict[str, PlayChannel] = {}
     for ch in summary.channels.values():
         schema = summary.schemas.get(ch.schema_id)
-        if ch.message_encoding != "cdr" or schema is None or schema.encoding != "ros2msg":
+        if ch.message_encoding != 'cdr' or schema is None or schema.encoding != 'ros2msg':
             continue
         try:
-            qos = R.parse_qos_profiles_yaml(ch.metadata.get("offered_qos_profiles", ""))
+            qos = R.parse_qos_profiles_yaml(ch.metadata.get('offered_qos_profiles', ''))
         except RecordingError:
             qos = []
         n = int(counts.get(ch.id, 0))
@@ -170,12 +174,13 @@ def play_channels(path: str | Path, topics: Iterable[str] | None = None) -> list
                 f"(recorded: {', '.join(sorted(found)) or 'none'})")
         return [found[t] for t in wanted]
     if not found:
-        raise RecordingError(f"{path}: the recording has no ROS 2 (cdr) messages")
+        raise RecordingError(f'{path}: the recording has no ROS 2 (cdr) messages')
     return sorted(found.values(), key=lambda c: c.topic)
 
 
 def playback_qos(profiles: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
-    """Publisher QoS for replaying a topic, from its recorded offered profiles.
+    """
+    Publisher QoS for replaying a topic, from its recorded offered profiles.
 
     Reliable (transient local) only if every recorded publisher was; keep_last
     with the largest recorded depth, at least :data:`PLAYBACK_DEPTH`; the finite
@@ -187,30 +192,31 @@ def playback_qos(profiles: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
         ``reliability`` ("reliable" or "best_effort"), ``durability``
         ("volatile" or "transient_local"), ``depth`` (int), ``lifespan_ns`` and
         ``deadline_ns`` (int or None for infinite).
+
     """
     profiles = list(profiles) or [R.DEFAULT_QOS]
-    reliable = all(p["reliability"] == "reliable" for p in profiles)
-    latched = all(p["durability"] == "transient_local" for p in profiles)
+    reliable = all(p['reliability'] == 'reliable' for p in profiles)
+    latched = all(p['durability'] == 'transient_local' for p in profiles)
 
     def duration(key: str) -> int | None:
         d = profiles[0][key]
-        ns = int(d["sec"]) * 1_000_000_000 + int(d["nsec"])
+        ns = int(d['sec']) * 1_000_000_000 + int(d['nsec'])
         return None if ns >= _INFINITE_NS or ns == 0 else ns
 
     return {
-        "reliability": "reliable" if reliable else "best_effort",
-        "durability": "transient_local" if latched else "volatile",
-        "depth": max([PLAYBACK_DEPTH] + [int(p["depth"]) for p in profiles]),
-        "lifespan_ns": duration("lifespan"),
-        "deadline_ns": duration("deadline"),
+        'reliability': 'reliable' if reliable else 'best_effort',
+        'durability': 'transient_local' if latched else 'volatile',
+        'depth': max([PLAYBACK_DEPTH] + [int(p['depth']) for p in profiles]),
+        'lifespan_ns': duration('lifespan'),
+        'deadline_ns': duration('deadline'),
     }
 
 
 def _check_timing(rate: float, clock_hz: float | None) -> None:
     if not (rate > 0 and np.isfinite(rate)):
-        raise RecordingError(f"--rate must be a positive number, got {rate}")
+        raise RecordingError(f'--rate must be a positive number, got {rate}')
     if clock_hz is not None and not (clock_hz >= 0 and np.isfinite(clock_hz)):
-        raise RecordingError(f"--clock must be >= 0 Hz, got {clock_hz}")
+        raise RecordingError(f'--clock must be >= 0 Hz, got {clock_hz}')
 
 
 def playback_events(
@@ -220,7 +226,8 @@ def playback_events(
     rate: float = 1.0,
     clock_hz: float | None = None,
 ) -> Iterator[tuple[float, str, bytes]]:
-    """The publication schedule of a recording, lazily, in log-time order.
+    """
+    The publication schedule of a recording, lazily, in log-time order.
 
     Parameters
     ----------
@@ -241,6 +248,7 @@ def playback_events(
     topic : str
     data : bytes
         Serialized message (CDR).
+
     """
     _check_timing(rate, clock_hz)
     topic_list = None if topics is None else list(topics)
@@ -282,7 +290,8 @@ def playback_events(
 
 @dataclasses.dataclass
 class WhatIfResult:
-    """Outcome of :func:`what_if`.
+    """
+    Outcome of :func:`what_if`.
 
     Attributes
     ----------
@@ -300,6 +309,7 @@ class WhatIfResult:
         Over all drives, against the recorded commands (NaN if none compared).
     rms_per_drive : (4,) ndarray [N m]
     recorded_strategy : str
+
     """
 
     out: Path
@@ -326,13 +336,13 @@ class _Matcher:
         perm = self.cache.get(key)
         if perm is None:
             if sorted(key) != sorted(self.canonical):
-                raise RecordingError(f"{self.path}: {self.topic}: joint names {list(key)}, "
-                                     f"expected {list(self.canonical)}")
+                raise RecordingError(f'{self.path}: {self.topic}: joint names {list(key)}, '
+                                     f'expected {list(self.canonical)}')
             perm = self.cache[key] = [key.index(n) for n in self.canonical]
         arr = np.asarray(values, dtype=float)
         if arr.shape != (len(perm),):
-            raise RecordingError(f"{self.path}: {self.topic}: {arr.size} {field} values for "
-                                 f"{len(perm)} joints")
+            raise RecordingError(f'{self.path}: {self.topic}: {arr.size} {field} values for '
+                                 f'{len(perm)} joints')
         return arr[perm]
 
 
@@ -351,7 +361,7 @@ def _load(path: Path, summary: Any) -> _Recorded:
     for record in R._read_metadata_records(path):
         if record.name == METADATA_NAME:
             meta.update(record.metadata)
-    ground_truth = meta.get("ground_truth") == "true"
+    ground_truth = meta.get('ground_truth') == 'true'
     needed = [TOPIC_JOINT_STATES, TOPIC_REFERENCE]
     if ground_truth:  # the run fed the controller the true state
         needed.append(TOPIC_PLATFORM_STATE)
@@ -359,7 +369,7 @@ def _load(path: Path, summary: Any) -> _Recorded:
     missing = [t for t in needed if t not in present]
     if missing:
         raise RecordingError(f"{path}: the recording lacks {', '.join(missing)} "
-                             f"(what-if needs the feedback and the reference)")
+                             f'(what-if needs the feedback and the reference)')
     topics = [TOPIC_JOINT_STATES, TOPIC_REFERENCE, TOPIC_COMMAND, TOPIC_PLATFORM_STATE]
     js_m = _Matcher(DRIVE_NAMES, TOPIC_JOINT_STATES, path)
     cmd_m = _Matcher(DRIVE_NAMES, TOPIC_COMMAND, path)
@@ -368,33 +378,35 @@ def _load(path: Path, summary: Any) -> _Recorded:
     rec = _Recorded(meta, [], {}, [], {}, {})
     for topic, type_name, log, msg in R.iter_messages(path, topics=topics):
         if type_name != TOPIC_TYPES[topic]:
-            raise RecordingError(f"{path}: {topic} has type {type_name}, "
-                                 f"expected {TOPIC_TYPES[topic]}")
+            raise RecordingError(f'{path}: {topic} has type {type_name}, '
+                                 f'expected {TOPIC_TYPES[topic]}')
         stamp = R.stamp_to_ns(msg.header.stamp)
         if topic == TOPIC_JOINT_STATES:
-            effort = js_m(msg.name, msg.effort, "effort") if len(msg.effort) else None
-            rec.js.append((stamp, log, js_m(msg.name, msg.position, "position"),
-                           js_m(msg.name, msg.velocity, "velocity"), effort))
+            effort = js_m(msg.name, msg.effort, 'effort') if len(msg.effort) else None
+            rec.js.append((stamp, log, js_m(msg.name, msg.position, 'position'),
+                           js_m(msg.name, msg.velocity, 'velocity'), effort))
         elif topic == TOPIC_REFERENCE:
             if not msg.points:
                 continue
             rec.refs[stamp] = tuple(
                 np.array([ref_m(msg.joint_names, getattr(p, f), f) for p in msg.points])
-                for f in ("positions", "velocities", "accelerations"))
+                for f in ('positions', 'velocities', 'accelerations'))
             rec.ref_log.append((log, stamp))
         elif topic == TOPIC_COMMAND:
-            rec.cmd.setdefault(stamp, cmd_m(msg.name, msg.effort, "effort"))
+            rec.cmd.setdefault(stamp, cmd_m(msg.name, msg.effort, 'effort'))
         elif ground_truth:
-            rec.truth[stamp] = np.concatenate([ps_m(msg.name, msg.position, "position"),
-                                               ps_m(msg.name, msg.velocity, "velocity")])
+            rec.truth[stamp] = np.concatenate([ps_m(msg.name, msg.position, 'position'),
+                                               ps_m(msg.name, msg.velocity, 'velocity')])
     if not rec.js or not rec.refs:
-        raise RecordingError(f"{path}: no messages on {TOPIC_JOINT_STATES} or {TOPIC_REFERENCE}")
+        raise RecordingError(f'{path}: no messages on {TOPIC_JOINT_STATES} or {TOPIC_REFERENCE}')
     return rec
 
 
 def _latest_reference(rec: _Recorded, stamp: int, log: int) -> int | None:
-    """Stamp of the reference the controller node would use for feedback ``stamp``:
-    the one of the same stamp, else the latest one logged before the feedback."""
+    """
+    Stamp of the reference the controller node would use for feedback ``stamp``:
+    the one of the same stamp, else the latest one logged before the feedback.
+    """
     if stamp in rec.refs:
         return stamp
     i = bisect.bisect_right(rec.ref_log, (log, math.inf)) - 1
@@ -402,7 +414,8 @@ def _latest_reference(rec: _Recorded, stamp: int, log: int) -> int | None:
 
 
 def _window(rec: _Recorded, stamp: int, rows: int, dt: float) -> ReferenceWindow:
-    """``rows`` rows ``dt`` apart from the reference stamped ``stamp``: its points, then
+    """
+    ``rows`` rows ``dt`` apart from the reference stamped ``stamp``: its points, then
     the current samples of the later references, holding the last row available.
 
     Times as the controller node computes them (``stamp + i dt``).
@@ -423,18 +436,18 @@ def _window(rec: _Recorded, stamp: int, rows: int, dt: float) -> ReferenceWindow
 def _robot(path: Path, meta: Mapping[str, str], robot: str | Path | None) -> RobotModel:
     if robot is not None:
         return RobotModel.from_yaml(robot)
-    recorded = meta.get("robot_file")
+    recorded = meta.get('robot_file')
     if recorded and Path(recorded).is_file():
         return RobotModel.from_yaml(recorded)
     if recorded:
-        print(f"redpar-replay: note: {path}: robot file {recorded} not found, using the "
-              "packaged robot (give --robot FILE)", file=sys.stderr)
+        print(f'redpar-replay: note: {path}: robot file {recorded} not found, using the '
+              'packaged robot (give --robot FILE)', file=sys.stderr)
     return RobotModel.default()
 
 
 def _dt(rec: _Recorded, model: RobotModel) -> float:
-    if "dt" in rec.meta:
-        return float(rec.meta["dt"])
+    if 'dt' in rec.meta:
+        return float(rec.meta['dt'])
     stamps = np.array([s for s, _, _ in rec.js])
     steps = np.diff(stamps)
     steps = steps[steps > 0]
@@ -444,7 +457,8 @@ def _dt(rec: _Recorded, model: RobotModel) -> float:
 def what_if(path: str | Path, strategy: str, out: str | Path, *,
             params: Mapping[str, Any] | None = None,
             robot: str | Path | None = None) -> WhatIfResult:
-    """Run a controller on a recording's feedback and reference; write the result.
+    """
+    Run a controller on a recording's feedback and reference; write the result.
 
     Parameters
     ----------
@@ -480,12 +494,13 @@ def what_if(path: str | Path, strategy: str, out: str | Path, *,
     a law whose horizon needs more points than a message has gets them from
     the later messages' current samples (the node would repeat the last point).
     The command is stamped with its joint state and logged at its log time.
+
     """
     src, dst = Path(path), Path(out)
     if dst.exists() and dst.resolve() == src.resolve():
-        raise RecordingError("what-if: the output file must differ from the input file")
+        raise RecordingError('what-if: the output file must differ from the input file')
     if strategy not in CONTROLLERS:
-        raise ParameterError(f"unknown strategy {strategy!r}; known: "
+        raise ParameterError(f'unknown strategy {strategy!r}; known: '
                              f"{', '.join(sorted(CONTROLLERS))}")
     summary = _summary(src)
     rec = _load(src, summary)
@@ -493,11 +508,11 @@ def what_if(path: str | Path, strategy: str, out: str | Path, *,
     model = _robot(src, meta, robot)
     dt = _dt(rec, model)
     chosen: dict[str, Any] = {}
-    if meta.get("strategy") == strategy and meta.get("params"):
-        chosen.update(json.loads(meta["params"]))
-    for key in ("redundancy", "preload"):
+    if meta.get('strategy') == strategy and meta.get('params'):
+        chosen.update(json.loads(meta['params']))
+    for key in ('redundancy', 'preload'):
         if key in meta:
-            chosen[key] = meta[key] if key == "redundancy" else float(meta[key])
+            chosen[key] = meta[key] if key == 'redundancy' else float(meta[key])
     chosen.update(params or {})
     gains = {k: v for k, v in chosen.items() if k not in COMMON_PARAMS}
     common = {k: v for k, v in chosen.items() if k in COMMON_PARAMS}
@@ -530,28 +545,28 @@ def what_if(path: str | Path, strategy: str, out: str | Path, *,
     ctrl = loop.ctrl
 
     _write_what_if(src, dst, summary, rec, commands, {
-        "source": "redpar-replay --controller",
-        "whatif": "true",
-        "whatif_input": str(src),
-        "strategy": strategy,
-        "redundancy": str(ctrl.params["redundancy"]),
-        "preload": repr(float(ctrl.params["preload"])),
-        "params": json.dumps({k: v for k, v in chosen.items()
-                              if k not in ("redundancy", "preload")},
+        'source': 'redpar-replay --controller',
+        'whatif': 'true',
+        'whatif_input': str(src),
+        'strategy': strategy,
+        'redundancy': str(ctrl.params['redundancy']),
+        'preload': repr(float(ctrl.params['preload'])),
+        'params': json.dumps({k: v for k, v in chosen.items()
+                              if k not in ('redundancy', 'preload')},
                              sort_keys=True, default=str),
-        "recorded_strategy": meta.get("strategy", ""),
-        "recorded_source": meta.get("source", ""),
-        "dt": repr(dt),
+        'recorded_strategy': meta.get('strategy', ''),
+        'recorded_source': meta.get('source', ''),
+        'dt': repr(dt),
     })
     diffs = np.array([u - rec.cmd[s] for s, u in commands.values() if s in rec.cmd])
     if len(diffs):
         rms, worst = float(np.sqrt(np.mean(diffs ** 2))), float(np.max(np.abs(diffs)))
         per_drive = np.sqrt(np.mean(diffs ** 2, axis=0))
     else:
-        rms = worst = float("nan")
+        rms = worst = float('nan')
         per_drive = np.full(len(DRIVE_NAMES), np.nan)
     return WhatIfResult(dst, strategy, chosen, len(commands), skipped, len(diffs), rms, worst,
-                        per_drive, meta.get("strategy", ""))
+                        per_drive, meta.get('strategy', ''))
 
 
 def _write_what_if(src: Path, dst: Path, summary: Any, rec: _Recorded,
@@ -572,11 +587,11 @@ def _write_what_if(src: Path, dst: Path, summary: Any, rec: _Recorded,
             cmd_qos: Any = OFFERED_QOS[TOPIC_COMMAND]
             for ch in summary.channels.values():
                 schema = summary.schemas.get(ch.schema_id)
-                if schema is None or ch.message_encoding != "cdr":
+                if schema is None or ch.message_encoding != 'cdr':
                     cids[ch.id] = None  # not a ROS 2 channel: left out
                     continue
                 topic = ch.topic
-                qos = ch.metadata.get("offered_qos_profiles") or None
+                qos = ch.metadata.get('offered_qos_profiles') or None
                 if topic == TOPIC_COMMAND:
                     cmd_qos = qos or cmd_qos
                     if TOPIC_RECORDED_COMMAND in topics:  # a what-if of a what-if
@@ -613,86 +628,86 @@ def _write_what_if(src: Path, dst: Path, summary: Any, rec: _Recorded,
 def build_parser() -> argparse.ArgumentParser:
     """The command-line options of ``redpar-replay``."""
     p = argparse.ArgumentParser(
-        prog="redpar-replay",
-        description="Republish a recording with its timing (like ros2 bag play), run a "
-                    "what-if controller on it offline (--controller), or recover a file "
-                    "whose recorder was killed (--recover IN OUT).")
-    p.add_argument("file", nargs="?", type=Path, help="recording (.mcap)")
-    play = p.add_argument_group("playback")
-    play.add_argument("--rate", type=float, default=1.0, metavar="R",
-                      help="playback speed factor (default 1)")
-    play.add_argument("--loop", action="store_true", help="play again from the start")
-    play.add_argument("--topics", nargs="+", metavar="T", help="only these topics")
-    play.add_argument("--clock", type=float, nargs="?", const=DEFAULT_CLOCK_HZ, default=None,
-                      metavar="HZ", help="publish /clock from the recorded log time, at HZ "
-                      f"of recorded time (default {DEFAULT_CLOCK_HZ:g}; 0: with each message)")
-    play.add_argument("--delay", type=float, default=0.0, metavar="S",
-                      help="wait S seconds before playing (discovery)")
-    play.add_argument("--wait-for-subscribers", type=float, nargs="?", const=10.0,
-                      default=None, metavar="S",
-                      help="wait (at most S s, default 10) until every topic has a subscriber")
-    wi = p.add_argument_group("what-if (offline, no ROS)")
-    wi.add_argument("--controller", choices=sorted(CONTROLLERS), metavar="STRATEGY",
+        prog='redpar-replay',
+        description='Republish a recording with its timing (like ros2 bag play), run a '
+                    'what-if controller on it offline (--controller), or recover a file '
+                    'whose recorder was killed (--recover IN OUT).')
+    p.add_argument('file', nargs='?', type=Path, help='recording (.mcap)')
+    play = p.add_argument_group('playback')
+    play.add_argument('--rate', type=float, default=1.0, metavar='R',
+                      help='playback speed factor (default 1)')
+    play.add_argument('--loop', action='store_true', help='play again from the start')
+    play.add_argument('--topics', nargs='+', metavar='T', help='only these topics')
+    play.add_argument('--clock', type=float, nargs='?', const=DEFAULT_CLOCK_HZ, default=None,
+                      metavar='HZ', help='publish /clock from the recorded log time, at HZ '
+                      f'of recorded time (default {DEFAULT_CLOCK_HZ:g}; 0: with each message)')
+    play.add_argument('--delay', type=float, default=0.0, metavar='S',
+                      help='wait S seconds before playing (discovery)')
+    play.add_argument('--wait-for-subscribers', type=float, nargs='?', const=10.0,
+                      default=None, metavar='S',
+                      help='wait (at most S s, default 10) until every topic has a subscriber')
+    wi = p.add_argument_group('what-if (offline, no ROS)')
+    wi.add_argument('--controller', choices=sorted(CONTROLLERS), metavar='STRATEGY',
                     help=f"strategy to run on the recorded data ({', '.join(sorted(CONTROLLERS))})")
-    wi.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
-                    help="controller parameter (repeatable)")
-    wi.add_argument("--robot", type=Path, metavar="FILE",
-                    help="robot YAML (default: the recorded robot_file, else the packaged one)")
-    wi.add_argument("--out", type=Path, metavar="OUT.mcap", help="what-if output file")
-    p.add_argument("--recover", nargs=2, type=Path, metavar=("IN", "OUT"),
-                   help="rewrite the complete chunks of a truncated recording as a valid file")
+    wi.add_argument('--param', action='append', default=[], metavar='NAME=VALUE',
+                    help='controller parameter (repeatable)')
+    wi.add_argument('--robot', type=Path, metavar='FILE',
+                    help='robot YAML (default: the recorded robot_file, else the packaged one)')
+    wi.add_argument('--out', type=Path, metavar='OUT.mcap', help='what-if output file')
+    p.add_argument('--recover', nargs=2, type=Path, metavar=('IN', 'OUT'),
+                   help='rewrite the complete chunks of a truncated recording as a valid file')
     return p
 
 
 def _parse_params(items: Sequence[str]) -> dict[str, Any]:
     out = {}
     for item in items:
-        key, sep, val = item.partition("=")
+        key, sep, val = item.partition('=')
         if not sep or not key.strip():
-            raise ParameterError(f"--param takes NAME=VALUE, got {item!r}")
+            raise ParameterError(f'--param takes NAME=VALUE, got {item!r}')
         try:
             out[key.strip()] = yaml.safe_load(val)
         except yaml.YAMLError as exc:
-            raise ParameterError(f"--param {key}: cannot parse {val!r}") from exc
+            raise ParameterError(f'--param {key}: cannot parse {val!r}') from exc
     return out
 
 
 def _one_line(exc: BaseException) -> str:
-    text = " ".join(str(exc).split())
-    if "recover()" in text:
-        text += " (redpar-replay --recover IN OUT does it)"
+    text = ' '.join(str(exc).split())
+    if 'recover()' in text:
+        text += ' (redpar-replay --recover IN OUT does it)'
     return text
 
 
 def _run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     if args.recover is not None:
         if args.file is not None or args.controller:
-            parser.error("--recover IN OUT takes no other file or mode")
+            parser.error('--recover IN OUT takes no other file or mode')
         res = R.recover(*args.recover)
-        state = "complete" if res.complete else f"truncated: {res.detail}"
-        print(f"{args.recover[0]} ({state}) -> {args.recover[1]}: {res.messages} messages "
-              f"in {res.chunks} chunks, {res.channels} channels")
+        state = 'complete' if res.complete else f'truncated: {res.detail}'
+        print(f'{args.recover[0]} ({state}) -> {args.recover[1]}: {res.messages} messages '
+              f'in {res.chunks} chunks, {res.channels} channels')
         return 0
     if args.file is None:
-        parser.error("a recording FILE is required (or --recover IN OUT)")
+        parser.error('a recording FILE is required (or --recover IN OUT)')
     if args.controller:
         if args.out is None:
-            parser.error("--controller needs --out OUT.mcap")
+            parser.error('--controller needs --out OUT.mcap')
         res = what_if(args.file, args.controller, args.out,
                       params=_parse_params(args.param), robot=args.robot)
-        vs = res.recorded_strategy or "recorded"
-        print(f"what-if {res.strategy} on {args.file}: {res.commands} commands "
-              f"({res.skipped} skipped) -> {res.out}")
+        vs = res.recorded_strategy or 'recorded'
+        print(f'what-if {res.strategy} on {args.file}: {res.commands} commands '
+              f'({res.skipped} skipped) -> {res.out}')
         if res.compared:
-            drives = ", ".join(f"{v:.3g}" for v in res.rms_per_drive)
-            print(f"vs the {vs} commands ({res.compared} compared): RMS difference "
-                  f"{res.rms_difference:.4g} N m (per drive {drives}), max "
-                  f"{res.max_difference:.4g} N m")
+            drives = ', '.join(f'{v:.3g}' for v in res.rms_per_drive)
+            print(f'vs the {vs} commands ({res.compared} compared): RMS difference '
+                  f'{res.rms_difference:.4g} N m (per drive {drives}), max '
+                  f'{res.max_difference:.4g} N m')
         else:
-            print(f"no recorded {TOPIC_COMMAND} to compare with")
+            print(f'no recorded {TOPIC_COMMAND} to compare with')
         return 0
     if args.param or args.out or args.robot:
-        parser.error("--param, --out and --robot belong to --controller")
+        parser.error('--param, --out and --robot belong to --controller')
     channels = play_channels(args.file, args.topics)
     topics = [c.topic for c in channels]
     _check_timing(args.rate, args.clock)
@@ -703,7 +718,7 @@ def _run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     try:
         from redpar_ros.nodes import player
     except ImportError as exc:
-        raise RecordingError(f"playback needs rclpy and the message packages ({exc})") from exc
+        raise RecordingError(f'playback needs rclpy and the message packages ({exc})') from exc
     return player.play(channels, events, loop=args.loop, delay=args.delay,
                        wait_for_subscribers=args.wait_for_subscribers,
                        clock=args.clock is not None)
@@ -716,9 +731,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         return _run(args, parser)
     except (RecordingError, ParameterError, ModelError, FloatingPointError, OSError) as exc:
-        print(f"redpar-replay: error: {_one_line(exc)}", file=sys.stderr)
+        print(f'redpar-replay: error: {_one_line(exc)}', file=sys.stderr)
         return 2
 
 
-if __name__ == "__main__":  # pragma: no cover
+if __name__ == '__main__':  # pragma: no cover
     sys.exit(main())

@@ -1,4 +1,5 @@
-"""The results table of the README: every strategy, redundancy mode and condition.
+"""
+The results table of the README: every strategy, redundancy mode and condition.
 
 ``python -m redpar_ros.results`` (or ``make results``) runs the offline closed
 loop (:func:`redpar_ros.sim.run`) on the default trajectory for each strategy
@@ -19,23 +20,23 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 from pathlib import Path
+import sys
 
 from redpar_ros.controllers import CONTROLLERS
-from redpar_ros.sim import SimConfig, run
+from redpar_ros.sim import run, SimConfig
 
-__all__ = ["CONDITIONS", "run_matrix", "markdown_table", "main"]
+__all__ = ['CONDITIONS', 'run_matrix', 'markdown_table', 'main']
 
 CONDITIONS = {
-    "exact": {},
-    "noise": {"noise": 1e-7},
-    "mismatch": {"mismatch": 0.2},
+    'exact': {},
+    'noise': {'noise': 1e-7},
+    'mismatch': {'mismatch': 0.2},
 }
-BACKLASH = {"backlash": {"backlash": 5e-4}}
+BACKLASH = {'backlash': {'backlash': 5e-4}}
 
 
-def run_matrix(strategies=None, redundancies=("min_energy", "anti_backlash"),
+def run_matrix(strategies=None, redundancies=('min_energy', 'anti_backlash'),
                conditions=None, progress=True):
     """Run every combination; returns a list of metrics dicts with ``condition``."""
     strategies = strategies or sorted(CONTROLLERS)
@@ -45,18 +46,18 @@ def run_matrix(strategies=None, redundancies=("min_energy", "anti_backlash"),
         for strategy in strategies:
             for red in redundancies:
                 if progress:
-                    print(f"  {strategy:4s} {red:14s} {cond} ...", file=sys.stderr, flush=True)
+                    print(f'  {strategy:4s} {red:14s} {cond} ...', file=sys.stderr, flush=True)
                 m = run(SimConfig(strategy=strategy, redundancy=red, **extra)).metrics
-                m["condition"] = cond
+                m['condition'] = cond
                 rows.append(m)
     return rows
 
 
 def markdown_table(rows):
     """The README's table of ``rows`` (metrics dicts with ``condition``)."""
-    head = ("| strategy | redundancy | condition | RMS error [um] | max error [um] | "
-            "max psi error [urad] | effort [N^2 m^2 s] | sign changes | saturated steps |")
-    sep = "|" + "---|" * 9
+    head = ('| strategy | redundancy | condition | RMS error [um] | max error [um] | '
+            'max psi error [urad] | effort [N^2 m^2 s] | sign changes | saturated steps |')
+    sep = '|' + '---|' * 9
     lines = [head, sep]
     for m in rows:
         lines.append(
@@ -64,18 +65,18 @@ def markdown_table(rows):
             f"{m['rms_position_error_m'] * 1e6:.3f} | {m['max_position_error_m'] * 1e6:.3f} | "
             f"{m['max_psi_error_rad'] * 1e6:.2f} | {m['torque_effort']:.3f} | "
             f"{sum(m['torque_sign_changes'])} | {m['saturated_steps']} |")
-    return "\n".join(lines)
+    return '\n'.join(lines)
 
 
 def main(argv=None):
     """Entry point: run the matrix, print the table, write the JSON."""
-    p = argparse.ArgumentParser(prog="python -m redpar_ros.results", description=__doc__,
+    p = argparse.ArgumentParser(prog='python -m redpar_ros.results', description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--strategy", action="append", choices=sorted(CONTROLLERS),
-                   help="only this strategy (repeatable; default all)")
-    p.add_argument("--backlash", action="store_true",
-                   help="add the backlash condition (slow: the gear is stiff)")
-    p.add_argument("--out", type=Path, default=Path("out/results.json"))
+    p.add_argument('--strategy', action='append', choices=sorted(CONTROLLERS),
+                   help='only this strategy (repeatable; default all)')
+    p.add_argument('--backlash', action='store_true',
+                   help='add the backlash condition (slow: the gear is stiff)')
+    p.add_argument('--out', type=Path, default=Path('out/results.json'))
     args = p.parse_args(argv)
     conditions = dict(CONDITIONS)
     if args.backlash:
@@ -87,5 +88,5 @@ def main(argv=None):
     return 0
 
 
-if __name__ == "__main__":  # pragma: no cover
+if __name__ == '__main__':  # pragma: no cover
     sys.exit(main())

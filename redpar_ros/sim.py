@@ -1,4 +1,5 @@
-"""The offline closed loop, ``redpar-sim``: trajectory, controller and plant in lockstep.
+"""
+The offline closed loop, ``redpar-sim``: trajectory, controller and plant in lockstep.
 
 No ROS: the same objects the nodes use run at the sampling period, one step
 after another, faster than real time. The controller sees the state the way
@@ -34,16 +35,15 @@ The aberration at t_k compares the true pose at t_k with the desired one.
 from __future__ import annotations
 
 import argparse
-import json
-import math
-import sys
-import time
 from collections import deque
 from dataclasses import dataclass, field
+import json
+import math
 from pathlib import Path
+import sys
+import time
 
 import numpy as np
-
 from redpar_ros.controllers import CONTROLLERS, ParameterError
 from redpar_ros.loop import ControlLoop, LawTimes
 from redpar_ros.metrics import run_metrics
@@ -51,12 +51,13 @@ from redpar_ros.model import ModelError, RobotModel
 from redpar_ros.plant import Plant, PlantError
 from redpar_ros.trajectory import Trajectory, TrajectoryError
 
-__all__ = ["SimConfig", "SimResult", "answer_time_draws", "answered_steps", "run", "main"]
+__all__ = ['SimConfig', 'SimResult', 'answer_time_draws', 'answered_steps', 'run', 'main']
 
 
 @dataclass
 class SimConfig:
-    """What an offline run does (the options of ``redpar-sim``).
+    """
+    What an offline run does (the options of ``redpar-sim``).
 
     Attributes
     ----------
@@ -106,10 +107,11 @@ class SimConfig:
         percentile (seeded by ``seed``, its own stream; equal: a fixed time). A
         law not given answers at once. Empty (the default): lockstep. Not with
         ``miss_fraction``, ``stalls`` or ``prepare``.
+
     """
 
-    strategy: str = "idc"
-    redundancy: str = "min_energy"
+    strategy: str = 'idc'
+    redundancy: str = 'min_energy'
     preload: float = 1.0
     noise: float = 0.0
     mismatch: float = 0.0
@@ -128,7 +130,8 @@ class SimConfig:
 
 @dataclass
 class SimResult:
-    """Arrays of one run, sampled at t_k = k dt (n samples).
+    """
+    Arrays of one run, sampled at t_k = k dt (n samples).
 
     Attributes
     ----------
@@ -151,6 +154,7 @@ class SimResult:
         The states the controller answered (all of them unless states were
         missed); at a missed one ``estimate`` and ``command`` repeat the last
         answered step's.
+
     """
 
     config: SimConfig
@@ -190,8 +194,8 @@ class _Progress:
         self.last = now
         self.shown = True
         frac = (k + 1) / self.total
-        bar = "#" * int(30 * frac)
-        self.stream.write(f"\r{self.label} [{bar:<30}] {100 * frac:5.1f} %")
+        bar = '#' * int(30 * frac)
+        self.stream.write(f'\r{self.label} [{bar:<30}] {100 * frac:5.1f} %')
         self.stream.flush()
 
     def close(self):
@@ -201,11 +205,13 @@ class _Progress:
 
 
 def answered_steps(config: SimConfig, n):
-    """The steps (n,) bool whose state the controller answers (``miss_fraction``,
-    ``stalls``); ParameterError for a bad value."""
+    """
+    The steps (n,) bool whose state the controller answers (``miss_fraction``,
+    ``stalls``); ParameterError for a bad value.
+    """
     frac = config.miss_fraction
     if isinstance(frac, bool) or not isinstance(frac, (int, float)) or not 0 <= frac <= 0.9:
-        raise ParameterError(f"miss_fraction must be a number in [0, 0.9], got {frac!r}")
+        raise ParameterError(f'miss_fraction must be a number in [0, 0.9], got {frac!r}')
     out = np.ones(n, bool)
     if frac:
         out &= np.random.default_rng([int(config.seed), 1]).random(n) >= frac
@@ -217,7 +223,7 @@ def answered_steps(config: SimConfig, n):
         except (TypeError, ValueError):
             valid = False
         if not valid:
-            raise ParameterError(f"a stall is (k >= 1, n >= 1, every >= 1), got {stall!r}")
+            raise ParameterError(f'a stall is (k >= 1, n >= 1, every >= 1), got {stall!r}')
         ks = np.arange(k0, min(n, k0 + length))
         out[ks] = (ks - k0) % every == 0
     out[0] = True
@@ -229,30 +235,32 @@ _Z99 = 2.3263478740408408
 
 
 def answer_time_draws(config: SimConfig):
-    """``draw(strategy) -> seconds`` for :attr:`SimConfig.answer_times`, or None when
+    """
+    ``draw(strategy) -> seconds`` for :attr:`SimConfig.answer_times`, or None when
     empty; ParameterError for a bad value (an unknown law, a time that is not finite,
-    negative or 1 s or more, a p99 below its median) or a combination not emulated."""
+    negative or 1 s or more, a p99 below its median) or a combination not emulated.
+    """
     times = config.answer_times
     if not times:
         return None
     if not isinstance(times, dict):
-        raise ParameterError(f"answer_times is {{law: (median, p99)}}, got {times!r}")
+        raise ParameterError(f'answer_times is {{law: (median, p99)}}, got {times!r}')
     if config.miss_fraction or config.stalls or config.prepare:
         raise ParameterError("answer times emulate the loop's timing: not with missed "
-                             "states, stalls or prepare")
+                             'states, stalls or prepare')
     params = {}
     for law, value in times.items():
         if law not in CONTROLLERS:
-            raise ParameterError(f"answer time of an unknown law {law!r} "
+            raise ParameterError(f'answer time of an unknown law {law!r} '
                                  f"(laws: {', '.join(sorted(CONTROLLERS))})")
         try:
             median, p99 = (float(v) for v in value)
         except (TypeError, ValueError):
-            raise ParameterError(f"answer time of {law}: (median, p99) [s], "
-                                 f"got {value!r}") from None
+            raise ParameterError(f'answer time of {law}: (median, p99) [s], '
+                                 f'got {value!r}') from None
         if not (math.isfinite(median) and math.isfinite(p99) and 0.0 <= median <= p99 < 1.0):
-            raise ParameterError(f"answer time of {law}: 0 <= median <= p99 < 1 s, "
-                                 f"got {value!r}")
+            raise ParameterError(f'answer time of {law}: 0 <= median <= p99 < 1 s, '
+                                 f'got {value!r}')
         sigma = math.log(p99 / median) / _Z99 if median > 0.0 else 0.0
         params[law] = (median, sigma)
     rng = np.random.default_rng([int(config.seed), 2])
@@ -264,7 +272,8 @@ def answer_time_draws(config: SimConfig):
 
 
 class _Timing:
-    """The emulated real-time loop's clock (:attr:`SimConfig.answer_times`).
+    """
+    The emulated real-time loop's clock (:attr:`SimConfig.answer_times`).
 
     :meth:`cycles` yields the controller's cycles that start before the plant's
     tick k + 1: each takes the newest state out when the controller is free;
@@ -286,9 +295,11 @@ class _Timing:
         self.late_commands = self.superseded = 0
 
     def cycles(self, k):
-        """(j, start [s]) of each cycle that starts before t_k+1, on the newest state j
+        """
+        (j, start [s]) of each cycle that starts before t_k+1, on the newest state j
         out at its start: j = k (a cycle that started before t_k was yielded at an
-        earlier tick)."""
+        earlier tick).
+        """
         dt = self.dt
         while True:
             start = max(self.free, self.next * dt)
@@ -305,7 +316,7 @@ class _Timing:
     def answered(self, u, law, fallback):
         """The cycle in progress answered ``u`` (4,) by ``law`` (the fallback's: IDC)."""
         j, start = self.answering
-        cycle = self.draw("idc" if fallback else law)
+        cycle = self.draw('idc' if fallback else law)
         self.times.learn(law, cycle, fallback)
         arrival = start + cycle
         m = max(math.floor(arrival / self.dt + self._EPS), j)
@@ -313,10 +324,12 @@ class _Timing:
         self.free, self.next = arrival, j + 1
 
     def applied(self, k):
-        """The torque (4,) [N m] the drives hold over [t_k, t_k+1): the newest command
+        """
+        The torque (4,) [N m] the drives hold over [t_k, t_k+1): the newest command
         arrived before t_k+1 (one that a newer one overtook before a tick is never
         applied: :attr:`superseded`; one applied from a later period than its state's
-        counts in :attr:`late_commands`)."""
+        counts in :attr:`late_commands`).
+        """
         newest = None
         while self.queue and self.queue[0][0] <= k:
             self.superseded += newest is not None
@@ -329,7 +342,8 @@ class _Timing:
 
 def run(config: SimConfig, model: RobotModel | None = None,
         trajectory: Trajectory | None = None, progress=False, recorder=None):
-    """Run the offline closed loop and return a :class:`SimResult`.
+    """
+    Run the offline closed loop and return a :class:`SimResult`.
 
     Parameters
     ----------
@@ -344,6 +358,7 @@ def run(config: SimConfig, model: RobotModel | None = None,
     recorder : callable, optional
         Called as ``recorder(k, t, fields)`` each period with the data the ROS
         nodes would publish (used to write the run to MCAP).
+
     """
     model = model or RobotModel.default()
     dt = model.dt_default
@@ -364,7 +379,7 @@ def run(config: SimConfig, model: RobotModel | None = None,
     schedule = {}
     for k, changes in config.changes:
         if not (isinstance(k, (int, np.integer)) and 1 <= k < n):
-            raise ParameterError(f"a parameter change at step {k!r}: steps are 1..{n - 1}")
+            raise ParameterError(f'a parameter change at step {k!r}: steps are 1..{n - 1}')
         loop.validate(dict(changes))  # (a bad change fails before the run, naming it)
         schedule.setdefault(int(k), {}).update(changes)
     t = np.arange(n) * dt
@@ -377,7 +392,7 @@ def run(config: SimConfig, model: RobotModel | None = None,
     applied = np.empty((n, 4))
     step_time = np.empty(n)
     sat = np.zeros(n, bool)
-    bar = _Progress(n, f"{config.strategy}/{config.redundancy}") if progress else None
+    bar = _Progress(n, f'{config.strategy}/{config.redundancy}') if progress else None
     wall0 = time.perf_counter()
     prepared = None
     prepare_time = []
@@ -402,7 +417,7 @@ def run(config: SimConfig, model: RobotModel | None = None,
                 u = loop.step(X, ref, u_applied=applied[j - 1] if j else None, t=j * dt,
                               late=timing.late(loop.strategy, start, j))
                 step_time[j] = time.perf_counter() - t0
-                timing.answered(u, loop.strategy, bool(loop.last_info.get("fallback")))
+                timing.answered(u, loop.strategy, bool(loop.last_info.get('fallback')))
                 answered[j] = True
             torque = timing.applied(k)  # the newest command that arrived before tick k + 1
         else:
@@ -426,7 +441,7 @@ def run(config: SimConfig, model: RobotModel | None = None,
         res = plant.step(torque)
         applied[k] = res.applied
         if config.prepare and answered[k]:  # (lockstep only)
-            i = int(np.searchsorted(answered_at, k, side="right"))
+            i = int(np.searchsorted(answered_at, k, side='right'))
             if i < len(answered_at):
                 j = int(answered_at[i])  # the next state answered (k + 1 unless missed)
                 prepared = traj.window(j, loop.horizon)
@@ -434,12 +449,12 @@ def run(config: SimConfig, model: RobotModel | None = None,
                 loop.prepare(prepared, estimate=not config.ground_truth, t=j * dt)
                 prepare_time.append(time.perf_counter() - t0)
         # the law's saturation counts at its own steps, and in lockstep over a missed one
-        law_saturated = (draw is None or answered[k]) and loop.last_info.get("saturated", False)
+        law_saturated = (draw is None or answered[k]) and loop.last_info.get('saturated', False)
         sat[k] = bool(res.saturated.any() or law_saturated)
         if recorder is not None:
-            recorder(k, t[k], dict(ref=ref if answered[k] else None, pose=pose[k],
-                                   velocity=vel[k], q=q, qdot=qd,
-                                   command=u if answered[k] else None, applied=res.applied))
+            recorder(k, t[k], {'ref': ref if answered[k] else None, 'pose': pose[k],
+                                   'velocity': vel[k], 'q': q, 'qdot': qd,
+                                   'command': u if answered[k] else None, 'applied': res.applied})
         if bar is not None:
             bar.update(k)
     wall = time.perf_counter() - wall0
@@ -448,18 +463,18 @@ def run(config: SimConfig, model: RobotModel | None = None,
     ref_y = traj.positions[:n]
     metrics = run_metrics(pose, ref_y, applied, dt, config.strategy, config.redundancy,
                           step_time[answered])
-    metrics["saturated_steps"] = int(sat.sum())
-    metrics["missed_steps"] = int(n - answered.sum())
-    metrics["fallback_steps"] = int(loop.fallbacks)
+    metrics['saturated_steps'] = int(sat.sum())
+    metrics['missed_steps'] = int(n - answered.sum())
+    metrics['fallback_steps'] = int(loop.fallbacks)
     if draw is not None:  # answers applied a period or more after their own
-        metrics["late_commands"] = int(timing.late_commands)
-        metrics["superseded_commands"] = int(timing.superseded)
-        metrics["late_steps"] = int(loop.late_steps)
-    metrics["prepared_steps"] = int(loop.prepared)
+        metrics['late_commands'] = int(timing.late_commands)
+        metrics['superseded_commands'] = int(timing.superseded)
+        metrics['late_steps'] = int(loop.late_steps)
+    metrics['prepared_steps'] = int(loop.prepared)
     if prepare_time:  # [us] of ControlLoop.prepare, off the path from state to torque
-        metrics["prepare_time_us"] = {"median": float(np.median(prepare_time) * 1e6),
-                                      "p99": float(np.percentile(prepare_time, 99) * 1e6)}
-    metrics["realtime_factor"] = float(n * dt / wall)
+        metrics['prepare_time_us'] = {'median': float(np.median(prepare_time) * 1e6),
+                                      'p99': float(np.percentile(prepare_time, 99) * 1e6)}
+    metrics['realtime_factor'] = float(n * dt / wall)
     metrics.update(noise_m=config.noise, mismatch=config.mismatch, preload_nm=config.preload,
                    backlash_rad=config.backlash, friction=config.friction)
     return SimResult(config, dt, t, ref_y, traj.velocities[:n], traj.accelerations[:n],
@@ -470,85 +485,87 @@ def run(config: SimConfig, model: RobotModel | None = None,
 def build_parser():
     """The command-line options of ``redpar-sim``."""
     p = argparse.ArgumentParser(
-        prog="redpar-sim",
-        description="Offline closed loop (no ROS): trajectory, controller and plant in "
-                    "lockstep at the sampling period. Writes DIR/metrics.json and "
-                    "DIR/run.mcap.")
-    p.add_argument("--strategy", choices=sorted(CONTROLLERS), default="idc")
-    p.add_argument("--redundancy", choices=("min_energy", "anti_backlash"),
-                   default="min_energy")
-    p.add_argument("--preload", type=float, default=1.0, metavar="NM",
-                   help="anti-backlash preload [N m] (default 1.0)")
-    p.add_argument("--noise", type=float, default=0.0, metavar="STD",
-                   help="measurement noise std at the arm tips [m] (default 0)")
-    p.add_argument("--mismatch", type=float, default=0.0, metavar="FRACTION",
+        prog='redpar-sim',
+        description='Offline closed loop (no ROS): trajectory, controller and plant in '
+                    'lockstep at the sampling period. Writes DIR/metrics.json and '
+                    'DIR/run.mcap.')
+    p.add_argument('--strategy', choices=sorted(CONTROLLERS), default='idc')
+    p.add_argument('--redundancy', choices=('min_energy', 'anti_backlash'),
+                   default='min_energy')
+    p.add_argument('--preload', type=float, default=1.0, metavar='NM',
+                   help='anti-backlash preload [N m] (default 1.0)')
+    p.add_argument('--noise', type=float, default=0.0, metavar='STD',
+                   help='measurement noise std at the arm tips [m] (default 0)')
+    p.add_argument('--mismatch', type=float, default=0.0, metavar='FRACTION',
                    help="extra payload as a fraction of the platform's mass and inertia")
-    p.add_argument("--friction", type=float, default=0.0, metavar="B",
-                   help="viscous drive friction of the plant [N m s/rad] (default 0)")
-    p.add_argument("--backlash", type=float, default=0.0, metavar="RAD",
+    p.add_argument('--friction', type=float, default=0.0, metavar='B',
+                   help='viscous drive friction of the plant [N m s/rad] (default 0)')
+    p.add_argument('--backlash', type=float, default=0.0, metavar='RAD',
                    help="gear backlash of the plant's drives [rad] (default 0)")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--trajectory", type=Path, default=None, metavar="FILE",
-                   help="path YAML (default: config/trajectory.yaml)")
-    p.add_argument("--robot", type=Path, default=None, metavar="FILE",
-                   help="robot YAML (default: config/robot.yaml)")
-    p.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
-                   help="controller parameter, e.g. kp=18000 or horizon=20 (repeatable)")
-    p.add_argument("--change", action="append", default=[], metavar="K:NAME=VALUE",
-                   help="a parameter change staged before step K, as a `ros2 param set` "
-                        "of the controller node: strategy=smc, preload=2.0, idc.kp=18000 "
-                        "(repeatable)")
-    p.add_argument("--miss-fraction", type=float, default=0.0, metavar="F",
-                   help="fraction of the states the controller misses at random (seeded; "
-                        "the plant holds the last torque over each), in [0, 0.9]")
-    p.add_argument("--stall", action="append", default=[], metavar="K:N:EVERY",
-                   help="from step K for N steps the controller answers only every EVERY-th "
-                        "state, as a real-time loop at 1/EVERY of its rate (repeatable)")
-    p.add_argument("--answer-time", action="append", default=[], metavar="LAW=MS[:P99_MS]",
+    p.add_argument('--seed', type=int, default=0)
+    p.add_argument('--trajectory', type=Path, default=None, metavar='FILE',
+                   help='path YAML (default: config/trajectory.yaml)')
+    p.add_argument('--robot', type=Path, default=None, metavar='FILE',
+                   help='robot YAML (default: config/robot.yaml)')
+    p.add_argument('--param', action='append', default=[], metavar='NAME=VALUE',
+                   help='controller parameter, e.g. kp=18000 or horizon=20 (repeatable)')
+    p.add_argument('--change', action='append', default=[], metavar='K:NAME=VALUE',
+                   help='a parameter change staged before step K, as a `ros2 param set` '
+                        'of the controller node: strategy=smc, preload=2.0, idc.kp=18000 '
+                        '(repeatable)')
+    p.add_argument('--miss-fraction', type=float, default=0.0, metavar='F',
+                   help='fraction of the states the controller misses at random (seeded; '
+                        'the plant holds the last torque over each), in [0, 0.9]')
+    p.add_argument('--stall', action='append', default=[], metavar='K:N:EVERY',
+                   help='from step K for N steps the controller answers only every EVERY-th '
+                        'state, as a real-time loop at 1/EVERY of its rate (repeatable)')
+    p.add_argument('--answer-time', action='append', default=[], metavar='LAW=MS[:P99_MS]',
                    help="emulate the real-time loop's timing: LAW answers each state this "
-                        "long after its stamp (median [ms], and its 99th percentile: "
-                        "log-normal, seeded), the plant applies the newest command that "
-                        "arrived before each tick, states that come while the controller "
-                        "is busy are skipped; a law not given answers at once (repeatable; "
-                        "e.g. gpc=0.9:2 idc=0.3:0.6)")
-    p.add_argument("--no-gap-fallback", action="store_true",
-                   help="the active law answers every state, also after missed ones (by "
-                        "default IDC with its gains scaled to the gap does)")
-    p.add_argument("--ground-truth", action="store_true",
-                   help="feed the controller the true state instead of the encoder estimate")
-    p.add_argument("--no-record", action="store_true", help="do not write run.mcap")
-    p.add_argument("--out", type=Path, default=Path("out/sim"), metavar="DIR")
+                        'long after its stamp (median [ms], and its 99th percentile: '
+                        'log-normal, seeded), the plant applies the newest command that '
+                        'arrived before each tick, states that come while the controller '
+                        'is busy are skipped; a law not given answers at once (repeatable; '
+                        'e.g. gpc=0.9:2 idc=0.3:0.6)')
+    p.add_argument('--no-gap-fallback', action='store_true',
+                   help='the active law answers every state, also after missed ones (by '
+                        'default IDC with its gains scaled to the gap does)')
+    p.add_argument('--ground-truth', action='store_true',
+                   help='feed the controller the true state instead of the encoder estimate')
+    p.add_argument('--no-record', action='store_true', help='do not write run.mcap')
+    p.add_argument('--out', type=Path, default=Path('out/sim'), metavar='DIR')
     return p
 
 
 def _parse_params(items):
     out = {}
     for item in items:
-        if "=" not in item:
-            raise ParameterError(f"--param takes NAME=VALUE, got {item!r}")
-        key, val = item.split("=", 1)
+        if '=' not in item:
+            raise ParameterError(f'--param takes NAME=VALUE, got {item!r}')
+        key, val = item.split('=', 1)
         try:
             import yaml
             out[key.strip()] = yaml.safe_load(val)
         except Exception as exc:  # noqa: BLE001 - reported as a parameter error
-            raise ParameterError(f"--param {key}: cannot parse {val!r}: {exc}") from exc
+            raise ParameterError(f'--param {key}: cannot parse {val!r}: {exc}') from exc
     return out
 
 
 def _parse_changes(items):
-    """``--change K:NAME=VALUE`` items -> :attr:`SimConfig.changes` (node names: a
-    gain ``law.name`` becomes the key ``(law, name)``)."""
+    """
+    ``--change K:NAME=VALUE`` items -> :attr:`SimConfig.changes` (node names: a
+    gain ``law.name`` becomes the key ``(law, name)``).
+    """
     out = []
     for item in items:
-        step, sep, assignment = item.partition(":")
+        step, sep, assignment = item.partition(':')
         try:
             k = int(step)
         except ValueError:
-            raise ParameterError(f"--change takes K:NAME=VALUE, got {item!r}") from None
-        if not sep or "=" not in assignment:
-            raise ParameterError(f"--change takes K:NAME=VALUE, got {item!r}")
+            raise ParameterError(f'--change takes K:NAME=VALUE, got {item!r}') from None
+        if not sep or '=' not in assignment:
+            raise ParameterError(f'--change takes K:NAME=VALUE, got {item!r}')
         (name, value), = _parse_params([assignment]).items()
-        law, dot, gain = name.partition(".")
+        law, dot, gain = name.partition('.')
         out.append((k, {(law, gain) if dot else name: value}))
     return tuple(out)
 
@@ -557,13 +574,13 @@ def _parse_stalls(items):
     """``--stall K:N:EVERY`` items -> :attr:`SimConfig.stalls`."""
     out = []
     for item in items:
-        parts = item.split(":")
+        parts = item.split(':')
         try:
             out.append(tuple(int(v) for v in parts))
         except ValueError:
-            raise ParameterError(f"--stall takes K:N:EVERY (integers), got {item!r}") from None
+            raise ParameterError(f'--stall takes K:N:EVERY (integers), got {item!r}') from None
         if len(parts) != 3:
-            raise ParameterError(f"--stall takes K:N:EVERY (integers), got {item!r}")
+            raise ParameterError(f'--stall takes K:N:EVERY (integers), got {item!r}')
     return tuple(out)
 
 
@@ -571,13 +588,13 @@ def _parse_answer_times(items):
     """``--answer-time LAW=MS[:P99_MS]`` items -> :attr:`SimConfig.answer_times` [s]."""
     out = {}
     for item in items:
-        law, sep, value = item.partition("=")
+        law, sep, value = item.partition('=')
         try:
-            times = [float(v) * 1e-3 for v in value.split(":")]
+            times = [float(v) * 1e-3 for v in value.split(':')]
         except ValueError:
             times = []
         if not sep or len(times) not in (1, 2):
-            raise ParameterError(f"--answer-time takes LAW=MS[:P99_MS], got {item!r}")
+            raise ParameterError(f'--answer-time takes LAW=MS[:P99_MS], got {item!r}')
         out[law.strip()] = (times[0], times[-1])
     return out
 
@@ -609,7 +626,7 @@ def main(argv=None):
             except ImportError:
                 SimRecorder = None
             if SimRecorder is not None:
-                writer = SimRecorder(args.out / "run.mcap", config, traj,
+                writer = SimRecorder(args.out / 'run.mcap', config, traj,
                                      robot_file=args.robot, trajectory_file=args.trajectory,
                                      robot_name=model.name)
                 recorder = writer.record
@@ -620,16 +637,16 @@ def main(argv=None):
                 writer.close()
     except (ModelError, TrajectoryError, ParameterError, PlantError, OSError,
             ValueError) as exc:  # ValueError covers RecordingError
-        print(f"redpar-sim: error: {exc}", file=sys.stderr)
+        print(f'redpar-sim: error: {exc}', file=sys.stderr)
         return 2
-    with open(args.out / "metrics.json", "w") as fh:
+    with open(args.out / 'metrics.json', 'w') as fh:
         json.dump(result.metrics, fh, indent=2)
     m = result.metrics
-    changed = f" ({len(config.changes)} parameter change(s))" if config.changes else ""
-    if m["missed_steps"] or m["fallback_steps"]:
+    changed = f' ({len(config.changes)} parameter change(s))' if config.changes else ''
+    if m['missed_steps'] or m['fallback_steps']:
         changed += (f" ({m['missed_steps']} states missed, {m['fallback_steps']} answered by "
-                    f"the gap fallback)")
-    if "late_commands" in m:
+                    f'the gap fallback)')
+    if 'late_commands' in m:
         changed += (f" ({m['late_commands']} commands applied a period or more late, "
                     f"{m['superseded_commands']} overtaken by a newer one)")
     print(f"{m['strategy']}/{m['redundancy']}{changed}: {m['steps']} steps, "
@@ -640,5 +657,5 @@ def main(argv=None):
     return 0
 
 
-if __name__ == "__main__":  # pragma: no cover
+if __name__ == '__main__':  # pragma: no cover
     sys.exit(main())

@@ -1,4 +1,5 @@
-"""Offline runs written as ROS recordings: ``redpar-sim`` output in the recorder's format.
+"""
+Offline runs written as ROS recordings: ``redpar-sim`` output in the recorder's format.
 
 :class:`SimRecorder` is the ``recorder`` callback of :func:`redpar_ros.sim.run`.
 It writes the offline closed loop into an MCAP file laid out exactly like a
@@ -43,22 +44,25 @@ with the run description (:func:`run_metadata`).
 
 from __future__ import annotations
 
+from collections.abc import Mapping, Sequence
 import json
 import os
-import struct
-from collections.abc import Mapping, Sequence
 from pathlib import Path
+import struct
 from typing import Any
 
 import numpy as np
-
 from redpar_ros import config_path
 from redpar_ros.recording import (
     COORDINATE_NAMES,
     DEFAULT_CHUNK_SIZE,
     DEFAULT_FLUSH_INTERVAL_NS,
     DRIVE_NAMES,
+    encode,
+    McapRecorder,
     METADATA_NAME,
+    qos_profile,
+    RecordingError,
     TOPIC_CLOCK,
     TOPIC_COMMAND,
     TOPIC_DIAGNOSTICS,
@@ -66,25 +70,21 @@ from redpar_ros.recording import (
     TOPIC_PLATFORM_STATE,
     TOPIC_REFERENCE,
     TOPIC_TYPES,
-    McapRecorder,
-    RecordingError,
-    encode,
-    qos_profile,
 )
 
 __all__ = [
-    "DIAGNOSTICS_PERIOD",
-    "PREVIEW",
-    "JointStateEncoder",
-    "LOOP_DEADLINE_NS",
-    "OFFERED_QOS",
-    "ReferenceEncoder",
-    "SIM_TOPICS",
-    "SimRecorder",
-    "applied_torques",
-    "clock_bytes",
-    "run_metadata",
-    "stamp_ns",
+    'DIAGNOSTICS_PERIOD',
+    'PREVIEW',
+    'JointStateEncoder',
+    'LOOP_DEADLINE_NS',
+    'OFFERED_QOS',
+    'ReferenceEncoder',
+    'SIM_TOPICS',
+    'SimRecorder',
+    'applied_torques',
+    'clock_bytes',
+    'run_metadata',
+    'stamp_ns',
 ]
 
 SIM_TOPICS = (
@@ -108,27 +108,27 @@ def _offered(reliability: str, deadline_ns: int | None = None) -> dict[str, Any]
     # What rmw_fastrtps reports for a discovered publisher (and so what the
     # recorder node stores): history and depth are not part of DDS discovery
     # (history "unknown", depth 0), unset durations are RMW_DURATION_INFINITE.
-    return qos_profile(history="unknown", depth=0, reliability=reliability,
-                       durability="volatile", deadline=deadline_ns)
+    return qos_profile(history='unknown', depth=0, reliability=reliability,
+                       durability='volatile', deadline=deadline_ns)
 
 
 LOOP_DEADLINE_NS = 100_000_000
 """Deadline the nodes offer on the loop topics [ns] (``nodes/common.py``: 0.1 s)."""
 
 OFFERED_QOS: dict[str, list[dict[str, Any]]] = {
-    TOPIC_CLOCK: [_offered("reliable")],
-    TOPIC_REFERENCE: [_offered("best_effort", LOOP_DEADLINE_NS)],
-    TOPIC_JOINT_STATES: [_offered("best_effort", LOOP_DEADLINE_NS)],
-    TOPIC_PLATFORM_STATE: [_offered("best_effort", LOOP_DEADLINE_NS)],
-    TOPIC_COMMAND: [_offered("best_effort", LOOP_DEADLINE_NS)],
-    TOPIC_DIAGNOSTICS: [_offered("reliable")],
+    TOPIC_CLOCK: [_offered('reliable')],
+    TOPIC_REFERENCE: [_offered('best_effort', LOOP_DEADLINE_NS)],
+    TOPIC_JOINT_STATES: [_offered('best_effort', LOOP_DEADLINE_NS)],
+    TOPIC_PLATFORM_STATE: [_offered('best_effort', LOOP_DEADLINE_NS)],
+    TOPIC_COMMAND: [_offered('best_effort', LOOP_DEADLINE_NS)],
+    TOPIC_DIAGNOSTICS: [_offered('reliable')],
 }
 """Offered QoS stored per topic, as the recorder node reads it from the graph of
 a ROS run: one publisher per topic, with the profiles of ``nodes/common.py``
 (loop topics best effort with a 0.1 s deadline; ``/clock`` and
 ``/diagnostics`` reliable; all volatile)."""
 
-_ENCAPSULATION = b"\x00\x01\x00\x00"  # CDR little endian, options 0
+_ENCAPSULATION = b'\x00\x01\x00\x00'  # CDR little endian, options 0
 
 
 def stamp_ns(k: int, dt: float) -> int:
@@ -142,7 +142,8 @@ def stamp_ns(k: int, dt: float) -> int:
 
 
 class _Layout:
-    """A ``struct`` format for a fixed CDR (XCDR1, little endian) message layout.
+    """
+    A ``struct`` format for a fixed CDR (XCDR1, little endian) message layout.
 
     Offsets count from the end of the 4-byte encapsulation header, as CDR
     alignment does; alignment padding is written as zero bytes (``x``), like
@@ -150,14 +151,14 @@ class _Layout:
     """
 
     def __init__(self) -> None:
-        self.parts = ["<4s"]
+        self.parts = ['<4s']
         self.offset = 0
         self.double_offsets: list[int] = []  # body offset of every double, in order
 
     def _align(self, size: int) -> None:
         pad = -self.offset % size
         if pad:
-            self.parts.append(f"{pad}x")
+            self.parts.append(f'{pad}x')
             self.offset += pad
 
     def prim(self, code: str) -> None:
@@ -168,43 +169,44 @@ class _Layout:
 
     def string(self, text: bytes) -> tuple[int, bytes]:
         """Add a string; returns its pack arguments (length with NUL, bytes)."""
-        self.prim("I")
-        self.parts.append(f"{len(text) + 1}s")  # struct pads the NUL
+        self.prim('I')
+        self.parts.append(f'{len(text) + 1}s')  # struct pads the NUL
         self.offset += len(text) + 1
         return len(text) + 1, text
 
     def doubles(self, n: int) -> None:
-        self.prim("I")
+        self.prim('I')
         if n:
             self._align(8)
-            self.parts.append(f"{n}d")
+            self.parts.append(f'{n}d')
             self.double_offsets.extend(range(self.offset, self.offset + 8 * n, 8))
             self.offset += 8 * n
 
     def header(self, frame_id: str, names: Sequence[str]) -> tuple:
         """``std_msgs/Header`` after the stamp, then a string sequence; pack args."""
-        self.prim("i")  # stamp.sec
-        self.prim("I")  # stamp.nanosec
-        args = list(self.string(frame_id.encode("utf-8")))
-        self.prim("I")
+        self.prim('i')  # stamp.sec
+        self.prim('I')  # stamp.nanosec
+        args = list(self.string(frame_id.encode('utf-8')))
+        self.prim('I')
         args.append(len(names))
         for name in names:
-            args.extend(self.string(name.encode("utf-8")))
+            args.extend(self.string(name.encode('utf-8')))
         return tuple(args)
 
     def compile(self) -> struct.Struct:
-        return struct.Struct("".join(self.parts))
+        return struct.Struct(''.join(self.parts))
 
 
 def _split_stamp(stamp: int) -> tuple[int, int]:
     sec, nanosec = divmod(int(stamp), 1_000_000_000)
     if not -(2**31) <= sec < 2**31:
-        raise RecordingError(f"stamp {stamp} ns does not fit builtin_interfaces/Time")
+        raise RecordingError(f'stamp {stamp} ns does not fit builtin_interfaces/Time')
     return sec, nanosec
 
 
 class JointStateEncoder:
-    """Fast CDR serializer of ``sensor_msgs/msg/JointState`` for fixed joint names.
+    """
+    Fast CDR serializer of ``sensor_msgs/msg/JointState`` for fixed joint names.
 
     Parameters
     ----------
@@ -219,9 +221,10 @@ class JointStateEncoder:
     >>> data == encode("sensor_msgs/msg/JointState",
     ...                joint_state_msg(1_000_000, DRIVE_NAMES, q, qdot, tau))  # doctest: +SKIP
     True
+
     """
 
-    def __init__(self, names: Sequence[str], frame_id: str = "") -> None:
+    def __init__(self, names: Sequence[str], frame_id: str = '') -> None:
         self.names = tuple(names)
         self.frame_id = frame_id
         self._layouts: dict[tuple[int, int, int], tuple[struct.Struct, tuple]] = {}
@@ -237,7 +240,8 @@ class JointStateEncoder:
 
     def encode(self, stamp: int, position: Any = (), velocity: Any = (),
                effort: Any = ()) -> bytes:
-        """CDR bytes of the message.
+        """
+        CDR bytes of the message.
 
         Parameters
         ----------
@@ -245,6 +249,7 @@ class JointStateEncoder:
             ``header.stamp`` [ns].
         position, velocity, effort : array_like, shape (m,) or empty
             Values per joint [rad, rad/s, N m] (or [m, m/s] for coordinates).
+
         """
         pos = np.asarray(position, dtype=float).ravel().tolist()
         vel = np.asarray(velocity, dtype=float).ravel().tolist()
@@ -257,7 +262,8 @@ class JointStateEncoder:
 
 
 class ReferenceEncoder:
-    """Fast CDR serializer of the ``trajectory_msgs/msg/JointTrajectory`` reference.
+    """
+    Fast CDR serializer of the ``trajectory_msgs/msg/JointTrajectory`` reference.
 
     The layout of :func:`redpar_ros.recording.reference_msg`: ``points[j]`` has
     positions, velocities and accelerations (3 each), no effort, and
@@ -270,10 +276,11 @@ class ReferenceEncoder:
     joint_names : sequence of str, optional
         Default ``x_E, y_E, psi``.
     frame_id : str, optional
+
     """
 
     def __init__(self, dt_ns: int, joint_names: Sequence[str] = COORDINATE_NAMES,
-                 frame_id: str = "") -> None:
+                 frame_id: str = '') -> None:
         self.dt_ns = int(dt_ns)
         self.joint_names = tuple(joint_names)
         self.frame_id = frame_id
@@ -285,14 +292,14 @@ class ReferenceEncoder:
         m = len(self.joint_names)
         layout = _Layout()
         mid = layout.header(self.frame_id, self.joint_names) + (n,)
-        layout.prim("I")  # number of points
+        layout.prim('I')  # number of points
         args: list = []
         for j in range(n):
             for width in (m, m, m, 0):
                 layout.doubles(width)
                 args += [width] + [0.0] * width
-            layout.prim("i")  # time_from_start.sec
-            layout.prim("I")  # time_from_start.nanosec
+            layout.prim('i')  # time_from_start.sec
+            layout.prim('I')  # time_from_start.nanosec
             args += _split_stamp(j * self.dt_ns)
         template = layout.compile().pack(_ENCAPSULATION, 0, 0, *mid, *args)
         index = np.array(layout.double_offsets, dtype=np.intp) // 8
@@ -300,7 +307,8 @@ class ReferenceEncoder:
         return entry
 
     def encode(self, stamp: int, y: Any, ydot: Any, yddot: Any) -> bytes:
-        """CDR bytes of the message.
+        """
+        CDR bytes of the message.
 
         Parameters
         ----------
@@ -309,24 +317,25 @@ class ReferenceEncoder:
         y, ydot, yddot : array_like, shape (n, 3) or (3,)
             Pose, velocity and acceleration of the current sample (row 0) and
             the preview.
+
         """
         rows = np.hstack([np.atleast_2d(np.asarray(a, dtype=float)) for a in (y, ydot, yddot)])
         m = len(self.joint_names)
         if rows.shape[1] != 3 * m:
             raise RecordingError(
-                f"reference: y, ydot, yddot must have {m} columns each, got {rows.shape[1]} in all"
+                f'reference: y, ydot, yddot must have {m} columns each, got {rows.shape[1]} in all'
             )
         n = rows.shape[0]
         template, index = self._layouts.get(n) or self._layout(n)
         buf = bytearray(template)
-        body = np.frombuffer(buf, dtype="<f8", offset=4, count=(len(buf) - 4) // 8)
+        body = np.frombuffer(buf, dtype='<f8', offset=4, count=(len(buf) - 4) // 8)
         body[index] = rows.ravel()  # rows: y, ydot, yddot of each point, in field order
         _STAMP.pack_into(buf, 4, *_split_stamp(stamp))
         return bytes(buf)
 
 
-_STAMP = struct.Struct("<iI")
-_CLOCK = struct.Struct("<4siI")
+_STAMP = struct.Struct('<iI')
+_CLOCK = struct.Struct('<4siI')
 
 
 def clock_bytes(ns: int) -> bytes:
@@ -345,7 +354,8 @@ def _file_name(path: str | os.PathLike | None, default: str) -> str:
 
 def run_metadata(config: Any, trajectory: Any, *, robot_file: Any = None,
                  trajectory_file: Any = None, robot_name: str | None = None) -> dict[str, str]:
-    """The ``redpar`` Metadata record of an offline run.
+    """
+    The ``redpar`` Metadata record of an offline run.
 
     Parameters
     ----------
@@ -370,43 +380,44 @@ def run_metadata(config: Any, trajectory: Any, *, robot_file: Any = None,
         ``answer_times``, JSON ``{law: [median, p99]}`` [s], and ``gap_fallback``
         when the run emulated the real-time loop's timing).
         Numbers are ``repr`` strings, so ``float(value)`` is exact.
+
     """
     meta = {
-        "source": "redpar-sim",
-        "strategy": str(config.strategy),
-        "redundancy": str(config.redundancy),
-        "preload": repr(float(config.preload)),
-        "noise": repr(float(config.noise)),
-        "mismatch": repr(float(config.mismatch)),
-        "friction": repr(float(config.friction)),
-        "backlash": repr(float(getattr(config, "backlash", 0.0))),
-        "seed": str(int(config.seed)),
-        "ground_truth": "true" if config.ground_truth else "false",
-        "params": json.dumps(dict(config.params), sort_keys=True, default=_json_default),
-        "dt": repr(float(trajectory.dt)),
-        "steps": str(int(trajectory.n_samples)),
-        "robot_file": _file_name(robot_file, "robot.yaml"),
-        "trajectory_file": _file_name(trajectory_file, "trajectory.yaml"),
+        'source': 'redpar-sim',
+        'strategy': str(config.strategy),
+        'redundancy': str(config.redundancy),
+        'preload': repr(float(config.preload)),
+        'noise': repr(float(config.noise)),
+        'mismatch': repr(float(config.mismatch)),
+        'friction': repr(float(config.friction)),
+        'backlash': repr(float(getattr(config, 'backlash', 0.0))),
+        'seed': str(int(config.seed)),
+        'ground_truth': 'true' if config.ground_truth else 'false',
+        'params': json.dumps(dict(config.params), sort_keys=True, default=_json_default),
+        'dt': repr(float(trajectory.dt)),
+        'steps': str(int(trajectory.n_samples)),
+        'robot_file': _file_name(robot_file, 'robot.yaml'),
+        'trajectory_file': _file_name(trajectory_file, 'trajectory.yaml'),
     }
     if robot_name:
-        meta["robot"] = str(robot_name)
-    changes = getattr(config, "changes", ())
+        meta['robot'] = str(robot_name)
+    changes = getattr(config, 'changes', ())
     if changes:  # JSON [[k, {name: value}], ...], a gain named "law.name" as the node does
-        meta["changes"] = json.dumps(
-            [[int(k), {".".join(key) if isinstance(key, tuple) else key: value
+        meta['changes'] = json.dumps(
+            [[int(k), {'.'.join(key) if isinstance(key, tuple) else key: value
                        for key, value in dict(change).items()}] for k, change in changes],
             default=_json_default)
-    missed = getattr(config, "miss_fraction", 0.0) or getattr(config, "stalls", ())
-    fallback = getattr(config, "gap_fallback", True)
-    answer_times = getattr(config, "answer_times", None)
+    missed = getattr(config, 'miss_fraction', 0.0) or getattr(config, 'stalls', ())
+    fallback = getattr(config, 'gap_fallback', True)
+    answer_times = getattr(config, 'answer_times', None)
     if missed or not fallback:
-        meta["miss_fraction"] = repr(float(getattr(config, "miss_fraction", 0.0)))
-        meta["stalls"] = json.dumps([[int(v) for v in s] for s in getattr(config, "stalls", ())])
+        meta['miss_fraction'] = repr(float(getattr(config, 'miss_fraction', 0.0)))
+        meta['stalls'] = json.dumps([[int(v) for v in s] for s in getattr(config, 'stalls', ())])
     if answer_times:
-        meta["answer_times"] = json.dumps({str(law): [float(v) for v in value]
+        meta['answer_times'] = json.dumps({str(law): [float(v) for v in value]
                                            for law, value in sorted(answer_times.items())})
     if missed or not fallback or answer_times:
-        meta["gap_fallback"] = "true" if fallback else "false"
+        meta['gap_fallback'] = 'true' if fallback else 'false'
     return meta
 
 
@@ -415,11 +426,12 @@ def _json_default(value: Any) -> Any:
         return value.tolist()
     if isinstance(value, np.generic):
         return value.item()
-    raise TypeError(f"cannot store {type(value).__name__} in the params metadata")
+    raise TypeError(f'cannot store {type(value).__name__} in the params metadata')
 
 
 class SimRecorder:
-    """Write an offline run (:func:`redpar_ros.sim.run`) as a ROS 2 MCAP recording.
+    """
+    Write an offline run (:func:`redpar_ros.sim.run`) as a ROS 2 MCAP recording.
 
     Parameters
     ----------
@@ -447,6 +459,7 @@ class SimRecorder:
     --------
     >>> with SimRecorder("run.mcap", config, traj) as rec:       # doctest: +SKIP
     ...     result = run(config, model, traj, recorder=rec.record)
+
     """
 
     def __init__(self, path: str | os.PathLike, config: Any, trajectory: Any, *,
@@ -455,9 +468,9 @@ class SimRecorder:
                  chunk_size: int = DEFAULT_CHUNK_SIZE) -> None:
         dt = float(trajectory.dt)
         if not (np.isfinite(dt) and dt > 0):
-            raise RecordingError(f"trajectory.dt must be a positive period in s, got {dt}")
+            raise RecordingError(f'trajectory.dt must be a positive period in s, got {dt}')
         if int(preview) != preview or preview < 0:
-            raise RecordingError(f"preview must be an integer >= 0, got {preview!r}")
+            raise RecordingError(f'preview must be an integer >= 0, got {preview!r}')
         self.dt = dt
         self.preview = int(preview)
         self.strategy = str(config.strategy)
@@ -494,7 +507,8 @@ class SimRecorder:
         return self._rec.message_count
 
     def record(self, k: int, t: float, fields: Mapping[str, Any]) -> None:
-        """Write period ``k`` (the ``recorder`` callback of :func:`redpar_ros.sim.run`).
+        """
+        Write period ``k`` (the ``recorder`` callback of :func:`redpar_ros.sim.run`).
 
         Parameters
         ----------
@@ -508,22 +522,23 @@ class SimRecorder:
             and ``applied`` (4,) torques [N m] (applied over ``[t_k, t_k+1)``).
             A state the controller missed has ``command`` None (no command is
             written) and may have ``ref`` None (the trajectory's window of k).
+
         """
         stamp = stamp_ns(k, self.dt)
         rec, cid = self._rec, self._cid
-        ref = fields["ref"]
+        ref = fields['ref']
         if ref is None or len(ref.t) < self.preview + 1:  # the publisher's longer preview
             ref = self._traj.window(k, self.preview)
-        command = fields["command"]
-        applied = np.asarray(fields["applied"], dtype=float)
+        command = fields['command']
+        applied = np.asarray(fields['applied'], dtype=float)
         rec.write(cid[TOPIC_CLOCK], clock_bytes(stamp), stamp, stamp)
         rec.write(cid[TOPIC_REFERENCE], self._ref.encode(stamp, ref.y, ref.ydot, ref.yddot),
                   stamp, stamp)
         rec.write(cid[TOPIC_JOINT_STATES],
-                  self._js.encode(stamp, fields["q"], fields["qdot"], self._prev_applied),
+                  self._js.encode(stamp, fields['q'], fields['qdot'], self._prev_applied),
                   stamp, stamp)
         rec.write(cid[TOPIC_PLATFORM_STATE],
-                  self._pose.encode(stamp, fields["pose"], fields["velocity"]), stamp, stamp)
+                  self._pose.encode(stamp, fields['pose'], fields['velocity']), stamp, stamp)
         if command is not None:
             command = np.asarray(command, dtype=float)
             rec.write(cid[TOPIC_COMMAND], self._js.encode(stamp, (), (), command), stamp,
@@ -536,17 +551,17 @@ class SimRecorder:
             rec.write(cid[TOPIC_DIAGNOSTICS], self._diagnostics(stamp), stamp, stamp)
 
     def _diagnostics(self, stamp: int) -> bytes:
-        controller = {"strategy": self.strategy, "redundancy": self.redundancy,
-                      "cycles": self._cycles}
-        plant = {"mode": "redpar-sim", "sim time [s]": stamp * 1e-9, "steps": self._steps,
-                 "saturated steps": self._saturated}
+        controller = {'strategy': self.strategy, 'redundancy': self.redundancy,
+                      'cycles': self._cycles}
+        plant = {'mode': 'redpar-sim', 'sim time [s]': stamp * 1e-9, 'steps': self._steps,
+                 'saturated steps': self._saturated}
         status = [
-            {"level": 0, "name": f"redpar/{name}", "message": "ok", "hardware_id": "redpar",
-             "values": [{"key": key, "value": f"{v:.6g}" if isinstance(v, float) else str(v)}
+            {'level': 0, 'name': f'redpar/{name}', 'message': 'ok', 'hardware_id': 'redpar',
+             'values': [{'key': key, 'value': f'{v:.6g}' if isinstance(v, float) else str(v)}
                         for key, v in values.items()]}
-            for name, values in (("controller", controller), ("plant_simulator", plant))]
+            for name, values in (('controller', controller), ('plant_simulator', plant))]
         return encode(TOPIC_TYPES[TOPIC_DIAGNOSTICS],
-                      {"header": {"stamp": stamp, "frame_id": ""}, "status": status})
+                      {'header': {'stamp': stamp, 'frame_id': ''}, 'status': status})
 
     def close(self) -> None:
         """Finish the file (last chunk, summary, index). Idempotent."""
@@ -560,7 +575,8 @@ class SimRecorder:
 
 
 def applied_torques(run: Any, torque_limit: Any) -> np.ndarray:
-    """Applied torque per command, from a recording (:func:`redpar_ros.recording.read_run`).
+    """
+    Applied torque per command, from a recording (:func:`redpar_ros.recording.read_run`).
 
     ``/redpar/joint_states`` at ``t_k`` carries the torque applied over
     ``[t_{k-1}, t_k)``; so the torque applied over ``[t_k, t_{k+1})``, in
@@ -577,6 +593,7 @@ def applied_torques(run: Any, torque_limit: Any) -> np.ndarray:
     -------
     (k, 4) ndarray [N m]
         Row i is the torque applied in answer to ``run.torque_cmd[i]``.
+
     """
     lim = np.asarray(torque_limit, dtype=float)
     by_stamp = {int(t): i for i, t in enumerate(run.t_js_ns)}

@@ -1,4 +1,5 @@
-"""Reference trajectories of the platform: line and arc paths, timed at constant speed.
+"""
+Reference trajectories of the platform: line and arc paths, timed at constant speed.
 
 A trajectory is a planar path of the platform centre E made of straight lines and
 circular arcs joined with a common tangent (the paper's Sec. IV, its Fig. 4-5),
@@ -85,8 +86,8 @@ pose with zero velocity and acceleration.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
+import math
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
@@ -94,24 +95,24 @@ import numpy as np
 import yaml
 
 __all__ = [
-    "ReferenceWindow",
-    "Segment",
-    "Trajectory",
-    "TrajectoryError",
-    "DEFAULT_CONFIG_DIR",
+    'ReferenceWindow',
+    'Segment',
+    'Trajectory',
+    'TrajectoryError',
+    'DEFAULT_CONFIG_DIR',
 ]
 
 #: Directory holding ``trajectory.yaml`` and ``robot.yaml`` in the source tree.
-DEFAULT_CONFIG_DIR = Path(__file__).resolve().parent.parent / "config"
+DEFAULT_CONFIG_DIR = Path(__file__).resolve().parent.parent / 'config'
 
 _DEFAULT_DT = 0.001
 _DEFAULTS = {
-    "speed": 0.2,
-    "ramp_time": 0.5,
-    "tangent_tolerance": 1.0e-3,
-    "position_tolerance": 1.0e-4,
+    'speed': 0.2,
+    'ramp_time': 0.5,
+    'tangent_tolerance': 1.0e-3,
+    'position_tolerance': 1.0e-4,
 }
-_TOP_KEYS = {"start", "segments", "psi", "sampling_period", *_DEFAULTS}
+_TOP_KEYS = {'start', 'segments', 'psi', 'sampling_period', *_DEFAULTS}
 _TORQUE_RTOL = 1e-9
 
 
@@ -121,7 +122,8 @@ class TrajectoryError(ValueError):
 
 @dataclass(frozen=True)
 class ReferenceWindow:
-    """The current reference sample and its preview.
+    """
+    The current reference sample and its preview.
 
     Row 0 is the current sample ``k``, row ``j`` the sample ``k + j``.
 
@@ -135,6 +137,7 @@ class ReferenceWindow:
         Velocities [m/s, m/s, rad/s].
     yddot : (n+1, 3) ndarray
         Accelerations [m/s^2, m/s^2, rad/s^2].
+
     """
 
     t: np.ndarray
@@ -145,7 +148,8 @@ class ReferenceWindow:
 
 @dataclass(frozen=True)
 class Segment:
-    """One line or arc of the path, parameterised by its local arc length ``u``.
+    """
+    One line or arc of the path, parameterised by its local arc length ``u``.
 
     Attributes
     ----------
@@ -163,6 +167,7 @@ class Segment:
         Signed curvature [1/m]: 0 for a line, ``+1/r`` for a CCW arc, ``-1/r`` for CW.
     s_start : float
         Path parameter at the start of the segment [m].
+
     """
 
     index: int
@@ -197,10 +202,11 @@ class Segment:
     @property
     def label(self) -> str:
         """``"segment <index> (<kind>)"``, the prefix of error messages."""
-        return f"segment {self.index} ({self.kind})"
+        return f'segment {self.index} ({self.kind})'
 
     def evaluate(self, u: np.ndarray):
-        """Point and its first two arc-length derivatives.
+        """
+        Point and its first two arc-length derivatives.
 
         Parameters
         ----------
@@ -215,6 +221,7 @@ class Segment:
             Unit tangents ``dp/ds`` [-].
         ddp : (m, 2) ndarray
             ``d^2 p / ds^2`` [1/m] (``kappa`` times the left normal).
+
         """
         u = np.asarray(u, dtype=float)
         k = self.curvature
@@ -300,7 +307,8 @@ class _PsiProfile:
 
 
 class Trajectory:
-    """A sampled line/arc reference trajectory of the platform.
+    """
+    A sampled line/arc reference trajectory of the platform.
 
     Usually built with :meth:`from_yaml`, :meth:`from_dict` or :meth:`default`; see
     the module docstring for the format and the speed profile.
@@ -319,21 +327,22 @@ class Trajectory:
         ``{"type": "constant", "value"}`` [rad]; default constant 0.
     dt : float, optional
         Sampling period [s], > 0 (default 0.001).
+
     """
 
     def __init__(self, segments: Sequence[Segment], speed: float, ramp_time: float,
                  psi: Mapping[str, Any] | None = None, dt: float = _DEFAULT_DT):
         if not segments:
-            raise TrajectoryError("segments: the path needs at least one segment")
+            raise TrajectoryError('segments: the path needs at least one segment')
         self._segments = tuple(segments)
-        self._dt = _positive(dt, "dt")
+        self._dt = _positive(dt, 'dt')
         length = self._segments[-1].s_end
-        speed = _positive(speed, "speed")
-        ramp_time = _positive(ramp_time, "ramp_time")
+        speed = _positive(speed, 'speed')
+        ramp_time = _positive(ramp_time, 'ramp_time')
         if speed * ramp_time > length * (1.0 + 1e-12):
             raise TrajectoryError(
-                f"ramp_time: the two ramps need speed * ramp_time = "
-                f"{speed * ramp_time:.4g} m of path, but the path is only {length:.4g} m")
+                f'ramp_time: the two ramps need speed * ramp_time = '
+                f'{speed * ramp_time:.4g} m of path, but the path is only {length:.4g} m')
         self._timing = _SpeedProfile(length, speed, ramp_time)
         self._psi = _parse_psi(psi, length)
         self._s_starts = np.array([seg.s_start for seg in self._segments])
@@ -352,8 +361,9 @@ class Trajectory:
 
     # ------------------------------------------------------------------ builders
     @classmethod
-    def from_dict(cls, d: Mapping[str, Any], dt: float | None = None) -> "Trajectory":
-        """Build a trajectory from a parsed YAML mapping (see the module docstring).
+    def from_dict(cls, d: Mapping[str, Any], dt: float | None = None) -> 'Trajectory':
+        """
+        Build a trajectory from a parsed YAML mapping (see the module docstring).
 
         Parameters
         ----------
@@ -366,23 +376,25 @@ class Trajectory:
         ------
         TrajectoryError
             On a malformed description or a non-tangent junction.
+
         """
         if not isinstance(d, Mapping):
-            raise TrajectoryError(f"trajectory description: expected a mapping, got "
-                                  f"{type(d).__name__}")
-        _check_keys(d, _TOP_KEYS, required={"segments"}, where="trajectory")
+            raise TrajectoryError(f'trajectory description: expected a mapping, got '
+                                  f'{type(d).__name__}')
+        _check_keys(d, _TOP_KEYS, required={'segments'}, where='trajectory')
         opts = {k: _finite(d.get(k, v), k) for k, v in _DEFAULTS.items()}
-        period = _positive(d.get("sampling_period", _DEFAULT_DT), "sampling_period")
+        period = _positive(d.get('sampling_period', _DEFAULT_DT), 'sampling_period')
         if dt is None:
             dt = period
-        segments = _build_segments(d.get("start"), d["segments"],
-                                   _positive(opts["tangent_tolerance"], "tangent_tolerance"),
-                                   _positive(opts["position_tolerance"], "position_tolerance"))
-        return cls(segments, opts["speed"], opts["ramp_time"], d.get("psi"), dt)
+        segments = _build_segments(d.get('start'), d['segments'],
+                                   _positive(opts['tangent_tolerance'], 'tangent_tolerance'),
+                                   _positive(opts['position_tolerance'], 'position_tolerance'))
+        return cls(segments, opts['speed'], opts['ramp_time'], d.get('psi'), dt)
 
     @classmethod
-    def from_yaml(cls, path, dt: float | None = None) -> "Trajectory":
-        """Load a trajectory from a YAML file.
+    def from_yaml(cls, path, dt: float | None = None) -> 'Trajectory':
+        """
+        Load a trajectory from a YAML file.
 
         Parameters
         ----------
@@ -390,21 +402,22 @@ class Trajectory:
             The YAML file.
         dt : float, optional
             Sampling period [s]; default the file's ``sampling_period`` or 0.001.
+
         """
         path = Path(path)
         try:
             data = yaml.safe_load(path.read_text())
         except yaml.YAMLError as exc:
-            raise TrajectoryError(f"{path}: not valid YAML: {exc}") from exc
+            raise TrajectoryError(f'{path}: not valid YAML: {exc}') from exc
         try:
             return cls.from_dict(data, dt)
         except TrajectoryError as exc:
-            raise TrajectoryError(f"{path}: {exc}") from exc
+            raise TrajectoryError(f'{path}: {exc}') from exc
 
     @classmethod
-    def default(cls, dt: float | None = None) -> "Trajectory":
+    def default(cls, dt: float | None = None) -> 'Trajectory':
         """The default trajectory, ``config/trajectory.yaml``."""
-        return cls.from_yaml(_config_file("trajectory.yaml"), dt)
+        return cls.from_yaml(_config_file('trajectory.yaml'), dt)
 
     # ---------------------------------------------------------------- properties
     @property
@@ -488,13 +501,14 @@ class Trajectory:
         return self._y[-1].copy()
 
     def __repr__(self) -> str:
-        kinds = ", ".join(s.kind for s in self._segments)
-        return (f"Trajectory([{kinds}], length={self.length:.4g} m, "
-                f"duration={self.duration:.4g} s, dt={self.dt:g} s)")
+        kinds = ', '.join(s.kind for s in self._segments)
+        return (f'Trajectory([{kinds}], length={self.length:.4g} m, '
+                f'duration={self.duration:.4g} s, dt={self.dt:g} s)')
 
     # ------------------------------------------------------------------ sampling
     def path_parameter(self, t):
-        """Path parameter and its derivatives.
+        """
+        Path parameter and its derivatives.
 
         Parameters
         ----------
@@ -505,13 +519,15 @@ class Trajectory:
         -------
         s, sdot, sddot : ndarray, same shape as ``t``
             [m], [m/s], [m/s^2].
+
         """
         t_arr = np.atleast_1d(np.asarray(t, dtype=float))
         out = self._timing.evaluate(t_arr.ravel())
         return tuple(o.reshape(np.shape(t)) for o in out)
 
     def sample(self, t: float):
-        """Evaluate the trajectory analytically at one time.
+        """
+        Evaluate the trajectory analytically at one time.
 
         Parameters
         ----------
@@ -527,15 +543,17 @@ class Trajectory:
             Velocity [m/s, m/s, rad/s].
         yddot : (3,) ndarray
             Acceleration [m/s^2, m/s^2, rad/s^2].
+
         """
         t = float(t)
         if not math.isfinite(t):
-            raise ValueError(f"t: expected a finite time, got {t}")
+            raise ValueError(f't: expected a finite time, got {t}')
         y, yd, ydd = self._evaluate(np.array([t]))
         return y[0], yd[0], ydd[0]
 
     def window(self, k: int, n: int) -> ReferenceWindow:
-        """Sample ``k`` and the preview of the next ``n`` samples.
+        """
+        Sample ``k`` and the preview of the next ``n`` samples.
 
         Parameters
         ----------
@@ -549,9 +567,10 @@ class Trajectory:
         ReferenceWindow
             ``n + 1`` rows, ``k .. k + n``; rows past the last sample hold the final
             pose with zero velocity and acceleration. The arrays are read-only.
+
         """
         if k < 0 or n < 0:
-            raise ValueError(f"window: expected k >= 0 and n >= 0, got k={k}, n={n}")
+            raise ValueError(f'window: expected k >= 0 and n >= 0, got k={k}, n={n}')
         stop = k + n + 1
         N = len(self._times)
         if stop <= N:
@@ -564,7 +583,8 @@ class Trajectory:
 
     # ---------------------------------------------------------------- validation
     def validate(self, model=None, working_region=None) -> None:
-        """Check the trajectory against the working region and the torque limits.
+        """
+        Check the trajectory against the working region and the torque limits.
 
         Parameters
         ----------
@@ -589,6 +609,7 @@ class Trajectory:
         Both checks run on the sampled trajectory (every ``dt``), so they see the
         path to within ``speed * dt`` (0.2 mm at the defaults) and both sides of
         every acceleration jump.
+
         """
         self._check_region(model, working_region)
         if model is not None:
@@ -597,39 +618,39 @@ class Trajectory:
     def _check_region(self, model, working_region) -> None:
         region = working_region
         if region is None and model is not None:
-            region = getattr(model, "working_region", None)
-            if region is None and hasattr(model, "max_radius") and hasattr(model, "max_abs_psi"):
+            region = getattr(model, 'working_region', None)
+            if region is None and hasattr(model, 'max_radius') and hasattr(model, 'max_abs_psi'):
                 region = model
-            if region is None and hasattr(model, "in_working_region"):
+            if region is None and hasattr(model, 'in_working_region'):
                 for k, pose in enumerate(self._y):
                     if not model.in_working_region(pose):
                         raise TrajectoryError(
                             f"{self._where(k)}: pose {_fmt(pose)} leaves the model's "
-                            f"working region")
+                            f'working region')
                 return
         if region is None:
-            with open(_config_file("robot.yaml")) as fh:
-                region = yaml.safe_load(fh)["working_region"]
-        r_max = _positive(_get(region, "max_radius"), "working_region.max_radius")
-        psi_max = _positive(_get(region, "max_abs_psi"), "working_region.max_abs_psi")
+            with open(_config_file('robot.yaml')) as fh:
+                region = yaml.safe_load(fh)['working_region']
+        r_max = _positive(_get(region, 'max_radius'), 'working_region.max_radius')
+        psi_max = _positive(_get(region, 'max_abs_psi'), 'working_region.max_abs_psi')
         radius = np.hypot(self._y[:, 0], self._y[:, 1])
         bad = np.flatnonzero(radius > r_max)
         if bad.size:
             k = bad[0]
             raise TrajectoryError(
-                f"{self._where(k)}: |E| = {radius[k]:.4g} m leaves the working region "
-                f"|E| <= {r_max:g} m at E = {_fmt(self._y[k, :2])}")
+                f'{self._where(k)}: |E| = {radius[k]:.4g} m leaves the working region '
+                f'|E| <= {r_max:g} m at E = {_fmt(self._y[k, :2])}')
         bad = np.flatnonzero(np.abs(self._y[:, 2]) > psi_max)
         if bad.size:
             k = bad[0]
             raise TrajectoryError(
-                f"{self._where(k)}: psi = {self._y[k, 2]:.4g} rad leaves the working "
-                f"region |psi| <= {psi_max:g} rad")
+                f'{self._where(k)}: psi = {self._y[k, 2]:.4g} rad leaves the working '
+                f'region |psi| <= {psi_max:g} rad')
 
     def _check_torques(self, model) -> None:
         limit = np.broadcast_to(np.asarray(model.torque_limit, dtype=float), (4,))
-        names = list(getattr(model, "drive_names", None) or
-                     [f"drive_{i + 1}" for i in range(4)])
+        names = list(getattr(model, 'drive_names', None) or
+                     [f'drive_{i + 1}' for i in range(4)])
         for k in range(len(self._times)):
             try:
                 u = np.asarray(model.inverse_dynamics(self._y[k], self._yd[k], self._ydd[k]),
@@ -637,21 +658,21 @@ class Trajectory:
             except TrajectoryError:
                 raise
             except ValueError as exc:
-                raise TrajectoryError(f"{self._where(k)}: pose {_fmt(self._y[k])} is not "
-                                      f"feasible: {exc}") from exc
+                raise TrajectoryError(f'{self._where(k)}: pose {_fmt(self._y[k])} is not '
+                                      f'feasible: {exc}') from exc
             excess = np.abs(u) - limit * (1.0 + _TORQUE_RTOL)
             if not np.all(np.isfinite(u)) or np.any(excess > 0.0):
                 i = int(np.nanargmax(np.where(np.isfinite(u), excess, np.inf)))
                 raise TrajectoryError(
-                    f"{self._where(k)}: {names[i]} needs {u[i]:.4g} N m, more than its "
-                    f"torque limit {limit[i]:g} N m")
+                    f'{self._where(k)}: {names[i]} needs {u[i]:.4g} N m, more than its '
+                    f'torque limit {limit[i]:g} N m')
 
     def _where(self, k: int) -> str:
-        return f"{self._segments[self._seg_ids[k]].label} at t = {self._times[k]:.4f} s"
+        return f'{self._segments[self._seg_ids[k]].label} at t = {self._times[k]:.4f} s'
 
     # ------------------------------------------------------------------ internals
     def _segment_ids(self, s: np.ndarray) -> np.ndarray:
-        ids = np.searchsorted(self._s_starts, s, side="right") - 1
+        ids = np.searchsorted(self._s_starts, s, side='right') - 1
         return np.clip(ids, 0, len(self._segments) - 1)
 
     def _evaluate(self, t: np.ndarray):
@@ -674,58 +695,58 @@ class Trajectory:
 
 # ---------------------------------------------------------------------- parsing
 _SEGMENT_KEYS = {
-    "line": {"type", "length", "to", "from"},
-    "arc": {"type", "radius", "center", "angle", "angle_deg", "from"},
+    'line': {'type', 'length', 'to', 'from'},
+    'arc': {'type', 'radius', 'center', 'angle', 'angle_deg', 'from'},
 }
 
 
 def _build_segments(start, items, tangent_tol: float, position_tol: float) -> list:
     """Turn the ``start`` mapping and ``segments`` list into :class:`Segment` objects."""
     if not isinstance(items, list) or not items:
-        raise TrajectoryError("segments: expected a non-empty list of segments")
+        raise TrajectoryError('segments: expected a non-empty list of segments')
     start = {} if start is None else start
     if not isinstance(start, Mapping):
-        raise TrajectoryError("start: expected a mapping with position and heading")
-    _check_keys(start, {"position", "heading", "heading_deg"}, where="start")
+        raise TrajectoryError('start: expected a mapping with position and heading')
+    _check_keys(start, {'position', 'heading', 'heading_deg'}, where='start')
 
     first = items[0] if isinstance(items[0], Mapping) else {}
-    if "position" in start:
-        pos = _point(start["position"], "start.position")
-    elif "from" in first:
-        pos = _point(first["from"], "segment 0: from")
+    if 'position' in start:
+        pos = _point(start['position'], 'start.position')
+    elif 'from' in first:
+        pos = _point(first['from'], 'segment 0: from')
     else:
         raise TrajectoryError("start: missing key 'position'")
-    heading = _angle(start, "heading", "heading_deg", "start", required=False)
+    heading = _angle(start, 'heading', 'heading_deg', 'start', required=False)
 
     segments = []
     s = 0.0
     for i, item in enumerate(items):
         if not isinstance(item, Mapping):
-            raise TrajectoryError(f"segment {i}: expected a mapping, got {item!r}")
-        kind = item.get("type")
+            raise TrajectoryError(f'segment {i}: expected a mapping, got {item!r}')
+        kind = item.get('type')
         if kind not in _SEGMENT_KEYS:
-            raise TrajectoryError(f"segment {i}: unknown segment type {kind!r} "
+            raise TrajectoryError(f'segment {i}: unknown segment type {kind!r} '
                                   f"(expected 'line' or 'arc')")
-        label = f"segment {i} ({kind})"
+        label = f'segment {i} ({kind})'
         _check_keys(item, _SEGMENT_KEYS[kind], where=label)
-        if "from" in item:
-            frm = _point(item["from"], f"{label}: from")
+        if 'from' in item:
+            frm = _point(item['from'], f'{label}: from')
             gap = math.hypot(frm[0] - pos[0], frm[1] - pos[1])
             if gap > position_tol:
-                prev = "the start position" if i == 0 else f"the end of segment {i - 1}"
+                prev = 'the start position' if i == 0 else f'the end of segment {i - 1}'
                 raise TrajectoryError(f"{label}: 'from' {_fmt(frm)} is {gap:.3g} m away "
-                                      f"from {prev} {_fmt(pos)}")
+                                      f'from {prev} {_fmt(pos)}')
         length, curvature, own_heading = _segment_geometry(item, kind, label, pos)
         if own_heading is not None:
             if heading is not None:
                 jump = _wrap(own_heading - heading)
                 if abs(jump) > tangent_tol:
-                    raise TrajectoryError(f"{label}: heading jumps by {jump:.3g} rad at "
-                                          f"its start (tangent_tolerance {tangent_tol:g})")
+                    raise TrajectoryError(f'{label}: heading jumps by {jump:.3g} rad at '
+                                          f'its start (tangent_tolerance {tangent_tol:g})')
             heading = own_heading
         elif heading is None:
             raise TrajectoryError("start: missing key 'heading' (needed because segment 0 "
-                                  "is relative)")
+                                  'is relative)')
         seg = Segment(i, kind, pos, float(heading), length, curvature, s)
         segments.append(seg)
         pos, heading, s = seg.end, seg.end_heading, seg.s_end
@@ -734,31 +755,31 @@ def _build_segments(start, items, tangent_tol: float, position_tol: float) -> li
 
 def _segment_geometry(item, kind, label, pos):
     """Return ``(length, curvature, heading or None)`` of one segment description."""
-    if kind == "line":
-        if ("length" in item) == ("to" in item):
+    if kind == 'line':
+        if ('length' in item) == ('to' in item):
             raise TrajectoryError(f"{label}: give exactly one of 'length' or 'to'")
-        if "length" in item:
-            return _positive(item["length"], f"{label}: length"), 0.0, None
-        to = _point(item["to"], f"{label}: to")
+        if 'length' in item:
+            return _positive(item['length'], f'{label}: length'), 0.0, None
+        to = _point(item['to'], f'{label}: to')
         dx, dy = to[0] - pos[0], to[1] - pos[1]
         length = math.hypot(dx, dy)
         if length <= 0.0:
             raise TrajectoryError(f"{label}: 'to' equals its start point {_fmt(pos)}")
         return length, 0.0, math.atan2(dy, dx)
-    angle = _angle(item, "angle", "angle_deg", label, required=True)
+    angle = _angle(item, 'angle', 'angle_deg', label, required=True)
     if angle == 0.0:
-        raise TrajectoryError(f"{label}: angle must be non-zero")
-    if ("radius" in item) == ("center" in item):
+        raise TrajectoryError(f'{label}: angle must be non-zero')
+    if ('radius' in item) == ('center' in item):
         raise TrajectoryError(f"{label}: give exactly one of 'radius' or 'center'")
     sign = 1.0 if angle > 0.0 else -1.0
-    if "radius" in item:
-        radius = _positive(item["radius"], f"{label}: radius")
+    if 'radius' in item:
+        radius = _positive(item['radius'], f'{label}: radius')
         return radius * abs(angle), sign / radius, None
-    c = _point(item["center"], f"{label}: center")
+    c = _point(item['center'], f'{label}: center')
     rx, ry = pos[0] - c[0], pos[1] - c[1]
     radius = math.hypot(rx, ry)
     if radius <= 0.0:
-        raise TrajectoryError(f"{label}: center {_fmt(c)} is its start point, radius 0")
+        raise TrajectoryError(f'{label}: center {_fmt(c)} is its start point, radius 0')
     heading = math.atan2(ry, rx) + sign * 0.5 * math.pi
     return radius * abs(angle), sign / radius, heading
 
@@ -767,28 +788,28 @@ def _parse_psi(psi, length: float) -> _PsiProfile:
     if psi is None:
         return _PsiProfile(0.0, 0.0, 0.0, length)
     if not isinstance(psi, Mapping):
-        raise TrajectoryError(f"psi: expected a mapping, got {psi!r}")
-    kind = psi.get("type")
-    if kind == "constant":
-        _check_keys(psi, {"type", "value"}, required={"value"}, where="psi (constant)")
-        return _PsiProfile(0.0, 0.0, _finite(psi["value"], "psi.value"), length)
-    if kind == "sine":
-        _check_keys(psi, {"type", "amplitude", "cycles", "offset"},
-                    required={"amplitude"}, where="psi (sine)")
-        return _PsiProfile(_finite(psi["amplitude"], "psi.amplitude"),
-                           _finite(psi.get("cycles", 1.0), "psi.cycles"),
-                           _finite(psi.get("offset", 0.0), "psi.offset"), length)
+        raise TrajectoryError(f'psi: expected a mapping, got {psi!r}')
+    kind = psi.get('type')
+    if kind == 'constant':
+        _check_keys(psi, {'type', 'value'}, required={'value'}, where='psi (constant)')
+        return _PsiProfile(0.0, 0.0, _finite(psi['value'], 'psi.value'), length)
+    if kind == 'sine':
+        _check_keys(psi, {'type', 'amplitude', 'cycles', 'offset'},
+                    required={'amplitude'}, where='psi (sine)')
+        return _PsiProfile(_finite(psi['amplitude'], 'psi.amplitude'),
+                           _finite(psi.get('cycles', 1.0), 'psi.cycles'),
+                           _finite(psi.get('offset', 0.0), 'psi.offset'), length)
     raise TrajectoryError(f"psi: unknown type {kind!r} (expected 'sine' or 'constant')")
 
 
-def _check_keys(d: Mapping, allowed, required=(), where: str = "") -> None:
+def _check_keys(d: Mapping, allowed, required=(), where: str = '') -> None:
     unknown = sorted(set(map(str, d)) - set(allowed))
     if unknown:
         raise TrajectoryError(f"{where}: unknown key(s) {', '.join(map(repr, unknown))} "
                               f"(allowed: {', '.join(sorted(allowed))})")
     for key in sorted(required):
         if key not in d:
-            raise TrajectoryError(f"{where}: missing key {key!r}")
+            raise TrajectoryError(f'{where}: missing key {key!r}')
 
 
 def _finite(value, name: str) -> float:
@@ -798,48 +819,48 @@ def _finite(value, name: str) -> float:
         except ValueError:
             pass
         else:  # PyYAML (YAML 1.1) reads 1e-3 as text; 1.0e-3 is a number
-            raise TrajectoryError(f"{name}: expected a number, got the string {value!r} "
-                                  f"(write exponents with a dot, e.g. 1.0e-3)")
+            raise TrajectoryError(f'{name}: expected a number, got the string {value!r} '
+                                  f'(write exponents with a dot, e.g. 1.0e-3)')
     if isinstance(value, bool) or not isinstance(value, (int, float, np.floating, np.integer)):
-        raise TrajectoryError(f"{name}: expected a number, got {value!r}")
+        raise TrajectoryError(f'{name}: expected a number, got {value!r}')
     value = float(value)
     if not math.isfinite(value):
-        raise TrajectoryError(f"{name}: expected a finite number, got {value}")
+        raise TrajectoryError(f'{name}: expected a finite number, got {value}')
     return value
 
 
 def _positive(value, name: str) -> float:
     value = _finite(value, name)
     if value <= 0.0:
-        raise TrajectoryError(f"{name}: expected a positive number, got {value:g}")
+        raise TrajectoryError(f'{name}: expected a positive number, got {value:g}')
     return value
 
 
 def _point(value, name: str) -> tuple:
     if not isinstance(value, (list, tuple, np.ndarray)) or len(value) != 2:
-        raise TrajectoryError(f"{name}: expected a point [x, y] in m, got {value!r}")
+        raise TrajectoryError(f'{name}: expected a point [x, y] in m, got {value!r}')
     return (_finite(value[0], name), _finite(value[1], name))
 
 
 def _angle(d: Mapping, key: str, key_deg: str, where: str, required: bool):
     if key in d and key_deg in d:
-        raise TrajectoryError(f"{where}: give only one of {key!r} or {key_deg!r}")
+        raise TrajectoryError(f'{where}: give only one of {key!r} or {key_deg!r}')
     if key in d:
-        return _finite(d[key], f"{where}: {key}")
+        return _finite(d[key], f'{where}: {key}')
     if key_deg in d:
-        return math.radians(_finite(d[key_deg], f"{where}: {key_deg}"))
+        return math.radians(_finite(d[key_deg], f'{where}: {key_deg}'))
     if required:
-        raise TrajectoryError(f"{where}: missing key {key!r} (or {key_deg!r})")
+        raise TrajectoryError(f'{where}: missing key {key!r} (or {key_deg!r})')
     return None
 
 
 def _get(region, key: str):
     if isinstance(region, Mapping):
         if key not in region:
-            raise TrajectoryError(f"working_region: missing key {key!r}")
+            raise TrajectoryError(f'working_region: missing key {key!r}')
         return region[key]
     if not hasattr(region, key):
-        raise TrajectoryError(f"working_region: missing attribute {key!r}")
+        raise TrajectoryError(f'working_region: missing attribute {key!r}')
     return getattr(region, key)
 
 
@@ -861,4 +882,4 @@ def _wrap(angle: float) -> float:
 
 
 def _fmt(v) -> str:
-    return "(" + ", ".join(f"{float(x):.4g}" for x in v) + ")"
+    return '(' + ', '.join(f'{float(x):.4g}' for x in v) + ')'

@@ -1,4 +1,5 @@
-"""Shared fixtures and the tolerances of the model and plant tests, in one place.
+"""
+Shared fixtures and the tolerances of the model and plant tests, in one place.
 
 Every tolerance below is either a rounding bound (``EXACT``-like, a few hundred
 ulps of the quantities compared) or the truncation error of a finite-difference
@@ -10,7 +11,6 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
-
 from redpar_ros import config_path
 from redpar_ros.model import RobotModel
 from redpar_ros.trajectory import Trajectory
@@ -72,32 +72,32 @@ def random_states(n=N_POSES, seed=SEED):
 
 
 POSES, VELOCITIES, TORQUES, ACCELERATIONS = random_states()
-STATE_IDS = [f"state{i}" for i in range(N_POSES)]
-VARIANTS = ("reference", "gravity")
+STATE_IDS = [f'state{i}' for i in range(N_POSES)]
+VARIANTS = ('reference', 'gravity')
 
 
-@pytest.fixture(scope="session")
+@pytest.fixture(scope='session')
 def reference_model():
     return RobotModel.default()
 
 
-@pytest.fixture(scope="session")
+@pytest.fixture(scope='session')
 def gravity_model(reference_model):
     return reference_model.with_gravity(GRAVITY)
 
 
-@pytest.fixture(scope="session", params=VARIANTS)
+@pytest.fixture(scope='session', params=VARIANTS)
 def any_model(request, reference_model, gravity_model):
     """The reference robot (no gravity) and its vertical variant (g = (0, -9.81))."""
-    return reference_model if request.param == "reference" else gravity_model
+    return reference_model if request.param == 'reference' else gravity_model
 
 
-@pytest.fixture(scope="session")
+@pytest.fixture(scope='session')
 def robot_yaml_path():
-    return config_path("robot.yaml")
+    return config_path('robot.yaml')
 
 
-@pytest.fixture(scope="session")
+@pytest.fixture(scope='session')
 def tol():
     return TOL
 
@@ -105,13 +105,13 @@ def tol():
 # ------------------------------------------------- the robot and its trajectory
 # Module-scoped: each test file gets its own (a test that changes one changes
 # nothing in another file), built once per file.
-@pytest.fixture(scope="module")
+@pytest.fixture(scope='module')
 def model():
     """The reference robot, ``config/robot.yaml``."""
     return RobotModel.default()
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture(scope='module')
 def traj():
     """The default trajectory, ``config/trajectory.yaml``, sampled at 1 ms."""
     return Trajectory.default(dt=0.001)
@@ -126,20 +126,20 @@ def traj():
 # package fails both runs; a stall of the VM (a bare 1 kHz sleep loop here wakes
 # late in 0.03-9 % of its periods, minute to minute) seldom hits both.
 # REDPAR_REALTIME_RERUNS=0 runs each once (to hunt for what fails).
-REALTIME_RERUNS = int(os.environ.get("REDPAR_REALTIME_RERUNS", "1"))
+REALTIME_RERUNS = int(os.environ.get('REDPAR_REALTIME_RERUNS', '1'))
 
 
 def pytest_configure(config):
     config.addinivalue_line(
-        "markers", "realtime: judges the shared machine's 1 kHz loop (rates, latencies, "
-        "stalls, transport losses); rerun once on failure (REDPAR_REALTIME_RERUNS)")
+        'markers', "realtime: judges the shared machine's 1 kHz loop (rates, latencies, "
+        'stalls, transport losses); rerun once on failure (REDPAR_REALTIME_RERUNS)')
 
 
 def pytest_collection_modifyitems(config, items):
-    if REALTIME_RERUNS <= 0 or not config.pluginmanager.hasplugin("rerunfailures"):
+    if REALTIME_RERUNS <= 0 or not config.pluginmanager.hasplugin('rerunfailures'):
         return
     for item in items:
-        if item.get_closest_marker("realtime") and not item.get_closest_marker("flaky"):
+        if item.get_closest_marker('realtime') and not item.get_closest_marker('flaky'):
             item.add_marker(pytest.mark.flaky(reruns=REALTIME_RERUNS, reruns_delay=2))
 
 
@@ -148,8 +148,8 @@ _RERUNS = []
 
 def pytest_runtest_logreport(report):
     """Keep why a ``realtime`` test failed before its rerun (its figures)."""
-    if report.outcome == "rerun":
-        crash = getattr(report.longrepr, "reprcrash", None)
+    if report.outcome == 'rerun':
+        crash = getattr(report.longrepr, 'reprcrash', None)
         _RERUNS.append((report.nodeid, crash.message if crash else str(report.longrepr)))
 
 

@@ -1,4 +1,5 @@
-"""Tests of redpar_ros.analysis (``redpar-analyze``).
+"""
+Tests of redpar_ros.analysis (``redpar-analyze``).
 
 The recordings are made here from offline runs (``redpar_ros.sim.run``) with the
 recording core, stamped the way the ROS nodes stamp them (every topic at the
@@ -11,34 +12,34 @@ writes itself is checked against its ``metrics.json`` too.
 from __future__ import annotations
 
 import json
+from pathlib import Path
 import shutil
 import struct
-from pathlib import Path
 
 import numpy as np
-import pytest
 from PIL import Image
-
+import pytest
 from redpar_ros import analysis
 from redpar_ros import recording as R
 from redpar_ros.metrics import METRIC_KEYS
-from redpar_ros.sim import SimConfig, run
+from redpar_ros.sim import run, SimConfig
 
 JS = R.TOPIC_TYPES[R.TOPIC_JOINT_STATES]
 JT = R.TOPIC_TYPES[R.TOPIC_REFERENCE]
 DIAG = R.TOPIC_TYPES[R.TOPIC_DIAGNOSTICS]
 MS = 1_000_000
 EXACT = 1e-12          # relative tolerance of figures computed from the same samples
-PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+PNG_MAGIC = b'\x89PNG\r\n\x1a\n'
 RUN_CONFIGS = {        # the runs of the multi-run analysis
-    "idc": SimConfig(strategy="idc"),
-    "smc": SimConfig(strategy="smc"),
-    "idc_ab": SimConfig(strategy="idc", redundancy="anti_backlash", preload=1.0),
+    'idc': SimConfig(strategy='idc'),
+    'smc': SimConfig(strategy='smc'),
+    'idc_ab': SimConfig(strategy='idc', redundancy='anti_backlash', preload=1.0),
 }
 
 
 def record_result(result, path: Path, *, effort_lag: int = 1, diagnostics_every: int = 0):
-    """Write the offline run ``result`` (a SimResult) to ``path`` as the ROS nodes
+    """
+    Write the offline run ``result`` (a SimResult) to ``path`` as the ROS nodes
     publish it; returns ``path``.
 
     Every topic is stamped t_k = k dt. ``effort_lag=1`` (the plant node's and
@@ -53,9 +54,9 @@ def record_result(result, path: Path, *, effort_lag: int = 1, diagnostics_every:
     names = [R.DRIVE_NAMES[i] for i in order]
     with R.McapRecorder(path) as rec:
         ids = {t: rec.add_channel(t, R.TOPIC_TYPES[t]) for t in R.RUN_TOPICS}
-        rec.add_metadata(R.METADATA_NAME, {"strategy": cfg.strategy,
-                                           "redundancy": cfg.redundancy,
-                                           "preload": cfg.preload})
+        rec.add_metadata(R.METADATA_NAME, {'strategy': cfg.strategy,
+                                           'redundancy': cfg.redundancy,
+                                           'preload': cfg.preload})
 
         def put(topic, msg, t_ns):
             rec.write(ids[topic], R.encode(R.TOPIC_TYPES[topic], msg), t_ns)
@@ -79,15 +80,15 @@ def record_result(result, path: Path, *, effort_lag: int = 1, diagnostics_every:
             for k0 in range(0, len(us), diagnostics_every):
                 chunk = us[k0:k0 + diagnostics_every]
                 t_ns = (k0 + len(chunk)) * dt_ns
-                msg = {"header": {"stamp": R.time_msg(t_ns)}, "status": [{
-                    "level": 0, "name": "redpar: controller", "message": "ok",
-                    "values": [{"key": "step_time_us",
-                                "value": ",".join(repr(float(v)) for v in chunk)}]}]}
+                msg = {'header': {'stamp': R.time_msg(t_ns)}, 'status': [{
+                    'level': 0, 'name': 'redpar: controller', 'message': 'ok',
+                    'values': [{'key': 'step_time_us',
+                                'value': ','.join(repr(float(v)) for v in chunk)}]}]}
                 rec.write(ch, R.encode(DIAG, msg), t_ns)
     return path
 
 
-def assert_metrics_equal(got: dict, want: dict, skip=("step_time_us",)):
+def assert_metrics_equal(got: dict, want: dict, skip=('step_time_us',)):
     for key in METRIC_KEYS:
         if key in skip:
             continue
@@ -107,11 +108,11 @@ def assert_png(path: Path, min_bytes: int = 20_000):
     with Image.open(path) as im:
         im.verify()
     with Image.open(path) as im:
-        assert im.format == "PNG"
+        assert im.format == 'PNG'
         w, h = im.size
         assert w >= 800 and h >= 500, (path, im.size)
         # Not blank: a figure has many colours.
-        assert len(im.convert("RGB").getcolors(maxcolors=1 << 20) or ()) > 20, path
+        assert len(im.convert('RGB').getcolors(maxcolors=1 << 20) or ()) > 20, path
 
 
 # --------------------------------------------------------------------------------------
@@ -119,29 +120,29 @@ def assert_png(path: Path, min_bytes: int = 20_000):
 # --------------------------------------------------------------------------------------
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture(scope='module')
 def sim_results():
     """name -> SimResult of RUN_CONFIGS (computed once)."""
     return {name: run(cfg) for name, cfg in RUN_CONFIGS.items()}
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture(scope='module')
 def recorded(sim_results, tmp_path_factory):
     """name -> (SimResult, path of its recording ``<name>/run.mcap``)."""
-    root = tmp_path_factory.mktemp("runs")
+    root = tmp_path_factory.mktemp('runs')
     out = {}
     for name, result in sim_results.items():
-        path = root / name / "run.mcap"
+        path = root / name / 'run.mcap'
         path.parent.mkdir()
-        kw = {"diagnostics_every": 250} if name == "smc" else {}
+        kw = {'diagnostics_every': 250} if name == 'smc' else {}
         out[name] = (result, record_result(result, path, **kw))
     return out
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture(scope='module')
 def multi(recorded, tmp_path_factory):
     """analyze() of all recordings into one folder."""
-    out = tmp_path_factory.mktemp("analysis")
+    out = tmp_path_factory.mktemp('analysis')
     paths = [recorded[n][1] for n in RUN_CONFIGS]
     return analysis.analyze(paths, out), out
 
@@ -151,55 +152,55 @@ def multi(recorded, tmp_path_factory):
 # --------------------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("name", list(RUN_CONFIGS))
+@pytest.mark.parametrize('name', list(RUN_CONFIGS))
 def test_metrics_equal_those_of_the_offline_run(recorded, name):
     result, path = recorded[name]
     run_ = analysis.load_run(path)
     assert run_.effort_lag == 1 and run_.notes == []
-    assert run_.metrics["steps"] == len(result.t)
+    assert run_.metrics['steps'] == len(result.t)
     assert_metrics_equal(run_.metrics, result.metrics)
     np.testing.assert_array_equal(run_.torque, result.applied)
     np.testing.assert_array_equal(run_.pose, result.pose)
 
 
 def test_one_file_writes_the_single_object_of_redpar_sim(recorded, tmp_path, capsys):
-    result, path = recorded["idc"]
-    assert analysis.main([str(path), "--out", str(tmp_path)]) == 0
-    data = json.loads((tmp_path / "metrics.json").read_text())
+    result, path = recorded['idc']
+    assert analysis.main([str(path), '--out', str(tmp_path)]) == 0
+    data = json.loads((tmp_path / 'metrics.json').read_text())
     assert list(data) == list(METRIC_KEYS)
     assert_metrics_equal(data, result.metrics)
-    assert data["step_time_us"] == {"median": None, "p99": None}
+    assert data['step_time_us'] == {'median': None, 'p99': None}
     out = capsys.readouterr()
-    assert "metrics.json" in out.out and out.err == ""
+    assert 'metrics.json' in out.out and out.err == ''
     # No anti-backlash run: no Fig. 9; one strategy: aberrations_<strategy>.png.
-    assert {p.name for p in tmp_path.glob("*.png")} == {
-        "desired_path.png", "kinematics.png", "torques.png", "u4_zoom.png",
-        "aberrations_idc.png"}
-    assert (tmp_path / "comparison.md").is_file()
+    assert {p.name for p in tmp_path.glob('*.png')} == {
+        'desired_path.png', 'kinematics.png', 'torques.png', 'u4_zoom.png',
+        'aberrations_idc.png'}
+    assert (tmp_path / 'comparison.md').is_file()
 
 
 def test_several_files_write_an_object_keyed_by_run_name(multi, recorded):
     res, out = multi
-    data = json.loads((out / "metrics.json").read_text())
+    data = json.loads((out / 'metrics.json').read_text())
     assert list(data) == list(RUN_CONFIGS)      # folder names: the files are all run.mcap
     for name, (result, _path) in recorded.items():
         assert_metrics_equal(data[name], result.metrics)
-    assert res["metrics"] == data
+    assert res['metrics'] == data
 
 
 def test_step_time_is_taken_from_diagnostics(recorded):
-    result, path = recorded["smc"]
+    result, path = recorded['smc']
     m = analysis.load_run(path).metrics
     st = result.step_time * 1e6
-    assert m["step_time_us"]["median"] == pytest.approx(np.median(st), rel=1e-12)
-    assert m["step_time_us"]["p99"] == pytest.approx(np.percentile(st, 99), rel=1e-12)
+    assert m['step_time_us']['median'] == pytest.approx(np.median(st), rel=1e-12)
+    assert m['step_time_us']['p99'] == pytest.approx(np.percentile(st, 99), rel=1e-12)
     # Same as redpar-sim's own figure, then.
-    assert m["step_time_us"] == pytest.approx(result.metrics["step_time_us"], rel=1e-12)
+    assert m['step_time_us'] == pytest.approx(result.metrics['step_time_us'], rel=1e-12)
 
 
 def test_effort_stamped_with_the_period_it_is_applied_over(recorded, tmp_path):
-    result = recorded["idc"][0]
-    path = record_result(result, tmp_path / "lag0.mcap", effort_lag=0)
+    result = recorded['idc'][0]
+    path = record_result(result, tmp_path / 'lag0.mcap', effort_lag=0)
     r = analysis.load_run(path)
     assert r.effort_lag == 0 and r.notes == []
     assert_metrics_equal(r.metrics, result.metrics)
@@ -207,26 +208,30 @@ def test_effort_stamped_with_the_period_it_is_applied_over(recorded, tmp_path):
 
 
 def test_redpar_sim_recording_gives_its_metrics(tmp_path):
-    """redpar-sim --out DIR writes DIR/run.mcap (redpar_ros.simrecord) and
-    DIR/metrics.json: the recording must give the same figures."""
-    pytest.importorskip("redpar_ros.simrecord")
+    """
+    redpar-sim --out DIR writes DIR/run.mcap (redpar_ros.simrecord) and
+    DIR/metrics.json: the recording must give the same figures.
+    """
+    pytest.importorskip('redpar_ros.simrecord')
     from redpar_ros.sim import main as sim_main
 
-    assert sim_main(["--strategy", "idc", "--redundancy", "anti_backlash",
-                     "--out", str(tmp_path)]) == 0
-    want = json.loads((tmp_path / "metrics.json").read_text())
-    r = analysis.load_run(tmp_path / "run.mcap")
+    assert sim_main(['--strategy', 'idc', '--redundancy', 'anti_backlash',
+                     '--out', str(tmp_path)]) == 0
+    want = json.loads((tmp_path / 'metrics.json').read_text())
+    r = analysis.load_run(tmp_path / 'run.mcap')
     assert r.notes == []
-    assert (r.strategy, r.redundancy, r.preload) == ("idc", "anti_backlash", 1.0)
-    skip = ("step_time_us",) if r.metrics["step_time_us"]["median"] is None else ()
+    assert (r.strategy, r.redundancy, r.preload) == ('idc', 'anti_backlash', 1.0)
+    skip = ('step_time_us',) if r.metrics['step_time_us']['median'] is None else ()
     assert_metrics_equal(r.metrics, want, skip=skip)
 
 
 def write_synthetic(path: Path, n: int = 50, *, t0_ns: int = 1_700_000_000 * 10**9,
                     skip_effort_at=(), diagnostics=None, metadata=True, parameter_events=()):
-    """A short hand-made recording with epoch stamps: the platform lags a straight
+    """
+    A short hand-made recording with epoch stamps: the platform lags a straight
     reference by 1 um in x; torques u_i = i + k / n (joint states at t_k carry the
-    torque from t_k on). Returns the arrays written."""
+    torque from t_k on). Returns the arrays written.
+    """
     k = np.arange(n)
     ref = np.stack([1e-3 * k, np.zeros(n), np.zeros(n)], 1)
     pose = ref - np.array([1e-6, 0.0, 0.0])
@@ -234,7 +239,7 @@ def write_synthetic(path: Path, n: int = 50, *, t0_ns: int = 1_700_000_000 * 10*
     with R.McapRecorder(path) as rec:
         ids = {t: rec.add_channel(t, R.TOPIC_TYPES[t]) for t in R.RUN_TOPICS}
         if metadata:
-            rec.add_metadata(R.METADATA_NAME, {"strategy": "idc", "redundancy": "min_energy"})
+            rec.add_metadata(R.METADATA_NAME, {'strategy': 'idc', 'redundancy': 'min_energy'})
 
         def put(topic, msg, t):
             rec.write(ids[topic], R.encode(R.TOPIC_TYPES[topic], msg), t)
@@ -252,81 +257,83 @@ def write_synthetic(path: Path, n: int = 50, *, t0_ns: int = 1_700_000_000 * 10*
             ch = rec.add_channel(R.TOPIC_DIAGNOSTICS, DIAG)
             for j, values in enumerate(diagnostics):
                 t = t0_ns + j * 10 * MS
-                msg = {"header": {"stamp": R.time_msg(t)}, "status": [{
-                    "name": "redpar: controller",
-                    "values": [{"key": key, "value": v} for key, v in values.items()]}]}
+                msg = {'header': {'stamp': R.time_msg(t)}, 'status': [{
+                    'name': 'redpar: controller',
+                    'values': [{'key': key, 'value': v} for key, v in values.items()]}]}
                 rec.write(ch, R.encode(DIAG, msg), t)
         if parameter_events:
             pe = R.TOPIC_TYPES[R.TOPIC_PARAMETER_EVENTS]
             ch = rec.add_channel(R.TOPIC_PARAMETER_EVENTS, pe)
             for j, (node, kind, params) in enumerate(parameter_events):
                 t = t0_ns + j * 10 * MS
-                msg = {"stamp": R.time_msg(t), "node": node, kind: [
-                    {"name": name, "value": ({"type": 4, "string_value": v}
+                msg = {'stamp': R.time_msg(t), 'node': node, kind: [
+                    {'name': name, 'value': ({'type': 4, 'string_value': v}
                                              if isinstance(v, str) else
-                                             {"type": 3, "double_value": float(v)})}
+                                             {'type': 3, 'double_value': float(v)})}
                     for name, v in params.items()]}
                 rec.write(ch, R.encode(pe, msg), t)
     return ref, pose, u
 
 
 def test_a_recorder_file_is_described_by_the_controllers_parameters(tmp_path):
-    """No ``redpar`` metadata (the recorder node writes none): strategy,
+    """
+    No ``redpar`` metadata (the recorder node writes none): strategy,
     redundancy and preload come from the controller's /parameter_events and
-    its /diagnostics, switches in order; other nodes' parameters are ignored."""
-    path = tmp_path / "recorder.mcap"
+    its /diagnostics, switches in order; other nodes' parameters are ignored.
+    """
+    path = tmp_path / 'recorder.mcap'
     write_synthetic(path, metadata=False, diagnostics=[
-        {"strategy": "idc", "compute median [ms]": "0.25"},
-        {"strategy": "smc", "compute median [ms]": "0.125"}], parameter_events=[
-        ("/controller", "new_parameters", {"strategy": "idc", "redundancy": "min_energy",
-                                           "preload": 1.0}),
-        ("/plant_simulator", "new_parameters", {"redundancy": "nonsense"}),
-        ("/controller", "changed_parameters", {"redundancy": "anti_backlash",
-                                               "preload": 2.5})])
+        {'strategy': 'idc', 'compute median [ms]': '0.25'},
+        {'strategy': 'smc', 'compute median [ms]': '0.125'}], parameter_events=[
+        ('/controller', 'new_parameters', {'strategy': 'idc', 'redundancy': 'min_energy',
+                                           'preload': 1.0}),
+        ('/plant_simulator', 'new_parameters', {'redundancy': 'nonsense'}),
+        ('/controller', 'changed_parameters', {'redundancy': 'anti_backlash',
+                                               'preload': 2.5})])
     r = analysis.load_run(path)
-    assert (r.strategy, r.redundancy, r.preload) == ("idc->smc", "anti_backlash", 2.5)
-    assert r.metrics["strategy"] == "idc->smc"
-    assert r.metrics["step_time_us"]["median"] == pytest.approx(125.0)  # the node's own key
-    plain = tmp_path / "plain.mcap"
+    assert (r.strategy, r.redundancy, r.preload) == ('idc->smc', 'anti_backlash', 2.5)
+    assert r.metrics['strategy'] == 'idc->smc'
+    assert r.metrics['step_time_us']['median'] == pytest.approx(125.0)  # the node's own key
+    plain = tmp_path / 'plain.mcap'
     write_synthetic(plain, metadata=False)
     r = analysis.load_run(plain)
-    assert (r.strategy, r.redundancy, r.preload) == ("", "", None)
+    assert (r.strategy, r.redundancy, r.preload) == ('', '', None)
     # only the diagnostics of the controller node (as it publishes them now)
-    diag = tmp_path / "diag.mcap"
+    diag = tmp_path / 'diag.mcap'
     write_synthetic(diag, metadata=False, diagnostics=[
-        {"strategy": "gpc", "redundancy": "anti_backlash", "preload [N m]": "1.5",
-         "compute median [ms]": "0.2"}])
+        {'strategy': 'gpc', 'redundancy': 'anti_backlash', 'preload [N m]': '1.5',
+         'compute median [ms]': '0.2'}])
     r = analysis.load_run(diag)
-    assert (r.strategy, r.redundancy, r.preload) == ("gpc", "anti_backlash", 1.5)
+    assert (r.strategy, r.redundancy, r.preload) == ('gpc', 'anti_backlash', 1.5)
 
 
 def test_synthetic_recording_with_epoch_stamps(tmp_path):
-    path = tmp_path / "synthetic.mcap"
+    path = tmp_path / 'synthetic.mcap'
     ref, pose, u = write_synthetic(path, skip_effort_at=(7,), diagnostics=[
-        {"step_time_median_us": "100", "step_time_p99_us": "300"},
-        {"step_time_median_ms": "0.125", "step_time_p99_ms": "0.5", "other": "x"}])
+        {'step_time_median_us': '100', 'step_time_p99_us': '300'},
+        {'step_time_median_ms': '0.125', 'step_time_p99_ms': '0.5', 'other': 'x'}])
     r = analysis.load_run(path)
     assert r.effort_lag == 0
     assert r.t[0] == 0.0 and r.t[-1] == pytest.approx(0.049, abs=1e-12)
     assert r.dt == 1e-3
     np.testing.assert_array_equal(r.torque, u)   # sample 7: its (unsaturated) command
-    assert any("saturated command" in note for note in r.notes)
+    assert any('saturated command' in note for note in r.notes)
     m = r.metrics
-    assert m["rms_position_error_m"] == pytest.approx(1e-6, rel=1e-9)
-    assert m["torque_sign_changes"] == [0, 0, 0, 0]
-    assert m["torque_effort"] == pytest.approx(np.sum(u ** 2) * 1e-3, rel=EXACT)
+    assert m['rms_position_error_m'] == pytest.approx(1e-6, rel=1e-9)
+    assert m['torque_sign_changes'] == [0, 0, 0, 0]
+    assert m['torque_effort'] == pytest.approx(np.sum(u ** 2) * 1e-3, rel=EXACT)
     # Only summaries published: the last ones.
-    assert m["step_time_us"] == pytest.approx({"median": 125.0, "p99": 500.0})
+    assert m['step_time_us'] == pytest.approx({'median': 125.0, 'p99': 500.0})
     assert len(r.junction_times) == 0              # a straight line
     # Figures of a short run (nothing in the u4 zoom window) are still written.
-    figs = analysis.figures([r], tmp_path / "figs")
+    figs = analysis.figures([r], tmp_path / 'figs')
     assert len(figs) == 5 and all(p.stat().st_size > 10_000 for p in figs.values())
 
 
 def test_junctions_found_where_the_trajectory_has_them(recorded):
     from redpar_ros.trajectory import Trajectory
 
-    result, path = recorded["idc"]
+    result, path = recorded['idc']
     r = analysis.load_run(path)
     want = Trajectory.default(dt=result.dt).junction_times
     assert len(r.junction_times) == len(want)
@@ -334,9 +341,9 @@ def test_junctions_found_where_the_trajectory_has_them(recorded):
 
 
 def test_run_names_are_unique():
-    assert analysis.run_names(["a/x.mcap", "b/y.mcap"]) == ["x", "y"]
-    assert analysis.run_names(["a/run.mcap", "b/run.mcap"]) == ["a", "b"]
-    assert analysis.run_names(["a/run.mcap", "a/run.mcap"]) == ["run", "run#2"]
+    assert analysis.run_names(['a/x.mcap', 'b/y.mcap']) == ['x', 'y']
+    assert analysis.run_names(['a/run.mcap', 'b/run.mcap']) == ['a', 'b']
+    assert analysis.run_names(['a/run.mcap', 'a/run.mcap']) == ['run', 'run#2']
 
 
 # --------------------------------------------------------------------------------------
@@ -346,24 +353,24 @@ def test_run_names_are_unique():
 
 def test_all_figures_are_written_as_png(multi):
     res, out = multi
-    expected = {"desired_path.png", "kinematics.png", "torques.png", "u4_zoom.png",
-                "anti_backlash_torques.png", "aberrations_smc.png",
-                "aberrations_idc_min_energy.png", "aberrations_idc_anti_backlash.png"}
-    assert set(res["figures"]) == expected
+    expected = {'desired_path.png', 'kinematics.png', 'torques.png', 'u4_zoom.png',
+                'anti_backlash_torques.png', 'aberrations_smc.png',
+                'aberrations_idc_min_energy.png', 'aberrations_idc_anti_backlash.png'}
+    assert set(res['figures']) == expected
     for name in expected:
         assert_png(out / name)
 
 
 def test_u4_zoom_has_one_line_per_run(multi):
     res, _ = multi
-    runs = list(res["runs"].values())
+    runs = list(res['runs'].values())
     fig = analysis.plot_u4_zoom(runs)
     ax = fig.axes[0]
-    lines = [ln for ln in ax.get_lines() if not ln.get_label().startswith("_")
-             and ln.get_label() != "segment junction"]
+    lines = [ln for ln in ax.get_lines() if not ln.get_label().startswith('_')
+             and ln.get_label() != 'segment junction']
     assert len(lines) == len(runs)
     assert sorted(ln.get_label() for ln in lines) == sorted(r.label for r in runs)
-    assert {"IDC (min. energy)", "SMC (min. energy)", "IDC (anti-backlash)"} == {
+    assert {'IDC (min. energy)', 'SMC (min. energy)', 'IDC (anti-backlash)'} == {
         ln.get_label() for ln in lines}
     for ln in lines:
         x = np.asarray(ln.get_xdata())
@@ -373,28 +380,28 @@ def test_u4_zoom_has_one_line_per_run(multi):
 
 def test_anti_backlash_figure_shades_the_preload_band(multi):
     res, _ = multi
-    ab = [r for r in res["runs"].values() if r.redundancy == "anti_backlash"]
+    ab = [r for r in res['runs'].values() if r.redundancy == 'anti_backlash']
     fig = analysis.plot_anti_backlash_torques(ab)
     for ax in fig.axes:
         labels = [p.get_label() for p in ax.patches]
-        assert any("preload = 1 N m" in lab for lab in labels)
+        assert any('preload = 1 N m' in lab for lab in labels)
     # The anti-backlash torques keep out of the band.
     assert np.min(np.abs(ab[0].torque)) >= 1.0 - 1e-9
 
 
 def test_comparison_has_a_row_per_run(multi):
     res, out = multi
-    text = (out / "comparison.md").read_text()
-    rows = [ln for ln in text.splitlines() if ln.startswith("| ")]
+    text = (out / 'comparison.md').read_text()
+    rows = [ln for ln in text.splitlines() if ln.startswith('| ')]
     header, body = rows[0], rows[1:]
-    assert "[µm]" in header and "[N m]" in header and "[µs]" in header
+    assert '[µm]' in header and '[N m]' in header and '[µs]' in header
     assert len(body) == len(RUN_CONFIGS)
     for name, row in zip(RUN_CONFIGS, body):
-        assert row.startswith(f"| {name} |")
-        m = res["metrics"][name]
+        assert row.startswith(f'| {name} |')
+        m = res['metrics'][name]
         assert f"{m['rms_position_error_m'] * 1e6:.4g}" in row
-    ncols = header.count(" | ") + 1
-    assert all(row.count(" | ") + 1 == ncols for row in body)
+    ncols = header.count(' | ') + 1
+    assert all(row.count(' | ') + 1 == ncols for row in body)
 
 
 # --------------------------------------------------------------------------------------
@@ -406,64 +413,66 @@ def _fails(capsys, argv, match):
     code = analysis.main(argv)
     err = capsys.readouterr().err
     assert code == 2
-    assert "Traceback" not in err
+    assert 'Traceback' not in err
     lines = err.strip().splitlines()
     assert len(lines) == 1, err
-    assert lines[0].startswith("redpar-analyze: error: ")
+    assert lines[0].startswith('redpar-analyze: error: ')
     assert match in lines[0], lines[0]
     return lines[0]
 
 
 def test_text_file_is_rejected(tmp_path, capsys):
-    p = tmp_path / "notes.mcap"
-    p.write_text("this is not a recording\n")
-    _fails(capsys, [str(p), "--out", str(tmp_path / "o")], "not an MCAP file")
-    assert not (tmp_path / "o" / "metrics.json").exists()
+    p = tmp_path / 'notes.mcap'
+    p.write_text('this is not a recording\n')
+    _fails(capsys, [str(p), '--out', str(tmp_path / 'o')], 'not an MCAP file')
+    assert not (tmp_path / 'o' / 'metrics.json').exists()
 
 
 def test_truncated_file_is_rejected(recorded, tmp_path, capsys):
-    src = recorded["idc"][1]
+    src = recorded['idc'][1]
     data = src.read_bytes()
-    p = tmp_path / "half.mcap"
+    p = tmp_path / 'half.mcap'
     p.write_bytes(data[: len(data) // 2])
-    _fails(capsys, [str(p), "--out", str(tmp_path / "o")], "truncated")
+    _fails(capsys, [str(p), '--out', str(tmp_path / 'o')], 'truncated')
 
 
 def test_missing_topics_are_rejected(tmp_path, capsys):
-    p = tmp_path / "ref_only.mcap"
+    p = tmp_path / 'ref_only.mcap'
     with R.McapRecorder(p) as rec:
         cid = rec.add_channel(R.TOPIC_REFERENCE, JT)
         for k in range(10):
             rec.write(cid, R.encode(JT, R.reference_msg(k * MS, [0, 0, 0], [0, 0, 0],
                                                          [0, 0, 0])), k * MS)
-    line = _fails(capsys, [str(p), "--out", str(tmp_path / "o")], "missing")
+    line = _fails(capsys, [str(p), '--out', str(tmp_path / 'o')], 'missing')
     assert R.TOPIC_PLATFORM_STATE in line and R.TOPIC_JOINT_STATES in line
 
 
 def test_missing_file_is_rejected(tmp_path, capsys):
-    _fails(capsys, [str(tmp_path / "nope.mcap"), "--out", str(tmp_path / "o")],
-           "no such file")
+    _fails(capsys, [str(tmp_path / 'nope.mcap'), '--out', str(tmp_path / 'o')],
+           'no such file')
 
 
 def test_one_bad_file_among_good_ones_fails_before_writing(recorded, tmp_path, capsys):
-    bad = tmp_path / "bad.mcap"
-    bad.write_bytes(b"\x89MCAP0\r\n" + struct.pack("<Q", 123))
-    good = tmp_path / "good.mcap"
-    shutil.copy(recorded["idc"][1], good)
-    _fails(capsys, [str(good), str(bad), "--out", str(tmp_path / "o")], "bad.mcap")
-    assert not (tmp_path / "o").exists()
+    bad = tmp_path / 'bad.mcap'
+    bad.write_bytes(b'\x89MCAP0\r\n' + struct.pack('<Q', 123))
+    good = tmp_path / 'good.mcap'
+    shutil.copy(recorded['idc'][1], good)
+    _fails(capsys, [str(good), str(bad), '--out', str(tmp_path / 'o')], 'bad.mcap')
+    assert not (tmp_path / 'o').exists()
 
 
 def test_realtime_run_reference_is_interpolated_at_the_state_stamps(sim_results, tmp_path):
-    """A realtime run's reference and plant timers are not in step: the analysis
-    interpolates the (analytic) reference at the platform-state stamps."""
+    """
+    A realtime run's reference and plant timers are not in step: the analysis
+    interpolates the (analytic) reference at the platform-state stamps.
+    """
     from redpar_ros.trajectory import Trajectory
 
-    result = sim_results["idc"]
+    result = sim_results['idc']
     traj = Trajectory.default(dt=result.dt)
     dt_ns = int(round(result.dt * 1e9))
     off_ns = dt_ns // 2 + 37_000                    # reference 0.537 ms after the state
-    path = tmp_path / "realtime.mcap"
+    path = tmp_path / 'realtime.mcap'
     with R.McapRecorder(path) as rec:
         ids = {t: rec.add_channel(t, R.TOPIC_TYPES[t]) for t in R.RUN_TOPICS}
         for k in range(len(result.t)):
@@ -481,10 +490,10 @@ def test_realtime_run_reference_is_interpolated_at_the_state_stamps(sim_results,
                         result.applied[k]))):
                 rec.write(ids[topic], R.encode(R.TOPIC_TYPES[topic], msg), t_ns)
     got = analysis.load_run(path)
-    assert any("interpolated" in note for note in got.notes)
+    assert any('interpolated' in note for note in got.notes)
     # Interpolation leaves the aberration figures unchanged (the sample before the
     # first reference is dropped).
-    want = result.metrics["rms_position_error_m"]
-    assert got.metrics["rms_position_error_m"] == pytest.approx(want, rel=1e-3)
-    assert got.metrics["max_position_error_m"] == pytest.approx(
-        result.metrics["max_position_error_m"], rel=1e-2)
+    want = result.metrics['rms_position_error_m']
+    assert got.metrics['rms_position_error_m'] == pytest.approx(want, rel=1e-3)
+    assert got.metrics['max_position_error_m'] == pytest.approx(
+        result.metrics['max_position_error_m'], rel=1e-2)

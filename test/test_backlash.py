@@ -2,10 +2,9 @@
 
 import numpy as np
 import pytest
-
 from redpar_ros.model import RobotModel
 from redpar_ros.plant import Plant, PlantError
-from redpar_ros.sim import SimConfig, run
+from redpar_ros.sim import run, SimConfig
 
 UM = 1e-6
 
@@ -38,21 +37,21 @@ def test_closed_gap_behaves_like_the_rigid_drive(model):
 
 
 def test_backlash_parameters_are_validated(model):
-    with pytest.raises(PlantError, match="backlash must be >= 0"):
+    with pytest.raises(PlantError, match='backlash must be >= 0'):
         Plant(model, backlash=-1e-3)
-    with pytest.raises(PlantError, match="gear_stiffness"):
-        Plant(model, backlash=1e-3, gear_stiffness=float("nan"))
+    with pytest.raises(PlantError, match='gear_stiffness'):
+        Plant(model, backlash=1e-3, gear_stiffness=float('nan'))
 
 
 def test_anti_backlash_removes_the_error_spikes_of_min_energy():
     """With 0.5 mrad of backlash, min_energy's torque sign changes open the gaps."""
-    me = run(SimConfig(strategy="idc", redundancy="min_energy", backlash=5e-4))
-    ab = run(SimConfig(strategy="idc", redundancy="anti_backlash", backlash=5e-4))
-    assert sum(me.metrics["torque_sign_changes"]) > 0
-    assert ab.metrics["torque_sign_changes"] == [0, 0, 0, 0]
-    assert ab.metrics["rms_position_error_m"] <= 1.0 * UM
-    assert me.metrics["max_position_error_m"] > 2.0 * ab.metrics["max_position_error_m"]
-    assert me.metrics["rms_position_error_m"] > 5.0 * ab.metrics["rms_position_error_m"]
+    me = run(SimConfig(strategy='idc', redundancy='min_energy', backlash=5e-4))
+    ab = run(SimConfig(strategy='idc', redundancy='anti_backlash', backlash=5e-4))
+    assert sum(me.metrics['torque_sign_changes']) > 0
+    assert ab.metrics['torque_sign_changes'] == [0, 0, 0, 0]
+    assert ab.metrics['rms_position_error_m'] <= 1.0 * UM
+    assert me.metrics['max_position_error_m'] > 2.0 * ab.metrics['max_position_error_m']
+    assert me.metrics['rms_position_error_m'] > 5.0 * ab.metrics['rms_position_error_m']
     # The spikes sit at the sign changes: the worst error of min_energy is
     # within 50 ms after a drive's torque changed sign.
     err = np.hypot(*(me.pose[:, :2] - me.ref[:, :2]).T)
@@ -62,29 +61,30 @@ def test_anti_backlash_removes_the_error_spikes_of_min_energy():
 
 
 def test_torque_limits_use_the_null_space_before_saturating():
-    """Below the min-norm peak (1.42 N m) the spare drive keeps every drive in its limit.
+    """
+    Below the min-norm peak (1.42 N m) the spare drive keeps every drive in its limit.
 
     With a 1.3 N m limit the redundancy resolution moves along the null space
     and tracking is unchanged; at 1.1 N m no torque vector can give the
     acceleration, the drives saturate and the run says so.
     """
-    free = run(SimConfig(strategy="idc"))
+    free = run(SimConfig(strategy='idc'))
     tight_model = RobotModel.default()
     tight_model.torque_limit[:] = 1.3
-    tight = run(SimConfig(strategy="idc"), model=tight_model)
-    assert free.metrics["max_abs_torque_nm"] > 1.3
-    assert tight.metrics["max_abs_torque_nm"] <= 1.3 + 1e-12
-    assert tight.metrics["saturated_steps"] == 0
-    assert tight.metrics["rms_position_error_m"] == pytest.approx(
-        free.metrics["rms_position_error_m"], rel=1e-3)
+    tight = run(SimConfig(strategy='idc'), model=tight_model)
+    assert free.metrics['max_abs_torque_nm'] > 1.3
+    assert tight.metrics['max_abs_torque_nm'] <= 1.3 + 1e-12
+    assert tight.metrics['saturated_steps'] == 0
+    assert tight.metrics['rms_position_error_m'] == pytest.approx(
+        free.metrics['rms_position_error_m'], rel=1e-3)
     too_tight = RobotModel.default()
     too_tight.torque_limit[:] = 1.1
-    sat = run(SimConfig(strategy="idc", preload=0.5), model=too_tight)
-    assert sat.metrics["saturated_steps"] > 0
+    sat = run(SimConfig(strategy='idc', preload=0.5), model=too_tight)
+    assert sat.metrics['saturated_steps'] > 0
     assert np.all(np.abs(sat.applied) <= 1.1 + 1e-12)
 
 
 def test_unmodelled_friction_is_rejected_best_by_smc():
-    idc = run(SimConfig(strategy="idc", friction=0.05)).metrics
-    smc = run(SimConfig(strategy="smc", friction=0.05)).metrics
-    assert smc["rms_position_error_m"] < idc["rms_position_error_m"]
+    idc = run(SimConfig(strategy='idc', friction=0.05)).metrics
+    smc = run(SimConfig(strategy='smc', friction=0.05)).metrics
+    assert smc['rms_position_error_m'] < idc['rms_position_error_m']

@@ -1,19 +1,21 @@
-"""The ROS loop benchmark's own figures (redpar_ros.nodes.bench_loop), without ROS:
+"""
+The ROS loop benchmark's own figures (redpar_ros.nodes.bench_loop), without ROS:
 the late cycles and latencies from a made-up time line, checked against a
 cycle-by-cycle count written out independently, and the machine's busy time
-against the sum over every process."""
+against the sum over every process.
+"""
 
 import os
 import time
 
 import numpy as np
 import pytest
-
 from redpar_ros.nodes.bench_loop import CLK_TCK, DT_NS, LATE_FACTOR, loop_metrics, machine_busy
 
 
 def timeline(seed=3, n=2000):
-    """Observer rows of a 1 kHz loop with every kind of fault, and what each period is.
+    """
+    Observer rows of a 1 kHz loop with every kind of fault, and what each period is.
 
     Returns (js, cmd, t0, t1, truth); rows are (header stamp, source time, received
     time) [ns]; truth: per period, the publication time (or None) and the command's
@@ -88,21 +90,21 @@ def test_late_cycles_and_latency_equal_a_cycle_by_cycle_count():
         if c is not None:
             latency.append((c - p) * 1e-6)
     n = last - first + 1
-    assert m["cycles"] == n
-    assert m["states"] == n - unpublished
-    assert m["late_fraction"] == pytest.approx(late / n, abs=1e-12)
-    assert m["unpublished_fraction"] == pytest.approx(unpublished / n, abs=1e-12)
-    assert m["late_period_fraction"] == pytest.approx(late_period / n, abs=1e-12)
-    assert m["deadline_miss_fraction"] == pytest.approx(missed / n, abs=1e-12)
+    assert m['cycles'] == n
+    assert m['states'] == n - unpublished
+    assert m['late_fraction'] == pytest.approx(late / n, abs=1e-12)
+    assert m['unpublished_fraction'] == pytest.approx(unpublished / n, abs=1e-12)
+    assert m['late_period_fraction'] == pytest.approx(late_period / n, abs=1e-12)
+    assert m['deadline_miss_fraction'] == pytest.approx(missed / n, abs=1e-12)
     # (of the states published)
-    assert m["unanswered_fraction"] == pytest.approx(unanswered / (n - unpublished), abs=1e-12)
-    assert m["latency_ms"]["median"] == pytest.approx(np.median(latency), abs=1e-6)
-    assert m["latency_ms"]["max"] == pytest.approx(max(latency), abs=1e-9)
-    assert m["period_ms"]["max"] == pytest.approx(max(periods), abs=1e-9)
-    assert m["latency_arrival_ms"]["median"] == pytest.approx(np.median(latency) + 0.04,
+    assert m['unanswered_fraction'] == pytest.approx(unanswered / (n - unpublished), abs=1e-12)
+    assert m['latency_ms']['median'] == pytest.approx(np.median(latency), abs=1e-6)
+    assert m['latency_ms']['max'] == pytest.approx(max(latency), abs=1e-9)
+    assert m['period_ms']['max'] == pytest.approx(max(periods), abs=1e-9)
+    assert m['latency_arrival_ms']['median'] == pytest.approx(np.median(latency) + 0.04,
                                                               abs=1e-6)
     # what the made-up faults amount to: about 1 % + 1 % + 2 % + 3 % of the periods late
-    assert 0.04 < m["late_fraction"] < 0.12
+    assert 0.04 < m['late_fraction'] < 0.12
 
 
 def test_a_loop_on_time_has_no_late_cycle():
@@ -111,11 +113,11 @@ def test_a_loop_on_time_has_no_late_cycle():
     js = np.stack([stamps, stamps + 50_000, stamps + 80_000], axis=1)
     cmd = np.stack([stamps, stamps + 250_000, stamps + 280_000], axis=1)
     m = loop_metrics(js, cmd, origin, origin + 500 * DT_NS)
-    assert m["late_fraction"] == 0.0 and m["cycles"] == 500
-    assert m["latency_ms"]["median"] == pytest.approx(0.2) and m["latency_ms"]["p99"] == \
+    assert m['late_fraction'] == 0.0 and m['cycles'] == 500
+    assert m['latency_ms']['median'] == pytest.approx(0.2) and m['latency_ms']['p99'] == \
         pytest.approx(0.2)
-    assert m["period_ms"]["max"] == pytest.approx(1.0)
-    with pytest.raises(RuntimeError, match="only 1 states"):
+    assert m['period_ms']['max'] == pytest.approx(1.0)
+    with pytest.raises(RuntimeError, match='only 1 states'):
         loop_metrics(js[:1], cmd, origin, origin + 500 * DT_NS)
 
 
@@ -134,11 +136,11 @@ def duty_loop(busy, seconds):
 def all_processes_cpu():
     """utime + stime [s] of every process now (pid -> seconds)."""
     out = {}
-    for pid in os.listdir("/proc"):
+    for pid in os.listdir('/proc'):
         if pid.isdigit():
             try:
-                with open(f"/proc/{pid}/stat") as f:
-                    fields = f.read().rsplit(")", 1)[1].split()
+                with open(f'/proc/{pid}/stat') as f:
+                    fields = f.read().rsplit(')', 1)[1].split()
             except OSError:
                 continue
             out[pid] = (int(fields[11]) + int(fields[12])) / CLK_TCK
@@ -146,14 +148,16 @@ def all_processes_cpu():
 
 
 @pytest.mark.realtime
-@pytest.mark.parametrize("busy_ms", [0.3, 0.6])
+@pytest.mark.parametrize('busy_ms', [0.3, 0.6])
 def test_machine_busy_time_is_not_aliased_by_a_1khz_loop(busy_ms):
-    """This process busy ``busy_ms`` of every 1 ms for 3 s, sampling the machine around
+    """
+    This process busy ``busy_ms`` of every 1 ms for 3 s, sampling the machine around
     it: its busy time equals the sum over every process. The kernel's tick-sampled
     user/system fields (the bench's figure before) gave 1-18 % for the 0.3 ms loop and
-    96-101 % for the 0.6 ms one (34 and 65 % by the processes' own accounting)."""
-    if not os.path.exists("/proc/stat"):
-        pytest.skip("no /proc/stat")
+    96-101 % for the 0.6 ms one (34 and 65 % by the processes' own accounting).
+    """
+    if not os.path.exists('/proc/stat'):
+        pytest.skip('no /proc/stat')
     c0, b0, w0 = all_processes_cpu(), machine_busy(), time.monotonic()
     duty_loop(busy_ms * 1e-3, 3.0)
     c1, b1, w1 = all_processes_cpu(), machine_busy(), time.monotonic()
@@ -163,30 +167,32 @@ def test_machine_busy_time_is_not_aliased_by_a_1khz_loop(busy_ms):
     procs = 100.0 * sum(c1[p] - c0.get(p, 0.0) for p in c1) / wall
     me = str(os.getpid())
     mine = 100.0 * (c1[me] - c0[me]) / wall
-    print(f"\nthis process {mine:.1f} %, every process {procs:.1f} %, machine busy "
-          f"{busy:.1f} % (of one core)")
+    print(f'\nthis process {mine:.1f} %, every process {procs:.1f} %, machine busy '
+          f'{busy:.1f} % (of one core)')
     assert busy >= mine - 5.0
     assert abs(busy - procs) < 15.0
     if not mine > 80.0 * busy_ms:  # the loop did not load the machine as meant: other
         # processes took the cores (seen with two busy loops: 47.9 % for the 0.6 ms loop)
-        pytest.skip(f"this process got {mine:.1f} % of a core, not the {100 * busy_ms:.0f} % "
-                    f"of its duty: the machine is loaded (load {os.getloadavg()[0]:.1f}); "
-                    f"every process {procs:.1f} %, machine busy {busy:.1f} %")
+        pytest.skip(f'this process got {mine:.1f} % of a core, not the {100 * busy_ms:.0f} % '
+                    f'of its duty: the machine is loaded (load {os.getloadavg()[0]:.1f}); '
+                    f'every process {procs:.1f} %, machine busy {busy:.1f} %')
 
 
 def test_the_floors_report_what_they_measured():
-    """The bare floor and the floor with fixed work per period: every figure is there,
-    in range and consistent with the others (not their values: wall-clock times)."""
+    """
+    The bare floor and the floor with fixed work per period: every figure is there,
+    in range and consistent with the others (not their values: wall-clock times).
+    """
     from redpar_ros.nodes.bench_loop import floor_text, timer_floor
     bare = timer_floor(0.2)
     work = timer_floor(0.2, work=2e-4)
     for f in (bare, work):
-        assert 0.0 <= f["late_fraction"] <= 1.0 and f["priority"] == "none"
-        lat = f["lateness_ms"]
-        assert lat["median"] <= lat["p99"] <= lat["p99.9"] <= lat["max"]
-    assert "work_ms" not in bare and "the on-time share cannot exceed" in floor_text(bare)
-    w = work["work_ms"]
-    assert 0.0 < w["median"] <= w["p99"] <= w["max"] and work["work_iterations"] >= 1
-    assert 0.0 <= work["slow_fraction"] <= 0.5  # above 1.5x the median: not half of them
+        assert 0.0 <= f['late_fraction'] <= 1.0 and f['priority'] == 'none'
+        lat = f['lateness_ms']
+        assert lat['median'] <= lat['p99'] <= lat['p99.9'] <= lat['max']
+    assert 'work_ms' not in bare and 'the on-time share cannot exceed' in floor_text(bare)
+    w = work['work_ms']
+    assert 0.0 < w['median'] <= w['p99'] <= w['max'] and work['work_iterations'] >= 1
+    assert 0.0 <= work['slow_fraction'] <= 0.5  # above 1.5x the median: not half of them
     text = floor_text(work)
-    assert f"{w['median']:.2f} ms of fixed Python work" in text and "cannot be on time" in text
+    assert f"{w['median']:.2f} ms of fixed Python work" in text and 'cannot be on time' in text

@@ -2,33 +2,32 @@
 
 import numpy as np
 import pytest
+from redpar_ros.controllers import CONTROLLERS, make_controller, ParameterError
+from redpar_ros.controllers.redundancy import min_norm_and_null, RedundancyResolver
 import scipy.linalg
-
-from redpar_ros.controllers import CONTROLLERS, ParameterError, make_controller
-from redpar_ros.controllers.redundancy import RedundancyResolver, min_norm_and_null
 
 
 def test_registry_has_the_paper_strategies():
-    assert {"idc", "smc"} <= set(CONTROLLERS)
+    assert {'idc', 'smc'} <= set(CONTROLLERS)
 
 
 def test_unknown_strategy_is_named(model):
     with pytest.raises(ParameterError, match="unknown strategy 'pid'"):
-        make_controller("pid", model)
+        make_controller('pid', model)
 
 
-@pytest.mark.parametrize("name,params,match", [
-    ("idc", {"kp": -1.0}, "kp must be in"),
-    ("idc", {"kd": [1.0, 2.0]}, "kd must have 3 values"),
-    ("idc", {"kp": float("nan")}, "kp must be finite"),
-    ("idc", {"redundancy": "max_energy"}, "redundancy must be one of"),
-    ("idc", {"preload": 25.0}, "preload must be below the torque limit"),
-    ("idc", {"gain": 1.0}, "no parameter 'gain'"),
-    ("smc", {"P": 0.0}, "P must be in"),
-    ("smc", {"jury": [110.0]}, "jury must have 2 values"),
-    ("smc", {"jury": [110.0, 0.0]}, "jury\\[1\\]"),
-    ("smc", {"eta": "high"}, "eta must be a number"),
-    ("smc", {"psi_filter": 1.0}, "psi_filter must be in"),
+@pytest.mark.parametrize('name,params,match', [
+    ('idc', {'kp': -1.0}, 'kp must be in'),
+    ('idc', {'kd': [1.0, 2.0]}, 'kd must have 3 values'),
+    ('idc', {'kp': float('nan')}, 'kp must be finite'),
+    ('idc', {'redundancy': 'max_energy'}, 'redundancy must be one of'),
+    ('idc', {'preload': 25.0}, 'preload must be below the torque limit'),
+    ('idc', {'gain': 1.0}, "no parameter 'gain'"),
+    ('smc', {'P': 0.0}, 'P must be in'),
+    ('smc', {'jury': [110.0]}, 'jury must have 2 values'),
+    ('smc', {'jury': [110.0, 0.0]}, 'jury\\[1\\]'),
+    ('smc', {'eta': 'high'}, 'eta must be a number'),
+    ('smc', {'psi_filter': 1.0}, 'psi_filter must be in'),
 ])
 def test_bad_parameters_are_rejected_by_name(model, name, params, match):
     with pytest.raises(ParameterError, match=match):
@@ -36,21 +35,21 @@ def test_bad_parameters_are_rejected_by_name(model, name, params, match):
 
 
 def test_set_params_is_all_or_nothing(model):
-    ctrl = make_controller("idc", model)
+    ctrl = make_controller('idc', model)
     before = dict(ctrl.params)
-    with pytest.raises(ParameterError, match="kd"):
+    with pytest.raises(ParameterError, match='kd'):
         ctrl.set_params(kp=1000.0, kd=-5.0)
     assert ctrl.params == before
     ctrl.set_params(kp=1000.0)
-    assert ctrl.params["kp"] == (1000.0,) * 3
+    assert ctrl.params['kp'] == (1000.0,) * 3
 
 
 def test_tab1_defaults(model):
-    idc = make_controller("idc", model)
-    smc = make_controller("smc", model)
-    assert idc.params["kp"] == (18000.0,) * 3 and idc.params["kd"] == (400.0,) * 3
-    assert smc.params["P"] == 8.0 and smc.params["eta"] == 1.25
-    assert smc.params["jury"] == (110.0, 10.0)
+    idc = make_controller('idc', model)
+    smc = make_controller('smc', model)
+    assert idc.params['kp'] == (18000.0,) * 3 and idc.params['kd'] == (400.0,) * 3
+    assert smc.params['P'] == 8.0 and smc.params['eta'] == 1.25
+    assert smc.params['jury'] == (110.0, 10.0)
 
 
 # ------------------------------------------------------------- redundancy
@@ -84,9 +83,9 @@ def test_min_norm_on_the_robots_systems_and_rank_deficiency(model):
         np.testing.assert_allclose(u0, ref, rtol=1e-11, atol=1e-12 * np.abs(ref).max())
         assert abs(abs(n @ model.null_space(pose)) - 1.0) < 1e-12
     A = np.array([[1.0, 2.0, 3.0, 4.0], [2.0, 4.0, 6.0, 8.0], [0.0, 1.0, 0.0, 1.0]])
-    with pytest.raises(np.linalg.LinAlgError, match="rank deficient"):
+    with pytest.raises(np.linalg.LinAlgError, match='rank deficient'):
         min_norm_and_null(A, np.ones(3))
-    with pytest.raises(ValueError, match="shape"):
+    with pytest.raises(ValueError, match='shape'):
         min_norm_and_null(np.ones((4, 3)), np.ones(3))
 
 
@@ -95,14 +94,14 @@ def test_anti_backlash_keeps_signs_and_preload_at_least_energy():
     for _ in range(20):
         A, b = _random_system(rng)
         u0, n = min_norm_and_null(A, b)
-        res = RedundancyResolver("anti_backlash", 0.5, np.full(4, 1e3))
+        res = RedundancyResolver('anti_backlash', 0.5, np.full(4, 1e3))
         res.fix_signs(n)
         u, info = res.resolve(A, b)
-        assert info["preload_ok"] and not info["saturated"]
+        assert info['preload_ok'] and not info['saturated']
         np.testing.assert_allclose(A @ u, b, atol=1e-10)
         assert np.all(res.signs * u >= 0.5 - 1e-9)
         # Brute force over the null-space family: no feasible u has less energy.
-        alphas = info["alpha"] + np.linspace(-5.0, 5.0, 200001)
+        alphas = info['alpha'] + np.linspace(-5.0, 5.0, 200001)
         fam = u0[None] + alphas[:, None] * n[None]
         ok = np.all(res.signs * fam >= 0.5, axis=1)
         assert ok.any()
@@ -113,9 +112,9 @@ def test_anti_backlash_keeps_signs_and_preload_at_least_energy():
 def test_min_energy_respects_limits_through_the_null_space():
     A = np.array([[1.0, 1.0, 1.0, 1.0], [1.0, -1.0, 0.0, 0.0], [0.0, 0.0, 1.0, -1.0]])
     b = np.array([6.0, 4.0, 0.0])          # min-norm u0 = (3.5, -0.5, 1.5, 1.5)
-    res = RedundancyResolver("min_energy", 0.0, np.full(4, 3.0))
+    res = RedundancyResolver('min_energy', 0.0, np.full(4, 3.0))
     u, info = res.resolve(A, b)
-    assert not info["saturated"]
+    assert not info['saturated']
     assert np.all(np.abs(u) <= 3.0 + 1e-12)
     np.testing.assert_allclose(A @ u, b, atol=1e-12)
 
@@ -123,18 +122,18 @@ def test_min_energy_respects_limits_through_the_null_space():
 def test_infeasible_limits_are_reported_not_hidden():
     A = np.eye(3, 4)
     b = np.array([30.0, 0.0, 0.0])
-    res = RedundancyResolver("min_energy", 0.0, np.full(4, 20.0))
+    res = RedundancyResolver('min_energy', 0.0, np.full(4, 20.0))
     u, info = res.resolve(A, b)
-    assert info["saturated"]
+    assert info['saturated']
     assert np.all(np.abs(u) <= 20.0)
 
 
 def test_preload_beyond_limits_is_reported():
     A = np.array([[1.0, 1.0, 1.0, 1.0], [1.0, -1.0, 0.0, 0.0], [0.0, 0.0, 1.0, -1.0]])
     b = np.zeros(3)
-    res = RedundancyResolver("anti_backlash", 5.0, np.full(4, 3.0), signs=[1, 1, -1, -1])
+    res = RedundancyResolver('anti_backlash', 5.0, np.full(4, 3.0), signs=[1, 1, -1, -1])
     u, info = res.resolve(A, b)
-    assert not info["preload_ok"]
+    assert not info['preload_ok']
 
 
 # ------------------------------------------------------------------- laws
@@ -143,9 +142,9 @@ def _state_on_reference(traj, k):
     return np.concatenate([w.y[0], w.ydot[0]]), w
 
 
-@pytest.mark.parametrize("k", [100, 1200, 2500])
+@pytest.mark.parametrize('k', [100, 1200, 2500])
 def test_idc_on_reference_gives_inverse_dynamics(model, traj, k):
-    ctrl = make_controller("idc", model, feedforward="sample")
+    ctrl = make_controller('idc', model, feedforward='sample')
     X, w = _state_on_reference(traj, k)
     ctrl.reset(X)
     u = ctrl.step(X, w)
@@ -155,7 +154,7 @@ def test_idc_on_reference_gives_inverse_dynamics(model, traj, k):
 
 def test_idc_error_dynamics_follow_eq14(model, traj):
     """With an initial offset, the commanded acceleration is q of eq. (11)."""
-    ctrl = make_controller("idc", model, feedforward="sample")
+    ctrl = make_controller('idc', model, feedforward='sample')
     X, w = _state_on_reference(traj, 1500)
     X = X + np.array([1e-5, -2e-5, 1e-4, 1e-3, 0.0, -1e-3])
     ctrl.reset(X)
@@ -168,12 +167,12 @@ def test_idc_error_dynamics_follow_eq14(model, traj):
 def test_smc_reaching_law_holds_one_step_ahead(model, traj):
     """Without perturbation, s(k+1) = exp(-P dt) s(k) - K sign(s(k)) with K = 0 (22)."""
     from redpar_ros.plant import Plant
-    ctrl = make_controller("smc", model, psi_filter=0.0)
+    ctrl = make_controller('smc', model, psi_filter=0.0)
     X, w = _state_on_reference(traj, 1500)
     X = X + np.array([2e-6, -1e-6, 1e-5, 1e-4, 2e-4, 0.0])
     ctrl.reset(X)
     u = ctrl.step(X, w)
-    s0 = ctrl.last_info["sliding"]
+    s0 = ctrl.last_info['sliding']
     plant = Plant(model)
     plant.reset(X[:3], X[3:])
     plant.step(u)
@@ -189,14 +188,14 @@ def test_smc_reaching_law_holds_one_step_ahead(model, traj):
     X2 = plant.state
     w2 = traj.window(1502, 10)
     s2 = 110.0 * (X2[:3] - w2.y[0]) + 10.0 * (X2[3:] - w2.ydot[0])
-    s1_ctrl = ctrl.last_info["sliding"]
+    s1_ctrl = ctrl.last_info['sliding']
     psi = ctrl._psi_est
     K = 1.25 * (110.0 * np.abs(psi[:3]) + 10.0 * np.abs(psi[3:]))
     pred = np.exp(-8.0 * 1e-3) * s1_ctrl - K * np.sign(s1_ctrl)
     assert np.max(np.abs(s2 - pred)) < 0.1 * np.max(np.abs(s1 - np.exp(-8e-3) * s0))
 
 
-@pytest.mark.parametrize("name", sorted(CONTROLLERS))
+@pytest.mark.parametrize('name', sorted(CONTROLLERS))
 def test_controllers_never_return_non_finite(model, traj, name):
     ctrl = make_controller(name, model)
     X, w = _state_on_reference(traj, 10)

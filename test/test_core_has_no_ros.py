@@ -1,4 +1,5 @@
-"""The numerical core must not depend on ROS.
+"""
+The numerical core must not depend on ROS.
 
 Every module of redpar_ros/ except redpar_ros/nodes/ is plain numpy/scipy
 (docs/api-contracts.md): it never imports rclpy, a ROS interface package
@@ -13,26 +14,26 @@ from pathlib import Path
 import pytest
 
 REPO = Path(__file__).resolve().parent.parent
-PACKAGE = REPO / "redpar_ros"
-ROS_ONLY_DIRS = {PACKAGE / "nodes"}
+PACKAGE = REPO / 'redpar_ros'
+ROS_ONLY_DIRS = {PACKAGE / 'nodes'}
 
-FORBIDDEN_EXACT = {"rclpy", "rosbag2_py", "launch_ros"}
+FORBIDDEN_EXACT = {'rclpy', 'rosbag2_py', 'launch_ros'}
 
 
 def is_ros_module(name):
     """True when the absolute module name ``name`` belongs to ROS."""
-    top = name.split(".")[0]
+    top = name.split('.')[0]
     return (top in FORBIDDEN_EXACT
-            or top.endswith("_msgs")
-            or top.endswith("_interfaces")
-            or top.startswith("rosidl"))
+            or top.endswith('_msgs')
+            or top.endswith('_interfaces')
+            or top.startswith('rosidl'))
 
 
 def _literal_import_target(call):
     """Module name of ``importlib.import_module('x')`` / ``__import__('x')``, else None."""
     func = call.func
-    name = func.attr if isinstance(func, ast.Attribute) else getattr(func, "id", None)
-    if name not in ("import_module", "__import__") or not call.args:
+    name = func.attr if isinstance(func, ast.Attribute) else getattr(func, 'id', None)
+    if name not in ('import_module', '__import__') or not call.args:
         return None
     first = call.args[0]
     if isinstance(first, ast.Constant) and isinstance(first.value, str):
@@ -40,7 +41,7 @@ def _literal_import_target(call):
     return None
 
 
-def ros_imports(source, filename="<string>"):
+def ros_imports(source, filename='<string>'):
     """(line, module) of every ROS import anywhere in ``source``."""
     found = []
     for node in ast.walk(ast.parse(source, filename=filename)):
@@ -60,7 +61,7 @@ def ros_imports(source, filename="<string>"):
 
 def core_modules():
     files = []
-    for path in sorted(PACKAGE.rglob("*.py")):
+    for path in sorted(PACKAGE.rglob('*.py')):
         if any(d == path or d in path.parents for d in ROS_ONLY_DIRS):
             continue
         files.append(path)
@@ -69,28 +70,28 @@ def core_modules():
 
 def test_core_modules_are_found():
     files = core_modules()
-    assert PACKAGE / "__init__.py" in files
-    assert not any("nodes" in p.relative_to(PACKAGE).parts for p in files)
+    assert PACKAGE / '__init__.py' in files
+    assert not any('nodes' in p.relative_to(PACKAGE).parts for p in files)
 
 
-@pytest.mark.parametrize("path", core_modules(), ids=lambda p: str(p.relative_to(REPO)))
+@pytest.mark.parametrize('path', core_modules(), ids=lambda p: str(p.relative_to(REPO)))
 def test_core_module_does_not_import_ros(path):
-    bad = ros_imports(path.read_text(encoding="utf-8"), filename=str(path))
-    assert not bad, "%s imports ROS (core must be plain numpy/scipy): %s" % (
-        path.relative_to(REPO), ", ".join("line %d: %s" % b for b in bad))
+    bad = ros_imports(path.read_text(encoding='utf-8'), filename=str(path))
+    assert not bad, '%s imports ROS (core must be plain numpy/scipy): %s' % (
+        path.relative_to(REPO), ', '.join('line %d: %s' % b for b in bad))
 
 
-@pytest.mark.parametrize("snippet", [
-    "import rclpy",
-    "import rclpy.node as n",
-    "from rclpy.node import Node",
-    "from std_msgs.msg import Float64MultiArray",
-    "import sensor_msgs.msg",
-    "from builtin_interfaces.msg import Time",
-    "from rcl_interfaces.msg import ParameterDescriptor",
-    "from rosidl_runtime_py import message_to_ordereddict",
-    "def f():\n    import trajectory_msgs.msg\n",
-    "try:\n    import rclpy\nexcept ImportError:\n    pass\n",
+@pytest.mark.parametrize('snippet', [
+    'import rclpy',
+    'import rclpy.node as n',
+    'from rclpy.node import Node',
+    'from std_msgs.msg import Float64MultiArray',
+    'import sensor_msgs.msg',
+    'from builtin_interfaces.msg import Time',
+    'from rcl_interfaces.msg import ParameterDescriptor',
+    'from rosidl_runtime_py import message_to_ordereddict',
+    'def f():\n    import trajectory_msgs.msg\n',
+    'try:\n    import rclpy\nexcept ImportError:\n    pass\n',
     "import importlib\nm = importlib.import_module('geometry_msgs.msg')\n",
     "m = __import__('rclpy')",
 ])
@@ -98,14 +99,14 @@ def test_checker_flags_ros_imports(snippet):
     assert ros_imports(snippet)
 
 
-@pytest.mark.parametrize("snippet", [
-    "import numpy as np",
-    "from scipy import linalg",
-    "from . import model",
-    "from .msgs import something",
-    "import yaml, osqp, mcap",
-    "from mcap_ros2.writer import Writer",
-    "from ament_index_python.packages import get_package_share_directory",
+@pytest.mark.parametrize('snippet', [
+    'import numpy as np',
+    'from scipy import linalg',
+    'from . import model',
+    'from .msgs import something',
+    'import yaml, osqp, mcap',
+    'from mcap_ros2.writer import Writer',
+    'from ament_index_python.packages import get_package_share_directory',
 ])
 def test_checker_accepts_plain_imports(snippet):
     assert not ros_imports(snippet)

@@ -7,17 +7,16 @@ import sys
 import time
 
 import pytest
-
-from redpar_ros.domains import DIE_WITH_PARENT, claim_domain, lock_path, release_domain
+from redpar_ros.domains import claim_domain, DIE_WITH_PARENT, lock_path, release_domain
 
 IDS = range(40, 44)   # outside the ranges the node tests use
 
 
 def hold_in_child(domain):
     """A child process that claims ``domain`` and holds it until killed."""
-    code = ("import sys, time; from redpar_ros.domains import claim_domain; "
-            f"d = claim_domain({domain}, ids=[]); print(d, flush=True); time.sleep(60)")
-    child = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
+    code = ('import sys, time; from redpar_ros.domains import claim_domain; '
+            f'd = claim_domain({domain}, ids=[]); print(d, flush=True); time.sleep(60)')
+    child = subprocess.Popen([sys.executable, '-c', code], stdout=subprocess.PIPE, text=True)
     assert int(child.stdout.readline()) == domain
     return child
 
@@ -40,7 +39,7 @@ def test_claims_in_one_process_are_distinct_and_exhaustion_is_an_error():
     got = [claim_domain(ids=IDS) for _ in IDS]
     try:
         assert sorted(got) == list(IDS)
-        with pytest.raises(RuntimeError, match="no free ROS domain"):
+        with pytest.raises(RuntimeError, match='no free ROS domain'):
             claim_domain(ids=IDS)
     finally:
         for d in got:
@@ -50,9 +49,9 @@ def test_claims_in_one_process_are_distinct_and_exhaustion_is_an_error():
 
 def test_children_die_with_their_parent(tmp_path):
     """A grandchild started with DIE_WITH_PARENT ends when its parent is killed."""
-    pid_file = tmp_path / "pid"
-    parent = subprocess.Popen([sys.executable, "-c", (
-        "import subprocess, sys, time; "
+    pid_file = tmp_path / 'pid'
+    parent = subprocess.Popen([sys.executable, '-c', (
+        'import subprocess, sys, time; '
         f"p = subprocess.Popen({DIE_WITH_PARENT!r} + ['-c', 'import time; time.sleep(60)']); "
         f"open({str(pid_file)!r}, 'w').write(str(p.pid)); time.sleep(60)")])
     for _ in range(400):
@@ -64,9 +63,9 @@ def test_children_die_with_their_parent(tmp_path):
     # then is the target's), else killing the parent first would be a race
     for _ in range(400):
         try:
-            with open(f"/proc/{grandchild}/cmdline", "rb") as f:
+            with open(f'/proc/{grandchild}/cmdline', 'rb') as f:
                 cmdline = f.read()
-            if b"time.sleep(60)" in cmdline and b"prctl" not in cmdline:
+            if b'time.sleep(60)' in cmdline and b'prctl' not in cmdline:
                 break
         except FileNotFoundError:
             break
@@ -75,13 +74,13 @@ def test_children_die_with_their_parent(tmp_path):
     parent.wait()
     for _ in range(200):
         try:
-            with open(f"/proc/{grandchild}/stat") as f:
-                state = f.read().rsplit(")", 1)[1].split()[0]
+            with open(f'/proc/{grandchild}/stat') as f:
+                state = f.read().rsplit(')', 1)[1].split()[0]
         except FileNotFoundError:
             break
-        if state == "Z":
+        if state == 'Z':
             break
         time.sleep(0.05)
     else:
         os.kill(grandchild, signal.SIGKILL)
-        pytest.fail("the grandchild outlived its parent")
+        pytest.fail('the grandchild outlived its parent')

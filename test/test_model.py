@@ -1,4 +1,5 @@
-"""Tests of redpar_ros.model against independent references.
+"""
+Tests of redpar_ros.model against independent references.
 
 The references are built here, not taken from the model:
 
@@ -19,16 +20,15 @@ import copy
 import math
 import warnings
 
+from conftest import ACCELERATIONS, GRAVITY, POSES, STATE_IDS, TOL, TORQUES, VELOCITIES
 import numpy as np
 import pytest
-import yaml
-from scipy.integrate import solve_ivp
-
-from conftest import ACCELERATIONS, GRAVITY, POSES, STATE_IDS, TORQUES, VELOCITIES, TOL
 from redpar_ros.model import ModelError, RobotModel
+from scipy.integrate import solve_ivp
+import yaml
 
 STATES = list(zip(POSES, VELOCITIES, TORQUES, ACCELERATIONS))
-state_params = pytest.mark.parametrize("state", STATES, ids=STATE_IDS)
+state_params = pytest.mark.parametrize('state', STATES, ids=STATE_IDS)
 
 # Indices of angles in s (27,): q_i and phi_i of each leg (the platform psi is not wrapped).
 ANGLE_IDX = np.array([6 * i + k for i in range(4) for k in (2, 5)])
@@ -53,17 +53,17 @@ class OwnRobot:
     def __init__(self, path, gravity=(0.0, 0.0)):
         with open(path) as fh:
             d = yaml.safe_load(fh)
-        geo, ine = d["geometry"], d["inertia"]
-        self.A = np.array(geo["drive_axes"], float)
-        b = np.deg2rad(geo["platform_joint_angles_deg"])
-        self.c = geo["platform_joint_radius"] * np.stack([np.cos(b), np.sin(b)], 1)
-        self.l1 = float(geo["proximal_length"])
-        self.l2 = float(geo["distal_length"])
-        self.mode = np.array(geo["assembly_mode"], float)
-        self.m_p, self.I_p = ine["proximal_mass"], ine["proximal_inertia"]
-        self.m_d, self.I_d = ine["distal_mass"], ine["distal_inertia"]
-        self.m_E, self.I_E = ine["platform_mass"], ine["platform_inertia"]
-        self.J_r = ine["rotor_inertia"]
+        geo, ine = d['geometry'], d['inertia']
+        self.A = np.array(geo['drive_axes'], float)
+        b = np.deg2rad(geo['platform_joint_angles_deg'])
+        self.c = geo['platform_joint_radius'] * np.stack([np.cos(b), np.sin(b)], 1)
+        self.l1 = float(geo['proximal_length'])
+        self.l2 = float(geo['distal_length'])
+        self.mode = np.array(geo['assembly_mode'], float)
+        self.m_p, self.I_p = ine['proximal_mass'], ine['proximal_inertia']
+        self.m_d, self.I_d = ine['distal_mass'], ine['distal_inertia']
+        self.m_E, self.I_E = ine['platform_mass'], ine['platform_inertia']
+        self.J_r = ine['rotor_inertia']
         self.gravity = np.array(gravity, float)
 
     def bodies(self, y):
@@ -81,13 +81,13 @@ class OwnRobot:
         Dc = 0.5 * (B + C)
         w = C - B
         phi = np.arctan2(w[:, 1], w[:, 0])
-        return dict(q=q, B=B, C=C, P=P, D=Dc, phi=phi, E=np.array([x, yy]), psi=psi)
+        return {'q': q, 'B': B, 'C': C, 'P': P, 'D': Dc, 'phi': phi, 'E': np.array([x, yy]), 'psi': psi}
 
     def coords(self, y):
         """Generalised body coordinates (27,) in the order of the model's s(y)."""
         b = self.bodies(y)
-        legs = np.column_stack([b["P"], b["q"], b["D"], b["phi"]])
-        return np.concatenate([legs.ravel(), b["E"], [b["psi"]]])
+        legs = np.column_stack([b['P'], b['q'], b['D'], b['phi']])
+        return np.concatenate([legs.ravel(), b['E'], [b['psi']]])
 
     def weights(self):
         leg = [self.m_p, self.m_p, self.I_p + self.J_r, self.m_d, self.m_d, self.I_d]
@@ -122,18 +122,18 @@ class OwnRobot:
 
     def potential_energy(self, y):
         b = self.bodies(y)
-        mr = self.m_p * b["P"].sum(0) + self.m_d * b["D"].sum(0) + self.m_E * b["E"]
+        mr = self.m_p * b['P'].sum(0) + self.m_d * b['D'].sum(0) + self.m_E * b['E']
         return -float(self.gravity @ mr)
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture(scope='module')
 def own(robot_yaml_path):
-    return {"reference": OwnRobot(robot_yaml_path),
-            "gravity": OwnRobot(robot_yaml_path, GRAVITY)}
+    return {'reference': OwnRobot(robot_yaml_path),
+            'gravity': OwnRobot(robot_yaml_path, GRAVITY)}
 
 
 def own_for(own, model):
-    return own["gravity"] if np.any(model.gravity != 0.0) else own["reference"]
+    return own['gravity'] if np.any(model.gravity != 0.0) else own['reference']
 
 
 def rel_err(a, b):
@@ -182,21 +182,23 @@ def test_Rdot_ydot_matches_directional_derivative_of_R_ydot(any_model, state):
 
 @state_params
 def test_R_against_complex_step_when_s_supports_it(any_model, state):
-    """Complex-step differentiation of s(y) (exact to rounding) when s accepts complex
-    poses; the model's s casts its argument to float, so this is skipped today."""
+    """
+    Complex-step differentiation of s(y) (exact to rounding) when s accepts complex
+    poses; the model's s casts its argument to float, so this is skipped today.
+    """
     y = state[0]
     h = 1e-30
     cols = []
     for e in np.eye(3):
         with warnings.catch_warnings():
-            warnings.simplefilter("error", np.exceptions.ComplexWarning)
+            warnings.simplefilter('error', np.exceptions.ComplexWarning)
             try:
                 s = any_model.s(y + 1j * h * e)
             except (np.exceptions.ComplexWarning, TypeError, ValueError) as exc:
-                pytest.skip(f"s(y) is real-only ({type(exc).__name__}): finite differences "
-                            "are the reference")
+                pytest.skip(f's(y) is real-only ({type(exc).__name__}): finite differences '
+                            'are the reference')
         if not np.iscomplexobj(s):
-            pytest.skip("s(y) returns real values: finite differences are the reference")
+            pytest.skip('s(y) returns real values: finite differences are the reference')
         cols.append(s.imag / h)
     assert rel_err(any_model.R(y), np.column_stack(cols)) < 1e-13
 
@@ -206,19 +208,19 @@ def test_R_against_complex_step_when_s_supports_it(any_model, state):
 def test_arm_lengths_from_drive_angles(reference_model, own, state):
     """B_i = A_i + l1 (cos q_i, sin q_i) lies at l2 from C_i = E + Rot(psi) c_i."""
     y = state[0]
-    ref = own["reference"]
+    ref = own['reference']
     q = reference_model.drive_angles(y)
     B = ref.A + ref.l1 * np.stack([np.cos(q), np.sin(q)], 1)
-    C = ref.bodies(y)["C"]
+    C = ref.bodies(y)['C']
     np.testing.assert_allclose(np.hypot(*(C - B).T), ref.l2, rtol=0, atol=TOL.exact)
     # The assembly mode of the reference robot: the same angles as the own IK (mod 2 pi).
-    np.testing.assert_allclose(wrap(q - ref.bodies(y)["q"]), 0.0, atol=TOL.exact)
+    np.testing.assert_allclose(wrap(q - ref.bodies(y)['q']), 0.0, atol=TOL.exact)
 
 
 @state_params
 def test_s_matches_own_body_coordinates(reference_model, own, state):
     y = state[0]
-    d = s_diff(reference_model.s(y), own["reference"].coords(y))
+    d = s_diff(reference_model.s(y), own['reference'].coords(y))
     np.testing.assert_allclose(d, 0.0, atol=TOL.exact)
 
 
@@ -226,7 +228,7 @@ def test_s_matches_own_body_coordinates(reference_model, own, state):
 def test_drive_jacobian_and_velocities(reference_model, own, state):
     y, yd = state[0], state[1]
     J = reference_model.drive_jacobian(y)
-    Jown = own["reference"].jacobian(y)[[2, 8, 14, 20]]
+    Jown = own['reference'].jacobian(y)[[2, 8, 14, 20]]
     assert rel_err(J, Jown) < TOL.fd_rtol
     np.testing.assert_allclose(reference_model.drive_velocities(y, yd), J @ yd, rtol=1e-14,
                                atol=1e-14)
@@ -248,29 +250,29 @@ def test_platform_pose_inverts_drive_angles(reference_model, state):
 
 
 def test_unreachable_pose_names_the_leg(reference_model):
-    with pytest.raises(ValueError, match=r"pose.*leg \d"):
+    with pytest.raises(ValueError, match=r'pose.*leg \d'):
         reference_model.drive_angles([0.5, 0.0, 0.0])
-    with pytest.raises(ValueError, match="leg"):
+    with pytest.raises(ValueError, match='leg'):
         reference_model.forward_dynamics([0.5, 0.0, 0.0], [0, 0, 0], [0, 0, 0, 0])
 
 
-@pytest.mark.parametrize("bad", [[np.nan, 0.0, 0.0], [0.0, np.inf, 0.0], [0.0, 0.0],
-                                 [0.0, 0.0, 0.0, 0.0]], ids=["nan", "inf", "short", "long"])
+@pytest.mark.parametrize('bad', [[np.nan, 0.0, 0.0], [0.0, np.inf, 0.0], [0.0, 0.0],
+                                 [0.0, 0.0, 0.0, 0.0]], ids=['nan', 'inf', 'short', 'long'])
 def test_drive_angles_rejects_bad_pose(reference_model, bad):
-    with pytest.raises(ValueError, match="pose"):
+    with pytest.raises(ValueError, match='pose'):
         reference_model.drive_angles(bad)
 
 
-@pytest.mark.parametrize("bad", [[np.nan, 0, 0, 0], [0.0, 0.0, 0.0], [0.0] * 5],
-                         ids=["nan", "short", "long"])
+@pytest.mark.parametrize('bad', [[np.nan, 0, 0, 0], [0.0, 0.0, 0.0], [0.0] * 5],
+                         ids=['nan', 'short', 'long'])
 def test_platform_pose_rejects_bad_angles(reference_model, bad):
-    with pytest.raises(ValueError, match="drive_angles"):
+    with pytest.raises(ValueError, match='drive_angles'):
         reference_model.platform_pose(bad)
 
 
 def test_platform_pose_rejects_inconsistent_angles(reference_model):
     q = reference_model.drive_angles([0.02, -0.01, 0.05])
-    with pytest.raises(ValueError, match="inconsistent"):
+    with pytest.raises(ValueError, match='inconsistent'):
         reference_model.platform_pose(q + np.array([0.1, 0.0, 0.0, 0.0]))
 
 
@@ -324,11 +326,11 @@ def test_null_space_sign_pattern_holds_along_the_default_trajectory(reference_mo
     assert len(signs) == 1
 
 
-@pytest.mark.parametrize("args,match", [
-    (([0.0, 0.0, 0.0], [0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 0.0, 1.0]), "torque must have shape"),
-    (([0.0, 0.0, 0.0], [0.0, 0.0, 0.0], [0.0, 0.0]), "torque must have shape"),
-    (([0.0, 0.0, 0.0], [np.nan, 0.0, 0.0], [0.0] * 4), "velocity must be finite"),
-    (([0.0, 0.0], [0.0, 0.0, 0.0], [0.0] * 4), "pose must have shape"),
+@pytest.mark.parametrize('args,match', [
+    (([0.0, 0.0, 0.0], [0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 0.0, 1.0]), 'torque must have shape'),
+    (([0.0, 0.0, 0.0], [0.0, 0.0, 0.0], [0.0, 0.0]), 'torque must have shape'),
+    (([0.0, 0.0, 0.0], [np.nan, 0.0, 0.0], [0.0] * 4), 'velocity must be finite'),
+    (([0.0, 0.0], [0.0, 0.0, 0.0], [0.0] * 4), 'pose must have shape'),
 ])
 def test_forward_dynamics_rejects_bad_input(reference_model, args, match):
     with pytest.raises(ValueError, match=match):
@@ -336,7 +338,7 @@ def test_forward_dynamics_rejects_bad_input(reference_model, args, match):
 
 
 def test_inverse_dynamics_rejects_bad_input(reference_model):
-    with pytest.raises(ValueError, match="acceleration must be finite"):
+    with pytest.raises(ValueError, match='acceleration must be finite'):
         reference_model.inverse_dynamics([0.0, 0.0, 0.0], [0.0] * 3, [0.0, np.inf, 0.0])
 
 
@@ -371,14 +373,14 @@ def test_equation_1_residual(any_model, state):
 def test_paper_pieces_shapes_and_eq_8(any_model, state):
     y, yd, u, _ = state
     X = np.concatenate([y, yd])
-    shapes = {"s": (any_model.s(y), (27,)), "R": (any_model.R(y), (27, 3)),
-              "M": (any_model.M, (27, 27)), "T": (any_model.T, (27, 4)),
-              "g": (any_model.g, (27,)), "B": (any_model.B(y), (3, 4)),
-              "f": (any_model.f(y, yd), (3,)), "f_X": (any_model.f_X(X), (6,)),
-              "g_X": (any_model.g_X(X), (6, 4)),
-              "mass_matrix": (any_model.mass_matrix(y), (3, 3)),
-              "input_matrix": (any_model.input_matrix(y), (3, 4)),
-              "Rdot_ydot": (any_model.Rdot_ydot(y, yd), (27,))}
+    shapes = {'s': (any_model.s(y), (27,)), 'R': (any_model.R(y), (27, 3)),
+              'M': (any_model.M, (27, 27)), 'T': (any_model.T, (27, 4)),
+              'g': (any_model.g, (27,)), 'B': (any_model.B(y), (3, 4)),
+              'f': (any_model.f(y, yd), (3,)), 'f_X': (any_model.f_X(X), (6,)),
+              'g_X': (any_model.g_X(X), (6, 4)),
+              'mass_matrix': (any_model.mass_matrix(y), (3, 3)),
+              'input_matrix': (any_model.input_matrix(y), (3, 4)),
+              'Rdot_ydot': (any_model.Rdot_ydot(y, yd), (27,))}
     for name, (value, shape) in shapes.items():
         assert np.shape(value) == shape, name
         assert np.all(np.isfinite(value)), name
@@ -412,7 +414,7 @@ def test_generalised_gravity_is_minus_gradient_of_potential(gravity_model, own, 
     RtG = gravity_model.R(y).T @ gravity_model.g
     assert rel_err(RtG, -grad) < TOL.fd_rtol
     # Potential energy against the own body positions.
-    assert abs(gravity_model.potential_energy(y) - own["gravity"].potential_energy(y)) < 1e-12
+    assert abs(gravity_model.potential_energy(y) - own['gravity'].potential_energy(y)) < 1e-12
 
 
 # ------------------------------------------------------------ energies
@@ -436,7 +438,7 @@ def _integrate(model, X0, t_end, torque_fn):
     def leaves(t, X):
         return min(model.max_radius - math.hypot(X[0], X[1]), model.max_abs_psi - abs(X[2]))
     leaves.terminal = True
-    return solve_ivp(rhs, (0.0, t_end), X0, method="DOP853", rtol=1e-12, atol=1e-14,
+    return solve_ivp(rhs, (0.0, t_end), X0, method='DOP853', rtol=1e-12, atol=1e-14,
                      events=leaves, dense_output=False)
 
 
@@ -451,14 +453,16 @@ def _energy_drift(model, sol, extra=lambda y: 0.0):
 def test_kinetic_energy_is_conserved_without_torque(reference_model):
     X0 = np.array([-0.02, 0.01, 0.0, 0.05, 0.02, 0.05])
     sol = _integrate(reference_model, X0, 1.0, lambda y: np.zeros(4))
-    assert sol.status == 0 and sol.t[-1] == 1.0, "left the working region"
+    assert sol.status == 0 and sol.t[-1] == 1.0, 'left the working region'
     assert np.ptp(sol.y[0]) > 0.03          # it did move
     assert _energy_drift(reference_model, sol) < TOL.energy_rtol
 
 
 def test_energy_is_conserved_under_gravity_without_torque(gravity_model):
-    """Zero torque under gravity: the platform falls out of the working region after
-    about 0.2 s (there is no equilibrium inside it), so the run ends there."""
+    """
+    Zero torque under gravity: the platform falls out of the working region after
+    about 0.2 s (there is no equilibrium inside it), so the run ends there.
+    """
     X0 = np.array([0.0, -0.05, 0.0, 0.0, 0.9, 0.0])
     sol = _integrate(gravity_model, X0, 1.0, lambda y: np.zeros(4))
     assert sol.t[-1] > 0.15
@@ -467,8 +471,10 @@ def test_energy_is_conserved_under_gravity_without_torque(gravity_model):
 
 
 def test_energy_is_conserved_under_gravity_with_drive_springs(gravity_model):
-    """Over 1 s under gravity: conservative drive torques u = u0 - k (q - q0) (potential
-    k/2 |q - q0|^2 - u0 . q) keep the platform in the working region."""
+    """
+    Over 1 s under gravity: conservative drive torques u = u0 - k (q - q0) (potential
+    k/2 |q - q0|^2 - u0 . q) keep the platform in the working region.
+    """
     k = 30.0
     q0 = gravity_model.drive_angles(np.zeros(3))
     u0 = gravity_model.inverse_dynamics(np.zeros(3), np.zeros(3), np.zeros(3))
@@ -482,7 +488,7 @@ def test_energy_is_conserved_under_gravity_with_drive_springs(gravity_model):
 
     X0 = np.array([0.01, -0.01, 0.02, 0.05, 0.03, 0.1])
     sol = _integrate(gravity_model, X0, 1.0, torque)
-    assert sol.status == 0 and sol.t[-1] == 1.0, "left the working region"
+    assert sol.status == 0 and sol.t[-1] == 1.0, 'left the working region'
     assert _energy_drift(gravity_model, sol, spring_potential) < TOL.energy_rtol
 
 
@@ -504,7 +510,7 @@ def _assert_jacobian(analytic, fd):
 # linearize() is the scalar leg-by-leg path; _linearize_numpy the batched numpy
 # formulation (polarisation identities over 22 directions) it replaced, kept as
 # its reference. Both are checked against finite differences.
-LINEARIZE_IMPLS = pytest.mark.parametrize("impl", ["linearize", "_linearize_numpy"])
+LINEARIZE_IMPLS = pytest.mark.parametrize('impl', ['linearize', '_linearize_numpy'])
 
 
 @LINEARIZE_IMPLS
@@ -550,8 +556,10 @@ def _lin_models(reference_model):
 
 
 def test_fast_linearize_matches_numpy_formulation(reference_model):
-    """The scalar linearize() equals _linearize_numpy() to round-off, block by block,
-    at seeded states over the working region with fast motions and large torques."""
+    """
+    The scalar linearize() equals _linearize_numpy() to round-off, block by block,
+    at seeded states over the working region with fast motions and large torques.
+    """
     rng = np.random.default_rng(7)
     for model in _lin_models(reference_model):
         for _ in range(60):
@@ -563,16 +571,18 @@ def test_fast_linearize_matches_numpy_formulation(reference_model):
             A1, B1, x1 = model.linearize(X, u)
             A2, B2, x2 = model._linearize_numpy(X, u)
             np.testing.assert_array_equal(A1[:3], A2[:3])
-            for name, a, b in (("da/dy", A1[3:, :3], A2[3:, :3]),
-                               ("da/dydot", A1[3:, 3:], A2[3:, 3:]),
-                               ("B", B1, B2), ("xdot", x1, x2)):
+            for name, a, b in (('da/dy', A1[3:, :3], A2[3:, :3]),
+                               ('da/dydot', A1[3:, 3:], A2[3:, 3:]),
+                               ('B', B1, B2), ('xdot', x1, x2)):
                 scale = np.abs(b).max()
                 assert np.abs(a - b).max() <= 1e-10 * scale, (name, a, b)
 
 
 def test_fast_linearize_at_rest_and_zero_torque(reference_model, gravity_model):
-    """At rest without torque only gravity is left: da/dydot = 0 exactly, and without
-    gravity a = 0 and da/dy = 0 too."""
+    """
+    At rest without torque only gravity is left: da/dydot = 0 exactly, and without
+    gravity a = 0 and da/dy = 0 too.
+    """
     X = np.array([0.02, -0.01, 0.05, 0.0, 0.0, 0.0])
     A_c, B_c, xdot = reference_model.linearize(X, np.zeros(4))
     np.testing.assert_array_equal(A_c[3:], 0.0)
@@ -583,11 +593,11 @@ def test_fast_linearize_at_rest_and_zero_torque(reference_model, gravity_model):
     np.testing.assert_allclose(A_c, A2, rtol=0, atol=1e-10 * np.abs(A2).max())
 
 
-@pytest.mark.parametrize("X, u, match", [
-    (np.zeros(5), np.zeros(4), "X must have shape"),
-    (np.array([0, 0, 0, np.nan, 0, 0]), np.zeros(4), "X must be finite"),
-    (np.zeros(6), np.zeros(3), "u must have shape"),
-    (np.zeros(6), [0, 0, np.inf, 0], "u must be finite"),
+@pytest.mark.parametrize('X, u, match', [
+    (np.zeros(5), np.zeros(4), 'X must have shape'),
+    (np.array([0, 0, 0, np.nan, 0, 0]), np.zeros(4), 'X must be finite'),
+    (np.zeros(6), np.zeros(3), 'u must have shape'),
+    (np.zeros(6), [0, 0, np.inf, 0], 'u must be finite'),
 ])
 def test_linearize_rejects_bad_input(reference_model, X, u, match):
     with pytest.raises(ModelError, match=match):
@@ -602,8 +612,8 @@ def test_fast_terms_match_numpy_terms(any_model, state):
     Jq2, M2, h2, G2 = any_model._terms(y, yd)
     m00, m01, m02, m11, m12, m22 = Mv
     M1 = np.array([[m00, m01, m02], [m01, m11, m12], [m02, m12, m22]])
-    for name, a, b in (("Jq", np.array(Jq), Jq2), ("M", M1, M2), ("h", np.array(h), h2),
-                       ("G", np.array(G), G2)):
+    for name, a, b in (('Jq', np.array(Jq), Jq2), ('M', M1, M2), ('h', np.array(h), h2),
+                       ('G', np.array(G), G2)):
         scale = max(np.abs(b).max(), 1e-300)
         if not np.any(b):
             np.testing.assert_array_equal(a, 0.0, err_msg=name)
@@ -622,46 +632,46 @@ def _broken(tmp_path, robot_yaml_path, edit):
         data = yaml.safe_load(fh)
     data = copy.deepcopy(data)
     edit(data)
-    path = tmp_path / "robot.yaml"
+    path = tmp_path / 'robot.yaml'
     path.write_text(yaml.safe_dump(data))
     return path
 
 
-@pytest.mark.parametrize("section,key", [("inertia", "proximal_mass"),
-                                         ("geometry", "distal_length"),
-                                         ("geometry", "drive_axes"),
-                                         ("inertia", "platform_inertia")])
+@pytest.mark.parametrize('section,key', [('inertia', 'proximal_mass'),
+                                         ('geometry', 'distal_length'),
+                                         ('geometry', 'drive_axes'),
+                                         ('inertia', 'platform_inertia')])
 def test_from_yaml_missing_key(tmp_path, robot_yaml_path, section, key):
     path = _broken(tmp_path, robot_yaml_path, lambda d: d[section].pop(key))
     with pytest.raises(ValueError, match=key):
         RobotModel.from_yaml(path)
 
 
-@pytest.mark.parametrize("key", ["proximal_mass", "distal_inertia", "platform_mass"])
-@pytest.mark.parametrize("value", [float("nan"), -1.0, 0.0], ids=["nan", "negative", "zero"])
+@pytest.mark.parametrize('key', ['proximal_mass', 'distal_inertia', 'platform_mass'])
+@pytest.mark.parametrize('value', [float('nan'), -1.0, 0.0], ids=['nan', 'negative', 'zero'])
 def test_from_yaml_bad_mass(tmp_path, robot_yaml_path, key, value):
     def edit(d):
-        d["inertia"][key] = value
+        d['inertia'][key] = value
     path = _broken(tmp_path, robot_yaml_path, edit)
     with pytest.raises(ValueError, match=key):
         RobotModel.from_yaml(path)
 
 
 def test_from_yaml_missing_section(tmp_path, robot_yaml_path):
-    path = _broken(tmp_path, robot_yaml_path, lambda d: d.pop("geometry"))
-    with pytest.raises(ValueError, match="geometry"):
+    path = _broken(tmp_path, robot_yaml_path, lambda d: d.pop('geometry'))
+    with pytest.raises(ValueError, match='geometry'):
         RobotModel.from_yaml(path)
 
 
 def test_from_yaml_missing_file(tmp_path):
-    with pytest.raises(ValueError, match="cannot read"):
-        RobotModel.from_yaml(tmp_path / "nope.yaml")
+    with pytest.raises(ValueError, match='cannot read'):
+        RobotModel.from_yaml(tmp_path / 'nope.yaml')
 
 
 def test_from_yaml_round_trip(robot_yaml_path):
     m = RobotModel.from_yaml(robot_yaml_path)
-    assert m.drive_names == ("drive_1", "drive_2", "drive_3", "drive_4")
-    assert m.coordinate_names == ("x_E", "y_E", "psi")
+    assert m.drive_names == ('drive_1', 'drive_2', 'drive_3', 'drive_4')
+    assert m.coordinate_names == ('x_E', 'y_E', 'psi')
     np.testing.assert_array_equal(m.torque_limit, 20.0)
     np.testing.assert_array_equal(m.gravity, 0.0)
     assert m.dt_default == 0.001
@@ -669,19 +679,19 @@ def test_from_yaml_round_trip(robot_yaml_path):
 
 # Invalid values other than a bad mass. The model must refuse them when it is
 # loaded, with a ValueError that names the key (as it does for a NaN mass).
-@pytest.mark.parametrize("where,key,value", [
-    ("inertia", "proximal_mass", "heavy"),                  # not a number
-    ("inertia", "distal_mass", None),                       # empty value
-    ("geometry", "drive_axes", [[0.0, 0.0], [1.0, 1.0]]),    # wrong shape
-    ("geometry", "drive_axes",
-     [[float("nan"), -0.4], [0.4, -0.4], [0.4, 0.4], [-0.4, 0.4]]),   # NaN geometry
-    ("geometry", "platform_joint_radius", float("nan")),
-    ("geometry", "platform_joint_angles_deg", [225.0, 315.0, 45.0]),  # 3 joints
-    ("geometry", "assembly_mode", [1, 1, 1]),
-    (None, "sampling_period", float("nan")),
-    (None, "sampling_period", -0.001),
-], ids=["mass-string", "mass-null", "axes-shape", "axes-nan", "radius-nan", "angles-3",
-        "mode-3", "dt-nan", "dt-negative"])
+@pytest.mark.parametrize('where,key,value', [
+    ('inertia', 'proximal_mass', 'heavy'),                  # not a number
+    ('inertia', 'distal_mass', None),                       # empty value
+    ('geometry', 'drive_axes', [[0.0, 0.0], [1.0, 1.0]]),    # wrong shape
+    ('geometry', 'drive_axes',
+     [[float('nan'), -0.4], [0.4, -0.4], [0.4, 0.4], [-0.4, 0.4]]),   # NaN geometry
+    ('geometry', 'platform_joint_radius', float('nan')),
+    ('geometry', 'platform_joint_angles_deg', [225.0, 315.0, 45.0]),  # 3 joints
+    ('geometry', 'assembly_mode', [1, 1, 1]),
+    (None, 'sampling_period', float('nan')),
+    (None, 'sampling_period', -0.001),
+], ids=['mass-string', 'mass-null', 'axes-shape', 'axes-nan', 'radius-nan', 'angles-3',
+        'mode-3', 'dt-nan', 'dt-negative'])
 def test_from_yaml_invalid_value_names_the_key(tmp_path, robot_yaml_path, where, key, value):
     def edit(d):
         (d[where] if where else d)[key] = value

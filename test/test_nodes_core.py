@@ -1,4 +1,5 @@
-"""The per-cycle core of the nodes (redpar_ros.loop) and their conversions (nodes.common).
+"""
+The per-cycle core of the nodes (redpar_ros.loop) and their conversions (nodes.common).
 
 No node is started here: ControlLoop, the reference windows, the command hold
 and the step schedule are plain classes; the conversions are checked on
@@ -9,11 +10,17 @@ import math
 
 import numpy as np
 import pytest
-
-from redpar_ros.controllers import CONTROLLERS, ParameterError, make_controller
+from redpar_ros.controllers import CONTROLLERS, make_controller, ParameterError
 from redpar_ros.estimation import EncoderStateEstimator
-from redpar_ros.loop import (CommandHold, ControlLoop, CycleStats, StepSchedule, Watchdog,
-                             reference_window, shift_window)
+from redpar_ros.loop import (
+    CommandHold,
+    ControlLoop,
+    CycleStats,
+    reference_window,
+    shift_window,
+    StepSchedule,
+    Watchdog,
+)
 from redpar_ros.plant import Plant
 
 DT = 0.001
@@ -28,7 +35,7 @@ def closed_loop(model, traj, strategy, n, switch=None, noise=0.0):
     pose, u_all = [], []
     for k in range(n):
         if switch and k == switch[0]:
-            loop.request({"strategy": switch[1]})
+            loop.request({'strategy': switch[1]})
         q, qd = plant.encoders()
         X = loop.estimate(q, qd)
         u = loop.step(X, traj.window(k, loop.rows_needed - 1), u_applied=plant.last_applied)
@@ -39,7 +46,7 @@ def closed_loop(model, traj, strategy, n, switch=None, noise=0.0):
 
 
 # --------------------------------------------------------------- ControlLoop
-@pytest.mark.parametrize("strategy", ["idc", "smc"])
+@pytest.mark.parametrize('strategy', ['idc', 'smc'])
 def test_control_loop_is_the_plain_controller(model, traj, strategy):
     """Without changes ControlLoop does exactly what make_controller + reset + step do."""
     loop = ControlLoop(model, DT, strategy, initial_pose=traj.initial_pose)
@@ -58,57 +65,58 @@ def test_control_loop_is_the_plain_controller(model, traj, strategy):
         plant.step(u)
 
 
-@pytest.mark.parametrize("changes, match", [
-    ({"strategy": "pid"}, "unknown strategy 'pid'"),
-    ({("idc", "kp"): -1.0}, r"idc: kp must be in .*\[0, 1e\+08\], got -1"),
-    ({"preload": 100.0}, "preload must be below the torque limit 20 N m, got 100"),
-    ({("smc", "P"): 0.0}, "smc: P must be in"),
-    ({("idc", "feedforward"): "none"}, "feedforward must be one of sample, zoh"),
+@pytest.mark.parametrize('changes, match', [
+    ({'strategy': 'pid'}, "unknown strategy 'pid'"),
+    ({('idc', 'kp'): -1.0}, r'idc: kp must be in .*\[0, 1e\+08\], got -1'),
+    ({'preload': 100.0}, 'preload must be below the torque limit 20 N m, got 100'),
+    ({('smc', 'P'): 0.0}, 'smc: P must be in'),
+    ({('idc', 'feedforward'): 'none'}, 'feedforward must be one of sample, zoh'),
 ])
 def test_bad_changes_are_rejected_and_change_nothing(model, changes, match):
-    loop = ControlLoop(model, DT, "idc")
-    before = {name: loop.params(name) for name in ("idc", "smc")}
+    loop = ControlLoop(model, DT, 'idc')
+    before = {name: loop.params(name) for name in ('idc', 'smc')}
     with pytest.raises(ParameterError, match=match):
         loop.request(changes)
     assert loop.pending == {}
-    assert {name: loop.params(name) for name in ("idc", "smc")} == before
-    assert loop.strategy == "idc"
+    assert {name: loop.params(name) for name in ('idc', 'smc')} == before
+    assert loop.strategy == 'idc'
 
 
-@pytest.mark.skipif("gpc" not in CONTROLLERS, reason="gpc not registered")
+@pytest.mark.skipif('gpc' not in CONTROLLERS, reason='gpc not registered')
 def test_horizon_longer_than_the_preview_is_rejected(model):
-    loop = ControlLoop(model, DT, "idc")
+    loop = ControlLoop(model, DT, 'idc')
     loop.max_horizon = 10
-    loop.request({("gpc", "horizon"): 10})
-    with pytest.raises(ParameterError, match="horizon 20 needs 21 reference points, "
-                                             "the reference carries 11"):
-        loop.request({("gpc", "horizon"): 20})
+    loop.request({('gpc', 'horizon'): 10})
+    with pytest.raises(ParameterError, match='horizon 20 needs 21 reference points, '
+                                             'the reference carries 11'):
+        loop.request({('gpc', 'horizon'): 20})
 
 
 def test_changes_wait_for_the_cycle_boundary(model, traj):
-    loop = ControlLoop(model, DT, "idc", initial_pose=traj.initial_pose)
+    loop = ControlLoop(model, DT, 'idc', initial_pose=traj.initial_pose)
     X = np.concatenate([traj.initial_pose, np.zeros(3)])
     loop.step(X, traj.window(0, 1))
-    loop.request({"strategy": "smc", ("idc", "kp"): 20000.0})
-    assert loop.strategy == "idc" and loop.params("idc")["kp"] == (18000.0,) * 3
+    loop.request({'strategy': 'smc', ('idc', 'kp'): 20000.0})
+    assert loop.strategy == 'idc' and loop.params('idc')['kp'] == (18000.0,) * 3
     loop.step(X, traj.window(1, 1))
-    assert loop.strategy == "smc" and loop.params("idc")["kp"] == (20000.0,) * 3
-    assert [(s.source, s.target, s.cycle) for s in loop.switches] == [("idc", "smc", 1)]
+    assert loop.strategy == 'smc' and loop.params('idc')['kp'] == (20000.0,) * 3
+    assert [(s.source, s.target, s.cycle) for s in loop.switches] == [('idc', 'smc', 1)]
 
 
-@pytest.mark.parametrize("source, target", [(a, b) for a in STRATEGIES for b in STRATEGIES
+@pytest.mark.parametrize('source, target', [(a, b) for a in STRATEGIES for b in STRATEGIES
                                             if a != b])
-@pytest.mark.parametrize("at", [700, 1300])  # on the lead-in line; on the first arc
+@pytest.mark.parametrize('at', [700, 1300])  # on the lead-in line; on the first arc
 def test_switching_is_bumpless(model, traj, source, target, at):
-    """The torque step a switch adds is below the new law's own step in tracking.
+    """
+    The torque step a switch adds is below the new law's own step in tracking.
 
     The bump left is the laws' own difference at the same state (GPC and IDC
     differ by ~2 mN m on the arc), not a transient of the switch.
     """
     loop, pose, u = closed_loop(model, traj, source, at + 300, switch=(at, target))
     rec = loop.switches[0]
-    print(f"{source}->{target} at {at}: bump {rec.bump:.3g} N m, jump {rec.jump:.3g} N m, "
-          f"steady step {rec.steady:.3g} N m, bump/steady {rec.ratio:.3g}")
+    print(f'{source}->{target} at {at}: bump {rec.bump:.3g} N m, jump {rec.jump:.3g} N m, '
+          f'steady step {rec.steady:.3g} N m, bump/steady {rec.ratio:.3g}')
     assert rec.steady is not None and rec.steady > 0
     assert rec.bump < rec.steady and rec.bump < 5e-3
     assert rec.jump == pytest.approx(np.abs(u[at] - u[at - 1]).max())
@@ -116,10 +124,12 @@ def test_switching_is_bumpless(model, traj, source, target, at):
     assert err.max() < 2e-6
 
 
-@pytest.mark.parametrize("strategy", STRATEGIES)
+@pytest.mark.parametrize('strategy', STRATEGIES)
 def test_prepare_is_skipped_where_it_must_not_act(model, traj, strategy):
-    """ControlLoop.prepare: nothing before the first step, with changes staged or after a
-    restart; a prepared window changes nothing for laws that do not prepare."""
+    """
+    ControlLoop.prepare: nothing before the first step, with changes staged or after a
+    restart; a prepared window changes nothing for laws that do not prepare.
+    """
     X = np.concatenate([traj.initial_pose, np.zeros(3)])
     loop = ControlLoop(model, DT, strategy, initial_pose=traj.initial_pose)
     plain = ControlLoop(model, DT, strategy, initial_pose=traj.initial_pose)
@@ -128,28 +138,30 @@ def test_prepare_is_skipped_where_it_must_not_act(model, traj, strategy):
         w = traj.window(k, 10)
         loop.prepare(w)
         u, u_plain = loop.step(X, w), plain.step(X, traj.window(k, 10))
-        if strategy == "gpc":  # linearised at its prediction: second order off (GPC tests)
+        if strategy == 'gpc':  # linearised at its prediction: second order off (GPC tests)
             np.testing.assert_allclose(u, u_plain, rtol=0, atol=1e-9)
         else:
             np.testing.assert_array_equal(u, u_plain)
     w = traj.window(3, 10)
-    assert loop.prepare(w) == (strategy == "gpc")          # only GPC prepares
-    loop.request({"preload": 2.0})
+    assert loop.prepare(w) == (strategy == 'gpc')          # only GPC prepares
+    loop.request({'preload': 2.0})
     assert not loop.prepare(w)                             # staged: the step applies them
     loop.step(X, w)
-    assert loop.params()["preload"] == 2.0
+    assert loop.params()['preload'] == 2.0
     loop.request_restart()
     assert not loop.prepare(traj.window(4, 10))
-    assert loop.prepared == (2 if strategy == "gpc" else 0)
+    assert loop.prepared == (2 if strategy == 'gpc' else 0)
 
 
 def test_prepared_gpc_switches_and_restarts_cleanly(model, traj):
-    """A switch away from a prepared GPC and back, and a restart: the same torques as a
-    loop that never prepares (a stale preparation is never used)."""
+    """
+    A switch away from a prepared GPC and back, and a restart: the same torques as a
+    loop that never prepares (a stale preparation is never used).
+    """
     X = np.concatenate([traj.initial_pose, np.zeros(3)])
-    loop = ControlLoop(model, DT, "gpc", initial_pose=traj.initial_pose)
-    plain = ControlLoop(model, DT, "gpc", initial_pose=traj.initial_pose)
-    events = {5: {"strategy": "idc"}, 8: {"strategy": "gpc"}}
+    loop = ControlLoop(model, DT, 'gpc', initial_pose=traj.initial_pose)
+    plain = ControlLoop(model, DT, 'gpc', initial_pose=traj.initial_pose)
+    events = {5: {'strategy': 'idc'}, 8: {'strategy': 'gpc'}}
     for k in range(14):
         for lp in (loop, plain):
             if k in events:
@@ -161,11 +173,11 @@ def test_prepared_gpc_switches_and_restarts_cleanly(model, traj):
         if k % 2:
             loop.prepare(traj.window(k + 1, 10))   # prepared, then a new window object comes
         u_plain = plain.step(X, traj.window(k, 10))
-        np.testing.assert_allclose(u, u_plain, rtol=0, atol=1e-12, err_msg=f"cycle {k}")
+        np.testing.assert_allclose(u, u_plain, rtol=0, atol=1e-12, err_msg=f'cycle {k}')
 
 
 def test_restart_after_stale_feedback(model, traj):
-    loop = ControlLoop(model, DT, "smc", feedback_timeout=0.01)
+    loop = ControlLoop(model, DT, 'smc', feedback_timeout=0.01)
     assert not loop.feedback_stale(0.0)  # not started: waiting, not stale
     X = np.concatenate([traj.initial_pose, np.zeros(3)])
     loop.note_feedback(0.0)
@@ -182,7 +194,7 @@ def test_restart_after_stale_feedback(model, traj):
 
 
 def test_short_window_is_counted(model, traj):
-    loop = ControlLoop(model, DT, "idc", initial_pose=traj.initial_pose)
+    loop = ControlLoop(model, DT, 'idc', initial_pose=traj.initial_pose)
     X = np.concatenate([traj.initial_pose, np.zeros(3)])
     loop.step(X, traj.window(0, 0))
     assert loop.short == 1
@@ -232,8 +244,10 @@ def test_shift_window(traj):
 
 
 def test_window_shifter_equals_shift_window(traj):
-    """The fast re-sampling of the controller equals shift_window to rounding, and the
-    analytic trajectory as shift_window does (which the test above checks)."""
+    """
+    The fast re-sampling of the controller equals shift_window to rounding, and the
+    analytic trajectory as shift_window does (which the test above checks).
+    """
     from redpar_ros.loop import WindowShifter
     w = traj.window(1500, 10)
     fast = WindowShifter(w, DT)
@@ -255,16 +269,16 @@ def test_window_shifter_equals_shift_window(traj):
 def test_command_hold():
     hold = CommandHold(0.01)
     u, state = hold.torque(0.0)
-    assert state == "waiting" and not u.any()
+    assert state == 'waiting' and not u.any()
     hold.accept([1.0, 2.0, 3.0, 4.0], 1.0)
     u, state = hold.torque(1.005)
-    assert state == "ok" and u.tolist() == [1.0, 2.0, 3.0, 4.0]
+    assert state == 'ok' and u.tolist() == [1.0, 2.0, 3.0, 4.0]
     u, state = hold.torque(1.0101)
-    assert state == "timeout" and not u.any() and hold.timeouts == 1
+    assert state == 'timeout' and not u.any() and hold.timeouts == 1
     hold.torque(1.02)
     assert hold.timeouts == 1
     hold.accept(np.ones(4), 1.03)
-    assert hold.torque(1.031)[1] == "ok"
+    assert hold.torque(1.031)[1] == 'ok'
 
 
 def test_step_schedule_catches_up_and_skips():
@@ -279,10 +293,12 @@ def test_step_schedule_catches_up_and_skips():
 
 
 def test_a_late_tick_catches_up_as_the_drives_would_have_held(model, traj):
-    """A plant tick 40 ms late takes every period owed, each with the torque the hold
+    """
+    A plant tick 40 ms late takes every period owed, each with the torque the hold
     gave at its own time (the command until it timed out, then zero): the same
     states, bit for bit, as a plant ticked on time through the stall; 1 s is caught
-    up (MAX_CATCH_UP), and only beyond it are periods skipped."""
+    up (MAX_CATCH_UP), and only beyond it are periods skipped.
+    """
     from redpar_ros.loop import MAX_CATCH_UP, PlantLoop
 
     def run(ticks):
@@ -304,7 +320,7 @@ def test_a_late_tick_catches_up_as_the_drives_would_have_held(model, traj):
     # the steps at 1.5-9.5 ms (within 10 ms of the command) held it, the rest zero
     assert sum(a.any() for a in applied) == 9 and not applied[-1].any()
     assert late_out == [False, True] and sum(out) == 1 and late.hold.timeouts == 1
-    assert late.state == on_time.state == "timeout"
+    assert late.state == on_time.state == 'timeout'
     assert MAX_CATCH_UP == 1.0 and late.schedule.max_catch_up == 1000
     loop, _, _ = run([2.5])  # a longer stall: 1 s caught up, the rest skipped
     assert loop.k == 1000 and loop.schedule.skipped == 1500
@@ -322,10 +338,10 @@ def test_watchdog_and_cycle_stats():
     c.start(0.0125)  # 3.5 periods after the last one: late
     c.work(0.002)  # longer than a period: late
     snap = c.snapshot(0.013)
-    assert snap["late"] == 2 and snap["cycles_total"] == 11
-    assert math.isclose(snap["compute_median_s"], 0.0002)
-    assert math.isclose(snap["compute_max_s"], 0.002)
-    assert math.isclose(snap["rate_hz"], 11 / 0.013)
+    assert snap['late'] == 2 and snap['cycles_total'] == 11
+    assert math.isclose(snap['compute_median_s'], 0.0002)
+    assert math.isclose(snap['compute_max_s'], 0.002)
+    assert math.isclose(snap['rate_hz'], 11 / 0.013)
 
 
 def test_plant_loop_holds_times_out_and_stops(model, traj):
@@ -336,21 +352,21 @@ def test_plant_loop_holds_times_out_and_stops(model, traj):
     loop = PlantLoop(plant, timeout=0.01, steps=30)
     assert not loop.tick(0.0) and loop.k == 0  # the first tick starts the time line
     loop.hold.accept([0.5, 0.0, 0.0, 0.0], 0.0)
-    assert not loop.tick(0.0051) and loop.k == 5 and loop.state == "ok"
+    assert not loop.tick(0.0051) and loop.k == 5 and loop.state == 'ok'
     assert loop.applied.tolist() == [0.5, 0.0, 0.0, 0.0]
     assert loop.tick(0.0121)  # the command timed out: zero torque, reported once
-    assert loop.k == 12 and loop.state == "timeout" and not loop.applied.any()
+    assert loop.k == 12 and loop.state == 'timeout' and not loop.applied.any()
     assert not loop.tick(0.0131)
     loop.hold.accept([0.1, 0.0, 0.0, 0.0], 0.014)
-    assert not loop.tick(0.0141) and loop.state == "ok" and loop.applied[0] == 0.1
+    assert not loop.tick(0.0141) and loop.state == 'ok' and loop.applied[0] == 0.1
     # Late (a plant process stalled for 1 s, e.g. in a DDS write), with at most 10
     # periods caught up: the rest skipped, and the command held from before timed out:
     # the steps caught up apply zero torque.
     loop.schedule.max_catch_up = 10
     assert loop.tick(1.0)
     assert loop.k == 24 and loop.schedule.skipped == 1000 - 24
-    assert loop.state == "timeout" and not loop.applied.any()
-    with pytest.raises(PlantError, match="finite"):
+    assert loop.state == 'timeout' and not loop.applied.any()
+    with pytest.raises(PlantError, match='finite'):
         loop.advance([np.nan] * 4)  # refused, not a fault
     assert not loop.fault
     loop.tick(2.0)
@@ -361,13 +377,15 @@ def test_plant_loop_holds_times_out_and_stops(model, traj):
 
 
 
-@pytest.mark.parametrize("extra", [dict(noise_std_m=2e-6), dict(backlash=0.002)],
-                         ids=["noise", "backlash"])
+@pytest.mark.parametrize('extra', [{'noise_std_m': 2e-6}, {'backlash': 0.002}],
+                         ids=['noise', 'backlash'])
 def test_prepared_steps_equal_the_ticks_own_bit_for_bit(model, traj, extra):
-    """PlantLoop.prepare (the step computed when the answer arrives, before the tick)
+    """
+    PlantLoop.prepare (the step computed when the answer arrives, before the tick)
     gives exactly the states, sensor readings and torques of the tick computing it:
     with encoder noise (its random stream) and with backlash, through commands
-    early, late and twice in a period, ticks late by several periods and timeouts."""
+    early, late and twice in a period, ticks late by several periods and timeouts.
+    """
     from redpar_ros.loop import PlantLoop
     rng = np.random.default_rng(7)
     loops = []
@@ -401,19 +419,21 @@ def test_prepared_steps_equal_the_ticks_own_bit_for_bit(model, traj, extra):
             ahead.hold.accept(u, when)
             plain.hold.accept(u, when)
             ahead.prepare(ahead.hold.u, after=ahead.plant.encoders)
-    assert used > 250 and {"ok", "timeout"} <= seen  # the prepared path did the work
+    assert used > 250 and {'ok', 'timeout'} <= seen  # the prepared path did the work
 
 
-@pytest.mark.parametrize("strategy", STRATEGIES)
+@pytest.mark.parametrize('strategy', STRATEGIES)
 def test_a_controller_started_mid_motion_catches_the_reference(model, traj, strategy):
-    """The controller's first cycle comes 1.04 s into the motion, with the robot still
+    """
+    The controller's first cycle comes 1.04 s into the motion, with the robot still
     at rest at the trajectory's start, 15 cm away (as the node's first answer after its
     readers' wait, seen in CI): the loop estimates from the encoders every cycle (the
     first fit seeded with the reference pose, ``guess``) and brings the robot onto the
     reference, within 10 um in 1.5 s. (Before the estimator's fix its second fit
     started out of the workspace, and every reading after the first was refused.)
     Without a take-over (``takeover_time`` 0: the laws close the gap at once, the
-    hardest case for the estimator; the take-over itself: test_takeover.py)."""
+    hardest case for the estimator; the take-over itself: test_takeover.py).
+    """
     plant = Plant(model, dt=DT)
     plant.reset(traj.initial_pose)
     loop = ControlLoop(model, DT, strategy, takeover_time=0.0)

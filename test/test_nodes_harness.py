@@ -1,4 +1,5 @@
-"""Helpers of the node tests: isolated child processes and an in-process probe node.
+"""
+Helpers of the node tests: isolated child processes and an in-process probe node.
 
 Every test that starts nodes gets its own ``ROS_DOMAIN_ID`` (locked against
 other test processes, :func:`claim_domain`) and
@@ -8,25 +9,24 @@ started, whatever happens. (This module holds no tests.)
 
 import contextlib
 import os
+from pathlib import Path
 import re
 import signal
 import subprocess
 import sys
 import threading
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
-
-from redpar_ros.domains import DIE_WITH_PARENT, release_domain  # noqa: F401 (re-exported)
 from redpar_ros.domains import claim_domain as _claim_domain
+from redpar_ros.domains import DIE_WITH_PARENT, release_domain  # noqa: F401 (re-exported)
 
 REPO = Path(__file__).resolve().parent.parent
-CONFIG = REPO / "config"
-PARAMS_FILES = {"trajectory_publisher": CONFIG / "trajectory_publisher.yaml",
-                "controller": CONFIG / "controller.yaml",
-                "plant_simulator": CONFIG / "plant_simulator.yaml"}
+CONFIG = REPO / 'config'
+PARAMS_FILES = {'trajectory_publisher': CONFIG / 'trajectory_publisher.yaml',
+                'controller': CONFIG / 'controller.yaml',
+                'plant_simulator': CONFIG / 'plant_simulator.yaml'}
 #: A short path (0.64 s: a line and an arc, psi oscillating) for the node tests
 #: that run the whole loop.
 SHORT_TRAJECTORY = """
@@ -45,9 +45,9 @@ EQUAL = 1e-9  # [m]: a lockstep ROS run equals redpar-sim to this (the brief's b
 def ros_env(domain):
     """Environment of an isolated ROS graph on ``domain``."""
     env = dict(os.environ)
-    env.update(ROS_DOMAIN_ID=str(domain), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST",
-               AMENT_PREFIX_PATH=str(Path(sys.prefix)), PYTHONUNBUFFERED="1")
-    env.pop("ROS_LOCALHOST_ONLY", None)
+    env.update(ROS_DOMAIN_ID=str(domain), ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST',
+               AMENT_PREFIX_PATH=str(Path(sys.prefix)), PYTHONUNBUFFERED='1')
+    env.pop('ROS_LOCALHOST_ONLY', None)
     return env
 
 
@@ -60,19 +60,19 @@ class Processes:
 
     def start(self, name, *params, module=None, args=()):
         """Start node ``name`` with its params file and ``-p`` overrides ``params``."""
-        cmd = [sys.executable, "-m", f"redpar_ros.nodes.{module or name}", *args]
+        cmd = [sys.executable, '-m', f'redpar_ros.nodes.{module or name}', *args]
         if name in PARAMS_FILES:
-            cmd += ["--ros-args", "--params-file", str(PARAMS_FILES[name])]
+            cmd += ['--ros-args', '--params-file', str(PARAMS_FILES[name])]
             for p in params:
-                cmd += ["-p", p]
-        out = open(self.logdir / f"{name}.out", "w")
-        err = open(self.logdir / f"{name}.err", "w")
+                cmd += ['-p', p]
+        out = open(self.logdir / f'{name}.out', 'w')
+        err = open(self.logdir / f'{name}.err', 'w')
         self.procs[name] = subprocess.Popen(cmd, env=self.env, stdout=out, stderr=err,
                                             start_new_session=True)
         return self.procs[name]
 
     def stderr(self, name):
-        return (self.logdir / f"{name}.err").read_text()
+        return (self.logdir / f'{name}.err').read_text()
 
     def stop(self, name, sig=signal.SIGINT, timeout=10.0):
         """Signal one node and return its exit code (SIGKILL after ``timeout``)."""
@@ -87,7 +87,8 @@ class Processes:
         return proc.returncode
 
     def stop_clean(self, name, sig=signal.SIGINT, after_peer_kill=False):
-        """Stop ``name`` with ``sig`` and assert that it exited cleanly (code 0).
+        """
+        Stop ``name`` with ``sig`` and assert that it exited cleanly (code 0).
 
         ``after_peer_kill``: another node of this graph was killed with SIGKILL
         during the test. Fast DDS 2.14 then sometimes fails the stopping node
@@ -111,9 +112,9 @@ class Processes:
         if code != 0 and after_peer_kill and fastdds_teardown_failure(code, self.stderr(name)):
             print(f"\n{name}: exit code {code} in the DDS participant's teardown after a "
                   f"peer's SIGKILL (Fast DDS shared-memory transport; docs/realtime.md, "
-                  f"Faults): accepted")
+                  f'Faults): accepted')
             return code
-        assert code == 0, f"{name} exited with {code}:\n{self.stderr(name)[-3000:]}"
+        assert code == 0, f'{name} exited with {code}:\n{self.stderr(name)[-3000:]}'
         return code
 
     def stop_all(self):
@@ -122,12 +123,13 @@ class Processes:
 
 
 #: The first line of the fault handler's dump when bounded_teardown ends a node.
-_TEARDOWN_TIMEOUT = re.compile(r"^Timeout \(\d+:\d\d:\d\d(\.\d+)?\)!$", re.M)
-_THREAD = re.compile(r"^Thread 0x[0-9a-f]+ \(most recent call first\):$", re.M)
+_TEARDOWN_TIMEOUT = re.compile(r'^Timeout \(\d+:\d\d:\d\d(\.\d+)?\)!$', re.M)
+_THREAD = re.compile(r'^Thread 0x[0-9a-f]+ \(most recent call first\):$', re.M)
 
 
 def fastdds_teardown_failure(code, stderr):
-    """True when a node's exit (``code``, its ``stderr``) is one of the Fast DDS teardown
+    """
+    True when a node's exit (``code``, its ``stderr``) is one of the Fast DDS teardown
     failures of :meth:`Processes.stop_clean`, in rclpy's ``destroy_node`` called from
     the node's own shutdown (``redpar_ros/nodes/...``), i.e. after everything of the
     node's own had ended:
@@ -136,16 +138,16 @@ def fastdds_teardown_failure(code, stderr):
     - the livelock: exit code 1 from :func:`~redpar_ros.nodes.common.bounded_teardown`,
       whose dump shows a thread there.
     """
-    if code == -signal.SIGSEGV and "Fatal Python error: Segmentation fault" in stderr:
-        blocks = [stderr.split("Current thread", 1)[-1]]
+    if code == -signal.SIGSEGV and 'Fatal Python error: Segmentation fault' in stderr:
+        blocks = [stderr.split('Current thread', 1)[-1]]
     elif code == 1 and (timeout := _TEARDOWN_TIMEOUT.search(stderr)):
         blocks = _THREAD.split(stderr[timeout.end():])[1:]
     else:
         return False
     for block in blocks:
         frames = block.splitlines()[1:3]
-        if (len(frames) == 2 and "rclpy/node.py" in frames[0] and "in destroy_node" in frames[0]
-                and "redpar_ros/nodes/" in frames[1]):
+        if (len(frames) == 2 and 'rclpy/node.py' in frames[0] and 'in destroy_node' in frames[0]
+                and 'redpar_ros/nodes/' in frames[1]):
             return True
     return False
 
@@ -154,7 +156,7 @@ def fastdds_teardown_failure(code, stderr):
 def rclpy_context(domain):
     """An rclpy context of this process on ``domain``, localhost discovery; shut down after."""
     import rclpy
-    os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+    os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
     ctx = rclpy.Context()
     rclpy.init(context=ctx, domain_id=domain)
     try:
@@ -164,21 +166,25 @@ def rclpy_context(domain):
 
 
 def claim_domain(preferred, ids=range(50, 80)):
-    """A ROS_DOMAIN_ID no other test process holds, ``preferred`` first, held until
-    released (:func:`redpar_ros.domains.claim_domain`; node tests use 50-79)."""
+    """
+    A ROS_DOMAIN_ID no other test process holds, ``preferred`` first, held until
+    released (:func:`redpar_ros.domains.claim_domain`; node tests use 50-79).
+    """
     return _claim_domain(preferred, ids)
 
 
 @pytest.fixture
 def ros(tmp_path):
-    """Factory ``ros(domain) -> (Processes, Probe)`` on ``domain`` (or a free one if another
-    test process holds it); all children killed and the domain released at teardown."""
+    """
+    Factory ``ros(domain) -> (Processes, Probe)`` on ``domain`` (or a free one if another
+    test process holds it); all children killed and the domain released at teardown.
+    """
     made, domains = [], []
 
     def make(domain):
         domain = claim_domain(domain)
         domains.append(domain)
-        logdir = tmp_path / f"domain{domain}"
+        logdir = tmp_path / f'domain{domain}'
         logdir.mkdir()
         procs = Processes(domain, logdir)
         made.append(procs)
@@ -200,10 +206,10 @@ class Probe:
     def __init__(self, domain):
         import rclpy
         from rclpy.executors import SingleThreadedExecutor
-        os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+        os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
         self.context = rclpy.Context()
         rclpy.init(context=self.context, domain_id=domain)
-        self.node = rclpy.create_node("probe", context=self.context)
+        self.node = rclpy.create_node('probe', context=self.context)
         self.executor = SingleThreadedExecutor(context=self.context)
         self.executor.add_node(self.node)
         self.lock = threading.Lock()
@@ -221,7 +227,8 @@ class Probe:
                 break
 
     def record(self, msg_type, topic, qos=None, raw=False, deferred=False):
-        """Collect every message of ``topic`` into a list of (monotonic time, msg).
+        """
+        Collect every message of ``topic`` into a list of (monotonic time, msg).
 
         ``raw``: keep the serialized bytes; :func:`decoded` decodes.
         ``deferred``: the messages wait in a deep DDS history of a node that is
@@ -239,7 +246,7 @@ class Probe:
         node = self.node
         if deferred:
             import rclpy
-            node = rclpy.create_node(f"probe_deferred_{len(self.deferred)}",
+            node = rclpy.create_node(f'probe_deferred_{len(self.deferred)}',
                                      context=self.context, start_parameter_services=False)
             self.deferred.append((node, box))
         node.create_subscription(msg_type, topic, cb, qos, raw=raw)
@@ -264,27 +271,30 @@ class Probe:
         return self.node.create_publisher(msg_type, topic, LOOP_QOS)
 
     def parameter_client(self, node_name, timeout=10.0):
-        """The probe's parameter client of ``node_name``, made (and its services
+        """
+        The probe's parameter client of ``node_name``, made (and its services
         matched) on the first call, then kept: a new client's six service clients take
         hundreds of ms to be matched on a loaded machine, which a request made at a
-        chosen moment of a running loop cannot wait for."""
+        chosen moment of a running loop cannot wait for.
+        """
         from rclpy.parameter_client import AsyncParameterClient
         client = self._parameter_clients.get(node_name)
         if client is None:
             client = AsyncParameterClient(self.node, node_name)
             self._parameter_clients[node_name] = client
-        assert client.wait_for_services(timeout_sec=timeout), f"{node_name}: no services"
+        assert client.wait_for_services(timeout_sec=timeout), f'{node_name}: no services'
         return client
 
     def set_parameters(self, node_name, values, timeout=10.0):
-        """Set parameters ``values`` (dict) of ``node_name`` with the set_parameters service.
+        """
+        Set parameters ``values`` (dict) of ``node_name`` with the set_parameters service.
 
         Returns the list of SetParametersResult (successful, reason).
         """
         from rclpy.parameter import Parameter
         client = self.parameter_client(node_name, timeout)
         future = client.set_parameters([Parameter(k, value=v) for k, v in values.items()])
-        assert wait_for(future.done, timeout), f"{node_name}: set_parameters timed out"
+        assert wait_for(future.done, timeout), f'{node_name}: set_parameters timed out'
         return future.result().results
 
     def get_parameters(self, node_name, names, timeout=10.0):
@@ -327,23 +337,25 @@ SHM_STALL = 0.5
 
 
 def efforts(box):
-    """(stamp [ns], max |effort| [N m]) of the joint states of a box recorded with
-    ``raw=True``: what :func:`torque_after_kill` reads."""
-    from sensor_msgs.msg import JointState
-
+    """
+    (stamp [ns], max |effort| [N m]) of the joint states of a box recorded with
+    ``raw=True``: what :func:`torque_after_kill` reads.
+    """
     from redpar_ros.nodes.common import stamp_ns
+    from sensor_msgs.msg import JointState
     return [(stamp_ns(m.header.stamp), np.abs(m.effort).max()) for _, m in decoded(box, JointState)]
 
 
 def stall_note(stall):
     """What a test prints about the ``stall`` [s] of :func:`torque_after_kill` (or "")."""
-    return (f"the plant published nothing for {stall * 1e3:.0f} ms after the kill: the killed "
-            f"controller held a shared-memory lock (torque_after_kill)" if stall > SHM_STALL
-            else "")
+    return (f'the plant published nothing for {stall * 1e3:.0f} ms after the kill: the killed '
+            f'controller held a shared-memory lock (torque_after_kill)' if stall > SHM_STALL
+            else '')
 
 
 def torque_after_kill(efforts, killed):
-    """How the plant answered a controller killed at ``killed`` [ns].
+    """
+    How the plant answered a controller killed at ``killed`` [ns].
 
     ``efforts``: (stamp [ns], max |effort| [N m]) of the plant's joint states.
     Returns ``(applied, zero, stall)`` in s after the kill: the stamp of the last
@@ -367,7 +379,7 @@ def torque_after_kill(efforts, killed):
     zero = (zeros[0] - killed) * 1e-9 if zeros else None
     if zeros:
         torque = [(s - killed) * 1e-9 for s, e in after if s > zeros[0] and e != 0.0]
-        assert not torque, f"torque again {torque[:5]} s after the kill, after zero torque"
+        assert not torque, f'torque again {torque[:5]} s after the kill, after zero torque'
     stamps = [killed] + [s for s, _ in after]
     stall = max(np.diff(stamps), default=0) * 1e-9
     return applied, zero, stall
@@ -375,13 +387,12 @@ def torque_after_kill(efforts, killed):
 
 def platform_states(box):
     """Sorted unique (stamp [ns], pose (3,), velocity (3,)) of recorded platform states."""
-    from sensor_msgs.msg import JointState
-
     from redpar_ros.nodes.common import stamp_ns
+    from sensor_msgs.msg import JointState
     seen = {}
     for _, msg in decoded(box, JointState):
         stamp = stamp_ns(msg.header.stamp)
-        order = [list(msg.name).index(n) for n in ("x_E", "y_E", "psi")]
+        order = [list(msg.name).index(n) for n in ('x_E', 'y_E', 'psi')]
         seen[stamp] = (np.array(msg.position)[order], np.array(msg.velocity)[order])
     stamps = np.array(sorted(seen), dtype=np.int64)
     pose = np.array([seen[s][0] for s in stamps]).reshape(-1, 3)
@@ -390,18 +401,21 @@ def platform_states(box):
 
 
 def recorder_counts(out):
-    """(written, dropped, dropped per topic) from the recorder's last line in ``out``:
-    ``PATH: N messages written, M dropped (TOPIC n, ...)``."""
-    found = re.findall(r"(\d+) messages written, (\d+) dropped(?: \(([^)]*)\))?", out)
+    """
+    (written, dropped, dropped per topic) from the recorder's last line in ``out``:
+    ``PATH: N messages written, M dropped (TOPIC n, ...)``.
+    """
+    found = re.findall(r'(\d+) messages written, (\d+) dropped(?: \(([^)]*)\))?', out)
     assert found, out  # the recorder's last line
     written, dropped, detail = found[-1]
-    by_topic = {t: int(n) for t, n in (x.rsplit(" ", 1) for x in detail.split(", ") if x)}
+    by_topic = {t: int(n) for t, n in (x.rsplit(' ', 1) for x in detail.split(', ') if x)}
     assert sum(by_topic.values()) == int(dropped), out
     return int(written), int(dropped), by_topic
 
 
 def diagnostics_values(box, node_name, before=None):
-    """Key/values of the last /diagnostics status of ``node_name``, and its level/message.
+    """
+    Key/values of the last /diagnostics status of ``node_name``, and its level/message.
 
     ``before`` [ns]: the last one in an array stamped before it.
     """
@@ -410,6 +424,6 @@ def diagnostics_values(box, node_name, before=None):
         if before is not None and stamp_ns(arr.header.stamp) >= before:
             continue
         for st in arr.status:
-            if st.name == f"redpar/{node_name}":
+            if st.name == f'redpar/{node_name}':
                 return {kv.key: kv.value for kv in st.values}, st.level, st.message
     return None, None, None

@@ -1,18 +1,19 @@
-"""Tests of redpar_ros.plant: integration accuracy, saturation, input checks,
-encoders with seeded noise, and model mismatch (payload, friction)."""
-
-import numpy as np
-import pytest
-from scipy.integrate import solve_ivp
+"""
+Tests of redpar_ros.plant: integration accuracy, saturation, input checks,
+encoders with seeded noise, and model mismatch (payload, friction).
+"""
 
 from conftest import TOL
+import numpy as np
+import pytest
 from redpar_ros.plant import Plant, PlantError, StepResult
+from scipy.integrate import solve_ivp
 
 DT = 0.001
 LIMIT = 20.0
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture(scope='module')
 def feedforward(reference_model, traj):
     """u_k = inverse_dynamics at reference sample k, for all samples."""
     P, V, A = traj.positions, traj.velocities, traj.accelerations
@@ -31,8 +32,10 @@ def _windows(traj, n):
 
 # ------------------------------------------------------------------ accuracy
 def test_rk4_matches_dop853_reference_under_feedforward(reference_model, traj, feedforward):
-    """RK4 at 1 ms (one substep) against DOP853 (rtol 1e-13, atol 1e-15) over each
-    1 ms interval with the same held torque, for 1 s of motion: error < 1e-9 per s."""
+    """
+    RK4 at 1 ms (one substep) against DOP853 (rtol 1e-13, atol 1e-15) over each
+    1 ms interval with the same held torque, for 1 s of motion: error < 1e-9 per s.
+    """
     model = reference_model
     n = int(round(1.0 / DT))
     starts, n_junctions = _windows(traj, n)
@@ -51,7 +54,7 @@ def test_rk4_matches_dop853_reference_under_feedforward(reference_model, traj, f
         err8 = np.zeros(6)
         for k in range(k0, k0 + n):
             u = feedforward[k]
-            sol = solve_ivp(rhs_for(u), (0.0, DT), X, method="DOP853", rtol=1e-13, atol=1e-15)
+            sol = solve_ivp(rhs_for(u), (0.0, DT), X, method='DOP853', rtol=1e-13, atol=1e-15)
             assert sol.success
             X = sol.y[:, -1]
             plant.step(u)
@@ -108,9 +111,9 @@ def test_torques_within_the_limit_are_applied_unchanged(reference_model):
     assert not res.saturated.any()
 
 
-@pytest.mark.parametrize("bad", [[np.nan, 0, 0, 0], [0, np.inf, 0, 0], [0, 0, -np.inf, 0],
+@pytest.mark.parametrize('bad', [[np.nan, 0, 0, 0], [0, np.inf, 0, 0], [0, 0, -np.inf, 0],
                                  [1.0, 2.0, 3.0], [0.0] * 5, [[0.0] * 4]],
-                         ids=["nan", "inf", "-inf", "short", "long", "2d"])
+                         ids=['nan', 'inf', '-inf', 'short', 'long', '2d'])
 def test_bad_torque_raises_and_leaves_the_state(reference_model, bad):
     plant = Plant(reference_model, dt=DT)
     plant.reset([0.02, -0.01, 0.05], [0.1, 0.05, 0.2])
@@ -132,17 +135,17 @@ def test_leaving_the_workspace_raises_and_leaves_the_state(reference_model):
         try:
             plant.step(np.zeros(4))
         except PlantError as exc:
-            assert "workspace" in str(exc) and "leg" in str(exc)
+            assert 'workspace' in str(exc) and 'leg' in str(exc)
             break
     else:
-        pytest.fail("the plant did not leave the workspace")
+        pytest.fail('the plant did not leave the workspace')
     np.testing.assert_array_equal(plant.state, before[0])
     assert (plant.steps, plant.time) == before[1:]
 
 
-@pytest.mark.parametrize("kwargs", [dict(dt=0.0), dict(dt=np.nan), dict(substeps=0),
-                                    dict(payload_fraction=-1.0), dict(joint_friction=-0.1),
-                                    dict(noise_std_m=-1e-6), dict(noise_std_m=np.nan)])
+@pytest.mark.parametrize('kwargs', [{'dt': 0.0}, {'dt': np.nan}, {'substeps': 0},
+                                    {'payload_fraction': -1.0}, {'joint_friction': -0.1},
+                                    {'noise_std_m': -1e-6}, {'noise_std_m': np.nan}])
 def test_bad_plant_options(reference_model, kwargs):
     with pytest.raises(PlantError):
         Plant(reference_model, **kwargs)
@@ -154,7 +157,7 @@ def test_reset_checks_the_pose(reference_model):
         plant.reset([np.nan, 0.0, 0.0])
     with pytest.raises(PlantError):
         plant.reset([0.0, 0.0])
-    with pytest.raises(ValueError, match="leg"):
+    with pytest.raises(ValueError, match='leg'):
         plant.reset([0.5, 0.0, 0.0])
 
 
@@ -205,7 +208,7 @@ def test_reset_restarts_the_noise_sequence(reference_model):
     np.testing.assert_array_equal(_readings(plant, 5), first)
 
 
-@pytest.mark.parametrize("noise_m", [1e-7, 1e-4])
+@pytest.mark.parametrize('noise_m', [1e-7, 1e-4])
 def test_encoder_noise_statistics(reference_model, noise_m):
     y0 = np.array([0.02, -0.03, 0.05])
     plant = Plant(reference_model, dt=DT, noise_std_m=noise_m, seed=11)

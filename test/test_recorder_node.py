@@ -1,4 +1,5 @@
-"""Tests of the ``recorder`` node (redpar_ros/nodes/recorder.py).
+"""
+Tests of the ``recorder`` node (redpar_ros/nodes/recorder.py).
 
 The recorder runs as a subprocess in its own DDS domain; this process publishes
 the package's topics (synthetic messages, 1 kHz, stamps k ms) once the recorder
@@ -12,35 +13,33 @@ from __future__ import annotations
 
 import json
 import os
+from pathlib import Path
 import shutil
 import signal
 import subprocess
 import sys
 import threading
 import time
-from pathlib import Path
 
 import pytest
-
 from redpar_ros import recording as R
-from redpar_ros.domains import DIE_WITH_PARENT, claim_domain
+from redpar_ros.domains import claim_domain, DIE_WITH_PARENT
 from redpar_ros.simrecord import OFFERED_QOS
 
-rclpy = pytest.importorskip("rclpy")
+rclpy = pytest.importorskip('rclpy')
 
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy  # noqa: E402
 from rosgraph_msgs.msg import Clock  # noqa: E402
 from sensor_msgs.msg import JointState  # noqa: E402
 from std_msgs.msg import String  # noqa: E402
-from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint  # noqa: E402
-
 from test_nodes_harness import rclpy_context, recorder_counts  # noqa: E402
+from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint  # noqa: E402
 
 MS = 1_000_000
 N_PERIODS = 800  # ~1 s at 1 kHz
 PACKAGE_TOPICS = (R.TOPIC_CLOCK, R.TOPIC_REFERENCE, R.TOPIC_JOINT_STATES,
                   R.TOPIC_PLATFORM_STATE, R.TOPIC_COMMAND)
-LATCHED = "/redpar/test_latched"
+LATCHED = '/redpar/test_latched'
 
 
 DOMAIN_ID = claim_domain(87, ids=range(80, 90))  # held for the life of this process
@@ -48,19 +47,21 @@ DOMAIN_ID = claim_domain(87, ids=range(80, 90))  # held for the life of this pro
 
 def ros_env():
     return dict(os.environ, ROS_DOMAIN_ID=str(DOMAIN_ID),
-                ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST",
-                AMENT_PREFIX_PATH=os.environ.get("AMENT_PREFIX_PATH", sys.prefix))
+                ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST',
+                AMENT_PREFIX_PATH=os.environ.get('AMENT_PREFIX_PATH', sys.prefix))
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture(scope='module')
 def ros():
     with rclpy_context(DOMAIN_ID) as ctx:
         yield ctx
 
 
 def loop_publisher(node, msg_type, topic):
-    """What the nodes offer on a loop topic (nodes/common.py): best effort, keep last 1,
-    volatile, 0.1 s deadline. (test_lockstep_* checks the nodes' own offers.)"""
+    """
+    What the nodes offer on a loop topic (nodes/common.py): best effort, keep last 1,
+    volatile, 0.1 s deadline. (test_lockstep_* checks the nodes' own offers.)
+    """
     from rclpy.duration import Duration
 
     return node.create_publisher(msg_type, topic, QoSProfile(
@@ -95,7 +96,7 @@ class Synthetic:
             if all(p.get_subscription_count() for p in self.pubs.values()):
                 return
             time.sleep(0.05)
-        raise AssertionError("the recorder did not subscribe to every topic")
+        raise AssertionError('the recorder did not subscribe to every topic')
 
     def publish(self, k):
         stamp = rclpy.time.Time(nanoseconds=k * MS).to_msg()
@@ -129,13 +130,15 @@ class Synthetic:
 
 
 class NodeProcess:
-    """A node as a subprocess (``python -m MODULE --ros-args -p ...``), its log lines
-    collected by a thread."""
+    """
+    A node as a subprocess (``python -m MODULE --ros-args -p ...``), its log lines
+    collected by a thread.
+    """
 
     def __init__(self, module, *params):
-        args = DIE_WITH_PARENT + ["-m", module, "--ros-args"]
+        args = DIE_WITH_PARENT + ['-m', module, '--ros-args']
         for p in params:
-            args += ["-p", p]
+            args += ['-p', p]
         self.proc = subprocess.Popen(args, env=ros_env(), stdout=subprocess.PIPE,
                                      stderr=subprocess.STDOUT, text=True)
         self.lines = []
@@ -148,7 +151,7 @@ class NodeProcess:
 
     @property
     def output(self):
-        return "".join(self.lines)
+        return ''.join(self.lines)
 
     def wait_for(self, texts, timeout=30.0):
         """Until every one of ``texts`` is in the log."""
@@ -159,19 +162,21 @@ class NodeProcess:
             if self.proc.poll() is not None:
                 break
             time.sleep(0.05)
-        raise AssertionError(f"no {texts} in the log:\n{self.output}")
+        raise AssertionError(f'no {texts} in the log:\n{self.output}')
 
     def wait_matched(self, topics, timeout=30.0):
-        """Until the recorder's subscriptions have matched the publishers of ``topics``
-        (the publisher side matching first is not enough: DDS discovery is two-way)."""
-        self.wait_for([f"{t}: 1 publisher(s) matched" for t in topics], timeout)
+        """
+        Until the recorder's subscriptions have matched the publishers of ``topics``
+        (the publisher side matching first is not enough: DDS discovery is two-way).
+        """
+        self.wait_for([f'{t}: 1 publisher(s) matched' for t in topics], timeout)
 
     def wait(self, timeout=60):
         try:
             self.proc.wait(timeout=timeout)
         except subprocess.TimeoutExpired:
             self.kill()
-            raise AssertionError(f"the node did not stop:\n{self.output}") from None
+            raise AssertionError(f'the node did not stop:\n{self.output}') from None
         self.reader.join(timeout=10)
         return self.proc.returncode, self.output
 
@@ -187,7 +192,7 @@ class NodeProcess:
 
 def Recorder(path, *params):
     """The recorder node writing ``path``, chunks every 0.2 s."""
-    return NodeProcess("redpar_ros.nodes.recorder", f"output:={path}", "flush_interval:=0.2",
+    return NodeProcess('redpar_ros.nodes.recorder', f'output:={path}', 'flush_interval:=0.2',
                        *params)
 
 
@@ -197,18 +202,20 @@ def cli(name):
 
 
 def doctor_errors(path):
-    exe = cli("pymcap-cli")
+    exe = cli('pymcap-cli')
     if exe is None:
-        pytest.skip("pymcap-cli not installed")
-    proc = subprocess.run([exe, "doctor", str(path), "--format", "jsonl"],
+        pytest.skip('pymcap-cli not installed')
+    proc = subprocess.run([exe, 'doctor', str(path), '--format', 'jsonl'],
                           capture_output=True, text=True, timeout=120)
-    lines = [json.loads(x) for x in proc.stdout.splitlines() if x.startswith("{")]
-    return proc.returncode, [x for x in lines if x.get("severity") == "error"]
+    lines = [json.loads(x) for x in proc.stdout.splitlines() if x.startswith('{')]
+    return proc.returncode, [x for x in lines if x.get('severity') == 'error']
 
 
 def rosbags_messages(path):
-    """(topic, log time, decoded message) of every message, by rosbags (which refuses
-    data longer than the CDR encoding of the message)."""
+    """
+    (topic, log time, decoded message) of every message, by rosbags (which refuses
+    data longer than the CDR encoding of the message).
+    """
     from rosbags.highlevel import AnyReader
     from rosbags.highlevel.anyreader import AnyReaderError
 
@@ -221,9 +228,9 @@ def rosbags_messages(path):
                 exact = len(R.encode(conn.msgtype, R.decode(conn.msgtype, raw)))
                 entry = bad.setdefault(conn.topic, [0, len(raw) - exact, str(exc)])
                 entry[0] += 1
-        assert not bad, "rosbags cannot decode " + "; ".join(
-            f"{n} messages of {topic} ({extra} bytes after the CDR data, e.g. slack of "
-            f"serialize_message published raw: {err})"
+        assert not bad, 'rosbags cannot decode ' + '; '.join(
+            f'{n} messages of {topic} ({extra} bytes after the CDR data, e.g. slack of '
+            f'serialize_message published raw: {err})'
             for topic, (n, extra, err) in sorted(bad.items()))
         assert len(out) == reader.message_count
     return out
@@ -238,10 +245,12 @@ TAIL = 50  # periods: the last 50 ms before the stop, which the stop itself must
 
 
 def check_losses(by_topic, out, n=N_PERIODS):
-    """Each package topic in order, once each, with its last ``TAIL`` periods (the stop
+    """
+    Each package topic in order, once each, with its last ``TAIL`` periods (the stop
     loses nothing); any other message missing was lost on the way, and the recorder
     reported it (its count per topic is the gaps after its first message: no loss
-    counted twice). Returns the missing periods per topic."""
+    counted twice). Returns the missing periods per topic.
+    """
     _, _, reported = recorder_counts(out)
     missing = {}
     for topic in PACKAGE_TOPICS:
@@ -260,18 +269,18 @@ def stamp_of(topic, msg):
 
 
 @pytest.mark.realtime
-@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
+@pytest.mark.parametrize('sig', [signal.SIGINT, signal.SIGTERM], ids=['SIGINT', 'SIGTERM'])
 def test_clean_stop_loses_nothing(ros, tmp_path, sig):
-    path = tmp_path / "run.mcap"
+    path = tmp_path / 'run.mcap'
     # a latched message published before the recorder exists: recorded only if the
     # recorder subscribes transient_local, as the (only) publisher offers
-    latched = rclpy.create_node("latched_source", context=ros)
+    latched = rclpy.create_node('latched_source', context=ros)
     pub = latched.create_publisher(String, LATCHED, QoSProfile(
         depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL))
-    pub.publish(String(data="hello"))
-    topics = "topics:=[" + ", ".join(f"'{t}'" for t in list(R.TOPIC_TYPES) + [LATCHED]) + "]"
+    pub.publish(String(data='hello'))
+    topics = 'topics:=[' + ', '.join(f"'{t}'" for t in list(R.TOPIC_TYPES) + [LATCHED]) + ']'
     recorder = Recorder(path, topics)
-    source = Synthetic(ros, "synthetic_source")
+    source = Synthetic(ros, 'synthetic_source')
     try:
         source.wait_matched()
         recorder.wait_matched(PACKAGE_TOPICS)
@@ -290,11 +299,11 @@ def test_clean_stop_loses_nothing(ros, tmp_path, sig):
     # loses messages before they reach it (Fast DDS's shared-memory buffers, seen once
     # in CI: 55 of 800): those must be reported, and not the last ones
     lost = check_losses(by_topic, out)
-    assert [m.data for m in by_topic[LATCHED]] == ["hello"]
+    assert [m.data for m in by_topic[LATCHED]] == ['hello']
     # publish time = header stamp; log time = receive time (system clock here)
     from mcap.reader import make_reader
 
-    with open(path, "rb") as f:
+    with open(path, 'rb') as f:
         reader = make_reader(f)
         summary = reader.get_summary()
         js = [(m.publish_time, m.log_time) for _, c, m in reader.iter_messages(
@@ -302,42 +311,44 @@ def test_clean_stop_loses_nothing(ros, tmp_path, sig):
     assert [p for p, _ in js] == [k * MS for k in periods_of(by_topic, R.TOPIC_JOINT_STATES)]
     assert all(log > 1_600_000_000 * 10**9 for _, log in js)
     channels = {c.topic: c for c in summary.channels.values()}
-    qos = {t: R.parse_qos_profiles_yaml(c.metadata["offered_qos_profiles"])
+    qos = {t: R.parse_qos_profiles_yaml(c.metadata['offered_qos_profiles'])
            for t, c in channels.items()}
     # as the nodes offer them, and as redpar-sim's recordings store them
     assert {t: qos[t] for t in PACKAGE_TOPICS} == {t: OFFERED_QOS[t] for t in PACKAGE_TOPICS}
-    assert [q["reliability"] for q in qos[R.TOPIC_JOINT_STATES]] == ["best_effort"]
-    assert [q["durability"] for q in qos[LATCHED]] == ["transient_local"]
+    assert [q['reliability'] for q in qos[R.TOPIC_JOINT_STATES]] == ['best_effort']
+    assert [q['durability'] for q in qos[LATCHED]] == ['transient_local']
     for t, c in channels.items():
-        assert c.metadata["topic_type_hash"].startswith("RIHS01_")
-        assert summary.schemas[c.schema_id].encoding == "ros2msg"
+        assert c.metadata['topic_type_hash'].startswith('RIHS01_')
+        assert summary.schemas[c.schema_id].encoding == 'ros2msg'
     # the recorder reports what it wrote in /diagnostics
     diag = [s for m in by_topic[R.TOPIC_DIAGNOSTICS] for s in m.status
-            if s.name == "redpar/recorder"]
+            if s.name == 'redpar/recorder']
     assert diag, out
     values = {kv.key: kv.value for kv in diag[-1].values}
-    assert int(values["messages dropped"]) <= recorder_counts(out)[1]
-    assert int(values["messages written"]) > 0
+    assert int(values['messages dropped']) <= recorder_counts(out)[1]
+    assert int(values['messages written']) > 0
     rc, errors = doctor_errors(path)
     assert rc == 0 and errors == []
     if lost:  # the stop lost nothing, the losses were reported: the machine stalled
-        pytest.xfail("the recorder was starved and lost messages on the way, all reported: "
-                     + ", ".join(f"{t} {len(m)} (periods {m[0]}-{m[-1]})"
+        pytest.xfail('the recorder was starved and lost messages on the way, all reported: '
+                     + ', '.join(f'{t} {len(m)} (periods {m[0]}-{m[-1]})'
                                  for t, m in lost.items()))
 
 
 @pytest.mark.realtime
-@pytest.mark.skipif(not hasattr(signal, "SIGSTOP"), reason="needs SIGSTOP")
+@pytest.mark.skipif(not hasattr(signal, 'SIGSTOP'), reason='needs SIGSTOP')
 def test_a_starved_recorder_reports_exactly_what_it_lost(ros, tmp_path):
-    """The recorder stopped (SIGSTOP) for 0.3 s in the middle of a run, as a scheduler
+    """
+    The recorder stopped (SIGSTOP) for 0.3 s in the middle of a run, as a scheduler
     that starves it would: what Fast DDS's buffers could not hold is lost before it
     reaches the recorder (with the wheels' defaults ~0.1 s of these five 1 kHz topics
     is kept). The recorder counts each such message once, per topic, and loses none
     of the rest. Before, every loss was counted twice (DDS's ``message_lost`` event
-    and the sequence-number gap saw the same samples)."""
-    path = tmp_path / "starved.mcap"
+    and the sequence-number gap saw the same samples).
+    """
+    path = tmp_path / 'starved.mcap'
     recorder = Recorder(path)
-    source = Synthetic(ros, "synthetic_source")
+    source = Synthetic(ros, 'synthetic_source')
 
     window = []  # the periods published when the recorder was stopped, and resumed
 
@@ -367,8 +378,8 @@ def test_a_starved_recorder_reports_exactly_what_it_lost(ros, tmp_path):
     for topic, _t, msg in rosbags_messages(path):
         by_topic.setdefault(topic, []).append(msg)
     lost = check_losses(by_topic, out)  # the tail there, each loss reported once
-    print(f"\nrecorder stopped from period {window[0]} to {window[1]}; lost: " + ", ".join(
-        f"{t} {len(m)} (periods {m[0]}-{m[-1]})" for t, m in lost.items()))
+    print(f'\nrecorder stopped from period {window[0]} to {window[1]}; lost: ' + ', '.join(
+        f'{t} {len(m)} (periods {m[0]}-{m[-1]})' for t, m in lost.items()))
     # the losses lie in the stop (give or take the periods around each end: the source
     # publishes between its readings of the window, the recorder resumes with a full
     # port); and a stop that spans more than the ~100 periods the buffers hold is felt
@@ -378,14 +389,14 @@ def test_a_starved_recorder_reports_exactly_what_it_lost(ros, tmp_path):
     assert lost or window[1] - window[0] < 150, window
 
 
-@pytest.mark.skipif(not hasattr(signal, "SIGKILL"), reason="needs SIGKILL")
+@pytest.mark.skipif(not hasattr(signal, 'SIGKILL'), reason='needs SIGKILL')
 def test_sigkill_then_recover_keeps_the_complete_chunks(ros, tmp_path):
     from mcap.records import Message
     from mcap.stream_reader import StreamReader
 
-    path = tmp_path / "killed.mcap"
+    path = tmp_path / 'killed.mcap'
     recorder = Recorder(path)
-    source = Synthetic(ros, "synthetic_killed")
+    source = Synthetic(ros, 'synthetic_killed')
     try:
         source.wait_matched()
         recorder.wait_matched(PACKAGE_TOPICS)
@@ -396,24 +407,24 @@ def test_sigkill_then_recover_keeps_the_complete_chunks(ros, tmp_path):
     finally:
         recorder.kill()
         source.close()
-    with pytest.raises(R.RecordingError, match="recover"):
+    with pytest.raises(R.RecordingError, match='recover'):
         R.read_run(path)
     # messages of the complete chunks, counted by mcap's own stream reader
     complete = 0
-    with open(path, "rb") as f:
+    with open(path, 'rb') as f:
         try:
             for record in StreamReader(f).records:
                 complete += isinstance(record, Message)
         except Exception:  # noqa: BLE001 - the cut chunk (or footer) ends the file
             pass
     assert complete > 0
-    out = tmp_path / "recovered.mcap"
-    exe = cli("redpar-replay")
-    cmd = [exe] if exe else [sys.executable, "-m", "redpar_ros.replay"]
-    rec = subprocess.run(cmd + ["--recover", str(path), str(out)], capture_output=True,
+    out = tmp_path / 'recovered.mcap'
+    exe = cli('redpar-replay')
+    cmd = [exe] if exe else [sys.executable, '-m', 'redpar_ros.replay']
+    rec = subprocess.run(cmd + ['--recover', str(path), str(out)], capture_output=True,
                          text=True, timeout=60)
     assert rec.returncode == 0, rec.stderr
-    assert f"{complete} messages" in rec.stdout
+    assert f'{complete} messages' in rec.stdout
     msgs = rosbags_messages(out)
     assert len(msgs) == complete
     js = [stamp_of(t, m) for t, _, m in msgs if t == R.TOPIC_JOINT_STATES]
@@ -429,8 +440,8 @@ ramp_time: 0.1
 segments:
   - {type: line, length: 0.005}
 """
-NODES = ("redpar_ros.nodes.plant_simulator", "redpar_ros.nodes.controller",
-         "redpar_ros.nodes.trajectory_publisher")
+NODES = ('redpar_ros.nodes.plant_simulator', 'redpar_ros.nodes.controller',
+         'redpar_ros.nodes.trajectory_publisher')
 
 
 def nodes_exist():
@@ -439,21 +450,23 @@ def nodes_exist():
     return all(importlib.util.find_spec(m) is not None for m in NODES)
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture(scope='module')
 def lockstep(tmp_path_factory):
-    """The three nodes in lockstep on a 0.2 s trajectory, recorded with sim time and
-    stopped with SIGINT; and the same run offline. Returns (ROS file, offline file)."""
+    """
+    The three nodes in lockstep on a 0.2 s trajectory, recorded with sim time and
+    stopped with SIGINT; and the same run offline. Returns (ROS file, offline file).
+    """
     if not nodes_exist():
-        pytest.skip("the nodes are not there yet")
-    from redpar_ros.sim import SimConfig, run
+        pytest.skip('the nodes are not there yet')
+    from redpar_ros.sim import run, SimConfig
     from redpar_ros.simrecord import SimRecorder
     from redpar_ros.trajectory import Trajectory
 
-    tmp = tmp_path_factory.mktemp("lockstep")
-    traj_file = tmp / "short.yaml"
+    tmp = tmp_path_factory.mktemp('lockstep')
+    traj_file = tmp / 'short.yaml'
     traj_file.write_text(SHORT_LINE_YAML)
-    path = tmp / "lockstep.mcap"
-    sim_time = "use_sim_time:=true"
+    path = tmp / 'lockstep.mcap'
+    sim_time = 'use_sim_time:=true'
     recorder = Recorder(path, sim_time)
     procs = [recorder]
     try:
@@ -461,14 +474,14 @@ def lockstep(tmp_path_factory):
         # controller (idle without feedback), the trajectory publisher (idle without
         # /clock), then the plant, which holds its first state until the controller and
         # the recorder subscribe (wait_for_subscribers, as redpar-bringup --record does).
-        recorder.wait_for(["recording 8 topics"])
+        recorder.wait_for(['recording 8 topics'])
         procs.append(NodeProcess(NODES[1], sim_time))
         recorder.wait_matched([R.TOPIC_COMMAND])
-        procs.append(NodeProcess(NODES[2], sim_time, "start_delay:=0.0",
-                                 f"trajectory_file:={traj_file}"))
+        procs.append(NodeProcess(NODES[2], sim_time, 'start_delay:=0.0',
+                                 f'trajectory_file:={traj_file}'))
         recorder.wait_matched([R.TOPIC_REFERENCE])
-        plant = NodeProcess(NODES[0], "mode:=lockstep", "duration:=0.2",
-                            f"trajectory_file:={traj_file}", "wait_for_subscribers:=2")
+        plant = NodeProcess(NODES[0], 'mode:=lockstep', 'duration:=0.2',
+                            f'trajectory_file:={traj_file}', 'wait_for_subscribers:=2')
         procs.append(plant)
         rc, out = plant.wait(timeout=60)  # exits after 200 steps
         assert rc == 0, out
@@ -481,7 +494,7 @@ def lockstep(tmp_path_factory):
             proc.kill()
     traj = Trajectory.from_yaml(traj_file)
     config = SimConfig()
-    offline = tmp / "offline.mcap"
+    offline = tmp / 'offline.mcap'
     with SimRecorder(offline, config, traj) as rec:
         run(config, trajectory=traj, recorder=rec.record)
     return path, offline, out
@@ -499,7 +512,8 @@ def first_by_stamp(path):
 
 
 def test_lockstep_nodes_recording_equals_redpar_sim(lockstep):
-    """Every period 0..200 ms of every loop topic is there, and the file holds the data,
+    """
+    Every period 0..200 ms of every loop topic is there, and the file holds the data,
     stamps and channel metadata SimRecorder writes offline.
 
     The reference may miss its first periods: its publisher, started last, starts the
@@ -508,7 +522,6 @@ def test_lockstep_nodes_recording_equals_redpar_sim(lockstep):
     after that, nor at the stop. (The synthetic tests above check exact counts.)
     """
     from mcap.reader import make_reader
-
     from redpar_ros.simrecord import SIM_TOPICS
 
     path, offline, log = lockstep
@@ -521,9 +534,9 @@ def test_lockstep_nodes_recording_equals_redpar_sim(lockstep):
             assert got == expected[-len(got):], got[:5]
         else:
             assert sorted(first[topic]) == expected, topic
-    fields = {R.TOPIC_JOINT_STATES: ("position", "velocity", "effort"),
-              R.TOPIC_PLATFORM_STATE: ("position", "velocity"),
-              R.TOPIC_COMMAND: ("effort",)}
+    fields = {R.TOPIC_JOINT_STATES: ('position', 'velocity', 'effort'),
+              R.TOPIC_PLATFORM_STATE: ('position', 'velocity'),
+              R.TOPIC_COMMAND: ('effort',)}
     for topic, names in fields.items():
         for stamp in expected:
             a, b = first[topic][stamp], sim_msgs[topic][stamp]
@@ -539,7 +552,7 @@ def test_lockstep_nodes_recording_equals_redpar_sim(lockstep):
             assert R.stamp_to_ns(pa.time_from_start) == R.stamp_to_ns(pb.time_from_start)
 
     def channel_metadata(p):
-        with open(p, "rb") as f:
+        with open(p, 'rb') as f:
             return {c.topic: c.metadata for c in make_reader(f).get_summary().channels.values()}
 
     ros_meta, sim_meta = channel_metadata(path), channel_metadata(offline)

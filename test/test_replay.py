@@ -1,4 +1,5 @@
-"""Tests of redpar_ros.replay (``redpar-replay``): schedule, what-if, errors, playback.
+"""
+Tests of redpar_ros.replay (``redpar-replay``): schedule, what-if, errors, playback.
 
 The recordings are short offline runs (a 5 mm line, 0.2 s, 201 periods) written
 by SimRecorder. The playback test runs ``redpar-replay`` as a subprocess in its
@@ -15,33 +16,32 @@ import time
 
 import numpy as np
 import pytest
-
 from redpar_ros import recording as R
 from redpar_ros.controllers import CONTROLLERS
-from redpar_ros.domains import DIE_WITH_PARENT, claim_domain
+from redpar_ros.domains import claim_domain, DIE_WITH_PARENT
 from redpar_ros.replay import (
-    TOPIC_RECORDED_COMMAND,
     main,
     play_channels,
     playback_events,
     playback_qos,
+    TOPIC_RECORDED_COMMAND,
     what_if,
 )
-from redpar_ros.sim import SimConfig, run
+from redpar_ros.sim import run, SimConfig
 from redpar_ros.simrecord import SIM_TOPICS, SimRecorder, stamp_ns
 from redpar_ros.trajectory import Trajectory
 
 MS = 1_000_000
 # Same data, same law: the what-if commands equal the recorded ones up to rounding.
 COMMAND_TOL = 1e-9  # [N m]
-SHORT_LINE = {"start": {"position": [0.0, 0.0], "heading": 0.0}, "speed": 0.05,
-              "ramp_time": 0.1, "segments": [{"type": "line", "length": 0.005}]}
+SHORT_LINE = {'start': {'position': [0.0, 0.0], 'heading': 0.0}, 'speed': 0.05,
+              'ramp_time': 0.1, 'segments': [{'type': 'line', 'length': 0.005}]}
 
 
 DOMAIN_ID = claim_domain(86, ids=range(80, 90))  # held for the life of this process
 
 
-def record_short(path, strategy="idc", **config):
+def record_short(path, strategy='idc', **config):
     traj = Trajectory.from_dict(SHORT_LINE)
     cfg = SimConfig(strategy=strategy, **config)
     with SimRecorder(path, cfg, traj) as rec:
@@ -49,10 +49,10 @@ def record_short(path, strategy="idc", **config):
     return result
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture(scope='module')
 def short(tmp_path_factory):
     """A short idc run with encoder noise; returns (path, SimResult)."""
-    path = tmp_path_factory.mktemp("replay") / "short_idc.mcap"
+    path = tmp_path_factory.mktemp('replay') / 'short_idc.mcap'
     return path, record_short(path, noise=1e-7, seed=3)
 
 
@@ -98,7 +98,7 @@ def test_playback_clock_replaces_the_recorded_clock(short):
     ev = [e for e in playback_events(path, clock_hz=0) if e[1] == R.TOPIC_CLOCK]
     assert len(ev) == n
     # no --clock: the recorded /clock
-    ev = [e for e in playback_events(path, [R.TOPIC_CLOCK])]
+    ev = list(playback_events(path, [R.TOPIC_CLOCK]))
     assert len(ev) == n
 
 
@@ -110,17 +110,17 @@ def test_play_channels_and_qos(short):
     assert [c.topic for c in play_channels(path, [R.TOPIC_COMMAND, R.TOPIC_CLOCK])] == \
         [R.TOPIC_COMMAND, R.TOPIC_CLOCK]
     qos = {c.topic: playback_qos(c.qos) for c in chans}
-    assert qos[R.TOPIC_CLOCK] == {"reliability": "reliable", "durability": "volatile",
-                                  "depth": 1000, "lifespan_ns": None, "deadline_ns": None}
-    assert qos[R.TOPIC_JOINT_STATES] == {"reliability": "best_effort", "durability": "volatile",
-                                         "depth": 1000, "lifespan_ns": None,
-                                         "deadline_ns": 100_000_000}
-    rosout = R.TOPIC_QOS[R.TOPIC_ROSOUT] + [R.qos_profile(reliability="best_effort")]
+    assert qos[R.TOPIC_CLOCK] == {'reliability': 'reliable', 'durability': 'volatile',
+                                  'depth': 1000, 'lifespan_ns': None, 'deadline_ns': None}
+    assert qos[R.TOPIC_JOINT_STATES] == {'reliability': 'best_effort', 'durability': 'volatile',
+                                         'depth': 1000, 'lifespan_ns': None,
+                                         'deadline_ns': 100_000_000}
+    rosout = R.TOPIC_QOS[R.TOPIC_ROSOUT] + [R.qos_profile(reliability='best_effort')]
     q = playback_qos(rosout)
-    assert q["reliability"] == "best_effort" and q["durability"] == "volatile"
+    assert q['reliability'] == 'best_effort' and q['durability'] == 'volatile'
     assert playback_qos(R.TOPIC_QOS[R.TOPIC_ROSOUT]) == {
-        "reliability": "reliable", "durability": "transient_local", "depth": 1000,
-        "lifespan_ns": 10_000_000_000, "deadline_ns": None}
+        'reliability': 'reliable', 'durability': 'transient_local', 'depth': 1000,
+        'lifespan_ns': 10_000_000_000, 'deadline_ns': None}
 
 
 # --------------------------------------------------------------------------------------
@@ -130,51 +130,51 @@ def test_play_channels_and_qos(short):
 
 def test_what_if_same_law_reproduces_the_recorded_commands(short, tmp_path, capsys):
     path, res = short
-    out = tmp_path / "whatif_idc.mcap"
-    assert main([str(path), "--controller", "idc", "--out", str(out)]) == 0
+    out = tmp_path / 'whatif_idc.mcap'
+    assert main([str(path), '--controller', 'idc', '--out', str(out)]) == 0
     text = capsys.readouterr().out
-    assert "201 commands" in text and "RMS difference" in text
+    assert '201 commands' in text and 'RMS difference' in text
     original = R.read_run(path)
     again = R.read_run(out)
     np.testing.assert_array_equal(again.t_cmd_ns, original.t_cmd_ns)
     np.testing.assert_allclose(again.torque_cmd, res.command, rtol=0, atol=COMMAND_TOL)
     np.testing.assert_array_equal(again.q, original.q)  # recorded topics copied
-    assert again.metadata["whatif"] == "true" and again.metadata["strategy"] == "idc"
-    assert again.metadata["recorded_strategy"] == "idc"
-    assert again.metadata["noise"] == original.metadata["noise"]
+    assert again.metadata['whatif'] == 'true' and again.metadata['strategy'] == 'idc'
+    assert again.metadata['recorded_strategy'] == 'idc'
+    assert again.metadata['noise'] == original.metadata['noise']
     counts = topic_counts(out)
     assert counts[TOPIC_RECORDED_COMMAND] == counts[R.TOPIC_COMMAND] == len(res.t)
-    res2 = what_if(path, "idc", tmp_path / "again.mcap")
+    res2 = what_if(path, 'idc', tmp_path / 'again.mcap')
     assert res2.compared == res2.commands == len(res.t) and res2.skipped == 0
     assert res2.max_difference <= COMMAND_TOL
 
 
-@pytest.mark.parametrize("strategy", sorted(set(CONTROLLERS) - {"idc"}))
+@pytest.mark.parametrize('strategy', sorted(set(CONTROLLERS) - {'idc'}))
 def test_what_if_reproduces_every_strategy(tmp_path, strategy):
     """GPC (10-sample preview, QP warm starts) and SMC (internal state) too."""
-    path = tmp_path / f"short_{strategy}.mcap"
-    res = record_short(path, strategy, noise=1e-7, redundancy="anti_backlash")
-    r = what_if(path, strategy, tmp_path / "again.mcap")
+    path = tmp_path / f'short_{strategy}.mcap'
+    res = record_short(path, strategy, noise=1e-7, redundancy='anti_backlash')
+    r = what_if(path, strategy, tmp_path / 'again.mcap')
     assert r.compared == len(res.t) and r.max_difference <= COMMAND_TOL
-    assert r.params["redundancy"] == "anti_backlash"
+    assert r.params['redundancy'] == 'anti_backlash'
 
 
 def test_what_if_other_strategies(short, tmp_path):
     from rosbags.highlevel import AnyReader
 
     path, res = short
-    out = tmp_path / "whatif_smc.mcap"
-    r = what_if(path, "smc", out, params={"eta": 1.5})
-    assert r.commands == len(res.t) and r.recorded_strategy == "idc"
+    out = tmp_path / 'whatif_smc.mcap'
+    r = what_if(path, 'smc', out, params={'eta': 1.5})
+    assert r.commands == len(res.t) and r.recorded_strategy == 'idc'
     assert r.rms_difference > 1e-3  # another law, other commands
-    assert r.params["eta"] == 1.5 and r.params["redundancy"] == "min_energy"
+    assert r.params['eta'] == 1.5 and r.params['redundancy'] == 'min_energy'
     run_ = R.read_run(out)
-    assert run_.metadata["strategy"] == "smc" and run_.metadata["whatif"] == "true"
+    assert run_.metadata['strategy'] == 'smc' and run_.metadata['whatif'] == 'true'
     with AnyReader([out]) as reader:  # every message decodes with another reader
         assert sum(1 for c, _, raw in reader.messages()
                    if reader.deserialize(raw, c.msgtype) is not None) == reader.message_count
-    if "gpc" in CONTROLLERS:  # horizon 10 > the recorded preview: extended from later samples
-        g = what_if(path, "gpc", tmp_path / "whatif_gpc.mcap")
+    if 'gpc' in CONTROLLERS:  # horizon 10 > the recorded preview: extended from later samples
+        g = what_if(path, 'gpc', tmp_path / 'whatif_gpc.mcap')
         assert g.commands == len(res.t) and np.isfinite(g.rms_difference)
 
 
@@ -185,60 +185,60 @@ def test_what_if_other_strategies(short, tmp_path):
 
 def one_error_line(capsys):
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and err[0].startswith("redpar-replay: error: "), err
+    assert len(err) == 1 and err[0].startswith('redpar-replay: error: '), err
     return err[0]
 
 
 def test_errors_are_one_line_with_exit_code_2(short, tmp_path, capsys):
     path, _ = short
-    text = tmp_path / "notes.mcap"
-    text.write_text("not a recording\n" * 10)
+    text = tmp_path / 'notes.mcap'
+    text.write_text('not a recording\n' * 10)
     assert main([str(text)]) == 2
-    assert "not an MCAP file" in one_error_line(capsys)
-    cut = tmp_path / "cut.mcap"
+    assert 'not an MCAP file' in one_error_line(capsys)
+    cut = tmp_path / 'cut.mcap'
     cut.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
-    for argv in ([str(cut)], [str(cut), "--controller", "idc", "--out", str(tmp_path / "o")]):
+    for argv in ([str(cut)], [str(cut), '--controller', 'idc', '--out', str(tmp_path / 'o')]):
         assert main(argv) == 2
         line = one_error_line(capsys)
-        assert "truncated" in line and "--recover" in line
-    assert main([str(tmp_path / "missing.mcap")]) == 2
-    assert "no such file" in one_error_line(capsys)
-    assert main([str(path), "--topics", "/redpar/nothing"]) == 2
-    assert "/redpar/nothing" in one_error_line(capsys)
-    only_clock = tmp_path / "clock.mcap"
+        assert 'truncated' in line and '--recover' in line
+    assert main([str(tmp_path / 'missing.mcap')]) == 2
+    assert 'no such file' in one_error_line(capsys)
+    assert main([str(path), '--topics', '/redpar/nothing']) == 2
+    assert '/redpar/nothing' in one_error_line(capsys)
+    only_clock = tmp_path / 'clock.mcap'
     with R.McapRecorder(only_clock) as rec:
         cid = rec.add_channel(R.TOPIC_CLOCK, R.TOPIC_TYPES[R.TOPIC_CLOCK])
         rec.write(cid, R.encode(R.TOPIC_TYPES[R.TOPIC_CLOCK], R.clock_msg(0)), 0)
-    assert main([str(only_clock), "--controller", "idc", "--out", str(tmp_path / "o")]) == 2
-    assert "lacks /redpar/joint_states, /redpar/reference" in one_error_line(capsys)
-    assert main([str(path), "--controller", "idc", "--out", str(tmp_path / "o"),
-                 "--param", "kp=-1"]) == 2
-    assert "kp" in one_error_line(capsys)
-    assert main([str(path), "--rate", "0"]) == 2
-    assert "--rate" in one_error_line(capsys)
+    assert main([str(only_clock), '--controller', 'idc', '--out', str(tmp_path / 'o')]) == 2
+    assert 'lacks /redpar/joint_states, /redpar/reference' in one_error_line(capsys)
+    assert main([str(path), '--controller', 'idc', '--out', str(tmp_path / 'o'),
+                 '--param', 'kp=-1']) == 2
+    assert 'kp' in one_error_line(capsys)
+    assert main([str(path), '--rate', '0']) == 2
+    assert '--rate' in one_error_line(capsys)
     with pytest.raises(SystemExit) as exc:  # usage errors: argparse's exit code 2
-        main([str(path), "--controller", "idc"])
+        main([str(path), '--controller', 'idc'])
     assert exc.value.code == 2
 
 
 def test_cli_error_has_no_traceback(tmp_path):
-    bad = tmp_path / "bad.mcap"
-    bad.write_bytes(b"\x89MCAP0\r\n" + b"\x00" * 100)
-    proc = subprocess.run([sys.executable, "-m", "redpar_ros.replay", str(bad)],
+    bad = tmp_path / 'bad.mcap'
+    bad.write_bytes(b'\x89MCAP0\r\n' + b'\x00' * 100)
+    proc = subprocess.run([sys.executable, '-m', 'redpar_ros.replay', str(bad)],
                           capture_output=True, text=True, timeout=60)
     assert proc.returncode == 2
-    assert "Traceback" not in proc.stderr
-    assert proc.stderr.count("\n") == 1 and "truncated" in proc.stderr
+    assert 'Traceback' not in proc.stderr
+    assert proc.stderr.count('\n') == 1 and 'truncated' in proc.stderr
 
 
 def test_recover_option(short, tmp_path, capsys):
     path, res = short
-    cut = tmp_path / "cut.mcap"
+    cut = tmp_path / 'cut.mcap'
     data = path.read_bytes()
     cut.write_bytes(data[: len(data) - 200])  # the summary is lost, the chunk complete
-    out = tmp_path / "recovered.mcap"
-    assert main(["--recover", str(cut), str(out)]) == 0
-    assert "truncated" in capsys.readouterr().out
+    out = tmp_path / 'recovered.mcap'
+    assert main(['--recover', str(cut), str(out)]) == 0
+    assert 'truncated' in capsys.readouterr().out
     assert topic_counts(out) == topic_counts(path)
     np.testing.assert_array_equal(R.read_run(out).torque_cmd, res.command)
 
@@ -250,9 +250,9 @@ def test_recover_option(short, tmp_path, capsys):
 
 @pytest.fixture
 def ros_context(monkeypatch):
-    rclpy = pytest.importorskip("rclpy")
-    monkeypatch.setenv("ROS_DOMAIN_ID", str(DOMAIN_ID))
-    monkeypatch.setenv("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    rclpy = pytest.importorskip('rclpy')
+    monkeypatch.setenv('ROS_DOMAIN_ID', str(DOMAIN_ID))
+    monkeypatch.setenv('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
     ctx = rclpy.Context()
     rclpy.init(context=ctx, domain_id=DOMAIN_ID)
     yield rclpy, ctx
@@ -268,7 +268,7 @@ def test_replay_publishes_in_order_at_rate_10(short, ros_context):
     rclpy, ctx = ros_context
     path, res = short
     n = len(res.t)
-    node = rclpy.create_node("replay_test_listener", context=ctx)
+    node = rclpy.create_node('replay_test_listener', context=ctx)
     received = []
     # best effort, as the loop topics are offered (a reliable one would not match)
     qos = QoSProfile(depth=5000, reliability=ReliabilityPolicy.BEST_EFFORT)
@@ -278,11 +278,11 @@ def test_replay_publishes_in_order_at_rate_10(short, ros_context):
     executor = SingleThreadedExecutor(context=ctx)
     executor.add_node(node)
     env = dict(os.environ, ROS_DOMAIN_ID=str(DOMAIN_ID),
-               ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
+               ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST')
     proc = subprocess.Popen(
-        DIE_WITH_PARENT + ["-m", "redpar_ros.replay", str(path), "--rate", "10",
-         "--topics", R.TOPIC_JOINT_STATES, R.TOPIC_COMMAND, "--clock",
-         "--wait-for-subscribers", "30"],
+        DIE_WITH_PARENT + ['-m', 'redpar_ros.replay', str(path), '--rate', '10',
+         '--topics', R.TOPIC_JOINT_STATES, R.TOPIC_COMMAND, '--clock',
+         '--wait-for-subscribers', '30'],
         env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
         deadline = time.monotonic() + 60

@@ -1,4 +1,5 @@
-"""The take-over (redpar_ros.loop.Takeover): a law started or restarted with the robot
+"""
+The take-over (redpar_ros.loop.Takeover): a law started or restarted with the robot
 off the reference tracks a smooth blend from the state it finds onto the reference.
 
 The blend is checked against its own definition (the state at its start, the
@@ -12,11 +13,17 @@ import math
 
 import numpy as np
 import pytest
-
 from redpar_ros.controllers import CONTROLLERS, ParameterError
-from redpar_ros.loop import (G_PEAK, H_PEAK, TAKEOVER_ACCELERATION, TAKEOVER_DEVIATION,
-                             TAKEOVER_MIN_TIME, TAKEOVER_POSITION_ACCELERATION, ControlLoop,
-                             Takeover)
+from redpar_ros.loop import (
+    ControlLoop,
+    G_PEAK,
+    H_PEAK,
+    Takeover,
+    TAKEOVER_ACCELERATION,
+    TAKEOVER_DEVIATION,
+    TAKEOVER_MIN_TIME,
+    TAKEOVER_POSITION_ACCELERATION,
+)
 from redpar_ros.plant import Plant
 
 DT = 0.001
@@ -26,10 +33,12 @@ K0 = 1040  # a sample 1.04 s into the motion: the reference 15 cm from the start
 
 # --------------------------------------------------------------- the blend itself
 def test_the_blend_starts_at_the_state_and_joins_the_reference(traj):
-    """At its start the blended reference has the state's pose and velocity and the
+    """
+    At its start the blended reference has the state's pose and velocity and the
     reference's acceleration; from t0 + T on the rows are the reference's, bit for bit;
     in between pose, velocity and acceleration are each other's derivatives (central
-    differences of the blend, an independent check of the closed forms)."""
+    differences of the blend, an independent check of the closed forms).
+    """
     T, t0 = 0.2, 3.0
     e_p, e_v = np.array([0.03, -0.02, 0.1]), np.array([-0.2, 0.1, 0.5])
     tk = Takeover(t0, e_p, e_v, T)
@@ -73,8 +82,10 @@ def test_the_blend_starts_at_the_state_and_joins_the_reference(traj):
 
 
 def test_takeover_needed_only_off_the_reference(traj):
-    """Within TAKEOVER_DEVIATION of the reference (every coordinate), or with a blend
-    time of 0, there is none."""
+    """
+    Within TAKEOVER_DEVIATION of the reference (every coordinate), or with a blend
+    time of 0, there is none.
+    """
     w = traj.window(K0, 3)
     X = np.concatenate([w.y[0], w.ydot[0]])
     pos, vel = TAKEOVER_DEVIATION
@@ -85,23 +96,25 @@ def test_takeover_needed_only_off_the_reference(traj):
     assert Takeover.needed(X + 1.0, w, 0.0, 0.0) is None
 
 
-@pytest.mark.parametrize("bad", [-0.1, 61.0, math.nan, math.inf, "soon", None])
+@pytest.mark.parametrize('bad', [-0.1, 61.0, math.nan, math.inf, 'soon', None])
 def test_a_bad_takeover_time_is_refused(model, bad):
-    with pytest.raises(ParameterError, match="takeover_time"):
-        ControlLoop(model, DT, "idc", takeover_time=bad)
-    loop = ControlLoop(model, DT, "idc", takeover_time=0.5)
-    with pytest.raises(ParameterError, match="takeover_time"):
+    with pytest.raises(ParameterError, match='takeover_time'):
+        ControlLoop(model, DT, 'idc', takeover_time=bad)
+    loop = ControlLoop(model, DT, 'idc', takeover_time=0.5)
+    with pytest.raises(ParameterError, match='takeover_time'):
         loop.takeover_time = bad
     assert loop.takeover_time == 0.5                        # unchanged
 
 
 def test_each_error_is_blended_out_within_its_acceleration_budget(traj):
-    """The pose error is blended out over T_p = sqrt(H_PEAK |e_p|max /
+    """
+    The pose error is blended out over T_p = sqrt(H_PEAK |e_p|max /
     TAKEOVER_POSITION_ACCELERATION), the velocity error over T_v = G_PEAK |e_v|max /
     TAKEOVER_ACCELERATION (each >= TAKEOVER_MIN_TIME, <= takeover_time), the blend ends
     at T = max(T_p, T_v): its offset is e_p h(s_p) + e_v T_v g(s_v), each part's
     acceleration peaks at its budget. Checked against the closed forms and against
-    finite differences (an independent check of the two time scales)."""
+    finite differences (an independent check of the two time scales).
+    """
     s = np.linspace(0.0, 1.0, 200001)
     assert abs(np.abs(-36 * s + 96 * s**2 - 60 * s**3).max() - G_PEAK) < 1e-4
     assert abs(np.abs(-60 * s + 180 * s**2 - 120 * s**3).max() - H_PEAK) < 1e-4
@@ -152,13 +165,15 @@ def test_each_error_is_blended_out_within_its_acceleration_budget(traj):
 # --------------------------------------------------------------- closed loop
 def started_mid_motion(model, traj, strategy, takeover_time=1.0, n=1800, prepare=False,
                        restart_at=None, gap=0, idle=0):
-    """The robot at rest at the trajectory's start, the loop's first cycle at sample K0
+    """
+    The robot at rest at the trajectory's start, the loop's first cycle at sample K0
     (1.04 s into the motion, 15 cm away). ``restart_at``: a cycle after which the
     feedback stops for ``gap`` periods (the plant coasts at zero torque, as it does
     after its command timeout), then the loop restarts. Returns (loop, error to the
     reference (n,) [m], error to the reference the law tracked (n,) [m], torques (n, 4)).
     ``idle``: the drives apply nothing for the first ``idle`` cycles (and report zero
-    torque applied), as a plant before its first command does."""
+    torque applied), as a plant before its first command does.
+    """
     plant = Plant(model, dt=DT)
     plant.reset(traj.initial_pose)
     loop = ControlLoop(model, DT, strategy, takeover_time=takeover_time, feedback_timeout=0.01)
@@ -188,13 +203,15 @@ def started_mid_motion(model, traj, strategy, takeover_time=1.0, n=1800, prepare
     return loop, np.array(err), np.array(err_tracked), np.array(us)
 
 
-@pytest.mark.parametrize("strategy", STRATEGIES)
+@pytest.mark.parametrize('strategy', STRATEGIES)
 def test_a_controller_started_mid_motion_takes_over_gently(model, traj, strategy):
-    """The first cycle 15 cm off the reference: with the default take-over (1 s) no
+    """
+    The first cycle 15 cm off the reference: with the default take-over (1 s) no
     torque reaches the limit (the largest is an eighth of it), the robot follows the
     blend within 2 um and is on the reference within 1 um from 1.1 s on. Without it
     (takeover_time 0) the laws close the gap at the limit: IDC and GPC saturate for
-    hundreds of cycles."""
+    hundreds of cycles.
+    """
     loop, err, tracked, u = started_mid_motion(model, traj, strategy)
     lim = float(np.max(model.torque_limit))
     assert err[0] > 0.1 and loop.takeovers == 1 and loop.takeover is None
@@ -207,17 +224,19 @@ def test_a_controller_started_mid_motion_takes_over_gently(model, traj, strategy
     _, err0, _, u0 = started_mid_motion(model, traj, strategy, takeover_time=0.0)
     assert err0[1500:].max() < 10e-6                                 # it too gets there
     saturated = int((np.abs(u0) >= lim - 1e-9).any(axis=1).sum())
-    print(f"{strategy}: largest torque {np.abs(u).max():.2f} N m with the take-over, "
-          f"{np.abs(u0).max():.2f} N m ({saturated} cycles at the limit) without")
-    if strategy != "smc":
+    print(f'{strategy}: largest torque {np.abs(u).max():.2f} N m with the take-over, '
+          f'{np.abs(u0).max():.2f} N m ({saturated} cycles at the limit) without')
+    if strategy != 'smc':
         assert saturated > 100
 
 
 def test_the_prepared_gpc_takes_over_as_the_full_steps(model, traj):
-    """GPC's real-time iteration (prepare after each step, with the next row's time)
-    during a take-over: the same motion as the full steps, to second order."""
-    _, err_full, _, u_full = started_mid_motion(model, traj, "gpc", n=1200)
-    loop, err_prep, tracked, u_prep = started_mid_motion(model, traj, "gpc", n=1200,
+    """
+    GPC's real-time iteration (prepare after each step, with the next row's time)
+    during a take-over: the same motion as the full steps, to second order.
+    """
+    _, err_full, _, u_full = started_mid_motion(model, traj, 'gpc', n=1200)
+    loop, err_prep, tracked, u_prep = started_mid_motion(model, traj, 'gpc', n=1200,
                                                          prepare=True)
     assert loop.prepared > 1100, loop.prepared
     assert np.abs(u_prep - u_full).max() < 1e-6, np.abs(u_prep - u_full).max()  # [N m]
@@ -225,12 +244,14 @@ def test_the_prepared_gpc_takes_over_as_the_full_steps(model, traj):
     assert tracked.max() < 2e-6
 
 
-@pytest.mark.parametrize("strategy", STRATEGIES)
+@pytest.mark.parametrize('strategy', STRATEGIES)
 def test_a_restart_after_stale_feedback_takes_over_from_where_the_robot_is(model, traj,
                                                                           strategy):
-    """Tracking, then 60 ms without feedback (the plant coasting at zero torque), then
+    """
+    Tracking, then 60 ms without feedback (the plant coasting at zero torque), then
     the feedback again: the law restarts and takes over from the state it finds,
-    without a torque at the limit, and is back on the reference within 1 um after 1.1 s."""
+    without a torque at the limit, and is back on the reference within 1 um after 1.1 s.
+    """
     loop, err, tracked, u = started_mid_motion(model, traj, strategy, n=3000,
                                                restart_at=1500, gap=60)
     lim = float(np.max(model.torque_limit))
@@ -248,10 +269,12 @@ def test_a_restart_after_stale_feedback_takes_over_from_where_the_robot_is(model
     assert err[2600:].max() < 1e-6, err[2600:].max()
 
 
-@pytest.mark.parametrize("strategy", STRATEGIES)
+@pytest.mark.parametrize('strategy', STRATEGIES)
 def test_a_start_on_the_reference_is_not_a_takeover(model, traj, strategy):
-    """Every offline and lockstep run starts on the reference: the take-over does not
-    start, and the loop's torques equal those of a loop without take-overs, bit for bit."""
+    """
+    Every offline and lockstep run starts on the reference: the take-over does not
+    start, and the loop's torques equal those of a loop without take-overs, bit for bit.
+    """
     def run(takeover_time):
         plant = Plant(model, dt=DT)
         plant.reset(traj.initial_pose)
@@ -271,21 +294,23 @@ def test_a_start_on_the_reference_is_not_a_takeover(model, traj, strategy):
 
 
 def test_a_switch_during_a_takeover_keeps_the_blend(model, traj):
-    """A strategy switch while the take-over runs: the new law tracks the same blend
-    (the take-over belongs to the loop, not to the law)."""
+    """
+    A strategy switch while the take-over runs: the new law tracks the same blend
+    (the take-over belongs to the loop, not to the law).
+    """
     plant = Plant(model, dt=DT)
     plant.reset(traj.initial_pose)
-    loop = ControlLoop(model, DT, "idc")
+    loop = ControlLoop(model, DT, 'idc')
     tracked = []
     for i in range(1300):
         if i == 300:
-            loop.request({"strategy": "smc"})
+            loop.request({'strategy': 'smc'})
         q, qd = plant.encoders()
         w = traj.window(K0 + i, loop.next_horizon)
         X = loop.estimate(q, qd, guess=w.y[0])
         u = loop.step(X, w, u_applied=plant.last_applied if i else None)
         if i == 300:
-            assert loop.strategy == "smc" and loop.takeover is not None
+            assert loop.strategy == 'smc' and loop.takeover is not None
         ref = w.y[0] if loop.takeover is None else loop.takeover.apply(w, i * DT, DT).y[0]
         tracked.append(np.linalg.norm(X[:2] - ref[:2]))
         plant.step(u)
@@ -293,13 +318,15 @@ def test_a_switch_during_a_takeover_keeps_the_blend(model, traj):
     assert loop.switches[0].bump < 1.0, loop.switches[0].bump       # [N m]
 
 
-@pytest.mark.parametrize("strategy", STRATEGIES)
+@pytest.mark.parametrize('strategy', STRATEGIES)
 def test_the_takeover_waits_for_drives_that_apply_nothing(model, traj, strategy):
-    """The drives apply (and report) zero torque for the first 300 cycles, as a plant
+    """
+    The drives apply (and report) zero torque for the first 300 cycles, as a plant
     does before the controller's commands reach it: the take-over starts again from
     each state meanwhile (the torque stays at the reference's feedforward), then runs
     as without the wait. Without that, the blend would run away from the robot at rest
-    and the torque grow to the limit."""
+    and the torque grow to the limit.
+    """
     loop, err, tracked, u = started_mid_motion(model, traj, strategy, idle=300)
     assert loop.takeovers == 1 and loop.takeover_holds == 300, loop.takeover_holds  # 1..300
     assert np.abs(u).max() < float(np.max(model.torque_limit)) / 8, np.abs(u).max()

@@ -1,4 +1,5 @@
-"""Generalized predictive control (GPC), the paper's eq. (3)-(7), with constraints by QP.
+"""
+Generalized predictive control (GPC), the paper's eq. (3)-(7), with constraints by QP.
 
 See :class:`GPC` for the control law. The module also holds the pieces it is
 built from, public so that the tests can check them one by one:
@@ -89,23 +90,22 @@ against 31 us), so the step passes ``.tolist()`` values.
 
 from __future__ import annotations
 
-import signal
-import threading
 from bisect import bisect_left
 from math import factorial, isfinite, sqrt
+import signal
+import threading
 
 import numpy as np
 import osqp
-import scipy.linalg
-import scipy.sparse
-from scipy.linalg.lapack import dposv
-
 from redpar_ros.controllers.base import Controller, ParameterError, ParamSpec
 from redpar_ros.controllers.redundancy import RedundancyResolver
-from redpar_ros.model import ModelError, _floats, _solve_sym3
+from redpar_ros.model import _floats, _solve_sym3, ModelError
+import scipy.linalg
+from scipy.linalg.lapack import dposv
+import scipy.sparse
 
-__all__ = ["GPC", "taylor_order", "discretize", "discretize_affine", "predict",
-           "min_norm_and_null_3x4"]
+__all__ = ['GPC', 'taylor_order', 'discretize', 'discretize_affine', 'predict',
+           'min_norm_and_null_3x4']
 
 _EPS = np.finfo(float).eps / 2.0          # unit round-off, 2^-53
 _TAYLOR_MAX_THETA = 0.5                   # beyond ||A dt||_1 = 0.5: scipy.linalg.expm
@@ -119,10 +119,10 @@ _POS_UNIT = 1e6
 # violation below it is round-off and is clipped away.
 _BOUND_TOL = 1e-9
 
-_QP_OK = ("solved", "solved inaccurate")
+_QP_OK = ('solved', 'solved inaccurate')
 #: OSQP's status when ``time_limit`` ends a solve: not a solution (the step takes the
 #: clipped closed form), but the iterate reached warm-starts the next QP.
-_QP_TIME_LIMIT = "run time limit reached"
+_QP_TIME_LIMIT = 'run time limit reached'
 _QP_WARM = _QP_OK + (_QP_TIME_LIMIT,)
 #: OSQP's own default time limit [s]: none in practice.
 _NO_TIME_LIMIT = 1e10
@@ -150,7 +150,8 @@ _THETA_LIMITS = _theta_limits()
 
 
 def taylor_order(theta):
-    r"""Least order p with a Taylor remainder of the exponential below round-off.
+    r"""
+    Least order p with a Taylor remainder of the exponential below round-off.
 
     With :math:`X = A\,dt` and :math:`\theta = \|X\|_1`, the series
     :math:`S = \sum_{j=0}^{p} X^j/(j+1)!` gives :math:`e^{X} = I + X S` and
@@ -171,16 +172,18 @@ def taylor_order(theta):
     ------
     ValueError
         When theta > 0.5 (no order up to 20 is tabulated for it).
+
     """
     theta = float(theta)
     p = bisect_left(_THETA_LIMITS, theta) + 1
     if p > len(_THETA_LIMITS) or theta > _TAYLOR_MAX_THETA:
-        raise ValueError(f"||A dt||_1 = {theta:g} is too large for the Taylor series")
+        raise ValueError(f'||A dt||_1 = {theta:g} is too large for the Taylor series')
     return p
 
 
 def discretize(A_c, E, dt):
-    r"""Exact zero-order-hold discretisation: :math:`\Phi = e^{A_c dt}` and :math:`\Psi E`.
+    r"""
+    Exact zero-order-hold discretisation: :math:`\Phi = e^{A_c dt}` and :math:`\Psi E`.
 
     Parameters
     ----------
@@ -209,6 +212,7 @@ def discretize(A_c, E, dt):
     products instead of Horner's p + 2, ~7 against ~11 us (6 x 6). When
     :math:`\|A_c dt\|_1 > 0.5` (not at the robot's periods) it takes
     ``scipy.linalg.expm`` of the augmented matrix ``[[A_c, E], [0, 0]] dt``.
+
     """
     n = A_c.shape[0]
     X = A_c * dt
@@ -225,7 +229,8 @@ def discretize(A_c, E, dt):
 
 
 def _discretize_taylor(Y, n, p):
-    """Phi (n, n) and Psi E (n, m) from Y = [A_c dt, E dt] (n, n + m) and the order p.
+    """
+    Phi (n, n) and Psi E (n, m) from Y = [A_c dt, E dt] (n, n + m) and the order p.
 
     The Taylor part of :func:`discretize` (see there), for callers that have
     Y and p already.
@@ -251,10 +256,12 @@ _PS_WORK = threading.local()
 
 
 def _ps_workspace(n, p, width):
-    """(pw, coef, eye_y) of :func:`discretize`: the stack (I, X, X^2, X^3) (4, n, n),
+    """
+    (pw, coef, eye_y) of :func:`discretize`: the stack (I, X, X^2, X^3) (4, n, n),
     the identity in place, the coefficients (nb, 4), ``coef[b, i] = 1/(4b+i+1)!``
     for 4b + i <= p (else 0), and [I, 0] (n, width); cached per (n, p, width)
-    and per thread."""
+    and per thread.
+    """
     key = (n, p, width)
     cache = _PS_WORK.__dict__
     out = cache.get(key)
@@ -272,7 +279,8 @@ def _ps_workspace(n, p, width):
 
 
 def discretize_affine(A_c, B_c, d, dt):
-    r"""Discretise :math:`\dot X = A_c X + B_c u + d` exactly at the period dt (ZOH).
+    r"""
+    Discretise :math:`\dot X = A_c X + B_c u + d` exactly at the period dt (ZOH).
 
     Returns ``Phi`` (n, n), ``Gamma`` (n, m) and ``c`` (n,) with
     :math:`X(j+1) = \Phi X(j) + \Gamma u(j) + c`, :math:`\Phi = e^{A_c dt}`,
@@ -327,7 +335,8 @@ class _Predictor:
         return self._run(Phi, T, cols)
 
     def free_response(self, Phi):
-        """H (n_out N, n): the rows C Phi^j for j = 1..N (how z(0) moves the outputs).
+        """
+        H (n_out N, n): the rows C Phi^j for j = 1..N (how z(0) moves the outputs).
 
         The part of eq. (4)-(5) that a non-zero initial deviation z(0) adds to
         f: ``f(z0) = f(0) + H z0``. Doubling, like :meth:`_run`.
@@ -355,7 +364,8 @@ class _Predictor:
 
 
 def predict(Phi, Gamma, c, N, X0=None, n_out=3):
-    r"""Prediction matrices of eq. (4)-(5): :math:`\hat y = G U + f` over k+1..k+N.
+    r"""
+    Prediction matrices of eq. (4)-(5): :math:`\hat y = G U + f` over k+1..k+N.
 
     For :math:`X(j+1) = \Phi X(j) + \Gamma u(j) + c`, :math:`y = C X` with C
     selecting the first ``n_out`` states (the positions) and
@@ -384,6 +394,7 @@ def predict(Phi, Gamma, c, N, X0=None, n_out=3):
     -------
     G : (n_out N, m N) ndarray
     f : (n_out N,) ndarray
+
     """
     n, m = Gamma.shape
     return _Predictor(N, n, m, n_out)(Phi, Gamma, c, X0)
@@ -397,14 +408,15 @@ def _null_3x4(Jq):
     m2 = a0 * (b1 * d2 - b2 * d1) - b0 * (a1 * d2 - a2 * d1) + d0 * (a1 * b2 - a2 * b1)
     m3 = a0 * (b1 * c2 - b2 * c1) - b0 * (a1 * c2 - a2 * c1) + c0 * (a1 * b2 - a2 * b1)
     norm = sqrt(m0 * m0 + m1 * m1 + m2 * m2 + m3 * m3)
-    if not (norm > 0.0 and norm < float("inf")):
-        raise ModelError("the input matrix is rank deficient: the pose is singular")
+    if not (norm > 0.0 and norm < float('inf')):
+        raise ModelError('the input matrix is rank deficient: the pose is singular')
     scale = (1.0 if m0 > 0 else -1.0) / norm          # drive_1 positive, as null_space
     return [m0 * scale, -m1 * scale, m2 * scale, -m3 * scale]
 
 
 def min_norm_and_null_3x4(Jq, b):
-    r"""Minimum-norm u (4,) with :math:`J_q^T u = b` and the unit null vector of :math:`J_q^T`.
+    r"""
+    Minimum-norm u (4,) with :math:`J_q^T u = b` and the unit null vector of :math:`J_q^T`.
 
     ``Jq`` holds the four rows dq_i/dy (4 x 3, as ``model._fast_terms`` gives
     them). The same result as :func:`redpar_ros.controllers.redundancy.min_norm_and_null`
@@ -420,6 +432,7 @@ def min_norm_and_null_3x4(Jq, b):
     ------
     ModelError
         When A A^T is not positive definite (a singular pose).
+
     """
     u, n = _min_norm_and_null_3x4_floats(Jq, b)
     return np.array(u), np.array(n)
@@ -439,7 +452,7 @@ def _min_norm_and_null_3x4_floats(Jq, b):
     try:
         z0, z1, z2 = _solve_sym3((g00, g01, g02, g11, g12, g22), b[0], b[1], b[2])
     except ValueError as exc:                 # math domain error: not positive definite
-        raise ModelError("the input matrix is rank deficient: the pose is singular") from exc
+        raise ModelError('the input matrix is rank deficient: the pose is singular') from exc
     u = [a0 * z0 + a1 * z1 + a2 * z2, b0 * z0 + b1 * z1 + b2 * z2,
          c0 * z0 + c1 * z1 + c2 * z2, d0 * z0 + d1 * z1 + d2 * z2]
     return u, n
@@ -449,12 +462,13 @@ def _min_norm_and_null_3x4_floats(Jq, b):
 #: OSQP settings besides the tolerances (see the module docstring): no
 #: polishing, warm starts, termination checked every 5 iterations, and no Ruiz
 #: equilibration, because both formulations are scaled by hand.
-OSQP_SETTINGS = dict(polishing=False, verbose=False, warm_starting=True, scaling=0,
-                     check_termination=5)
+OSQP_SETTINGS = {'polishing': False, 'verbose': False, 'warm_starting': True, 'scaling': 0,
+                     'check_termination': 5}
 
 
 class _OSQP:
-    """One OSQP problem: set up once, then updated in place, warm-started and solved.
+    """
+    One OSQP problem: set up once, then updated in place, warm-started and solved.
 
     osqp 1.x's Python methods wrap a compiled solver object (``OSQP._solver``)
     and add per-call work this loop does not need: ``solve`` copies every
@@ -471,20 +485,20 @@ class _OSQP:
     process (``signal.raise_signal``), so that its own handler sees it.
     """
 
-    _METHODS = ("update_data_vec", "update_data_mat", "warm_start", "solve", "info",
-                "solution")
+    _METHODS = ('update_data_vec', 'update_data_mat', 'warm_start', 'solve', 'info',
+                'solution')
 
     def __init__(self, P, q, A, l, u, settings):
         self.prob = osqp.OSQP()
         self.prob.setup(P, q, A, l, u, **settings)
-        s = getattr(self.prob, "_solver", None)
+        s = getattr(self.prob, '_solver', None)
         self._s = s if s is not None and all(hasattr(s, m) for m in self._METHODS) else None
 
     def update(self, Px=None, q=None, Ax=None, l=None, u=None):
         """New values of P (upper triangle) / A in their fixed patterns, q, l, u."""
         s = self._s
         if s is None:
-            kw = dict(Px=Px, q=q, Ax=Ax, l=l, u=u)
+            kw = {'Px': Px, 'q': q, 'Ax': Ax, 'l': l, 'u': u}
             self.prob.update(**{k: v for k, v in kw.items() if v is not None})
             return
         if q is not None or l is not None or u is not None:
@@ -507,7 +521,7 @@ class _OSQP:
         else:
             s.solve()
             info, sol = s.info, s.solution
-        if info.status == "interrupted":  # OSQP caught a SIGINT meant for the program
+        if info.status == 'interrupted':  # OSQP caught a SIGINT meant for the program
             signal.raise_signal(signal.SIGINT)
         return sol.x, sol.y, info.status, int(info.iter)
 
@@ -535,7 +549,8 @@ def _shift_index(n, block):
 
 
 class _Step:
-    """What one GPC step hands to a QP backend (all in SI units, U in N m).
+    """
+    What one GPC step hands to a QP backend (all in SI units, U in N m).
 
     Phi (6, 6), Gamma (6, 4), c (6,): the discrete model in deviation
     coordinates; R (N+1, 6): the reference states of samples k..k+N minus
@@ -546,12 +561,13 @@ class _Step:
     taken off its component of U - U_ref (null_w = 0: lambda I).
     """
 
-    __slots__ = ("Phi", "Gamma", "c", "R", "U_ref", "U_cf", "P", "r", "scale", "lb", "ub",
-                 "null", "null_w", "G", "res")
+    __slots__ = ('Phi', 'Gamma', 'c', 'R', 'U_ref', 'U_cf', 'P', 'r', 'scale', 'lb', 'ub',
+                 'null', 'null_w', 'G', 'res')
 
 
 class _Prepared:
-    """A step prepared by :meth:`GPC.prepare` for the reference window ``ref``.
+    """
+    A step prepared by :meth:`GPC.prepare` for the reference window ``ref``.
 
     X (6,): the predicted state X_hat(k+1) the model is linearised at; u: the
     u(k) (4 floats) of that linearisation; Phi (6, 6), W (6, 5): its discrete
@@ -559,11 +575,12 @@ class _Prepared:
     change per unit of z0, ``U_cf = U0 - M z0``.
     """
 
-    __slots__ = ("ref", "X", "u", "Phi", "W", "U0", "M")
+    __slots__ = ('ref', 'X', 'u', 'Phi', 'W', 'U0', 'M')
 
 
 class _DenseQP:
-    r"""Condensed QP on the 4N inputs: min 1/2 U^T P U + q^T U, lb <= U <= ub.
+    r"""
+    Condensed QP on the 4N inputs: min 1/2 U^T P U + q^T U, lb <= U <= ub.
 
     ``P = (G^T G + lambda I) / s`` (dense, its upper triangle in CSC order) and
     ``q = -r / s`` change every step; the constraint matrix is the constant
@@ -591,7 +608,7 @@ class _DenseQP:
         lb, ub = ctx.lb, ctx.ub
         if self.prob is None:
             P = scipy.sparse.csc_matrix((Px, self._indices, self._indptr), shape=(n, n))
-            self.prob = _OSQP(P, q, scipy.sparse.identity(n, format="csc"), lb, ub,
+            self.prob = _OSQP(P, q, scipy.sparse.identity(n, format='csc'), lb, ub,
                               self.settings)
             self._lb, self._ub = lb, ub
         elif lb is self._lb and ub is self._ub:
@@ -611,7 +628,8 @@ class _DenseQP:
 
 
 def _null_basis(n):
-    """Symmetric orthogonal Q (4, 4): columns 0-2 span the complement of the unit vector
+    """
+    Symmetric orthogonal Q (4, 4): columns 0-2 span the complement of the unit vector
     n (4 floats), column 3 is -sign(n_4) n.
 
     The Householder reflection I - 2 w w^T / (w^T w), w = sign(n_4) n + e_4, that
@@ -629,7 +647,8 @@ def _null_basis(n):
 
 
 class _NullSpaceQP:
-    r"""The condensed QP in the drives' null-space coordinates: the same optimum as
+    r"""
+    The condensed QP in the drives' null-space coordinates: the same optimum as
     :class:`_DenseQP` with a 3N x 3N dense block instead of 4N x 4N.
 
     Per input block j, :math:`u(k+j) = Q x_j`, Q (4 x 4) symmetric orthogonal
@@ -726,7 +745,8 @@ class _NullSpaceQP:
 
 
 class _SparseQP:
-    r"""Sparse QP: states and inputs as variables, banded equality constraints.
+    r"""
+    Sparse QP: states and inputs as variables, banded equality constraints.
 
     Variables ``x = (E_1..E_N, V_0..V_{N-1})``, 10N of them: the predicted
     state errors :math:`E_i = D\,(X(k+i) - X_d(k+i))` (positions in um,
@@ -866,7 +886,8 @@ class _SparseQP:
 
 # ------------------------------------------------------------------ controller
 class GPC(Controller):
-    r"""Generalized predictive control on the linearised robot, eq. (3)-(7).
+    r"""
+    Generalized predictive control on the linearised robot, eq. (3)-(7).
 
     Every period k:
 
@@ -982,66 +1003,66 @@ class GPC(Controller):
     ``eps_abs``, ``eps_rel``, ``max_iter``.
     """
 
-    name = "gpc"
+    name = 'gpc'
     PARAMS = {
-        "lambda_": ParamSpec(1e-10, "penalisation lambda of the inputs in (6) "
-                             "[m^2/(N m)^2] (Tab. 1: 1e-10)", lo=0.0, hi=1e3),
-        "horizon": ParamSpec(10, "prediction horizon N [samples] (Tab. 1: 10)",
+        'lambda_': ParamSpec(1e-10, 'penalisation lambda of the inputs in (6) '
+                             '[m^2/(N m)^2] (Tab. 1: 1e-10)', lo=0.0, hi=1e3),
+        'horizon': ParamSpec(10, 'prediction horizon N [samples] (Tab. 1: 10)',
                              lo=1, hi=200, integer=True),
-        "input_penalty": ParamSpec("feedforward", "what lambda penalises: the deviation "
-                                   "from the feedforward torque, or the torque itself "
+        'input_penalty': ParamSpec('feedforward', 'what lambda penalises: the deviation '
+                                   'from the feedforward torque, or the torque itself '
                                    "(the paper's (6) literally)",
-                                   choices=("feedforward", "absolute")),
-        "solver": ParamSpec("auto", "closed form (7) unless it violates a constraint, "
-                            "then the QP (auto); always the QP; never the QP "
-                            "(closed form, clipped)", choices=("auto", "closed_form", "qp")),
-        "preload_margin": ParamSpec(1e-3, "anti_backlash: extra preload of the feedforward "
-                                    "torque U_ref, so that the feedback correction rarely "
-                                    "meets the preload and (7) needs no QP [N m]",
+                                   choices=('feedforward', 'absolute')),
+        'solver': ParamSpec('auto', 'closed form (7) unless it violates a constraint, '
+                            'then the QP (auto); always the QP; never the QP '
+                            '(closed form, clipped)', choices=('auto', 'closed_form', 'qp')),
+        'preload_margin': ParamSpec(1e-3, 'anti_backlash: extra preload of the feedforward '
+                                    'torque U_ref, so that the feedback correction rarely '
+                                    'meets the preload and (7) needs no QP [N m]',
                                     lo=0.0, hi=1e3),
-        "null_penalty": ParamSpec(1.0, "weight of lambda on the null-space component of "
-                                  "U - U_ref in the QP, relative (1: lambda I as in (6)); "
-                                  "below 1 the QP meets the preload along the null space "
-                                  "instead of by the tracking", lo=1e-6, hi=1.0),
-        "eps_abs": ParamSpec(1e-8, "OSQP absolute tolerance (scaled problem)",
+        'null_penalty': ParamSpec(1.0, 'weight of lambda on the null-space component of '
+                                  'U - U_ref in the QP, relative (1: lambda I as in (6)); '
+                                  'below 1 the QP meets the preload along the null space '
+                                  'instead of by the tracking', lo=1e-6, hi=1.0),
+        'eps_abs': ParamSpec(1e-8, 'OSQP absolute tolerance (scaled problem)',
                              lo=1e-12, hi=1e-3),
-        "eps_rel": ParamSpec(1e-8, "OSQP relative tolerance", lo=0.0, hi=1e-3),
-        "max_iter": ParamSpec(4000, "OSQP iteration limit", lo=10, hi=1e6, integer=True),
-        "qp_time_limit": ParamSpec(2.5e-4, "real time only: OSQP's time limit for one QP "
-                                   "solve [s], 0 for none; when it is reached the step "
-                                   "takes the clipped closed form and the next QP starts "
-                                   "from the iterate reached (offline and lockstep runs "
-                                   "ignore it: deterministic)", lo=0.0, hi=1.0),
+        'eps_rel': ParamSpec(1e-8, 'OSQP relative tolerance', lo=0.0, hi=1e-3),
+        'max_iter': ParamSpec(4000, 'OSQP iteration limit', lo=10, hi=1e6, integer=True),
+        'qp_time_limit': ParamSpec(2.5e-4, "real time only: OSQP's time limit for one QP "
+                                   'solve [s], 0 for none; when it is reached the step '
+                                   'takes the clipped closed form and the next QP starts '
+                                   'from the iterate reached (offline and lockstep runs '
+                                   'ignore it: deterministic)', lo=0.0, hi=1.0),
     }
 
     #: QP formulation: "dense" (condensed), "null" (condensed, in the drives'
     #: null-space coordinates), "sparse" (states as variables) or "auto": dense
     #: up to DENSE_MAX_N, null up to NULL_MAX_N, sparse beyond (see the module
     #: docstring). Read when the QP is set up (first use after a parameter change).
-    qp_formulation = "auto"
+    qp_formulation = 'auto'
     DENSE_MAX_N = 12
     NULL_MAX_N = 30
 
     def _check_combination(self, params):
         super()._check_combination(params)
         lim = float(np.min(self.model.torque_limit))
-        total = params.get("preload", 0.0) + params.get("preload_margin", 0.0)
-        if params.get("redundancy") == "anti_backlash" and total >= lim:
-            raise ParameterError(f"preload + preload_margin must be below the torque limit "
-                                 f"{lim:g} N m, got {total:g}")
+        total = params.get('preload', 0.0) + params.get('preload_margin', 0.0)
+        if params.get('redundancy') == 'anti_backlash' and total >= lim:
+            raise ParameterError(f'preload + preload_margin must be below the torque limit '
+                                 f'{lim:g} N m, got {total:g}')
 
     def _configure(self):
         p = self.params
-        N = int(p["horizon"])
+        N = int(p['horizon'])
         self._N = N
-        self._lam = float(p["lambda_"])
-        self._ff = p["input_penalty"] == "feedforward"
-        self._solver = p["solver"]
+        self._lam = float(p['lambda_'])
+        self._ff = p['input_penalty'] == 'feedforward'
+        self._solver = p['solver']
         # Cost scale of the QP, J / (2 s) with s = lambda + 1e-12 m^2/(N m)^2:
         # the tracking error weighs 1e-12/s per um^2, the inputs lambda/s per (N m)^2.
         self._cost_scale = self._lam + 1e-12
-        self._settings = dict(OSQP_SETTINGS, eps_abs=p["eps_abs"], eps_rel=p["eps_rel"],
-                              max_iter=int(p["max_iter"]), time_limit=self._time_limit())
+        self._settings = dict(OSQP_SETTINGS, eps_abs=p['eps_abs'], eps_rel=p['eps_rel'],
+                              max_iter=int(p['max_iter']), time_limit=self._time_limit())
         self._predict = _Predictor(N)
         self._lam_eye_y = np.eye(3 * N) * self._lam      # lambda I of (7), dual and primal
         self._lam_eye_u = np.eye(4 * N) * self._lam
@@ -1056,13 +1077,13 @@ class GPC(Controller):
         self._ff_resolver = None
         self._ff_signs = None
         self._lim_tol = self.model.torque_limit - _BOUND_TOL
-        self._anti = p["redundancy"] == "anti_backlash"
+        self._anti = p['redundancy'] == 'anti_backlash'
         self._lin = None                      # (X_base, Phi, W) of the last step (prepare)
         self._prep = None                     # a _Prepared step
 
     def _time_limit(self):
         """OSQP's ``time_limit`` [s]: ``qp_time_limit`` in real time, else none."""
-        limit = float(self.params["qp_time_limit"])
+        limit = float(self.params['qp_time_limit'])
         return limit if self._realtime and limit > 0.0 else _NO_TIME_LIMIT
 
     _realtime = False  # until set (the base class's __init__ configures before that)
@@ -1076,12 +1097,13 @@ class GPC(Controller):
     def realtime(self, on):
         self._realtime = bool(on)
         limit = self._time_limit()
-        if self._settings.get("time_limit") != limit:
-            self._settings["time_limit"] = limit
+        if self._settings.get('time_limit') != limit:
+            self._settings['time_limit'] = limit
             self._qp = None                   # set up again with the new limit
 
     def reset(self, state, u_prev=None):
-        """Start from ``state`` (6,); ``u_prev`` (4,) seeds u(k-1) (bumpless switching).
+        """
+        Start from ``state`` (6,); ``u_prev`` (4,) seeds u(k-1) (bumpless switching).
 
         Forgets the QP's warm start, the feedforward cache and a prepared step.
         """
@@ -1093,13 +1115,15 @@ class GPC(Controller):
         self._lin = self._prep = None
 
     def resume(self, state, u):
-        """``reset(state, u)``, and eq. (2)-(3) linearised at ``state`` and ``u`` (as a
+        """
+        ``reset(state, u)``, and eq. (2)-(3) linearised at ``state`` and ``u`` (as a
         step from ``state`` that commanded ``u``), so that :meth:`prepare` can prepare
         the next step: the cycle after a fallback is then a prepared one (off its path,
-        the discretisation; the real-time loop has no time for a full step there)."""
+        the discretisation; the real-time loop has no time for a full step there).
+        """
         self.reset(state, u)
-        Xl = _floats(state, 6, "state")
-        ul = _floats(self.last_u, 4, "u")
+        Xl = _floats(state, 6, 'state')
+        ul = _floats(self.last_u, 4, 'u')
         dA, dV, Bl, acc = self.model._linearize_terms(Xl, ul)
         Phi, W = self._discretize(Xl, dA, dV, Bl, acc, ul)
         self._lin = (np.asarray(state, float), Phi, W)
@@ -1108,23 +1132,23 @@ class GPC(Controller):
     def formulation(self):
         """The QP formulation in use: "dense", "null" or "sparse"."""
         form = self.qp_formulation
-        if form == "auto":
+        if form == 'auto':
             N = self._N
-            form = ("dense" if N <= self.DENSE_MAX_N else
-                    "null" if N <= self.NULL_MAX_N else "sparse")
+            form = ('dense' if N <= self.DENSE_MAX_N else
+                    'null' if N <= self.NULL_MAX_N else 'sparse')
         return form
 
     # ------------------------------------------------------------ pieces
     def _bounds(self):
         """Box lb, ub (4N,) [N m]: torque limits, and the preload in anti_backlash."""
         signs = self.resolver.signs
-        key = (None if signs is None else tuple(signs), self.params["redundancy"],
-               self.params["preload"])
+        key = (None if signs is None else tuple(signs), self.params['redundancy'],
+               self.params['preload'])
         if key != self._bounds_key:
             lim = self.model.torque_limit
             lo, hi = -lim, lim
-            if self.params["redundancy"] == "anti_backlash":
-                pre = self.params["preload"]
+            if self.params['redundancy'] == 'anti_backlash':
+                pre = self.params['preload']
                 lo = np.where(signs > 0, pre, -lim)
                 hi = np.where(signs > 0, lim, -pre)
             self._lb = np.tile(lo, self._N)
@@ -1139,7 +1163,8 @@ class GPC(Controller):
         return bool((U < self._lb_tol).any() or (U > self._ub_tol).any())
 
     def _tau(self, y, yd, ydd):
-        """Feedforward torque [N m] of one reference sample, redundancy resolved.
+        """
+        Feedforward torque [N m] of one reference sample, redundancy resolved.
 
         Returns 4 floats (min_energy) or a (4,) array (anti_backlash).
 
@@ -1164,13 +1189,14 @@ class GPC(Controller):
         signs = self.resolver.signs
         if self._ff_resolver is None or self._ff_signs is not signs:
             self._ff_resolver = RedundancyResolver(
-                "anti_backlash", self.params["preload"] + self.params["preload_margin"],
+                'anti_backlash', self.params['preload'] + self.params['preload_margin'],
                 self.model.torque_limit, signs=signs)
             self._ff_signs = signs
         return self._ff_resolver.resolve_family(u0, n)[0]
 
     def _feedforward(self, ry, rv, ra, n_real=None):
-        """U_ref (4N,) [N m]: the mean feedforward torque over each held period.
+        """
+        U_ref (4N,) [N m]: the mean feedforward torque over each held period.
 
         ``tau_j`` is the torque of reference sample k+j (:meth:`_tau`); the
         torque held over [t_{k+j}, t_{k+j+1}) is taken as (tau_j + tau_{j+1})/2.
@@ -1213,7 +1239,8 @@ class GPC(Controller):
         return (0.5 * (tau[:N] + tau[1:])).reshape(-1)
 
     def _window(self, reference):
-        """Reference rows 0..N: positions, velocities, accelerations, and how many are given.
+        """
+        Reference rows 0..N: positions, velocities, accelerations, and how many are given.
 
         A window with fewer than N + 1 rows (a shorter preview than the horizon)
         is extended from its last row at constant acceleration; at the end of a
@@ -1234,7 +1261,8 @@ class GPC(Controller):
         return ry, rv, ra, m
 
     def _discretize(self, Xl, dA, dV, Bl, acc, u):
-        """Phi (6, 6) and Psi [B_c, d] (6, 5) of eq. (3) from the linearisation's floats.
+        """
+        Phi (6, 6) and Psi [B_c, d] (6, 5) of eq. (3) from the linearisation's floats.
 
         ``d = xdot - B_c u(k-1)``. Fills the buffer Y = [A_c, B_c, d] dt (its
         constant rows are set once) and takes the Taylor order from the column
@@ -1266,15 +1294,16 @@ class GPC(Controller):
         return _discretize_taylor(Y, 6, bisect_left(_THETA_LIMITS, theta) + 1)
 
     def _make_qp(self):
-        if self.formulation == "dense":
+        if self.formulation == 'dense':
             return _DenseQP(self._N, self._settings)
-        if self.formulation == "null":
-            return _NullSpaceQP(self._N, self._lam, self.params["null_penalty"],
+        if self.formulation == 'null':
+            return _NullSpaceQP(self._N, self._lam, self.params['null_penalty'],
                                 self._cost_scale, self._settings)
         return _SparseQP(self._N, self.dt, self._cost_scale, self._lam, self._settings)
 
     def _closed_form(self, G, res, U_ref):
-        r"""Eq. (7), U (4N,) [N m], in its dual form: 3N equations instead of 4N.
+        r"""
+        Eq. (7), U (4N,) [N m], in its dual form: 3N equations instead of 4N.
 
         With U = U_ref + D, (7) is :math:`(G^T G + \lambda I) D = G^T d`,
         :math:`d = (w - f) - G U_{ref}` (3N,), and by the push-through identity
@@ -1305,7 +1334,8 @@ class GPC(Controller):
     PREPARED_MAX_DEVIATION = (1e-4, 1e-2)
 
     def prepare(self, reference):
-        r"""Prepare the next step for ``reference``, its window (real-time iteration).
+        r"""
+        Prepare the next step for ``reference``, its window (real-time iteration).
 
         Splits the next period's work (like the real-time iteration of
         nonlinear MPC) into what can be done before its state is measured and
@@ -1345,10 +1375,11 @@ class GPC(Controller):
         -------
         bool
             True when a step was prepared.
+
         """
         self._prep = None
         lin = self._lin
-        if lin is None or self._solver == "qp" or not self._lam > 0.0:
+        if lin is None or self._solver == 'qp' or not self._lam > 0.0:
             return False
         Xb, Phi0, W0 = lin
         u = self.last_u
@@ -1403,13 +1434,14 @@ class GPC(Controller):
         if self._qp is not None:
             self._qp.prev = None
         self._lin = (p.X + p.Phi @ z0, p.Phi, p.W)   # X_hat(k+1) + Phi z0 (+ Gamma u + c next)
-        info = {"saturated": bool((np.abs(u) >= self._lim_tol).any()), "preload_ok": True,
-                "solver": "closed_form", "qp_status": None, "qp_iter": 0, "prepared": True}
+        info = {'saturated': bool((np.abs(u) >= self._lim_tol).any()), 'preload_ok': True,
+                'solver': 'closed_form', 'qp_status': None, 'qp_iter': 0, 'prepared': True}
         return self._finish(u, info)
 
     # ------------------------------------------------------------ the law
     def step(self, state, reference):
-        """Torques u(k) (4,) [N m]: the first input of the optimum of (6).
+        """
+        Torques u(k) (4,) [N m]: the first input of the optimum of (6).
 
         After :meth:`prepare` with this ``reference`` object: the prepared
         path where it applies (``last_info["prepared"]``), else the full step.
@@ -1428,8 +1460,8 @@ class GPC(Controller):
         u_lin = self.last_u
         # Eq. (2) linearised at X(k), u(k-1): Xdot ~ xdot + A_c (X - X(k)) + B_c (u - u(k-1)),
         # on Python floats (model._linearize_terms: the lower blocks of A_c and B_c, a).
-        Xl = _floats(X, 6, "state")
-        u0, u1, u2, u3 = _floats(u_lin, 4, "u(k-1)")
+        Xl = _floats(X, 6, 'state')
+        u0, u1, u2, u3 = _floats(u_lin, 4, 'u(k-1)')
         dA, dV, Bl, acc = self.model._linearize_terms(Xl, [u0, u1, u2, u3])
         # Eq. (3), exact at dt, in the deviation z = X - X(k) (z(0) = 0):
         # z(j+1) = Phi z(j) + Gamma u(j) + c,  c = Psi (xdot - B_c u(k-1)), from
@@ -1446,9 +1478,9 @@ class GPC(Controller):
         # Eq. (6)-(7): (G^T G + lambda I) U = G^T (w - f) + lambda U_ref.
         U_cf = self._closed_form(G, res, U_ref)
         viol = self._violates(U_cf)
-        info = {"saturated": False, "preload_ok": True, "solver": "closed_form",
-                "qp_status": None, "qp_iter": 0, "prepared": False}
-        if self._solver == "qp" or (self._solver == "auto" and viol):
+        info = {'saturated': False, 'preload_ok': True, 'solver': 'closed_form',
+                'qp_status': None, 'qp_iter': 0, 'prepared': False}
+        if self._solver == 'qp' or (self._solver == 'auto' and viol):
             if self._qp is None:
                 self._qp = self._make_qp()
             if isinstance(self._qp, _NullSpaceQP):
@@ -1468,7 +1500,7 @@ class GPC(Controller):
             ctx.U_ref, ctx.U_cf, ctx.P, ctx.r = U_ref, U_cf, P, r
             ctx.scale, ctx.lb, ctx.ub = self._cost_scale, lb, ub
             ctx.null_w = 0.0
-            rho = self.params["null_penalty"]
+            rho = self.params['null_penalty']
             if P is None:
                 ctx.null = _null_3x4(list(zip(*Bl)))       # null vector of B(y), floats
             elif rho < 1.0 and lam > 0.0:
@@ -1483,26 +1515,26 @@ class GPC(Controller):
             try:
                 U, status, iters = self._qp.solve(ctx)
             except (ValueError, RuntimeError) as exc:   # OSQP refused the data
-                U, status, iters = U_cf, f"error: {exc}", 0
+                U, status, iters = U_cf, f'error: {exc}', 0
                 self._qp = None                          # set up afresh next time
-            info.update(solver="qp", qp_status=status, qp_iter=iters)
+            info.update(solver='qp', qp_status=status, qp_iter=iters)
             if status in _QP_OK and np.all(np.isfinite(U[:4])):
                 # The box holds to OSQP's primal tolerance; project onto it.
                 u = _box(U[:4], lb[:4], ub[:4])
             else:
                 u = _box(U_cf[:4], lb[:4], ub[:4])
-                info["saturated"] = True
+                info['saturated'] = True
         else:
             u = _box(U_cf[:4], lb[:4], ub[:4])
-            info["saturated"] = viol
+            info['saturated'] = viol
             if self._qp is not None:
                 self._qp.prev = None        # its last solution is stale now
         if not np.isfinite(u).all():
             fallback = U_ref[:4] if np.isfinite(U_ref[:4]).all() else self.last_u
             u = _box(np.nan_to_num(fallback), lb[:4], ub[:4])
-            info["saturated"] = True
+            info['saturated'] = True
         if (np.abs(u) >= self._lim_tol).any():
-            info["saturated"] = True
+            info['saturated'] = True
         # u lies in the box [lb, ub], which holds the preload in anti_backlash
         # mode: preload_ok is True by construction (kept for the interface).
         u = self._finish(u, info)

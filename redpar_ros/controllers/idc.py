@@ -5,11 +5,12 @@ from __future__ import annotations
 from redpar_ros.controllers.base import Controller, ParamSpec
 from redpar_ros.controllers.redundancy import min_norm_and_null_floats
 
-__all__ = ["IDC"]
+__all__ = ['IDC']
 
 
 class IDC(Controller):
-    r"""Inverse dynamics control with feedforward of the desired acceleration.
+    r"""
+    Inverse dynamics control with feedforward of the desired acceleration.
 
     The robot, eq. (8): :math:`\ddot y = f(y, \dot y) + B(y) u`. The law (10)
     :math:`B(y) u = q - f(y, \dot y)` with the new input (11), written for
@@ -36,33 +37,36 @@ class IDC(Controller):
     :class:`redpar_ros.loop.ControlLoop`).
     """
 
-    name = "idc"
+    name = 'idc'
     PARAMS = {
-        "kp": ParamSpec((18000.0,) * 3, "diagonal of K_P [1/s^2]", lo=0.0, hi=1e8,
+        'kp': ParamSpec((18000.0,) * 3, 'diagonal of K_P [1/s^2]', lo=0.0, hi=1e8,
                         length=3, broadcast=True),
-        "kd": ParamSpec((400.0,) * 3, "diagonal of K_D [1/s]", lo=0.0, hi=1e5,
+        'kd': ParamSpec((400.0,) * 3, 'diagonal of K_D [1/s]', lo=0.0, hi=1e5,
                         length=3, broadcast=True),
-        "feedforward": ParamSpec("zoh", "desired acceleration over the held sample",
-                                 choices=("sample", "zoh")),
+        'feedforward': ParamSpec('zoh', 'desired acceleration over the held sample',
+                                 choices=('sample', 'zoh')),
     }
 
     def _configure(self):
-        self._kp = tuple(float(v) for v in self.params["kp"])
-        self._kd = tuple(float(v) for v in self.params["kd"])
-        self._zoh = self.params["feedforward"] == "zoh"
+        self._kp = tuple(float(v) for v in self.params['kp'])
+        self._kd = tuple(float(v) for v in self.params['kd'])
+        self._zoh = self.params['feedforward'] == 'zoh'
 
     def step(self, state, reference):
-        """Torques (4,) [N m]: eq. (10), (11) in tracking form, redundancy resolved.
+        """
+        Torques (4,) [N m]: eq. (10), (11) in tracking form, redundancy resolved.
 
         Parameters
         ----------
         state : (6,) array_like -- X = (y, ydot) [m, m, rad, m/s, m/s, rad/s]
         reference : ReferenceWindow -- y, ydot, yddot (n, 3), sample 0 = now
+
         """
         return self._law(state, reference, self._kp, self._kd)
 
     def held_step(self, state, reference, hold):
-        r"""Torques (4,) [N m] for a torque the drives will hold for ``hold`` [s].
+        r"""
+        Torques (4,) [N m] for a torque the drives will hold for ``hold`` [s].
 
         Eq. (14)'s aberration dynamics, sampled with a zero-order hold of
         period T, are stable only while :math:`K_D T < 2` (T = 5 ms at Tab. 1's

@@ -1,4 +1,5 @@
-"""Redundancy resolution: which of the torques that give an acceleration to apply.
+"""
+Redundancy resolution: which of the torques that give an acceleration to apply.
 
 The robot has one drive more than degrees of freedom, so a control law that
 asks for ``A u = b`` with ``A`` of shape (3, 4) (IDC: ``B u = b``, SMC:
@@ -25,11 +26,12 @@ from math import inf, isfinite, sqrt
 
 import numpy as np
 
-__all__ = ["RedundancyResolver", "min_norm_and_null", "min_norm_and_null_floats"]
+__all__ = ['RedundancyResolver', 'min_norm_and_null', 'min_norm_and_null_floats']
 
 
 def min_norm_and_null(A, b):
-    """Minimum-norm solution and null vector of the full-rank system A u = b.
+    """
+    Minimum-norm solution and null vector of the full-rank system A u = b.
 
     Orthogonal-triangular decomposition (Lawson & Hanson, the paper's [5]):
     three Householder reflections give ``A^T = Q R`` with ``R_1`` (3, 3) upper
@@ -57,6 +59,7 @@ def min_norm_and_null(A, b):
     ------
     np.linalg.LinAlgError
         When A is rank deficient.
+
     """
     u0, n = min_norm_and_null_floats(_rows(A), _vec3(b))
     return np.array(u0), np.array(n)
@@ -65,7 +68,7 @@ def min_norm_and_null(A, b):
 def _rows(A):
     if isinstance(A, np.ndarray):
         if A.shape != (3, 4):
-            raise ValueError(f"A must have shape (3, 4), got {A.shape}")
+            raise ValueError(f'A must have shape (3, 4), got {A.shape}')
         return A.tolist()
     return [[float(v) for v in row] for row in A]
 
@@ -75,7 +78,8 @@ def _vec3(b):
 
 
 def min_norm_and_null_floats(A, b):
-    """:func:`min_norm_and_null` on floats: A as 3 rows of 4 floats, b 3 floats.
+    """
+    :func:`min_norm_and_null` on floats: A as 3 rows of 4 floats, b 3 floats.
 
     Returns (u0, n) as lists of 4 floats. The columns of ``A^T`` are the rows
     of A; reflection j maps column j's entries j..3 onto ``r_jj e_j``.
@@ -116,7 +120,7 @@ def min_norm_and_null_floats(A, b):
     d0, d1, d2 = abs(r00), abs(r11), abs(r22)
     dmax = max(d0, d1, d2)
     if not (min(d0, d1, d2) > 1e-12 * dmax) or not isfinite(dmax):
-        raise np.linalg.LinAlgError("A is rank deficient: the pose is singular")
+        raise np.linalg.LinAlgError('A is rank deficient: the pose is singular')
     # R1^T z = b (lower triangular)
     z0 = b[0] / r00
     z1 = (b[1] - r01 * z0) / r11
@@ -141,7 +145,8 @@ def min_norm_and_null_floats(A, b):
 
 
 def _interval(coef, rhs, lo=-inf, hi=inf):
-    """The interval of alpha with coef_i * alpha >= rhs_i for all i.
+    """
+    The interval of alpha with coef_i * alpha >= rhs_i for all i.
 
     Returns (lo, hi); lo > hi when empty.
     """
@@ -156,7 +161,8 @@ def _interval(coef, rhs, lo=-inf, hi=inf):
 
 
 class RedundancyResolver:
-    """Resolve ``A u = b`` (3 x 4) for the drive torques.
+    """
+    Resolve ``A u = b`` (3 x 4) for the drive torques.
 
     Parameters
     ----------
@@ -170,11 +176,12 @@ class RedundancyResolver:
     orientation : +1 or -1
         Which of the two sign patterns the null space allows: that of the null
         vector (drive_1 positive, :meth:`RobotModel.null_space`) or its opposite.
+
     """
 
     def __init__(self, mode, preload, torque_limit, signs=None, orientation=1):
-        if mode not in ("min_energy", "anti_backlash"):
-            raise ValueError(f"redundancy must be min_energy or anti_backlash, got {mode!r}")
+        if mode not in ('min_energy', 'anti_backlash'):
+            raise ValueError(f'redundancy must be min_energy or anti_backlash, got {mode!r}')
         self.mode = mode
         self.preload = float(preload)
         self.limit = np.asarray(torque_limit, float).reshape(4)
@@ -186,11 +193,12 @@ class RedundancyResolver:
         """Fix each drive's anti-backlash sign from a null vector (4,)."""
         n = np.asarray(null_vector, float)
         if np.any(np.abs(n) < 1e-9):
-            raise ValueError(f"null vector {n} has a zero entry: a drive cannot be preloaded")
+            raise ValueError(f'null vector {n} has a zero entry: a drive cannot be preloaded')
         self.signs = self.orientation * np.sign(n)
 
     def resolve(self, A, b):
-        """Torques (4,) [N m] with ``A u = b`` as the mode asks, and a report.
+        """
+        Torques (4,) [N m] with ``A u = b`` as the mode asks, and a report.
 
         Returns
         -------
@@ -199,12 +207,14 @@ class RedundancyResolver:
             ``saturated`` (a limit was hit and A u = b no longer holds),
             ``preload_ok`` (anti_backlash constraints met), ``alpha`` (the
             null-space component), ``null`` (4,) the null vector used.
+
         """
         u0, n = min_norm_and_null(A, b)
         return self.resolve_family(u0, n)
 
     def resolve_family(self, u0, n):
-        """Choose u = u0 + alpha n for a min-norm u0 (4,) and null vector n (4,).
+        """
+        Choose u = u0 + alpha n for a min-norm u0 (4,) and null vector n (4,).
 
         ``u0`` and ``n`` are arrays or sequences of 4 floats. Returns
         (u (4,) ndarray [N m], info) as :meth:`resolve`.
@@ -213,8 +223,10 @@ class RedundancyResolver:
         return np.array(u), info
 
     def resolve_floats(self, u0, n):
-        """:meth:`resolve_family` on Python floats (cheaper than numpy for 4
-        entries): u is returned as a list of 4 floats."""
+        """
+        :meth:`resolve_family` on Python floats (cheaper than numpy for 4
+        entries): u is returned as a list of 4 floats.
+        """
         u0 = u0.tolist() if isinstance(u0, np.ndarray) else [float(v) for v in u0]
         n = n.tolist() if isinstance(n, np.ndarray) else [float(v) for v in n]
         lim = self._lim
@@ -239,7 +251,7 @@ class RedundancyResolver:
                 lo, hi = 1.0, -1.0
                 break
         preload_ok = True
-        anti = self.mode == "anti_backlash"
+        anti = self.mode == 'anti_backlash'
         if anti:
             if self.signs is None:
                 self.fix_signs(n)
@@ -274,5 +286,5 @@ class RedundancyResolver:
         if anti and preload_ok:
             floor = self.preload - 1e-9
             preload_ok = all(g * x >= floor for g, x in zip(sg, u))
-        return u, {"saturated": saturated, "preload_ok": preload_ok,
-                   "alpha": alpha, "null": np.array(n)}
+        return u, {'saturated': saturated, 'preload_ok': preload_ok,
+                   'alpha': alpha, 'null': np.array(n)}

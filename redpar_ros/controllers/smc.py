@@ -5,16 +5,16 @@ from __future__ import annotations
 from math import exp
 
 import numpy as np
-
 from redpar_ros.controllers.base import Controller, ParamSpec
 from redpar_ros.controllers.redundancy import min_norm_and_null_floats
 from redpar_ros.model import _chol3, _chol_solve3
 
-__all__ = ["SMC"]
+__all__ = ['SMC']
 
 
 class SMC(Controller):
-    r"""Sliding mode control with perturbation estimation (SMCPE, the paper's [4]).
+    r"""
+    Sliding mode control with perturbation estimation (SMCPE, the paper's [4]).
 
     * Taylor discretisation (16)-(17) of (15) with period :math:`\delta`:
       :math:`X(k+1) = A(X(k)) + B(X(k)) u(k)`,
@@ -45,30 +45,30 @@ class SMC(Controller):
     against 0.78 um with 0).
     """
 
-    name = "smc"
+    name = 'smc'
     PARAMS = {
-        "P": ParamSpec(8.0, "damping of the reaching law (22) [1/s]", lo=0.0, hi=1e5,
+        'P': ParamSpec(8.0, 'damping of the reaching law (22) [1/s]', lo=0.0, hi=1e5,
                        lo_open=True),
-        "eta": ParamSpec(1.25, "gain coefficient of K, eq. (28)", lo=0.0, hi=100.0),
-        "jury": ParamSpec((110.0, 10.0), "Jury polynomial C^i = [c_1, c_2] of s = C e",
+        'eta': ParamSpec(1.25, 'gain coefficient of K, eq. (28)', lo=0.0, hi=100.0),
+        'jury': ParamSpec((110.0, 10.0), 'Jury polynomial C^i = [c_1, c_2] of s = C e',
                           lo=0.0, hi=1e6, length=2),
-        "psi_filter": ParamSpec(0.5, "smoothing factor beta of the perturbation estimate, "
-                                "Psi_f(k) = beta Psi_f(k-1) + (1 - beta) Psi(k-1); "
+        'psi_filter': ParamSpec(0.5, 'smoothing factor beta of the perturbation estimate, '
+                                'Psi_f(k) = beta Psi_f(k-1) + (1 - beta) Psi(k-1); '
                                 "0 is the paper's (26) as it stands", lo=0.0, hi=0.999),
     }
 
     def _check_combination(self, params):
         super()._check_combination(params)
-        c1, c2 = params["jury"]
+        c1, c2 = params['jury']
         if c2 <= 0.0:
             from redpar_ros.controllers.base import ParameterError
-            raise ParameterError(f"jury[1] (the velocity weight) must be > 0, got {c2:g}")
+            raise ParameterError(f'jury[1] (the velocity weight) must be > 0, got {c2:g}')
 
     def _configure(self):
-        self._c1, self._c2 = (float(v) for v in self.params["jury"])
-        self._decay = exp(-self.params["P"] * self.dt)
-        self._eta = float(self.params["eta"])
-        self._beta = float(self.params["psi_filter"])
+        self._c1, self._c2 = (float(v) for v in self.params['jury'])
+        self._decay = exp(-self.params['P'] * self.dt)
+        self._eta = float(self.params['eta'])
+        self._beta = float(self.params['psi_filter'])
         self._psi_est = [0.0] * 6
         self._pred = None
         self._prev = None
@@ -86,7 +86,8 @@ class SMC(Controller):
             self._pred = self._predict(A, Jq, chol, np.asarray(u_prev, float).tolist())
 
     def applied(self, torque):
-        """Use the applied torque (4,) in the prediction that Psi (26) compares with.
+        """
+        Use the applied torque (4,) in the prediction that Psi (26) compares with.
 
         The prediction X(k) = A(k-1) + B(k-1) u(k-1) is formed at the next step
         from ``last_u``, which this sets (the commanded torque otherwise).
@@ -94,7 +95,8 @@ class SMC(Controller):
         super().applied(torque)
 
     def _discrete(self, x):
-        """A(X) of eq. (16)-(17) and the factors of B(X).
+        """
+        A(X) of eq. (16)-(17) and the factors of B(X).
 
         ``x``: the state X as 6 floats [m, m, rad, m/s, m/s, rad/s]. Returns A
         (6 floats), ``Jq`` (4 rows dq_i/dy, so that ``R^T T = Jq^T``), the
@@ -122,12 +124,14 @@ class SMC(Controller):
                 A[3] + d * gu[0], A[4] + d * gu[1], A[5] + d * gu[2]]
 
     def step(self, state, reference):
-        """Torques (4,) [N m] by the law (25) with Psi from (26) and K from (28).
+        """
+        Torques (4,) [N m] by the law (25) with Psi from (26) and K from (28).
 
         Parameters
         ----------
         state : (6,) array_like -- X = (y, ydot) [m, m, rad, m/s, m/s, rad/s]
         reference : ReferenceWindow -- y, ydot (n, 3); samples 0 (now) and 1 (next)
+
         """
         x = self._state_floats(state)
         c1, c2 = self._c1, self._c2
@@ -165,6 +169,6 @@ class SMC(Controller):
         u, info = self.resolver.resolve_floats(u0, n)
         u = self._finish(u, info)
         self._prev = (A, Jq, chol)      # for the prediction that Psi(k) compares with
-        info["sliding"] = np.array(sl)
+        info['sliding'] = np.array(sl)
         return u
 

@@ -1,4 +1,5 @@
-"""ROS 2 nodes of redpar_ros: thin adapters between topics and the numerical core.
+"""
+ROS 2 nodes of redpar_ros: thin adapters between topics and the numerical core.
 
 ``trajectory_publisher``, ``controller`` and ``plant_simulator`` (one class
 each), what they share (:mod:`redpar_ros.nodes.common`) and ``redpar-bringup``
@@ -23,17 +24,17 @@ import sys
 #: Node programs whose ``main()`` installs its own SIGINT handling:
 #: ``redpar_ros.nodes.<module>`` -> console script name. (Not ``redpar-bringup``: a
 #: launcher that may have started children before its handlers are in place.)
-_MAINS = {"trajectory_publisher": "trajectory_publisher", "controller": "controller",
-          "plant_simulator": "plant_simulator", "recorder": "recorder"}
+_MAINS = {'trajectory_publisher': 'trajectory_publisher', 'controller': 'controller',
+          'plant_simulator': 'plant_simulator', 'recorder': 'recorder'}
 
 
 def _started_as_a_node():
     """True when this process is a node program of :data:`_MAINS` (by its command line)."""
-    argv = list(getattr(sys, "orig_argv", ()))
-    if "-m" in argv[:-1]:
-        module = argv[argv.index("-m") + 1]
-        return module.startswith(f"{__name__}.") and module[len(__name__) + 1:] in _MAINS
-    return os.path.basename(sys.argv[0] if sys.argv else "") in _MAINS.values()
+    argv = list(getattr(sys, 'orig_argv', ()))
+    if '-m' in argv[:-1]:
+        module = argv[argv.index('-m') + 1]
+        return module.startswith(f'{__name__}.') and module[len(__name__) + 1:] in _MAINS
+    return os.path.basename(sys.argv[0] if sys.argv else '') in _MAINS.values()
 
 
 # Also when SIGINT came ignored (a background job of a non-interactive shell has it

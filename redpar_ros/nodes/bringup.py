@@ -1,4 +1,5 @@
-"""``redpar-bringup``: start the plant, the controller and the trajectory publisher.
+"""
+``redpar-bringup``: start the plant, the controller and the trajectory publisher.
 
 Each node runs as its own process (``python -m redpar_ros.nodes.<node>``) with
 its params file from the package's ``config/``, then the ``--params-file``
@@ -44,39 +45,39 @@ import time
 
 from redpar_ros import config_path
 
-NODES = ("plant_simulator", "controller", "trajectory_publisher")
-PRIORITY_ENV = "REDPAR_RT_PRIORITY"  # common.PRIORITY_ENV (not imported: no rclpy here)
-PUBLICATION_MODE_ENV = "RMW_FASTRTPS_PUBLICATION_MODE"  # common.PUBLICATION_MODE_ENV (idem)
+NODES = ('plant_simulator', 'controller', 'trajectory_publisher')
+PRIORITY_ENV = 'REDPAR_RT_PRIORITY'  # common.PRIORITY_ENV (not imported: no rclpy here)
+PUBLICATION_MODE_ENV = 'RMW_FASTRTPS_PUBLICATION_MODE'  # common.PUBLICATION_MODE_ENV (idem)
 
 
 def build_parser():
     """The command-line options of ``redpar-bringup``."""
-    p = argparse.ArgumentParser(prog="redpar-bringup", description=__doc__.split("\n")[0])
-    p.add_argument("--mode", choices=("realtime", "lockstep"), default="realtime",
+    p = argparse.ArgumentParser(prog='redpar-bringup', description=__doc__.strip().split('\n')[0])
+    p.add_argument('--mode', choices=('realtime', 'lockstep'), default='realtime',
                    help="plant mode; lockstep runs every node on the plant's /clock")
-    p.add_argument("--strategy", default=None, help="control law (gpc, idc, smc)")
-    p.add_argument("--duration", type=float, default=None, metavar="S",
-                   help="simulated seconds, then stop (default: until SIGINT)")
-    p.add_argument("--params-file", action="append", default=[], metavar="FILE",
-                   help="extra ROS params file for every node (repeatable)")
-    p.add_argument("--record", default=None, metavar="FILE", help="record to this MCAP file")
-    p.add_argument("--composed", action="store_true",
-                   help="run the nodes in this process on one executor")
-    p.add_argument("--no-intra-process", action="store_true",
-                   help="composed, real time: states and commands over DDS only (default: "
+    p.add_argument('--strategy', default=None, help='control law (gpc, idc, smc)')
+    p.add_argument('--duration', type=float, default=None, metavar='S',
+                   help='simulated seconds, then stop (default: until SIGINT)')
+    p.add_argument('--params-file', action='append', default=[], metavar='FILE',
+                   help='extra ROS params file for every node (repeatable)')
+    p.add_argument('--record', default=None, metavar='FILE', help='record to this MCAP file')
+    p.add_argument('--composed', action='store_true',
+                   help='run the nodes in this process on one executor')
+    p.add_argument('--no-intra-process', action='store_true',
+                   help='composed, real time: states and commands over DDS only (default: '
                         "delivered in-process too, like rclcpp's intra-process "
-                        "communication, still published for every other reader)")
-    p.add_argument("--wait-for-subscribers", type=int, default=None, metavar="N",
-                   help="the plant takes its first step once /redpar/joint_states has N "
-                        "subscriptions and their readers have matched (default with --record: "
-                        "2, the controller and the recorder, so that the recording starts at "
-                        "step 0, or 1 composed in real time, where the controller hears its "
-                        "plant in-process; else 0); in real time the trajectory publisher "
-                        "and the controller wait for their 2 with --record")
-    p.add_argument("--rt-priority", type=int, default=0, metavar="N",
-                   help="SCHED_FIFO priority 2-99 of the plant and the controller (the "
-                        "trajectory publisher N-1; nice -10/-5 where not permitted; "
-                        "default 0: normal scheduling)")
+                        'communication, still published for every other reader)')
+    p.add_argument('--wait-for-subscribers', type=int, default=None, metavar='N',
+                   help='the plant takes its first step once /redpar/joint_states has N '
+                        'subscriptions and their readers have matched (default with --record: '
+                        '2, the controller and the recorder, so that the recording starts at '
+                        'step 0, or 1 composed in real time, where the controller hears its '
+                        'plant in-process; else 0); in real time the trajectory publisher '
+                        'and the controller wait for their 2 with --record')
+    p.add_argument('--rt-priority', type=int, default=0, metavar='N',
+                   help='SCHED_FIFO priority 2-99 of the plant and the controller (the '
+                        'trajectory publisher N-1; nice -10/-5 where not permitted; '
+                        'default 0: normal scheduling)')
     return p
 
 
@@ -85,8 +86,8 @@ def priorities(args):
     n = max(0, min(int(args.rt_priority or 0), 99))
     if n <= 0:
         return {}
-    return {"plant_simulator": f"{n}:-10", "controller": f"{n}:-10",
-            "trajectory_publisher": f"{max(n - 1, 1)}:-5"}
+    return {'plant_simulator': f'{n}:-10', 'controller': f'{n}:-10',
+            'trajectory_publisher': f'{max(n - 1, 1)}:-5'}
 
 
 def node_env(name, args):
@@ -101,63 +102,65 @@ def node_env(name, args):
 
 def node_arguments(name, args):
     """ROS arguments of node ``name`` for the options ``args``."""
-    ros = ["--ros-args", "--params-file", str(config_path(f"{name}.yaml"))]
+    ros = ['--ros-args', '--params-file', str(config_path(f'{name}.yaml'))]
     for extra in args.params_file:
-        ros += ["--params-file", str(extra)]
+        ros += ['--params-file', str(extra)]
     params = []
-    if args.mode == "lockstep":
-        params.append("use_sim_time:=true")
-    if name == "plant_simulator":
-        params.append(f"mode:={args.mode}")
+    if args.mode == 'lockstep':
+        params.append('use_sim_time:=true')
+    if name == 'plant_simulator':
+        params.append(f'mode:={args.mode}')
         if args.duration is not None:
-            params.append(f"duration:={float(args.duration)}")
+            params.append(f'duration:={float(args.duration)}')
         wait = args.wait_for_subscribers
         if wait is None and args.record:  # the controller and the recorder; in-process,
             wait = 1 if in_process(args) else 2  # the controller hears its plant only
         if wait:
-            params.append(f"wait_for_subscribers:={int(wait)}")
-    elif name == "controller":
+            params.append(f'wait_for_subscribers:={int(wait)}')
+    elif name == 'controller':
         if args.strategy:
-            params.append(f"strategy:={args.strategy}")
-        if args.record and args.mode == "realtime":  # the first answer waits for the
-            params.append("wait_for_subscribers:=2")  # plant and the recorder
-    elif name == "trajectory_publisher" and args.mode == "lockstep":
-        params.append("start_delay:=0.0")  # lockstep runs equal redpar-sim's
-    elif name == "trajectory_publisher":  # real time: the motion waits for the
-        params.append("wait_for_controller:=controller")  # controller's first answer
+            params.append(f'strategy:={args.strategy}')
+        if args.record and args.mode == 'realtime':  # the first answer waits for the
+            params.append('wait_for_subscribers:=2')  # plant and the recorder
+    elif name == 'trajectory_publisher' and args.mode == 'lockstep':
+        params.append('start_delay:=0.0')  # lockstep runs equal redpar-sim's
+    elif name == 'trajectory_publisher':  # real time: the motion waits for the
+        params.append('wait_for_controller:=controller')  # controller's first answer
         if args.record:  # and the time line for the controller's and the recorder's readers
-            params.append("wait_for_subscribers:=2")
+            params.append('wait_for_subscribers:=2')
     for p in params:
-        ros += ["-p", p]
+        ros += ['-p', p]
     return ros
 
 
 def _recorder(args):
     if not args.record:
         return None
-    if importlib.util.find_spec("redpar_ros.nodes.recorder") is None:
-        print("redpar-bringup: no recorder installed, not recording", file=sys.stderr)
+    if importlib.util.find_spec('redpar_ros.nodes.recorder') is None:
+        print('redpar-bringup: no recorder installed, not recording', file=sys.stderr)
         args.record = None  # the nodes do not wait for it
         return None
-    ros = ["--ros-args", "-p", f"output:={os.path.abspath(args.record)}"]
-    if args.mode == "lockstep":
-        ros += ["-p", "use_sim_time:=true"]
-    return subprocess.Popen([sys.executable, "-m", "redpar_ros.nodes.recorder", *ros],
-                            start_new_session=True, env=node_env("recorder", args),
-                            preexec_fn=_recorder_ahead if args.mode == "lockstep" else None)
+    ros = ['--ros-args', '-p', f'output:={os.path.abspath(args.record)}']
+    if args.mode == 'lockstep':
+        ros += ['-p', 'use_sim_time:=true']
+    return subprocess.Popen([sys.executable, '-m', 'redpar_ros.nodes.recorder', *ros],
+                            start_new_session=True, env=node_env('recorder', args),
+                            preexec_fn=_recorder_ahead if args.mode == 'lockstep' else None)
 
 
 RECORDER_NICE = -5  # lockstep: the recorder's nice value (where permitted), the nodes' 0
 
 
 def _recorder_ahead():
-    """In the recorder's process before it starts (lockstep): schedule it ahead of the
+    """
+    In the recorder's process before it starts (lockstep): schedule it ahead of the
     nodes. A lockstep loop runs as fast as the CPU allows, its three nodes take both
     cores, and a recorder that stalls loses messages: Fast DDS drops what a stalled
     reader's shared-memory port cannot hold (20 stamps of every topic in one demo
     run here, the recorder's "192 dropped"). The loop can wait; the recording must
     not. In real time the recorder stays below the loop (``--rt-priority``). Not
-    permitted: unchanged."""
+    permitted: unchanged.
+    """
     try:
         os.nice(RECORDER_NICE)
     except OSError:
@@ -185,7 +188,7 @@ def run_processes(args):
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda s, _f: got.append(s))
     recorder = _recorder(args)
-    procs = [subprocess.Popen([sys.executable, "-m", f"redpar_ros.nodes.{n}",
+    procs = [subprocess.Popen([sys.executable, '-m', f'redpar_ros.nodes.{n}',
                                *node_arguments(n, args)], start_new_session=True,
                               env=node_env(n, args))
              for n in NODES]
@@ -194,46 +197,53 @@ def run_processes(args):
     codes = _stop(procs, got[0] if got else signal.SIGINT)
     if recorder is not None:
         codes += _stop([recorder], got[0] if got else signal.SIGINT)
-    for name, code in zip(NODES + ("recorder",), codes):
+    for name, code in zip(NODES + ('recorder',), codes):
         if code != 0:
-            print(f"redpar-bringup: {name} exited with {code}", file=sys.stderr)
+            print(f'redpar-bringup: {name} exited with {code}', file=sys.stderr)
     return 0 if all(c == 0 for c in codes) else 1
 
 
 def _recorder_died(recorder):
-    """Whether the recorder asked for has exited while the nodes run (the nodes would
-    wait for its subscriptions for ever, and the run be lost): said, and the run ends."""
+    """
+    Whether the recorder asked for has exited while the nodes run (the nodes would
+    wait for its subscriptions for ever, and the run be lost): said, and the run ends.
+    """
     if recorder is None or recorder.poll() is None:
         return False
-    print(f"redpar-bringup: the recorder exited with {recorder.returncode} before the run "
-          "ended: stopping (nothing is recorded; the nodes wait for the recorder with "
-          "--record)", file=sys.stderr)
+    print(f'redpar-bringup: the recorder exited with {recorder.returncode} before the run '
+          'ended: stopping (nothing is recorded; the nodes wait for the recorder with '
+          '--record)', file=sys.stderr)
     return True
 
 
 def _watch_recorder(recorder, stop, finished, period=0.1):
-    """Composed: a thread that appends to ``stop`` (ends the spin) once the recorder has
-    died before ``finished`` (the plant's future) is done."""
+    """
+    Composed: a thread that appends to ``stop`` (ends the spin) once the recorder has
+    died before ``finished`` (the plant's future) is done.
+    """
     import threading
 
     def watch():
         while not stop and not finished.done():
             if _recorder_died(recorder):
-                stop.append("recorder")
+                stop.append('recorder')
                 return
             time.sleep(period)
     if recorder is not None:
-        threading.Thread(target=watch, name="recorder-watch", daemon=True).start()
+        threading.Thread(target=watch, name='recorder-watch', daemon=True).start()
 
 
 def in_process(args):
-    """Whether the options deliver states and commands in-process: composed, real
-    time, not ``--no-intra-process``."""
-    return args.composed and args.mode == "realtime" and not args.no_intra_process
+    """
+    Whether the options deliver states and commands in-process: composed, real
+    time, not ``--no-intra-process``.
+    """
+    return args.composed and args.mode == 'realtime' and not args.no_intra_process
 
 
 def publication_mode(args, environ=os.environ):
-    """The ``RMW_FASTRTPS_PUBLICATION_MODE`` to set for a composed run, or None.
+    """
+    The ``RMW_FASTRTPS_PUBLICATION_MODE`` to set for a composed run, or None.
 
     Composed in real time with in-process delivery, the loop does not wait for
     DDS: the controller gets each state from the plant's own call, so each
@@ -250,15 +260,21 @@ def publication_mode(args, environ=os.environ):
     """
     if not in_process(args) or environ.get(PUBLICATION_MODE_ENV):
         return None
-    return "ASYNCHRONOUS"
+    return 'ASYNCHRONOUS'
 
 
 def run_composed(args):
     """The three nodes in this process, on one executor (the nodes' ``EventsExecutor``)."""
     from rclpy.executors import ExternalShutdownException
-
-    from redpar_ros.nodes.common import (drive_ticks, freeze_heap, init, make_executor,
-                                         set_priority, spin, teardown)
+    from redpar_ros.nodes.common import (
+        drive_ticks,
+        freeze_heap,
+        init,
+        make_executor,
+        set_priority,
+        spin,
+        teardown,
+    )
     from redpar_ros.nodes.controller import ControllerNode
     from redpar_ros.nodes.plant_simulator import PlantSimulator
     from redpar_ros.nodes.trajectory_publisher import TrajectoryPublisher
@@ -269,7 +285,7 @@ def run_composed(args):
         os.environ[PUBLICATION_MODE_ENV] = mode
     priority = None
     if priorities(args):  # before rclpy starts its threads
-        priority = set_priority(*map(int, priorities(args)["plant_simulator"].split(":")))
+        priority = set_priority(*map(int, priorities(args)['plant_simulator'].split(':')))
     stop = init()
     nodes, executor = [], None
     try:
@@ -279,24 +295,24 @@ def run_composed(args):
             executor.add_node(nodes[-1])
         if not args.no_intra_process and nodes[1].use_intra_process(nodes[0]):
             nodes[0].get_logger().info(
-                "composed: states and commands delivered in-process"
-                + (", DDS publication asynchronous" if mode is not None else ""))
+                'composed: states and commands delivered in-process'
+                + (', DDS publication asynchronous' if mode is not None else ''))
         if priority is not None:
-            nodes[0].get_logger().info(f"priority of the composed process: {priority}")
+            nodes[0].get_logger().info(f'priority of the composed process: {priority}')
         _watch_recorder(recorder, stop, nodes[0].finished)
         freeze_heap()
         spin(executor, stop, nodes[0].finished, ticks=drive_ticks(*nodes))
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except ValueError as exc:
-        print(f"redpar-bringup: cannot start: {exc}", file=sys.stderr)
+        print(f'redpar-bringup: cannot start: {exc}', file=sys.stderr)
         return 1
     finally:
         teardown(executor, nodes)
         code = _stop([recorder])[0] if recorder is not None else 0
     if code != 0:
-        print(f"redpar-bringup: recorder exited with {code}", file=sys.stderr)
-    return 0 if code == 0 and "recorder" not in stop else 1
+        print(f'redpar-bringup: recorder exited with {code}', file=sys.stderr)
+    return 0 if code == 0 and 'recorder' not in stop else 1
 
 
 def main(argv=None):
@@ -305,5 +321,5 @@ def main(argv=None):
     return run_composed(args) if args.composed else run_processes(args)
 
 
-if __name__ == "__main__":
+if __name__ == '__main__':
     sys.exit(main())

@@ -1,4 +1,5 @@
-"""What the nodes share: QoS profiles, message <-> array conversions, diagnostics, parameters.
+"""
+What the nodes share: QoS profiles, message <-> array conversions, diagnostics, parameters.
 
 QoS, chosen here and nowhere else (one profile per kind of stream):
 
@@ -40,43 +41,49 @@ import struct
 import time
 from types import SimpleNamespace
 
-import numpy as np
 from builtin_interfaces.msg import Duration as DurationMsg
 from builtin_interfaces.msg import Time as TimeMsg
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+import numpy as np
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
 from rclpy.clock import Clock, ClockType
 from rclpy.duration import Duration
 from rclpy.event_handler import PublisherEventCallbacks, SubscriptionEventCallbacks
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.serialization import deserialize_message
+from redpar_ros.controllers import CONTROLLERS
+from redpar_ros.loop import WindowShifter
+from redpar_ros.recording import (
+    COORDINATE_NAMES,
+    DRIVE_NAMES,
+    encode,
+    TOPIC_CLOCK,
+    TOPIC_COMMAND,
+    TOPIC_DIAGNOSTICS,
+    TOPIC_JOINT_STATES,
+    TOPIC_PLATFORM_STATE,
+    TOPIC_REFERENCE,
+)
+from redpar_ros.trajectory import ReferenceWindow
 from sensor_msgs.msg import JointState
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
-from redpar_ros.controllers import CONTROLLERS
-from redpar_ros.loop import WindowShifter
-from redpar_ros.recording import encode
-from redpar_ros.recording import (COORDINATE_NAMES, DRIVE_NAMES, TOPIC_CLOCK, TOPIC_COMMAND,
-                                  TOPIC_DIAGNOSTICS, TOPIC_JOINT_STATES, TOPIC_PLATFORM_STATE,
-                                  TOPIC_REFERENCE)
-from redpar_ros.trajectory import ReferenceWindow
-
-__all__ = ["LOOP_QOS", "CLOCK_QOS", "DIAGNOSTICS_QOS", "LOOP_DEADLINE", "DIAGNOSTICS_PERIOD",
-           "MessageError", "DRIVE_NAMES", "COORDINATE_NAMES", "TOPIC_CLOCK", "TOPIC_COMMAND",
-           "TOPIC_DIAGNOSTICS", "TOPIC_JOINT_STATES", "TOPIC_PLATFORM_STATE", "TOPIC_REFERENCE",
-           "OK", "WARN", "ERROR", "steady_clock", "loop_publisher", "loop_subscription",
-           "stamp_ns", "time_msg", "joint_values", "joint_state", "reference_msg",
-           "reference_window_from_msg", "diagnostic_status", "worst", "declare",
-           "descriptor", "strategy_parameters", "declare_strategy_parameters", "to_ros",
-           "Rejections", "CallbackErrors", "ReferenceInput", "ReferenceDecoder", "FixedEncoder",
-           "FixedDecoder", "joint_state_encoder",
-           "reference_encoder", "feedback_from_msg", "cycle_values", "switch_values",
-           "spec_descriptor", "diagnostic_array", "diagnostics_publisher", "declare_all",
-           "DEADLINES_MISSED", "create", "PolledInput", "latency_values", "init",
-           "make_executor", "freeze_heap", "spin", "DrivenTick",
-           "drive_ticks", "shutdown_executor", "set_priority",
-           "priority_from_env", "PRIORITY_ENV", "EXECUTOR_ENV", "feedback_decoder",
-           "feedback_from_raw", "command_decoder", "command_from_raw", "LogThrottle"]
+__all__ = ['LOOP_QOS', 'CLOCK_QOS', 'DIAGNOSTICS_QOS', 'LOOP_DEADLINE', 'DIAGNOSTICS_PERIOD',
+           'MessageError', 'DRIVE_NAMES', 'COORDINATE_NAMES', 'TOPIC_CLOCK', 'TOPIC_COMMAND',
+           'TOPIC_DIAGNOSTICS', 'TOPIC_JOINT_STATES', 'TOPIC_PLATFORM_STATE', 'TOPIC_REFERENCE',
+           'OK', 'WARN', 'ERROR', 'steady_clock', 'loop_publisher', 'loop_subscription',
+           'stamp_ns', 'time_msg', 'joint_values', 'joint_state', 'reference_msg',
+           'reference_window_from_msg', 'diagnostic_status', 'worst', 'declare',
+           'descriptor', 'strategy_parameters', 'declare_strategy_parameters', 'to_ros',
+           'Rejections', 'CallbackErrors', 'ReferenceInput', 'ReferenceDecoder', 'FixedEncoder',
+           'FixedDecoder', 'joint_state_encoder',
+           'reference_encoder', 'feedback_from_msg', 'cycle_values', 'switch_values',
+           'spec_descriptor', 'diagnostic_array', 'diagnostics_publisher', 'declare_all',
+           'DEADLINES_MISSED', 'create', 'PolledInput', 'latency_values', 'init',
+           'make_executor', 'freeze_heap', 'spin', 'DrivenTick',
+           'drive_ticks', 'shutdown_executor', 'set_priority',
+           'priority_from_env', 'PRIORITY_ENV', 'EXECUTOR_ENV', 'feedback_decoder',
+           'feedback_from_raw', 'command_decoder', 'command_from_raw', 'LogThrottle']
 
 LOOP_DEADLINE = 0.1
 """Offered deadline of the loop topics [s]: 100 periods at 1 kHz, a stall."""
@@ -90,7 +97,7 @@ _LOOP_PUB_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
                            reliability=ReliabilityPolicy.BEST_EFFORT,
                            durability=DurabilityPolicy.VOLATILE,
                            deadline=Duration(seconds=LOOP_DEADLINE))
-PUBLICATION_MODE_ENV = "RMW_FASTRTPS_PUBLICATION_MODE"
+PUBLICATION_MODE_ENV = 'RMW_FASTRTPS_PUBLICATION_MODE'
 """rmw_fastrtps's choice of publication mode: ``SYNCHRONOUS`` (its default),
 ``ASYNCHRONOUS`` or ``AUTO``, read when rclpy initialises it."""
 ASYNC_WRITER_DEPTH = 16
@@ -116,7 +123,8 @@ class MessageError(ValueError):
 
 
 def create(cls, name, **kwargs):
-    """Build the node ``cls(**kwargs)`` for a ``main()``.
+    """
+    Build the node ``cls(**kwargs)`` for a ``main()``.
 
     Returns ``(node, None)``, or ``(None, exit code)``: 1 with a one-line
     fatal log for a bad parameter or file (ValueError, OSError, and rclpy's
@@ -136,12 +144,12 @@ def create(cls, name, **kwargs):
             raise
         code = 1 if rclpy.ok() else 0
         if code:
-            rclpy.logging.get_logger(name).fatal(f"cannot start: {exc}")
+            rclpy.logging.get_logger(name).fatal(f'cannot start: {exc}')
     rclpy.try_shutdown()
     return None, code
 
 
-EXECUTOR_ENV = "REDPAR_EXECUTOR"
+EXECUTOR_ENV = 'REDPAR_EXECUTOR'
 """Environment variable choosing the executor of :func:`spin`: ``events`` (default) or
 ``single`` (rclpy's ``SingleThreadedExecutor``, for comparison)."""
 SPIN_TIMEOUT = 0.1
@@ -149,7 +157,8 @@ SPIN_TIMEOUT = 0.1
 
 
 def init(args=None):
-    """``rclpy.init`` for a ``main()``; returns the stop list (SIGINT/SIGTERM append to it).
+    """
+    ``rclpy.init`` for a ``main()``; returns the stop list (SIGINT/SIGTERM append to it).
 
     rclpy's own signal handlers are not installed: they shut the context down
     at once (nothing more can be published, not even a last state) and let
@@ -169,7 +178,8 @@ def init(args=None):
 
 
 def make_executor(context=None, kind=None):
-    """The nodes' executor: ``rclpy.experimental.EventsExecutor`` unless ``kind`` (or
+    """
+    The nodes' executor: ``rclpy.experimental.EventsExecutor`` unless ``kind`` (or
     ``$REDPAR_EXECUTOR``) is ``single``.
 
     The EventsExecutor costs a third of the SingleThreadedExecutor's CPU per
@@ -179,18 +189,19 @@ def make_executor(context=None, kind=None):
     events. Its ``spin()`` never returns to the interpreter (so no signal is
     seen): :func:`spin` calls ``spin_once`` in a loop instead.
     """
-    kind = kind or os.environ.get(EXECUTOR_ENV, "events")
-    if kind == "single":
+    kind = kind or os.environ.get(EXECUTOR_ENV, 'events')
+    if kind == 'single':
         from rclpy.executors import SingleThreadedExecutor
         return SingleThreadedExecutor(context=context)
-    if kind != "events":
-        raise ValueError(f"{EXECUTOR_ENV} must be events or single, got {kind!r}")
+    if kind != 'events':
+        raise ValueError(f'{EXECUTOR_ENV} must be events or single, got {kind!r}')
     from rclpy.experimental import EventsExecutor
     return EventsExecutor(context=context)
 
 
 def freeze_heap():
-    """Collect once, then move every object alive to the permanent generation.
+    """
+    Collect once, then move every object alive to the permanent generation.
 
     Called after the nodes are built, before spinning: the ~60 000 start-up
     objects are never walked again by the collector (a full collection of them
@@ -202,7 +213,8 @@ def freeze_heap():
 
 
 class DrivenTick:
-    """A node's periodic loop callback, called by :func:`spin` instead of an rclpy timer.
+    """
+    A node's periodic loop callback, called by :func:`spin` instead of an rclpy timer.
 
     rclpy's EventsExecutor runs a timer's callback through its timer thread
     and its event queue, and calls ``inspect.signature`` on the callback each
@@ -225,18 +237,21 @@ class DrivenTick:
         ``callback(due)``, ``due`` in [s].
     start : float, optional
         [s] the first due time (default: one period from now).
+
     """
 
     def __init__(self, period, callback, start=None):
         if not period > 0.0:
-            raise ValueError(f"period must be > 0, got {period!r}")
+            raise ValueError(f'period must be > 0, got {period!r}')
         self.period, self.callback = float(period), callback
         self.due = time.monotonic() + self.period if start is None else float(start)
 
     @classmethod
     def from_timer(cls, node, timer, callback):
-        """The tick that replaces ``node``'s rclpy ``timer`` (cancelled and destroyed
-        here), at the timer's period; ``callback(due)`` as above."""
+        """
+        The tick that replaces ``node``'s rclpy ``timer`` (cancelled and destroyed
+        here), at the timer's period; ``callback(due)`` as above.
+        """
         period = timer.timer_period_ns * 1e-9
         timer.cancel()
         node.destroy_timer(timer)
@@ -255,7 +270,8 @@ class DrivenTick:
 
 
 def spin(executor, stop, until=None, linger=0.25, ticks=()):
-    """Spin ``executor`` until ``stop`` is non-empty (a signal) or the context ends, or
+    """
+    Spin ``executor`` until ``stop`` is non-empty (a signal) or the context ends, or
     until the future ``until`` is done; then ``linger`` s more (unless stopped), so that
     the last messages (best effort: sent once) leave the process and late requests are
     still answered. ``ticks``: :class:`DrivenTick` objects, called when due.
@@ -296,13 +312,14 @@ def spin(executor, stop, until=None, linger=0.25, ticks=()):
         run(Future(), monotonic() + linger)
 
 
-PRIORITY_ENV = "REDPAR_RT_PRIORITY"
+PRIORITY_ENV = 'REDPAR_RT_PRIORITY'
 """Environment variable: a real-time priority (1-99) for :func:`run_node`'s process
 (``redpar-bringup --rt-priority``, the launch file's ``rt_priority``)."""
 
 
 def set_priority(priority, nice=-10):
-    """Give this process (its threads created from now on) a real-time priority.
+    """
+    Give this process (its threads created from now on) a real-time priority.
 
     ``SCHED_FIFO`` at ``priority`` (1-99) when permitted (root or
     CAP_SYS_NICE, an ``rtprio`` limit), else the ``nice`` value when
@@ -313,33 +330,34 @@ def set_priority(priority, nice=-10):
     """
     priority = int(priority)
     if priority <= 0:
-        return "none"
+        return 'none'
     try:
         os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(min(priority, 99)))
-        return f"SCHED_FIFO {min(priority, 99)}"
+        return f'SCHED_FIFO {min(priority, 99)}'
     except (AttributeError, OSError):
         pass
     try:
         os.setpriority(os.PRIO_PROCESS, 0, nice)
-        return f"nice {nice}"
+        return f'nice {nice}'
     except OSError as exc:
-        return f"none (neither SCHED_FIFO nor nice {nice} permitted: {exc.strerror})"
+        return f'none (neither SCHED_FIFO nor nice {nice} permitted: {exc.strerror})'
 
 
 def priority_from_env():
     """:func:`set_priority` of ``$REDPAR_RT_PRIORITY`` (``N`` or ``N:NICE``), or None."""
-    text = os.environ.get(PRIORITY_ENV, "").strip()
-    if not text or text == "0":
+    text = os.environ.get(PRIORITY_ENV, '').strip()
+    if not text or text == '0':
         return None
-    prio, _, nice = text.partition(":")
+    prio, _, nice = text.partition(':')
     try:
         return set_priority(int(prio), int(nice) if nice else -10)
     except ValueError:
-        return f"none (${PRIORITY_ENV}={text!r} is not N or N:NICE)"
+        return f'none (${PRIORITY_ENV}={text!r} is not N or N:NICE)'
 
 
 def run_node(cls, name, args=None, until=None, linger=0.25):
-    """The standard ``main()`` shell of a node: init, create, spin, clean shutdown.
+    """
+    The standard ``main()`` shell of a node: init, create, spin, clean shutdown.
 
     Spins (:func:`make_executor`, :func:`spin`) until SIGINT/SIGTERM, or until
     the future ``until(node)`` completes when given; then goes on spinning for
@@ -359,7 +377,7 @@ def run_node(cls, name, args=None, until=None, linger=0.25):
     if node is None:
         return code
     if priority is not None:
-        node.get_logger().info(f"priority: {priority}")
+        node.get_logger().info(f'priority: {priority}')
     executor = None
     try:
         executor = make_executor()
@@ -382,7 +400,8 @@ TEARDOWN_TIMEOUT = 5.0
 
 @contextlib.contextmanager
 def bounded_teardown(timeout=None):
-    """End the process (exit code 1) if the block, a node's DDS teardown, takes longer
+    """
+    End the process (exit code 1) if the block, a node's DDS teardown, takes longer
     than ``timeout`` [s] (default :data:`TEARDOWN_TIMEOUT`), after dumping every
     thread's Python stack to stderr (``Timeout (0:00:05)!`` and the stacks, from
     :func:`faulthandler.dump_traceback_later`).
@@ -406,9 +425,11 @@ def bounded_teardown(timeout=None):
 
 
 def teardown(executor, nodes):
-    """The end of a process's nodes: stop ``executor`` (None: none to stop), destroy
+    """
+    The end of a process's nodes: stop ``executor`` (None: none to stop), destroy
     ``nodes`` in order, shut the default context down, all within
-    :func:`bounded_teardown`. Whatever the process had to send or write must be done."""
+    :func:`bounded_teardown`. Whatever the process had to send or write must be done.
+    """
     import rclpy
     with bounded_teardown():
         shutdown_executor(executor)
@@ -418,13 +439,16 @@ def teardown(executor, nodes):
 
 
 def drive_ticks(*nodes):
-    """The :class:`DrivenTick` objects of ``nodes`` that hand their loop tick over to
-    :func:`spin` (a node's ``drive_ticks()``, e.g. the plant simulator's)."""
-    return [t for n in nodes if hasattr(n, "drive_ticks") for t in n.drive_ticks()]
+    """
+    The :class:`DrivenTick` objects of ``nodes`` that hand their loop tick over to
+    :func:`spin` (a node's ``drive_ticks()``, e.g. the plant simulator's).
+    """
+    return [t for n in nodes if hasattr(n, 'drive_ticks') for t in n.drive_ticks()]
 
 
 def shutdown_executor(executor, timeout=1.0):
-    """Stop ``executor`` and detach its nodes before they are destroyed.
+    """
+    Stop ``executor`` and detach its nodes before they are destroyed.
 
     Destroying the nodes while an EventsExecutor still holds them sometimes
     (1 exit in 8 here) hung the process for good: the last node's
@@ -455,15 +479,17 @@ def loop_publisher(node, msg_type, topic):
     events = PublisherEventCallbacks(
         deadline=lambda info: DEADLINES_MISSED.update({topic: info.total_count_change}),
         incompatible_qos=lambda info: node.get_logger().warn(
-            f"{topic}: a subscription requests an incompatible QoS "
-            f"(policy {info.last_policy_kind})", throttle_duration_sec=5.0))
+            f'{topic}: a subscription requests an incompatible QoS '
+            f'(policy {info.last_policy_kind})', throttle_duration_sec=5.0))
     return node.create_publisher(msg_type, topic, loop_publisher_qos(), event_callbacks=events)
 
 
 def loop_publisher_qos(environ=os.environ):
-    """The QoS of a loop publisher: best effort, volatile, the loop's deadline, keep last
-    1 (keep last :data:`ASYNC_WRITER_DEPTH` when rmw_fastrtps publishes asynchronously)."""
-    if environ.get(PUBLICATION_MODE_ENV) != "ASYNCHRONOUS":  # (rmw_fastrtps's own spelling)
+    """
+    The QoS of a loop publisher: best effort, volatile, the loop's deadline, keep last
+    1 (keep last :data:`ASYNC_WRITER_DEPTH` when rmw_fastrtps publishes asynchronously).
+    """
+    if environ.get(PUBLICATION_MODE_ENV) != 'ASYNCHRONOUS':  # (rmw_fastrtps's own spelling)
         return _LOOP_PUB_QOS
     return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=ASYNC_WRITER_DEPTH,
                       reliability=_LOOP_PUB_QOS.reliability,
@@ -471,7 +497,8 @@ def loop_publisher_qos(environ=os.environ):
 
 
 def loop_subscription(node, msg_type, topic, callback, raw=False, errors=None):
-    """Subscription of a loop topic (best effort, keep last 1, no deadline requested).
+    """
+    Subscription of a loop topic (best effort, keep last 1, no deadline requested).
 
     ``raw``: the callback gets the serialized bytes (deserialize only when needed).
     ``errors``: a :class:`CallbackErrors` that guards the callback.
@@ -480,14 +507,15 @@ def loop_subscription(node, msg_type, topic, callback, raw=False, errors=None):
         callback = errors.guard(topic, callback)
     events = SubscriptionEventCallbacks(
         incompatible_qos=lambda info: node.get_logger().warn(
-            f"{topic}: a publisher offers an incompatible QoS "
-            f"(policy {info.last_policy_kind})", throttle_duration_sec=5.0))
+            f'{topic}: a publisher offers an incompatible QoS '
+            f'(policy {info.last_policy_kind})', throttle_duration_sec=5.0))
     return node.create_subscription(msg_type, topic, callback, LOOP_QOS,
                                     event_callbacks=events, raw=raw)
 
 
 class PolledInput:
-    """The newest message of a loop topic, taken when the node asks for it.
+    """
+    The newest message of a loop topic, taken when the node asks for it.
 
     For inputs a node needs only at its own cycle (the plant's command at its
     tick, the controller's reference when the preview runs out): the
@@ -527,7 +555,7 @@ def time_msg(ns):
 
 
 def _doubles(values):
-    return array.array("d", np.asarray(values, float).tobytes())
+    return array.array('d', np.asarray(values, float).tobytes())
 
 
 # ------------------------------------------------------------------------- joints
@@ -535,25 +563,26 @@ def _order(names, expected):
     """Indices that put ``names`` in the order ``expected``; MessageError when they differ."""
     names = list(names)
     if len(set(names)) != len(names):
-        raise MessageError(f"repeated joint names in {names}")
+        raise MessageError(f'repeated joint names in {names}')
     unknown = [n for n in names if n not in expected]
     missing = [n for n in expected if n not in names]
     if unknown or missing:
-        parts = ([f"unknown joint(s) {unknown}"] if unknown else []) + (
-            [f"missing joint(s) {missing}"] if missing else [])
+        parts = ([f'unknown joint(s) {unknown}'] if unknown else []) + (
+            [f'missing joint(s) {missing}'] if missing else [])
         raise MessageError(f"{'; '.join(parts)} (expected {list(expected)})")
     return [names.index(e) for e in expected]
 
 
-def _check_finite(field, arr, expected, where=""):
+def _check_finite(field, arr, expected, where=''):
     bad = np.flatnonzero(~np.isfinite(arr))
     if len(bad):
         joints = sorted({expected[i % len(expected)] for i in bad})
-        raise MessageError(f"{where}{field} of {joints} is not finite")
+        raise MessageError(f'{where}{field} of {joints} is not finite')
 
 
 def joint_values(names, expected, fields, required=()):
-    """Values of a joint message in the canonical order ``expected``.
+    """
+    Values of a joint message in the canonical order ``expected``.
 
     Parameters
     ----------
@@ -576,6 +605,7 @@ def joint_values(names, expected, fields, required=()):
     MessageError
         Naming the unknown, missing or repeated joints, the field with a wrong
         number of values or the joints whose value is not finite.
+
     """
     order = _order(names, expected)
     out = {}
@@ -584,7 +614,7 @@ def joint_values(names, expected, fields, required=()):
             out[field] = None
             continue
         if len(values) != len(order):
-            raise MessageError(f"{field} has {len(values)} values for {len(order)} joints")
+            raise MessageError(f'{field} has {len(values)} values for {len(order)} joints')
         arr = np.asarray(values, float)[order]
         _check_finite(field, arr, expected)
         out[field] = arr
@@ -592,37 +622,39 @@ def joint_values(names, expected, fields, required=()):
 
 
 def feedback_from_msg(msg, source):
-    """State feedback of a JointState: (q, qdot, effort, truth), arrays or None.
+    """
+    State feedback of a JointState: (q, qdot, effort, truth), arrays or None.
 
     ``source`` ``encoders``: /redpar/joint_states (q, qdot required, effort
     optional); ``ground_truth``: /redpar/platform_state, truth = (pose, velocity) (6,).
     """
-    if source == "encoders":
-        v = joint_values(msg.name, DRIVE_NAMES, {"position": msg.position, "velocity":
-                         msg.velocity, "effort": msg.effort}, ("position", "velocity"))
-        return v["position"], v["velocity"], v["effort"], None
-    v = joint_values(msg.name, COORDINATE_NAMES, {"position": msg.position,
-                     "velocity": msg.velocity}, ("position", "velocity"))
-    return None, None, None, np.concatenate([v["position"], v["velocity"]])
+    if source == 'encoders':
+        v = joint_values(msg.name, DRIVE_NAMES, {'position': msg.position, 'velocity':
+                         msg.velocity, 'effort': msg.effort}, ('position', 'velocity'))
+        return v['position'], v['velocity'], v['effort'], None
+    v = joint_values(msg.name, COORDINATE_NAMES, {'position': msg.position,
+                     'velocity': msg.velocity}, ('position', 'velocity'))
+    return None, None, None, np.concatenate([v['position'], v['velocity']])
 
 
 def _deserialize_joint_state(raw):
     try:
         return deserialize_message(raw, JointState)
     except Exception as exc:  # noqa: BLE001 - rclpy raises several kinds
-        raise MessageError(f"not a sensor_msgs/JointState ({type(exc).__name__}: {exc})") \
+        raise MessageError(f'not a sensor_msgs/JointState ({type(exc).__name__}: {exc})') \
             from None
 
 
 def feedback_decoder(source):
     """:class:`FixedDecoder` of the plant's feedback for ``source`` (what it publishes)."""
-    if source == "encoders":
+    if source == 'encoders':
         return FixedDecoder(joint_state_encoder(DRIVE_NAMES))
-    return FixedDecoder(joint_state_encoder(COORDINATE_NAMES, ("position", "velocity")))
+    return FixedDecoder(joint_state_encoder(COORDINATE_NAMES, ('position', 'velocity')))
 
 
 def feedback_from_raw(raw, source, decoder):
-    """``(stamp [ns], (q, qdot, effort, truth))`` of serialized feedback.
+    """
+    ``(stamp [ns], (q, qdot, effort, truth))`` of serialized feedback.
 
     The plant's own layout takes ``decoder``'s fast path; any other message is
     deserialized and converted by :func:`feedback_from_msg` (by name; a
@@ -631,7 +663,7 @@ def feedback_from_raw(raw, source, decoder):
     fast = decoder(raw)
     if fast is not None:
         stamp, v = fast
-        if source == "encoders":
+        if source == 'encoders':
             return stamp, (v[0:4], v[4:8], v[8:12], None)
         return stamp, (None, None, None, v)
     msg = _deserialize_joint_state(raw)
@@ -640,17 +672,19 @@ def feedback_from_raw(raw, source, decoder):
 
 def command_decoder():
     """:class:`FixedDecoder` of the controller's command (effort of the four drives)."""
-    return FixedDecoder(joint_state_encoder(DRIVE_NAMES, ("effort",)))
+    return FixedDecoder(joint_state_encoder(DRIVE_NAMES, ('effort',)))
 
 
 def command_from_raw(raw, decoder):
-    """``(stamp [ns], torques (4,))`` of a serialized command: ``decoder``'s fast path for
-    the controller's layout, else deserialized and matched by name (MessageError)."""
+    """
+    ``(stamp [ns], torques (4,))`` of a serialized command: ``decoder``'s fast path for
+    the controller's layout, else deserialized and matched by name (MessageError).
+    """
     fast = decoder(raw)
     if fast is not None:
         return fast
     msg = _deserialize_joint_state(raw)
-    u = joint_values(msg.name, DRIVE_NAMES, {"effort": msg.effort}, ("effort",))["effort"]
+    u = joint_values(msg.name, DRIVE_NAMES, {'effort': msg.effort}, ('effort',))['effort']
     return stamp_ns(msg.header.stamp), u
 
 
@@ -665,7 +699,8 @@ def joint_state(stamp, names, position=(), velocity=(), effort=()):
 
 
 class FixedEncoder:
-    """Fast serialization of messages of one fixed shape (names and lengths fixed).
+    """
+    Fast serialization of messages of one fixed shape (names and lengths fixed).
 
     ``build(stamp, values)`` makes the message the ordinary way from a stamp
     [ns] and a flat array of ``n`` doubles. It is built and serialized once
@@ -679,43 +714,44 @@ class FixedEncoder:
     _SEC, _NSEC = 0x5A5A5A5A, 0x3A5A5A5A  # stamp sentinel (nanosec < 1e9)
 
     def __init__(self, build, n):
-        sentinels = (np.arange(n, dtype=np.uint64) + np.uint64(0x7FE5A5A5A5A50000)).view("<f8")
+        sentinels = (np.arange(n, dtype=np.uint64) + np.uint64(0x7FE5A5A5A5A50000)).view('<f8')
         msg = build(self._SEC * 1_000_000_000 + self._NSEC, sentinels)
         # The exact CDR bytes (zero padding, no trailing slack): rclpy's
         # serialize_message leaves padding uninitialised and adds slack bytes,
         # which strict readers (rosbags) of a recording refuse.
-        module = type(msg).__module__.split(".")[0]
-        data = encode(f"{module}/msg/{type(msg).__name__}", msg)
-        self._stamp = self._find(data, struct.pack("<iI", self._SEC, self._NSEC))
+        module = type(msg).__module__.split('.')[0]
+        data = encode(f'{module}/msg/{type(msg).__name__}', msg)
+        self._stamp = self._find(data, struct.pack('<iI', self._SEC, self._NSEC))
         offsets = np.array([self._find(data, v.tobytes()) for v in sentinels], dtype=np.int64)
         self.template = bytearray(data)
         if len(offsets) and np.all(offsets % 8 == offsets[0] % 8):
             self._base = int(offsets[0] % 8)
             self._idx = (offsets - self._base) // 8
         else:  # pragma: no cover - CDR aligns doubles to 8 bytes
-            raise ValueError("doubles of the message are not 8-byte aligned alike")
+            raise ValueError('doubles of the message are not 8-byte aligned alike')
         self.n = n
 
     @staticmethod
     def _find(data, pattern):
         at = data.find(pattern)
         if at < 0 or data.find(pattern, at + 1) >= 0:
-            raise ValueError("sentinel not found exactly once in the serialized message")
+            raise ValueError('sentinel not found exactly once in the serialized message')
         return at
 
     def __call__(self, stamp, values):
         """CDR bytes of ``build(stamp, values)``; ``values`` (n,) doubles."""
         buf = bytearray(self.template)
         sec, nsec = divmod(int(stamp), 1_000_000_000)
-        struct.pack_into("<iI", buf, self._stamp, sec, nsec)
-        view = np.frombuffer(buf, dtype="<f8", offset=self._base,
+        struct.pack_into('<iI', buf, self._stamp, sec, nsec)
+        view = np.frombuffer(buf, dtype='<f8', offset=self._base,
                              count=(len(buf) - self._base) // 8)
         view[self._idx] = values
         return bytes(buf)
 
 
 class FixedDecoder:
-    """Fast parsing of the messages a :class:`FixedEncoder` makes (names and lengths fixed).
+    """
+    Fast parsing of the messages a :class:`FixedEncoder` makes (names and lengths fixed).
 
     ``decoder(raw)`` returns ``(stamp [ns], values)`` - the ``n`` doubles of
     ``encoder``, a new array - when ``raw`` has exactly the encoder's layout:
@@ -750,14 +786,14 @@ class FixedDecoder:
         for a, b, ref in self._runs:
             if raw[a:b] != ref:
                 return None
-        values = np.frombuffer(raw, "<f8", count=self._count, offset=self._base)[self._idx]
+        values = np.frombuffer(raw, '<f8', count=self._count, offset=self._base)[self._idx]
         if not np.isfinite(values).all():
             return None  # the full path names the field and the joints
-        sec, nsec = struct.unpack_from("<iI", raw, self._stamp)
+        sec, nsec = struct.unpack_from('<iI', raw, self._stamp)
         return sec * 1_000_000_000 + nsec, values
 
 
-def joint_state_encoder(names, fields=("position", "velocity", "effort")):
+def joint_state_encoder(names, fields=('position', 'velocity', 'effort')):
     """FixedEncoder of a JointState of ``names``; values = the fields concatenated."""
     m = len(names)
 
@@ -794,7 +830,8 @@ def reference_msg(stamp, window, dt):
 
 
 def reference_window_from_msg(msg, dt, tolerance=1e-6):
-    """(stamp [ns], ReferenceWindow) of a /redpar/reference message.
+    """
+    (stamp [ns], ReferenceWindow) of a /redpar/reference message.
 
     Points must be ``dt`` apart (``time_from_start = i dt`` within
     ``tolerance`` s) and carry positions, velocities and accelerations of the
@@ -803,24 +840,25 @@ def reference_window_from_msg(msg, dt, tolerance=1e-6):
     Raises
     ------
     MessageError
+
     """
     points = msg.points
     if not points:
-        raise MessageError("the reference has no points")
+        raise MessageError('the reference has no points')
     order = _order(msg.joint_names, COORDINATE_NAMES)
     t = np.array([p.time_from_start.sec + 1e-9 * p.time_from_start.nanosec for p in points])
     bad = np.flatnonzero(np.abs(t - dt * np.arange(len(points))) > tolerance)
     if len(bad):
         i = int(bad[0])
-        raise MessageError(f"point {i} has time_from_start {t[i]:.6f} s, expected "
-                           f"{i * dt:.6f} s (points {dt:g} s apart)")
+        raise MessageError(f'point {i} has time_from_start {t[i]:.6f} s, expected '
+                           f'{i * dt:.6f} s (points {dt:g} s apart)')
     out = []
-    for field in ("positions", "velocities", "accelerations"):
+    for field in ('positions', 'velocities', 'accelerations'):
         rows = [getattr(p, field) for p in points]
         for i, row in enumerate(rows):
             if len(row) != len(order):
-                raise MessageError(f"point {i}: {field} has {len(row)} values for "
-                                   f"{len(order)} joints")
+                raise MessageError(f'point {i}: {field} has {len(row)} values for '
+                                   f'{len(order)} joints')
         arr = np.array(rows, float)[:, order]
         _check_finite(field, arr.ravel(), COORDINATE_NAMES)
         out.append(arr)
@@ -829,7 +867,8 @@ def reference_window_from_msg(msg, dt, tolerance=1e-6):
 
 
 class ReferenceDecoder:
-    """:func:`reference_window_from_msg` of serialized references, fast for the
+    """
+    :func:`reference_window_from_msg` of serialized references, fast for the
     trajectory publisher's own layout.
 
     ``decoder(raw)`` returns ``(stamp [ns], ReferenceWindow)``. The first
@@ -860,8 +899,8 @@ class ReferenceDecoder:
         try:
             msg = deserialize_message(raw, JointTrajectory)
         except Exception as exc:  # noqa: BLE001 - rclpy raises several kinds
-            raise MessageError(f"not a trajectory_msgs/JointTrajectory ({type(exc).__name__}: "
-                               f"{exc})") from None
+            raise MessageError(f'not a trajectory_msgs/JointTrajectory ({type(exc).__name__}: '
+                               f'{exc})') from None
         out = reference_window_from_msg(msg, self.dt)
         if len(raw) not in self._layouts and len(self._layouts) < self.MAX_LAYOUTS:
             self._learn(len(raw), len(out[1].t))
@@ -878,7 +917,8 @@ class ReferenceDecoder:
 
 
 class ReferenceInput:
-    """The /redpar/reference stream of a controller, re-sampled at feedback stamps.
+    """
+    The /redpar/reference stream of a controller, re-sampled at feedback stamps.
 
     Messages come in raw (``raw=True`` subscription), each parsed once, at the
     first :meth:`window` after it arrived (the fast decoder, ~5-10 us; the
@@ -899,6 +939,7 @@ class ReferenceInput:
     dt : float [s]
     reject : callable
         ``reject(topic, reason)`` for a message that does not convert.
+
     """
 
     def __init__(self, dt, reject):
@@ -919,7 +960,8 @@ class ReferenceInput:
         return 0 if self.parsed is None else len(self.parsed[1].t)
 
     def window(self, stamp, rows, strict=False, count=True):
-        """ReferenceWindow at ``stamp`` [ns] with >= 1 row, or None (none yet, or stale).
+        """
+        ReferenceWindow at ``stamp`` [ns] with >= 1 row, or None (none yet, or stale).
 
         At most ``rows`` rows (the law's horizon); re-sampled by a
         :class:`redpar_ros.loop.WindowShifter` of the message in use (see the
@@ -950,14 +992,14 @@ class ReferenceInput:
 # ------------------------------------------------------------------------- diagnostics
 def _fmt(value):
     if isinstance(value, float):
-        return f"{value:.6g}"
+        return f'{value:.6g}'
     return str(value)
 
 
 def diagnostic_status(node, level, message, values):
     """DiagnosticStatus of ``node`` (name ``redpar/<node name>``, hardware id redpar)."""
-    return DiagnosticStatus(level=level, name=f"redpar/{node.get_name()}", message=message,
-                            hardware_id="redpar",
+    return DiagnosticStatus(level=level, name=f'redpar/{node.get_name()}', message=message,
+                            hardware_id='redpar',
                             values=[KeyValue(key=k, value=_fmt(v)) for k, v in values.items()])
 
 
@@ -969,8 +1011,10 @@ def diagnostic_array(node, statuses):
 
 
 def diagnostics_publisher(node):
-    """``publish(level, message, values)`` of the node's status on /diagnostics
-    (its ``publisher`` attribute: the rclpy publisher, for :class:`ReadersGate`)."""
+    """
+    ``publish(level, message, values)`` of the node's status on /diagnostics
+    (its ``publisher`` attribute: the rclpy publisher, for :class:`ReadersGate`).
+    """
     pub = node.create_publisher(DiagnosticArray, TOPIC_DIAGNOSTICS, DIAGNOSTICS_QOS)
 
     def publish(level, message, values):
@@ -984,7 +1028,8 @@ PROBE_REPEAT = 0.05  # [s] real time: a ReadersGate's probe is sent again this o
 
 
 class ReadersGate:
-    """Holds a node's start until the readers of its writers have matched them.
+    """
+    Holds a node's start until the readers of its writers have matched them.
 
     ``writer``: the writer whose subscriptions are counted (the writer's side
     of each match), until it has ``count``. That is not enough: a reader that
@@ -1037,12 +1082,13 @@ class ReadersGate:
     Attributes: ``open`` (bool), ``waited`` [s] from the first :meth:`ready` to
     the opening, ``text`` ("waiting for N subscription(s) on TOPIC", for the
     node's diagnostics).
+
     """
 
     def __init__(self, node, writer, count, topic, probe, probe_msg=None, repeat=None,
                  timeout=READERS_TIMEOUT):
         self.node, self.writer, self.count, self.topic = node, writer, int(count), topic
-        self.text = f"waiting for {self.count} subscription(s) on {topic}"
+        self.text = f'waiting for {self.count} subscription(s) on {topic}'
         if probe_msg is None:
             def probe_msg():
                 return diagnostic_array(node, [diagnostic_status(node, WARN, self.text, {})])
@@ -1053,7 +1099,7 @@ class ReadersGate:
         self.waited = 0.0  # [s] from the first call to the opening
         self.first = None
         if not self.open:
-            node.get_logger().info(f"{self.text} before the first step")
+            node.get_logger().info(f'{self.text} before the first step')
 
     def ready(self, now):
         """Whether the node may start; ``now``: a monotonic time [s]."""
@@ -1073,12 +1119,12 @@ class ReadersGate:
         # it, as a reader re-made or lost by discovery can make it: a CI run's controller
         # waited its whole 60 s so, the timeout checked only while counted)
         if counted and self.probe.wait_for_all_acked(Duration(seconds=0)):
-            self.node.get_logger().info(f"{self.count} subscription(s) on {self.topic}, "
-                                        "matched: starting")
+            self.node.get_logger().info(f'{self.count} subscription(s) on {self.topic}, '
+                                        'matched: starting')
         elif now - self.probe_at > self.timeout:
             self.node.get_logger().warning(
-                f"{self.probe.topic_name} probe not acknowledged by every reader after "
-                f"{self.timeout:g} s: starting anyway")
+                f'{self.probe.topic_name} probe not acknowledged by every reader after '
+                f'{self.timeout:g} s: starting anyway')
         else:
             return False
         self.open, self.waited = True, now - self.first
@@ -1089,43 +1135,44 @@ def worst(conditions):
     """(level, message) of the worst (level, text) conditions; OK when none."""
     conditions = [c for c in conditions if c is not None]
     if not conditions:
-        return OK, "ok"
+        return OK, 'ok'
     top = max(c[0] for c in conditions)
-    return top, "; ".join(text for level, text in conditions if level == top)
+    return top, '; '.join(text for level, text in conditions if level == top)
 
 
 def cycle_values(s):
     """Diagnostic key/values of a :meth:`redpar_ros.loop.CycleStats.snapshot`."""
-    return {"rate achieved [Hz]": s["rate_hz"], "compute median [ms]": s["compute_median_s"]
-            * 1e3, "compute max [ms]": s["compute_max_s"] * 1e3, "late cycles": s["late_total"],
-            "late cycles (last window)": s["late"]}
+    return {'rate achieved [Hz]': s['rate_hz'], 'compute median [ms]': s['compute_median_s']
+            * 1e3, 'compute max [ms]': s['compute_max_s'] * 1e3, 'late cycles': s['late_total'],
+            'late cycles (last window)': s['late']}
 
 
 def latency_values(samples):
     """``latency median [ms]`` and ``latency max [ms]`` of ``samples`` [s] (0 when empty)."""
     lat = sorted(samples) or [0.0]
-    return {"latency median [ms]": lat[len(lat) // 2] * 1e3, "latency max [ms]": lat[-1] * 1e3}
+    return {'latency median [ms]': lat[len(lat) // 2] * 1e3, 'latency max [ms]': lat[-1] * 1e3}
 
 
 def switch_values(switches):
     """Diagnostic key/values of the strategy switches (the last one and the worst bump)."""
     if not switches:
-        return {"switches": 0}
+        return {'switches': 0}
     last = switches[-1]
-    out = {"switches": len(switches),
-           "last switch": f"{last.source}->{last.target} at cycle {last.cycle}",
-           "switch bump [N m]": last.bump, "switch jump [N m]": last.jump,
-           "steady step of new law [N m]": last.steady, "bump / steady step": last.ratio}
+    out = {'switches': len(switches),
+           'last switch': f'{last.source}->{last.target} at cycle {last.cycle}',
+           'switch bump [N m]': last.bump, 'switch jump [N m]': last.jump,
+           'steady step of new law [N m]': last.steady, 'bump / steady step': last.ratio}
     measured = [r for r in switches if r.ratio is not None]
     if measured:
         w = max(measured, key=lambda r: r.bump)
-        out.update({"worst switch bump [N m]": w.bump, "worst switch": f"{w.source}->"
-                    f"{w.target} at cycle {w.cycle}", "worst bump / steady step": w.ratio})
+        out.update({'worst switch bump [N m]': w.bump, 'worst switch': f'{w.source}->'
+                    f'{w.target} at cycle {w.cycle}', 'worst bump / steady step': w.ratio})
     return out
 
 
 class LogThrottle:
-    """At most one message per ``period`` [s] and key, without rclpy's cost per call.
+    """
+    At most one message per ``period`` [s] and key, without rclpy's cost per call.
 
     rclpy's logger identifies its caller on every call that passes the severity
     (``inspect`` and file-system look-ups, for its ``once``/``throttle``
@@ -1142,9 +1189,11 @@ class LogThrottle:
         self.suppressed = 0
 
     def __call__(self, level, key, text):
-        """Log ``text`` at ``level`` (debug, info, warn, error, fatal) unless ``key`` logged
+        """
+        Log ``text`` at ``level`` (debug, info, warn, error, fatal) unless ``key`` logged
         within the period; ``text`` may be a callable (formatted only when logged).
-        Returns True when logged."""
+        Returns True when logged.
+        """
         now = self.clock()
         if now < self._next.get(key, -math.inf):
             self.suppressed += 1
@@ -1153,13 +1202,13 @@ class LogThrottle:
         text = text() if callable(text) else text
         # one call site per severity: rclpy refuses a call site that changes severity
         # ("Logger severity cannot be changed between calls")
-        if level == "error":
+        if level == 'error':
             self.logger.error(text)
-        elif level == "warn":
+        elif level == 'warn':
             self.logger.warn(text)
-        elif level == "info":
+        elif level == 'info':
             self.logger.info(text)
-        elif level == "fatal":
+        elif level == 'fatal':
             self.logger.fatal(text)
         else:
             self.logger.debug(text)
@@ -1167,7 +1216,8 @@ class LogThrottle:
 
 
 class CallbackErrors:
-    """Exceptions caught in a node's callbacks: counted, logged (throttled) and reported.
+    """
+    Exceptions caught in a node's callbacks: counted, logged (throttled) and reported.
 
     rclpy's EventsExecutor logs an exception that escapes a callback and then
     never calls that subscription's callback again: the node would run on,
@@ -1182,7 +1232,7 @@ class CallbackErrors:
     def __init__(self, node):
         self.log = LogThrottle(node.get_logger(), 1.0)
         self.count = 0
-        self.last = ""
+        self.last = ''
         self._reported = 0
 
     def guard(self, name, callback):
@@ -1192,9 +1242,9 @@ class CallbackErrors:
                 return callback(*args)
             except Exception as exc:  # noqa: BLE001 - reported, and the callback stays alive
                 self.count += 1
-                self.last = f"{name}: {type(exc).__name__}: {exc}"
-                self.log("error", name, lambda: f"callback {self.last} "
-                         "(caught; the node goes on and reports ERROR)")
+                self.last = f'{name}: {type(exc).__name__}: {exc}'
+                self.log('error', name, lambda: f'callback {self.last} '
+                         '(caught; the node goes on and reports ERROR)')
                 return None
         guarded.__wrapped__ = callback
         return guarded
@@ -1204,30 +1254,32 @@ class CallbackErrors:
         if self.count == self._reported:
             return None
         new, self._reported = self.count - self._reported, self.count
-        return ERROR, f"{new} callback errors, last {self.last}"
+        return ERROR, f'{new} callback errors, last {self.last}'
 
     def values(self):
         """Diagnostic key/values."""
-        out = {"callback errors": self.count}
+        out = {'callback errors': self.count}
         if self.last:
-            out["last callback error"] = self.last
+            out['last callback error'] = self.last
         return out
 
 
 class Rejections:
-    """Counts rejected messages per topic and logs the reason, at most once a second
-    per topic (:class:`LogThrottle`)."""
+    """
+    Counts rejected messages per topic and logs the reason, at most once a second
+    per topic (:class:`LogThrottle`).
+    """
 
     def __init__(self, node):
         self.node = node
         self.counts = {}
-        self.last_reason = ""
+        self.last_reason = ''
         self.log = LogThrottle(node.get_logger(), 1.0)
 
     def __call__(self, topic, reason):
         self.counts[topic] = self.counts.get(topic, 0) + 1
-        self.last_reason = f"{topic}: {reason}"
-        self.log("warn", topic, lambda: f"rejected a message on {topic}: {reason}")
+        self.last_reason = f'{topic}: {reason}'
+        self.log('warn', topic, lambda: f'rejected a message on {topic}: {reason}')
 
     @property
     def total(self):
@@ -1235,10 +1287,10 @@ class Rejections:
 
     def values(self):
         """Diagnostic key/values."""
-        out = {f"rejected {t}": n for t, n in sorted(self.counts.items())}
-        out["rejected total"] = self.total
+        out = {f'rejected {t}': n for t, n in sorted(self.counts.items())}
+        out['rejected total'] = self.total
         if self.last_reason:
-            out["last rejection"] = self.last_reason
+            out['last rejection'] = self.last_reason
         return out
 
 
@@ -1249,7 +1301,7 @@ def descriptor(description, lo=None, hi=None, integer=False, read_only=False, ch
     d = ParameterDescriptor(description=description, read_only=read_only,
                             dynamic_typing=dynamic)
     if choices:
-        d.additional_constraints = "one of: " + ", ".join(choices)
+        d.additional_constraints = 'one of: ' + ', '.join(choices)
     if lo is not None and hi is not None and math.isfinite(lo) and math.isfinite(hi):
         if integer:
             d.integer_range = [IntegerRange(from_value=int(lo), to_value=int(hi), step=1)]
@@ -1265,7 +1317,8 @@ def declare(node, name, default, description, **kw):
 
 
 def declare_all(node, table):
-    """Declare the parameters of ``table`` and return their values by name.
+    """
+    Declare the parameters of ``table`` and return their values by name.
 
     ``table`` rows: ``(name, default, description, options)`` with the
     options of :func:`descriptor`; a default may be a ``Parameter.Type`` (no
@@ -1283,7 +1336,8 @@ def to_ros(value):
 
 
 def declare_strategy_parameters(node, loop):
-    """Declare every strategy's gains (:func:`strategy_parameters`) on ``node``.
+    """
+    Declare every strategy's gains (:func:`strategy_parameters`) on ``node``.
 
     Defaults are the live controllers' values (robot file, then ``PARAMS``);
     values from a params file that differ are staged on ``loop`` (validated:
@@ -1301,7 +1355,8 @@ def declare_strategy_parameters(node, loop):
 
 
 def strategy_parameters():
-    """ROS names of every strategy's gains, from the controllers' ``PARAMS``.
+    """
+    ROS names of every strategy's gains, from the controllers' ``PARAMS``.
 
     Returns
     -------
@@ -1309,6 +1364,7 @@ def strategy_parameters():
         ``"<strategy>.<name>"`` -> ``(strategy, core name, ParamSpec)``; a
         trailing underscore of the core name is dropped (GPC's ``lambda_`` is
         ``gpc.lambda``).
+
     """
     out = {}
     for strategy, cls in sorted(CONTROLLERS.items()):
@@ -1319,9 +1375,9 @@ def strategy_parameters():
 
 def spec_descriptor(spec):
     """ParameterDescriptor of a controller ParamSpec (its range and description)."""
-    text = f"{spec.description}; range {spec.range_text()}"
+    text = f'{spec.description}; range {spec.range_text()}'
     if spec.length and spec.broadcast:
-        text += " (a single number sets all)"
+        text += ' (a single number sets all)'
     scalar = not spec.length
     return descriptor(text, lo=spec.lo if scalar else None, hi=spec.hi, integer=spec.integer,
                       choices=spec.choices, dynamic=bool(spec.length and spec.broadcast))

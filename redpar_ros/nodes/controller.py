@@ -1,4 +1,5 @@
-"""The ``controller`` node: drive torques from the encoders and the reference.
+"""
+The ``controller`` node: drive torques from the encoders and the reference.
 
 Triggered by the feedback (read, compute, write in one cycle, like a drive bus
 cycle): each /redpar/joint_states message is answered by one /redpar/command
@@ -16,22 +17,45 @@ import time
 import numpy as np
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.node import Node
+from redpar_ros.controllers import COMMON_PARAMS, ParameterError
+from redpar_ros.loop import check_takeover_time, ControlLoop, CycleStats, LawTimes
+from redpar_ros.model import ModelError, RobotModel
+from redpar_ros.nodes.common import (
+    CallbackErrors,
+    cycle_values,
+    DEADLINES_MISSED,
+    declare,
+    declare_all,
+    declare_strategy_parameters,
+    DIAGNOSTICS_PERIOD,
+    diagnostics_publisher,
+    DRIVE_NAMES,
+    ERROR,
+    feedback_decoder,
+    feedback_from_raw,
+    joint_state_encoder,
+    LogThrottle,
+    loop_publisher,
+    loop_subscription,
+    MessageError,
+    PolledInput,
+    PROBE_REPEAT,
+    ReadersGate,
+    ReferenceInput,
+    Rejections,
+    run_node,
+    steady_clock,
+    switch_values,
+    TOPIC_COMMAND,
+    TOPIC_JOINT_STATES,
+    TOPIC_PLATFORM_STATE,
+    TOPIC_REFERENCE,
+    WARN,
+    worst,
+)
+from redpar_ros.nodes.parameters import CONTROLLER, SOURCES
 from sensor_msgs.msg import JointState
 from trajectory_msgs.msg import JointTrajectory
-
-from redpar_ros.controllers import COMMON_PARAMS, ParameterError
-from redpar_ros.loop import ControlLoop, CycleStats, LawTimes, check_takeover_time
-from redpar_ros.model import ModelError, RobotModel
-from redpar_ros.nodes.common import (DEADLINES_MISSED, DIAGNOSTICS_PERIOD, DRIVE_NAMES, ERROR,
-                                     PROBE_REPEAT, TOPIC_COMMAND, TOPIC_JOINT_STATES,
-                                     TOPIC_PLATFORM_STATE, TOPIC_REFERENCE, WARN, CallbackErrors,
-                                     LogThrottle, MessageError, PolledInput, ReadersGate,
-                                     ReferenceInput, Rejections, cycle_values, declare,
-                                     declare_all, declare_strategy_parameters,
-                                     diagnostics_publisher, feedback_decoder, feedback_from_raw,
-                                     joint_state_encoder, loop_publisher, loop_subscription,
-                                     run_node, steady_clock, switch_values, worst)
-from redpar_ros.nodes.parameters import CONTROLLER, SOURCES
 
 STATE_TOPIC = dict(zip(SOURCES, (TOPIC_JOINT_STATES, TOPIC_PLATFORM_STATE)))
 
@@ -40,20 +64,20 @@ class ControllerNode(Node):
     """Estimator + control law between /redpar/joint_states and /redpar/command."""
 
     def __init__(self, **kwargs):
-        super().__init__("controller", **kwargs)
+        super().__init__('controller', **kwargs)
         p = declare_all(self, CONTROLLER)
         self.source = p.state_source
         common = {k: declare(self, k, s.default, s.description, lo=s.lo, hi=s.hi,
                              choices=s.choices) for k, s in COMMON_PARAMS.items()}
         if self.source not in SOURCES:
-            raise ValueError(f"state_source must be one of {list(SOURCES)}, got {self.source!r}")
+            raise ValueError(f'state_source must be one of {list(SOURCES)}, got {self.source!r}')
         self.dt = 1.0 / p.rate_hz
         self.loop = ControlLoop(RobotModel.default(), self.dt, p.strategy, **common,
                                 feedback_timeout=p.feedback_timeout,
                                 takeover_time=p.takeover_time, gap_fallback=p.gap_fallback)
         self.gains = declare_strategy_parameters(self, self.loop)  # idc.kp, gpc.lambda, ...
         self.add_on_set_parameters_callback(self._on_set)
-        self.strict = bool(self.get_parameter("use_sim_time").value)
+        self.strict = bool(self.get_parameter('use_sim_time').value)
         self.loop.realtime = not self.strict  # bounded steps (gpc.qp_time_limit) in real time
         self.clock, self.stats = steady_clock(), CycleStats(self.dt)
         self.rejected = Rejections(self)
@@ -67,8 +91,8 @@ class ControllerNode(Node):
         self.law_ns = self.law_times.times  # (the estimates themselves)
         self.takeovers_logged = 0
         self.staged_sets = 0  # parameter sets staged since the last line about them
-        self.fault, self.saturated, self.prepare_failures = "", 0, 0
-        self.encode = joint_state_encoder(DRIVE_NAMES, ("effort",))
+        self.fault, self.saturated, self.prepare_failures = '', 0, 0
+        self.encode = joint_state_encoder(DRIVE_NAMES, ('effort',))
         self.pub = loop_publisher(self, JointState, TOPIC_COMMAND)
         self.diagnose = diagnostics_publisher(self)
         # real time: the first answer waits until the readers (plant, recorder) have
@@ -85,9 +109,9 @@ class ControllerNode(Node):
         else:  # real time: read when the cycle needs it (no wake-up per reference)
             self.ref_input = PolledInput(self, JointTrajectory, TOPIC_REFERENCE, raw=True)
         self.create_timer(DIAGNOSTICS_PERIOD,
-                          self.errors.guard("diagnostics", self._publish_diagnostics),
+                          self.errors.guard('diagnostics', self._publish_diagnostics),
                           clock=self.clock)
-        self.get_logger().info(f"{p.strategy} at {p.rate_hz:g} Hz, state from {self.source}, "
+        self.get_logger().info(f'{p.strategy} at {p.rate_hz:g} Hz, state from {self.source}, '
                                f"{'lockstep (sim time)' if self.strict else 'real time'}")
 
     def _now(self):
@@ -98,18 +122,18 @@ class ControllerNode(Node):
         for p in params:
             if p.name in self.gains:
                 changes[self.gains[p.name]] = named[p.name] = p.value
-            elif p.name == "strategy" or p.name in COMMON_PARAMS:
+            elif p.name == 'strategy' or p.name in COMMON_PARAMS:
                 changes[p.name] = named[p.name] = p.value
         try:
             takeover = [check_takeover_time(p.value) for p in params
-                        if p.name == "takeover_time"]
+                        if p.name == 'takeover_time']
             self.loop.request(changes)
         except ParameterError as exc:
             return SetParametersResult(successful=False, reason=str(exc))
         for p in params:
-            if p.name == "feedback_timeout":
+            if p.name == 'feedback_timeout':
                 self.loop.feedback.timeout = p.value
-            elif p.name == "gap_fallback":  # (a bool: rclpy rejects another type)
+            elif p.name == 'gap_fallback':  # (a bool: rclpy rejects another type)
                 self.loop.gap_fallback = bool(p.value)
         if takeover:
             self.loop.takeover_time = takeover[-1]  # (the next take-over's)
@@ -117,14 +141,15 @@ class ControllerNode(Node):
             # thread (with a line per set, CI's storm of 100 sets a second made 5 % of the
             # periods late); every change is on /parameter_events all the same
             self.staged_sets += 1
-            if self.log("info", "staged", lambda: f"staged for the next cycle: {named}" + (
-                    f" ({self.staged_sets - 1} more since the last such line: "
-                    f"/parameter_events has them all)" if self.staged_sets > 1 else "")):
+            if self.log('info', 'staged', lambda: f'staged for the next cycle: {named}' + (
+                    f' ({self.staged_sets - 1} more since the last such line: '
+                    f'/parameter_events has them all)' if self.staged_sets > 1 else '')):
                 self.staged_sets = 0
         return SetParametersResult(successful=True)
 
     def use_intra_process(self, plant):
-        """Composed with ``plant`` (a :class:`PlantSimulator`, real time): in-process delivery.
+        """
+        Composed with ``plant`` (a :class:`PlantSimulator`, real time): in-process delivery.
 
         Like rclcpp's intra-process communication: the plant hands each state
         to :meth:`_on_feedback` right after publishing it, and each command
@@ -157,8 +182,8 @@ class ControllerNode(Node):
         if not self.strict:  # real time: ROS time is the system clock (no rclpy Time, ~10 us)
             age = (time.time_ns() - stamp) * 1e-9
             if abs(age) > self.loop.feedback.timeout:
-                return self.rejected(topic, f"stale: {age * 1e3:.1f} ms old" if age > 0 else
-                                     f"stamped {-age * 1e3:.1f} ms in the future")
+                return self.rejected(topic, f'stale: {age * 1e3:.1f} ms old' if age > 0 else
+                                     f'stamped {-age * 1e3:.1f} ms in the future')
         self.loop.note_feedback(self._now(), restart=not self.strict)
         if stamp == self.answered:
             if self.strict and self.last_cmd is not None:
@@ -199,13 +224,13 @@ class ControllerNode(Node):
             u = self.loop.step(X, window, u_applied=effort, t=self._loop_time(stamp),
                                late=late)
         except Exception as exc:  # noqa: BLE001 - a failing law must not stop the node
-            self.fault = f"{type(exc).__name__}: {exc}"
-            return self.log("error", "no command", lambda: f"no command: {self.fault}")
+            self.fault = f'{type(exc).__name__}: {exc}'
+            return self.log('error', 'no command', lambda: f'no command: {self.fault}')
         self.stats.work(time.perf_counter() - t0)
-        self.saturated += bool(self.loop.last_info.get("saturated", False))
+        self.saturated += bool(self.loop.last_info.get('saturated', False))
         self.last_cmd = self.encode(stamp, u)
         self.pub.publish(self.last_cmd)
-        self.answered, self.fault = stamp, ""
+        self.answered, self.fault = stamp, ''
         for deliver in self.listeners:
             deliver(self.last_cmd)
         if not self.strict:  # (the law's step to its command handed on: what the deadline
@@ -227,25 +252,30 @@ class ControllerNode(Node):
         # re-sampled took 29 us median, 119 us with a new message to read, composed)
 
     def _deadline(self, stamp, window):
-        """Real time: (late, key). ``late``: the active law's torque would come after the
+        """
+        Real time: (late, key). ``late``: the active law's torque would come after the
         period it is for has begun (``stamp`` + dt), at the rate its cycles took lately
         from here to the command published and handed on (prepared or full steps, as this
         one will be): the drives would apply it a period late, so the gap fallback answers
-        (ControlLoop.step). ``key``: the estimate's."""
+        (ControlLoop.step). ``key``: the estimate's.
+        """
         if self.strict:
             return False, None
         key = (self.loop.strategy, self.loop.prepared_for(window))
         return self.law_times.late(time.time_ns(), stamp, self.dt_ns, key), key
 
     def _time_law(self, key, ns):
-        """Learn the cycle time ``ns`` (step to command handed on) of the law under
-        ``key``; a fallback's cycle decays the law's estimates instead."""
+        """
+        Learn the cycle time ``ns`` (step to command handed on) of the law under
+        ``key``; a fallback's cycle decays the law's estimates instead.
+        """
         info = self.loop.last_info
-        self.law_times.learn((key[0], bool(info.get("prepared", False))), ns,
-                             fallback=bool(info.get("fallback")))
+        self.law_times.learn((key[0], bool(info.get('prepared', False))), ns,
+                             fallback=bool(info.get('fallback')))
 
     def _window(self, stamp):
-        """The reference window at ``stamp`` in a cycle that was not prepared for it.
+        """
+        The reference window at ``stamp`` in a cycle that was not prepared for it.
 
         Real time: from the message in use when it covers the rows needed; a new
         message is read (and its re-sampler built: ~90 us, composed) only when it
@@ -270,7 +300,8 @@ class ControllerNode(Node):
             self.ref.put(raw)
 
     def _prepare(self, stamp, law=True):
-        """After the command is out: the next cycle's reference window and the law's preparation.
+        """
+        After the command is out: the next cycle's reference window and the law's preparation.
 
         The feedback expected next is stamped one period later (the plant's
         time line). What needs no state is done now, in the idle time before
@@ -288,25 +319,27 @@ class ControllerNode(Node):
             return
         self.next = (stamp, rows, window)  # (a change of horizon staged since: not used)
         try:
-            self.loop.prepare(window, estimate=self.source == "encoders", law=law,
+            self.loop.prepare(window, estimate=self.source == 'encoders', law=law,
                               t=self._loop_time(stamp))
         except Exception as exc:  # noqa: BLE001 - a failed preparation leaves the full cycle
             self.prepare_failures += 1
             # (bound now: ``exc`` is unbound once the except clause ends)
-            self.log("warn", "prepare", lambda exc=exc: f"preparation failed, full cycles: {exc}")
+            self.log('warn', 'prepare', lambda exc=exc: f'preparation failed, full cycles: {exc}')
 
     def _loop_time(self, stamp):
-        """The loop's time [s] of a feedback ``stamp`` [ns]: since the first state's (the
-        time axis of ControlLoop.step and prepare, for take-overs)."""
+        """
+        The loop's time [s] of a feedback ``stamp`` [ns]: since the first state's (the
+        time axis of ControlLoop.step and prepare, for take-overs).
+        """
         return (stamp - self.t0_ns) * 1e-9
 
     def _log_takeover(self, takeover):
         """A take-over started (rare: the first cycle or a restart): say how far off."""
         self.get_logger().info(
-            f"taking over {np.linalg.norm(takeover.e_p[:2]) * 1e3:.3g} mm, "
-            f"{abs(takeover.e_p[2]) * 1e3:.3g} mrad, "
-            f"{np.linalg.norm(takeover.e_v[:2]) * 1e3:.3g} mm/s off the reference: "
-            f"blending onto it in {takeover.T:.3g} s (takeover_time {self.loop.takeover_time:g})")
+            f'taking over {np.linalg.norm(takeover.e_p[:2]) * 1e3:.3g} mm, '
+            f'{abs(takeover.e_p[2]) * 1e3:.3g} mrad, '
+            f'{np.linalg.norm(takeover.e_v[:2]) * 1e3:.3g} mm/s off the reference: '
+            f'blending onto it in {takeover.T:.3g} s (takeover_time {self.loop.takeover_time:g})')
 
     def _publish_diagnostics(self):
         now = self._now()
@@ -314,27 +347,27 @@ class ControllerNode(Node):
         stale = loop.feedback_stale(now)
         s = self.stats.snapshot(now)
         level, text = worst([
-            (ERROR, f"controller fault: {self.fault}") if self.fault else None,
+            (ERROR, f'controller fault: {self.fault}') if self.fault else None,
             self.errors.status(),
-            (ERROR, f"feedback stale ({age * 1e3:.0f} ms): not commanding") if stale else None,
+            (ERROR, f'feedback stale ({age * 1e3:.0f} ms): not commanding') if stale else None,
             (WARN, self.gate.text) if not self.gate.open else
-            (WARN, "waiting for feedback and reference") if loop.cycles == 0 else None,
-            (WARN, f"{s['late']} late cycles") if s["late"] else None])
+            (WARN, 'waiting for feedback and reference') if loop.cycles == 0 else None,
+            (WARN, f"{s['late']} late cycles") if s['late'] else None])
         law = loop.ctrl.params
-        values = {"strategy": loop.strategy, "redundancy": law.get("redundancy", ""),
-                  "preload [N m]": law.get("preload", ""), "pending changes": len(loop.pending),
-                  "cycles": loop.cycles, **cycle_values(s), "saturated cycles": self.saturated,
-                  "feedback age [ms]": age * 1e3, "reference stale": self.ref.stale,
-                  "references superseded unread": self.ref.unread,
-                  "preview short": loop.short, "prepared cycles": loop.prepared,
-                  "take-overs": loop.takeovers, "take-over holds": loop.takeover_holds,
-                  "take-over left [s]": (
+        values = {'strategy': loop.strategy, 'redundancy': law.get('redundancy', ''),
+                  'preload [N m]': law.get('preload', ''), 'pending changes': len(loop.pending),
+                  'cycles': loop.cycles, **cycle_values(s), 'saturated cycles': self.saturated,
+                  'feedback age [ms]': age * 1e3, 'reference stale': self.ref.stale,
+                  'references superseded unread': self.ref.unread,
+                  'preview short': loop.short, 'prepared cycles': loop.prepared,
+                  'take-overs': loop.takeovers, 'take-over holds': loop.takeover_holds,
+                  'take-over left [s]': (
                       0.0 if loop.takeover is None or self.answered is None else
                       loop.takeover.left(self._loop_time(self.answered))),
-                  "gap fallbacks": loop.fallbacks, "late answers": loop.late_steps,
-                  "longest feedback gap [ms]": loop.longest_gap * 1e3,
-                  "preparations failed": self.prepare_failures,
-                  "deadline missed": DEADLINES_MISSED[TOPIC_COMMAND],
+                  'gap fallbacks': loop.fallbacks, 'late answers': loop.late_steps,
+                  'longest feedback gap [ms]': loop.longest_gap * 1e3,
+                  'preparations failed': self.prepare_failures,
+                  'deadline missed': DEADLINES_MISSED[TOPIC_COMMAND],
                   **switch_values(loop.switches), **self.rejected.values(),
                   **self.errors.values()}
         self.diagnose(level, text, values)
@@ -342,8 +375,8 @@ class ControllerNode(Node):
 
 def main(args=None):
     """Run the controller node until SIGINT/SIGTERM; 1 for a bad parameter."""
-    return run_node(ControllerNode, "controller", args)
+    return run_node(ControllerNode, 'controller', args)
 
 
-if __name__ == "__main__":
+if __name__ == '__main__':
     sys.exit(main())

@@ -1,4 +1,5 @@
-"""The ``plant_simulator`` node: the robot's drives and mechanism, simulated.
+"""
+The ``plant_simulator`` node: the robot's drives and mechanism, simulated.
 
 ``mode: realtime``: the plant advances on its own steady timer with the newest
 valid command held (zero-order hold), like real drives; a late tick takes the
@@ -15,45 +16,69 @@ re-publishes its state when no answer came within ``lockstep_retry``; the run
 is deterministic and equals ``redpar-sim``'s.
 """
 
+from itertools import islice
 import math
 import sys
 import time
-from itertools import islice
 
 import numpy as np
 from rclpy.node import Node
 from rclpy.task import Future
-from rosgraph_msgs.msg import Clock as ClockMsg
-from sensor_msgs.msg import JointState
-
 from redpar_ros.loop import CycleStats, PlantLoop
 from redpar_ros.model import RobotModel
-from redpar_ros.nodes.common import (CLOCK_QOS, COORDINATE_NAMES, DEADLINES_MISSED,
-                                     DIAGNOSTICS_PERIOD, DRIVE_NAMES, ERROR, PROBE_REPEAT,
-                                     TOPIC_CLOCK, TOPIC_COMMAND, TOPIC_JOINT_STATES,
-                                     TOPIC_PLATFORM_STATE, WARN, CallbackErrors, DrivenTick,
-                                     LogThrottle, MessageError, PolledInput, ReadersGate,
-                                     Rejections, run_node, command_decoder, command_from_raw,
-                                     cycle_values, declare_all, diagnostics_publisher,
-                                     joint_state_encoder, latency_values, loop_publisher,
-                                     loop_subscription, steady_clock, time_msg, worst)
+from redpar_ros.nodes.common import (
+    CallbackErrors,
+    CLOCK_QOS,
+    command_decoder,
+    command_from_raw,
+    COORDINATE_NAMES,
+    cycle_values,
+    DEADLINES_MISSED,
+    declare_all,
+    DIAGNOSTICS_PERIOD,
+    diagnostics_publisher,
+    DRIVE_NAMES,
+    DrivenTick,
+    ERROR,
+    joint_state_encoder,
+    latency_values,
+    LogThrottle,
+    loop_publisher,
+    loop_subscription,
+    MessageError,
+    PolledInput,
+    PROBE_REPEAT,
+    ReadersGate,
+    Rejections,
+    run_node,
+    steady_clock,
+    time_msg,
+    TOPIC_CLOCK,
+    TOPIC_COMMAND,
+    TOPIC_JOINT_STATES,
+    TOPIC_PLATFORM_STATE,
+    WARN,
+    worst,
+)
 from redpar_ros.nodes.parameters import MODES, PLANT
 from redpar_ros.plant import Plant
 from redpar_ros.trajectory import Trajectory
+from rosgraph_msgs.msg import Clock as ClockMsg
+from sensor_msgs.msg import JointState
 
 
 class PlantSimulator(Node):
     """Simulated drives: /redpar/command in, /redpar/joint_states and ground truth out."""
 
     def __init__(self, **kwargs):
-        super().__init__("plant_simulator", **kwargs)
+        super().__init__('plant_simulator', **kwargs)
         p = declare_all(self, PLANT)
         if p.mode not in MODES:
-            raise ValueError(f"mode must be one of {MODES}, got {p.mode!r}")
-        self.mode, self.retry, self.lockstep = p.mode, p.lockstep_retry, p.mode == "lockstep"
+            raise ValueError(f'mode must be one of {MODES}, got {p.mode!r}')
+        self.mode, self.retry, self.lockstep = p.mode, p.lockstep_retry, p.mode == 'lockstep'
         self.add_post_set_parameters_callback(self._on_set)  # command_timeout may change
         self.dt, self.dt_ns = 1.0 / p.rate_hz, round(1e9 / p.rate_hz)
-        extra = {"backlash": p.backlash} if p.backlash else {}  # only when asked for
+        extra = {'backlash': p.backlash} if p.backlash else {}  # only when asked for
         self.plant = Plant(RobotModel.default(), dt=self.dt, noise_std_m=p.noise_std_m,
                            seed=p.seed, payload_fraction=p.payload_fraction,
                            joint_friction=p.joint_friction, **extra)
@@ -73,7 +98,7 @@ class PlantSimulator(Node):
         self.listeners = {}  # topic -> callables given each state sent (in-process delivery)
         self.commands = None  # PolledInput of the commands, with in-process delivery
         self.encode = (joint_state_encoder(DRIVE_NAMES),
-                       joint_state_encoder(COORDINATE_NAMES, ("position", "velocity")))
+                       joint_state_encoder(COORDINATE_NAMES, ('position', 'velocity')))
         self.topics = [TOPIC_JOINT_STATES, TOPIC_PLATFORM_STATE]
         self.pubs = [loop_publisher(self, JointState, t) for t in self.topics]
         self.state_pub = self.pubs[0]
@@ -93,28 +118,29 @@ class PlantSimulator(Node):
             *((self.pubs[0], lambda: self.msgs[0]) if self.lockstep else
               (self.diagnose.publisher, None, PROBE_REPEAT)))
         if self.lockstep:
-            self.create_timer(self.retry / 2, self.errors.guard("retry", self._on_retry),
+            self.create_timer(self.retry / 2, self.errors.guard('retry', self._on_retry),
                               clock=self.clock)
             self._publish()
         else:  # each command on arrival: the answer to the last state prepares the next step
             self.origin = None  # the wall-clock time of step 0, at the first tick
-            self.timer = self.create_timer(self.dt, self.errors.guard("tick", self._on_tick),
+            self.timer = self.create_timer(self.dt, self.errors.guard('tick', self._on_tick),
                                            clock=self.clock)
         self.create_timer(DIAGNOSTICS_PERIOD,
-                          self.errors.guard("diagnostics", self._publish_diagnostics),
+                          self.errors.guard('diagnostics', self._publish_diagnostics),
                           clock=self.clock)
-        self.get_logger().info(f"{self.mode} at {p.rate_hz:g} Hz from pose "
-                               f"{np.round(self.plant.pose, 6).tolist()}")
+        self.get_logger().info(f'{self.mode} at {p.rate_hz:g} Hz from pose '
+                               f'{np.round(self.plant.pose, 6).tolist()}')
 
     def _now(self):
         return time.monotonic()  # = self.clock (CLOCK_MONOTONIC), without rclpy's Time objects
 
     def _on_set(self, params):
         hold = self.loop.hold
-        hold.timeout = {p.name: p.value for p in params}.get("command_timeout", hold.timeout)
+        hold.timeout = {p.name: p.value for p in params}.get('command_timeout', hold.timeout)
 
     def use_intra_process(self, topic, on_state):
-        """Composed with a controller in this process: in-process delivery both ways.
+        """
+        Composed with a controller in this process: in-process delivery both ways.
 
         ``on_state(raw)`` is called with the serialized bytes of each state
         published on ``topic``, right after it is published. Returns the
@@ -161,7 +187,8 @@ class PlantSimulator(Node):
         self.fresh += answers
 
     def drive_ticks(self):
-        """Hand the tick over to the runner: its rclpy timer is cancelled, and the
+        """
+        Hand the tick over to the runner: its rclpy timer is cancelled, and the
         :class:`~redpar_ros.nodes.common.DrivenTick` returned (a list, empty in
         lockstep) is called by :func:`~redpar_ros.nodes.common.spin` when due.
 
@@ -172,7 +199,7 @@ class PlantSimulator(Node):
         """
         if self.timer is None:  # lockstep (no tick), or handed over already
             return []
-        tick = DrivenTick.from_timer(self, self.timer, self.errors.guard("tick", self._tick_at))
+        tick = DrivenTick.from_timer(self, self.timer, self.errors.guard('tick', self._tick_at))
         self.timer = None
         return [tick]
 
@@ -180,8 +207,10 @@ class PlantSimulator(Node):
         self._tick_at(None)
 
     def _tick_at(self, due):
-        """One tick; ``due``: the time [s, monotonic] it was due on its grid, or None
-        (from the rclpy timer: found from the timer's next call)."""
+        """
+        One tick; ``due``: the time [s, monotonic] it was due on its grid, or None
+        (from the rclpy timer: found from the timer's next call).
+        """
         if self.finished.done():  # lingering before exit: nothing more to send
             return
         now = self._now()
@@ -206,7 +235,7 @@ class PlantSimulator(Node):
             if msg is not None:
                 self._on_command(msg)
         if self.loop.tick(now):
-            self.log("error", "timeout", "no valid command within command_timeout: zero torque")
+            self.log('error', 'timeout', 'no valid command within command_timeout: zero torque')
         self.delivered = 0.0
         if self.loop.prepared_result is not None:  # computed when the answer came
             self.stamp, self.msgs = self.loop.prepared_result
@@ -240,9 +269,9 @@ class PlantSimulator(Node):
 
     def _check_end(self):
         if self.loop.fault and not self.finished.done():
-            self.log_once("error", "stopped", lambda: f"plant stopped: {self.loop.fault}")
+            self.log_once('error', 'stopped', lambda: f'plant stopped: {self.loop.fault}')
         elif self.loop.done and not self.finished.done():
-            self.get_logger().info(f"duration reached after {self.loop.k} steps")
+            self.get_logger().info(f'duration reached after {self.loop.k} steps')
             self.finished.set_result(self.loop.k)
 
     def _messages(self):
@@ -276,34 +305,34 @@ class PlantSimulator(Node):
         now, loop, lockstep = self._now(), self.loop, self.lockstep
         state = loop.state
         s, latency, self.latency = self.stats.snapshot(now), latency_values(self.latency), []
-        action = "waiting" if lockstep else "zero torque"
+        action = 'waiting' if lockstep else 'zero torque'
         level, text = worst([
-            (ERROR, f"plant stopped: {loop.fault}") if loop.fault else None,
+            (ERROR, f'plant stopped: {loop.fault}') if loop.fault else None,
             self.errors.status(),
-            (ERROR, f"no valid command for {loop.hold.watchdog.age(now) * 1e3:.0f} ms: {action}")
-            if state == "timeout" else None,
+            (ERROR, f'no valid command for {loop.hold.watchdog.age(now) * 1e3:.0f} ms: {action}')
+            if state == 'timeout' else None,
             (WARN, self.gate.text) if not self.gate.open else
-            (WARN, f"waiting for the first command: {action}") if state == "waiting" else None,
-            (WARN, f"{s['late']} late cycles") if s["late"] else None])
-        values = {"mode": self.mode, "sim time [s]": loop.k * self.dt, "steps": loop.k,
-                  "command": state, "command timeouts": loop.hold.timeouts,
-                  "applied torque [N m]": np.round(loop.applied, 4).tolist(),
-                  "saturated steps": loop.saturated, **cycle_values(s),
-                  "answers in time": self.fresh, "prepared steps": loop.prepared_used,
-                  "waited for readers [s]": self.gate.waited,
-                  "start stamp [ns]": self.origin if self.origin is not None else "-",
-                  **latency, "deadline missed":
+            (WARN, f'waiting for the first command: {action}') if state == 'waiting' else None,
+            (WARN, f"{s['late']} late cycles") if s['late'] else None])
+        values = {'mode': self.mode, 'sim time [s]': loop.k * self.dt, 'steps': loop.k,
+                  'command': state, 'command timeouts': loop.hold.timeouts,
+                  'applied torque [N m]': np.round(loop.applied, 4).tolist(),
+                  'saturated steps': loop.saturated, **cycle_values(s),
+                  'answers in time': self.fresh, 'prepared steps': loop.prepared_used,
+                  'waited for readers [s]': self.gate.waited,
+                  'start stamp [ns]': self.origin if self.origin is not None else '-',
+                  **latency, 'deadline missed':
                   DEADLINES_MISSED[TOPIC_JOINT_STATES] + DEADLINES_MISSED[TOPIC_PLATFORM_STATE],
                   **self.rejected.values(), **self.errors.values()}
-        values.update({"re-published states": self.retries} if lockstep else
-                      {"skipped periods": loop.schedule.skipped})
+        values.update({'re-published states': self.retries} if lockstep else
+                      {'skipped periods': loop.schedule.skipped})
         self.diagnose(level, text, values)
 
 
 def main(args=None):
     """Run the plant until SIGINT/SIGTERM or the end of ``duration``; 1 for a bad setup."""
-    return run_node(PlantSimulator, "plant_simulator", args, until=lambda node: node.finished)
+    return run_node(PlantSimulator, 'plant_simulator', args, until=lambda node: node.finished)
 
 
-if __name__ == "__main__":
+if __name__ == '__main__':
     sys.exit(main())

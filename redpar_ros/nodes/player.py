@@ -1,4 +1,5 @@
-"""ROS side of ``redpar-replay``: publish a recording's serialized messages on time.
+"""
+ROS side of ``redpar-replay``: publish a recording's serialized messages on time.
 
 :mod:`redpar_ros.replay` reads the file and makes the schedule (core, no ROS);
 this module only creates one raw publisher per topic with the recorded QoS
@@ -17,12 +18,11 @@ from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.signals import SignalHandlerOptions
-from rosgraph_msgs.msg import Clock
-
 from redpar_ros.nodes.common import teardown
 from redpar_ros.nodes.recorder import message_class
 from redpar_ros.recording import TOPIC_CLOCK
 from redpar_ros.replay import playback_qos
+from rosgraph_msgs.msg import Clock
 
 CLOCK_QOS = QoSProfile(depth=100)  # reliable: matches reliable and best-effort subscribers
 
@@ -30,15 +30,15 @@ CLOCK_QOS = QoSProfile(depth=100)  # reliable: matches reliable and best-effort 
 def qos_from(spec: dict) -> QoSProfile:
     """rclpy profile from :func:`redpar_ros.replay.playback_qos`'s dict."""
     qos = QoSProfile(
-        depth=spec["depth"],
-        reliability=(ReliabilityPolicy.RELIABLE if spec["reliability"] == "reliable"
+        depth=spec['depth'],
+        reliability=(ReliabilityPolicy.RELIABLE if spec['reliability'] == 'reliable'
                      else ReliabilityPolicy.BEST_EFFORT),
-        durability=(DurabilityPolicy.TRANSIENT_LOCAL if spec["durability"] == "transient_local"
+        durability=(DurabilityPolicy.TRANSIENT_LOCAL if spec['durability'] == 'transient_local'
                     else DurabilityPolicy.VOLATILE))
-    if spec["lifespan_ns"]:
-        qos.lifespan = Duration(nanoseconds=spec["lifespan_ns"])
-    if spec["deadline_ns"]:
-        qos.deadline = Duration(nanoseconds=spec["deadline_ns"])
+    if spec['lifespan_ns']:
+        qos.lifespan = Duration(nanoseconds=spec['lifespan_ns'])
+    if spec['deadline_ns']:
+        qos.deadline = Duration(nanoseconds=spec['deadline_ns'])
     return qos
 
 
@@ -46,7 +46,7 @@ class Player(Node):
     """One raw publisher per recorded topic (and /clock)."""
 
     def __init__(self, channels, clock):
-        super().__init__("redpar_replay")
+        super().__init__('redpar_replay')
         self.pubs = {ch.topic: self.create_publisher(message_class(ch.type_name), ch.topic,
                                                      qos_from(playback_qos(ch.qos)))
                      for ch in channels}
@@ -82,7 +82,8 @@ class Player(Node):
 
 def play(channels, events, *, loop=False, delay=0.0, wait_for_subscribers=None, clock=False,
          args=None):
-    """Publish the recording; ``events()`` makes a fresh schedule for each pass.
+    """
+    Publish the recording; ``events()`` makes a fresh schedule for each pass.
 
     SIGINT and SIGTERM stop it between two messages (also during a wait).
     """
@@ -96,11 +97,11 @@ def play(channels, events, *, loop=False, delay=0.0, wait_for_subscribers=None, 
         node = Player(channels, clock)
         if wait_for_subscribers is not None and not node.wait_for_subscribers(
                 wait_for_subscribers):
-            node.get_logger().warning("not every topic has a subscriber; playing anyway")
+            node.get_logger().warning('not every topic has a subscriber; playing anyway')
         time.sleep(max(0.0, delay))
         while True:
             count = node.play(events())
-            node.get_logger().info(f"published {count} messages")
+            node.get_logger().info(f'published {count} messages')
             if not loop:
                 break
         node.wait_acked()

@@ -1,4 +1,5 @@
-"""The ``recorder`` node: serialized messages of the package's topics into one MCAP file.
+"""
+The ``recorder`` node: serialized messages of the package's topics into one MCAP file.
 
 Like ``ros2 bag record`` with the MCAP storage plugin: it subscribes raw (no
 deserialization) to the package's topics plus ``/diagnostics``,
@@ -43,15 +44,15 @@ recoverable (``redpar-replay --recover IN OUT``).
 from __future__ import annotations
 
 import importlib
+from pathlib import Path
 import signal
 import struct
 import sys
 import time
-from pathlib import Path
 
-import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rcl_interfaces.msg import ParameterDescriptor
+import rclpy
 from rclpy.clock import Clock, ClockType
 from rclpy.event_handler import QoSSubscriptionEventType
 from rclpy.executors import ExternalShutdownException
@@ -59,11 +60,18 @@ from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.signals import SignalHandlerOptions
-
 from redpar_ros.nodes.common import freeze_heap, make_executor, shutdown_executor, teardown
-from redpar_ros.recording import (DEFAULT_CHUNK_SIZE, TOPIC_CLOCK, TOPIC_DIAGNOSTICS, TOPIC_QOS,
-                                  TOPIC_TYPES, McapRecorder, RecordingError,
-                                  message_definition, qos_profile)
+from redpar_ros.recording import (
+    DEFAULT_CHUNK_SIZE,
+    McapRecorder,
+    message_definition,
+    qos_profile,
+    RecordingError,
+    TOPIC_CLOCK,
+    TOPIC_DIAGNOSTICS,
+    TOPIC_QOS,
+    TOPIC_TYPES,
+)
 from redpar_ros.simrecord import OFFERED_QOS
 
 SUBSCRIPTION_DEPTH = 1000  # keep_last depth of the subscriptions: > 1 s of a 1 kHz topic
@@ -72,8 +80,8 @@ DISCOVERY_PERIOD = 0.5  # [s] graph check for new topics
 DIAGNOSTICS_PERIOD = 1.0  # [s]
 RELIABLE_FIRST = (TOPIC_DIAGNOSTICS, TOPIC_CLOCK)  # subscribed before the others (the probes)
 EXPECTED_QOS = {**TOPIC_QOS, **OFFERED_QOS}  # what the nodes (and rcl) offer, per topic
-_STAMP_TYPES = ("std_msgs/Header", "Header", "std_msgs/msg/Header", "builtin_interfaces/Time",
-                "builtin_interfaces/msg/Time")
+_STAMP_TYPES = ('std_msgs/Header', 'Header', 'std_msgs/msg/Header', 'builtin_interfaces/Time',
+                'builtin_interfaces/msg/Time')
 
 
 def offered_qos(info) -> dict:
@@ -89,8 +97,8 @@ def offered_qos(info) -> dict:
 
 def subscription_qos(profiles) -> QoSProfile:
     """Reliable / transient local only if every offered profile is (nothing refused)."""
-    reliable = all(p["reliability"] == "reliable" for p in profiles)
-    latched = all(p["durability"] == "transient_local" for p in profiles)
+    reliable = all(p['reliability'] == 'reliable' for p in profiles)
+    latched = all(p['durability'] == 'transient_local' for p in profiles)
     return QoSProfile(
         depth=SUBSCRIPTION_DEPTH,
         reliability=ReliabilityPolicy.RELIABLE if reliable else ReliabilityPolicy.BEST_EFFORT,
@@ -100,9 +108,9 @@ def subscription_qos(profiles) -> QoSProfile:
 def has_leading_stamp(type_name: str) -> bool:
     """True if the first field of the type is a Header or a Time (stamp at bytes 4..12)."""
     for line in message_definition(type_name).splitlines():
-        line = line.split("#", 1)[0].strip()
+        line = line.split('#', 1)[0].strip()
         if line:
-            return line.split()[0] in _STAMP_TYPES and "=" not in line
+            return line.split()[0] in _STAMP_TYPES and '=' not in line
     return False
 
 
@@ -110,43 +118,43 @@ def leading_stamp_ns(data: bytes) -> int | None:
     """Stamp [ns] of CDR data whose first field is a Time, or None."""
     if len(data) < 12:
         return None
-    sec, nanosec = struct.unpack_from("<iI" if data[1] else ">iI", data, 4)
+    sec, nanosec = struct.unpack_from('<iI' if data[1] else '>iI', data, 4)
     return sec * 1_000_000_000 + nanosec if sec >= 0 and nanosec < 1_000_000_000 else None
 
 
 def message_class(type_name: str):
     """The rclpy message class of ``pkg/msg/Type``."""
-    pkg, _, name = type_name.split("/")
-    return getattr(importlib.import_module(f"{pkg}.msg"), name)
+    pkg, _, name = type_name.split('/')
+    return getattr(importlib.import_module(f'{pkg}.msg'), name)
 
 
 class Recorder(Node):
     """Subscribes raw to the recorded topics and writes an MCAP file."""
 
     def __init__(self):
-        super().__init__("recorder")
-        ro = dict(read_only=True)
-        out = self.declare_parameter("output", "", ParameterDescriptor(
-            description="output file; default runs/redpar_<date>.mcap", **ro)).value
-        topics = self.declare_parameter("topics", list(TOPIC_TYPES), ParameterDescriptor(
-            description="topics to record (absolute names)", **ro)).value
-        chunk = self.declare_parameter("chunk_size", DEFAULT_CHUNK_SIZE, ParameterDescriptor(
-            description="chunk size [bytes of uncompressed records], > 0", **ro)).value
-        flush = self.declare_parameter("flush_interval", 0.5, ParameterDescriptor(
-            description="longest time a chunk is kept before it is written [s], > 0",
+        super().__init__('recorder')
+        ro = {'read_only': True}
+        out = self.declare_parameter('output', '', ParameterDescriptor(
+            description='output file; default runs/redpar_<date>.mcap', **ro)).value
+        topics = self.declare_parameter('topics', list(TOPIC_TYPES), ParameterDescriptor(
+            description='topics to record (absolute names)', **ro)).value
+        chunk = self.declare_parameter('chunk_size', DEFAULT_CHUNK_SIZE, ParameterDescriptor(
+            description='chunk size [bytes of uncompressed records], > 0', **ro)).value
+        flush = self.declare_parameter('flush_interval', 0.5, ParameterDescriptor(
+            description='longest time a chunk is kept before it is written [s], > 0',
             **ro)).value
-        drain = self.declare_parameter("drain_period", DRAIN_PERIOD, ParameterDescriptor(
-            description="period of the batches: every subscription is emptied this often "
-            "[s], 0.001-0.5", **ro)).value
+        drain = self.declare_parameter('drain_period', DRAIN_PERIOD, ParameterDescriptor(
+            description='period of the batches: every subscription is emptied this often '
+            '[s], 0.001-0.5', **ro)).value
         if chunk <= 0 or not flush > 0:
-            raise ValueError(f"chunk_size and flush_interval must be > 0, got {chunk}, {flush}")
+            raise ValueError(f'chunk_size and flush_interval must be > 0, got {chunk}, {flush}')
         if not 0.001 <= drain <= 0.5:
-            raise ValueError(f"drain_period must be in [0.001, 0.5] s, got {drain}")
-        self.path = Path(out or time.strftime("runs/redpar_%Y%m%d_%H%M%S.mcap"))
+            raise ValueError(f'drain_period must be in [0.001, 0.5] s, got {drain}')
+        self.path = Path(out or time.strftime('runs/redpar_%Y%m%d_%H%M%S.mcap'))
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self.wanted = list(dict.fromkeys("/" + t.lstrip("/") for t in topics or TOPIC_TYPES))
+        self.wanted = list(dict.fromkeys('/' + t.lstrip('/') for t in topics or TOPIC_TYPES))
         self.rec = McapRecorder(self.path, chunk_size=chunk, flush_interval_ns=None)
-        self.rec.add_metadata("redpar", {"source": "redpar-recorder"})
+        self.rec.add_metadata('redpar', {'source': 'redpar-recorder'})
         self.subs, self.types, self.cids, self.last_seq = {}, {}, {}, {}
         self.stamped, self.events = {}, {}
         self.skipped, self.remake, self.matched = set(), set(), {}
@@ -156,10 +164,10 @@ class Recorder(Node):
         # twice, so a topic's count is the larger of the two (dropped); plus the
         # messages that could not be written
         self.lost_reported, self.lost_gaps, self.unwritten = {}, {}, {}
-        self.sim_time = bool(self.get_parameter("use_sim_time").value)
+        self.sim_time = bool(self.get_parameter('use_sim_time').value)
         self.sim_now = None  # lockstep: the newest /clock received [ns]
         # the subscriptions' node: never spun (no wake-up per message), drained by a timer
-        self.sub_node = rclpy.create_node(f"_{self.get_name()}_subscriptions",
+        self.sub_node = rclpy.create_node(f'_{self.get_name()}_subscriptions',
                                           context=self.context, enable_rosout=False,
                                           start_parameter_services=False)
         steady = Clock(clock_type=ClockType.STEADY_TIME)
@@ -174,7 +182,7 @@ class Recorder(Node):
         self.create_timer(flush, self.flush, clock=steady)
         self.create_timer(DIAGNOSTICS_PERIOD, self.publish_diagnostics, clock=steady)
         self.discover()
-        self.get_logger().info(f"recording {len(self.wanted)} topics to {self.path}")
+        self.get_logger().info(f'recording {len(self.wanted)} topics to {self.path}')
 
     def subscribe(self, topic, type_name, profiles):
         """(Re)create the raw subscription of ``topic`` for the offered ``profiles``."""
@@ -183,7 +191,7 @@ class Recorder(Node):
             stamped = has_leading_stamp(type_name)
         except (RecordingError, ImportError, AttributeError, ValueError) as exc:
             self.skipped.add(topic)
-            return self.get_logger().error(f"cannot record {topic} ({type_name}): {exc}")
+            return self.get_logger().error(f'cannot record {topic} ({type_name}): {exc}')
         if topic in self.subs:
             self.drain([topic])  # what the old subscription holds is kept
             self.events.pop(topic, None)
@@ -214,14 +222,15 @@ class Recorder(Node):
                     continue
                 with handle:
                     status = handle.take_event()
-                change = getattr(status, "total_count_change", 0) if status else 0
+                change = getattr(status, 'total_count_change', 0) if status else 0
                 if change and kind == lost:
                     self.lost_reported[topic] = self.lost_reported.get(topic, 0) + change
                 elif change:
                     self.remake.add(topic)
 
     def drain(self, topics=None):
-        """Take every message waiting in the subscriptions and write them; returns how many.
+        """
+        Take every message waiting in the subscriptions and write them; returns how many.
 
         The batch is written in reception order (DDS ``received_timestamp``),
         each message with its reception time as log time (see the module
@@ -234,7 +243,7 @@ class Recorder(Node):
             n = len(batch)
             with sub.handle:
                 while (got := take(msg_type, True)) is not None:
-                    batch.append((got[1].get("received_timestamp", 0), topic, got[0], got[1]))
+                    batch.append((got[1].get('received_timestamp', 0), topic, got[0], got[1]))
             if len(batch) > n:
                 self._count_gaps(topic, sub, batch[n:])
         if not batch:
@@ -251,7 +260,7 @@ class Recorder(Node):
         single = sub.get_publisher_count() == 1
         last = self.last_seq.get(topic)
         for row in rows:
-            seq = row[3].get("publication_sequence_number")
+            seq = row[3].get('publication_sequence_number')
             if single and seq and last and seq > last + 1:
                 self.lost_gaps[topic] = self.lost_gaps.get(topic, 0) + seq - last - 1
             last = seq if single else None
@@ -273,7 +282,7 @@ class Recorder(Node):
                 self.rec.write(cid, data, log_ns, log_ns if pub_ns is None else pub_ns)
             except RecordingError as exc:
                 self.unwritten[topic] = self.unwritten.get(topic, 0) + 1
-                self.get_logger().error(f"{topic}: {exc}", throttle_duration_sec=5.0)
+                self.get_logger().error(f'{topic}: {exc}', throttle_duration_sec=5.0)
 
     def discover(self):
         """Subscribe to new topics, re-make subscriptions a publisher cannot match."""
@@ -282,19 +291,19 @@ class Recorder(Node):
             infos = self.get_publishers_info_by_topic(topic)
             matched = self.subs[topic].get_publisher_count() if topic in self.subs else 0
             if matched != self.matched.get(topic, 0):
-                self.get_logger().info(f"{topic}: {matched} publisher(s) matched")
+                self.get_logger().info(f'{topic}: {matched} publisher(s) matched')
                 self.matched[topic] = matched
             if topic in self.skipped or not infos or (topic in self.subs
                                                       and topic not in self.remake):
                 continue
             type_name = infos[0].topic_type
             if any(i.topic_type != type_name for i in infos):
-                self.get_logger().error(f"{topic}: publishers of several types, not recorded",
+                self.get_logger().error(f'{topic}: publishers of several types, not recorded',
                                         throttle_duration_sec=10.0)
                 continue
             self.remake.discard(topic)
             self.subscribe(topic, type_name, [offered_qos(i) for i in infos])
-            self.get_logger().info(f"recording {topic} [{type_name}]")
+            self.get_logger().info(f'recording {topic} [{type_name}]')
 
     def channel(self, topic):
         """Channel of ``topic``, added at its first message with the offered QoS."""
@@ -304,9 +313,11 @@ class Recorder(Node):
         return cid
 
     def dropped_by_topic(self) -> dict[str, int]:
-        """Messages lost per topic (topics with none left out): the larger of DDS's
+        """
+        Messages lost per topic (topics with none left out): the larger of DDS's
         ``message_lost`` count and the sequence-number gaps (the same losses, seen
-        both ways, are not counted twice), plus those that could not be written."""
+        both ways, are not counted twice), plus those that could not be written.
+        """
         out = {}
         for topic in {*self.lost_reported, *self.lost_gaps, *self.unwritten}:
             n = max(self.lost_reported.get(topic, 0), self.lost_gaps.get(topic, 0)) \
@@ -327,12 +338,12 @@ class Recorder(Node):
         dropped = sum(by_topic.values())
         status = DiagnosticStatus(
             level=DiagnosticStatus.WARN if dropped else DiagnosticStatus.OK,
-            name="redpar/recorder", hardware_id="redpar",
-            message=f"{written} messages written, {dropped} dropped",
+            name='redpar/recorder', hardware_id='redpar',
+            message=f'{written} messages written, {dropped} dropped',
             values=[KeyValue(key=k, value=str(v)) for k, v in (
-                ("messages written", written), ("messages dropped", dropped),
-                ("dropped per topic", " ".join(f"{t}:{n}" for t, n in by_topic.items())),
-                ("topics", " ".join(sorted(self.cids))), ("file", self.path))])
+                ('messages written', written), ('messages dropped', dropped),
+                ('dropped per topic', ' '.join(f'{t}:{n}' for t, n in by_topic.items())),
+                ('topics', ' '.join(sorted(self.cids))), ('file', self.path))])
         msg = DiagnosticArray(status=[status])
         msg.header.stamp = self.get_clock().now().to_msg()
         self.diag_pub.publish(msg)
@@ -351,13 +362,13 @@ class Recorder(Node):
         try:
             self.drain()
         except Exception as exc:  # noqa: BLE001 - the context is gone: the file still closes
-            self.get_logger().warn(f"last drain failed: {exc}")
+            self.get_logger().warn(f'last drain failed: {exc}')
         self.rec.close()
         by_topic = self.dropped_by_topic()
         self.get_logger().info(
-            f"{self.path}: {self.rec.message_count} messages written, "
-            f"{sum(by_topic.values())} dropped" + (" (" + ", ".join(
-                f"{t} {n}" for t, n in by_topic.items()) + ")" if by_topic else ""))
+            f'{self.path}: {self.rec.message_count} messages written, '
+            f'{sum(by_topic.values())} dropped' + (' (' + ', '.join(
+                f'{t} {n}' for t, n in by_topic.items()) + ')' if by_topic else ''))
 
 
 def main(args=None):
@@ -371,7 +382,7 @@ def main(args=None):
         try:
             node = Recorder()
         except (OSError, ValueError, RecordingError) as exc:  # a bad output or parameter
-            print(f"recorder: cannot record: {exc}", file=sys.stderr)
+            print(f'recorder: cannot record: {exc}', file=sys.stderr)
             return 1
         executor = make_executor()
         executor.add_node(node)
@@ -388,5 +399,5 @@ def main(args=None):
         teardown(None, [] if node is None else [node.sub_node, node])
 
 
-if __name__ == "__main__":
+if __name__ == '__main__':
     sys.exit(main())

@@ -1,4 +1,5 @@
-"""The ``trajectory_publisher`` node: the reference sample and its preview.
+"""
+The ``trajectory_publisher`` node: the reference sample and its preview.
 
 Each /redpar/reference message carries the current sample (``points[0]``) and
 the next ``preview`` samples, ``dt`` apart, with positions, velocities and
@@ -24,24 +25,39 @@ not used), the trajectory starting at sim time ``start_delay``.
 import sys
 import time
 
-import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray
+import numpy as np
 from rclpy.node import Node
-from rosgraph_msgs.msg import Clock as ClockMsg
-from trajectory_msgs.msg import JointTrajectory
-
 from redpar_ros.loop import CycleStats, reference_window
 from redpar_ros.model import RobotModel
-from redpar_ros.nodes.common import (DEADLINES_MISSED, DIAGNOSTICS_PERIOD, DIAGNOSTICS_QOS,
-                                     OK, PROBE_REPEAT, TOPIC_CLOCK, TOPIC_DIAGNOSTICS,
-                                     TOPIC_REFERENCE, WARN, CallbackErrors,
-                                     DrivenTick, ReadersGate, run_node, cycle_values, declare_all,
-                                     diagnostics_publisher,
-                                     loop_publisher, loop_subscription, reference_encoder,
-                                     stamp_ns, steady_clock, worst)
+from redpar_ros.nodes.common import (
+    CallbackErrors,
+    cycle_values,
+    DEADLINES_MISSED,
+    declare_all,
+    DIAGNOSTICS_PERIOD,
+    diagnostics_publisher,
+    DIAGNOSTICS_QOS,
+    DrivenTick,
+    loop_publisher,
+    loop_subscription,
+    OK,
+    PROBE_REPEAT,
+    ReadersGate,
+    reference_encoder,
+    run_node,
+    stamp_ns,
+    steady_clock,
+    TOPIC_CLOCK,
+    TOPIC_DIAGNOSTICS,
+    TOPIC_REFERENCE,
+    WARN,
+    worst,
+)
 from redpar_ros.nodes.parameters import TRAJECTORY
 from redpar_ros.trajectory import Trajectory
-
+from rosgraph_msgs.msg import Clock as ClockMsg
+from trajectory_msgs.msg import JointTrajectory
 
 PREVIEW_SPARE = 2
 """Real time: samples a message carries beyond ``preview + publish_every - 1``.
@@ -58,14 +74,14 @@ class TrajectoryPublisher(Node):
     """Samples a trajectory file and publishes it with a preview window."""
 
     def __init__(self, **kwargs):
-        super().__init__("trajectory_publisher", **kwargs)
+        super().__init__('trajectory_publisher', **kwargs)
         p = declare_all(self, TRAJECTORY)
         rate, path, self.preview, self.loop = p.rate_hz, p.trajectory_file, p.preview, p.loop
         self.dt, self.dt_ns = 1.0 / rate, round(1e9 / rate)
         self.traj = Trajectory.from_yaml(path, dt=self.dt)
         self.traj.validate(RobotModel.default())
         self.delay_ns = round(p.start_delay * 1e9)
-        self.sim_time = bool(self.get_parameter("use_sim_time").value)
+        self.sim_time = bool(self.get_parameter('use_sim_time').value)
         self.origin = self.delay_ns if self.sim_time else None
         self.k, self.encoder = None, None
         self.every = 1 if self.sim_time else p.publish_every
@@ -80,53 +96,57 @@ class TrajectoryPublisher(Node):
                                 TOPIC_REFERENCE, self.diagnose.publisher, repeat=PROBE_REPEAT)
         self.errors = CallbackErrors(self)  # an unexpected exception: ERROR, not a deaf node
         # real time: the motion waits for the controller's first answer (its diagnostics)
-        self.awaited = "" if self.sim_time else p.wait_for_controller.strip()
+        self.awaited = '' if self.sim_time else p.wait_for_controller.strip()
         self.first = None        # stamp [ns] of the first message
         self.waited = 0.0        # [s] the motion waited for the controller
         self.diag_sub = None
         if self.awaited:
             self.diag_sub = self.create_subscription(
                 DiagnosticArray, TOPIC_DIAGNOSTICS,
-                self.errors.guard("diagnostics in", self._on_diagnostics), DIAGNOSTICS_QOS)
+                self.errors.guard('diagnostics in', self._on_diagnostics), DIAGNOSTICS_QOS)
         self.timer = None  # real time: the tick's rclpy timer, until drive_ticks()
         if self.sim_time:
             loop_subscription(self, ClockMsg, TOPIC_CLOCK, self._on_clock, errors=self.errors)
         else:
             self.timer = self.create_timer(self.dt * self.every,
-                                           self.errors.guard("tick", self._on_tick),
+                                           self.errors.guard('tick', self._on_tick),
                                            clock=self.clock)
         self.create_timer(DIAGNOSTICS_PERIOD,
-                          self.errors.guard("diagnostics", self._publish_diagnostics),
+                          self.errors.guard('diagnostics', self._publish_diagnostics),
                           clock=self.clock)
-        self.get_logger().info(f"{path}: {self.traj.duration:.3f} s, {self.traj.n_samples} "
-                               f"samples at {rate:g} Hz, preview {self.preview}"
-                               + (f", every {self.every}th sample published" if self.every > 1
-                                  else ""))
+        self.get_logger().info(f'{path}: {self.traj.duration:.3f} s, {self.traj.n_samples} '
+                               f'samples at {rate:g} Hz, preview {self.preview}'
+                               + (f', every {self.every}th sample published' if self.every > 1
+                                  else ''))
 
     def _on_set(self, params):
         """After a change was accepted (the descriptors check the ranges): use it."""
         for p in params:
-            if p.name in ("preview", "loop"):
+            if p.name in ('preview', 'loop'):
                 setattr(self, p.name, p.value)
 
     def drive_ticks(self):
-        """Hand the tick over to the runner, as ``PlantSimulator.drive_ticks`` does:
-        the rclpy timer is cancelled and a ``DrivenTick`` returned (none on sim time)."""
+        """
+        Hand the tick over to the runner, as ``PlantSimulator.drive_ticks`` does:
+        the rclpy timer is cancelled and a ``DrivenTick`` returned (none on sim time).
+        """
         if self.timer is None:
             return []
         tick = DrivenTick.from_timer(self, self.timer,
-                                     self.errors.guard("tick", lambda _due: self._on_tick()))
+                                     self.errors.guard('tick', lambda _due: self._on_tick()))
         self.timer = None
         return [tick]
 
     def _on_diagnostics(self, msg):
-        """Real time, ``wait_for_controller``: the controller answers once its status
-        counts cycles; the motion then starts ``start_delay`` later (:meth:`_on_tick`)."""
-        name = f"redpar/{self.awaited}"
+        """
+        Real time, ``wait_for_controller``: the controller answers once its status
+        counts cycles; the motion then starts ``start_delay`` later (:meth:`_on_tick`).
+        """
+        name = f'redpar/{self.awaited}'
         for st in msg.status:
-            if st.name == name and any(kv.key == "cycles" and kv.value.isdigit()
+            if st.name == name and any(kv.key == 'cycles' and kv.value.isdigit()
                                        and int(kv.value) > 0 for kv in st.values):
-                self.awaited = ""  # the subscription goes in the next tick
+                self.awaited = ''  # the subscription goes in the next tick
                 return
 
     def _on_tick(self):
@@ -144,8 +164,8 @@ class TrajectoryPublisher(Node):
             self.destroy_subscription(self.diag_sub)
             self.diag_sub = None
             self.waited = (now - self.first) * 1e-9
-            self.get_logger().info(f"the controller answers after {self.waited:.3f} s: the "
-                                   f"motion starts in {self.delay_ns * 1e-9:g} s")
+            self.get_logger().info(f'the controller answers after {self.waited:.3f} s: the '
+                                   f'motion starts in {self.delay_ns * 1e-9:g} s')
         self._publish_at(now)
 
     def _on_clock(self, msg):
@@ -169,26 +189,26 @@ class TrajectoryPublisher(Node):
         k, n = self.k, self.traj.n_samples
         if k is None:
             state = (self.gate.text if not self.gate.open else
-                     "waiting for " + ("/clock" if self.sim_time else "the first tick"))
+                     'waiting for ' + ('/clock' if self.sim_time else 'the first tick'))
         elif self.awaited:
-            state = f"at rest until {self.awaited} answers, then {self.delay_ns * 1e-9:g} s"
+            state = f'at rest until {self.awaited} answers, then {self.delay_ns * 1e-9:g} s'
         elif k < 0:
-            state = f"at rest, motion starts in {-k * self.dt:.3f} s"
+            state = f'at rest, motion starts in {-k * self.dt:.3f} s'
         elif k < n or self.loop:
-            state = "looping" if self.loop and k >= n else "running"
+            state = 'looping' if self.loop and k >= n else 'running'
         else:
-            state = "finished: holding the final pose"
+            state = 'finished: holding the final pose'
         level, text = worst([self.errors.status(),
                              (WARN, state) if k is None or self.awaited else None,
-                             (WARN, f"{s['late']} late cycles") if s["late"] else None])
-        values = {"state": state, "sample": k if k is not None else "-", "samples": n,
-                  "trajectory time [s]": (k or 0) * self.dt,
-                  "start stamp [ns]": self.origin if self.origin is not None else "-",
-                  "first stamp [ns]": self.first if self.first is not None else "-",
-                  "waited for the controller [s]": self.waited,
-                  "preview": self.preview, "publish every": self.every, "loop": self.loop,
+                             (WARN, f"{s['late']} late cycles") if s['late'] else None])
+        values = {'state': state, 'sample': k if k is not None else '-', 'samples': n,
+                  'trajectory time [s]': (k or 0) * self.dt,
+                  'start stamp [ns]': self.origin if self.origin is not None else '-',
+                  'first stamp [ns]': self.first if self.first is not None else '-',
+                  'waited for the controller [s]': self.waited,
+                  'preview': self.preview, 'publish every': self.every, 'loop': self.loop,
                   **cycle_values(s),
-                  "deadline missed": DEADLINES_MISSED[TOPIC_REFERENCE], **self.errors.values()}
+                  'deadline missed': DEADLINES_MISSED[TOPIC_REFERENCE], **self.errors.values()}
         if level == OK:
             text = state
         self.diagnose(level, text, values)
@@ -196,8 +216,8 @@ class TrajectoryPublisher(Node):
 
 def main(args=None):
     """Run the trajectory publisher until SIGINT/SIGTERM; 1 for a bad trajectory."""
-    return run_node(TrajectoryPublisher, "trajectory_publisher", args)
+    return run_node(TrajectoryPublisher, 'trajectory_publisher', args)
 
 
-if __name__ == "__main__":
+if __name__ == '__main__':
     sys.exit(main())
