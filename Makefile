@@ -36,10 +36,11 @@ export ROS_AUTOMATIC_DISCOVERY_RANGE := LOCALHOST
 # Deterministic hashing (set iteration order) for reproducible runs.
 export PYTHONHASHSEED := 0
 
-.PHONY: help venv test demo bench results clean distclean
+.PHONY: help venv test lint demo bench results clean distclean
 
 help:
 	@echo "make test       create .venv if needed, run the test suite"
+	@echo "make lint       create .venv if needed, run only the linters (ament_flake8, ament_pep257)"
 	@echo "make demo       create .venv if needed, run every strategy over ROS 2, record, analyse (out/demo)"
 	@echo "make results    the README's results table (offline closed loop, every strategy and condition)"
 	@echo "make bench      run the benchmarks (redpar-bench)"
@@ -80,6 +81,9 @@ $(STAMP): requirements.txt setup.py setup.cfg
 
 test: $(STAMP)
 	"$(VPY)" -m pytest -q -rfExR test
+
+lint: $(STAMP)
+	"$(VPY)" -m pytest -q test/test_flake8.py test/test_pep257.py
 
 demo: $(STAMP)
 	"$(VPY)" -m redpar_ros.demo --out out/demo

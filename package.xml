@@ -44,6 +44,8 @@
   <exec_depend>python3-osqp-pip</exec_depend>
   <exec_depend>python3-mcap-pip</exec_depend>
 
+  <test_depend>ament_flake8</test_depend>
+  <test_depend>ament_pep257</test_depend>
   <test_depend>python3-pytest</test_depend>
   <!-- reruns a failed test of the loop's timing once (test/conftest.py, realtime) -->
   <test_depend>python3-pytest-rerunfailures</test_depend>

@@ -10,7 +10,7 @@ share = os.path.join('share', package_name)
 
 def _data_files():
     """
-    ament index marker, package.xml and the data folders.
+    Return the data files: the ament index marker, package.xml and the data folders.
 
     Folders are globbed, so a folder that does not exist (yet) is skipped
     instead of breaking the build.

@@ -33,7 +33,7 @@ def _ament_share_dir():
 
 
 def _source_root():
-    """The source checkout root (parent of redpar_ros/, where config/ lives), or None."""
+    """Return the source checkout root (parent of redpar_ros/, where config/ lives), or None."""
     root = Path(__file__).resolve().parent.parent
     return root if (root / 'config').is_dir() else None
 

@@ -238,6 +238,8 @@ def _metadata_float(metadata: Mapping[str, str], *keys: str) -> float | None:
 
 def _effort_lag(run: Run, dt_ns: int) -> int:
     """
+    Return the effort lag of a run's joint states: 0 or 1.
+
     0 if joint states stamped t_k report the torque applied from t_k, 1 if they
     report the torque applied over the previous period (decided against the
     commands, which are stamped with the feedback they answer).
@@ -263,8 +265,10 @@ def _effort_lag(run: Run, dt_ns: int) -> int:
 
 def _recorded_model(metadata: Mapping[str, str]):
     """
-    The robot of a recording: its ``robot_file`` metadata when readable, else the
-    reference robot (:meth:`redpar_ros.model.RobotModel.default`).
+    Return the robot of a recording.
+
+    Its ``robot_file`` metadata when readable, else the reference robot
+    (:meth:`redpar_ros.model.RobotModel.default`).
     """
     from redpar_ros.model import RobotModel
 
@@ -285,6 +289,8 @@ def _torque_limit(metadata: Mapping[str, str]) -> np.ndarray:
 def _applied_torque(run: Run, stamps: np.ndarray, dt_ns: int, metadata: Mapping[str, str],
                     notes: list) -> tuple[np.ndarray, int]:
     """
+    Return the torque applied over each period and the effort lag used.
+
     (n, 4) torque applied over ``[t_k, t_k + dt)`` for each stamp (NaN where
     unknown) and the effort lag used (see the module docstring).
     """
@@ -331,7 +337,7 @@ def _applied_torque(run: Run, stamps: np.ndarray, dt_ns: int, metadata: Mapping[
 def find_junctions(t: np.ndarray, ydot: np.ndarray, yddot: np.ndarray,
                    min_speed_fraction: float = 0.02, max_junctions: int = 50) -> np.ndarray:
     """
-    Indices of the samples where a new path segment begins.
+    Return the indices of the samples where a new path segment begins.
 
     A path of lines and arcs has a piecewise constant curvature
     ``kappa = (xdot yddot - ydot xddot) / |v|^3``; a junction is where it jumps
@@ -341,6 +347,7 @@ def find_junctions(t: np.ndarray, ydot: np.ndarray, yddot: np.ndarray,
     Parameters
     ----------
     t : (n,) array_like [s]
+        Sample times.
     ydot, yddot : (n, 3) array_like
         Desired velocity and acceleration [m/s], [m/s^2] (columns x_E, y_E, psi).
     min_speed_fraction : float
@@ -390,6 +397,8 @@ _TIME_PRIORITY = ('step', 'compute', 'solve')
 
 def _diagnostic_step_times(path: str) -> tuple[np.ndarray | None, dict | None]:
     """
+    Return the per-step compute times and the last median/p99 in ``/diagnostics``.
+
     Per-step compute times [s] and the last published median/p99 [us] found in
     ``/diagnostics`` (see the module docstring); ``None`` where absent.
     """
@@ -443,9 +452,11 @@ def _is_controller(status) -> bool:
 
 def _controller_description(path: str) -> dict[str, str]:
     """
-    What the controller ran, from the recording itself: the last value of
-    each of :data:`_DESCRIBED_PARAMETERS` in ``/parameter_events`` of a node
-    named ``controller``, and the ``strategy`` of its ``/diagnostics``.
+    Describe what the controller ran, from the recording itself.
+
+    The last value of each of :data:`_DESCRIBED_PARAMETERS` in
+    ``/parameter_events`` of a node named ``controller``, and the ``strategy``
+    of its ``/diagnostics``.
 
     When the strategy changed during the run the values are joined by ``->`` in
     order (e.g. ``idc->smc``). Empty when the recording holds neither.
@@ -486,7 +497,7 @@ def _controller_description(path: str) -> dict[str, str]:
 
 def _reference_at(run: Run, ref_t: np.ndarray, ref_i: np.ndarray, st_t: np.ndarray):
     """
-    The reference at the stamps ``st_t`` [ns] by cubic Hermite interpolation.
+    Return the reference at the stamps ``st_t`` [ns] by cubic Hermite interpolation.
 
     Positions from positions and velocities, velocities from velocities and
     accelerations, accelerations linearly; the error is O(dt^4) in position
@@ -606,13 +617,16 @@ def load_run(path: str | Path, name: str | None = None) -> AnalyzedRun:
 
 def run_names(paths: Sequence[str | Path]) -> list[str]:
     """
-    Unique names of runs: the file name without ``.mcap``; where two files share
-    it (``a/run.mcap``, ``b/run.mcap``) their folder is used (``a``, ``b``), then
-    ``folder/stem``, then a ``#i`` suffix.
+    Return unique names of runs.
+
+    The file name without ``.mcap``; where two files share it (``a/run.mcap``,
+    ``b/run.mcap``) their folder is used (``a``, ``b``), then ``folder/stem``,
+    then a ``#i`` suffix.
 
     Parameters
     ----------
     paths : sequence of str or Path
+        Paths of the recordings.
 
     Returns
     -------
@@ -673,7 +687,7 @@ def _runs_caption(runs: Sequence[AnalyzedRun], prefix: str = 'Run',
 
 
 def _colors(runs: Sequence[AnalyzedRun]) -> list[str]:
-    """A colour per run: by strategy, distinct within the list."""
+    """Return a colour per run: by strategy, distinct within the list."""
     out, used = [], set()
     spare = iter(_FALLBACK_COLORS * 4)
     for r in runs:
@@ -691,8 +705,9 @@ def _style(r: AnalyzedRun) -> str:
 
 def _widths(n: int, thin: float = 0.9, step: float = 0.7) -> list[float]:
     """
-    Line widths decreasing along the list, so that lines lying on each other
-    stay visible (the first drawn is the widest).
+    Return line widths decreasing along the list.
+
+    So that lines lying on each other stay visible (the first drawn is the widest).
     """
     return [thin + step * (n - 1 - i) for i in range(n)]
 
@@ -716,8 +731,9 @@ def _save(fig, path: Path) -> Path:
 
 def plot_desired_path(runs: Sequence[AnalyzedRun]):
     """
-    The desired path x_E-y_E with its segment junctions, actual paths overlaid
-    (the paper's Fig. 4).
+    Plot the desired path x_E-y_E with its segment junctions, actual paths overlaid.
+
+    The paper's Fig. 4.
 
     Parameters
     ----------
@@ -751,7 +767,7 @@ def plot_desired_path(runs: Sequence[AnalyzedRun]):
         if np.hypot(*(xy[k + 1] - xy[k])) > 0:
             ax.annotate('', xy=xy[k + 1], xytext=xy[k], zorder=4,
                         arrowprops={'arrowstyle': '-|>', 'color': '0.15', 'lw': 0,
-                                        'mutation_scale': 16})
+                                    'mutation_scale': 16})
     jidx = np.searchsorted(base.t, base.junction_times)
     if len(jidx):
         ax.plot(xy[jidx, 0], xy[jidx, 1], 'o', ms=8, mfc='white', mec='crimson', mew=2.0,
@@ -760,7 +776,7 @@ def plot_desired_path(runs: Sequence[AnalyzedRun]):
             ax.annotate(f'J{n} (t = {base.t[k]:.2f} s)', xy[k], textcoords='offset points',
                         xytext=(8, 6), fontsize=8.5, color='crimson', zorder=6,
                         bbox={'boxstyle': 'round,pad=0.15', 'fc': 'white', 'ec': 'none',
-                                  'alpha': 0.8})
+                              'alpha': 0.8})
     ax.plot(*xy[0], 'o', color='tab:green', ms=8, label='start', zorder=6)
     ax.plot(*xy[-1], 's', color='tab:red', ms=7, label='end', zorder=6)
     ax.set_aspect('equal', adjustable='datalim')
@@ -779,8 +795,9 @@ def plot_desired_path(runs: Sequence[AnalyzedRun]):
 
 def plot_kinematics(runs: Sequence[AnalyzedRun]):
     """
-    Desired positions, velocities and accelerations of x_E, y_E, psi vs t (the
-    paper's Fig. 5), from the first run's reference.
+    Plot the desired positions, velocities and accelerations of x_E, y_E, psi vs t.
+
+    The paper's Fig. 5, from the first run's reference.
 
     Returns
     -------
@@ -842,7 +859,7 @@ def _torque_axes(runs: Sequence[AnalyzedRun], title: str, band: float | None = N
 
 def plot_torques(runs: Sequence[AnalyzedRun]):
     """
-    The four drive torques u1..u4 vs t (the paper's Fig. 6-7), one line per run.
+    Plot the four drive torques u1..u4 vs t (the paper's Fig. 6-7), one line per run.
 
     Returns
     -------
@@ -859,6 +876,8 @@ def plot_torques(runs: Sequence[AnalyzedRun]):
 
 def _feedforward_u4(r: AnalyzedRun, mask: np.ndarray) -> np.ndarray:
     """
+    Return the ideal feed-forward u4 of the desired trajectory per period [N m].
+
     u4 of the minimum-norm inverse dynamics of the desired trajectory averaged
     over each period, ``(u_ff(t_k) + u_ff(t_k+1)) / 2`` [N m] (the held torque an
     ideal feed-forward would apply over ``[t_k, t_k+1)``).
@@ -873,8 +892,9 @@ def _feedforward_u4(r: AnalyzedRun, mask: np.ndarray) -> np.ndarray:
 
 def plot_u4_zoom(runs: Sequence[AnalyzedRun], window: tuple[float, float] = U4_ZOOM_WINDOW_S):
     """
-    Torque u4 of every run in ``window`` (the paper's Fig. 8), drawn as held over
-    each period; one line per run, labelled by strategy.
+    Plot the torque u4 of every run in ``window`` (the paper's Fig. 8).
+
+    Drawn as held over each period; one line per run, labelled by strategy.
 
     The first axes holds the torques. Below it, for the minimum-energy runs, each
     run's u4 minus the minimum-norm inverse-dynamics torque of the desired
@@ -933,8 +953,9 @@ def plot_u4_zoom(runs: Sequence[AnalyzedRun], window: tuple[float, float] = U4_Z
 
 def plot_anti_backlash_torques(runs: Sequence[AnalyzedRun]):
     """
-    Torques of anti-backlash runs with the band ``|u| < preload`` shaded (the
-    paper's Fig. 9).
+    Plot the torques of anti-backlash runs with the band ``|u| < preload`` shaded.
+
+    The paper's Fig. 9.
 
     Parameters
     ----------
@@ -972,9 +993,10 @@ def _scaled(values: np.ndarray, units: Sequence[tuple[float, str]]) -> tuple[np.
 
 def plot_aberrations(r: AnalyzedRun):
     """
-    Aberration of one run (the paper's Fig. 10-12): ``|E - E_d|`` [µm] and
-    ``psi - psi_d`` (µrad, or nrad when below 0.1 µrad) vs t, and the actual vs
-    desired path velocity and winding velocity.
+    Plot the aberration of one run (the paper's Fig. 10-12).
+
+    ``|E - E_d|`` [µm] and ``psi - psi_d`` (µrad, or nrad when below 0.1 µrad)
+    vs t, and the actual vs desired path velocity and winding velocity.
 
     Returns
     -------
@@ -1027,9 +1049,11 @@ def plot_aberrations(r: AnalyzedRun):
 
 def aberration_file_names(runs: Sequence[AnalyzedRun]) -> list[str]:
     """
-    File name of each run's aberration figure: ``aberrations_<strategy>.png``;
-    ``aberrations_<strategy>_<redundancy>.png`` when a strategy occurs more than
-    once, and the run name appended if that is still ambiguous.
+    Return the file name of each run's aberration figure.
+
+    ``aberrations_<strategy>.png``; ``aberrations_<strategy>_<redundancy>.png``
+    when a strategy occurs more than once, and the run name appended if that is
+    still ambiguous.
 
     Returns
     -------
@@ -1065,6 +1089,7 @@ def figures(runs, out_dir: str | Path) -> dict[str, Path]:
     Parameters
     ----------
     runs : sequence of AnalyzedRun or of MCAP paths
+        The runs; a path is read with :func:`load_run`, named by :func:`run_names`.
     out_dir : str or Path
         Created if needed.
 
@@ -1206,7 +1231,7 @@ def analyze(paths: Sequence[str | Path] | str | Path, out_dir: str | Path) -> di
 
 
 def build_parser() -> argparse.ArgumentParser:
-    """The command-line options of ``redpar-analyze``."""
+    """Build the parser of the command-line options of ``redpar-analyze``."""
     p = argparse.ArgumentParser(
         prog=_PROG,
         description='Analyze recorded runs (MCAP): DIR/metrics.json (the keys of '

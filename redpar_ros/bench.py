@@ -100,8 +100,9 @@ def time_calls(fn, args_list, n_calls, warmup=200):
 
 def bench_states(model, n=N_STATES, seed=SEED):
     """
-    Fixed seeded states: poses (|E| <= 0.08, |psi| <= 0.15), velocities, torques,
-    accelerations; every pose checked reachable by the model.
+    Return fixed seeded states: poses, velocities, torques, accelerations.
+
+    Poses with |E| <= 0.08, |psi| <= 0.15; every pose checked reachable by the model.
     """
     rng = np.random.default_rng(seed)
     r = MAX_RADIUS * np.sqrt(rng.uniform(0.0, 1.0, n))
@@ -193,7 +194,7 @@ def _run_sim(strategy, redundancy, params=None, max_steps=None, prepare=False):
 
 def bench_controllers(strategies, log=print):
     """
-    Controller step times and real-time factors from offline closed-loop runs.
+    Measure controller step times and real-time factors from offline closed-loop runs.
 
     Returns (controller_step_us, offline_realtime_factor, skipped) where skipped
     maps a strategy/redundancy to the error that stopped its run.
@@ -224,8 +225,10 @@ def bench_controllers(strategies, log=print):
 
 def bench_horizon(horizons=HORIZONS, max_steps=None, log=print):
     """
-    GPC step time against the horizon N (anti_backlash), over the first
-    ``max_steps`` periods of the default trajectory (all when None or 0).
+    Measure the GPC step time against the horizon N (anti_backlash).
+
+    Each run covers the first ``max_steps`` periods of the default trajectory (all
+    when None or 0).
 
     Returns (results, skipped).
     """

@@ -59,10 +59,11 @@ DEMO_DOMAINS = range(20, 50)  # claimed when ROS_DOMAIN_ID is not set (the tests
 
 def demo_domain(environ):
     """
-    The demo's ROS_DOMAIN_ID: the one set in ``environ``, else one of
-    :data:`DEMO_DOMAINS` that no other run of this package holds
-    (:func:`redpar_ros.domains.claim_domain`, held until this process ends), so that
-    a demo beside a test session or another demo never sees their topics.
+    Return the demo's ROS_DOMAIN_ID: the one set in ``environ``, else a free one.
+
+    Without one in ``environ``: one of :data:`DEMO_DOMAINS` that no other run of this
+    package holds (:func:`redpar_ros.domains.claim_domain`, held until this process
+    ends), so that a demo beside a test session or another demo never sees their topics.
     """
     if environ.get('ROS_DOMAIN_ID', '').strip():
         return int(environ['ROS_DOMAIN_ID'])
@@ -72,8 +73,9 @@ def demo_domain(environ):
 
 def gaps(record, steps, dt_ns):
     """
-    What an (otherwise readable) recording of a lockstep run lacks: a list of
-    "topic: N of M stamps missing" (empty when complete).
+    Return what an (otherwise readable) recording of a lockstep run lacks.
+
+    A list of "topic: N of M stamps missing" (empty when complete).
 
     ``dt_ns``: the period [ns]. Every state of steps 0..``steps`` (joint states,
     platform state) and the

@@ -40,13 +40,13 @@ DIE_WITH_PARENT = [sys.executable, '-c', DIE_WITH_PARENT_CODE]
 
 
 def lock_path(domain: int) -> Path:
-    """The lock file of ``domain``."""
+    """Return the lock file of ``domain``."""
     return Path(tempfile.gettempdir()) / f'redpar_ros_test_domain_{int(domain)}.lock'
 
 
 def claim_domain(preferred: int | None = None, ids=range(50, 100)) -> int:
     """
-    A ROS_DOMAIN_ID of ``ids`` that no other process holds, ``preferred`` first.
+    Claim a ROS_DOMAIN_ID of ``ids`` that no other process holds, ``preferred`` first.
 
     Parameters
     ----------

@@ -58,7 +58,7 @@ class EncoderStateEstimator:
 
     def _start(self):
         """
-        The next fit's start pose (3 floats), or None (the home pose).
+        Return the next fit's start pose (3 floats), or None (the home pose).
 
         The first guess before the first estimate, then the last estimate,
         extrapolated linearly from two and quadratically from three.
@@ -123,8 +123,10 @@ class EncoderStateEstimator:
 
     def _fit_again(self, q, tried, exc):
         """
-        The fit from the other starts (the last estimate, the first guess, the home
-        pose) after the one from ``tried`` failed with ``exc``; ``exc`` if all fail.
+        Fit again from the other starts after the one from ``tried`` failed with ``exc``.
+
+        Returns the fit from the other starts (the last estimate, the first guess,
+        the home pose); raises ``exc`` if all fail.
         """
         for start in (self._guess, self._seed, self.model.home_pose.tolist()):
             if start is None or start == tried:

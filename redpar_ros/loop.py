@@ -93,11 +93,12 @@ GAP_PERIODS = 1.5
 # --------------------------------------------------------------------------- reference
 def reference_window(traj, k, n, loop=False):
     """
-    Reference window of sample ``k`` with ``n`` preview samples (``n + 1`` rows).
+    Return the reference window of sample ``k`` with ``n`` preview samples (``n + 1`` rows).
 
     Parameters
     ----------
     traj : Trajectory
+        The trajectory to sample.
     k : int
         Sample index; negative before the start (the start pose is held, the
         trajectory starts at rest), past the end the final pose is held.
@@ -134,7 +135,7 @@ def reference_window(traj, k, n, loop=False):
 
 def shift_window(window, offset, dt):
     """
-    The window re-sampled at ``offset`` [s] after its row 0, rows ``dt`` apart.
+    Return the window re-sampled at ``offset`` [s] after its row 0, rows ``dt`` apart.
 
     Whole periods of ``offset`` drop leading rows; the remaining fraction
     ``tau`` is a Taylor step on each row with the jerk ``j`` estimated from
@@ -151,6 +152,7 @@ def shift_window(window, offset, dt):
         Time of the wanted row 0 minus the time of ``window``'s row 0; a
         negative offset (the reference is newer) is extrapolated backwards.
     dt : float [s]
+        Time between two rows of ``window``.
 
     Returns
     -------
@@ -223,7 +225,7 @@ class WindowShifter:
 
     def at(self, offset, rows=None):
         """
-        The window at ``offset`` [s] after its row 0 (as :func:`shift_window`).
+        Return the window at ``offset`` [s] after its row 0 (as :func:`shift_window`).
 
         ``rows``: at most this many rows (all that remain by default). None
         when ``offset`` is past the last row.
@@ -259,7 +261,7 @@ class WindowShifter:
 
 def _fit_window(window, rows):
     """
-    The first ``rows`` rows of ``window`` and whether it has fewer (then as it is).
+    Return the first ``rows`` rows of ``window`` and whether it has fewer (then as it is).
 
     A short window goes to the law unchanged: each law extends a short preview
     its own way (IDC and SMC hold the last row; GPC extrapolates).
@@ -274,8 +276,9 @@ def _fit_window(window, rows):
 # --------------------------------------------------------------------------- take-over
 def check_takeover_time(value):
     """
-    ``value`` as a take-over's blend time [s] (:data:`TAKEOVER_SPEC`); ParameterError
-    otherwise (not a number, not finite, outside [0, 60]).
+    Return ``value`` as a take-over's blend time [s] (:data:`TAKEOVER_SPEC`).
+
+    ParameterError otherwise (not a number, not finite, outside [0, 60]).
     """
     return TAKEOVER_SPEC.validate('takeover_time', value)
 
@@ -350,7 +353,7 @@ class Takeover:
     @classmethod
     def needed(cls, X, window, t, duration):
         """
-        The take-over of state X (6,) at ``t`` [s] against ``window``'s row 0, or None.
+        Return the take-over of state X (6,) at ``t`` [s] against ``window``'s row 0, or None.
 
         None when ``duration`` is 0 or X is within :data:`TAKEOVER_DEVIATION` of
         the reference in every coordinate.
@@ -365,7 +368,7 @@ class Takeover:
         return cls(t, e_p, e_v, duration)
 
     def over(self, t):
-        """True from ``t0 + T`` on (the reference is tracked as it is)."""
+        """Return True from ``t0 + T`` on (the reference is tracked as it is)."""
         return t - self.t0 >= self.T
 
     def left(self, t):
@@ -383,7 +386,7 @@ class Takeover:
 
     def offset(self, t):
         """
-        The blend's offset at times ``t`` (n,) [s]: (n, 3) pose, velocity, acceleration.
+        Return the blend's offset at ``t`` (n,) [s]: (n, 3) pose, velocity, acceleration.
 
         (Each a (n, 3) array: ``e_p h(s) + e_v T_v g(s_v)``, its first and its
         second time derivative; s and s_v clipped to [0, 1].)
@@ -431,7 +434,7 @@ class Watchdog:
         self.last = None
 
     def feed(self, now):
-        """An event happened at ``now`` [s]."""
+        """Record that an event happened at ``now`` [s]."""
         self.last = float(now)
 
     def age(self, now):
@@ -439,7 +442,7 @@ class Watchdog:
         return math.inf if self.last is None else float(now) - self.last
 
     def expired(self, now):
-        """True when no event came within the timeout (or none ever)."""
+        """Return True when no event came within the timeout (or none ever)."""
         return self.age(now) > self.timeout
 
 
@@ -469,7 +472,7 @@ class CycleStats:
         self._last = None
 
     def start(self, now):
-        """A cycle starts at ``now`` [s]."""
+        """Record that a cycle starts at ``now`` [s]."""
         if self._last is not None and now - self._last > self.late_factor * self.period:
             self._late()
         if self._window_start is None:
@@ -479,7 +482,7 @@ class CycleStats:
         self._window_cycles += 1
 
     def work(self, seconds):
-        """The cycle's work took ``seconds``."""
+        """Record that the cycle's work took ``seconds``."""
         self._work.append(seconds)
         if seconds > self.period:
             self._late()
@@ -490,7 +493,7 @@ class CycleStats:
 
     def snapshot(self, now):
         """
-        Statistics since the last snapshot (and totals); starts a new window.
+        Return the statistics since the last snapshot, and totals; start a new window.
 
         Returns
         -------
@@ -502,8 +505,8 @@ class CycleStats:
         span = None if self._window_start is None else now - self._window_start
         work = np.array(self._work) if self._work else np.zeros(1)
         out = {'rate_hz': (self._window_cycles / span) if span else 0.0,
-                   'compute_median_s': float(np.median(work)), 'compute_max_s': float(work.max()),
-                   'late': self._window_late, 'late_total': self.late, 'cycles_total': self.cycles}
+               'compute_median_s': float(np.median(work)), 'compute_max_s': float(work.max()),
+               'late': self._window_late, 'late_total': self.late, 'cycles_total': self.cycles}
         self._window_start = now
         self._window_cycles = self._window_late = 0
         self._work = []
@@ -544,6 +547,8 @@ class LawTimes:
 
     def late(self, now, stamp, period, key):
         """
+        Return whether the law under ``key``, starting at ``now``, would answer late.
+
         True when the law under ``key``, starting at ``now``, would answer the state
         stamped ``stamp`` after ``stamp + period``.
         """
@@ -551,8 +556,9 @@ class LawTimes:
 
     def learn(self, key, cycle, fallback=False):
         """
-        A cycle of ``cycle`` (time) by the law under ``key``; with ``fallback`` the
-        fallback answered it: every estimate decays instead.
+        Learn a cycle of ``cycle`` (time) by the law under ``key``.
+
+        With ``fallback`` the fallback answered it: every estimate decays instead.
         """
         if fallback:
             for k in self.times:
@@ -602,7 +608,11 @@ class StepSchedule:
         self.skipped = 0
 
     def due(self, now):
-        """Steps to take at ``now`` [s] (monotonic); 0 at the first call, which starts."""
+        """
+        Return the steps to take at ``now`` [s] (monotonic).
+
+        0 at the first call, which starts.
+        """
         if self.start is None:
             self.start = float(now)
             return 0
@@ -718,7 +728,7 @@ class PlantLoop:
 
     @property
     def done(self):
-        """True once ``steps`` steps are taken (or the plant stopped on a fault)."""
+        """Return True once ``steps`` steps are taken (or the plant stopped on a fault)."""
         return bool(self.fault) or (self.steps > 0 and self.k >= self.steps)
 
     def advance(self, torque):
@@ -859,7 +869,7 @@ class SwitchRecord:
 
     @property
     def ratio(self):
-        """bump / steady (None until measured)."""
+        """Return bump / steady (None until measured)."""
         if self.steady is None:
             return None
         return self.bump / self.steady if self.steady > 0 else math.inf
@@ -997,7 +1007,7 @@ class ControlLoop:
 
     @property
     def gap_fallback(self):
-        """True: a state after skipped periods is answered by the gap fallback (class doc)."""
+        """Return True if the gap fallback answers a state after skipped periods (class doc)."""
         return self._gap_fallback
 
     @gap_fallback.setter
@@ -1008,7 +1018,7 @@ class ControlLoop:
 
     # ------------------------------------------------------------ controllers
     def controller(self, name):
-        """The controller ``name``, built on first use with the current parameters."""
+        """Return the controller ``name``, built on first use with the current parameters."""
         if name not in self._ctrls:
             ctrl = make_controller(name, self.model, self.dt,
                                    **self._common, **self._gains.get(name, {}))
@@ -1020,9 +1030,10 @@ class ControlLoop:
     @property
     def realtime(self):
         """
-        True in a real-time loop (the controller node, not lockstep): the controllers
-        may bound a step's time (``Controller.realtime``; GPC's ``qp_time_limit``).
-        False (default): exact and deterministic steps.
+        Return True in a real-time loop (the controller node, not lockstep).
+
+        Then the controllers may bound a step's time (``Controller.realtime``; GPC's
+        ``qp_time_limit``). False (default): exact and deterministic steps.
         """
         return self._realtime
 
@@ -1046,19 +1057,24 @@ class ControlLoop:
 
     @property
     def rows_needed(self):
-        """Reference rows the next step needs: both laws' horizons at a switch, plus one."""
+        """
+        Return the reference rows the next step needs.
+
+        Both laws' horizons at a switch, plus one.
+        """
         return max(self.horizon, self.next_horizon) + 1
 
     @property
     def last_info(self):
         """
-        ``last_info`` of the law that answered the last step (the active one, or the
-        gap fallback's IDC, with ``"fallback": True``).
+        Return ``last_info`` of the law that answered the last step.
+
+        That is the active one, or the gap fallback's IDC, with ``"fallback": True``.
         """
         return self.ctrl.last_info if self._fallback_info is None else self._fallback_info
 
     def params(self, name=None):
-        """Current (applied) parameters of the controller ``name`` (default: active)."""
+        """Return the current (applied) parameters of the controller ``name`` (default: active)."""
         return dict(self.controller(name or self.strategy).params)
 
     # ------------------------------------------------------------ changes
@@ -1150,7 +1166,7 @@ class ControlLoop:
     # ------------------------------------------------------------ feedback
     def note_feedback(self, now, restart=True):
         """
-        Valid feedback arrived at ``now`` [s] (monotonic clock).
+        Record that valid feedback arrived at ``now`` [s] (monotonic clock).
 
         With ``restart``, a gap longer than the timeout since the previous
         feedback (the feedback went stale) restarts the law at the next step,
@@ -1162,7 +1178,7 @@ class ControlLoop:
         self.feedback.feed(now)
 
     def feedback_stale(self, now):
-        """True when the loop has run and its last feedback is older than the timeout."""
+        """Return True when the loop has run and its last feedback is older than the timeout."""
         return self._started and self.feedback.expired(now)
 
     # ------------------------------------------------------------ cycle
@@ -1223,7 +1239,7 @@ class ControlLoop:
         return ready
 
     def prepared_for(self, window):
-        """True when :meth:`prepare` prepared the law's step for this ``window`` object."""
+        """Return True when :meth:`prepare` prepared the law's step for this ``window`` object."""
         return self._prepared is not None and self._prepared[0] is window and self._prepared[3]
 
     def step(self, X, window, u_applied=None, t=None, late=False):
@@ -1233,6 +1249,7 @@ class ControlLoop:
         Parameters
         ----------
         X : (6,) ndarray
+            The state, e.g. from :meth:`estimate`.
         window : ReferenceWindow
             Row 0 = the sample of X; trimmed to the active law's horizon + 1
             rows (a shorter one is counted in :attr:`short` and passed as it is).
@@ -1313,8 +1330,10 @@ class ControlLoop:
 
     def _applied_or_last(self, u_applied):
         """
-        The torque applied over the last period: the drives' report, else the last
-        output clipped to the torque limits (zeros before the first).
+        Return the torque applied over the last period.
+
+        The drives' report, else the last output clipped to the torque limits (zeros
+        before the first).
         """
         if u_applied is not None:
             return np.asarray(u_applied, float)
@@ -1324,7 +1343,7 @@ class ControlLoop:
         return np.clip(self.last_u, -lim, lim)
 
     def _fallback(self, X, window, gap):
-        """The gap fallback's torques (4,) [N m] for X after ``gap`` [s] (class doc)."""
+        """Return the gap fallback's torques (4,) [N m] for X after ``gap`` [s] (class doc)."""
         idc = self.controller('idc')
         if idc.resolver.signs is None:
             idc.reset(X)  # (anti-backlash: the signs from the null space, as the law's)
@@ -1335,7 +1354,7 @@ class ControlLoop:
         return u
 
     def _drives_idle(self, u_applied):
-        """True when the drives applied exactly zero torque and the last command was not."""
+        """Return True when the drives applied exactly zero torque and the last command was not."""
         return (self.last_u is not None and not np.any(u_applied)
                 and bool(np.any(self.last_u)))
 

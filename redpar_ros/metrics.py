@@ -19,7 +19,7 @@ METRIC_KEYS = ('strategy', 'redundancy', 'steps', 'rms_position_error_m',
 
 def sign_changes(u, eps=0.0):
     """
-    Number of sign changes (4,) of each torque column of u (n, 4).
+    Return the number of sign changes (4,) of each torque column of u (n, 4).
 
     A change is counted when the sign of consecutive nonzero samples differs;
     samples with |u| <= eps are skipped.
@@ -33,7 +33,7 @@ def sign_changes(u, eps=0.0):
 
 def run_metrics(pose, pose_ref, torque, dt, strategy='', redundancy='', step_time_s=None):
     """
-    Metrics of a run, with the keys of :data:`METRIC_KEYS`.
+    Return the metrics of a run, with the keys of :data:`METRIC_KEYS`.
 
     Parameters
     ----------
@@ -43,6 +43,8 @@ def run_metrics(pose, pose_ref, torque, dt, strategy='', redundancy='', step_tim
         Applied torques, held over each period.
     dt : float [s]
         Sampling period (for the effort integral).
+    strategy, redundancy : str, optional
+        Labels of the run, copied into the metrics' ``strategy`` and ``redundancy``.
     step_time_s : (n,) array_like [s], optional
         Controller compute time per step.
 

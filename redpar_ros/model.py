@@ -1,4 +1,4 @@
-"""
+r"""
 Rigid-body model of the redundantly actuated 4-RRR planar parallel robot.
 
 The robot has four drives at the corners of the frame; drive ``i`` turns a
@@ -9,7 +9,7 @@ the paper, eq. (1):
 
 .. math::
 
-    R^T M R \\ddot y + R^T M \\dot R \\dot y - R^T g = R^T T u
+    R^T M R \ddot y + R^T M \dot R \dot y - R^T g = R^T T u
 
 with
 
@@ -173,9 +173,9 @@ class RobotModel:
         self.l1 = float(proximal_length)
         self.l2 = float(distal_length)
         scalars = {'proximal_length': self.l1, 'distal_length': self.l2,
-                       'proximal_mass': proximal_mass, 'distal_mass': distal_mass,
-                       'platform_mass': platform_mass, 'platform_inertia': platform_inertia,
-                       'proximal_inertia': proximal_inertia, 'distal_inertia': distal_inertia}
+                   'proximal_mass': proximal_mass, 'distal_mass': distal_mass,
+                   'platform_mass': platform_mass, 'platform_inertia': platform_inertia,
+                   'proximal_inertia': proximal_inertia, 'distal_inertia': distal_inertia}
         for key, val in scalars.items():
             if not np.isfinite(val) or val <= 0.0:
                 raise ModelError(f'{key} must be a positive finite number, got {val}')
@@ -345,9 +345,9 @@ class RobotModel:
     def with_payload(self, extra_mass=0.0, extra_inertia=0.0):
         """Return a copy with extra payload mass [kg] and inertia [kg m^2] at E."""
         return RobotModel(self.A, self.c, self.l1, self.l2, self.m_p, self.I_p, self.m_d,
-                       self.I_d, self.m_E + extra_mass, self.I_E + extra_inertia, self.J_r,
-                       self.torque_limit, self.gravity, self.mode, self.drive_names,
-                       self.coordinate_names, self.home_pose, self.max_radius,
+                          self.I_d, self.m_E + extra_mass, self.I_E + extra_inertia, self.J_r,
+                          self.torque_limit, self.gravity, self.mode, self.drive_names,
+                          self.coordinate_names, self.home_pose, self.max_radius,
                           self.max_abs_psi, self.dt_default, self.controller_defaults,
                           self.name)
 
@@ -369,7 +369,7 @@ class RobotModel:
         return other
 
     def in_working_region(self, pose):
-        """True when ``pose`` (3,) lies in the working region."""
+        """Return True when ``pose`` (3,) lies in the working region."""
         pose = np.asarray(pose, float)
         return bool(np.hypot(pose[0], pose[1]) <= self.max_radius + 1e-12
                     and abs(pose[2]) <= self.max_abs_psi + 1e-12)
@@ -465,7 +465,7 @@ class RobotModel:
         return J
 
     def drive_jacobian(self, pose):
-        """The drive Jacobian dq/dy (4, 3) [rad/m, rad/m, rad/rad] at ``pose``."""
+        """Return the drive Jacobian dq/dy (4, 3) [rad/m, rad/m, rad/rad] at ``pose``."""
         return np.array(self._fast_kin(_as_vector(pose, 3, 'pose'))[1])
 
     def drive_velocities(self, pose, velocity):
@@ -482,8 +482,14 @@ class RobotModel:
         Parameters
         ----------
         drive_angles : (4,) array_like [rad]
+            Measured drive angles.
         guess : (3,) array_like, optional
             Starting pose [m, m, rad]; the home pose by default.
+        tol : float
+            The fit stops when no entry of a Gauss-Newton step [m, m, rad] is
+            ``tol`` or more.
+        max_iter : int
+            Maximum number of Gauss-Newton iterations.
 
         Returns
         -------
@@ -557,10 +563,12 @@ class RobotModel:
         Parameters
         ----------
         geo : Geometry
+            Position-level kinematics of the legs at the pose (:meth:`geometry`).
         V, Acc : (n, 3) ndarray
             Platform velocities and accelerations (Acc = 0 when None); the
             platform jerk is zero.
         order : 1, 2 or 3
+            How many time derivatives to return.
 
         Returns
         -------
@@ -653,10 +661,10 @@ class RobotModel:
     # ------------------------------------------------- the paper's pieces
     def s(self, pose):
         """
-        Coordinates of all bodies s(y) (27,) from inverse kinematics.
+        Return the coordinates of all bodies from inverse kinematics.
 
-        Per leg i: [P_x, P_y, q_i, D_x, D_y, phi_i] [m, m, rad, m, m, rad],
-        then the platform [x_E, y_E, psi].
+        They are s(y) (27,). Per leg i: [P_x, P_y, q_i, D_x, D_y, phi_i]
+        [m, m, rad, m, m, rad], then the platform [x_E, y_E, psi].
         """
         pose = _as_vector(pose, 3, 'pose')
         geo = self.geometry(pose)
@@ -675,7 +683,7 @@ class RobotModel:
         return np.vstack([sd.reshape(3, 24).T, self._eye3])
 
     def Rdot_ydot(self, pose, velocity):
-        """The convective acceleration Rdot ydot (27,) [m/s^2, rad/s^2]."""
+        """Return the convective acceleration Rdot ydot (27,) [m/s^2, rad/s^2]."""
         geo = self.geometry(_as_vector(pose, 3, 'pose'))
         V = _as_vector(velocity, 3, 'velocity')[None]
         _, sdd = self._body_derivatives(geo, V, order=2)
@@ -701,7 +709,6 @@ class RobotModel:
         legs = np.tile([self.m_p * gx, self.m_p * gy, 0.0, self.m_d * gx, self.m_d * gy, 0.0], 4)
         return np.concatenate([legs, [self.m_E * gx, self.m_E * gy, 0.0]])
 
-
     # ------------------------------------------------------------ hot path
     def _fast_terms(self, pose, velocity, legs_out=None):
         """
@@ -714,7 +721,10 @@ class RobotModel:
 
         Parameters
         ----------
-        pose, velocity : sequences of 3 floats [m, m, rad], [m/s, m/s, rad/s]
+        pose, velocity : sequences of 3 floats
+            [m, m, rad], [m/s, m/s, rad/s]
+        legs_out : list, optional
+            Receives each leg's position-level geometry (see below).
 
         Returns
         -------
@@ -737,10 +747,14 @@ class RobotModel:
         grav = gx != 0.0 or gy != 0.0
         half_l1_mp = 0.5 * l1 * self.m_p
         p2 = psid * psid
-        m00 = self.m_E; m11 = self.m_E; m22 = self.I_E
+        m00 = self.m_E
+        m11 = self.m_E
+        m22 = self.I_E
         m01 = m02 = m12 = 0.0
         h0 = h1 = h2 = 0.0
-        G0 = self.m_E * gx; G1 = self.m_E * gy; G2 = 0.0
+        G0 = self.m_E * gx
+        G1 = self.m_E * gy
+        G2 = 0.0
         Jq = []
         for (Ax, Ay, cx, cy, mode, leg) in self._legs:
             rx = cs * cx - sn * cy
@@ -927,11 +941,11 @@ class RobotModel:
         return Jq, Mbar, h, G
 
     def mass_matrix(self, pose):
-        """The mass matrix R^T M R (3, 3) [kg, kg m, kg m^2] at ``pose``."""
+        """Return the mass matrix R^T M R (3, 3) [kg, kg m, kg m^2] at ``pose``."""
         return self._terms(_as_vector(pose, 3, 'pose'), np.zeros(3))[1]
 
     def input_matrix(self, pose):
-        """The input matrix R^T T = (dq/dy)^T (3, 4) at ``pose``."""
+        """Return the input matrix R^T T = (dq/dy)^T (3, 4) at ``pose``."""
         return self.drive_jacobian(pose).T
 
     def forward_dynamics(self, pose, velocity, torque):
@@ -940,8 +954,12 @@ class RobotModel:
 
         Parameters
         ----------
-        pose : (3,) [m, m, rad]; velocity : (3,) [m/s, m/s, rad/s];
-        torque : (4,) [N m] drive torques.
+        pose : (3,) [m, m, rad]
+            Platform pose.
+        velocity : (3,) [m/s, m/s, rad/s]
+            Platform velocity.
+        torque : (4,) [N m]
+            Drive torques.
 
         """
         return np.array(self._fast_accel(_floats(pose, 3, 'pose'),
@@ -966,7 +984,7 @@ class RobotModel:
 
     def null_space(self, pose):
         """
-        Unit torque vector (4,) in the null space of R^T T (moves nothing).
+        Return the unit torque vector (4,) in the null space of R^T T (moves nothing).
 
         The sign is fixed so that drive_1's entry is positive; the sign pattern
         over the four drives is what anti-backlash control keeps (it holds over
@@ -976,12 +994,12 @@ class RobotModel:
         return -n if n[0] < 0 else n
 
     def B(self, pose):
-        """B(y) = (R^T M R)^{-1} R^T T (3, 4), eq. (8)."""
+        """Return B = (R^T M R)^{-1} R^T T (3, 4) at the pose y, eq. (8)."""
         Jq, Mbar, _, _ = self._terms(_as_vector(pose, 3, 'pose'), np.zeros(3))
         return np.linalg.solve(Mbar, Jq.T)
 
     def f(self, pose, velocity):
-        """f(y, ydot) = (R^T M R)^{-1} (R^T g - R^T M Rdot ydot) (3,), eq. (8)."""
+        """Return f = (R^T M R)^{-1} (R^T g - R^T M Rdot ydot) (3,) at y, ydot, eq. (8)."""
         Jq, Mbar, h, G = self._terms(_as_vector(pose, 3, 'pose'),
                                      _as_vector(velocity, 3, 'velocity'))
         return np.linalg.solve(Mbar, G - h)
@@ -1033,7 +1051,9 @@ class RobotModel:
         Parameters
         ----------
         X : list of 6 floats [m, m, rad, m/s, m/s, rad/s]
+            The state (y, ydot).
         u : list of 4 floats [N m]
+            The drive torques.
 
         Returns
         -------
@@ -1054,13 +1074,13 @@ class RobotModel:
 
         .. math::
 
-            \Phi(y, \dot y, a) = \sum_i ig[J_{q,i}(u_i + g_{q,i} - I_a\ddot q_i)
-            + J_{D,i}^T m_d (g - \ddot D_i) - J_{\phi,i}^T I_d \ddot\phi_iig]
+            \Phi(y, \dot y, a) = \sum_i \big[J_{q,i}(u_i + g_{q,i} - I_a\ddot q_i)
+            + J_{D,i}^T m_d (g - \ddot D_i) - J_{\phi,i}^T I_d \ddot\phi_i\big]
             + m_E g - M_E a = 0,
 
         with :math:`g_{q,i} = (l_1/2) m_p\, u_p\cdot g` (the proximal arm's weight,
-        its centre at A + (l1/2) u). Then :math:`ar M\,\partial a/\partial y_k =
-        \partial\Phi/\partial y_k` and :math:`ar M\,\partial a/\partial\dot y_j =
+        its centre at A + (l1/2) u). Then :math:`\bar M\,\partial a/\partial y_k =
+        \partial\Phi/\partial y_k` and :math:`\bar M\,\partial a/\partial\dot y_j =
         \partial\Phi/\partial\dot y_j` at fixed a, where per leg
 
         * :math:`\partial_k J^T F` terms: all second-derivative forms of the leg
@@ -1267,7 +1287,7 @@ class RobotModel:
 
     def _linearize_numpy(self, X, u):
         """
-        The batched numpy formulation of :meth:`linearize` (reference of the scalar path).
+        Evaluate :meth:`linearize` in the batched numpy formulation (reference of the scalar path).
 
         Returns the same (A_c (6, 6), B_c (6, 4), xdot (6,)) as :meth:`linearize`.
 
@@ -1405,7 +1425,7 @@ def _solve_lower(L, b):
 
 def null_vector(Bm):
     """
-    Unit vector (n,) spanning the null space of a full-rank B (n-1, n).
+    Return the unit vector (n,) spanning the null space of a full-rank B (n-1, n).
 
     Taken from the complete QR decomposition of B^T (its last column of Q);
     the sign makes the largest-magnitude entry positive.
@@ -1447,8 +1467,10 @@ def _chol_solve3(L, r0, r1, r2):
 
 def _lstsq3(J, r):
     """
-    Least-squares x (3 floats) of ``J x = r`` (J: rows of 3 floats, r: as many floats),
-    from the normal equations ``(J^T J) x = J^T r`` (J of full column rank).
+    Return the least-squares x (3 floats) of ``J x = r`` by the normal equations.
+
+    J: rows of 3 floats, r: as many floats; x from the normal equations
+    ``(J^T J) x = J^T r`` (J of full column rank).
     """
     n00 = n01 = n02 = n11 = n12 = n22 = g0 = g1 = g2 = 0.0
     for (a, b, c), v in zip(J, r):

@@ -204,17 +204,17 @@ class Plant:
 
     @property
     def pose(self):
-        """True platform pose (3,) [m, m, rad]."""
+        """Return the true platform pose as an array (3,) [m, m, rad]."""
         return np.array(self._y)
 
     @property
     def velocity(self):
-        """True platform velocity (3,) [m/s, m/s, rad/s]."""
+        """Return the true platform velocity as an array (3,) [m/s, m/s, rad/s]."""
         return np.array(self._yd)
 
     @property
     def state(self):
-        """True state X = (y, ydot) (6,)."""
+        """Return the true state X = (y, ydot) (6,)."""
         return np.array(self._y + self._yd)
 
     # ------------------------------------------------------------- dynamics
@@ -356,7 +356,7 @@ class Plant:
     # ------------------------------------------------------------- encoders
     def encoders(self):
         """
-        What the four drive encoders read now.
+        Return what the four drive encoders read now.
 
         Returns
         -------

@@ -1,4 +1,4 @@
-"""
+r"""
 Recording core: MCAP files in the ROS 2 (rosbag2) profile, without ROS imports.
 
 This module writes and reads the recordings of the package. It is part of the
@@ -16,7 +16,7 @@ and ``ros2 bag play FILE.mcap`` (ROS 2 Jazzy, rosbag2 0.26, storage plugin
 * One Schema per message type: name ``pkg/msg/Type``, encoding ``ros2msg``, data =
   the full concatenated definition built by :func:`message_definition` (the
   top-level ``.msg`` text, then for every dependency, depth first in sorted order
-  and each once: ``"\\n" + "=" * 80 + "\\nMSG: pkg/Type\\n"`` and its ``.msg`` text,
+  and each once: ``"\n" + "=" * 80 + "\nMSG: pkg/Type\n"`` and its ``.msg`` text,
   as rosbag2's ``LocalMessageDefinitionSource::get_full_text``).
 * One Channel per topic, message encoding ``cdr``, with the two metadata keys of
   rosbag2's ``MCAPStorage::create_topic``:
@@ -257,8 +257,10 @@ def _normalize_type(type_name: str) -> str:
 
 def _search_prefixes() -> list[Path]:
     """
-    Install prefixes searched for ``share/<pkg>/``: AMENT_PREFIX_PATH, then this
-    interpreter's prefix (the venv, where the ROS wheels install the share files).
+    Return the install prefixes searched for ``share/<pkg>/``.
+
+    AMENT_PREFIX_PATH, then this interpreter's prefix (the venv, where the ROS
+    wheels install the share files).
     """
     prefixes: list[Path] = []
     for entry in os.environ.get('AMENT_PREFIX_PATH', '').split(os.pathsep):
@@ -303,7 +305,7 @@ def _definition_dependencies(text: str, package: str) -> set[str]:
 
 @functools.lru_cache(maxsize=None)
 def message_definition(type_name: str) -> str:
-    """
+    r"""
     Full ``ros2msg`` definition of a message type, as rosbag2 stores it.
 
     Parameters
@@ -316,7 +318,7 @@ def message_definition(type_name: str) -> str:
     -------
     str
         The ``.msg`` file text of the type followed, for every dependency (depth
-        first, in sorted order, each once), by ``"\\n"``, a line of 80 ``=``, a line
+        first, in sorted order, each once), by ``"\n"``, a line of 80 ``=``, a line
         ``MSG: pkg/Type`` and that type's ``.msg`` text.
 
     Raises
@@ -473,6 +475,7 @@ def qos_profile(
         ``None`` for infinite (``sec 9223372036, nsec 854775807``), ``{"sec", "nsec"}``,
         ``(sec, nsec)`` or integer nanoseconds.
     avoid_ros_namespace_conventions : bool
+        The QoS setting of that name.
 
     Returns
     -------
@@ -1007,6 +1010,7 @@ def joint_state_msg(
     position, velocity, effort : array_like
         Values per joint (or empty).
     frame_id : str
+        ``header.frame_id``.
 
     """
     return {
@@ -1044,6 +1048,7 @@ def reference_msg(
     joint_names : sequence of str
         Names of the columns (default ``x_E, y_E, psi``).
     frame_id : str
+        ``header.frame_id``.
 
     """
     y2 = np.atleast_2d(np.asarray(y, dtype=float))
@@ -1239,12 +1244,12 @@ class McapRecorder:
 
     @property
     def closed(self) -> bool:
-        """True once :meth:`close` has run."""
+        """Return True once :meth:`close` has run."""
         return self._closed
 
     @property
     def message_count(self) -> int:
-        """Number of messages written so far."""
+        """Return the number of messages written so far."""
         return self._message_count
 
     @property
@@ -1865,9 +1870,9 @@ def read_run(
 
     missing = [t for t in required if counts.get(t, 0) == 0]
     if missing:
+        seen = {t: counts[t] for t in RUN_TOPICS}
         raise RecordingError(
-            f'{path}: missing or empty required topic(s) {missing} '
-            f'(message counts: { {t: counts[t] for t in RUN_TOPICS} })'
+            f'{path}: missing or empty required topic(s) {missing} (message counts: {seen})'
         )
 
     def times(ns: list) -> tuple[np.ndarray, np.ndarray]:
@@ -1945,8 +1950,9 @@ class _Truncated(Exception):
 
 def _iter_records(data_reader: Any, end: int, offset: int) -> Iterator[tuple[int, int, bytes]]:
     """
-    Yield (offset, opcode, body) of the records in ``[offset, end)``; raise
-    _Truncated where a record does not fit.
+    Yield (offset, opcode, body) of the records in ``[offset, end)``.
+
+    Raise _Truncated where a record does not fit.
     """
     while offset < end:
         head = data_reader(offset, 9)
@@ -2114,7 +2120,7 @@ def recover(path_in: str | os.PathLike, path_out: str | os.PathLike) -> Recovery
                                 raise _Truncated('chunk data shorter than declared')
                             inner = stream.read(n) if n else b''
                             records = list(
-                                _iter_records(lambda o, k: inner[o : o + k], len(inner), 0)
+                                _iter_records(lambda o, k: inner[o:o + k], len(inner), 0)
                             )
                         except Exception as exc:
                             raise _Truncated(

@@ -136,11 +136,12 @@ class PlayChannel:
 
 def play_channels(path: str | Path, topics: Iterable[str] | None = None) -> list[PlayChannel]:
     """
-    The ROS 2 (``cdr`` / ``ros2msg``) topics of a recording that have messages.
+    Return the ROS 2 (``cdr`` / ``ros2msg``) topics of a recording that have messages.
 
     Parameters
     ----------
     path : str or Path
+        Recording (MCAP file).
     topics : iterable of str, optional
         Only these; each must be in the recording with at least one message.
 
@@ -180,7 +181,7 @@ def play_channels(path: str | Path, topics: Iterable[str] | None = None) -> list
 
 def playback_qos(profiles: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
     """
-    Publisher QoS for replaying a topic, from its recorded offered profiles.
+    Return the publisher QoS for replaying a topic, from its recorded offered profiles.
 
     Reliable (transient local) only if every recorded publisher was; keep_last
     with the largest recorded depth, at least :data:`PLAYBACK_DEPTH`; the finite
@@ -227,11 +228,12 @@ def playback_events(
     clock_hz: float | None = None,
 ) -> Iterator[tuple[float, str, bytes]]:
     """
-    The publication schedule of a recording, lazily, in log-time order.
+    Yield the publication schedule of a recording, lazily, in log-time order.
 
     Parameters
     ----------
     path : str or Path
+        Recording (MCAP file).
     topics : iterable of str, optional
         Only these topics (default all).
     rate : float
@@ -404,8 +406,9 @@ def _load(path: Path, summary: Any) -> _Recorded:
 
 def _latest_reference(rec: _Recorded, stamp: int, log: int) -> int | None:
     """
-    Stamp of the reference the controller node would use for feedback ``stamp``:
-    the one of the same stamp, else the latest one logged before the feedback.
+    Return the stamp of the reference the controller node would use for feedback ``stamp``.
+
+    It is the one of the same stamp, else the latest one logged before the feedback.
     """
     if stamp in rec.refs:
         return stamp
@@ -415,8 +418,10 @@ def _latest_reference(rec: _Recorded, stamp: int, log: int) -> int | None:
 
 def _window(rec: _Recorded, stamp: int, rows: int, dt: float) -> ReferenceWindow:
     """
-    ``rows`` rows ``dt`` apart from the reference stamped ``stamp``: its points, then
-    the current samples of the later references, holding the last row available.
+    Return ``rows`` rows ``dt`` apart from the reference stamped ``stamp``.
+
+    Its points, then the current samples of the later references, holding the last
+    row available.
 
     Times as the controller node computes them (``stamp + i dt``).
     """
@@ -626,7 +631,7 @@ def _write_what_if(src: Path, dst: Path, summary: Any, rec: _Recorded,
 
 
 def build_parser() -> argparse.ArgumentParser:
-    """The command-line options of ``redpar-replay``."""
+    """Build the parser of the command-line options of ``redpar-replay``."""
     p = argparse.ArgumentParser(
         prog='redpar-replay',
         description='Republish a recording with its timing (like ros2 bag play), run a '
@@ -648,7 +653,8 @@ def build_parser() -> argparse.ArgumentParser:
                       help='wait (at most S s, default 10) until every topic has a subscriber')
     wi = p.add_argument_group('what-if (offline, no ROS)')
     wi.add_argument('--controller', choices=sorted(CONTROLLERS), metavar='STRATEGY',
-                    help=f"strategy to run on the recorded data ({', '.join(sorted(CONTROLLERS))})")
+                    help='strategy to run on the recorded data '
+                         f"({', '.join(sorted(CONTROLLERS))})")
     wi.add_argument('--param', action='append', default=[], metavar='NAME=VALUE',
                     help='controller parameter (repeatable)')
     wi.add_argument('--robot', type=Path, metavar='FILE',

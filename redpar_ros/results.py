@@ -54,7 +54,7 @@ def run_matrix(strategies=None, redundancies=('min_energy', 'anti_backlash'),
 
 
 def markdown_table(rows):
-    """The README's table of ``rows`` (metrics dicts with ``condition``)."""
+    """Return the README's table of ``rows`` (metrics dicts with ``condition``)."""
     head = ('| strategy | redundancy | condition | RMS error [um] | max error [um] | '
             'max psi error [urad] | effort [N^2 m^2 s] | sign changes | saturated steps |')
     sep = '|' + '---|' * 9

@@ -206,8 +206,9 @@ class _Progress:
 
 def answered_steps(config: SimConfig, n):
     """
-    The steps (n,) bool whose state the controller answers (``miss_fraction``,
-    ``stalls``); ParameterError for a bad value.
+    Return the steps (n,) bool whose state the controller answers.
+
+    From ``miss_fraction`` and ``stalls``; ParameterError for a bad value.
     """
     frac = config.miss_fraction
     if isinstance(frac, bool) or not isinstance(frac, (int, float)) or not 0 <= frac <= 0.9:
@@ -236,9 +237,11 @@ _Z99 = 2.3263478740408408
 
 def answer_time_draws(config: SimConfig):
     """
-    ``draw(strategy) -> seconds`` for :attr:`SimConfig.answer_times`, or None when
-    empty; ParameterError for a bad value (an unknown law, a time that is not finite,
-    negative or 1 s or more, a p99 below its median) or a combination not emulated.
+    Return ``draw(strategy) -> seconds`` for :attr:`SimConfig.answer_times`.
+
+    None when it is empty; ParameterError for a bad value (an unknown law, a time
+    that is not finite, negative or 1 s or more, a p99 below its median) or a
+    combination not emulated.
     """
     times = config.answer_times
     if not times:
@@ -296,9 +299,10 @@ class _Timing:
 
     def cycles(self, k):
         """
-        (j, start [s]) of each cycle that starts before t_k+1, on the newest state j
-        out at its start: j = k (a cycle that started before t_k was yielded at an
-        earlier tick).
+        Yield (j, start [s]) of each cycle that starts before t_k+1.
+
+        Each is on the newest state j out at its start: j = k (a cycle that started
+        before t_k was yielded at an earlier tick).
         """
         dt = self.dt
         while True:
@@ -310,11 +314,15 @@ class _Timing:
             yield j, start
 
     def late(self, law, start, j):
-        """The node's judgement: the law would answer state j after its period began."""
+        """Return the node's judgement: the law would answer state j after its period began."""
         return self.fallback and self.times.late(start, j * self.dt, self.dt, law)
 
     def answered(self, u, law, fallback):
-        """The cycle in progress answered ``u`` (4,) by ``law`` (the fallback's: IDC)."""
+        """
+        Queue the answer ``u`` (4,) of the cycle in progress.
+
+        The cycle in progress answered ``u`` by ``law`` (the fallback's: IDC).
+        """
         j, start = self.answering
         cycle = self.draw('idc' if fallback else law)
         self.times.learn(law, cycle, fallback)
@@ -325,10 +333,11 @@ class _Timing:
 
     def applied(self, k):
         """
-        The torque (4,) [N m] the drives hold over [t_k, t_k+1): the newest command
-        arrived before t_k+1 (one that a newer one overtook before a tick is never
-        applied: :attr:`superseded`; one applied from a later period than its state's
-        counts in :attr:`late_commands`).
+        Return the torque (4,) [N m] the drives hold over [t_k, t_k+1).
+
+        It is the newest command arrived before t_k+1 (one that a newer one overtook
+        before a tick is never applied: :attr:`superseded`; one applied from a later
+        period than its state's counts in :attr:`late_commands`).
         """
         newest = None
         while self.queue and self.queue[0][0] <= k:
@@ -348,6 +357,7 @@ def run(config: SimConfig, model: RobotModel | None = None,
     Parameters
     ----------
     config : SimConfig
+        What the run does (the options of ``redpar-sim``).
     model : RobotModel, optional
         The controller's model (and the plant's, plus the mismatch); the
         reference robot by default.
@@ -453,8 +463,8 @@ def run(config: SimConfig, model: RobotModel | None = None,
         sat[k] = bool(res.saturated.any() or law_saturated)
         if recorder is not None:
             recorder(k, t[k], {'ref': ref if answered[k] else None, 'pose': pose[k],
-                                   'velocity': vel[k], 'q': q, 'qdot': qd,
-                                   'command': u if answered[k] else None, 'applied': res.applied})
+                               'velocity': vel[k], 'q': q, 'qdot': qd,
+                               'command': u if answered[k] else None, 'applied': res.applied})
         if bar is not None:
             bar.update(k)
     wall = time.perf_counter() - wall0
@@ -483,7 +493,7 @@ def run(config: SimConfig, model: RobotModel | None = None,
 
 
 def build_parser():
-    """The command-line options of ``redpar-sim``."""
+    """Build the parser of the command-line options of ``redpar-sim``."""
     p = argparse.ArgumentParser(
         prog='redpar-sim',
         description='Offline closed loop (no ROS): trajectory, controller and plant in '
@@ -552,8 +562,9 @@ def _parse_params(items):
 
 def _parse_changes(items):
     """
-    ``--change K:NAME=VALUE`` items -> :attr:`SimConfig.changes` (node names: a
-    gain ``law.name`` becomes the key ``(law, name)``).
+    Parse ``--change K:NAME=VALUE`` items into :attr:`SimConfig.changes`.
+
+    Node names: a gain ``law.name`` becomes the key ``(law, name)``.
     """
     out = []
     for item in items:

@@ -193,7 +193,7 @@ class _Layout:
             args.extend(self.string(name.encode('utf-8')))
         return tuple(args)
 
-    def compile(self) -> struct.Struct:
+    def compile(self) -> struct.Struct:  # noqa: A003
         return struct.Struct(''.join(self.parts))
 
 
@@ -355,16 +355,19 @@ def _file_name(path: str | os.PathLike | None, default: str) -> str:
 def run_metadata(config: Any, trajectory: Any, *, robot_file: Any = None,
                  trajectory_file: Any = None, robot_name: str | None = None) -> dict[str, str]:
     """
-    The ``redpar`` Metadata record of an offline run.
+    Return the ``redpar`` Metadata record of an offline run.
 
     Parameters
     ----------
     config : redpar_ros.sim.SimConfig
+        The run's configuration.
     trajectory : redpar_ros.trajectory.Trajectory
+        The run's reference (its ``dt`` and ``n_samples``).
     robot_file, trajectory_file : path, optional
         The YAML files given to ``redpar-sim`` (default: the packaged
         ``config/robot.yaml`` and ``config/trajectory.yaml``).
     robot_name : str, optional
+        The robot's name, written as ``robot`` when given.
 
     Returns
     -------
@@ -576,7 +579,7 @@ class SimRecorder:
 
 def applied_torques(run: Any, torque_limit: Any) -> np.ndarray:
     """
-    Applied torque per command, from a recording (:func:`redpar_ros.recording.read_run`).
+    Return the applied torque per command, from a recording.
 
     ``/redpar/joint_states`` at ``t_k`` carries the torque applied over
     ``[t_{k-1}, t_k)``; so the torque applied over ``[t_k, t_{k+1})``, in
@@ -587,7 +590,9 @@ def applied_torques(run: Any, torque_limit: Any) -> np.ndarray:
     Parameters
     ----------
     run : redpar_ros.recording.Run
+        The recording, as :func:`redpar_ros.recording.read_run` gives it.
     torque_limit : float or (4,) array_like [N m]
+        The plant's torque limit, which saturates the last command.
 
     Returns
     -------

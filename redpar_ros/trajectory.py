@@ -1,4 +1,4 @@
-"""
+r"""
 Reference trajectories of the platform: line and arc paths, timed at constant speed.
 
 A trajectory is a planar path of the platform centre E made of straight lines and
@@ -13,8 +13,8 @@ All derivatives are analytic, through the chain rule on ``s(t)``:
 
 .. math::
 
-    \\dot y = y'(s)\\,\\dot s, \\qquad
-    \\ddot y = y''(s)\\,\\dot s^2 + y'(s)\\,\\ddot s
+    \dot y = y'(s)\,\dot s, \qquad
+    \ddot y = y''(s)\,\dot s^2 + y'(s)\,\ddot s
 
 with ``p'(s) = (cos theta, sin theta)`` and ``p''(s) = kappa (-sin theta, cos theta)``
 for the position ``p = (x_E, y_E)``, heading ``theta`` and curvature ``kappa``
@@ -68,9 +68,9 @@ The path speed rises from rest to ``V`` in ``T_r`` along a squared sine, cruises
 
 .. math::
 
-    \\dot s(t) = V \\sin^2\\left(\\frac{\\pi t}{2 T_r}\\right), \\qquad
-    \\ddot s(t) = \\frac{\\pi V}{2 T_r} \\sin\\left(\\frac{\\pi t}{T_r}\\right),
-    \\qquad 0 \\le t \\le T_r,
+    \dot s(t) = V \sin^2\left(\frac{\pi t}{2 T_r}\right), \qquad
+    \ddot s(t) = \frac{\pi V}{2 T_r} \sin\left(\frac{\pi t}{T_r}\right),
+    \qquad 0 \le t \le T_r,
 
 so ``s(T_r) = V T_r / 2`` and the duration is ``L / V + T_r``. It is chosen because
 the path acceleration is continuous, bounded by ``pi V / (2 T_r)`` and zero both at
@@ -277,7 +277,7 @@ class _SpeedProfile:
         return s, sd, sdd
 
     def time_at(self, s: float) -> float:
-        """The time [s] at which the path parameter reaches ``s`` [m] (bisection)."""
+        """Return the time [s] at which the path parameter reaches ``s`` [m] (bisection)."""
         lo, hi = 0.0, self.duration
         for _ in range(80):
             m = 0.5 * (lo + hi)
@@ -416,13 +416,13 @@ class Trajectory:
 
     @classmethod
     def default(cls, dt: float | None = None) -> 'Trajectory':
-        """The default trajectory, ``config/trajectory.yaml``."""
+        """Return the default trajectory, ``config/trajectory.yaml``."""
         return cls.from_yaml(_config_file('trajectory.yaml'), dt)
 
     # ---------------------------------------------------------------- properties
     @property
     def dt(self) -> float:
-        """Sampling period [s]."""
+        """Return the sampling period [s]."""
         return self._dt
 
     @property
@@ -432,7 +432,11 @@ class Trajectory:
 
     @property
     def n_samples(self) -> int:
-        """Number of samples; sample ``k`` is at ``t = k * dt``, the last one at rest."""
+        """
+        Return the number of samples.
+
+        Sample ``k`` is at ``t = k * dt``, the last one at rest.
+        """
         return len(self._times)
 
     @property
@@ -462,7 +466,7 @@ class Trajectory:
 
     @property
     def segments(self) -> tuple:
-        """The path segments, tuple of :class:`Segment`."""
+        """Return the path segments, tuple of :class:`Segment`."""
         return self._segments
 
     @property

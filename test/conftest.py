@@ -88,7 +88,7 @@ def gravity_model(reference_model):
 
 @pytest.fixture(scope='session', params=VARIANTS)
 def any_model(request, reference_model, gravity_model):
-    """The reference robot (no gravity) and its vertical variant (g = (0, -9.81))."""
+    """Give the reference robot (no gravity) and its vertical variant (g = (0, -9.81))."""
     return reference_model if request.param == 'reference' else gravity_model
 
 
@@ -107,13 +107,13 @@ def tol():
 # nothing in another file), built once per file.
 @pytest.fixture(scope='module')
 def model():
-    """The reference robot, ``config/robot.yaml``."""
+    """Return the reference robot, ``config/robot.yaml``."""
     return RobotModel.default()
 
 
 @pytest.fixture(scope='module')
 def traj():
-    """The default trajectory, ``config/trajectory.yaml``, sampled at 1 ms."""
+    """Return the default trajectory, ``config/trajectory.yaml``, sampled at 1 ms."""
     return Trajectory.default(dt=0.001)
 
 

@@ -39,8 +39,9 @@ RUN_CONFIGS = {        # the runs of the multi-run analysis
 
 def record_result(result, path: Path, *, effort_lag: int = 1, diagnostics_every: int = 0):
     """
-    Write the offline run ``result`` (a SimResult) to ``path`` as the ROS nodes
-    publish it; returns ``path``.
+    Write the offline run ``result`` (a SimResult) to ``path`` as the ROS nodes publish it.
+
+    Returns ``path``.
 
     Every topic is stamped t_k = k dt. ``effort_lag=1`` (the plant node's and
     simrecord's convention): the joint state at t_k carries the torque applied over
@@ -122,13 +123,13 @@ def assert_png(path: Path, min_bytes: int = 20_000):
 
 @pytest.fixture(scope='module')
 def sim_results():
-    """name -> SimResult of RUN_CONFIGS (computed once)."""
+    """Return name -> SimResult of RUN_CONFIGS (computed once)."""
     return {name: run(cfg) for name, cfg in RUN_CONFIGS.items()}
 
 
 @pytest.fixture(scope='module')
 def recorded(sim_results, tmp_path_factory):
-    """name -> (SimResult, path of its recording ``<name>/run.mcap``)."""
+    """Return name -> (SimResult, path of its recording ``<name>/run.mcap``)."""
     root = tmp_path_factory.mktemp('runs')
     out = {}
     for name, result in sim_results.items():
@@ -209,6 +210,8 @@ def test_effort_stamped_with_the_period_it_is_applied_over(recorded, tmp_path):
 
 def test_redpar_sim_recording_gives_its_metrics(tmp_path):
     """
+    Check that redpar-sim's recording gives the same figures as its metrics.json.
+
     redpar-sim --out DIR writes DIR/run.mcap (redpar_ros.simrecord) and
     DIR/metrics.json: the recording must give the same figures.
     """
@@ -228,9 +231,10 @@ def test_redpar_sim_recording_gives_its_metrics(tmp_path):
 def write_synthetic(path: Path, n: int = 50, *, t0_ns: int = 1_700_000_000 * 10**9,
                     skip_effort_at=(), diagnostics=None, metadata=True, parameter_events=()):
     """
-    A short hand-made recording with epoch stamps: the platform lags a straight
-    reference by 1 um in x; torques u_i = i + k / n (joint states at t_k carry the
-    torque from t_k on). Returns the arrays written.
+    Write a short hand-made recording with epoch stamps to ``path``.
+
+    The platform lags a straight reference by 1 um in x; torques u_i = i + k / n
+    (joint states at t_k carry the torque from t_k on). Returns the arrays written.
     """
     k = np.arange(n)
     ref = np.stack([1e-3 * k, np.zeros(n), np.zeros(n)], 1)
@@ -277,6 +281,8 @@ def write_synthetic(path: Path, n: int = 50, *, t0_ns: int = 1_700_000_000 * 10*
 
 def test_a_recorder_file_is_described_by_the_controllers_parameters(tmp_path):
     """
+    Check that a recording without ``redpar`` metadata takes the controller's parameters.
+
     No ``redpar`` metadata (the recorder node writes none): strategy,
     redundancy and preload come from the controller's /parameter_events and
     its /diagnostics, switches in order; other nodes' parameters are ignored.
@@ -442,7 +448,7 @@ def test_missing_topics_are_rejected(tmp_path, capsys):
         cid = rec.add_channel(R.TOPIC_REFERENCE, JT)
         for k in range(10):
             rec.write(cid, R.encode(JT, R.reference_msg(k * MS, [0, 0, 0], [0, 0, 0],
-                                                         [0, 0, 0])), k * MS)
+                                                        [0, 0, 0])), k * MS)
     line = _fails(capsys, [str(p), '--out', str(tmp_path / 'o')], 'missing')
     assert R.TOPIC_PLATFORM_STATE in line and R.TOPIC_JOINT_STATES in line
 
@@ -463,6 +469,8 @@ def test_one_bad_file_among_good_ones_fails_before_writing(recorded, tmp_path, c
 
 def test_realtime_run_reference_is_interpolated_at_the_state_stamps(sim_results, tmp_path):
     """
+    Check that a realtime run's reference is interpolated at the platform-state stamps.
+
     A realtime run's reference and plant timers are not in step: the analysis
     interpolates the (analytic) reference at the platform-state stamps.
     """

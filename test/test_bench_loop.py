@@ -1,6 +1,7 @@
 """
-The ROS loop benchmark's own figures (redpar_ros.nodes.bench_loop), without ROS:
-the late cycles and latencies from a made-up time line, checked against a
+Tests of the ROS loop benchmark's own figures (redpar_ros.nodes.bench_loop), without ROS.
+
+The late cycles and latencies from a made-up time line, checked against a
 cycle-by-cycle count written out independently, and the machine's busy time
 against the sum over every process.
 """
@@ -134,7 +135,7 @@ def duty_loop(busy, seconds):
 
 
 def all_processes_cpu():
-    """utime + stime [s] of every process now (pid -> seconds)."""
+    """Return utime + stime [s] of every process now (pid -> seconds)."""
     out = {}
     for pid in os.listdir('/proc'):
         if pid.isdigit():
@@ -151,6 +152,8 @@ def all_processes_cpu():
 @pytest.mark.parametrize('busy_ms', [0.3, 0.6])
 def test_machine_busy_time_is_not_aliased_by_a_1khz_loop(busy_ms):
     """
+    Check that the machine's busy time is not aliased by a 1 kHz loop.
+
     This process busy ``busy_ms`` of every 1 ms for 3 s, sampling the machine around
     it: its busy time equals the sum over every process. The kernel's tick-sampled
     user/system fields (the bench's figure before) gave 1-18 % for the 0.3 ms loop and
@@ -180,6 +183,8 @@ def test_machine_busy_time_is_not_aliased_by_a_1khz_loop(busy_ms):
 
 def test_the_floors_report_what_they_measured():
     """
+    Check that the timer floors report every figure they measured.
+
     The bare floor and the floor with fixed work per period: every figure is there,
     in range and consistent with the others (not their values: wall-clock times).
     """

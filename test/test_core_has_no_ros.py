@@ -21,7 +21,7 @@ FORBIDDEN_EXACT = {'rclpy', 'rosbag2_py', 'launch_ros'}
 
 
 def is_ros_module(name):
-    """True when the absolute module name ``name`` belongs to ROS."""
+    """Return True when the absolute module name ``name`` belongs to ROS."""
     top = name.split('.')[0]
     return (top in FORBIDDEN_EXACT
             or top.endswith('_msgs')
@@ -30,7 +30,7 @@ def is_ros_module(name):
 
 
 def _literal_import_target(call):
-    """Module name of ``importlib.import_module('x')`` / ``__import__('x')``, else None."""
+    """Get the module name of ``importlib.import_module('x')`` / ``__import__('x')``, else None."""
     func = call.func
     name = func.attr if isinstance(func, ast.Attribute) else getattr(func, 'id', None)
     if name not in ('import_module', '__import__') or not call.args:

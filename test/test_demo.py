@@ -1,6 +1,8 @@
 """
-The demo's check of its recordings (redpar_ros.demo.gaps), on recordings of the offline
-loop: complete, and with messages lost as a recorder that falls behind loses them.
+Tests of the demo's check of its recordings (redpar_ros.demo.gaps).
+
+On recordings of the offline loop: complete, and with messages lost as a recorder
+that falls behind loses them.
 """
 
 import subprocess
@@ -18,8 +20,9 @@ DT_NS = 1_000_000  # [ns] the period of the runs (the robot's 1 kHz, SHORT_LINE'
 
 def record(path, lose=range(0)):
     """
-    A 0.2 s idc run recorded to ``path``, without the steps in ``lose`` (call
-    numbers of the recorder); returns the plant's number of steps.
+    Record a 0.2 s idc run to ``path``, without the steps in ``lose``.
+
+    ``lose`` holds call numbers of the recorder. Returns the plant's number of steps.
     """
     traj = Trajectory.from_dict(SHORT_LINE)
     cfg = SimConfig(strategy='idc')
@@ -54,6 +57,8 @@ def test_lost_messages_are_found_on_every_topic(tmp_path):
 
 def test_the_demo_claims_a_domain_of_its_own():
     """
+    Check that the demo takes ROS_DOMAIN_ID when set, else a domain of its own.
+
     ROS_DOMAIN_ID set: that one. Not set: one of 20-49 that no other process of this
     package holds (a child holds the first free one; the demo then takes another).
     """

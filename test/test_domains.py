@@ -13,7 +13,7 @@ IDS = range(40, 44)   # outside the ranges the node tests use
 
 
 def hold_in_child(domain):
-    """A child process that claims ``domain`` and holds it until killed."""
+    """Start a child process that claims ``domain`` and holds it until killed."""
     code = ('import sys, time; from redpar_ros.domains import claim_domain; '
             f'd = claim_domain({domain}, ids=[]); print(d, flush=True); time.sleep(60)')
     child = subprocess.Popen([sys.executable, '-c', code], stdout=subprocess.PIPE, text=True)

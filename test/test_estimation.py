@@ -52,6 +52,8 @@ def test_readings_of_no_pose_raise_and_reset_restarts(model, motion):
 
 def test_prepare_gives_the_same_estimate_with_one_evaluation_fewer():
     """
+    Check that prepare() gives the same estimates with one evaluation fewer.
+
     prepare() computes the first iteration's kinematics ahead: bit for bit the same
     estimates, and the update after it evaluates the inverse kinematics once less.
     """
@@ -88,6 +90,8 @@ def test_prepare_gives_the_same_estimate_with_one_evaluation_fewer():
 @pytest.mark.parametrize('noise, most', [(0.0, 1.05), (1e-7, 2.05)])
 def test_the_quadratic_start_leaves_one_evaluation_on_the_path(noise, most):
     """
+    Check that the quadratic start leaves one kinematics evaluation on the path.
+
     Started from the last three estimates extrapolated (exact for a pose quadratic in
     time) and prepared: without encoder noise the fit's first step lands within ~1e-9 m,
     so an update evaluates the kinematics once (the check of the step); the linear start
@@ -114,6 +118,8 @@ def test_the_quadratic_start_leaves_one_evaluation_on_the_path(noise, most):
 
 def test_velocity_uses_the_fits_last_jacobian(model, motion):
     """
+    Check that the velocity from the fit's last Jacobian equals the one at the pose.
+
     The velocity from the Jacobian of the fit's last iteration equals the one at the
     pose itself (platform_velocity) to round-off.
     """
@@ -126,6 +132,8 @@ def test_velocity_uses_the_fits_last_jacobian(model, motion):
 
 def test_a_first_guess_far_from_the_robot_is_not_taken_for_an_estimate(model):
     """
+    Check that a first guess far from the robot is not taken for an estimate.
+
     A controller that starts mid-motion on a robot at rest seeds the fit with the
     reference pose there: the fit finds the robot, and the next fits start from what
     it found. (The guess used to count as the estimate before the first, so that the
@@ -146,6 +154,8 @@ def test_a_first_guess_far_from_the_robot_is_not_taken_for_an_estimate(model):
 
 def test_a_start_outside_the_workspace_is_fitted_again_from_the_last_estimate(model):
     """
+    Check that a start outside the workspace is fitted again from the last estimate.
+
     The extrapolated start of a fit can leave the workspace (estimates far apart, a
     jump of the readings): the fit is tried again from the last estimate, and then
     from the first guess and the home pose, before the reading is refused.

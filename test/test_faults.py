@@ -1,6 +1,5 @@
 """
-Faults: a node killed and restarted, a lossy link, a killed recorder, bad files, a
-parameter storm.
+Faults: a node killed and restarted, a lossy link, a killed recorder, bad files, a parameter storm.
 
 Real time at 1 kHz (the plant's own timer), the nodes as separate processes on
 an isolated domain (90-99, claimed with the lock files of the other node
@@ -54,6 +53,8 @@ NOMINAL_HZ = 1000.0
 @pytest.fixture
 def faults(tmp_path):
     """
+    Yield a factory of the processes, probe and Observer of a test on a free domain.
+
     Factory ``faults(*observed) -> (Processes, Probe, domain, Observer)`` on a free domain
     of 90-99; the Observer (redpar_ros.nodes.bench_loop) keeps every message of the
     ``observed`` topics with its DDS timestamps. Every child is killed and the domain
@@ -90,7 +91,7 @@ def faults(tmp_path):
 
 
 def observed(obs, topic):
-    """The messages of ``topic`` the Observer kept, as the Probe's boxes hold them."""
+    """Return the messages of ``topic`` the Observer kept, as the Probe's boxes hold them."""
     return [(0.0, m) for m in obs.messages(topic)]
 
 
@@ -120,7 +121,7 @@ def wait_running(diag, timeout=60):
 
 
 def reference_at(tau, traj):
-    """Reference positions (n, 3) at trajectory times ``tau`` [s] (held before/after)."""
+    """Return reference positions (n, 3) at trajectory times ``tau`` [s] (held before/after)."""
     t = np.arange(traj.n_samples) * traj.dt
     y = traj.window(0, traj.n_samples - 1).y
     return np.column_stack([np.interp(tau, t, y[:, i]) for i in range(3)])
@@ -128,6 +129,8 @@ def reference_at(tau, traj):
 
 def tracking(states, origin, lo, hi, traj):
     """
+    Return the platform's (RMS, max) position error [m] and the plant's rate in [lo, hi].
+
     (RMS, max) position error [m] of the platform for trajectory times [lo, hi], and
     the plant's rate there (states published per second).
     """
@@ -141,8 +144,10 @@ def tracking(states, origin, lo, hi, traj):
 
 def skip_if_overloaded(rate, figures):
     """
-    Skip (with the figures) when other processes starve the loop: the plant published
-    less than half its states and the load exceeds 0.75 x cores (as test_nodes_realtime).
+    Skip (with the figures) when other processes starve the loop.
+
+    They starve it when the plant published less than half its states and the load
+    exceeds 0.75 x cores (as test_nodes_realtime).
     """
     load, cores = os.getloadavg()[0], os.cpu_count()
     if rate < 0.5 * NOMINAL_HZ and load > 0.75 * cores:
@@ -152,6 +157,8 @@ def skip_if_overloaded(rate, figures):
 
 def no_traceback(procs, *names):
     """
+    Assert that the nodes' stderr has no traceback and no "Exception ignored in".
+
     No traceback in the nodes' stderr, and no "Exception ignored in" either (rclpy's
     ``Future.__del__`` at exit, seen before the nodes handled signals themselves).
     """
@@ -169,6 +176,8 @@ def trajectory_origin(diag, timeout=30):
 
 def published_rate(rows, a, b):
     """
+    Return the rate [1/s] of Observer ``rows`` (distinct stamps) sent in [a, b).
+
     Messages (distinct stamps) of Observer ``rows`` sent in [a, b) [ns, DDS source
     timestamps], per second.
     """
@@ -178,9 +187,11 @@ def published_rate(rows, a, b):
 
 def wait_steady(obs, topics, seconds, fraction=0.9, timeout=20.0):
     """
-    Wait until each of ``topics`` was published at ``fraction`` of nominal or more over
-    the last ``seconds`` [s] (DDS source timestamps). Returns (end of that window [ns,
-    system clock], the rates then [1/s]); (None, the best rates seen) after ``timeout`` [s].
+    Wait until each of ``topics`` was published at ``fraction`` of nominal or more.
+
+    The rates are over the last ``seconds`` [s] (DDS source timestamps). Returns (end of
+    that window [ns, system clock], the rates then [1/s]); (None, the best rates seen)
+    after ``timeout`` [s].
     """
     deadline, best = time.monotonic() + timeout, [0.0] * len(topics)
     while time.monotonic() < deadline:
@@ -199,6 +210,8 @@ def wait_steady(obs, topics, seconds, fraction=0.9, timeout=20.0):
 @pytest.mark.realtime
 def test_controller_killed_then_restarted(faults):
     """
+    Check that a controller killed and restarted stops the torque, then tracks again.
+
     SIGKILL of the controller: zero torque within command_timeout, ERROR; a new
     controller takes over from the current state and the platform tracks the motion.
 
@@ -321,6 +334,8 @@ def test_controller_killed_then_restarted(faults):
 @pytest.mark.realtime
 def test_plant_killed_then_restarted(faults):
     """
+    Check that the controller brings a plant restarted after a SIGKILL onto the reference.
+
     SIGKILL of the plant: the controller reports stale feedback and publishes no
     command; a new plant, which starts 5 cm from the pose the reference holds: the
     controller commands it again from its state, taking over along a blend (no torque
@@ -476,6 +491,8 @@ print(json.dumps(count), flush=True)
 
 class LossyRelay:
     """
+    A relay node in its own process that drops a seeded share of the loop's messages.
+
     A relay node, its own process: ``TOPIC_raw`` -> ``TOPIC`` for each of ``topics``,
     dropping a seeded ``drop`` share of each (its own random stream per topic). Raw
     bytes, the nodes' loop QoS, rclpy's EventsExecutor (a SingleThreadedExecutor costs
@@ -506,7 +523,7 @@ class LossyRelay:
         self.counts = json.loads(lines[-1])
 
     def share(self, topic):
-        """The share of ``topic``'s messages the relay dropped."""
+        """Return the share of ``topic``'s messages the relay dropped."""
         n = self.counts[topic]
         return n['dropped'] / max(n['dropped'] + n['forwarded'], 1)
 
@@ -519,6 +536,8 @@ RELAYED = {'commands': ('/redpar/command',),
 @pytest.mark.parametrize('relayed', list(RELAYED))
 def test_lossy_link_degrades_tracking_gracefully(faults, relayed):
     """
+    Check that tracking degrades a little when a relay drops 10 % of the loop's messages.
+
     10 % of the loop's messages dropped (seeded) by a relay between the controller and
     the plant: of the commands, or of the commands and of the drives' states (each its
     own stream). The plant holds the last command over a lost one, and over a state the
@@ -626,6 +645,8 @@ def rosbags_read(path):
 @pytest.mark.realtime
 def test_recorder_killed_then_recovered(faults, tmp_path):
     """
+    Check that a recording killed with SIGKILL is recovered by ``redpar-replay --recover``.
+
     SIGKILL of the recorder while the loop runs: ``redpar-replay --recover IN OUT``
     gives a valid MCAP file that rosbags, read_run and redpar-analyze read.
     """
@@ -676,7 +697,7 @@ def test_recorder_killed_then_recovered(faults, tmp_path):
 # --------------------------------------------------------------------------- bad files
 @pytest.fixture(scope='module')
 def good_recording(tmp_path_factory):
-    """A short offline run (redpar-sim) as an MCAP file."""
+    """Record a short offline run (redpar-sim) as an MCAP file."""
     d = tmp_path_factory.mktemp('good')
     traj = d / 'short.yaml'
     traj.write_text(SHORT_TRAJECTORY)
@@ -706,6 +727,8 @@ def damaged(good, tmp_path, kind):
 @pytest.mark.parametrize('kind', ['truncated', 'corrupt', 'empty', 'not_mcap'])
 def test_damaged_file_gives_exit_code_2_and_one_line(good_recording, tmp_path, kind):
     """
+    Check that a damaged file gives exit code 2 and one line on stderr.
+
     redpar-analyze and redpar-replay (what-if and playback) on a truncated or corrupt
     file: exit code 2, one line on stderr naming the problem, no traceback.
     """
@@ -732,6 +755,8 @@ def test_damaged_file_gives_exit_code_2_and_one_line(good_recording, tmp_path, k
 @pytest.mark.realtime
 def test_parameter_storm_keeps_the_rate(faults):
     """
+    Check that a storm of set_parameters requests keeps the loop's rate.
+
     ~100 set_parameters requests a second for 2 s (idc.kp alternating between two
     valid values, every tenth invalid): the loop keeps its rate. The storm starts once the
     loop has held 90 % of its rate for 2 s (``wait_steady``), and those 2 s are "before".
@@ -763,8 +788,10 @@ def test_parameter_storm_keeps_the_rate(faults):
 
     def storm():
         """
-        One storm; None when the loop never held its rate before it, else (before,
-        during, after) as (states/s, commands/s) and the figures.
+        Run one storm.
+
+        None when the loop never held its rate before it, else (before, during, after)
+        as (states/s, commands/s) and the figures.
         """
         # "before": the first 2 s in which both the plant and the controller published at
         # 90 % of nominal. A CI run that measured the 2 s right after start-up had 770

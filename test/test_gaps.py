@@ -32,7 +32,7 @@ def traj():
 
 
 def near_state(traj, k, seed=0):
-    """A state (6,) near the reference of sample k, and the window there."""
+    """Return a state (6,) near the reference of sample k, and the window there."""
     w = traj.window(k, 10)
     rng = np.random.default_rng(seed)
     X = np.concatenate([w.y[0] + rng.normal(0, 2e-5, 3), w.ydot[0] + rng.normal(0, 1e-3, 3)])
@@ -41,6 +41,8 @@ def near_state(traj, k, seed=0):
 
 def test_held_step_is_the_law_for_holds_up_to_one_over_kd(traj):
     """
+    Check that held_step is step for short holds and the law with scaled gains beyond.
+
     Up to T = 1 / max K_D (2.5 ms at Tab. 1's gains) held_step is step, bit for bit;
     for a 10 ms hold it is the law with K_D / 4 and K_P / 16 (a second IDC built so).
     """
@@ -57,6 +59,8 @@ def test_held_step_is_the_law_for_holds_up_to_one_over_kd(traj):
 @pytest.mark.parametrize('strategy', sorted(CONTROLLERS))
 def test_a_stall_costs_micrometres_with_the_fallback_and_saturates_without(strategy):
     """
+    Check that a stall costs micrometres with the fallback and saturates without.
+
     0.1 s at a tenth of the rate: without the fallback every law drives the robot at
     the torque limit, 0.5 mm or more off the path (SMC 5 mm, and it does not recover
     in the run); with it, every law stays within 20 um and far from the limit.
@@ -80,6 +84,8 @@ def test_a_stall_costs_micrometres_with_the_fallback_and_saturates_without(strat
 @pytest.mark.parametrize('strategy', sorted(CONTROLLERS))
 def test_states_missed_at_random_leave_every_law_at_its_accuracy(strategy):
     """
+    Check that every law keeps its accuracy with 10 % of the states missed at random.
+
     10 % of the states missed at random (seeded): with the fallback every law tracks
     within 0.5 um RMS (paper-level); SMC without it tracks at ~0.1 mm (its perturbation
     estimate (26) compares the state with a one-period prediction).
@@ -96,6 +102,8 @@ def test_states_missed_at_random_leave_every_law_at_its_accuracy(strategy):
 @pytest.mark.parametrize('strategy', sorted(CONTROLLERS))
 def test_without_a_gap_the_fallback_changes_nothing(strategy):
     """
+    Check that without a gap the fallback changes nothing.
+
     Every state answered (every offline and lockstep run): the same torques and
     poses, bit for bit, with the fallback on and off, and it never answers.
     """
@@ -108,7 +116,7 @@ def test_without_a_gap_the_fallback_changes_nothing(strategy):
 
 
 def _gpc_through_a_gap(traj):
-    """A GPC loop stepped at k = 0, 1, 2 and then at k = 5 (3 periods skipped)."""
+    """Return a GPC loop stepped at k = 0, 1, 2 and then at k = 5 (3 periods skipped)."""
     loop = ControlLoop(MODEL, DT, 'gpc', initial_pose=traj.initial_pose)
     for k in (0, 1, 2):
         X, w = near_state(traj, 1000 + k, seed=k)
@@ -120,6 +128,8 @@ def _gpc_through_a_gap(traj):
 
 def test_the_law_resumes_bumpless_after_the_fallback(traj):
     """
+    Check that the law resumes bumpless after the fallback.
+
     The state of k = 5, after 3 skipped periods, is the fallback's (IDC with the
     gap's gains; last_info says so). k = 6 is GPC again, from the fallback's cycle: with
     the drives reporting another torque than the fallback's (it came late, say), the
@@ -127,8 +137,8 @@ def test_the_law_resumes_bumpless_after_the_fallback(traj):
     """
     loop, X5, w5, u5 = _gpc_through_a_gap(traj)
     assert loop.last_info['fallback'] and loop.fallbacks == 1
-    np.testing.assert_array_equal(u5, make_controller('idc', MODEL, DT).held_step(X5, w5,
-                                                                                   3 * DT))
+    np.testing.assert_array_equal(
+        u5, make_controller('idc', MODEL, DT).held_step(X5, w5, 3 * DT))
     assert loop.longest_gap == pytest.approx(3 * DT)
     X6, w6 = near_state(traj, 1006, seed=6)
     applied = np.clip(u5, -LIMIT, LIMIT) * 0.9
@@ -141,6 +151,8 @@ def test_the_law_resumes_bumpless_after_the_fallback(traj):
 
 def test_after_the_fallback_the_law_prepares_its_next_step(traj):
     """
+    Check that after the fallback the law prepares its next step.
+
     Prepared after the fallback's step (its torque in time), GPC resumes there from
     that cycle (Controller.resume: linearised at its state and torque) and prepares:
     the next step, the drives having applied the fallback's torque, is a prepared one,
@@ -167,6 +179,8 @@ def test_after_the_fallback_the_law_prepares_its_next_step(traj):
 
 def test_a_late_step_is_the_fallbacks_and_counted(traj):
     """
+    Check that a late step is the fallback's and is counted.
+
     ``late`` (the torque a period late): the fallback answers, also without a gap;
     with gap_fallback off the law does, and the late step is counted either way.
     """
@@ -183,6 +197,8 @@ def test_a_late_step_is_the_fallbacks_and_counted(traj):
 
 def test_the_fallback_keeps_the_anti_backlash_preload():
     """
+    Check that the fallback keeps the anti-backlash preload through a stall.
+
     Anti-backlash SMC through a stall: the fallback resolves the redundancy as the
     law does, so every drive keeps at least the preload all along.
     """
@@ -221,6 +237,8 @@ def test_answered_steps_are_seeded_and_checked():
 
 def test_redpar_sim_stall_options_and_the_recording(tmp_path, capsys):
     """
+    Check the ``redpar-sim --stall`` option, its summary, metrics.json and recording.
+
     ``redpar-sim --stall``: the summary and metrics.json count the missed states and
     the fallback's answers; the MCAP has a state for every period and a command for
     every state answered (read back by rosbags, an independent reader); a bad --stall
@@ -251,6 +269,8 @@ LATE = 0.0011
 
 def schedule(n, answer, dt=DT):
     """
+    Re-derive the emulation's schedule for a fixed answer time with no fallback.
+
     The emulation's schedule re-derived here, independently of sim._Timing, for a
     fixed answer time with no fallback: (states answered, the step each one's command
     is applied from).
@@ -271,12 +291,14 @@ def schedule(n, answer, dt=DT):
 @pytest.mark.parametrize('strategy', sorted(CONTROLLERS))
 def test_answers_within_the_period_are_lockstep_bit_for_bit(strategy):
     """
+    Check that answers within the period are the lockstep run, bit for bit.
+
     Each answer 0.6 ms after its stamp (in time, the fallback's IDC at 0.3 ms): the
     emulated real-time loop is the lockstep run, bit for bit.
     """
     lock = run(SimConfig(strategy=strategy))
     timed = run(SimConfig(strategy=strategy, answer_times={strategy: (6e-4, 6e-4),
-                                                            'idc': (3e-4, 3e-4)}))
+                                                           'idc': (3e-4, 3e-4)}))
     assert np.array_equal(lock.pose, timed.pose) and np.array_equal(lock.applied, timed.applied)
     m = timed.metrics
     assert m['missed_steps'] == m['fallback_steps'] == m['late_commands'] == 0
@@ -284,6 +306,8 @@ def test_answers_within_the_period_are_lockstep_bit_for_bit(strategy):
 
 def test_the_emulated_schedule_is_the_one_derived_by_hand():
     """
+    Check the emulated schedule against the one derived by hand.
+
     Every answer 1.1 ms late, no fallback: the controller skips one state in 11 (it is
     busy when it comes), each command is applied from the period after its state's, and
     the plant holds each from the step it arrived before until the next: against the
@@ -310,6 +334,8 @@ def test_the_emulated_schedule_is_the_one_derived_by_hand():
 @pytest.mark.parametrize('strategy', ['smc', 'gpc'])
 def test_late_answers_cost_micrometres_with_the_fallback(strategy):
     """
+    Check that late answers cost micrometres with the fallback.
+
     Every answer of the law 1.1 ms late (IDC's in time): without the fallback SMC and GPC
     track 20 um RMS or worse (GPC at the torque limit: its near dead-beat plan applied a
     period late rings); with it, within 1 um RMS and 0.2 x the limit, the active law
@@ -334,6 +360,8 @@ def test_late_answers_cost_micrometres_with_the_fallback(strategy):
 
 def test_answer_times_are_seeded_and_checked():
     """
+    Check that the answer-time draws are seeded and bad answer times refused.
+
     The draws are the seed's (the same run twice is the same; another seed, another
     run); a bad answer time, or one combined with missed states, stalls or prepare, is
     refused before the run.
@@ -356,6 +384,8 @@ def test_answer_times_are_seeded_and_checked():
 
 def test_redpar_sim_answer_time_option_and_the_recording(tmp_path, capsys):
     """
+    Check the ``redpar-sim --answer-time`` option, its summary and the recording.
+
     ``redpar-sim --answer-time``: the summary counts the late commands; the MCAP (read
     back by rosbags) has a command for every state answered and the answer times in its
     metadata; a bad option is an error before the run.

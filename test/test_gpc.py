@@ -1,7 +1,9 @@
 """
-Tests of redpar_ros.controllers.gpc: parameters, the exact discretisation, the
-predictions (4)-(5), closed form (7) against OSQP, constraints, the drift term
-against the plant, and the closed-loop accuracy on the default trajectory.
+Tests of redpar_ros.controllers.gpc: from the parameters to the closed-loop accuracy.
+
+They cover the parameters, the exact discretisation, the predictions (4)-(5),
+closed form (7) against OSQP, constraints, the drift term against the plant, and
+the closed-loop accuracy on the default trajectory.
 """
 
 import math
@@ -129,6 +131,8 @@ def test_discretisation_large_step_uses_expm():
 
 def test_discretisation_every_taylor_order_matches_expm():
     """
+    Check the discretisation at every Taylor order against expm.
+
     The Paterson-Stockmeyer evaluation in blocks of four powers, for Taylor
     orders 1..20 (one to six blocks), against expm of the augmented matrix.
     """
@@ -153,6 +157,8 @@ def test_discretisation_every_taylor_order_matches_expm():
 def test_step_discretisation_from_floats_matches_discretize(reference_model, gravity_model,
                                                             traj, variant):
     """
+    Check that the step discretisation from floats matches discretize().
+
     GPC._discretize (Y filled from model._linearize_terms' floats, the Taylor
     order from their column sums) equals discretize() of model.linearize().
     """
@@ -293,6 +299,8 @@ def test_closed_form_equals_qp_when_constraints_inactive(reference_model, traj, 
 @pytest.mark.parametrize('N, lam', [(3, 1e-10), (10, 1e-10), (10, 1e-6), (25, 1e-10)])
 def test_dual_closed_form_equals_equation_7(reference_model, traj, N, lam):
     """
+    Check that the dual closed form equals equation (7).
+
     The closed form solved as (G G^T + lambda I) z = d, U = U_ref + G^T z (3N
     equations) equals (7) itself, (G^T G + lambda I) U = G^T (w - f) + lambda U_ref.
     """
@@ -315,6 +323,8 @@ def test_dual_closed_form_equals_equation_7(reference_model, traj, N, lam):
 @pytest.mark.parametrize('formulation', ['dense', 'null', 'sparse'])
 def test_osqp_direct_calls_equal_public_api(reference_model, traj, formulation):
     """
+    Check that the direct calls into OSQP equal its public API.
+
     _OSQP's calls into osqp's compiled solver give bit-identical torques to
     osqp's public update / warm_start / solve.
     """
@@ -380,6 +390,8 @@ def test_qp_meets_active_constraints(reference_model, traj, formulation):
 @pytest.mark.parametrize('N', [3, 10, 18])
 def test_null_space_qp_equals_dense_qp(reference_model, traj, N):
     """
+    Check that the null-space QP equals the dense QP.
+
     The null-space form is the dense QP rotated: with active constraints (preload,
     torque limit) both give the same torques to OSQP's accuracy.
     """
@@ -487,6 +499,8 @@ def test_short_window_is_held(reference_model, traj):
 
 def test_short_preview_is_extrapolated(reference_model, traj):
     """
+    Check that a short preview is extrapolated.
+
     Mid-trajectory, a preview of 5 samples for N = 10 is extended at constant
     acceleration: the torque stays close to the one with the full preview.
     """
@@ -593,7 +607,7 @@ def test_free_response_is_the_powers_of_phi(reference_model, traj):
 
 
 def _prepared_pair(model, traj, k, z0, redundancy='min_energy'):
-    """u of a step prepared at sample k+1 and of the full step, both at X_hat + z0."""
+    """Return u of a step prepared at sample k+1 and of the full step, both at X_hat + z0."""
     w0, w1 = traj.window(k, 10), traj.window(k + 1, 10)
     X = _ref_state(traj, k)
     a = make_controller('gpc', model, DT, redundancy=redundancy)
@@ -723,6 +737,8 @@ def test_prepared_step_leaves_active_constraints_to_the_qp(reference_model, traj
 
 def test_a_sigint_during_the_qp_reaches_the_program():
     """
+    Check that a SIGINT during the QP reaches the program.
+
     OSQP swallows a SIGINT that arrives while it solves (its own listener); _OSQP passes
     it on, so that a node's signal handler still stops the node.
     """
@@ -759,6 +775,8 @@ def test_a_sigint_during_the_qp_reaches_the_program():
 
 def test_feedforward_cache_equals_a_full_computation(reference_model, traj):
     """
+    Check that the feedforward cache equals a full computation.
+
     U_ref from the cache (windows moved by 0-3 samples, short previews, a re-sampled
     end that differs) is bit for bit what a controller without cache computes.
     """
@@ -789,6 +807,8 @@ def test_feedforward_cache_equals_a_full_computation(reference_model, traj):
 
 def test_qp_time_limit_bounds_the_real_time_qp_only(reference_model, traj):
     """
+    Check that qp_time_limit bounds the real-time QP only.
+
     Real time: a QP that reaches ``qp_time_limit`` gives the clipped closed form (the
     torques a ``solver: closed_form`` controller gives), reported, within the limits,
     and its iterate warm-starts the next QP. Offline the limit is not applied: the

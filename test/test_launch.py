@@ -159,9 +159,10 @@ def test_launch_overrides_are_declared(description):
 
 def _perform(value, config):
     """
-    What launch makes of a (stub) substitution: LaunchConfiguration -> its value;
-    PythonExpression -> the expression of its parts' values, evaluated (launch's
-    default namespace is the math module's).
+    Return what launch makes of a (stub) substitution.
+
+    LaunchConfiguration -> its value; PythonExpression -> the expression of its
+    parts' values, evaluated (launch's default namespace is the math module's).
     """
     kind = type(value).__name__
     if kind == 'LaunchConfiguration':
@@ -177,8 +178,10 @@ def _perform(value, config):
     ('realtime', '', 0, 0, 1.5), ('realtime', 'run.mcap', 2, 2, 1.5),
     ('lockstep', '', 0, 0, 0.0), ('lockstep', 'run.mcap', 2, 0, 0.0)])
 def test_launch_record_makes_the_loop_wait_for_the_recorder(description, mode, record,
-                                                             plant_wait, traj_wait, delay):
+                                                            plant_wait, traj_wait, delay):
     """
+    Check that record:=FILE makes the loop wait for the recorder.
+
     record:=FILE sets wait_for_subscribers as redpar-bringup --record does: the plant's
     step 0 waits for the controller and the recorder, and in real time the trajectory's
     time line and the controller's first answer too (on /clock they follow the plant);

@@ -81,7 +81,8 @@ class OwnRobot:
         Dc = 0.5 * (B + C)
         w = C - B
         phi = np.arctan2(w[:, 1], w[:, 0])
-        return {'q': q, 'B': B, 'C': C, 'P': P, 'D': Dc, 'phi': phi, 'E': np.array([x, yy]), 'psi': psi}
+        return {'q': q, 'B': B, 'C': C, 'P': P, 'D': Dc, 'phi': phi, 'E': np.array([x, yy]),
+                'psi': psi}
 
     def coords(self, y):
         """Generalised body coordinates (27,) in the order of the model's s(y)."""
@@ -94,12 +95,12 @@ class OwnRobot:
         return np.concatenate([np.tile(leg, 4), [self.m_E, self.m_E, self.I_E]])
 
     def velocities(self, y, yd, h=1e-6):
-        """Body coordinate velocities (27,) by central differences along y + t yd."""
+        """Return the (27,) body coordinate velocities by central differences along y + t yd."""
         y, yd = np.asarray(y, float), np.asarray(yd, float)
         return s_diff(self.coords(y + h * yd), self.coords(y - h * yd)) / (2 * h)
 
     def kinetic_energy(self, y, yd):
-        """sum 1/2 m v^2 + 1/2 I w^2 over all bodies (rotor inertia turns with q)."""
+        """Return the sum 1/2 m v^2 + 1/2 I w^2 over all bodies (rotor inertia turns with q)."""
         v = self.velocities(y, yd)
         legs = v[:24].reshape(4, 6)
         ke = 0.0
@@ -183,6 +184,8 @@ def test_Rdot_ydot_matches_directional_derivative_of_R_ydot(any_model, state):
 @state_params
 def test_R_against_complex_step_when_s_supports_it(any_model, state):
     """
+    Check R against complex-step differentiation when s supports it.
+
     Complex-step differentiation of s(y) (exact to rounding) when s accepts complex
     poses; the model's s casts its argument to float, so this is skipped today.
     """
@@ -460,6 +463,8 @@ def test_kinetic_energy_is_conserved_without_torque(reference_model):
 
 def test_energy_is_conserved_under_gravity_without_torque(gravity_model):
     """
+    Check that the energy is conserved under gravity without torque.
+
     Zero torque under gravity: the platform falls out of the working region after
     about 0.2 s (there is no equilibrium inside it), so the run ends there.
     """
@@ -472,6 +477,8 @@ def test_energy_is_conserved_under_gravity_without_torque(gravity_model):
 
 def test_energy_is_conserved_under_gravity_with_drive_springs(gravity_model):
     """
+    Check that the energy is conserved under gravity with drive springs.
+
     Over 1 s under gravity: conservative drive torques u = u0 - k (q - q0) (potential
     k/2 |q - q0|^2 - u0 . q) keep the platform in the working region.
     """
@@ -549,7 +556,7 @@ def test_df_dX_and_dgu_dX(any_model, state):
 
 
 def _lin_models(reference_model):
-    """The reference robot, a tilted gravity with rotor inertia, and a payload."""
+    """Return the reference robot, a tilted gravity with rotor inertia, and a payload."""
     return [reference_model,
             reference_model.with_gravity((3.0, -9.81)).with_rotor_inertia(2e-3),
             reference_model.with_payload(0.5, 0.01).with_gravity((0.0, -9.81))]
@@ -557,6 +564,8 @@ def _lin_models(reference_model):
 
 def test_fast_linearize_matches_numpy_formulation(reference_model):
     """
+    Check that the scalar linearize() matches the numpy formulation.
+
     The scalar linearize() equals _linearize_numpy() to round-off, block by block,
     at seeded states over the working region with fast motions and large torques.
     """
@@ -580,6 +589,8 @@ def test_fast_linearize_matches_numpy_formulation(reference_model):
 
 def test_fast_linearize_at_rest_and_zero_torque(reference_model, gravity_model):
     """
+    Check the scalar linearize() at rest and zero torque.
+
     At rest without torque only gravity is left: da/dydot = 0 exactly, and without
     gravity a = 0 and da/dy = 0 too.
     """

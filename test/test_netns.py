@@ -137,7 +137,7 @@ def namespaces():
 
 
 def side_env(domain, peer):
-    """The environment of the nodes of one side: DDS over the veth, to ``peer``."""
+    """Return the environment of the nodes of one side: DDS over the veth, to ``peer``."""
     env = {'ROS_DOMAIN_ID': str(domain), 'ROS_AUTOMATIC_DISCOVERY_RANGE': 'SUBNET',
            'ROS_STATIC_PEERS': peer, 'FASTDDS_BUILTIN_TRANSPORTS': 'UDPv4',
            'AMENT_PREFIX_PATH': str(Path(sys.prefix)), 'PYTHONUNBUFFERED': '1',

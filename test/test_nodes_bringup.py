@@ -45,6 +45,8 @@ _STARTED = []  # every bringup a test started, stopped after it (a failed test's
 @pytest.fixture(autouse=True)
 def _stop_what_the_test_started():
     """
+    Stop every bringup the test started, after it: SIGTERM, then SIGKILL.
+
     A test that fails before its bringup has ended (a real-time run goes on until a
     signal) would leave the nodes running at 1 kHz through the rest of the suite:
     SIGTERM (bringup stops its nodes), then SIGKILL.
@@ -139,6 +141,8 @@ def test_record_writes_a_recording(domain, tmp_path):
 @pytest.mark.parametrize('composed', [False, True], ids=['processes', 'composed'])
 def test_real_time_recording_has_the_whole_run(domain, tmp_path, composed):
     """
+    Check that --record in real time records the whole run, from step 0.
+
     --record in real time: the plant's step 0 and the trajectory's time line wait for
     the recorder's readers (wait_for_subscribers, ReadersGate), so the recording has
     every state from step 0 to the last (without the wait, each of 7 runs here missed
@@ -212,6 +216,8 @@ def test_real_time_recording_has_the_whole_run(domain, tmp_path, composed):
 @pytest.mark.parametrize('composed', [False, True], ids=['processes', 'composed'])
 def test_a_recorder_that_cannot_record_stops_the_run(domain, tmp_path, composed):
     """
+    Check that a recorder that cannot record stops the run: both exit 1, saying why.
+
     --record to a file that cannot be made: the recorder says why and exits 1 (no
     traceback); the nodes, which wait for its subscriptions, would wait for ever, so
     bringup stops them and exits 1, saying so.
@@ -229,7 +235,11 @@ def test_a_recorder_that_cannot_record_stops_the_run(domain, tmp_path, composed)
 
 
 def test_trajectory_publisher_parameters(tmp_path):
-    """preview and loop change while it runs; the range is enforced; start_delay read-only."""
+    """
+    Check the trajectory publisher's parameters.
+
+    preview and loop change while it runs; the range is enforced; start_delay read-only.
+    """
     from test_nodes_harness import decoded, Processes
     from trajectory_msgs.msg import JointTrajectory
     d = claim_domain(76)
@@ -265,6 +275,8 @@ def test_trajectory_publisher_parameters(tmp_path):
 @pytest.mark.parametrize('sig', [signal.SIGINT, signal.SIGTERM], ids=['SIGINT', 'SIGTERM'])
 def test_nodes_stop_on_a_signal_at_any_moment_without_a_message(tmp_path, sig):
     """
+    Check that the nodes stop on SIGINT or SIGTERM at any moment, without a message.
+
     SIGINT/SIGTERM at random moments of the 1 kHz loop: exit 0, nothing on stderr
     but the nodes' logs (no traceback, no "Exception ignored in ... Future.__del__":
     rclpy's own signal handler raised KeyboardInterrupt inside a half-built Task).
@@ -308,6 +320,8 @@ def test_priorities_of_the_nodes():
 
 def test_the_recorder_runs_ahead_of_the_nodes_in_lockstep_only(tmp_path):
     """
+    Check that the recorder runs ahead of the nodes in lockstep only.
+
     Lockstep: the recorder's process starts with nice -5 (where permitted: a lockstep
     loop takes both cores, and a stalled recorder loses messages); real time: the normal
     policy, below the loop.
@@ -329,6 +343,8 @@ def test_the_recorder_runs_ahead_of_the_nodes_in_lockstep_only(tmp_path):
 
 def test_composed_real_time_publishes_asynchronously_unless_told_otherwise():
     """
+    Check that composed real time publishes asynchronously unless told otherwise.
+
     Only composed, real time, with in-process delivery: there the loop does not wait
     for DDS. A mode the user set is kept; the loop writers then queue 16 samples.
     """
@@ -381,6 +397,8 @@ print("sent", bursts * size, flush=True)
 @pytest.mark.parametrize('mode', ['ASYNCHRONOUS', 'SYNCHRONOUS'])
 def test_asynchronous_loop_writers_queue_a_burst(domain, mode):
     """
+    Check that a loop writer under asynchronous publication delivers whole bursts.
+
     A loop writer under rmw_fastrtps's asynchronous publication (composed real
     time's mode) keeps what it has not sent yet: bursts of 8 samples written back to
     back all arrive. With a writer history of 1 a sample still queued was replaced by
@@ -407,6 +425,8 @@ def test_asynchronous_loop_writers_queue_a_burst(domain, mode):
 
 def test_set_priority_falls_back_to_nice_then_nothing():
     """
+    Check that set_priority falls back to nice, then to nothing.
+
     In a child process (not this one): SCHED_FIFO where permitted, else nice, else
     nothing, and the text says which.
     """
@@ -431,9 +451,10 @@ def test_set_priority_falls_back_to_nice_then_nothing():
 
 def unseen_answers(answered, fed, period_ns=1_000_000):
     """
-    The command stamps (ns) that answer no state the observer received, each checked
-    to lie in a gap of more than 1.5 periods between received states (a state the
-    observer lost): an answer to a stamp that was never published fails.
+    Return the command stamps (ns) that answer no state the observer received.
+
+    Each is checked to lie in a gap of more than 1.5 periods between received states
+    (a state the observer lost): an answer to a stamp that was never published fails.
     """
     got = np.array(sorted(fed), dtype=np.int64)
     unseen = sorted(set(answered) - fed)
@@ -458,6 +479,8 @@ def test_unseen_answers_are_the_states_the_observer_lost():
 @pytest.mark.realtime
 def test_composed_real_time_delivers_in_process_and_tracks(domain, tmp_path):
     """
+    Check that --composed in real time delivers in-process and the motion tracks.
+
     --composed in real time: states and commands go in-process (and still over DDS,
     published asynchronously); the plant installs the step it prepared when the answer
     came; the motion tracks.
@@ -540,6 +563,8 @@ PROCESS_STALL, STALLS_AT = 0.05, (1.2, 2.0)
 @pytest.mark.realtime
 def test_a_stalled_composed_process_recovers_within_half_a_second(domain, tmp_path):
     """
+    Check that a stalled composed process is back within 50 um of the reference in 0.5 s.
+
     The composed process (plant, controller, trajectory publisher) stopped for 50 ms
     twice in the motion, as a stall of the machine stops it: its plant catches up every
     period owed when it runs again (the drives held the last command until

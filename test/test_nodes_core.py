@@ -28,7 +28,7 @@ STRATEGIES = sorted(CONTROLLERS)
 
 
 def closed_loop(model, traj, strategy, n, switch=None, noise=0.0):
-    """The offline loop through ControlLoop; ``switch`` = (cycle, strategy)."""
+    """Run the offline loop through ControlLoop; ``switch`` = (cycle, strategy)."""
     plant = Plant(model, dt=DT, noise_std_m=noise)
     plant.reset(traj.initial_pose)
     loop = ControlLoop(model, DT, strategy, initial_pose=traj.initial_pose)
@@ -127,6 +127,8 @@ def test_switching_is_bumpless(model, traj, source, target, at):
 @pytest.mark.parametrize('strategy', STRATEGIES)
 def test_prepare_is_skipped_where_it_must_not_act(model, traj, strategy):
     """
+    Check that ControlLoop.prepare is skipped where it must not act.
+
     ControlLoop.prepare: nothing before the first step, with changes staged or after a
     restart; a prepared window changes nothing for laws that do not prepare.
     """
@@ -155,6 +157,8 @@ def test_prepare_is_skipped_where_it_must_not_act(model, traj, strategy):
 
 def test_prepared_gpc_switches_and_restarts_cleanly(model, traj):
     """
+    Check that a prepared GPC switches and restarts cleanly.
+
     A switch away from a prepared GPC and back, and a restart: the same torques as a
     loop that never prepares (a stale preparation is never used).
     """
@@ -245,6 +249,8 @@ def test_shift_window(traj):
 
 def test_window_shifter_equals_shift_window(traj):
     """
+    Check that the controller's fast re-sampling equals shift_window.
+
     The fast re-sampling of the controller equals shift_window to rounding, and the
     analytic trajectory as shift_window does (which the test above checks).
     """
@@ -294,6 +300,8 @@ def test_step_schedule_catches_up_and_skips():
 
 def test_a_late_tick_catches_up_as_the_drives_would_have_held(model, traj):
     """
+    Check that a late tick catches up as the drives would have held.
+
     A plant tick 40 ms late takes every period owed, each with the torque the hold
     gave at its own time (the command until it timed out, then zero): the same
     states, bit for bit, as a plant ticked on time through the stall; 1 s is caught
@@ -376,11 +384,12 @@ def test_plant_loop_holds_times_out_and_stops(model, traj):
     assert np.abs(loop.applied).max() == model.torque_limit.max()
 
 
-
 @pytest.mark.parametrize('extra', [{'noise_std_m': 2e-6}, {'backlash': 0.002}],
                          ids=['noise', 'backlash'])
 def test_prepared_steps_equal_the_ticks_own_bit_for_bit(model, traj, extra):
     """
+    Check that PlantLoop.prepare's steps equal the tick's own, bit for bit.
+
     PlantLoop.prepare (the step computed when the answer arrives, before the tick)
     gives exactly the states, sensor readings and torques of the tick computing it:
     with encoder noise (its random stream) and with backlash, through commands
@@ -425,6 +434,8 @@ def test_prepared_steps_equal_the_ticks_own_bit_for_bit(model, traj, extra):
 @pytest.mark.parametrize('strategy', STRATEGIES)
 def test_a_controller_started_mid_motion_catches_the_reference(model, traj, strategy):
     """
+    Check that a controller started mid-motion catches the reference.
+
     The controller's first cycle comes 1.04 s into the motion, with the robot still
     at rest at the trajectory's start, 15 cm away (as the node's first answer after its
     readers' wait, seen in CI): the loop estimates from the encoders every cycle (the

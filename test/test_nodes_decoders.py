@@ -1,6 +1,7 @@
 """
-The nodes' fast raw decoders (nodes.common): FixedDecoder, feedback_from_raw,
-command_from_raw, ReferenceDecoder.
+Tests of the nodes' fast raw decoders (nodes.common).
+
+FixedDecoder, feedback_from_raw, command_from_raw, ReferenceDecoder.
 
 The fast path reads the layout the nodes' own FixedEncoders write; any other
 message takes the ordinary way (deserialize + the conversion by name), so the
@@ -40,7 +41,7 @@ STAMP = 1_700_000_000_123_456_789
 
 
 def full(raw, source):
-    """What the ordinary way gives: (stamp, feedback) or the MessageError text."""
+    """Return what the ordinary way gives: (stamp, feedback) or the MessageError text."""
     msg = deserialize_message(raw, JointState)
     try:
         return msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec, feedback_from_msg(

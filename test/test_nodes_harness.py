@@ -129,6 +129,8 @@ _THREAD = re.compile(r'^Thread 0x[0-9a-f]+ \(most recent call first\):$', re.M)
 
 def fastdds_teardown_failure(code, stderr):
     """
+    Return True when a node's exit is one of the Fast DDS teardown failures.
+
     True when a node's exit (``code``, its ``stderr``) is one of the Fast DDS teardown
     failures of :meth:`Processes.stop_clean`, in rclpy's ``destroy_node`` called from
     the node's own shutdown (``redpar_ros/nodes/...``), i.e. after everything of the
@@ -154,7 +156,11 @@ def fastdds_teardown_failure(code, stderr):
 
 @contextlib.contextmanager
 def rclpy_context(domain):
-    """An rclpy context of this process on ``domain``, localhost discovery; shut down after."""
+    """
+    Yield an rclpy context of this process on ``domain``; shut it down after.
+
+    The context has localhost discovery (``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST``).
+    """
     import rclpy
     os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
     ctx = rclpy.Context()
@@ -167,8 +173,10 @@ def rclpy_context(domain):
 
 def claim_domain(preferred, ids=range(50, 80)):
     """
-    A ROS_DOMAIN_ID no other test process holds, ``preferred`` first, held until
-    released (:func:`redpar_ros.domains.claim_domain`; node tests use 50-79).
+    Claim a ROS_DOMAIN_ID no other test process holds, ``preferred`` first.
+
+    The domain is held until released (:func:`redpar_ros.domains.claim_domain`; node
+    tests use 50-79).
     """
     return _claim_domain(preferred, ids)
 
@@ -176,6 +184,8 @@ def claim_domain(preferred, ids=range(50, 80)):
 @pytest.fixture
 def ros(tmp_path):
     """
+    Yield a factory that starts a test's processes and probe on a ROS domain.
+
     Factory ``ros(domain) -> (Processes, Probe)`` on ``domain`` (or a free one if another
     test process holds it); all children killed and the domain released at teardown.
     """
@@ -266,16 +276,18 @@ class Probe:
             executor.shutdown(0.5)
 
     def publisher(self, msg_type, topic):
-        """A publisher with the nodes' loop QoS (best effort, keep last 1)."""
+        """Create a publisher with the nodes' loop QoS (best effort, keep last 1)."""
         from redpar_ros.nodes.common import LOOP_QOS
         return self.node.create_publisher(msg_type, topic, LOOP_QOS)
 
     def parameter_client(self, node_name, timeout=10.0):
         """
-        The probe's parameter client of ``node_name``, made (and its services
-        matched) on the first call, then kept: a new client's six service clients take
-        hundreds of ms to be matched on a loaded machine, which a request made at a
-        chosen moment of a running loop cannot wait for.
+        Return the probe's parameter client of ``node_name``, made on the first call.
+
+        It is made (and its services matched) on the first call, then kept: a new
+        client's six service clients take hundreds of ms to be matched on a loaded
+        machine, which a request made at a chosen moment of a running loop cannot wait
+        for.
         """
         from rclpy.parameter_client import AsyncParameterClient
         client = self._parameter_clients.get(node_name)
@@ -338,16 +350,19 @@ SHM_STALL = 0.5
 
 def efforts(box):
     """
-    (stamp [ns], max |effort| [N m]) of the joint states of a box recorded with
-    ``raw=True``: what :func:`torque_after_kill` reads.
+    Return (stamp [ns], max |effort| [N m]) of the joint states in ``box``.
+
+    ``box`` is recorded with ``raw=True``; the list is what :func:`torque_after_kill`
+    reads.
     """
     from redpar_ros.nodes.common import stamp_ns
     from sensor_msgs.msg import JointState
-    return [(stamp_ns(m.header.stamp), np.abs(m.effort).max()) for _, m in decoded(box, JointState)]
+    return [(stamp_ns(m.header.stamp), np.abs(m.effort).max())
+            for _, m in decoded(box, JointState)]
 
 
 def stall_note(stall):
-    """What a test prints about the ``stall`` [s] of :func:`torque_after_kill` (or "")."""
+    """Return what a test prints about the ``stall`` [s] of :func:`torque_after_kill` (or "")."""
     return (f'the plant published nothing for {stall * 1e3:.0f} ms after the kill: the killed '
             f'controller held a shared-memory lock (torque_after_kill)' if stall > SHM_STALL
             else '')
@@ -402,8 +417,9 @@ def platform_states(box):
 
 def recorder_counts(out):
     """
-    (written, dropped, dropped per topic) from the recorder's last line in ``out``:
-    ``PATH: N messages written, M dropped (TOPIC n, ...)``.
+    Return (written, dropped, dropped per topic) from the recorder's last line in ``out``.
+
+    That line reads ``PATH: N messages written, M dropped (TOPIC n, ...)``.
     """
     found = re.findall(r'(\d+) messages written, (\d+) dropped(?: \(([^)]*)\))?', out)
     assert found, out  # the recorder's last line

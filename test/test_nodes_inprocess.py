@@ -1,6 +1,5 @@
 """
-Nodes in this process, called directly: callbacks that raise, and the controller's
-prepared cycles.
+Nodes in this process, called directly: callbacks that raise, and the controller's prepared cycles.
 
 Callbacks that raise are caught, counted, logged, reported as ERROR, and called
 again: rclpy's EventsExecutor (what the nodes spin) logs an exception that escapes a
@@ -165,6 +164,8 @@ def test_the_nodes_report_an_error_in_their_loop_callbacks(ctx):
 def _drive_real_time_gpc(ctrl, n, k0=800, ahead=2.0, every=1, queue=None, rest=False,
                          late=None):
     """
+    Feed ``ctrl`` n states directly and compare its torques with the offline loop's.
+
     Feed ``ctrl`` (a real-time ControllerNode, GPC) n states of a plant under its own
     commands and the references, directly; compare each torque with the offline loop's
     full steps. The stamps start ``ahead`` s ahead of the clock (> 0: every command
@@ -221,6 +222,8 @@ def _gpc_controller(ctx, gap_fallback=True):
 
 def test_real_time_controller_prepares_its_next_cycle(ctx):
     """
+    Check that the real-time controller prepares its next cycle, with the offline torques.
+
     The real-time controller node, fed states and references directly: after the
     first cycle GPC's steps take the prepared path, and its torques are the offline
     loop's (full steps) to second order.
@@ -241,6 +244,8 @@ def test_real_time_controller_prepares_its_next_cycle(ctx):
 @pytest.mark.parametrize('every', [1, 2])
 def test_a_real_time_controller_started_off_the_reference_takes_over(ctx, every):
     """
+    Check that a real-time controller started off the reference takes over along the blend.
+
     The node's first state 15 cm off the reference (the robot at rest at the start,
     the reference 1.04 s into the motion): the node takes over along the blend on the
     time axis of its stamps, as the offline loop with the same times does (its
@@ -273,6 +278,8 @@ def test_a_real_time_controller_started_off_the_reference_takes_over(ctx, every)
 
 def test_the_takeover_time_is_set_at_run_time_and_checked(ctx):
     """
+    Check that ``takeover_time`` is set at run time and checked.
+
     ``ros2 param set /controller takeover_time``: a value in [0, 60] s applies to the
     next take-over; one outside is refused and changes nothing.
     """
@@ -293,6 +300,8 @@ def test_the_takeover_time_is_set_at_run_time_and_checked(ctx):
 
 def test_the_gap_fallback_is_set_at_run_time(ctx):
     """
+    Check that ``gap_fallback`` is set at run time; a value of another type is refused.
+
     ``ros2 param set /controller gap_fallback false``: the active law answers every
     state from the next one; a value of another type is refused and changes nothing.
     """
@@ -312,6 +321,8 @@ def test_the_gap_fallback_is_set_at_run_time(ctx):
 
 def test_the_controller_sends_the_fallback_what_its_law_would_answer_late(ctx):
     """
+    Check that the gap fallback answers a state that the law would answer late.
+
     The deadline: with the law's recent steps taking 0.5 s (its estimate), a state
     stamped 0.2 s ahead of the clock would be answered after its period began: the gap
     fallback answers it. A fallback's cycle decays the estimates (x 0.98), a law's step
@@ -345,6 +356,8 @@ def test_the_controller_sends_the_fallback_what_its_law_would_answer_late(ctx):
 
 def test_a_storm_of_parameter_sets_logs_one_line_a_second(ctx):
     """
+    Check that a storm of parameter sets logs at most one line a second.
+
     100 ``set_parameters`` a second (test_faults' storm): each is staged, and the log
     says so at most once a second, counting the sets it did not print. rclpy's logger
     costs ~0.3-0.7 ms a call in the loop's thread; one line per set cost the storm
@@ -380,6 +393,8 @@ def test_a_storm_of_parameter_sets_logs_one_line_a_second(ctx):
 
 def test_the_real_time_controller_reports_its_first_answer_at_once(ctx):
     """
+    Check that the real-time controller reports its first answer at once.
+
     The first command is followed by a /diagnostics report counting it (what a
     trajectory publisher's wait_for_controller waits for), the later ones are not (the
     report's timer is not spun here).
@@ -395,9 +410,10 @@ def test_the_real_time_controller_reports_its_first_answer_at_once(ctx):
 
 
 @pytest.mark.parametrize('gap_fallback', [True, False])
-def test_after_a_late_command_the_controller_prepares_the_window_not_the_law(ctx,
-                                                                            gap_fallback):
+def test_after_a_late_command_the_controller_prepares_the_window_not_the_law(ctx, gap_fallback):
     """
+    Check that after a late command the controller prepares the window, not the law.
+
     Every command after its deadline: the law never prepares (its preparation assumes
     the command applied from the next sample on), but the next cycle's reference window
     is still read and re-sampled after the command, off the next cycle's path: after
@@ -428,6 +444,8 @@ def test_after_a_late_command_the_controller_prepares_the_window_not_the_law(ctx
 
 def test_an_unprepared_cycle_reads_no_new_reference_while_the_old_one_covers(ctx):
     """
+    Check that an unprepared cycle reads no new reference while the old one covers.
+
     States that skip a period (a late tick of the plant): no cycle was prepared
     for its state. The cycle re-samples the message in use, which covers the rows
     needed; the new message (decoding it and building its re-sampler takes ~90 us)
@@ -456,6 +474,8 @@ def test_an_unprepared_cycle_reads_no_new_reference_while_the_old_one_covers(ctx
 
 def test_the_lockstep_plant_starts_when_its_readers_have_matched_its_writers(ctx):
     """
+    Check that the lockstep plant starts once its readers have matched its writers.
+
     With wait_for_subscribers, the counted subscriptions (the writer's side of the
     matches) are not enough: the /clock of step 0 goes out alone, and the first state
     only once every reliable /clock reader has acknowledged it (the readers' side);
@@ -506,6 +526,8 @@ class _Writer:
 
 def test_readers_gate_opens_when_counted_and_acknowledged():
     """
+    Check that the readers' gate opens when counted and acknowledged, or after a timeout.
+
     The count first (no time limit), then the probe goes out (again every repeat s)
     and the gate opens when it is acknowledged, or timeout s after it with a warning.
     """
@@ -540,6 +562,8 @@ def test_readers_gate_opens_when_counted_and_acknowledged():
 
 def test_the_real_time_plant_and_trajectory_wait_for_their_readers(ctx):
     """
+    Check that the real-time plant and trajectory wait for their readers.
+
     Real time with wait_for_subscribers: the plant's first tick (step 0, the origin of
     its time line) and the trajectory's first message (its time line, the motion
     start_delay after it) come only once the counted readers have acknowledged the
@@ -589,6 +613,8 @@ def test_the_real_time_plant_and_trajectory_wait_for_their_readers(ctx):
 
 def test_the_real_time_motion_waits_for_the_controllers_first_answer(ctx):
     """
+    Check that the real-time motion waits for the controller's first answer.
+
     Real time with wait_for_controller: the reference rests at the start pose, and
     the motion's start keeps moving on start_delay ahead (by whole periods, the stamps
     stay on one grid), until the controller's /diagnostics status counts cycles; the
@@ -641,6 +667,8 @@ def test_the_real_time_motion_waits_for_the_controllers_first_answer(ctx):
 
 def test_the_real_time_controller_answers_once_its_readers_have_matched(ctx):
     """
+    Check that the real-time controller answers once its readers have matched.
+
     Real time with wait_for_subscribers: a state before the gate opens is not even
     read (here bytes that are no message: not rejected either); once the command writer
     counts its readers and the /diagnostics probe is acknowledged, it is (rejected).
@@ -666,6 +694,8 @@ def test_the_real_time_controller_answers_once_its_readers_have_matched(ctx):
 
 def test_the_real_time_controller_bounds_its_qp_and_lockstep_does_not(ctx):
     """
+    Check that the real-time controller bounds its QP and lockstep does not.
+
     Real time: the loop's controllers are real-time ones (GPC's QP gets
     gpc.qp_time_limit, also after a change of it); lockstep (sim time): exact steps.
     """
@@ -704,6 +734,8 @@ def test_a_failing_preparation_leaves_the_full_cycles(ctx):
 
 def test_spin_drives_ticks_and_still_runs_callbacks_when_a_tick_overruns(ctx):
     """
+    Check that spin() drives ticks and still runs callbacks when a tick overruns.
+
     spin() calls a DrivenTick on its grid, and a tick slower than its period does not
     starve the executor: the subscription's messages are still handled between ticks.
     """
@@ -738,6 +770,8 @@ def test_spin_drives_ticks_and_still_runs_callbacks_when_a_tick_overruns(ctx):
 
 def test_the_plant_hands_its_tick_to_the_runner(ctx):
     """
+    Check that the plant hands its tick over to the runner.
+
     Real time: drive_ticks() cancels the rclpy timer and returns one tick at the
     plant's period; lockstep has none. Driven, the plant steps and publishes as with its
     timer.
@@ -776,6 +810,8 @@ def test_the_plant_hands_its_tick_to_the_runner(ctx):
 
 def test_the_trajectory_publisher_hands_its_tick_to_the_runner(ctx):
     """
+    Check that the trajectory publisher hands its tick over to the runner.
+
     Real time: one tick every publish_every periods, published when driven; on sim
     time (/clock) there is no tick to hand over.
     """
@@ -811,6 +847,8 @@ def test_the_trajectory_publisher_hands_its_tick_to_the_runner(ctx):
 
 def test_spin_ends_when_the_context_is_shut_down():
     """
+    Check that spin() ends when the context is shut down from within.
+
     A context shut down from within (rclpy.shutdown in a callback) ends spin(): it
     returns, or the executor's ExternalShutdownException comes out (run_node catches
     it), with no signal and no future to end it.

@@ -65,7 +65,7 @@ def lockstep(procs, probe, strategy, steps, trajectory=None, timeout=120.0):
 
 
 @pytest.mark.parametrize('strategy, domain', list(zip(STRATEGIES, (50, 51, 52))))
-def test_lockstep_equals_the_offline_loop(ros, short_trajectory, strategy, domain):
+def test_lockstep_equals_the_offline_loop(ros, short_trajectory, strategy, domain):  # noqa: F811
     traj = Trajectory.from_yaml(short_trajectory, dt=0.001)
     n = traj.n_samples
     offline = run(SimConfig(strategy=strategy), trajectory=traj)
@@ -88,6 +88,8 @@ def test_lockstep_equals_the_offline_loop(ros, short_trajectory, strategy, domai
 
 class SwitchGate:
     """
+    A relay in the probe that holds the loop at the sim times ``at`` [ms].
+
     A relay in the probe: the controller's commands (remapped to
     ``/redpar/command_raw``) go on to the plant, except that the command answering
     the state at each of ``at`` [ms] is held until :meth:`switch` has set the
@@ -131,10 +133,11 @@ class SwitchGate:
 
 
 @pytest.mark.skipif('gpc' not in CONTROLLERS, reason='gpc is not registered')
-def test_switching_gpc_idc_smc_keeps_tracking(ros):
+def test_switching_gpc_idc_smc_keeps_tracking(ros):  # noqa: F811
     """
-    Switch GPC -> IDC -> SMC with the parameter service while the loop runs: each
-    request lands at the sim time chosen (a gate holds the loop), the switch is
+    Switch GPC -> IDC -> SMC with the parameter service while the loop runs.
+
+    Each request lands at the sim time chosen (a gate holds the loop), the switch is
     bumpless and the motion tracks.
     """
     procs, probe = ros(53)

@@ -28,7 +28,11 @@ def now_ns(probe):
 
 
 def start_stamp(diag, other):
-    """The trajectory publisher's last reported start stamp [ns] if not ``other``, else None."""
+    """
+    Return the trajectory publisher's last reported start stamp [ns] if it is new.
+
+    The stamp if it is not ``other``, else None.
+    """
     values = diagnostics_values(diag, 'trajectory_publisher')[0]
     stamp = values and values['start stamp [ns]']
     return int(stamp) if stamp and stamp != '-' and int(stamp) != other else None
@@ -45,6 +49,8 @@ STALL = (0.006, 0.040)  # [s] the plant stopped (SIGSTOP) for 6 ms in every 40 m
 
 def stall_plant(proc, until, log):
     """
+    Stop ``proc`` (SIGSTOP) for STALL[0] in every STALL[1] s until the monotonic ``until``.
+
     SIGSTOP ``proc`` for STALL[0] in every STALL[1] s until the monotonic ``until``
     (it owes the periods at its next tick and takes them with the torque it holds: the
     controller's next state comes ~6 periods after the last); counts them in ``log``.
@@ -64,13 +70,15 @@ def stall_plant(proc, until, log):
 @pytest.mark.parametrize('strategy, stalls', [('idc', False), ('smc', False), ('gpc', False),
                                               ('smc', True)],
                          ids=['idc', 'smc', 'gpc', 'smc-plant-stalls'])
-def test_realtime_tracks_like_lockstep(ros, strategy, stalls):
+def test_realtime_tracks_like_lockstep(ros, strategy, stalls):  # noqa: F811
     """
-    Every law in real time, against its own lockstep run. SMC and GPC need the gap
-    fallback here (a state after skipped periods, or one the law would answer after its
-    period began, answered by IDC with gains scaled to the gap): without it, 6 s runs
-    on this VM tracked at 40-90 um RMS (SMC) and 0.04 um to 30 mm (GPC) when quiet,
-    and at millimetres when loaded (docs/realtime.md, Fourteenth round).
+    Run every law in real time, against its own lockstep run.
+
+    SMC and GPC need the gap fallback here (a state after skipped periods, or one the
+    law would answer after its period began, answered by IDC with gains scaled to the
+    gap): without it, 6 s runs on this VM tracked at 40-90 um RMS (SMC) and 0.04 um to
+    30 mm (GPC) when quiet, and at millimetres when loaded (docs/realtime.md,
+    Fourteenth round).
 
     ``smc-plant-stalls``: the plant stopped for 6 ms in every 40 ms through the motion
     (the drives hold a torque 6-8 ms at a time): SMC with the fallback 6.9 um RMS against
@@ -155,7 +163,8 @@ def test_realtime_tracks_like_lockstep(ros, strategy, stalls):
           f"fallbacks, {ctrl['late answers']} late answers; load average {load:.2f}")
     # The plant's counters from its last report before the motion to the one read after
     # it: what happened in and around the motion (not the start-up before it).
-    start = diagnostics_values(diag, 'plant_simulator', before=origin)[0] or dict.fromkeys(plant, 0)
+    start = diagnostics_values(diag, 'plant_simulator',
+                               before=origin)[0] or dict.fromkeys(plant, 0)
     delta = {k: int(plant[k]) - int(start[k]) for k in
              ('command timeouts', 'skipped periods', 'answers in time', 'steps')}
     in_time = delta['answers in time'] / max(delta['steps'], 1)

@@ -83,7 +83,7 @@ def wait_matched(pub):
     time.sleep(0.2)
 
 
-def test_bad_messages_and_parameters_are_rejected(ros):
+def test_bad_messages_and_parameters_are_rejected(ros):  # noqa: F811
     procs, probe = ros(70)
     diag = start_running(procs, probe, command_timeout=0.2, start_delay=100.0)
     clock = probe.node.get_clock()
@@ -177,7 +177,7 @@ def test_bad_messages_and_parameters_are_rejected(ros):
         assert 'Traceback' not in procs.stderr(name), procs.stderr(name)
 
 
-def test_stale_feedback_stops_commanding_until_it_is_fresh(ros):
+def test_stale_feedback_stops_commanding_until_it_is_fresh(ros):  # noqa: F811
     """
     Freeze the plant (SIGSTOP): ERROR, no commands; thaw it: the controller resumes.
 
@@ -226,7 +226,7 @@ def test_stale_feedback_stops_commanding_until_it_is_fresh(ros):
         assert 'Traceback' not in procs.stderr(name), procs.stderr(name)
 
 
-def test_no_command_means_zero_torque_and_clean_shutdown(ros):
+def test_no_command_means_zero_torque_and_clean_shutdown(ros):  # noqa: F811
     procs, probe = ros(72)
     timeout = 0.05  # s; the default 0.01 works too, but not on a starved machine
     # The probe's reader before the nodes start: one created later may wait for seconds
@@ -307,6 +307,8 @@ Thread 0x00007f19d5dcf740 (most recent call first):
 
 def test_only_the_fastdds_teardown_failures_are_accepted():
     """
+    Check that stop_clean accepts the two upstream teardown failures after a peer's SIGKILL.
+
     The two upstream teardown failures that stop_clean accepts after a peer's SIGKILL,
     and nothing else: another exit code or signal, a failure in the loop, or one
     outside the node's shutdown.
@@ -358,6 +360,8 @@ sys.exit(common.run_node(Hung, "hung_teardown", until=lambda node: node.done, li
 
 def test_a_hung_teardown_ends_the_node_with_its_stacks():
     """
+    Check that bounded_teardown ends a node whose teardown does not return.
+
     bounded_teardown: a node's teardown that does not return (the Fast DDS livelock
     after a peer's SIGKILL) ends the process with exit code 1 and every thread's stack,
     which stop_clean's recogniser reads; without it the node would hang for good.
@@ -382,6 +386,8 @@ def test_a_hung_teardown_ends_the_node_with_its_stacks():
 ], ids=['out-of-range', 'controller-type', 'plant-type', 'trajectory-type'])
 def test_a_bad_parameter_at_start_is_one_line_and_exit_1(tmp_path, node, override, says):
     """
+    Check that a bad parameter at start gives one FATAL line and exit code 1.
+
     ``ros2 run redpar_ros NODE --ros-args -p NAME:=VALUE`` with a value of the wrong
     type or out of its range: one FATAL line naming it, exit code 1, no traceback
     (rclpy raises its ParameterException while the node declares it).
@@ -401,6 +407,8 @@ def test_a_bad_parameter_at_start_is_one_line_and_exit_1(tmp_path, node, overrid
 
 def _loaded(pid, library):
     """
+    Return True once the process ``pid`` has mapped a matching shared library.
+
     True once the process ``pid`` has mapped a shared library whose path contains
     ``library`` (its import has begun).
     """
@@ -414,9 +422,11 @@ def _loaded(pid, library):
 @pytest.mark.parametrize('moment,inherited', [
     ('importing', signal.SIG_DFL), ('importing', signal.SIG_IGN), ('started', signal.SIG_DFL),
     ('started', signal.SIG_IGN)], ids=['importing', 'importing-ignored', 'started',
-                                        'started-ignored'])
+                                       'started-ignored'])
 def test_a_sigint_during_start_up_ends_the_node_quietly(tmp_path, moment, inherited):
     """
+    Check that a SIGINT during start-up ends each node quietly (exit code 0, no traceback).
+
     SIGINT while a node is still importing (numpy mapped, rclpy still to come: before
     its main() installs its handlers), or 1.5 s after its start: exit code 0 and no
     traceback, for each node. (CI once saw a KeyboardInterrupt traceback from a node

@@ -1,6 +1,7 @@
 """
-Tests of redpar_ros.plant: integration accuracy, saturation, input checks,
-encoders with seeded noise, and model mismatch (payload, friction).
+Tests of redpar_ros.plant: integration accuracy, saturation and input checks.
+
+Also the encoders with seeded noise, and model mismatch (payload, friction).
 """
 
 from conftest import TOL
@@ -33,6 +34,8 @@ def _windows(traj, n):
 # ------------------------------------------------------------------ accuracy
 def test_rk4_matches_dop853_reference_under_feedforward(reference_model, traj, feedforward):
     """
+    Check that RK4 at 1 ms matches a DOP853 reference under feedforward.
+
     RK4 at 1 ms (one substep) against DOP853 (rtol 1e-13, atol 1e-15) over each
     1 ms interval with the same held torque, for 1 s of motion: error < 1e-9 per s.
     """

@@ -28,7 +28,7 @@ from redpar_ros.simrecord import OFFERED_QOS
 
 rclpy = pytest.importorskip('rclpy')
 
-from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy  # noqa: E402
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy  # noqa: E402, I100
 from rosgraph_msgs.msg import Clock  # noqa: E402
 from sensor_msgs.msg import JointState  # noqa: E402
 from std_msgs.msg import String  # noqa: E402
@@ -59,6 +59,8 @@ def ros():
 
 def loop_publisher(node, msg_type, topic):
     """
+    Create a publisher of ``topic`` with the QoS the nodes offer on a loop topic.
+
     What the nodes offer on a loop topic (nodes/common.py): best effort, keep last 1,
     volatile, 0.1 s deadline. (test_lockstep_* checks the nodes' own offers.)
     """
@@ -131,8 +133,9 @@ class Synthetic:
 
 class NodeProcess:
     """
-    A node as a subprocess (``python -m MODULE --ros-args -p ...``), its log lines
-    collected by a thread.
+    A node as a subprocess (``python -m MODULE --ros-args -p ...``).
+
+    Its log lines are collected by a thread.
     """
 
     def __init__(self, module, *params):
@@ -166,8 +169,9 @@ class NodeProcess:
 
     def wait_matched(self, topics, timeout=30.0):
         """
-        Until the recorder's subscriptions have matched the publishers of ``topics``
-        (the publisher side matching first is not enough: DDS discovery is two-way).
+        Wait until the recorder's subscriptions have matched the publishers of ``topics``.
+
+        The publisher side matching first is not enough: DDS discovery is two-way.
         """
         self.wait_for([f'{t}: 1 publisher(s) matched' for t in topics], timeout)
 
@@ -191,7 +195,7 @@ class NodeProcess:
 
 
 def Recorder(path, *params):
-    """The recorder node writing ``path``, chunks every 0.2 s."""
+    """Start the recorder node writing ``path``, chunks every 0.2 s."""
     return NodeProcess('redpar_ros.nodes.recorder', f'output:={path}', 'flush_interval:=0.2',
                        *params)
 
@@ -213,8 +217,9 @@ def doctor_errors(path):
 
 def rosbags_messages(path):
     """
-    (topic, log time, decoded message) of every message, by rosbags (which refuses
-    data longer than the CDR encoding of the message).
+    Return (topic, log time, decoded message) of every message, by rosbags.
+
+    Read by rosbags, which refuses data longer than the CDR encoding of the message.
     """
     from rosbags.highlevel import AnyReader
     from rosbags.highlevel.anyreader import AnyReaderError
@@ -237,7 +242,7 @@ def rosbags_messages(path):
 
 
 def periods_of(by_topic, topic):
-    """The periods (stamp / 1 ms) of ``topic``'s recorded messages, in file order."""
+    """Return the periods (stamp / 1 ms) of ``topic``'s recorded messages, in file order."""
     return [stamp_of(topic, m) // MS for m in by_topic.get(topic, [])]
 
 
@@ -246,6 +251,8 @@ TAIL = 50  # periods: the last 50 ms before the stop, which the stop itself must
 
 def check_losses(by_topic, out, n=N_PERIODS):
     """
+    Check that each package topic is in order, once each, with its last ``TAIL`` periods.
+
     Each package topic in order, once each, with its last ``TAIL`` periods (the stop
     loses nothing); any other message missing was lost on the way, and the recorder
     reported it (its count per topic is the gaps after its first message: no loss
@@ -339,6 +346,8 @@ def test_clean_stop_loses_nothing(ros, tmp_path, sig):
 @pytest.mark.skipif(not hasattr(signal, 'SIGSTOP'), reason='needs SIGSTOP')
 def test_a_starved_recorder_reports_exactly_what_it_lost(ros, tmp_path):
     """
+    Check that a starved recorder counts each message it lost once and loses no other.
+
     The recorder stopped (SIGSTOP) for 0.3 s in the middle of a run, as a scheduler
     that starves it would: what Fast DDS's buffers could not hold is lost before it
     reaches the recorder (with the wheels' defaults ~0.1 s of these five 1 kHz topics
@@ -453,6 +462,8 @@ def nodes_exist():
 @pytest.fixture(scope='module')
 def lockstep(tmp_path_factory):
     """
+    Run the three nodes in lockstep and record them, and the same run offline.
+
     The three nodes in lockstep on a 0.2 s trajectory, recorded with sim time and
     stopped with SIGINT; and the same run offline. Returns (ROS file, offline file).
     """
@@ -501,7 +512,7 @@ def lockstep(tmp_path_factory):
 
 
 def first_by_stamp(path):
-    """topic -> stamp -> first message (mcap_ros2's decoder), checking the order."""
+    """Map topic -> stamp -> first message (mcap_ros2's decoder), checking the order."""
     first = {}
     for topic, _type, _log, msg in R.iter_messages(path, topics=PACKAGE_TOPICS):
         stamps = first.setdefault(topic, {})
@@ -513,6 +524,8 @@ def first_by_stamp(path):
 
 def test_lockstep_nodes_recording_equals_redpar_sim(lockstep):
     """
+    Check that the nodes' recording holds every period and equals SimRecorder's file.
+
     Every period 0..200 ms of every loop topic is there, and the file holds the data,
     stamps and channel metadata SimRecorder writes offline.
 
@@ -564,7 +577,7 @@ def test_lockstep_nodes_recording_equals_redpar_sim(lockstep):
 
 
 def test_lockstep_nodes_messages_decode_with_rosbags(lockstep):
-    """rosbags reads the nodes' recording as it reads SimRecorder's (exact CDR sizes)."""
+    """Show that rosbags reads the nodes' recording as it reads SimRecorder's (exact CDR sizes)."""
     path, offline, _ = lockstep
     assert len(rosbags_messages(offline)) > 0
     assert len(rosbags_messages(path)) > 0

@@ -25,7 +25,7 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-from redpar_ros import recording as R  # noqa: E402
+from redpar_ros import recording as R  # noqa: E402, I100
 from redpar_ros.recording import RecordingError  # noqa: E402
 
 JS = 'sensor_msgs/msg/JointState'
@@ -55,7 +55,8 @@ def diag_msg(t):
                 'hardware_id': 'sim',
                 'values': [{'key': 'solve_time_ms', 'value': '0.42'}, {'key': 'k', 'value': ''}],
             },
-            {'level': 0, 'name': 'redpar: plant', 'message': 'ok', 'hardware_id': '', 'values': []},
+            {'level': 0, 'name': 'redpar: plant', 'message': 'ok', 'hardware_id': '',
+             'values': []},
         ],
     }
 
@@ -98,7 +99,8 @@ def log_msg(t):
 def sample_messages(t):
     """(type, dict) for each message type, at time t [ns]."""
     return {
-        JS: R.joint_state_msg(t, R.DRIVE_NAMES, [0.1, 0.2, 0.3, 0.4], [1, 2, 3, 4], [-1.5, 0, 2, 3]),
+        JS: R.joint_state_msg(t, R.DRIVE_NAMES, [0.1, 0.2, 0.3, 0.4], [1, 2, 3, 4],
+                              [-1.5, 0, 2, 3]),
         JT: R.reference_msg(
             t,
             [[0.1, 0.2, 0.05], [0.11, 0.21, 0.051]],
@@ -115,7 +117,7 @@ def sample_messages(t):
 
 
 def write_full_recording(path, n=300, dt_ns=MS, *, flush_every=None, names_cmd=None, **kw):
-    """A recording with every topic; returns the expected arrays."""
+    """Write a recording with every topic; returns the expected arrays."""
     rng = np.random.default_rng(1)
     q = rng.normal(size=(n, 4))
     qd = rng.normal(size=(n, 4))
@@ -167,7 +169,8 @@ def write_full_recording(path, n=300, dt_ns=MS, *, flush_every=None, names_cmd=N
         count = rec.message_count
     t = T0 + np.arange(n) * dt_ns
     return {
-        't_ns': t, 'q': q, 'qdot': qd, 'effort': tau, 'torque_cmd': tau_cmd, 'y': y, 'ydot': yd, 'yddot': ydd,
+        't_ns': t, 'q': q, 'qdot': qd, 'effort': tau, 'torque_cmd': tau_cmd, 'y': y, 'ydot': yd,
+        'yddot': ydd,
         'pose': pose, 'velocity': vel, 'count': count, 'sizes': sizes,
     }
 
@@ -244,7 +247,8 @@ def test_message_definition_dependency_order_and_dedup():
         'MSG: builtin_interfaces/Duration',
     ]
     # ParameterEvent: Parameter -> ParameterValue, each once; Time once
-    msg_lines = [line for line in R.message_definition(PEVENT).splitlines() if line.startswith('MSG:')]
+    msg_lines = [line for line in R.message_definition(PEVENT).splitlines()
+                 if line.startswith('MSG:')]
     assert msg_lines == [
         'MSG: builtin_interfaces/Time',
         'MSG: rcl_interfaces/Parameter',
@@ -267,7 +271,8 @@ def test_type_hash_matches_json_and_rosbags():
         h = R.type_hash(typ)
         assert h.startswith('RIHS01_') and len(h) == 7 + 64
         assert h == store.hash_rihs01(typ)
-    assert R.type_hash(JS) == 'RIHS01_a13ee3a330e346c9d87b5aa18d24e11690752bd33a0350f11c5882bc9179260e'
+    assert R.type_hash(JS) == ('RIHS01_'
+                               'a13ee3a330e346c9d87b5aa18d24e11690752bd33a0350f11c5882bc9179260e')
 
 
 def test_qos_yaml_format_and_roundtrip():
@@ -292,16 +297,19 @@ def test_qos_yaml_format_and_roundtrip():
     )
     assert R.parse_qos_profiles_yaml(text) == [R.DEFAULT_QOS]
     # rmw enum integers (rosbag2 metadata version <= 8) are normalized to names
-    old = yaml.safe_dump([dict(R.DEFAULT_QOS, history=1, reliability=2, durability=1, liveliness=1)])
+    old = yaml.safe_dump([dict(R.DEFAULT_QOS, history=1, reliability=2, durability=1,
+                               liveliness=1)])
     (p,) = R.parse_qos_profiles_yaml(old)
-    assert (p['history'], p['reliability'], p['durability']) == ('keep_last', 'best_effort', 'transient_local')
+    assert (p['history'], p['reliability'], p['durability']) == ('keep_last', 'best_effort',
+                                                                 'transient_local')
     # rosbags reads it
     from rosbags.interfaces import QosDurability, QosReliability
     from rosbags.rosbag2.metadata import parse_qos
 
     (q,) = parse_qos(R.qos_profiles_yaml(R.TOPIC_QOS[R.TOPIC_ROSOUT]))
     assert q.depth == 1000 and q.durability == QosDurability.TRANSIENT_LOCAL
-    assert q.reliability == QosReliability.RELIABLE and (q.lifespan.sec, q.lifespan.nsec) == (10, 0)
+    assert (q.reliability == QosReliability.RELIABLE
+            and (q.lifespan.sec, q.lifespan.nsec) == (10, 0))
     with pytest.raises(RecordingError):
         R.parse_qos_profiles_yaml('- history: keep_last\n  depth: 1\n')  # keys missing
     with pytest.raises(RecordingError):
@@ -322,7 +330,7 @@ def _padding_mask(typ, msg):
 
 
 def _to_plain(obj):
-    """numpy arrays -> lists, tuples -> lists (for mcap_ros2's encoder)."""
+    """Convert numpy arrays -> lists, tuples -> lists (for mcap_ros2's encoder)."""
     if isinstance(obj, dict):
         return {k: _to_plain(v) for k, v in obj.items()}
     if isinstance(obj, np.ndarray):
@@ -378,7 +386,8 @@ def _rclpy_message(typ, values):
         if field not in values:
             continue
         v = values[field]
-        if ftype in ('builtin_interfaces/Time', 'builtin_interfaces/Duration') and isinstance(v, int):
+        if (ftype in ('builtin_interfaces/Time', 'builtin_interfaces/Duration')
+                and isinstance(v, int)):
             v = R.time_msg(v)
         if isinstance(v, dict):
             v = _rclpy_message(_qualify(ftype), v)
@@ -424,13 +433,16 @@ def test_cdr_bytes_match_rclpy(typ):
 
 def test_cdr_bytes_equal_rclpy_without_slack():
     """
+    Check that the CDR bytes equal rclpy's without empty float64 sequences.
+
     Without empty float64 sequences rmw's size estimate is exact: bytes are identical
     except alignment padding.
     """
     ser = _rclpy()
     from sensor_msgs.msg import JointState
 
-    values = R.joint_state_msg(T0 + 5, R.DRIVE_NAMES, [1, 2, 3, 4], [5, 6, 7, 8], [9, 10, 11, 12], 'base')
+    values = R.joint_state_msg(T0 + 5, R.DRIVE_NAMES, [1, 2, 3, 4], [5, 6, 7, 8], [9, 10, 11, 12],
+                               'base')
     ref = ser.serialize_message(_rclpy_message(JS, values))
     mine, pad = _padding_mask(JS, values)
     assert len(ref) == len(mine)
@@ -598,7 +610,8 @@ def test_recorder_options_and_errors(tmp_path):
         bag = [m for m in reader.iter_metadata() if m.name == 'rosbag2'][-1]
     meta = yaml.safe_load(bag.metadata['serialized_metadata'])
     assert meta['custom_data'] == {'robot': 'redpar'}
-    assert meta['topics_with_message_count'][0]['topic_metadata']['offered_qos_profiles'][0]['depth'] == 1
+    assert meta['topics_with_message_count'][0]['topic_metadata'][
+        'offered_qos_profiles'][0]['depth'] == 1
     with pytest.raises(RecordingError, match='compression'):
         R.McapRecorder(tmp_path / 'b.mcap', compression='bz2')
 
@@ -619,7 +632,8 @@ def test_chunks_end_by_size_and_by_log_time(tmp_path):
     def chunk_stats(p):
         with open(p, 'rb') as f:
             s = make_reader(f).get_summary()
-        return [(ci.message_start_time, ci.message_end_time, ci.uncompressed_size) for ci in s.chunk_indexes]
+        return [(ci.message_start_time, ci.message_end_time, ci.uncompressed_size)
+                for ci in s.chunk_indexes]
 
     data = R.encode(STRING, {'data': 'x' * 100})
     p1 = tmp_path / 'time.mcap'
@@ -710,7 +724,8 @@ def test_read_run_arrays(full_recording):
 def test_iter_messages_filters(full_recording):
     path, e = full_recording
     t = e['t_ns']
-    msgs = list(R.iter_messages(path, topics=R.TOPIC_JOINT_STATES, start_time_ns=t[10], end_time_ns=t[20]))
+    msgs = list(R.iter_messages(path, topics=R.TOPIC_JOINT_STATES, start_time_ns=t[10],
+                                end_time_ns=t[20]))
     assert [m[2] for m in msgs] == list(t[10:20])
     assert {m[0] for m in msgs} == {R.TOPIC_JOINT_STATES} and {m[1] for m in msgs} == {JS}
     everything = list(R.iter_messages(path))
@@ -764,7 +779,8 @@ def test_joint_name_errors(tmp_path):
 
     bad = tmp_path / 'unknown.mcap'
     _write_run_topics(bad, js_names=['drive_1', 'drive_2', 'drive_3', 'drive_5'])
-    with pytest.raises(RecordingError, match=r"unknown name\(s\) \['drive_5'\].*missing name\(s\) \['drive_4'\]"):
+    with pytest.raises(RecordingError, match=r"unknown name\(s\) \['drive_5'\]"
+                                             r".*missing name\(s\) \['drive_4'\]"):
         R.read_run(bad)
     missing = tmp_path / 'missing.mcap'
     _write_run_topics(missing, js_names=['drive_1', 'drive_2', 'drive_3'], js_pos=[1, 2, 3])
@@ -825,7 +841,7 @@ def test_corrupt_chunk_raises_recording_error(tmp_path, full_recording):
     with open(src, 'rb') as f:
         ci = make_reader(f).get_summary().chunk_indexes[0]
     mid = ci.chunk_start_offset + ci.chunk_length // 2
-    data[mid : mid + 64] = b'\xff' * 64
+    data[mid:mid + 64] = b'\xff' * 64
     p.write_bytes(bytes(data))
     with pytest.raises(RecordingError, match='corrupt'):
         R.read_run(p)
@@ -841,9 +857,11 @@ def test_truncated_file_and_recover(tmp_path):
 
     full = tmp_path / 'full.mcap'
     per_batch = 20
-    e = write_full_recording(full, n=400, flush_every=per_batch, flush_interval_ns=None, chunk_size=10**9)
+    e = write_full_recording(full, n=400, flush_every=per_batch, flush_interval_ns=None,
+                             chunk_size=10**9)
     with open(full, 'rb') as f:
-        chunk_indexes = sorted(make_reader(f).get_summary().chunk_indexes, key=lambda c: c.chunk_start_offset)
+        chunk_indexes = sorted(make_reader(f).get_summary().chunk_indexes,
+                               key=lambda c: c.chunk_start_offset)
     assert len(chunk_indexes) == 400 // per_batch
     data = full.read_bytes()
     cut = int(len(data) * 0.7)

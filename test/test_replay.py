@@ -51,7 +51,7 @@ def record_short(path, strategy='idc', **config):
 
 @pytest.fixture(scope='module')
 def short(tmp_path_factory):
-    """A short idc run with encoder noise; returns (path, SimResult)."""
+    """Record a short idc run with encoder noise; returns (path, SimResult)."""
     path = tmp_path_factory.mktemp('replay') / 'short_idc.mcap'
     return path, record_short(path, noise=1e-7, seed=3)
 
@@ -281,8 +281,8 @@ def test_replay_publishes_in_order_at_rate_10(short, ros_context):
                ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST')
     proc = subprocess.Popen(
         DIE_WITH_PARENT + ['-m', 'redpar_ros.replay', str(path), '--rate', '10',
-         '--topics', R.TOPIC_JOINT_STATES, R.TOPIC_COMMAND, '--clock',
-         '--wait-for-subscribers', '30'],
+                           '--topics', R.TOPIC_JOINT_STATES, R.TOPIC_COMMAND, '--clock',
+                           '--wait-for-subscribers', '30'],
         env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
         deadline = time.monotonic() + 60

@@ -103,6 +103,8 @@ def test_cli_reports_bad_input_without_traceback(tmp_path, capsys):
 
 def test_a_change_applies_from_its_step_like_a_param_set():
     """
+    Check that a change applies from its step, like a parameter set.
+
     SimConfig.changes: before step k nothing differs; from k on the run is the new
     law's (its torque at k is the new law's, the tracking stays sub-micrometre).
     """
@@ -114,7 +116,8 @@ def test_a_change_applies_from_its_step_like_a_param_set():
     # bumpless: the new law's first torque is near the old one's, far from a restart's
     assert np.abs(switched.command[900] - base.command[900]).max() < 0.01
     assert (switched.metrics['max_position_error_m']
-            <= 1.1 * max(base.metrics['max_position_error_m'], smc.metrics['max_position_error_m']))
+            <= 1.1 * max(base.metrics['max_position_error_m'],
+                         smc.metrics['max_position_error_m']))
     # the same changes give the same run (deterministic), and a gain change applies too
     again = run(SimConfig(strategy='idc', changes=((900, {'strategy': 'smc'}),)))
     assert np.array_equal(again.pose, switched.pose)

@@ -1,6 +1,8 @@
 """
-The take-over (redpar_ros.loop.Takeover): a law started or restarted with the robot
-off the reference tracks a smooth blend from the state it finds onto the reference.
+The take-over (redpar_ros.loop.Takeover): a smooth blend onto the reference.
+
+A law started or restarted with the robot off the reference tracks a smooth blend
+from the state it finds onto the reference.
 
 The blend is checked against its own definition (the state at its start, the
 reference from its end on, bit for bit) and against finite differences of itself;
@@ -34,6 +36,8 @@ K0 = 1040  # a sample 1.04 s into the motion: the reference 15 cm from the start
 # --------------------------------------------------------------- the blend itself
 def test_the_blend_starts_at_the_state_and_joins_the_reference(traj):
     """
+    Check that the blend starts at the state and joins the reference.
+
     At its start the blended reference has the state's pose and velocity and the
     reference's acceleration; from t0 + T on the rows are the reference's, bit for bit;
     in between pose, velocity and acceleration are each other's derivatives (central
@@ -83,6 +87,8 @@ def test_the_blend_starts_at_the_state_and_joins_the_reference(traj):
 
 def test_takeover_needed_only_off_the_reference(traj):
     """
+    Check that a take-over is needed only off the reference.
+
     Within TAKEOVER_DEVIATION of the reference (every coordinate), or with a blend
     time of 0, there is none.
     """
@@ -108,6 +114,8 @@ def test_a_bad_takeover_time_is_refused(model, bad):
 
 def test_each_error_is_blended_out_within_its_acceleration_budget(traj):
     """
+    Check that each error is blended out within its acceleration budget.
+
     The pose error is blended out over T_p = sqrt(H_PEAK |e_p|max /
     TAKEOVER_POSITION_ACCELERATION), the velocity error over T_v = G_PEAK |e_v|max /
     TAKEOVER_ACCELERATION (each >= TAKEOVER_MIN_TIME, <= takeover_time), the blend ends
@@ -166,6 +174,8 @@ def test_each_error_is_blended_out_within_its_acceleration_budget(traj):
 def started_mid_motion(model, traj, strategy, takeover_time=1.0, n=1800, prepare=False,
                        restart_at=None, gap=0, idle=0):
     """
+    Run the loop from sample K0 with the robot at rest at the trajectory's start.
+
     The robot at rest at the trajectory's start, the loop's first cycle at sample K0
     (1.04 s into the motion, 15 cm away). ``restart_at``: a cycle after which the
     feedback stops for ``gap`` periods (the plant coasts at zero torque, as it does
@@ -206,6 +216,8 @@ def started_mid_motion(model, traj, strategy, takeover_time=1.0, n=1800, prepare
 @pytest.mark.parametrize('strategy', STRATEGIES)
 def test_a_controller_started_mid_motion_takes_over_gently(model, traj, strategy):
     """
+    Check that a controller started mid-motion takes over gently.
+
     The first cycle 15 cm off the reference: with the default take-over (1 s) no
     torque reaches the limit (the largest is an eighth of it), the robot follows the
     blend within 2 um and is on the reference within 1 um from 1.1 s on. Without it
@@ -232,6 +244,8 @@ def test_a_controller_started_mid_motion_takes_over_gently(model, traj, strategy
 
 def test_the_prepared_gpc_takes_over_as_the_full_steps(model, traj):
     """
+    Check that the prepared GPC takes over as the full steps do.
+
     GPC's real-time iteration (prepare after each step, with the next row's time)
     during a take-over: the same motion as the full steps, to second order.
     """
@@ -245,9 +259,11 @@ def test_the_prepared_gpc_takes_over_as_the_full_steps(model, traj):
 
 
 @pytest.mark.parametrize('strategy', STRATEGIES)
-def test_a_restart_after_stale_feedback_takes_over_from_where_the_robot_is(model, traj,
-                                                                          strategy):
+def test_a_restart_after_stale_feedback_takes_over_from_where_the_robot_is(
+        model, traj, strategy):
     """
+    Check that a restart after stale feedback takes over from where the robot is.
+
     Tracking, then 60 ms without feedback (the plant coasting at zero torque), then
     the feedback again: the law restarts and takes over from the state it finds,
     without a torque at the limit, and is back on the reference within 1 um after 1.1 s.
@@ -272,6 +288,8 @@ def test_a_restart_after_stale_feedback_takes_over_from_where_the_robot_is(model
 @pytest.mark.parametrize('strategy', STRATEGIES)
 def test_a_start_on_the_reference_is_not_a_takeover(model, traj, strategy):
     """
+    Check that a start on the reference is not a take-over.
+
     Every offline and lockstep run starts on the reference: the take-over does not
     start, and the loop's torques equal those of a loop without take-overs, bit for bit.
     """
@@ -295,6 +313,8 @@ def test_a_start_on_the_reference_is_not_a_takeover(model, traj, strategy):
 
 def test_a_switch_during_a_takeover_keeps_the_blend(model, traj):
     """
+    Check that a switch during a take-over keeps the blend.
+
     A strategy switch while the take-over runs: the new law tracks the same blend
     (the take-over belongs to the loop, not to the law).
     """
@@ -321,6 +341,8 @@ def test_a_switch_during_a_takeover_keeps_the_blend(model, traj):
 @pytest.mark.parametrize('strategy', STRATEGIES)
 def test_the_takeover_waits_for_drives_that_apply_nothing(model, traj, strategy):
     """
+    Check that the take-over waits for drives that apply nothing.
+
     The drives apply (and report) zero torque for the first 300 cycles, as a plant
     does before the controller's commands reach it: the take-over starts again from
     each state meanwhile (the torque stays at the reference's feedforward), then runs

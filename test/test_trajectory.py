@@ -28,7 +28,7 @@ def desc():
 
 
 def simple(**overrides):
-    """A small relative path: line, CCW arc, CW arc, line."""
+    """Return the dict of a small relative path: line, CCW arc, CW arc, line."""
     d = {
         'start': {'position': [-0.05, 0.0], 'heading': 0.0},
         'speed': 0.2, 'ramp_time': 0.2,
@@ -411,7 +411,7 @@ def test_infeasible_pose_from_the_model_names_the_segment():
     (lambda d: d['segments'][1].update(radius=-0.03), r'segment 1 \(arc\): radius: expected a '
                                                       r'positive number, got -0.03'),
     (lambda d: d['segments'][0].update(length=0.0), r'segment 0 \(line\): length: expected a '
-                                                     r'positive number'),
+                                                    r'positive number'),
     (lambda d: d['segments'][1].pop('radius'), r'segment 1 \(arc\): give exactly one of '
                                                r"'radius' or 'center'"),
     (lambda d: d['segments'][2].pop('angle'), r"segment 2 \(arc\): missing key 'angle'"),

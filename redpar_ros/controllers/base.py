@@ -169,7 +169,7 @@ class Controller:
 
     @classmethod
     def describe(cls):
-        """Mapping name -> (default, range text, description) of all parameters."""
+        """Return the mapping name -> (default, range text, description) of all parameters."""
         specs = {**COMMON_PARAMS, **cls.PARAMS}
         return {k: (s.default, s.range_text(), s.description) for k, s in specs.items()}
 
@@ -230,10 +230,11 @@ class Controller:
 
     def resume(self, state, u):
         """
-        Take over again after a cycle another law answered (``ControlLoop``'s gap
-        fallback): ``state`` (6,) was that cycle's, ``u`` (4,) [N m] its torque,
-        applied from then on. As ``reset(state, u)``, and ready to :meth:`prepare`
-        the next step (GPC: its linearisation at ``state``, ``u``).
+        Take over again after a cycle another law answered.
+
+        This is ``ControlLoop``'s gap fallback: ``state`` (6,) was that cycle's,
+        ``u`` (4,) [N m] its torque, applied from then on. As ``reset(state, u)``,
+        and ready to :meth:`prepare` the next step (GPC: its linearisation at ``state``, ``u``).
         """
         self.reset(state, u)
 
@@ -268,7 +269,7 @@ class Controller:
     # -------------------------------------------------------------- helpers
     @staticmethod
     def _check_state(state):
-        """The state as a float array (6,); ValueError for a wrong size or non-finite."""
+        """Return the state as a float array (6,); ValueError for a wrong size or non-finite."""
         X = np.asarray(state, dtype=float)
         if X.shape != (6,):
             raise ValueError(f'state must have shape (6,), got {X.shape}')
@@ -278,7 +279,11 @@ class Controller:
 
     @staticmethod
     def _state_floats(state):
-        """The state (6,) as a list of 6 floats; ValueError for a wrong size or non-finite."""
+        """
+        Return the state (6,) as a list of 6 floats.
+
+        ValueError for a wrong size or non-finite.
+        """
         X = np.asarray(state, dtype=float)
         if X.shape != (6,):
             raise ValueError(f'state must have shape (6,), got {X.shape}')
@@ -302,4 +307,3 @@ class Controller:
         self.last_u = u
         self.last_info = info
         return u
-

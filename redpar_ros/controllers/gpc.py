@@ -130,7 +130,7 @@ _NO_TIME_LIMIT = 1e10
 
 # ----------------------------------------------------------------- discretisation
 def _taylor_bound(theta, p):
-    """The bound of :func:`taylor_order` on the remainder of the order-p series."""
+    """Return the bound of :func:`taylor_order` on the remainder of the order-p series."""
     return theta ** (p + 1) / _FACT[p + 2] / (1.0 - theta / (p + 3))
 
 
@@ -188,9 +188,11 @@ def discretize(A_c, E, dt):
     Parameters
     ----------
     A_c : (n, n) ndarray
+        System matrix of the continuous-time model.
     E : (n, m) ndarray
         Columns held constant over the period (input matrix, drift).
     dt : float [s]
+        Sampling period.
 
     Returns
     -------
@@ -257,10 +259,11 @@ _PS_WORK = threading.local()
 
 def _ps_workspace(n, p, width):
     """
-    (pw, coef, eye_y) of :func:`discretize`: the stack (I, X, X^2, X^3) (4, n, n),
-    the identity in place, the coefficients (nb, 4), ``coef[b, i] = 1/(4b+i+1)!``
-    for 4b + i <= p (else 0), and [I, 0] (n, width); cached per (n, p, width)
-    and per thread.
+    Return the workspace (pw, coef, eye_y) of :func:`discretize`.
+
+    The stack (I, X, X^2, X^3) (4, n, n), the identity in place, the
+    coefficients (nb, 4), ``coef[b, i] = 1/(4b+i+1)!`` for 4b + i <= p (else 0),
+    and [I, 0] (n, width); cached per (n, p, width) and per thread.
     """
     key = (n, p, width)
     cache = _PS_WORK.__dict__
@@ -386,9 +389,18 @@ def predict(Phi, Gamma, c, N, X0=None, n_out=3):
 
     Parameters
     ----------
-    Phi : (n, n); Gamma : (n, m); c : (n,); N : int
+    Phi : (n, n)
+        The transition matrix of :math:`X(j+1) = \Phi X(j) + \Gamma u(j) + c`.
+    Gamma : (n, m)
+        Its input matrix.
+    c : (n,)
+        Its constant term.
+    N : int
+        Horizon: the samples k+1..k+N are predicted.
     X0 : (n,) optional
         The state X(k); zero when not given (deviation coordinates).
+    n_out : int
+        Number of first states that are outputs (the positions).
 
     Returns
     -------
@@ -401,7 +413,11 @@ def predict(Phi, Gamma, c, N, X0=None, n_out=3):
 
 
 def _null_3x4(Jq):
-    """Unit null vector (list of 4 floats) of the 3 x 4 A = Jq^T, drive_1's entry positive."""
+    """
+    Return the unit null vector (list of 4 floats) of the 3 x 4 A = Jq^T.
+
+    Drive_1's entry is positive.
+    """
     (a0, a1, a2), (b0, b1, b2), (c0, c1, c2), (d0, d1, d2) = Jq
     m0 = b0 * (c1 * d2 - c2 * d1) - c0 * (b1 * d2 - b2 * d1) + d0 * (b1 * c2 - b2 * c1)
     m1 = a0 * (c1 * d2 - c2 * d1) - c0 * (a1 * d2 - a2 * d1) + d0 * (a1 * c2 - a2 * c1)
@@ -463,7 +479,7 @@ def _min_norm_and_null_3x4_floats(Jq, b):
 #: polishing, warm starts, termination checked every 5 iterations, and no Ruiz
 #: equilibration, because both formulations are scaled by hand.
 OSQP_SETTINGS = {'polishing': False, 'verbose': False, 'warm_starting': True, 'scaling': 0,
-                     'check_termination': 5}
+                 'check_termination': 5}
 
 
 class _OSQP:
@@ -488,21 +504,21 @@ class _OSQP:
     _METHODS = ('update_data_vec', 'update_data_mat', 'warm_start', 'solve', 'info',
                 'solution')
 
-    def __init__(self, P, q, A, l, u, settings):
+    def __init__(self, P, q, A, lo, u, settings):
         self.prob = osqp.OSQP()
-        self.prob.setup(P, q, A, l, u, **settings)
+        self.prob.setup(P, q, A, lo, u, **settings)
         s = getattr(self.prob, '_solver', None)
         self._s = s if s is not None and all(hasattr(s, m) for m in self._METHODS) else None
 
-    def update(self, Px=None, q=None, Ax=None, l=None, u=None):
-        """New values of P (upper triangle) / A in their fixed patterns, q, l, u."""
+    def update(self, Px=None, q=None, Ax=None, lo=None, u=None):
+        """Set new values of P (upper triangle) / A in their fixed patterns, q, lo, u."""
         s = self._s
         if s is None:
-            kw = {'Px': Px, 'q': q, 'Ax': Ax, 'l': l, 'u': u}
+            kw = {'Px': Px, 'q': q, 'Ax': Ax, 'l': lo, 'u': u}
             self.prob.update(**{k: v for k, v in kw.items() if v is not None})
             return
-        if q is not None or l is not None or u is not None:
-            s.update_data_vec(q=q, l=l, u=u)
+        if q is not None or lo is not None or u is not None:
+            s.update_data_vec(q=q, l=lo, u=u)
         if Px is not None or Ax is not None:
             s.update_data_mat(P_x=Px, P_i=None, A_x=Ax, A_i=None)
 
@@ -527,7 +543,7 @@ class _OSQP:
 
 
 def _box(v, lo, hi):
-    """v clipped to [lo, hi] elementwise (np.clip without its overhead)."""
+    """Return v clipped to [lo, hi] elementwise (np.clip without its overhead)."""
     return np.minimum(np.maximum(v, lo), hi)
 
 
@@ -614,7 +630,7 @@ class _DenseQP:
         elif lb is self._lb and ub is self._ub:
             self.prob.update(Px=Px, q=q)
         else:
-            self.prob.update(Px=Px, q=q, l=lb, u=ub)
+            self.prob.update(Px=Px, q=q, lo=lb, u=ub)
             self._lb, self._ub = lb, ub
         if self.prev is not None:
             x, y = self.prev
@@ -629,8 +645,10 @@ class _DenseQP:
 
 def _null_basis(n):
     """
-    Symmetric orthogonal Q (4, 4): columns 0-2 span the complement of the unit vector
-    n (4 floats), column 3 is -sign(n_4) n.
+    Return a symmetric orthogonal Q (4, 4) whose last column is -sign(n_4) n.
+
+    Columns 0-2 of Q span the complement of the unit vector n (4 floats),
+    column 3 is -sign(n_4) n.
 
     The Householder reflection I - 2 w w^T / (w^T w), w = sign(n_4) n + e_4, that
     exchanges e_4 and -sign(n_4) n (no cancellation in w); built on floats.
@@ -648,8 +666,10 @@ def _null_basis(n):
 
 class _NullSpaceQP:
     r"""
-    The condensed QP in the drives' null-space coordinates: the same optimum as
-    :class:`_DenseQP` with a 3N x 3N dense block instead of 4N x 4N.
+    The condensed QP in the drives' null-space coordinates.
+
+    It has the same optimum as :class:`_DenseQP`, with a 3N x 3N dense block
+    instead of 4N x 4N.
 
     Per input block j, :math:`u(k+j) = Q x_j`, Q (4 x 4) symmetric orthogonal
     (:func:`_null_basis`: columns 0-2 span the complement of the null vector n
@@ -730,7 +750,7 @@ class _NullSpaceQP:
         elif lb is self._lb and ub is self._ub:
             self.prob.update(Px=Px, q=q, Ax=Ax)
         else:
-            self.prob.update(Px=Px, q=q, Ax=Ax, l=lb, u=ub)
+            self.prob.update(Px=Px, q=q, Ax=Ax, lo=lb, u=ub)
             self._lb, self._ub = lb, ub
         if self.prev is not None:
             U0, y0 = self.prev
@@ -865,9 +885,9 @@ class _SparseQP:
             if Px is not None:
                 self.prob.update(Px=Px)
         elif Px is not None:
-            self.prob.update(Px=Px, Ax=Ax, l=lo, u=hi)
+            self.prob.update(Px=Px, Ax=Ax, lo=lo, u=hi)
         else:
-            self.prob.update(Ax=Ax, l=lo, u=hi)
+            self.prob.update(Ax=Ax, lo=lo, u=hi)
         if self.prev is not None:
             x, y = self.prev
             self.prob.warm_start(np.concatenate([_shift(x[:nz], 6), _shift(x[nz:], 4)]),
@@ -1082,7 +1102,7 @@ class GPC(Controller):
         self._prep = None                     # a _Prepared step
 
     def _time_limit(self):
-        """OSQP's ``time_limit`` [s]: ``qp_time_limit`` in real time, else none."""
+        """Return OSQP's ``time_limit`` [s]: ``qp_time_limit`` in real time, else none."""
         limit = float(self.params['qp_time_limit'])
         return limit if self._realtime and limit > 0.0 else _NO_TIME_LIMIT
 
@@ -1090,7 +1110,7 @@ class GPC(Controller):
 
     @property
     def realtime(self):
-        """True in a real-time loop: the QP gets ``qp_time_limit`` (see the base class)."""
+        """Return True in a real-time loop: the QP gets ``qp_time_limit`` (see the base class)."""
         return self._realtime
 
     @realtime.setter
@@ -1116,6 +1136,8 @@ class GPC(Controller):
 
     def resume(self, state, u):
         """
+        Take over again: reset, and linearise at ``state`` and ``u`` for :meth:`prepare`.
+
         ``reset(state, u)``, and eq. (2)-(3) linearised at ``state`` and ``u`` (as a
         step from ``state`` that commanded ``u``), so that :meth:`prepare` can prepare
         the next step: the cycle after a fallback is then a prepared one (off its path,
@@ -1130,7 +1152,7 @@ class GPC(Controller):
 
     @property
     def formulation(self):
-        """The QP formulation in use: "dense", "null" or "sparse"."""
+        """Return the QP formulation in use: "dense", "null" or "sparse"."""
         form = self.qp_formulation
         if form == 'auto':
             N = self._N
@@ -1159,7 +1181,7 @@ class GPC(Controller):
         return self._lb, self._ub
 
     def _violates(self, U):
-        """True when U (4N,) [N m] leaves the box of :meth:`_bounds` by more than 1e-9 N m."""
+        """Return True when U (4N,) [N m] leaves the :meth:`_bounds` box by more than 1e-9 N m."""
         return bool((U < self._lb_tol).any() or (U > self._ub_tol).any())
 
     def _tau(self, y, yd, ydd):
@@ -1240,7 +1262,7 @@ class GPC(Controller):
 
     def _window(self, reference):
         """
-        Reference rows 0..N: positions, velocities, accelerations, and how many are given.
+        Return reference rows 0..N: positions, velocities, accelerations, and how many are given.
 
         A window with fewer than N + 1 rows (a shorter preview than the horizon)
         is extended from its last row at constant acceleration; at the end of a
@@ -1415,7 +1437,7 @@ class GPC(Controller):
         return True
 
     def _prepared_step(self, p, state):
-        """The step from a _Prepared one, or None when it does not apply (see prepare)."""
+        """Return the step from a _Prepared one, or None when it does not apply (see prepare)."""
         X = np.asarray(state, float)
         if X.shape != (6,) or self.last_u.tolist() != p.u:
             return None

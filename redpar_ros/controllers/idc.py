@@ -58,8 +58,10 @@ class IDC(Controller):
 
         Parameters
         ----------
-        state : (6,) array_like -- X = (y, ydot) [m, m, rad, m/s, m/s, rad/s]
-        reference : ReferenceWindow -- y, ydot, yddot (n, 3), sample 0 = now
+        state : (6,) array_like
+            X = (y, ydot) [m, m, rad, m/s, m/s, rad/s]
+        reference : ReferenceWindow
+            y, ydot, yddot (n, 3), sample 0 = now
 
         """
         return self._law(state, reference, self._kp, self._kd)

@@ -46,6 +46,7 @@ def min_norm_and_null(A, b):
     A : (3, 4) array_like
         Rows of the system (e.g. B(y) of eq. (8) or C B of eq. (25)).
     b : (3,) array_like
+        Right-hand side of the system.
 
     Returns
     -------
@@ -146,7 +147,7 @@ def min_norm_and_null_floats(A, b):
 
 def _interval(coef, rhs, lo=-inf, hi=inf):
     """
-    The interval of alpha with coef_i * alpha >= rhs_i for all i.
+    Return the interval of alpha with coef_i * alpha >= rhs_i for all i.
 
     Returns (lo, hi); lo > hi when empty.
     """
@@ -224,8 +225,9 @@ class RedundancyResolver:
 
     def resolve_floats(self, u0, n):
         """
-        :meth:`resolve_family` on Python floats (cheaper than numpy for 4
-        entries): u is returned as a list of 4 floats.
+        :meth:`resolve_family` on Python floats: u is returned as a list of 4 floats.
+
+        Python floats are cheaper than numpy for 4 entries.
         """
         u0 = u0.tolist() if isinstance(u0, np.ndarray) else [float(v) for v in u0]
         n = n.tolist() if isinstance(n, np.ndarray) else [float(v) for v in n]

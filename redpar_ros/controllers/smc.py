@@ -129,8 +129,10 @@ class SMC(Controller):
 
         Parameters
         ----------
-        state : (6,) array_like -- X = (y, ydot) [m, m, rad, m/s, m/s, rad/s]
-        reference : ReferenceWindow -- y, ydot (n, 3); samples 0 (now) and 1 (next)
+        state : (6,) array_like
+            X = (y, ydot) [m, m, rad, m/s, m/s, rad/s]
+        reference : ReferenceWindow
+            y, ydot (n, 3); samples 0 (now) and 1 (next)
 
         """
         x = self._state_floats(state)
@@ -171,4 +173,3 @@ class SMC(Controller):
         self._prev = (A, Jq, chol)      # for the prediction that Psi(k) compares with
         info['sliding'] = np.array(sl)
         return u
-

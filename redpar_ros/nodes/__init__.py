@@ -29,7 +29,7 @@ _MAINS = {'trajectory_publisher': 'trajectory_publisher', 'controller': 'control
 
 
 def _started_as_a_node():
-    """True when this process is a node program of :data:`_MAINS` (by its command line)."""
+    """Return True when this process is a node program of :data:`_MAINS` (by its command line)."""
     argv = list(getattr(sys, 'orig_argv', ()))
     if '-m' in argv[:-1]:
         module = argv[argv.index('-m') + 1]
@@ -42,6 +42,6 @@ def _started_as_a_node():
 # rclpy's own handling does, so the start-up does too - else a SIGINT sent before
 # main() would be lost and the node would run on. A handler of someone else's
 # (neither Python's default nor ignored) is left alone.
-if _started_as_a_node() and signal.getsignal(signal.SIGINT) in (signal.default_int_handler,
-                                                               signal.SIG_IGN):
+if _started_as_a_node() and signal.getsignal(signal.SIGINT) in (
+        signal.default_int_handler, signal.SIG_IGN):
     signal.signal(signal.SIGINT, lambda _signum, _frame: os._exit(0))

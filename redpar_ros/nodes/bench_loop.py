@@ -96,7 +96,7 @@ __all__ = ['measure', 'soak', 'loop_metrics', 'machine_facts', 'main']
 
 # ------------------------------------------------------------------------ machine
 def cpu_seconds(pid):
-    """utime + stime of process ``pid`` [s] (all its threads), or None when it is gone."""
+    """Return utime + stime of process ``pid`` [s] (all its threads), or None when it is gone."""
     try:
         with open(f'/proc/{pid}/stat') as f:
             fields = f.read().rsplit(')', 1)[1].split()
@@ -119,8 +119,9 @@ def rss_mb(pid):
 
 def machine_busy():
     """
-    (busy, total) CPU seconds of the machine, all cores: differences of two calls give
-    how busy it was in between.
+    Return (busy, total) CPU seconds of the machine, all cores.
+
+    Differences of two calls give how busy it was in between.
 
     ``total`` is the number of cores times ``CLOCK_MONOTONIC``; ``busy`` is ``total``
     minus the idle and iowait time of ``/proc/stat``. Not the sum of its user, system,
@@ -163,7 +164,7 @@ FLOOR_WORK_S = 0.5e-3
 
 def timer_floor(duration=10.0, rt_priority=0, dt=1e-3, work=0.0):
     """
-    What this machine allows a 1 kHz loop: a sleep loop, nothing else in it.
+    Measure what this machine allows a 1 kHz loop: a sleep loop, nothing else in it.
 
     A child process (with ``rt_priority`` as the plant gets it, SCHED_FIFO
     when permitted) sleeps to absolute deadlines ``dt`` apart for
@@ -251,8 +252,10 @@ def floor_text(f):
 
 def wait_quiet(limit_percent, max_wait, log=print, sample=2.0):
     """
-    Wait until other processes keep the machine below ``limit_percent`` busy (of all
-    cores, sampled over ``sample`` s), at most ``max_wait`` s; returns the last figure.
+    Wait until other processes keep the machine below ``limit_percent`` busy.
+
+    Busy of all cores, sampled over ``sample`` s. Waits at most ``max_wait`` s;
+    returns the last figure.
     """
     end = time.monotonic() + max_wait
     while True:
@@ -402,7 +405,7 @@ class Observer:
             return np.array(self.rows[topic], dtype=np.int64).reshape(-1, 3)
 
     def messages(self, topic):
-        """The serialized messages of a ``keep`` topic so far, in the order of :meth:`take`."""
+        """Return the serialized messages of a ``keep`` topic so far, in :meth:`take`'s order."""
         self._take_all()
         with self.lock:
             return list(self.data[topic])
@@ -451,7 +454,7 @@ class GcWatch:
 
 
 def make_executor(kind, context=None):
-    """rclpy's ``SingleThreadedExecutor`` (``single``) or ``EventsExecutor`` (``events``)."""
+    """Make rclpy's ``SingleThreadedExecutor`` (``single``) or ``EventsExecutor`` (``events``)."""
     if kind == 'events':
         from rclpy.experimental import EventsExecutor
         return EventsExecutor(context=context)
@@ -512,8 +515,10 @@ def run_nodes(names, executor='single', strategy=None, params_files=(), stats=No
 # ------------------------------------------------------------------------ costs
 def _per_call_us(fn, n, warmup=50, pace=0.0):
     """
-    Median and p99 [us] of ``fn()`` timed call by call (``pace`` s of sleep between
-    calls: a 1 kHz loop's caches and CPU state, not a tight loop's).
+    Return the median and p99 [us] of ``fn()`` timed call by call.
+
+    ``pace`` s of sleep between calls: a 1 kHz loop's caches and CPU state, not a
+    tight loop's.
     """
     for _ in range(warmup):
         fn()
@@ -539,7 +544,9 @@ def _both(fn, n):
 
 def _transient_kib(fn, n=50, kept_calls=2000):
     """
-    Peak memory a call allocates and frees again [KiB] (median over ``n`` calls), and
+    Return the peak memory a call allocates and frees again, and what stays allocated.
+
+    The peak a call allocates and frees again [KiB] (median over ``n`` calls), and
     what stays allocated per call over ``kept_calls`` calls after a warm-up [bytes].
     """
     import tracemalloc
@@ -563,9 +570,11 @@ def _transient_kib(fn, n=50, kept_calls=2000):
 
 def _ping_pong(executor, domain, seconds=4.0):
     """
-    CPU per loop cycle of rclpy alone: a 1 kHz timer publishes a state, a second node
-    answers it, the first takes the answer (three callbacks, no work; the nodes' QoS,
-    event handlers and parameter services). Returns cycles/s, CPU us per cycle, latency.
+    Measure the CPU per loop cycle of rclpy alone.
+
+    A 1 kHz timer publishes a state, a second node answers it, the first takes the
+    answer (three callbacks, no work; the nodes' QoS, event handlers and parameter
+    services). Returns cycles/s, CPU us per cycle, latency.
     """
     import rclpy
     from redpar_ros.nodes.common import (
@@ -581,8 +590,8 @@ def _ping_pong(executor, domain, seconds=4.0):
     try:
         a = rclpy.create_node('bench_plant', context=ctx)
         b = rclpy.create_node('bench_controller', context=ctx)
-        enc, enc_c = joint_state_encoder(DRIVE_NAMES), joint_state_encoder(DRIVE_NAMES,
-                                                                          ('effort',))
+        enc, enc_c = joint_state_encoder(DRIVE_NAMES), joint_state_encoder(
+            DRIVE_NAMES, ('effort',))
         pub_s = loop_publisher(a, JointState, '/bench/joint_states')
         pub_c = loop_publisher(b, JointState, '/bench/command')
         zeros12, zeros4, st, lat = np.zeros(12), np.zeros(4), {'k': 0, 'sent': 0.0}, []
@@ -640,7 +649,7 @@ def _gc_pauses(repeat=5):
 
 def costs(domain=None, n=2000, log=print):
     """
-    What one 1 kHz cycle costs, piece by piece, in this process.
+    Measure what one 1 kHz cycle costs, piece by piece, in this process.
 
     * rclpy alone (:func:`_ping_pong`): the CPU of one cycle's three callbacks
       without work, SingleThreadedExecutor against EventsExecutor;
@@ -824,6 +833,8 @@ def loop_metrics(js, cmd, t0, t1, dt_ns=DT_NS):
         joint states and the commands.
     t0, t1 : int
         Window [ns] (system clock): states published in it count.
+    dt_ns : int
+        Period of the loop [ns].
 
     Returns
     -------
@@ -943,7 +954,7 @@ class LoopRun:
 
     @property
     def proc(self):
-        """The process whose exit means the run failed (bringup, or the plant's)."""
+        """Return the process whose exit means the run failed (bringup, or the plant's)."""
         return self.procs.get('bringup') or self.procs.get('composed') or self.procs[
             'plant_simulator']
 
@@ -980,7 +991,7 @@ class LoopRun:
         return next((c for c in codes if c), 0)
 
     def runner_stats(self):
-        """What the runners wrote at exit (GC collections and pauses), by process."""
+        """Return what the runners wrote at exit (GC collections and pauses), by process."""
         out = {}
         for name, path in self.stats.items():
             try:
@@ -1207,7 +1218,7 @@ def soak(duration=600.0, strategy='idc', composed=False, sample=SOAK_SAMPLE_S, r
          workdir=None, executor='stock', keep=False, stop_on_fault=True, tolerant=False,
          log=print, rt_priority=0):
     """
-    The loop for ``duration`` s: RSS of each node every ``sample`` s, rate per minute.
+    Run the loop for ``duration`` s: RSS of each node every ``sample`` s, rate per minute.
 
     Rates come from the nodes' diagnostics (cumulative counters, differenced
     per minute): plant steps/s and ticks/s (timer callbacks that published a
@@ -1226,8 +1237,8 @@ def soak(duration=600.0, strategy='idc', composed=False, sample=SOAK_SAMPLE_S, r
         extra = TOLERANT if tolerant else None
         with LoopRun(strategy, composed, domain, workdir, record, executor, extra,
                      rt_priority=rt_priority) as run:
-            _wait_running(obs, run, ['trajectory_publisher'] + (['recorder'] if record
-                                                                 else []))
+            _wait_running(obs, run, ['trajectory_publisher']
+                          + (['recorder'] if record else []))
             time.sleep(2.0)
             pids = run.pids()
             log(f"soak: {duration:g} s, {strategy}, {'composed' if composed else 'separate'}"
@@ -1355,8 +1366,8 @@ def soak_table(out):
         lines.append(f"  {m['at_s']:6.0f} {m['plant_steps_hz']:8.1f} {m['controller_hz']:8.1f} "
                      f"{100 * m['answers_in_time']:6.1f} {m['plant_late']:>6}/"
                      f"{m['controller_late']:<6} {m['command_timeouts']:>5} "
-                     f"{m['others_cpu_percent']:6.0f}" + ('  plant stopped' if m['plant_fault']
-                                                        else ''))
+                     f"{m['others_cpu_percent']:6.0f}"
+                     + ('  plant stopped' if m['plant_fault'] else ''))
     v = out['verdict']
     if out.get('loop_stopped'):
         lines.append(f"  THE LOOP STOPPED at t = {out['loop_stopped']['at_s']} s: "

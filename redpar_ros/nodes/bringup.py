@@ -51,7 +51,7 @@ PUBLICATION_MODE_ENV = 'RMW_FASTRTPS_PUBLICATION_MODE'  # common.PUBLICATION_MOD
 
 
 def build_parser():
-    """The command-line options of ``redpar-bringup``."""
+    """Build the command-line options of ``redpar-bringup``."""
     p = argparse.ArgumentParser(prog='redpar-bringup', description=__doc__.strip().split('\n')[0])
     p.add_argument('--mode', choices=('realtime', 'lockstep'), default='realtime',
                    help="plant mode; lockstep runs every node on the plant's /clock")
@@ -91,7 +91,7 @@ def priorities(args):
 
 
 def node_env(name, args):
-    """The environment of node ``name``'s process (its priority, when asked for)."""
+    """Return the environment of node ``name``'s process (its priority, when asked for)."""
     env = dict(os.environ)
     env.pop(PRIORITY_ENV, None)  # the recorder and unlisted nodes: normal scheduling
     prio = priorities(args).get(name)
@@ -153,13 +153,14 @@ RECORDER_NICE = -5  # lockstep: the recorder's nice value (where permitted), the
 
 def _recorder_ahead():
     """
-    In the recorder's process before it starts (lockstep): schedule it ahead of the
-    nodes. A lockstep loop runs as fast as the CPU allows, its three nodes take both
-    cores, and a recorder that stalls loses messages: Fast DDS drops what a stalled
-    reader's shared-memory port cannot hold (20 stamps of every topic in one demo
-    run here, the recorder's "192 dropped"). The loop can wait; the recording must
-    not. In real time the recorder stays below the loop (``--rt-priority``). Not
-    permitted: unchanged.
+    Schedule the recorder ahead of the nodes (lockstep).
+
+    Runs in the recorder's process before it starts. A lockstep loop runs as fast as
+    the CPU allows, its three nodes take both cores, and a recorder that stalls loses
+    messages: Fast DDS drops what a stalled reader's shared-memory port cannot hold
+    (20 stamps of every topic in one demo run here, the recorder's "192 dropped"). The
+    loop can wait; the recording must not. In real time the recorder stays below the
+    loop (``--rt-priority``). Not permitted: unchanged.
     """
     try:
         os.nice(RECORDER_NICE)
@@ -205,8 +206,10 @@ def run_processes(args):
 
 def _recorder_died(recorder):
     """
-    Whether the recorder asked for has exited while the nodes run (the nodes would
-    wait for its subscriptions for ever, and the run be lost): said, and the run ends.
+    Return whether the recorder asked for has exited while the nodes run.
+
+    If so (the nodes would wait for its subscriptions for ever, and the run be lost):
+    said, and the run ends.
     """
     if recorder is None or recorder.poll() is None:
         return False
@@ -218,6 +221,8 @@ def _recorder_died(recorder):
 
 def _watch_recorder(recorder, stop, finished, period=0.1):
     """
+    Start a thread that ends the spin once the recorder has died (composed).
+
     Composed: a thread that appends to ``stop`` (ends the spin) once the recorder has
     died before ``finished`` (the plant's future) is done.
     """
@@ -235,15 +240,16 @@ def _watch_recorder(recorder, stop, finished, period=0.1):
 
 def in_process(args):
     """
-    Whether the options deliver states and commands in-process: composed, real
-    time, not ``--no-intra-process``.
+    Return whether the options deliver states and commands in-process.
+
+    In-process: composed, real time, not ``--no-intra-process``.
     """
     return args.composed and args.mode == 'realtime' and not args.no_intra_process
 
 
 def publication_mode(args, environ=os.environ):
     """
-    The ``RMW_FASTRTPS_PUBLICATION_MODE`` to set for a composed run, or None.
+    Return the ``RMW_FASTRTPS_PUBLICATION_MODE`` to set for a composed run, or None.
 
     Composed in real time with in-process delivery, the loop does not wait for
     DDS: the controller gets each state from the plant's own call, so each
@@ -264,7 +270,7 @@ def publication_mode(args, environ=os.environ):
 
 
 def run_composed(args):
-    """The three nodes in this process, on one executor (the nodes' ``EventsExecutor``)."""
+    """Run the three nodes in this process, on one executor (the nodes' ``EventsExecutor``)."""
     from rclpy.executors import ExternalShutdownException
     from redpar_ros.nodes.common import (
         drive_ticks,

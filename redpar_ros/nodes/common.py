@@ -179,6 +179,8 @@ def init(args=None):
 
 def make_executor(context=None, kind=None):
     """
+    Return the nodes' executor: an EventsExecutor unless ``kind`` is ``single``.
+
     The nodes' executor: ``rclpy.experimental.EventsExecutor`` unless ``kind`` (or
     ``$REDPAR_EXECUTOR``) is ``single``.
 
@@ -249,8 +251,9 @@ class DrivenTick:
     @classmethod
     def from_timer(cls, node, timer, callback):
         """
-        The tick that replaces ``node``'s rclpy ``timer`` (cancelled and destroyed
-        here), at the timer's period; ``callback(due)`` as above.
+        Return the tick that replaces ``node``'s rclpy ``timer``, at the timer's period.
+
+        The timer is cancelled and destroyed here; ``callback(due)`` as above.
         """
         period = timer.timer_period_ns * 1e-9
         timer.cancel()
@@ -271,6 +274,8 @@ class DrivenTick:
 
 def spin(executor, stop, until=None, linger=0.25, ticks=()):
     """
+    Spin ``executor`` until a signal, the context's end or ``until``; then linger.
+
     Spin ``executor`` until ``stop`` is non-empty (a signal) or the context ends, or
     until the future ``until`` is done; then ``linger`` s more (unless stopped), so that
     the last messages (best effort: sent once) leave the process and late requests are
@@ -357,7 +362,7 @@ def priority_from_env():
 
 def run_node(cls, name, args=None, until=None, linger=0.25):
     """
-    The standard ``main()`` shell of a node: init, create, spin, clean shutdown.
+    Run the standard ``main()`` shell of a node: init, create, spin, clean shutdown.
 
     Spins (:func:`make_executor`, :func:`spin`) until SIGINT/SIGTERM, or until
     the future ``until(node)`` completes when given; then goes on spinning for
@@ -401,10 +406,11 @@ TEARDOWN_TIMEOUT = 5.0
 @contextlib.contextmanager
 def bounded_teardown(timeout=None):
     """
-    End the process (exit code 1) if the block, a node's DDS teardown, takes longer
-    than ``timeout`` [s] (default :data:`TEARDOWN_TIMEOUT`), after dumping every
-    thread's Python stack to stderr (``Timeout (0:00:05)!`` and the stacks, from
-    :func:`faulthandler.dump_traceback_later`).
+    End the process (exit code 1) if the block, a node's DDS teardown, takes too long.
+
+    That is, longer than ``timeout`` [s] (default :data:`TEARDOWN_TIMEOUT`); every
+    thread's Python stack is dumped to stderr first (``Timeout (0:00:05)!`` and the
+    stacks, from :func:`faulthandler.dump_traceback_later`).
 
     After a peer's SIGKILL, Fast DDS 2.14 sometimes livelocks in the participant's
     teardown: ``DomainParticipant::set_listener`` spins at 100 % of a core, holding
@@ -426,9 +432,11 @@ def bounded_teardown(timeout=None):
 
 def teardown(executor, nodes):
     """
-    The end of a process's nodes: stop ``executor`` (None: none to stop), destroy
-    ``nodes`` in order, shut the default context down, all within
-    :func:`bounded_teardown`. Whatever the process had to send or write must be done.
+    End a process's nodes: stop the executor, destroy the nodes, shut the context down.
+
+    Stop ``executor`` (None: none to stop), destroy ``nodes`` in order, shut the
+    default context down, all within :func:`bounded_teardown`. Whatever the process
+    had to send or write must be done.
     """
     import rclpy
     with bounded_teardown():
@@ -440,8 +448,10 @@ def teardown(executor, nodes):
 
 def drive_ticks(*nodes):
     """
-    The :class:`DrivenTick` objects of ``nodes`` that hand their loop tick over to
-    :func:`spin` (a node's ``drive_ticks()``, e.g. the plant simulator's).
+    Return the :class:`DrivenTick` objects of ``nodes`` that hand their tick to :func:`spin`.
+
+    They are the nodes' loop ticks, from a node's ``drive_ticks()`` (e.g. the plant
+    simulator's).
     """
     return [t for n in nodes if hasattr(n, 'drive_ticks') for t in n.drive_ticks()]
 
@@ -465,7 +475,7 @@ def shutdown_executor(executor, timeout=1.0):
 
 
 def steady_clock():
-    """A steady (monotonic) clock for the real-time timers."""
+    """Return a steady (monotonic) clock for the real-time timers."""
     return Clock(clock_type=ClockType.STEADY_TIME)
 
 
@@ -475,7 +485,11 @@ DEADLINES_MISSED = collections.Counter()
 
 
 def loop_publisher(node, msg_type, topic):
-    """Publisher of a loop topic; missed deadlines are counted in :data:`DEADLINES_MISSED`."""
+    """
+    Create the publisher of a loop topic.
+
+    Missed deadlines are counted in :data:`DEADLINES_MISSED`.
+    """
     events = PublisherEventCallbacks(
         deadline=lambda info: DEADLINES_MISSED.update({topic: info.total_count_change}),
         incompatible_qos=lambda info: node.get_logger().warn(
@@ -486,8 +500,9 @@ def loop_publisher(node, msg_type, topic):
 
 def loop_publisher_qos(environ=os.environ):
     """
-    The QoS of a loop publisher: best effort, volatile, the loop's deadline, keep last
-    1 (keep last :data:`ASYNC_WRITER_DEPTH` when rmw_fastrtps publishes asynchronously).
+    Return the QoS of a loop publisher: best effort, volatile, the loop's deadline, keep last 1.
+
+    Keep last :data:`ASYNC_WRITER_DEPTH` when rmw_fastrtps publishes asynchronously.
     """
     if environ.get(PUBLICATION_MODE_ENV) != 'ASYNCHRONOUS':  # (rmw_fastrtps's own spelling)
         return _LOOP_PUB_QOS
@@ -535,7 +550,7 @@ class PolledInput:
         node.context.on_shutdown(self._node.destroy_node)
 
     def take(self):
-        """The newest message since the last take (bytes when raw), or None."""
+        """Return the newest message since the last take, or None (bytes when raw)."""
         sub = self._sub
         with sub.handle:
             info = sub.handle.take_message(sub.msg_type, sub.raw)
@@ -560,7 +575,11 @@ def _doubles(values):
 
 # ------------------------------------------------------------------------- joints
 def _order(names, expected):
-    """Indices that put ``names`` in the order ``expected``; MessageError when they differ."""
+    """
+    Return the indices that put ``names`` in the order ``expected``.
+
+    MessageError when they differ.
+    """
     names = list(names)
     if len(set(names)) != len(names):
         raise MessageError(f'repeated joint names in {names}')
@@ -677,8 +696,10 @@ def command_decoder():
 
 def command_from_raw(raw, decoder):
     """
-    ``(stamp [ns], torques (4,))`` of a serialized command: ``decoder``'s fast path for
-    the controller's layout, else deserialized and matched by name (MessageError).
+    Return ``(stamp [ns], torques (4,))`` of a serialized command.
+
+    ``decoder``'s fast path for the controller's layout, else deserialized and
+    matched by name (MessageError).
     """
     fast = decoder(raw)
     if fast is not None:
@@ -794,7 +815,7 @@ class FixedDecoder:
 
 
 def joint_state_encoder(names, fields=('position', 'velocity', 'effort')):
-    """FixedEncoder of a JointState of ``names``; values = the fields concatenated."""
+    """Make the FixedEncoder of a JointState of ``names``; values = the fields concatenated."""
     m = len(names)
 
     def build(stamp, v):
@@ -804,7 +825,7 @@ def joint_state_encoder(names, fields=('position', 'velocity', 'effort')):
 
 
 def reference_encoder(rows, dt):
-    """FixedEncoder of a reference of ``rows`` points; values = y, ydot, yddot raveled."""
+    """Make the FixedEncoder of a reference of ``rows`` points; values = y, ydot, yddot raveled."""
     n = 3 * rows
 
     def build(stamp, v):
@@ -825,7 +846,7 @@ def reference_msg(stamp, window, dt):
         positions=y[i], velocities=yd[i], accelerations=ydd[i],
         time_from_start=DurationMsg(sec=i * dt_ns // 1_000_000_000,
                                     nanosec=i * dt_ns % 1_000_000_000))
-        for i in range(len(y))]
+                  for i in range(len(y))]
     return msg
 
 
@@ -868,8 +889,9 @@ def reference_window_from_msg(msg, dt, tolerance=1e-6):
 
 class ReferenceDecoder:
     """
-    :func:`reference_window_from_msg` of serialized references, fast for the
-    trajectory publisher's own layout.
+    :func:`reference_window_from_msg` of serialized references, with a fast path.
+
+    The fast path is for the trajectory publisher's own layout.
 
     ``decoder(raw)`` returns ``(stamp [ns], ReferenceWindow)``. The first
     message of each size is parsed the ordinary way (deserialize + the checks
@@ -950,7 +972,7 @@ class ReferenceInput:
         self.stale = self.unread = 0
 
     def put(self, raw):
-        """A new message (serialized bytes) arrived."""
+        """Store a new message (serialized bytes) that arrived."""
         self.unread += self.raw is not None
         self.raw = raw
 
@@ -961,7 +983,7 @@ class ReferenceInput:
 
     def window(self, stamp, rows, strict=False, count=True):
         """
-        ReferenceWindow at ``stamp`` [ns] with >= 1 row, or None (none yet, or stale).
+        Return the ReferenceWindow at ``stamp`` [ns] with >= 1 row, or None (none yet, or stale).
 
         At most ``rows`` rows (the law's horizon); re-sampled by a
         :class:`redpar_ros.loop.WindowShifter` of the message in use (see the
@@ -997,14 +1019,14 @@ def _fmt(value):
 
 
 def diagnostic_status(node, level, message, values):
-    """DiagnosticStatus of ``node`` (name ``redpar/<node name>``, hardware id redpar)."""
+    """Build the DiagnosticStatus of ``node`` (name ``redpar/<node name>``, hardware id redpar)."""
     return DiagnosticStatus(level=level, name=f'redpar/{node.get_name()}', message=message,
                             hardware_id='redpar',
                             values=[KeyValue(key=k, value=_fmt(v)) for k, v in values.items()])
 
 
 def diagnostic_array(node, statuses):
-    """DiagnosticArray stamped with the node's clock."""
+    """Build a DiagnosticArray stamped with the node's clock."""
     arr = DiagnosticArray(status=list(statuses))
     arr.header.stamp = node.get_clock().now().to_msg()
     return arr
@@ -1012,8 +1034,9 @@ def diagnostic_array(node, statuses):
 
 def diagnostics_publisher(node):
     """
-    ``publish(level, message, values)`` of the node's status on /diagnostics
-    (its ``publisher`` attribute: the rclpy publisher, for :class:`ReadersGate`).
+    Return ``publish(level, message, values)`` of the node's status on /diagnostics.
+
+    (Its ``publisher`` attribute: the rclpy publisher, for :class:`ReadersGate`.)
     """
     pub = node.create_publisher(DiagnosticArray, TOPIC_DIAGNOSTICS, DIAGNOSTICS_QOS)
 
@@ -1132,7 +1155,7 @@ class ReadersGate:
 
 
 def worst(conditions):
-    """(level, message) of the worst (level, text) conditions; OK when none."""
+    """Return (level, message) for the worst of the (level, text) conditions; OK when none."""
     conditions = [c for c in conditions if c is not None]
     if not conditions:
         return OK, 'ok'
@@ -1190,9 +1213,10 @@ class LogThrottle:
 
     def __call__(self, level, key, text):
         """
-        Log ``text`` at ``level`` (debug, info, warn, error, fatal) unless ``key`` logged
-        within the period; ``text`` may be a callable (formatted only when logged).
-        Returns True when logged.
+        Log ``text`` at ``level`` unless ``key`` logged within the period.
+
+        ``level``: debug, info, warn, error, fatal. ``text`` may be a callable
+        (formatted only when logged). Returns True when logged.
         """
         now = self.clock()
         if now < self._next.get(key, -math.inf):
@@ -1236,7 +1260,7 @@ class CallbackErrors:
         self._reported = 0
 
     def guard(self, name, callback):
-        """``callback`` that never raises an Exception into the executor (None instead)."""
+        """Wrap ``callback``: it never raises an Exception into the executor (None instead)."""
         def guarded(*args):
             try:
                 return callback(*args)
@@ -1266,8 +1290,9 @@ class CallbackErrors:
 
 class Rejections:
     """
-    Counts rejected messages per topic and logs the reason, at most once a second
-    per topic (:class:`LogThrottle`).
+    Counts rejected messages per topic and logs the reason.
+
+    The reason is logged at most once a second per topic (:class:`LogThrottle`).
     """
 
     def __init__(self, node):
@@ -1297,7 +1322,7 @@ class Rejections:
 # ------------------------------------------------------------------------- parameters
 def descriptor(description, lo=None, hi=None, integer=False, read_only=False, choices=(),
                dynamic=False):
-    """ParameterDescriptor with a range (both ends given), choices text and flags."""
+    """Build a ParameterDescriptor with a range (both ends given), choices text and flags."""
     d = ParameterDescriptor(description=description, read_only=read_only,
                             dynamic_typing=dynamic)
     if choices:
@@ -1329,7 +1354,7 @@ def declare_all(node, table):
 
 
 def to_ros(value):
-    """A core parameter value as a ROS parameter value (tuples -> lists of float)."""
+    """Convert a core parameter value to a ROS parameter value (tuples -> lists of float)."""
     if isinstance(value, (tuple, list, array.array)):
         return [float(v) for v in value]
     return value
@@ -1374,7 +1399,7 @@ def strategy_parameters():
 
 
 def spec_descriptor(spec):
-    """ParameterDescriptor of a controller ParamSpec (its range and description)."""
+    """Build the ParameterDescriptor of a controller ParamSpec (its range and description)."""
     text = f'{spec.description}; range {spec.range_text()}'
     if spec.length and spec.broadcast:
         text += ' (a single number sets all)'

@@ -253,6 +253,8 @@ class ControllerNode(Node):
 
     def _deadline(self, stamp, window):
         """
+        Return (late, key): whether the active law's torque would come late (real time).
+
         Real time: (late, key). ``late``: the active law's torque would come after the
         period it is for has begun (``stamp`` + dt), at the rate its cycles took lately
         from here to the command published and handed on (prepared or full steps, as this
@@ -266,8 +268,9 @@ class ControllerNode(Node):
 
     def _time_law(self, key, ns):
         """
-        Learn the cycle time ``ns`` (step to command handed on) of the law under
-        ``key``; a fallback's cycle decays the law's estimates instead.
+        Learn the cycle time ``ns`` (step to command handed on) of the law under ``key``.
+
+        A fallback's cycle decays the law's estimates instead.
         """
         info = self.loop.last_info
         self.law_times.learn((key[0], bool(info.get('prepared', False))), ns,
@@ -275,7 +278,7 @@ class ControllerNode(Node):
 
     def _window(self, stamp):
         """
-        The reference window at ``stamp`` in a cycle that was not prepared for it.
+        Return the reference window at ``stamp`` in a cycle that was not prepared for it.
 
         Real time: from the message in use when it covers the rows needed; a new
         message is read (and its re-sampler built: ~90 us, composed) only when it
@@ -328,13 +331,14 @@ class ControllerNode(Node):
 
     def _loop_time(self, stamp):
         """
-        The loop's time [s] of a feedback ``stamp`` [ns]: since the first state's (the
-        time axis of ControlLoop.step and prepare, for take-overs).
+        Return the loop's time [s] of a feedback ``stamp`` [ns], since the first state's.
+
+        (The time axis of ControlLoop.step and prepare, for take-overs.)
         """
         return (stamp - self.t0_ns) * 1e-9
 
     def _log_takeover(self, takeover):
-        """A take-over started (rare: the first cycle or a restart): say how far off."""
+        """Log a take-over that started (rare: the first cycle or a restart): say how far off."""
         self.get_logger().info(
             f'taking over {np.linalg.norm(takeover.e_p[:2]) * 1e3:.3g} mm, '
             f'{abs(takeover.e_p[2]) * 1e3:.3g} mrad, '

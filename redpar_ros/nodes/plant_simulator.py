@@ -188,8 +188,9 @@ class PlantSimulator(Node):
 
     def drive_ticks(self):
         """
-        Hand the tick over to the runner: its rclpy timer is cancelled, and the
-        :class:`~redpar_ros.nodes.common.DrivenTick` returned (a list, empty in
+        Hand the tick over to the runner: its rclpy timer is cancelled.
+
+        The :class:`~redpar_ros.nodes.common.DrivenTick` returned (a list, empty in
         lockstep) is called by :func:`~redpar_ros.nodes.common.spin` when due.
 
         ``run_node`` and ``redpar-bringup --composed`` do this: the tick then
@@ -208,7 +209,9 @@ class PlantSimulator(Node):
 
     def _tick_at(self, due):
         """
-        One tick; ``due``: the time [s, monotonic] it was due on its grid, or None
+        Run one tick.
+
+        ``due``: the time [s, monotonic] it was due on its grid, or None
         (from the rclpy timer: found from the timer's next call).
         """
         if self.finished.done():  # lingering before exit: nothing more to send

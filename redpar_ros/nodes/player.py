@@ -28,7 +28,7 @@ CLOCK_QOS = QoSProfile(depth=100)  # reliable: matches reliable and best-effort 
 
 
 def qos_from(spec: dict) -> QoSProfile:
-    """rclpy profile from :func:`redpar_ros.replay.playback_qos`'s dict."""
+    """Build the rclpy profile from :func:`redpar_ros.replay.playback_qos`'s dict."""
     qos = QoSProfile(
         depth=spec['depth'],
         reliability=(ReliabilityPolicy.RELIABLE if spec['reliability'] == 'reliable'

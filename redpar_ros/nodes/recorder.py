@@ -85,7 +85,7 @@ _STAMP_TYPES = ('std_msgs/Header', 'Header', 'std_msgs/msg/Header', 'builtin_int
 
 
 def offered_qos(info) -> dict:
-    """rclpy ``TopicEndpointInfo`` -> offered profile as rosbag2 stores it."""
+    """Convert an rclpy ``TopicEndpointInfo`` to the offered profile as rosbag2 stores it."""
     q = info.qos_profile
     return qos_profile(
         history=int(q.history), depth=int(q.depth), reliability=int(q.reliability),
@@ -106,7 +106,7 @@ def subscription_qos(profiles) -> QoSProfile:
 
 
 def has_leading_stamp(type_name: str) -> bool:
-    """True if the first field of the type is a Header or a Time (stamp at bytes 4..12)."""
+    """Return True if the first field of the type is a Header or a Time (stamp at bytes 4..12)."""
     for line in message_definition(type_name).splitlines():
         line = line.split('#', 1)[0].strip()
         if line:
@@ -123,7 +123,7 @@ def leading_stamp_ns(data: bytes) -> int | None:
 
 
 def message_class(type_name: str):
-    """The rclpy message class of ``pkg/msg/Type``."""
+    """Return the rclpy message class of ``pkg/msg/Type``."""
     pkg, _, name = type_name.split('/')
     return getattr(importlib.import_module(f'{pkg}.msg'), name)
 
@@ -206,7 +206,7 @@ class Recorder(Node):
 
     @staticmethod
     def _event(sub, kind):
-        """A QoS event of ``sub`` to poll (``take_event``), or None where not supported."""
+        """Return a QoS event of ``sub`` to poll (``take_event``), or None where not supported."""
         try:
             with sub.handle:
                 return _rclpy.EventHandle(sub.handle, kind)
@@ -314,9 +314,11 @@ class Recorder(Node):
 
     def dropped_by_topic(self) -> dict[str, int]:
         """
-        Messages lost per topic (topics with none left out): the larger of DDS's
-        ``message_lost`` count and the sequence-number gaps (the same losses, seen
-        both ways, are not counted twice), plus those that could not be written.
+        Return the messages lost per topic (topics with none left out).
+
+        The larger of DDS's ``message_lost`` count and the sequence-number gaps (the
+        same losses, seen both ways, are not counted twice), plus those that could not
+        be written.
         """
         out = {}
         for topic in {*self.lost_reported, *self.lost_gaps, *self.unwritten}:

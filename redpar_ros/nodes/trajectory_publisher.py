@@ -127,8 +127,9 @@ class TrajectoryPublisher(Node):
 
     def drive_ticks(self):
         """
-        Hand the tick over to the runner, as ``PlantSimulator.drive_ticks`` does:
-        the rclpy timer is cancelled and a ``DrivenTick`` returned (none on sim time).
+        Hand the tick over to the runner, as ``PlantSimulator.drive_ticks`` does.
+
+        The rclpy timer is cancelled and a ``DrivenTick`` returned (none on sim time).
         """
         if self.timer is None:
             return []
@@ -139,6 +140,8 @@ class TrajectoryPublisher(Node):
 
     def _on_diagnostics(self, msg):
         """
+        Note when the controller answers (real time, ``wait_for_controller``).
+
         Real time, ``wait_for_controller``: the controller answers once its status
         counts cycles; the motion then starts ``start_delay`` later (:meth:`_on_tick`).
         """
@@ -176,7 +179,7 @@ class TrajectoryPublisher(Node):
         t0 = time.perf_counter()
         self.k = (t_ns - self.origin) // self.dt_ns
         w = reference_window(self.traj, self.k, self.preview + self.every - 1 + self.spare,
-                              self.loop)
+                             self.loop)
         if self.encoder is None or self.encoder.n != w.y.size * 3:
             self.encoder = reference_encoder(len(w.t), self.dt)
         self.pub.publish(self.encoder(self.origin + self.k * self.dt_ns,
