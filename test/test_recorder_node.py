@@ -465,7 +465,8 @@ def lockstep(tmp_path_factory):
     Run the three nodes in lockstep and record them, and the same run offline.
 
     The three nodes in lockstep on a 0.2 s trajectory, recorded with sim time and
-    stopped with SIGINT; and the same run offline. Returns (ROS file, offline file).
+    stopped with SIGINT; and the same run offline. Returns (ROS file, offline
+    file, the recorder's output).
     """
     if not nodes_exist():
         pytest.skip('the nodes are not there yet')

@@ -954,7 +954,7 @@ class LoopRun:
 
     @property
     def proc(self):
-        """Return the process whose exit means the run failed (bringup, or the plant's)."""
+        """Return the process whose exit means the run failed: bringup, composed or the plant."""
         return self.procs.get('bringup') or self.procs.get('composed') or self.procs[
             'plant_simulator']
 
