@@ -2,7 +2,7 @@
 from glob import glob
 import os
 
-from setuptools import find_packages, setup
+from setuptools import Extension, find_packages, setup
 
 package_name = 'redpar_ros'
 share = os.path.join('share', package_name)
@@ -32,9 +32,15 @@ setup(
     name=package_name,
     version='0.1.0',
     packages=find_packages(exclude=['test', 'test.*']),
+    # The model's scalar hot path in C (redpar_ros/_dynamics.c): optional, so a
+    # machine without a C compiler builds the package without it and the model
+    # runs its Python path (the same floats). -ffp-contract=off: no fused
+    # multiply-add, so the C path rounds as the Python one does.
+    ext_modules=[Extension('redpar_ros._dynamics', ['redpar_ros/_dynamics.c'],
+                           extra_compile_args=['-ffp-contract=off'], optional=True)],
     data_files=_data_files(),
     install_requires=['setuptools'],
-    zip_safe=True,
+    zip_safe=False,
     maintainer='redpar_ros maintainers',
     maintainer_email='redpar@example.org',
     description='Control of a redundantly actuated planar parallel robot (ROS 2 Jazzy).',

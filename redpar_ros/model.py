@@ -41,6 +41,14 @@ jerk-level kinematics by polarisation identities, exact for quadratic and
 cubic forms, is kept as its reference (the tests compare both, to round-off,
 and both against finite differences).
 
+``_fast_terms``, ``_fast_accel``, ``_linearize_terms`` and the plant's RK4 step
+have a C twin, ``redpar_ros._dynamics`` (``redpar_ros/_dynamics.c``, built by
+setup.py where a C compiler is; optional): the same expressions in the same
+order, so the same floats bit for bit (test/test_dynamics_c.py), 10 to 30 times
+faster. A model without it (no compiler, or ``REDPAR_PURE_PYTHON=1`` in the
+environment when the model is made) runs the Python path;
+``RobotModel.accelerated`` says which.
+
 Units: m, rad, kg, kg m^2, N m, s.
 """
 
@@ -48,6 +56,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from math import acos, atan2, cos, isfinite, sin, sqrt
+import os
 from pathlib import Path
 
 import numpy as np
@@ -67,6 +76,14 @@ class SingularPoseError(ModelError):
 # Sine of the angle between proximal and distal arm below which a leg counts as
 # stretched or folded (a type-1 singularity): 0.5 degree.
 _LEG_SINGULAR_SIN = np.sin(np.deg2rad(0.5))
+
+try:  # the C twin of the scalar hot path (optional: setup.py builds it where it can)
+    from redpar_ros import _dynamics
+except ImportError:  # pragma: no cover - built without a C compiler
+    _dynamics = None
+
+#: Set to 1 in the environment, models made afterwards run the Python path only.
+PURE_PYTHON_ENV = 'REDPAR_PURE_PYTHON'
 
 
 def _as_vector(value, n, name):
@@ -219,7 +236,34 @@ class RobotModel:
                        float(self.c[i, 1]), float(self.mode[i]), i) for i in range(4)]
         self._gravity_xy = (float(self.gravity[0]), float(self.gravity[1]))
         self._den_min = self.l1 * self.l2 * _LEG_SINGULAR_SIN
+        self._c = self._c_model()
         self._init_linearize_buffers()
+
+    def _c_model(self):
+        """Return the C twin of the scalar hot path for this model's constants, or None."""
+        if _dynamics is None or os.environ.get(PURE_PYTHON_ENV, '') not in ('', '0'):
+            return None
+        params = [self.l1, self.l2, self._I_axis, self.m_d, self.I_d, self.m_E, self.I_E,
+                  *self._gravity_xy, self._den_min, self.m_p]
+        for (Ax, Ay, cx, cy, mode, _) in self._legs:
+            params += [Ax, Ay, cx, cy, mode]
+        return _dynamics.Model(params)
+
+    def __getstate__(self):
+        """Return the model's state for pickle and copy: without the C object, made anew."""
+        state = self.__dict__.copy()
+        state['_c'] = None
+        return state
+
+    def __setstate__(self, state):
+        """Restore a pickled or copied model, and its C path."""
+        self.__dict__.update(state)
+        self._c = self._c_model()
+
+    @property
+    def accelerated(self):
+        """Return True when the scalar hot path runs in C (``redpar_ros._dynamics``)."""
+        return self._c is not None
 
     def _init_linearize_buffers(self):
         """Constant parts of the direction batch and forces used by linearize()."""
@@ -362,11 +406,12 @@ class RobotModel:
 
     def with_gravity(self, gravity):
         """Return a copy with another in-plane gravity vector [m/s^2]."""
-        other = self.with_payload()
-        other.gravity = _as_vector(gravity, 2, 'gravity')
-        other._gravity_xy = (float(other.gravity[0]), float(other.gravity[1]))
-        other._init_linearize_buffers()
-        return other
+        return RobotModel(self.A, self.c, self.l1, self.l2, self.m_p, self.I_p, self.m_d,
+                          self.I_d, self.m_E, self.I_E, self.J_r,
+                          self.torque_limit, gravity, self.mode, self.drive_names,
+                          self.coordinate_names, self.home_pose, self.max_radius,
+                          self.max_abs_psi, self.dt_default, self.controller_defaults,
+                          self.name)
 
     def in_working_region(self, pose):
         """Return True when ``pose`` (3,) lies in the working region."""
@@ -714,6 +759,22 @@ class RobotModel:
         """
         Scalar hot path of eq. (1): Jq, mass matrix, convective and gravity terms.
 
+        In C where built (:attr:`accelerated`), else :meth:`_py_fast_terms`; the
+        same floats either way. A pose the C path cannot take (outside the
+        workspace) goes to the Python path, which raises the named error.
+        Parameters and returns: :meth:`_py_fast_terms`.
+        """
+        c = self._c
+        if c is not None:
+            r = c.terms(pose, velocity) if legs_out is None else c.terms(pose, velocity, legs_out)
+            if r is not None:
+                return r
+        return self._py_fast_terms(pose, velocity, legs_out)
+
+    def _py_fast_terms(self, pose, velocity, legs_out=None):
+        """
+        Scalar hot path of eq. (1) on Python floats (the reference of the C path).
+
         Written leg by leg on Python floats: with arrays of only four legs,
         numpy's per-call overhead (about 0.4 us a call) costs more than the
         arithmetic, so this path is about five times faster than the batched
@@ -863,8 +924,17 @@ class RobotModel:
         return qs, Jq
 
     def _fast_accel(self, pose, velocity, torque):
-        """Forward dynamics on floats: yddot as a tuple of 3 floats."""
-        Jq, Mv, h, G = self._fast_terms(pose, velocity)
+        """Forward dynamics on floats: yddot as a tuple of 3 floats (in C where built)."""
+        c = self._c
+        if c is not None:
+            r = c.accel(pose, velocity, torque)
+            if r is not None:
+                return r
+        return self._py_fast_accel(pose, velocity, torque)
+
+    def _py_fast_accel(self, pose, velocity, torque):
+        """Forward dynamics on Python floats (the reference of the C path)."""
+        Jq, Mv, h, G = self._py_fast_terms(pose, velocity)
         u0, u1, u2, u3 = torque[0], torque[1], torque[2], torque[3]
         a, b, c = Jq[0], Jq[1], Jq[2]
         d = Jq[3]
@@ -1045,8 +1115,24 @@ class RobotModel:
         return A_c, B_c, np.array(Xl[3:] + a)
 
     def _linearize_terms(self, X, u):
-        r"""
+        """
         Scalar core of :meth:`linearize`: the lower blocks of A_c and B_c, and a.
+
+        In C where built (:attr:`accelerated`), else :meth:`_py_linearize_terms`;
+        the same floats either way, and a state the C path cannot take goes to
+        the Python path (which raises its error). Parameters and returns:
+        :meth:`_py_linearize_terms`.
+        """
+        c = self._c
+        if c is not None:
+            r = c.linearize(X, u)
+            if r is not None:
+                return r
+        return self._py_linearize_terms(X, u)
+
+    def _py_linearize_terms(self, X, u):
+        r"""
+        Scalar core of :meth:`linearize` on Python floats (the reference of the C path).
 
         Parameters
         ----------
@@ -1105,7 +1191,7 @@ class RobotModel:
         y, v = X[:3], X[3:]
         v0, v1, v2 = v
         legs = []
-        Jq, Mv, h, G = self._fast_terms(y, v, legs)
+        Jq, Mv, h, G = self._py_fast_terms(y, v, legs)
         (a0_, a1_, a2_), (b0_, b1_, b2_), (c0_, c1_, c2_), (d0_, d1_, d2_) = Jq
         u0, u1, u2, u3 = u
         # Mbar^{-1} (symmetric) from the Cholesky factor, applied to 11 vectors below.

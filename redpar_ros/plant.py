@@ -275,6 +275,16 @@ class Plant:
             self.last_applied = res.applied
             return res
         h = self.dt / self.substeps
+        c = self.model._c
+        if c is not None:  # the loop below in C, the same floats (model: _dynamics)
+            r = c.rk4(self._y, self._yd, u, h, self.substeps, self.joint_friction)
+            if r is not None:
+                self._y, self._yd = r
+                self.steps += 1
+                self.time = self._t0 + self.steps * self.dt
+                self.last_applied = res.applied
+                return res
+            # outside the workspace: the Python loop raises the named error
         y, yd = self._y, self._yd
         acc = self._accel
         try:

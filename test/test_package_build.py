@@ -15,6 +15,7 @@ import re
 import shutil
 import subprocess
 import sys
+import sysconfig
 
 import pytest
 
@@ -141,3 +142,23 @@ def test_installed_package_finds_its_share_dir(colcon_build):
     module_file, robot_yaml = proc.stdout.split()
     assert Path(module_file).is_relative_to(colcon_build), module_file
     assert Path(robot_yaml) == colcon_build / 'share' / PKG / 'config' / 'robot.yaml'
+
+
+def test_installed_package_has_the_c_path(colcon_build):
+    """Check that colcon built the model's C twin into the install, and that it is used."""
+    cc = (sysconfig.get_config_var('CC') or 'cc').split()[0]
+    if shutil.which(cc) is None:
+        pytest.skip(f'no C compiler ({cc}): the package is built without its C path')
+    site = sorted(colcon_build.glob('lib/python3*/site-packages'))
+    assert sorted(site[0].glob('redpar_ros/_dynamics*.so')), 'no _dynamics extension installed'
+    env = dict(os.environ, PYTHONPATH=str(site[0]))
+    env['AMENT_PREFIX_PATH'] = os.pathsep.join(
+        [str(colcon_build)] + [p for p in env.get('AMENT_PREFIX_PATH', '').split(os.pathsep) if p])
+    env.pop('REDPAR_PURE_PYTHON', None)
+    code = ('from redpar_ros import _dynamics, model; print(_dynamics.__file__); '
+            'print(model.RobotModel.default().accelerated)')
+    proc = subprocess.run([sys.executable, '-c', code], cwd=str(colcon_build), env=env,
+                          capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 0, proc.stderr
+    ext_file, accelerated = proc.stdout.split()
+    assert Path(ext_file).is_relative_to(colcon_build) and accelerated == 'True', proc.stdout
