@@ -62,7 +62,7 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-__all__ = ['RobotModel', 'ModelError', 'SingularPoseError', 'Geometry']
+__all__ = ['RobotModel', 'ModelError', 'SingularPoseError', 'Geometry', 'model_path']
 
 
 class ModelError(ValueError):
@@ -84,6 +84,14 @@ except ImportError:  # pragma: no cover - built without a C compiler
 
 #: Set to 1 in the environment, models made afterwards run the Python path only.
 PURE_PYTHON_ENV = 'REDPAR_PURE_PYTHON'
+
+
+def model_path(model):
+    """Return which path ``model``'s hot path runs, as text for a log line."""
+    if model.accelerated:
+        return 'model in C (redpar_ros._dynamics)'
+    why = f'{PURE_PYTHON_ENV} set' if _dynamics is not None else 'redpar_ros._dynamics not built'
+    return f'model in Python ({why})'
 
 
 def _as_vector(value, n, name):

@@ -15,7 +15,7 @@ import sysconfig
 import numpy as np
 import pytest
 from redpar_ros import model as model_module
-from redpar_ros.model import ModelError, PURE_PYTHON_ENV, RobotModel
+from redpar_ros.model import model_path, ModelError, PURE_PYTHON_ENV, RobotModel
 from redpar_ros.plant import Plant, PlantError
 from redpar_ros.sim import run, SimConfig
 from redpar_ros.trajectory import Trajectory
@@ -61,9 +61,17 @@ def test_the_extension_is_built_where_a_compiler_is():
 def test_the_environment_variable_selects_the_python_path(monkeypatch):
     """Check that REDPAR_PURE_PYTHON=1 gives models without the C path, and 0 with it."""
     monkeypatch.setenv(PURE_PYTHON_ENV, '1')
-    assert not RobotModel.default().accelerated
+    pure = RobotModel.default()
+    assert not pure.accelerated
     monkeypatch.setenv(PURE_PYTHON_ENV, '0')
-    assert RobotModel.default().accelerated is (model_module._dynamics is not None)
+    default = RobotModel.default()
+    assert default.accelerated is (model_module._dynamics is not None)
+    # what the nodes' start-up lines say
+    if default.accelerated:
+        assert model_path(default) == 'model in C (redpar_ros._dynamics)'
+        assert model_path(pure) == f'model in Python ({PURE_PYTHON_ENV} set)'
+    else:
+        assert model_path(default) == 'model in Python (redpar_ros._dynamics not built)'
 
 
 @needs_c

@@ -19,7 +19,7 @@ from rcl_interfaces.msg import SetParametersResult
 from rclpy.node import Node
 from redpar_ros.controllers import COMMON_PARAMS, ParameterError
 from redpar_ros.loop import check_takeover_time, ControlLoop, CycleStats, LawTimes
-from redpar_ros.model import ModelError, RobotModel
+from redpar_ros.model import model_path, ModelError, RobotModel
 from redpar_ros.nodes.common import (
     CallbackErrors,
     cycle_values,
@@ -112,7 +112,8 @@ class ControllerNode(Node):
                           self.errors.guard('diagnostics', self._publish_diagnostics),
                           clock=self.clock)
         self.get_logger().info(f'{p.strategy} at {p.rate_hz:g} Hz, state from {self.source}, '
-                               f"{'lockstep (sim time)' if self.strict else 'real time'}")
+                               f"{'lockstep (sim time)' if self.strict else 'real time'}, "
+                               f'{model_path(self.loop.model)}')
 
     def _now(self):
         return time.monotonic()  # = self.clock (CLOCK_MONOTONIC), without rclpy's Time objects

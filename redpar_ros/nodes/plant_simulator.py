@@ -25,7 +25,7 @@ import numpy as np
 from rclpy.node import Node
 from rclpy.task import Future
 from redpar_ros.loop import CycleStats, PlantLoop
-from redpar_ros.model import RobotModel
+from redpar_ros.model import model_path, RobotModel
 from redpar_ros.nodes.common import (
     CallbackErrors,
     CLOCK_QOS,
@@ -129,7 +129,8 @@ class PlantSimulator(Node):
                           self.errors.guard('diagnostics', self._publish_diagnostics),
                           clock=self.clock)
         self.get_logger().info(f'{self.mode} at {p.rate_hz:g} Hz from pose '
-                               f'{np.round(self.plant.pose, 6).tolist()}')
+                               f'{np.round(self.plant.pose, 6).tolist()}, '
+                               f'{model_path(self.plant.model)}')
 
     def _now(self):
         return time.monotonic()  # = self.clock (CLOCK_MONOTONIC), without rclpy's Time objects
