@@ -613,7 +613,13 @@ def test_a_stalled_composed_process_recovers_within_half_a_second(domain, tmp_pa
     ref = np.column_stack([np.interp(tau, traj.times, traj.positions[:, i]) for i in range(2)])
     err = np.linalg.norm(pose[:, :2] - ref, axis=1)
     gaps = np.flatnonzero(np.diff(tau) > 0.02)           # the states' gaps over 20 ms
-    ours = [g for g in gaps if any(abs(tau[g] - (s - start)) < 0.1 for s in stalls)]
+    # each stop's gap: the gap nearest to it, within 0.1 s (a stall of the machine's own
+    # next to it is not counted as ours: CI once, a gap at 1.139 s beside the stop at 1.2)
+    ours = []
+    for s in stalls:
+        near = [g for g in gaps if abs(tau[g] - (s - start)) < 0.1]
+        if near:
+            ours.append(min(near, key=lambda g, s=s: abs(tau[g] - (s - start))))
     figures = (f'{len(tau)} states, {tau.min():.3f} to {tau.max():.3f} s; '
                f'state gaps over 20 ms at {np.round(tau[gaps], 3).tolist()} s of the motion '
                f'(stalls at {[round(s - start, 3) for s in stalls]}); controller: '
