@@ -132,7 +132,7 @@ terms(const ModelObject *m, const double *p, const double *v, Terms *t)
 }
 
 /* M x = r by Cholesky (model._chol3 and model._chol_solve3); -1 if M is not
- * positive definite (Python: math domain error of sqrt). */
+ * positive definite (Python: math domain error of sqrt, or ZeroDivisionError). */
 static int
 solve_sym3(const double *M, double r0, double r1, double r2, double *x)
 {
@@ -140,17 +140,23 @@ solve_sym3(const double *M, double r0, double r1, double r2, double *x)
     if (m00 < 0.0)
         return -1;
     double L00 = sqrt(m00);
+    if (L00 == 0.0)  /* Python: ZeroDivisionError */
+        return -1;
     double L10 = m01 / L00;
     double L20 = m02 / L00;
     double s11 = m11 - L10 * L10;
     if (s11 < 0.0)
         return -1;
     double L11 = sqrt(s11);
+    if (L11 == 0.0)
+        return -1;
     double L21 = (m12 - L20 * L10) / L11;
     double s22 = m22 - L20 * L20 - L21 * L21;
     if (s22 < 0.0)
         return -1;
     double L22 = sqrt(s22);
+    if (L22 == 0.0)
+        return -1;
     double z0 = r0 / L00;
     double z1 = (r1 - L10 * z0) / L11;
     double z2 = (r2 - L20 * z0 - L21 * z1) / L22;

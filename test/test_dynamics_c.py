@@ -218,3 +218,26 @@ def test_a_copied_or_pickled_model_computes_the_same():
         assert other.accelerated is m.accelerated
         assert other._c is not m._c or m._c is None
         assert other._fast_accel(pose, vel, u) == m._fast_accel(pose, vel, u)
+
+
+@needs_c
+@pytest.mark.parametrize('platform_mass', [-50.0, None])
+def test_a_mass_matrix_that_is_not_positive_definite_fails_as_in_python(platform_mass):
+    """Check that a negative (or zero-pivot) mass matrix gives the Python's error through C."""
+    m = RobotModel.default()
+    # past the constructor's checks: a platform mass that makes R^T M R indefinite,
+    # or all inertia zero (a zero pivot)
+    if platform_mass is None:
+        m.m_E = m.I_E = m.m_d = m.I_d = m._I_axis = 0.0
+    else:
+        m.m_E = platform_mass
+    m._c = m._c_model()
+    pose, vel, u = states(1, radius=0.05, psi=0.1)[0]
+    assert m._c.accel(pose, vel, u) is None and m._c.linearize(pose + vel, u) is None
+    errors = []
+    for c in (m._c, None):
+        m._c = c
+        with pytest.raises((ValueError, ZeroDivisionError)) as exc:
+            m._fast_accel(pose, vel, u)
+        errors.append((type(exc.value), str(exc.value)))
+    assert errors[0] == errors[1]
