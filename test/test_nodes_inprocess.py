@@ -873,3 +873,42 @@ def test_spin_ends_when_the_context_is_shut_down():
         assert stop == [] and not context.ok()
         ex.shutdown()
         node.destroy_node()
+
+
+def test_the_plant_stamps_on_the_system_clock_when_it_runs_at_another_rate(ctx, monkeypatch):
+    """
+    Check that a real-time plant's stamps follow the system clock, not its own count.
+
+    The ticks keep the monotonic clock; the system clock (ROS time) can run at another
+    rate (slewed: 5 ms/s seen on this VM, when every state became 5 ms older a second and
+    the controller refused them all as stale after 2 s). Here the system clock runs 10 %
+    fast: every stamp must stay within 2 ms of the system clock when it is made (a
+    count from step 0 would fall 30 ms behind in the 0.3 s run).
+    """
+    from redpar_ros.nodes import plant_simulator
+    from redpar_ros.nodes.plant_simulator import PlantSimulator
+    mono0, wall0 = time.monotonic_ns(), time.time_ns()
+    fast = lambda: wall0 + round(1.1 * (time.monotonic_ns() - mono0))  # noqa: E731
+    monkeypatch.setattr(plant_simulator.time, 'time_ns', fast)
+    real = PlantSimulator(context=ctx, parameter_overrides=[Parameter('duration', value=0.3)])
+    stamps = []
+    messages = real._messages
+
+    def recorded():
+        stamp, msgs = messages()
+        stamps.append((stamp, fast()))
+        return stamp, msgs
+    real._messages = recorded
+    try:
+        ticks = drive_ticks(real)
+        ex = make_executor(ctx)
+        ex.add_node(real)
+        try:
+            spin(ex, [], real.finished, linger=0.0, ticks=ticks)
+        finally:
+            ex.shutdown()
+        assert real.finished.done() and len(stamps) > 100
+        behind = [(now - stamp) * 1e-6 for stamp, now in stamps]   # [ms]
+        assert 0.0 <= min(behind) and max(behind) < 2.0, (min(behind), max(behind))
+    finally:
+        real.destroy_node()

@@ -123,6 +123,7 @@ class PlantSimulator(Node):
             self._publish()
         else:  # each command on arrival: the answer to the last state prepares the next step
             self.origin = None  # the wall-clock time of step 0, at the first tick
+            self.grid_ns = None  # the monotonic time [ns] of step 0's grid point, idem
             self.timer = self.create_timer(self.dt, self.errors.guard('tick', self._on_tick),
                                            clock=self.clock)
         self.create_timer(DIAGNOSTICS_PERIOD,
@@ -231,6 +232,7 @@ class PlantSimulator(Node):
         due_at = now - self._tick_lateness() if due is None else min(due, now)
         if first:
             self.origin = self.get_clock().now().nanoseconds - round((now - due_at) * 1e9)
+            self.grid_ns = round(due_at * 1e9)
             now = due_at
         else:
             now = due_at + 0.5 * self.dt
@@ -280,7 +282,17 @@ class PlantSimulator(Node):
 
     def _messages(self):
         """(stamp [ns], (joint state, platform state) serialized) of the plant as it is now."""
-        stamp = self.origin + (self.loop.k + self.loop.schedule.skipped) * self.dt_ns
+        n = self.loop.k + self.loop.schedule.skipped
+        if self.lockstep:
+            stamp = self.origin + n * self.dt_ns
+        else:
+            # The system clock's time (ROS time) of step n's grid point, read now: the
+            # ticks keep the monotonic clock, and the system clock can run at another rate
+            # (slewed by NTP or the hypervisor: 5 ms/s seen here). Every node compares
+            # stamps with the system clock (the controller's feedback age, the reference's
+            # time line): stamps counted on from step 0's made each state 5 ms older a
+            # second, and after 2 s the controller refused them all as stale.
+            stamp = time.time_ns() - (time.monotonic_ns() - (self.grid_ns + n * self.dt_ns))
         q, qd = self.plant.encoders()
         return stamp, (self.encode[0](stamp, np.concatenate([q, qd, self.loop.applied])),
                        self.encode[1](stamp, self.plant.state))
