@@ -910,5 +910,8 @@ def test_the_plant_stamps_on_the_system_clock_when_it_runs_at_another_rate(ctx, 
         assert real.finished.done() and len(stamps) > 100
         behind = [(now - stamp) * 1e-6 for stamp, now in stamps]   # [ms]
         assert 0.0 <= min(behind) and max(behind) < 2.0, (min(behind), max(behind))
+        # on step 0's grid, the offset taken over each time it moved 0.1 ms (here every
+        # ~1 ms of the run)
+        assert real.clock_resyncs > 100 and stamps[0][0] == real.origin
     finally:
         real.destroy_node()

@@ -66,6 +66,10 @@ from redpar_ros.trajectory import Trajectory
 from rosgraph_msgs.msg import Clock as ClockMsg
 from sensor_msgs.msg import JointState
 
+#: How far [ns] the system clock may move against the monotonic one before a real-time
+#: plant's stamps follow it (see PlantSimulator._messages).
+CLOCK_RESYNC_NS = 100_000
+
 
 class PlantSimulator(Node):
     """Simulated drives: /redpar/command in, /redpar/joint_states and ground truth out."""
@@ -124,6 +128,7 @@ class PlantSimulator(Node):
         else:  # each command on arrival: the answer to the last state prepares the next step
             self.origin = None  # the wall-clock time of step 0, at the first tick
             self.grid_ns = None  # the monotonic time [ns] of step 0's grid point, idem
+            self.clock_offset = self.clock_resyncs = 0  # system - monotonic clock [ns]
             self.timer = self.create_timer(self.dt, self.errors.guard('tick', self._on_tick),
                                            clock=self.clock)
         self.create_timer(DIAGNOSTICS_PERIOD,
@@ -231,8 +236,9 @@ class PlantSimulator(Node):
         # whatever its jitter and however late the first callback ran.
         due_at = now - self._tick_lateness() if due is None else min(due, now)
         if first:
-            self.origin = self.get_clock().now().nanoseconds - round((now - due_at) * 1e9)
             self.grid_ns = round(due_at * 1e9)
+            self.clock_offset = time.time_ns() - time.monotonic_ns()  # system - monotonic
+            self.origin = self.clock_offset + self.grid_ns
             now = due_at
         else:
             now = due_at + 0.5 * self.dt
@@ -286,13 +292,22 @@ class PlantSimulator(Node):
         if self.lockstep:
             stamp = self.origin + n * self.dt_ns
         else:
-            # The system clock's time (ROS time) of step n's grid point, read now: the
-            # ticks keep the monotonic clock, and the system clock can run at another rate
-            # (slewed by NTP or the hypervisor: 5 ms/s seen here). Every node compares
-            # stamps with the system clock (the controller's feedback age, the reference's
-            # time line): stamps counted on from step 0's made each state 5 ms older a
-            # second, and after 2 s the controller refused them all as stale.
-            stamp = time.time_ns() - (time.monotonic_ns() - (self.grid_ns + n * self.dt_ns))
+            # The system clock's time (ROS time) of step n's grid point: the ticks keep
+            # the monotonic clock, and the system clock can run at another rate (slewed:
+            # 5 ms/s seen on this VM). Every node compares stamps with the system clock
+            # (the controller's feedback age, the reference's time line): stamps counted
+            # on from step 0's made each state 5 ms older a second, and after 2 s the
+            # controller refused them all as stale. The offset between the two clocks is
+            # read each time and taken over once it has moved CLOCK_RESYNC_NS: stamps on
+            # the grid of step 0's (n periods apart), within 0.1 ms of the system clock.
+            offset = time.time_ns() - time.monotonic_ns()
+            if abs(offset - self.clock_offset) > CLOCK_RESYNC_NS:
+                self.log_once('warn', 'clock', lambda o=offset - self.clock_offset: (
+                    f'the system clock moved {o * 1e-6:+.3f} ms against the monotonic one: '
+                    'the stamps follow the system clock'))
+                self.clock_offset = offset
+                self.clock_resyncs += 1
+            stamp = self.clock_offset + self.grid_ns + n * self.dt_ns
         q, qd = self.plant.encoders()
         return stamp, (self.encode[0](stamp, np.concatenate([q, qd, self.loop.applied])),
                        self.encode[1](stamp, self.plant.state))
