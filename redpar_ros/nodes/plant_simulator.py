@@ -300,8 +300,13 @@ class PlantSimulator(Node):
             # controller refused them all as stale. The offset between the two clocks is
             # read each time and taken over once it has moved CLOCK_RESYNC_NS: stamps on
             # the grid of step 0's (n periods apart), within 0.1 ms of the system clock.
-            offset = time.time_ns() - time.monotonic_ns()
-            if abs(offset - self.clock_offset) > CLOCK_RESYNC_NS:
+            # (the system clock read between two monotonic reads: a read that the
+            # machine interrupted for more than 20 us is not taken for a moved clock)
+            m0 = time.monotonic_ns()
+            wall = time.time_ns()
+            m1 = time.monotonic_ns()
+            offset = wall - ((m0 + m1) >> 1)
+            if m1 - m0 < 20_000 and abs(offset - self.clock_offset) > CLOCK_RESYNC_NS:
                 self.log_once('warn', 'clock', lambda o=offset - self.clock_offset: (
                     f'the system clock moved {o * 1e-6:+.3f} ms against the monotonic one: '
                     'the stamps follow the system clock'))
