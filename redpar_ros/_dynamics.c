@@ -131,10 +131,12 @@ terms(const ModelObject *m, const double *p, const double *v, Terms *t)
     return 0;
 }
 
-/* M x = r by Cholesky (model._chol3 and model._chol_solve3); -1 if M is not
- * positive definite (Python: math domain error of sqrt, or ZeroDivisionError). */
+/* The Cholesky factor L (M = L L^T) of M = (m00, m01, m02, m11, m12, m22) as
+ * (L00, L10, L20, L11, L21, L22) (model._chol3); -1 where the Python raises: a math
+ * domain error of sqrt (M not positive definite), or ZeroDivisionError (a zero
+ * pivot, which _chol3 or its callers divide by). */
 static int
-solve_sym3(const double *M, double r0, double r1, double r2, double *x)
+chol3(const double *M, double *L)
 {
     double m00 = M[0], m01 = M[1], m02 = M[2], m11 = M[3], m12 = M[4], m22 = M[5];
     if (m00 < 0.0)
@@ -157,6 +159,18 @@ solve_sym3(const double *M, double r0, double r1, double r2, double *x)
     double L22 = sqrt(s22);
     if (L22 == 0.0)
         return -1;
+    L[0] = L00; L[1] = L10; L[2] = L20; L[3] = L11; L[4] = L21; L[5] = L22;
+    return 0;
+}
+
+/* M x = r by Cholesky (model._chol3 and model._chol_solve3); -1 where they raise. */
+static int
+solve_sym3(const double *M, double r0, double r1, double r2, double *x)
+{
+    double L[6];
+    if (chol3(M, L) < 0)
+        return -1;
+    double L00 = L[0], L10 = L[1], L20 = L[2], L11 = L[3], L21 = L[4], L22 = L[5];
     double z0 = r0 / L00;
     double z1 = (r1 - L10 * z0) / L11;
     double z2 = (r2 - L20 * z0 - L21 * z1) / L22;
@@ -204,27 +218,10 @@ accel(const ModelObject *m, const double *p, const double *v, const double *u, d
 static int
 inv_sym3(const double *M, double *n)
 {
-    double m00 = M[0], m01 = M[1], m02 = M[2], m11 = M[3], m12 = M[4], m22 = M[5];
-    if (m00 < 0.0)
+    double L[6];
+    if (chol3(M, L) < 0)
         return -1;
-    double L00 = sqrt(m00);
-    if (L00 == 0.0)
-        return -1;
-    double L10 = m01 / L00;
-    double L20 = m02 / L00;
-    double s11 = m11 - L10 * L10;
-    if (s11 < 0.0)
-        return -1;
-    double L11 = sqrt(s11);
-    if (L11 == 0.0)
-        return -1;
-    double L21 = (m12 - L20 * L10) / L11;
-    double s22 = m22 - L20 * L20 - L21 * L21;
-    if (s22 < 0.0)
-        return -1;
-    double L22 = sqrt(s22);
-    if (L22 == 0.0)
-        return -1;
+    double L00 = L[0], L10 = L[1], L20 = L[2], L11 = L[3], L21 = L[4], L22 = L[5];
     /* L^{-1} (lower triangular). */
     double k00 = 1.0 / L00;
     double k11 = 1.0 / L11;
