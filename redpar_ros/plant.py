@@ -270,26 +270,32 @@ class Plant:
         u = res.applied.tolist()
         if self.backlash > 0.0:
             self._step_backlash(u)
-            self.steps += 1
-            self.time = self._t0 + self.steps * self.dt
-            self.last_applied = res.applied
-            return res
+        else:
+            self._y, self._yd = self._rk4(u)
+        self.steps += 1
+        self.time = self._t0 + self.steps * self.dt
+        self.last_applied = res.applied
+        return res
+
+    def _rk4(self, u):
+        """
+        Return (pose, velocity) after one period under ``u`` (4 floats [N m]), lists of 3.
+
+        ``substeps`` classical RK4 steps on X = (y, ydot), the torques held (zero-order
+        hold); in C where the model has it (the same floats), else in Python. Leaving the
+        workspace raises :class:`PlantError` (the state is not changed).
+        """
         h = self.dt / self.substeps
         c = self.model._c
         if c is not None:  # the loop below in C, the same floats (model: _dynamics)
             r = c.rk4(self._y, self._yd, u, h, self.substeps, self.joint_friction)
             if r is not None:
-                self._y, self._yd = r
-                self.steps += 1
-                self.time = self._t0 + self.steps * self.dt
-                self.last_applied = res.applied
-                return res
+                return r
             # outside the workspace: the Python loop raises the named error
         y, yd = self._y, self._yd
         acc = self._accel
         try:
             for _ in range(self.substeps):
-                # Classical RK4 on X = (y, ydot), torques held (zero-order hold).
                 a1 = acc(y, yd, u)
                 y2 = [y[i] + 0.5 * h * yd[i] for i in range(3)]
                 v2 = [yd[i] + 0.5 * h * a1[i] for i in range(3)]
@@ -307,11 +313,7 @@ class Plant:
         except ModelError as exc:
             raise PlantError(f'the plant left the workspace at t = {self.time:.4f} s: {exc}') \
                 from exc
-        self._y, self._yd = y, yd
-        self.steps += 1
-        self.time = self._t0 + self.steps * self.dt
-        self.last_applied = res.applied
-        return res
+        return y, yd
 
     def _backlash_rates(self, x, u):
         """Time derivative of (y, ydot, theta, thetadot) (20,) with the gear dead band."""
