@@ -56,7 +56,7 @@ venv: $(STAMP)
 # editable wheel, which ignores setup.cfg's [develop]/[install] script dirs
 # (those are for colcon); --no-build-isolation builds it with the pinned
 # setuptools instead of downloading the latest one.
-$(STAMP): requirements.txt setup.py setup.cfg redpar_ros/_dynamics.c
+$(STAMP): requirements.txt setup.py setup.cfg redpar_ros/_dynamics.c redpar_ros/_gpc.c
 	@if [ ! -x "$(VPY)" ]; then \
 	  if ! command -v "$(PYTHON)" >/dev/null 2>&1; then \
 	    echo "error: '$(PYTHON)' not found; install Python $(PY_RANGE) or run 'make PYTHON=/path/to/python3.x ...'" >&2; \

@@ -37,7 +37,10 @@ setup(
     # runs its Python path (the same floats). -ffp-contract=off: no fused
     # multiply-add, so the C path rounds as the Python one does.
     ext_modules=[Extension('redpar_ros._dynamics', ['redpar_ros/_dynamics.c'],
-                           extra_compile_args=['-ffp-contract=off'], optional=True)],
+                           extra_compile_args=['-ffp-contract=off'], optional=True),
+                 # GPC's small dense linear algebra (redpar_ros/_gpc.c): optional too;
+                 # without it GPC runs its numpy path (the same to round-off).
+                 Extension('redpar_ros._gpc', ['redpar_ros/_gpc.c'], optional=True)],
     data_files=_data_files(),
     install_requires=['setuptools'],
     zip_safe=False,

@@ -2,7 +2,7 @@
  * redpar_ros._dynamics: the scalar hot path of the robot model, eq. (1), in C.
  *
  * An optional accelerator of RobotModel._fast_terms / _fast_accel /
- * _linearize_terms and of the plant's RK4 step (redpar_ros/model.py,
+ * _linearize_terms / _fast_kin and of the plant's RK4 step (redpar_ros/model.py,
  * redpar_ros/plant.py). Every expression is the Python one, operation for
  * operation and in the same order, so that the results are the same floats,
  * bit for bit: C's double arithmetic on x86_64 (SSE2) is IEEE binary64 like
@@ -641,6 +641,196 @@ Model_rk4(ModelObject *self, PyObject *const *args, Py_ssize_t nargs)
     return Py_BuildValue("([ddd][ddd])", y[0], y[1], y[2], yd[0], yd[1], yd[2]);
 }
 
+/* Drive angles q and dq/dy rows J at pose p (model._fast_kin); -1 where a leg is out of
+ * reach or singular. */
+static int
+kin(const ModelObject *m, const double *p, double *qs, double J[4][3])
+{
+    double x = p[0], y = p[1], psi = p[2];
+    double cs = cos(psi), sn = sin(psi);
+    double l1 = m->l1;
+    double l1sq_m_l2sq = l1 * l1 - m->l2 * m->l2;
+    for (int i = 0; i < 4; i++) {
+        double rx = cs * m->cx[i] - sn * m->cy[i];
+        double ry = sn * m->cx[i] + cs * m->cy[i];
+        double dx = x + rx - m->Ax[i];
+        double dy = y + ry - m->Ay[i];
+        double D = sqrt(dx * dx + dy * dy);
+        double ca = (l1sq_m_l2sq + D * D) / (2.0 * l1 * D);
+        if (!(-1.0 < ca && ca < 1.0))
+            return -1;
+        double q = atan2(dy, dx) + m->mode[i] * acos(ca);
+        double cq = cos(q), sq = sin(q);
+        double wx = dx - l1 * cq;
+        double wy = dy - l1 * sq;
+        double den = l1 * (wy * cq - wx * sq);
+        if (fabs(den) <= m->den_min)
+            return -1;
+        qs[i] = q;
+        J[i][0] = wx / den;
+        J[i][1] = wy / den;
+        J[i][2] = (wy * rx - wx * ry) / den;
+    }
+    return 0;
+}
+
+/* Least-squares x of J x = r, n rows, by the normal equations (model._lstsq3); -1 where
+ * the Python raises. */
+static int
+lstsq3(const double (*J)[3], const double *r, Py_ssize_t n, double *x)
+{
+    double N[6] = {0.0, 0.0, 0.0, 0.0, 0.0, 0.0}, g0 = 0.0, g1 = 0.0, g2 = 0.0;
+    for (Py_ssize_t i = 0; i < n; i++) {
+        double a = J[i][0], b = J[i][1], c = J[i][2], v = r[i];
+        N[0] += a * a; N[1] += a * b; N[2] += a * c;
+        N[3] += b * b; N[4] += b * c; N[5] += c * c;
+        g0 += a * v; g1 += b * v; g2 += c * v;
+    }
+    return solve_sym3(N, g0, g1, g2, x);
+}
+
+/* Python's float modulo (CPython's float_rem), w != 0. */
+static double
+py_mod(double v, double w)
+{
+    double mod = fmod(v, w);
+    if (mod != 0.0) {
+        if ((w < 0.0) != (mod < 0.0))
+            mod += w;
+    } else {
+        mod = copysign(0.0, w);
+    }
+    return mod;
+}
+
+static PyObject *
+kin_value(const double *qs, const double J[4][3])
+{
+    return Py_BuildValue("([dddd][(ddd)(ddd)(ddd)(ddd)])", qs[0], qs[1], qs[2], qs[3],
+                         J[0][0], J[0][1], J[0][2], J[1][0], J[1][1], J[1][2],
+                         J[2][0], J[2][1], J[2][2], J[3][0], J[3][1], J[3][2]);
+}
+
+PyDoc_STRVAR(kin_doc,
+"kin(pose) -> (q, Jq) or None\n\n"
+"RobotModel._fast_kin: the drive angles q (a list of 4 floats) and the rows of\n"
+"dq/dy Jq (a list of 4 tuples of 3 floats) at pose (3 floats). None where a leg\n"
+"is out of reach or singular.");
+
+static PyObject *
+Model_kin(ModelObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    if (nargs != 1) {
+        PyErr_SetString(PyExc_TypeError, "kin(pose)");
+        return NULL;
+    }
+    double p[3], qs[4], J[4][3];
+    if (read_floats(args[0], p, 3, "pose") < 0)
+        return NULL;
+    if (kin(self, p, qs, J) < 0)
+        Py_RETURN_NONE;
+    return kin_value(qs, J);
+}
+
+PyDoc_STRVAR(pose_fit_doc,
+"pose_fit(qm, y, tol, max_iter, kin=None) -> (pose, Jq or None) or None\n\n"
+"RobotModel._pose_fit: Gauss-Newton from the start pose y (3 floats) to the drive\n"
+"angles qm (4 floats); kin = (q, Jq) at y when computed ahead. None wherever the\n"
+"Python raises (an iteration out of the workspace, no convergence, inconsistent\n"
+"angles, a rank-deficient Jacobian) and where its RMS check is within 1e-9 of\n"
+"its bound (Python 3.12's sum() rounds otherwise): the Python path then decides.");
+
+static PyObject *
+Model_pose_fit(ModelObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    if (nargs < 4 || nargs > 5) {
+        PyErr_SetString(PyExc_TypeError, "pose_fit(qm, y, tol, max_iter, kin=None)");
+        return NULL;
+    }
+    double qm[4], y[3], q[4], J[4][3], res[4];
+    if (read_floats(args[0], qm, 4, "qm") < 0 || read_floats(args[1], y, 3, "y") < 0)
+        return NULL;
+    double tol = PyFloat_AsDouble(args[2]);
+    if (tol == -1.0 && PyErr_Occurred())
+        return NULL;
+    long max_iter = PyLong_AsLong(args[3]);
+    if (max_iter == -1 && PyErr_Occurred())
+        return NULL;
+    int have_kin = nargs == 5 && args[4] != Py_None;
+    if (have_kin) {
+        PyObject *k = args[4];
+        if (!PyTuple_Check(k) || PyTuple_GET_SIZE(k) != 2) {
+            PyErr_SetString(PyExc_TypeError, "kin must be a (q, Jq) tuple or None");
+            return NULL;
+        }
+        if (read_floats(PyTuple_GET_ITEM(k, 0), q, 4, "kin q") < 0)
+            return NULL;
+        PyObject *rows = PySequence_Fast(PyTuple_GET_ITEM(k, 1), "kin Jq");
+        if (rows == NULL)
+            return NULL;
+        if (PySequence_Fast_GET_SIZE(rows) != 4) {
+            Py_DECREF(rows);
+            PyErr_SetString(PyExc_ValueError, "kin Jq must have 4 rows");
+            return NULL;
+        }
+        for (int i = 0; i < 4; i++) {
+            if (read_floats(PySequence_Fast_GET_ITEM(rows, i), J[i], 3, "kin Jq row") < 0) {
+                Py_DECREF(rows);
+                return NULL;
+            }
+        }
+        Py_DECREF(rows);
+    }
+    const double pi = 3.141592653589793, two_pi = 2.0 * pi;   /* np.pi, 2.0 * np.pi */
+    double step_max = INFINITY;
+    long it;
+    for (it = 0; it < max_iter; it++) {     /* the Python's loop, expression by expression */
+        if (!have_kin && kin(self, y, q, J) < 0)
+            Py_RETURN_NONE;                 /* the iteration left the workspace */
+        have_kin = 0;
+        for (int i = 0; i < 4; i++)
+            res[i] = py_mod(q[i] - qm[i] + pi, two_pi) - pi;
+        double d[3];
+        if (lstsq3((const double (*)[3])J, res, 4, d) < 0)
+            Py_RETURN_NONE;
+        y[0] = y[0] - d[0];
+        y[1] = y[1] - d[1];
+        y[2] = y[2] - d[2];
+        double a0 = fabs(d[0]), a1 = fabs(d[1]), a2 = fabs(d[2]);
+        step_max = a0;                      /* Python's max(): the first unless a later is > */
+        if (a1 > step_max)
+            step_max = a1;
+        if (a2 > step_max)
+            step_max = a2;
+        if (step_max < tol)
+            break;
+    }
+    if (it == max_iter && max_iter > 0 && step_max > 1e-9)
+        Py_RETURN_NONE;                     /* did not converge */
+    if (max_iter <= 0)
+        Py_RETURN_NONE;                     /* the Python: res undefined */
+    double ss = res[0] * res[0] + res[1] * res[1] + res[2] * res[2] + res[3] * res[3];
+    double rms = sqrt(ss / 4.0);
+    if (!(rms <= 1e-3 * (1.0 - 1e-9)))
+        Py_RETURN_NONE;                     /* inconsistent, or too near the bound to say */
+    PyObject *pose = Py_BuildValue("[ddd]", y[0], y[1], y[2]);
+    if (pose == NULL)
+        return NULL;
+    PyObject *Jq;
+    if (step_max < tol) {
+        Jq = Py_BuildValue("[(ddd)(ddd)(ddd)(ddd)]", J[0][0], J[0][1], J[0][2], J[1][0],
+                           J[1][1], J[1][2], J[2][0], J[2][1], J[2][2], J[3][0], J[3][1],
+                           J[3][2]);
+        if (Jq == NULL) {
+            Py_DECREF(pose);
+            return NULL;
+        }
+    } else {
+        Jq = Py_NewRef(Py_None);
+    }
+    return Py_BuildValue("(NN)", pose, Jq);
+}
+
 PyDoc_STRVAR(linearize_doc,
 "linearize(X, u) -> (dA, dV, B, a) or None\n\n"
 "RobotModel._linearize_terms at the state X (6 floats: pose, velocity) under the\n"
@@ -677,6 +867,8 @@ static PyMethodDef Model_methods[] = {
     {"rk4", (PyCFunction)(void (*)(void))Model_rk4, METH_FASTCALL, rk4_doc},
     {"linearize", (PyCFunction)(void (*)(void))Model_linearize, METH_FASTCALL,
      linearize_doc},
+    {"kin", (PyCFunction)(void (*)(void))Model_kin, METH_FASTCALL, kin_doc},
+    {"pose_fit", (PyCFunction)(void (*)(void))Model_pose_fit, METH_FASTCALL, pose_fit_doc},
     {NULL, NULL, 0, NULL}
 };
 
@@ -692,10 +884,52 @@ static PyTypeObject ModelType = {
     .tp_methods = Model_methods,
 };
 
+PyDoc_STRVAR(lstsq3_doc,
+"lstsq3(J, r) -> (x0, x1, x2) or None\n\n"
+"model._lstsq3: the least-squares x of J x = r by the normal equations, J 1 to 16\n"
+"rows of 3 floats, r as many floats. None where the Python raises (J not of full\n"
+"column rank).");
+
+static PyObject *
+dyn_lstsq3(PyObject *module, PyObject *const *args, Py_ssize_t nargs)
+{
+    if (nargs != 2) {
+        PyErr_SetString(PyExc_TypeError, "lstsq3(J, r)");
+        return NULL;
+    }
+    PyObject *rows = PySequence_Fast(args[0], "J");
+    if (rows == NULL)
+        return NULL;
+    Py_ssize_t n = PySequence_Fast_GET_SIZE(rows);
+    double J[16][3], r[16], x[3];
+    if (n < 1 || n > 16) {
+        Py_DECREF(rows);
+        PyErr_Format(PyExc_ValueError, "J must have 1 to 16 rows, got %zd", n);
+        return NULL;
+    }
+    for (Py_ssize_t i = 0; i < n; i++) {
+        if (read_floats(PySequence_Fast_GET_ITEM(rows, i), J[i], 3, "J row") < 0) {
+            Py_DECREF(rows);
+            return NULL;
+        }
+    }
+    Py_DECREF(rows);
+    if (read_floats(args[1], r, n, "r") < 0)
+        return NULL;
+    if (lstsq3((const double (*)[3])J, r, n, x) < 0)
+        Py_RETURN_NONE;
+    return tuple3(x);
+}
+
+static PyMethodDef dynamics_functions[] = {
+    {"lstsq3", (PyCFunction)(void (*)(void))dyn_lstsq3, METH_FASTCALL, lstsq3_doc},
+    {NULL, NULL, 0, NULL}
+};
+
 static struct PyModuleDef dynamics_module = {
     PyModuleDef_HEAD_INIT, "_dynamics",
     "The scalar hot path of redpar_ros.model in C (optional; same floats as the Python).",
-    -1, NULL, NULL, NULL, NULL, NULL
+    -1, dynamics_functions, NULL, NULL, NULL, NULL
 };
 
 PyMODINIT_FUNC

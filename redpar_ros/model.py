@@ -41,7 +41,8 @@ jerk-level kinematics by polarisation identities, exact for quadratic and
 cubic forms, is kept as its reference (the tests compare both, to round-off,
 and both against finite differences).
 
-``_fast_terms``, ``_fast_accel``, ``_linearize_terms`` and the plant's RK4 step
+``_fast_terms``, ``_fast_accel``, ``_linearize_terms``, ``_fast_kin``, ``_pose_fit``,
+``_velocity_fit`` and the plant's RK4 step
 have a C twin, ``redpar_ros._dynamics`` (``redpar_ros/_dynamics.c``, built by
 setup.py where a C compiler is; optional): the same expressions in the same
 order, so the same floats bit for bit (test/test_dynamics_c.py), 10 to 30 times
@@ -566,8 +567,19 @@ class RobotModel:
         ``kin``: ``_fast_kin(y)`` if the caller has it already (computed ahead).
         Jq (4 tuples of 3 floats) is the Jacobian at the start of the last
         iteration, whose step was below ``tol`` (else None): the pose's own
-        to within that step.
+        to within that step. In C where built (:attr:`accelerated`), else
+        :meth:`_py_pose_fit`; the same floats. Where the fit fails the C path
+        leaves it to the Python path, which raises the named error.
         """
+        c = self._c
+        if c is not None:
+            r = c.pose_fit(qm, y, tol, max_iter, kin)
+            if r is not None:
+                return r
+        return self._py_pose_fit(qm, y, tol, max_iter, kin)
+
+    def _py_pose_fit(self, qm, y, tol=1e-13, max_iter=30, kin=None):
+        """:meth:`_pose_fit` on Python floats (the reference of the C path)."""
         pi = np.pi
         two_pi = 2.0 * pi
         step_max = np.inf
@@ -603,9 +615,12 @@ class RobotModel:
         _, J = self._fast_kin(_floats(pose, 3, 'pose'))
         return np.array(self._velocity_fit(J, qd))
 
-    @staticmethod
-    def _velocity_fit(J, qd):
-        """Least-squares ydot (3 floats) of ``J ydot = qd`` (J: 4 rows of 3 floats)."""
+    def _velocity_fit(self, J, qd):
+        """Least-squares ydot (3 floats) of ``J ydot = qd`` (J: 4 rows of 3 floats; C if built)."""
+        if self._c is not None:
+            r = _dynamics.lstsq3(J, qd)
+            if r is not None:
+                return r
         return _lstsq3(J, qd)
 
     # ------------------------------------------------------ body derivatives
@@ -899,12 +914,25 @@ class RobotModel:
         """
         Scalar inverse kinematics: drive angles and dq/dy rows at ``pose``.
 
+        In C where built (:attr:`accelerated`), else :meth:`_py_fast_kin`; the
+        same floats either way. A pose the C path cannot take goes to the
+        Python path, which raises the named error.
+
         Returns
         -------
         q : list of 4 floats [rad]
         Jq : list of 4 tuples of 3 floats
 
         """
+        c = self._c
+        if c is not None:
+            r = c.kin(pose)
+            if r is not None:
+                return r
+        return self._py_fast_kin(pose)
+
+    def _py_fast_kin(self, pose):
+        """:meth:`_fast_kin` on Python floats (the reference of the C path)."""
         x, y, psi = pose[0], pose[1], pose[2]
         cs, sn = cos(psi), sin(psi)
         l1 = self.l1

@@ -252,10 +252,11 @@ class Plant:
         u = np.asarray(torque, dtype=float)
         if u.shape != (4,):
             raise PlantError(f'torque must have shape (4,), got {u.shape}')
-        if not np.all(np.isfinite(u)):
+        if not np.isfinite(u).all():
             raise PlantError(f'torque must be finite, got {u.tolist()}')
         lim = self.torque_limit
-        applied = np.clip(u, -lim, lim)
+        # np.clip's values, without its overhead (~1.7 against 0.6 us)
+        applied = np.minimum(np.maximum(u, -lim), lim)
         return StepResult(applied, np.abs(u) > lim)
 
     def step(self, torque):

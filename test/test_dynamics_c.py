@@ -15,6 +15,7 @@ import sysconfig
 import numpy as np
 import pytest
 from redpar_ros import model as model_module
+from redpar_ros.controllers import gpc as gpc_module
 from redpar_ros.model import model_path, ModelError, PURE_PYTHON_ENV, RobotModel
 from redpar_ros.plant import Plant, PlantError
 from redpar_ros.sim import run, SimConfig
@@ -101,6 +102,90 @@ def test_terms_and_accelerations_are_the_same_floats(models):
 
 
 @needs_c
+def test_the_kinematics_are_the_same_floats(models):
+    """Check the drive angles and dq/dy rows (``_fast_kin``), C against Python."""
+    c, py = models
+    compared = outside = 0
+    for pose, _, _ in states():
+        try:
+            want = py._py_fast_kin(pose)
+        except ModelError as exc:
+            assert c._c.kin(pose) is None
+            with pytest.raises(ModelError) as got:
+                c._fast_kin(pose)                      # the Python path's named error
+            assert str(got.value) == str(exc)
+            outside += 1
+            continue
+        assert c._c.kin(pose) == want and c._fast_kin(pose) == want
+        compared += 1
+    assert compared > 500 and outside > 500
+
+
+def _fit_or_error(model, *args, **kw):
+    try:
+        return model._pose_fit(*args, **kw)
+    except (ModelError, ValueError, ZeroDivisionError) as exc:
+        return type(exc), str(exc)
+
+
+@needs_c
+def test_the_pose_fit_is_the_same_floats(models):
+    """
+    Check the forward kinematics' fit (``_pose_fit``) and the velocity fit, C against Python.
+
+    From near and far starts, with the kinematics computed ahead, with angles
+    wrapped by 2 pi, inconsistent angles and too few iterations: the same pose,
+    Jacobian and named error.
+    """
+    c, py = models
+    rng = np.random.default_rng(SEED)
+    kinds = {'fit': 0, 'error': 0, 'no J': 0}
+    for pose, vel, _ in states(1500, radius=0.12, psi=0.2):
+        try:
+            q, J = py._py_fast_kin(pose)
+        except ModelError:
+            continue
+        assert c._velocity_fit(J, vel + [0.1]) == py._velocity_fit(J, vel + [0.1])
+        near = [pose[0] + rng.normal(0, 1e-4), pose[1] + rng.normal(0, 1e-4),
+                pose[2] + rng.normal(0, 1e-3)]
+        far = [pose[0] + rng.normal(0, 0.05), pose[1] + rng.normal(0, 0.05),
+               pose[2] + rng.normal(0, 0.3)]
+        wrapped = [a + 2.0 * np.pi * k for a, k in zip(q, (1, -1, 0, 2))]
+        bad = [q[0] + 0.2] + q[1:]
+        cases = [((q, near), {}), ((q, far), {}), ((wrapped, near), {}), ((bad, near), {}),
+                 ((q, near), {'max_iter': 1}), ((q, near), {'max_iter': 0}),
+                 ((q, near), {'kin': py._py_fast_kin(near)} if _reach(py, near) else {}),
+                 ((q, near), {'tol': 0.0, 'max_iter': 3})]
+        for args, kw in cases:
+            got, want = _fit_or_error(c, *args, **kw), _fit_or_error(py, *args, **kw)
+            assert got == want, (args, kw)
+            if isinstance(want[0], type):
+                kinds['error'] += 1
+            else:
+                kinds['fit' if want[1] is not None else 'no J'] += 1
+    assert all(n > 20 for n in kinds.values()), kinds
+
+
+@needs_c
+def test_a_rank_deficient_least_squares_is_left_to_the_python_error():
+    """Check that lstsq3 gives None where model._lstsq3 raises (J not of full column rank)."""
+    J, r = [(1.0, 2.0, 0.0), (2.0, 4.0, 0.0), (0.0, 0.0, 1.0), (1.0, 2.0, 1.0)], [1.0] * 4
+    assert model_module._dynamics.lstsq3(J, r) is None
+    with pytest.raises((ValueError, ZeroDivisionError)):
+        model_module._lstsq3(J, r)
+    J[1] = (2.0, 4.5, 0.0)
+    assert model_module._dynamics.lstsq3(J, r) == model_module._lstsq3(J, r)
+
+
+def _reach(model, pose):
+    try:
+        model._py_fast_kin(pose)
+    except ModelError:
+        return False
+    return True
+
+
+@needs_c
 def test_numpy_input_gives_the_same_floats(models):
     """Check that arrays and numpy scalars (what some callers pass) give the same result."""
     c, py = models
@@ -139,6 +224,16 @@ def test_bad_arguments_raise_a_clear_error(value, error, match):
         c.accel([0.0] * 3, [0.0] * 3, [0.0] * 3)
     with pytest.raises(ValueError, match='X must have 6 entries'):
         c.linearize([0.0] * 3, [0.0] * 4)
+    with pytest.raises(error, match=match):
+        c.kin(value)
+    with pytest.raises(ValueError, match='qm must have 4 entries'):
+        c.pose_fit([0.0] * 3, [0.0] * 3, 1e-13, 30)
+    with pytest.raises(TypeError, match='kin must be'):
+        c.pose_fit([0.0] * 4, [0.0] * 3, 1e-13, 30, [0.0] * 4)
+    with pytest.raises(ValueError, match='J must have 1 to 16 rows'):
+        model_module._dynamics.lstsq3([], [])
+    with pytest.raises(ValueError, match='r must have 2 entries'):
+        model_module._dynamics.lstsq3([(1.0, 0.0, 0.0), (0.0, 1.0, 1.0)], [1.0])
 
 
 @needs_c
@@ -197,7 +292,13 @@ def test_a_plant_that_leaves_the_workspace_fails_as_before():
     ('smc', 'min_energy', {'friction': 0.02, 'mismatch': 0.1}),
 ])
 def test_the_closed_loop_gives_the_same_run(monkeypatch, strategy, redundancy, extra):
-    """Check the offline closed loop with and without the C path: the same metrics."""
+    """
+    Check the offline closed loop with and without the C path: the same metrics.
+
+    GPC's own C linear algebra (``redpar_ros._gpc``, the same to round-off, not bit
+    for bit: test_gpc_c.py) is left out here, so that the model's two paths are compared.
+    """
+    monkeypatch.setattr(gpc_module, '_gpc', None)
     traj = Trajectory.default(dt=0.001)
     config = SimConfig(strategy=strategy, redundancy=redundancy, **extra)
     results = []

@@ -147,6 +147,13 @@ def test_fixed_decoder_reads_what_the_encoder_wrote():
     stamp, got = dec(enc(5 * 10**9 + 7, v))
     assert stamp == 5 * 10**9 + 7 and got.tobytes() == v.tobytes()
     assert dec(enc(1, v)[:-1]) is None and dec(enc(1, v) + b'\0') is None
+    assert dec._values is not None                  # one struct unpack, not numpy
+    signed = np.array([-0.0, 0.0, 5e-324, -1e308, 1e308, 1.0, -1.0, 2.0])
+    assert dec(enc(1, signed))[1].tobytes() == signed.tobytes()   # bit for bit
+    for bad in (np.inf, -np.inf, np.nan):
+        w = v.copy()
+        w[5] = bad
+        assert dec(enc(1, w)) is None                   # the full path names the field
 
 
 @pytest.mark.parametrize('preview', [0, 10, 14])

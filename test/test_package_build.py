@@ -145,20 +145,25 @@ def test_installed_package_finds_its_share_dir(colcon_build):
 
 
 def test_installed_package_has_the_c_path(colcon_build):
-    """Check that colcon built the model's C twin into the install, and that it is used."""
+    """Check that colcon built the C extensions (the model's, GPC's) into the install, used."""
     cc = (sysconfig.get_config_var('CC') or 'cc').split()[0]
     if shutil.which(cc) is None:
         pytest.skip(f'no C compiler ({cc}): the package is built without its C path')
     site = sorted(colcon_build.glob('lib/python3*/site-packages'))
-    assert sorted(site[0].glob('redpar_ros/_dynamics*.so')), 'no _dynamics extension installed'
+    for ext in ('_dynamics', '_gpc'):
+        assert sorted(site[0].glob(f'redpar_ros/{ext}*.so')), f'no {ext} extension installed'
     env = dict(os.environ, PYTHONPATH=str(site[0]))
     env['AMENT_PREFIX_PATH'] = os.pathsep.join(
         [str(colcon_build)] + [p for p in env.get('AMENT_PREFIX_PATH', '').split(os.pathsep) if p])
     env.pop('REDPAR_PURE_PYTHON', None)
-    code = ('from redpar_ros import _dynamics, model; print(_dynamics.__file__); '
-            'print(model.RobotModel.default().accelerated)')
+    code = ('from redpar_ros import _dynamics, _gpc, model; from redpar_ros.controllers import '
+            'make_controller; print(_dynamics.__file__, _gpc.__file__); '
+            'm = model.RobotModel.default(); print(m.accelerated); '
+            'print(make_controller("gpc", m, 0.001)._c is _gpc)')
     proc = subprocess.run([sys.executable, '-c', code], cwd=str(colcon_build), env=env,
                           capture_output=True, text=True, timeout=60)
     assert proc.returncode == 0, proc.stderr
-    ext_file, accelerated = proc.stdout.split()
-    assert Path(ext_file).is_relative_to(colcon_build) and accelerated == 'True', proc.stdout
+    ext_file, gpc_file, accelerated, gpc_c = proc.stdout.split()
+    assert Path(ext_file).is_relative_to(colcon_build), proc.stdout
+    assert Path(gpc_file).is_relative_to(colcon_build), proc.stdout
+    assert accelerated == 'True' and gpc_c == 'True', proc.stdout

@@ -86,6 +86,22 @@ is mostly numpy's per-call overhead (~1 us a call on these 6 x 6 to 40 x 40
 arrays, ~50 calls a step) and the scalar model code. Scalar model code runs
 ~3 times faster on Python floats than on numpy scalars (``_fast_terms``: 9
 against 31 us), so the step passes ``.tolist()`` values.
+
+Both parts then moved to C, where the package was built with a compiler: the
+model's scalar code (``redpar_ros._dynamics``, the same floats) and, on a
+model that runs it, this module's small dense linear algebra
+(``redpar_ros._gpc``): the discretisation's series (:func:`_discretize_taylor`
+by Horner), the prediction G, f and the free response H (:class:`_Predictor`),
+the dual closed form (7) (:meth:`GPC._closed_form`, :meth:`GPC.prepare`:
+K = G G^T + lambda I, its Cholesky factor and the right-hand sides) and the
+prepared step's arithmetic (:meth:`GPC._c_prepared_step`), one call each
+instead of ~5-15 numpy calls. These agree with the numpy path to round-off,
+not bit for bit (numpy's products go through BLAS, which sums in its own
+order; test/test_gpc_c.py compares both paths and each with an independent
+reference). Measured on the default trajectory, offline, min_energy
+(``redpar-bench --only controllers`` and the sections timed one by one;
+numpy / C, median us): the discretisation 17 -> 8, G, f and H 27 -> 5, the
+preparation 100 -> 60, the prepared step 27 -> 12.
 """
 
 from __future__ import annotations
@@ -103,6 +119,11 @@ from redpar_ros.model import _floats, _solve_sym3, ModelError
 import scipy.linalg
 from scipy.linalg.lapack import dposv
 import scipy.sparse
+
+try:  # GPC's small dense linear algebra in C (optional: setup.py builds it where it can)
+    from redpar_ros import _gpc
+except ImportError:  # pragma: no cover - built without a C compiler
+    _gpc = None
 
 __all__ = ['GPC', 'taylor_order', 'discretize', 'discretize_affine', 'predict',
            'min_norm_and_null_3x4']
@@ -308,10 +329,17 @@ def _times_powers(Phi, T, N):
 
 
 class _Predictor:
-    """Workspace of :func:`predict` for one horizon N (index arrays and buffers)."""
+    """
+    Workspace of :func:`predict` for one horizon N (index arrays and buffers).
 
-    def __init__(self, N, n=6, m=4, n_out=3):
+    With ``c`` (the module ``redpar_ros._gpc``) :meth:`from_block` and
+    :meth:`with_free_response` run in C (``_gpc.predict``, one call, fresh
+    output arrays; the same to round-off), else in numpy.
+    """
+
+    def __init__(self, N, n=6, m=4, n_out=3, c=None):
         self.N, self.n, self.m, self.n_out = N, n, m, n_out
+        self.c = c
         i = np.arange(N)
         blk = i[:, None] - i[None, :]               # block (i, j) of G is H_{i-j} ...
         blk[blk < 0] = N                            # ... or the zero block N
@@ -352,9 +380,24 @@ class _Predictor:
 
     def from_block(self, Phi, W):
         """G, f for W = [Gamma, c] (n, m + 1) in one block (X0 = 0)."""
+        if self.c is not None:
+            N, m, n_out = self.N, self.m, self.n_out
+            G, f = np.empty((n_out * N, m * N)), np.empty(n_out * N)
+            self.c.predict(Phi, W, G, f)
+            return G, f
         T = self.T[self.m + 1]
         T[0] = W
         return self._run(Phi, T, self.m + 1)
+
+    def with_free_response(self, Phi, W):
+        """G, f of :meth:`from_block` and H of :meth:`free_response`, in one call in C."""
+        if self.c is None:
+            G, f = self.from_block(Phi, W)
+            return G, f, self.free_response(Phi)
+        N, m, n_out = self.N, self.m, self.n_out
+        G, f, H = np.empty((n_out * N, m * N)), np.empty(n_out * N), np.empty((n_out * N, self.n))
+        self.c.predict(Phi, W, G, f, H)
+        return G, f, H
 
     def _run(self, Phi, T, cols):
         N, m, n_out = self.N, self.m, self.n_out
@@ -1083,7 +1126,10 @@ class GPC(Controller):
         self._cost_scale = self._lam + 1e-12
         self._settings = dict(OSQP_SETTINGS, eps_abs=p['eps_abs'], eps_rel=p['eps_rel'],
                               max_iter=int(p['max_iter']), time_limit=self._time_limit())
-        self._predict = _Predictor(N)
+        # The C path of the linear algebra (redpar_ros._gpc) goes with the model's:
+        # REDPAR_PURE_PYTHON=1 (or no compiler) runs both in Python and numpy.
+        self._c = _gpc if _gpc is not None and self.model.accelerated else None
+        self._predict = _Predictor(N, c=self._c)
         self._lam_eye_y = np.eye(3 * N) * self._lam      # lambda I of (7), dual and primal
         self._lam_eye_u = np.eye(4 * N) * self._lam
         # [A_c, B_c, xdot - B_c u(k-1)] dt (6, 11): rows 0-2 are (0, dt I, 0, ydot dt).
@@ -1098,7 +1144,9 @@ class GPC(Controller):
         self._ff_signs = None
         self._lim_tol = self.model.torque_limit - _BOUND_TOL
         self._anti = p['redundancy'] == 'anti_backlash'
-        self._lin = None                      # (X_base, Phi, W) of the last step (prepare)
+        # (X_base, Phi, W, z0) of the last step, for prepare; z0 (or None) the
+        # deviation a prepared step measured from X_base, applied there (off the path)
+        self._lin = None
         self._prep = None                     # a _Prepared step
 
     def _time_limit(self):
@@ -1148,7 +1196,7 @@ class GPC(Controller):
         ul = _floats(self.last_u, 4, 'u')
         dA, dV, Bl, acc = self.model._linearize_terms(Xl, ul)
         Phi, W = self._discretize(Xl, dA, dV, Bl, acc, ul)
-        self._lin = (np.asarray(state, float), Phi, W)
+        self._lin = (np.asarray(state, float), Phi, W, None)
 
     @property
     def formulation(self):
@@ -1184,11 +1232,12 @@ class GPC(Controller):
         """Return True when U (4N,) [N m] leaves the :meth:`_bounds` box by more than 1e-9 N m."""
         return bool((U < self._lb_tol).any() or (U > self._ub_tol).any())
 
-    def _tau(self, y, yd, ydd):
+    def _tau(self, row):
         """
         Feedforward torque [N m] of one reference sample, redundancy resolved.
 
-        Returns 4 floats (min_energy) or a (4,) array (anti_backlash).
+        ``row``: the sample's 9 floats, pose [m, m, rad], velocity and
+        acceleration. Returns 4 floats (min_energy) or a (4,) array (anti_backlash).
 
         The minimum-norm inverse-dynamics torque (what ``model.inverse_dynamics``
         returns) and the null vector at the reference pose (``model.null_space``)
@@ -1198,9 +1247,8 @@ class GPC(Controller):
         ``preload + preload_margin``.
         """
         # Python floats: the model's scalar code runs ~3 times slower on numpy scalars.
-        y, yd = y.tolist(), yd.tolist()
-        a0, a1, a2 = ydd.tolist()
-        Jq, Mv, h, G = self.model._fast_terms(y, yd)
+        a0, a1, a2 = row[6:9]
+        Jq, Mv, h, G = self.model._fast_terms(row[0:3], row[3:6])
         m00, m01, m02, m11, m12, m22 = Mv
         b = (m00 * a0 + m01 * a1 + m02 * a2 + h[0] - G[0],
              m01 * a0 + m11 * a1 + m12 * a2 + h[1] - G[1],
@@ -1226,23 +1274,28 @@ class GPC(Controller):
         samples (its first row equal to row s of the last one, value by
         value), the tau of the leading rows both share unchanged are taken
         over and only the others computed: the same values a full
-        computation gives. In real time the state can come two periods after
-        the last (the plant caught up a late tick), and a window re-sampled
-        from a new message differs from the last one's extrapolated end:
-        then two or three, not N + 1, new samples.
+        computation gives. (The rows are compared as lists of Python floats,
+        cheaper than numpy's comparisons on these (11, 9) arrays.) In real
+        time the state can come two periods after the last (the plant caught
+        up a late tick), and a window re-sampled from a new message differs
+        from the last one's extrapolated end: then two or three, not N + 1,
+        new samples.
         Rows from ``n_real`` on are extrapolated (:meth:`_window`); they get the
         tau of the last given sample.
         """
         N = self._N
         m = N + 1 if n_real is None else n_real
-        rows = np.concatenate((ry[:m], rv[:m], ra[:m]), axis=1)      # (m, 9)
+        rows = np.concatenate((ry[:m], rv[:m], ra[:m]), axis=1).tolist()   # m rows of 9
         old = self._ff_rows
         keep = shift = 0
         if old is not None:
-            for s in np.flatnonzero((old == rows[0]).all(axis=1)).tolist():
+            row0 = rows[0]
+            for s in [i for i, row in enumerate(old) if row == row0]:
                 n = min(len(old) - s, m)                 # rows shared
-                same = (rows[:n] == old[s:s + n]).all(axis=1)
-                k = n if same.all() else int(np.argmin(same))   # the equal leading rows
+                if rows[:n] == old[s:s + n]:
+                    k = n
+                else:                                    # the equal leading rows
+                    k = next(i for i in range(n) if rows[i] != old[s + i])
                 if k > keep:
                     keep, shift = k, s
                 if keep == n:
@@ -1254,7 +1307,7 @@ class GPC(Controller):
             if keep:
                 tau[:keep] = self._ff_tau[shift:shift + keep]
             for j in range(keep, m):
-                tau[j] = self._tau(ry[j], rv[j], ra[j])
+                tau[j] = self._tau(rows[j])
         self._ff_rows, self._ff_tau = rows, tau
         if m < N + 1:
             tau = np.concatenate([tau, np.repeat(tau[-1:], N + 1 - m, axis=0)])
@@ -1313,7 +1366,12 @@ class GPC(Controller):
                          1.0 + abs(d[2]) + abs(e[2]) + abs(f[2]))
         if theta > _TAYLOR_MAX_THETA:
             return discretize(Y[:, :6] / dt, Y[:, 6:] / dt, dt)
-        return _discretize_taylor(Y, 6, bisect_left(_THETA_LIMITS, theta) + 1)
+        p = bisect_left(_THETA_LIMITS, theta) + 1
+        if self._c is not None:                  # Horner in C, the same series
+            out = np.empty((6, 11))
+            self._c.taylor(Y, p, out)
+            return out[:, :6], out[:, 6:]
+        return _discretize_taylor(Y, 6, p)
 
     def _make_qp(self):
         if self.formulation == 'dense':
@@ -1340,7 +1398,11 @@ class GPC(Controller):
         the minimum-norm least-squares correction.
         """
         d = res - G @ U_ref
-        if self._lam > 0.0:
+        if self._lam > 0.0 and self._c is not None:
+            D = np.empty(G.shape[1])
+            if self._c.dual(G, self._lam, d, D) == 0:    # d becomes z; D = G^T z
+                return U_ref + D                 # (a failed call leaves d as it was)
+        elif self._lam > 0.0:
             K = G @ G.T
             K += self._lam_eye_y
             _, z, fail = dposv(K, d, overwrite_a=1, overwrite_b=1)   # K symmetric
@@ -1403,7 +1465,9 @@ class GPC(Controller):
         lin = self._lin
         if lin is None or self._solver == 'qp' or not self._lam > 0.0:
             return False
-        Xb, Phi0, W0 = lin
+        Xb, Phi0, W0, z0 = lin
+        if z0 is not None:                           # after a prepared step: X_hat(k) + Phi z0
+            Xb = Xb + Phi0 @ np.asarray(z0, float)
         u = self.last_u
         Xn = Xb + W0[:, :4] @ u + W0[:, 4]          # X_hat(k+1) = X(k) + Gamma u(k) + c
         Xl, ul = Xn.tolist(), u.tolist()
@@ -1414,8 +1478,7 @@ class GPC(Controller):
         except ModelError:
             return False
         Phi, W = self._discretize(Xl, dA, dV, Bl, acc, ul)
-        G, f = self._predict.from_block(Phi, W)
-        H = self._predict.free_response(Phi)
+        G, f, H = self._predict.with_free_response(Phi, W)
         ry, rv, ra, n_real = self._window(reference)
         U_ref = self._feedforward(ry, rv, ra, n_real) if self._ff else np.zeros(4 * self._N)
         rhs = np.empty((G.shape[0], 7))
@@ -1423,12 +1486,17 @@ class GPC(Controller):
         rhs[:, 0] -= f
         rhs[:, 0] -= G @ U_ref                           # d0
         rhs[:, 1:] = H
-        K = G @ G.T
-        K += self._lam_eye_y
-        _, Z, fail = dposv(K, rhs, overwrite_a=1, overwrite_b=1)   # K^-1 [d0, H]
-        if fail != 0:
-            return False
-        GZ = G.T @ Z                                     # (4N, 7)
+        if self._c is not None:
+            GZ = np.empty((G.shape[1], 7))
+            if self._c.dual(G, self._lam, rhs, GZ) != 0:    # G^T K^-1 [d0, H]
+                return False
+        else:
+            K = G @ G.T
+            K += self._lam_eye_y
+            _, Z, fail = dposv(K, rhs, overwrite_a=1, overwrite_b=1)   # K^-1 [d0, H]
+            if fail != 0:
+                return False
+            GZ = G.T @ Z                                 # (4N, 7)
         p = _Prepared()
         p.ref, p.X, p.u, p.Phi, p.W = reference, Xn, ul, Phi, W
         p.U0 = U_ref + GZ[:, 0]
@@ -1441,6 +1509,8 @@ class GPC(Controller):
         X = np.asarray(state, float)
         if X.shape != (6,) or self.last_u.tolist() != p.u:
             return None
+        if self._c is not None:
+            return self._c_prepared_step(p, X)
         z0 = X - p.X
         dp, dv = self.PREPARED_MAX_DEVIATION
         # not (a <= b) is also True for NaN: a non-finite state takes the full step (and its error)
@@ -1455,9 +1525,25 @@ class GPC(Controller):
             return None
         if self._qp is not None:
             self._qp.prev = None
-        self._lin = (p.X + p.Phi @ z0, p.Phi, p.W)   # X_hat(k+1) + Phi z0 (+ Gamma u + c next)
+        self._lin = (p.X, p.Phi, p.W, z0)   # X_hat(k+1) + Phi z0 (+ Gamma u + c next)
         info = {'saturated': bool((np.abs(u) >= self._lim_tol).any()), 'preload_ok': True,
                 'solver': 'closed_form', 'qp_status': None, 'qp_iter': 0, 'prepared': True}
+        return self._finish(u, info)
+
+    def _c_prepared_step(self, p, X):
+        """Run :meth:`_prepared_step`'s arithmetic in one C call (``_gpc.prepared``)."""
+        lb, ub = self._bounds()
+        dp, dv = self.PREPARED_MAX_DEVIATION
+        out = self._c.prepared(X, p.X, dp, dv, p.U0, p.M, self._lb_tol, self._ub_tol, lb, ub,
+                               self._lim_tol)
+        if out is None:
+            return None
+        u, saturated, z0 = out
+        if self._qp is not None:
+            self._qp.prev = None
+        self._lin = (p.X, p.Phi, p.W, z0)
+        info = {'saturated': saturated, 'preload_ok': True, 'solver': 'closed_form',
+                'qp_status': None, 'qp_iter': 0, 'prepared': True}
         return self._finish(u, info)
 
     # ------------------------------------------------------------ the law
@@ -1560,5 +1646,5 @@ class GPC(Controller):
         # u lies in the box [lb, ub], which holds the preload in anti_backlash
         # mode: preload_ok is True by construction (kept for the interface).
         u = self._finish(u, info)
-        self._lin = (X, Phi, W)                  # for prepare: X_hat(k+1) = X + Gamma u + c
+        self._lin = (X, Phi, W, None)            # for prepare: X_hat(k+1) = X + Gamma u + c
         return u

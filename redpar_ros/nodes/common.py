@@ -797,6 +797,18 @@ class FixedDecoder:
         self._runs = [(int(a), int(b), tpl[a:b]) for a, b in zip(edges[::2], edges[1::2])]
         self._size, self._stamp = len(tpl), encoder._stamp
         self._base, self._idx = encoder._base, encoder._idx
+        # The doubles as one struct format from the first (the bytes between them
+        # skipped): one unpack into floats instead of numpy's frombuffer, take and
+        # isfinite, ~3 times faster (and on the path from the state to the torque,
+        # where each further library's code runs cold after the publish before it)
+        # (where the values lie in the bytes' order; a reference's do not: numpy then)
+        idx = [int(i) for i in encoder._idx]
+        self._values = None
+        if idx and all(j < i for j, i in zip(idx, idx[1:])):
+            self._values = struct.Struct('<' + ''.join(
+                'd' if i == j + 1 else f'{8 * (i - j - 1)}xd'
+                for j, i in zip([idx[0] - 1] + idx[:-1], idx)))
+            self._first = encoder._base + 8 * idx[0]
         self._count = (len(tpl) - encoder._base) // 8
         self.n = encoder.n
 
@@ -807,9 +819,15 @@ class FixedDecoder:
         for a, b, ref in self._runs:
             if raw[a:b] != ref:
                 return None
-        values = np.frombuffer(raw, '<f8', count=self._count, offset=self._base)[self._idx]
-        if not np.isfinite(values).all():
-            return None  # the full path names the field and the joints
+        if self._values is not None:
+            values = self._values.unpack_from(raw, self._first)
+            if not all(map(math.isfinite, values)):
+                return None  # the full path names the field and the joints
+            values = np.array(values)
+        else:
+            values = np.frombuffer(raw, '<f8', count=self._count, offset=self._base)[self._idx]
+            if not np.isfinite(values).all():
+                return None
         sec, nsec = struct.unpack_from('<iI', raw, self._stamp)
         return sec * 1_000_000_000 + nsec, values
 

@@ -99,6 +99,7 @@ class PlantSimulator(Node):
         self.retries = self.fresh = 0
         self.delivered = 0.0  # [s] spent in in-process listeners this tick (not the plant's)
         self.accepted = None  # (stamp, torque) of the last command taken: duplicates dropped
+        self.accepted_raw = None  # its bytes: the same bytes again are dropped undecoded
         self.listeners = {}  # topic -> callables given each state sent (in-process delivery)
         self.commands = None  # PolledInput of the commands, with in-process delivery
         self.encode = (joint_state_encoder(DRIVE_NAMES),
@@ -171,6 +172,8 @@ class PlantSimulator(Node):
         return self.errors.guard(TOPIC_COMMAND, self._on_command)
 
     def _on_command(self, raw):
+        if raw == self.accepted_raw:
+            return  # the same bytes again: composed, in-process and then by DDS (~15 us)
         try:
             stamp, u = command_from_raw(raw, self.decode)
         except MessageError as exc:
@@ -184,6 +187,7 @@ class PlantSimulator(Node):
             return  # an answer to an older state, re-sent: already applied
         self.loop.hold.accept(u, now)
         self.accepted = (stamp, self.loop.hold.u)
+        self.accepted_raw = bytes(raw) if isinstance(raw, (bytes, bytearray)) else None
         if self.lockstep:  # latency: state published -> its answer
             self.latency.append(now - self.sent_at)
             self._advance(u)
