@@ -37,6 +37,39 @@ typedef struct {
     double legs[4][7];  /* rx, ry, wx, wy, cos q, sin q, den */
 } Terms;
 
+/* One leg's geometry at a pose: its platform point r, the distal arm w, cos q and
+ * sin q of the drive angle q, and den = l1 w . (-sin q, cos q). */
+typedef struct {
+    double rx, ry, wx, wy, cq, sq, den, q;
+} Leg;
+
+/* Leg i at the pose (x, y, psi), cs = cos psi, sn = sin psi (the leg loop of
+ * RobotModel._fast_kin and _fast_terms); -1 where it is out of reach or singular. */
+static inline int
+leg_at(const ModelObject *m, int i, double x, double y, double cs, double sn, Leg *L)
+{
+    double l1 = m->l1;
+    double l1sq_m_l2sq = l1 * l1 - m->l2 * m->l2;
+    double rx = cs * m->cx[i] - sn * m->cy[i];
+    double ry = sn * m->cx[i] + cs * m->cy[i];
+    double dx = x + rx - m->Ax[i];
+    double dy = y + ry - m->Ay[i];
+    double D = sqrt(dx * dx + dy * dy);
+    double ca = (l1sq_m_l2sq + D * D) / (2.0 * l1 * D);
+    if (!(-1.0 < ca && ca < 1.0))
+        return -1;
+    double q = atan2(dy, dx) + m->mode[i] * acos(ca);
+    double cq = cos(q), sq = sin(q);
+    double wx = dx - l1 * cq;
+    double wy = dy - l1 * sq;
+    double den = l1 * (wy * cq - wx * sq);
+    if (fabs(den) <= m->den_min)
+        return -1;
+    L->rx = rx; L->ry = ry; L->wx = wx; L->wy = wy; L->cq = cq; L->sq = sq; L->den = den;
+    L->q = q;
+    return 0;
+}
+
 /* Eq. (1)'s terms at (y, yd); 0 on success, -1 for a geometry outside the workspace.
  * The Python original: RobotModel._fast_terms. */
 static int
@@ -46,7 +79,6 @@ terms(const ModelObject *m, const double *p, const double *v, Terms *t)
     double xd = v[0], yd = v[1], psid = v[2];
     double cs = cos(psi), sn = sin(psi);
     double l1 = m->l1, l2 = m->l2;
-    double l1sq_m_l2sq = l1 * l1 - l2 * l2;
     double Ia = m->Ia, md = m->md, Id = m->Id;
     double gx = m->gx, gy = m->gy;
     int grav = gx != 0.0 || gy != 0.0;
@@ -57,21 +89,10 @@ terms(const ModelObject *m, const double *p, const double *v, Terms *t)
     double h0 = 0.0, h1 = 0.0, h2 = 0.0;
     double G0 = m->mE * gx, G1 = m->mE * gy, G2 = 0.0;
     for (int i = 0; i < 4; i++) {
-        double rx = cs * m->cx[i] - sn * m->cy[i];
-        double ry = sn * m->cx[i] + cs * m->cy[i];
-        double dx = x + rx - m->Ax[i];
-        double dy = y + ry - m->Ay[i];
-        double D = sqrt(dx * dx + dy * dy);
-        double ca = (l1sq_m_l2sq + D * D) / (2.0 * l1 * D);
-        if (!(-1.0 < ca && ca < 1.0))
+        Leg L;
+        if (leg_at(m, i, x, y, cs, sn, &L) < 0)
             return -1;
-        double q = atan2(dy, dx) + m->mode[i] * acos(ca);
-        double cq = cos(q), sq = sin(q);
-        double wx = dx - l1 * cq;
-        double wy = dy - l1 * sq;
-        double den = l1 * (wy * cq - wx * sq);
-        if (fabs(den) <= m->den_min)
-            return -1;
+        double rx = L.rx, ry = L.ry, wx = L.wx, wy = L.wy, cq = L.cq, sq = L.sq, den = L.den;
         double *lg = t->legs[i];
         lg[0] = rx; lg[1] = ry; lg[2] = wx; lg[3] = wy; lg[4] = cq; lg[5] = sq; lg[6] = den;
         double j0 = wx / den;
@@ -646,30 +667,16 @@ Model_rk4(ModelObject *self, PyObject *const *args, Py_ssize_t nargs)
 static int
 kin(const ModelObject *m, const double *p, double *qs, double J[4][3])
 {
-    double x = p[0], y = p[1], psi = p[2];
+    double psi = p[2];
     double cs = cos(psi), sn = sin(psi);
-    double l1 = m->l1;
-    double l1sq_m_l2sq = l1 * l1 - m->l2 * m->l2;
     for (int i = 0; i < 4; i++) {
-        double rx = cs * m->cx[i] - sn * m->cy[i];
-        double ry = sn * m->cx[i] + cs * m->cy[i];
-        double dx = x + rx - m->Ax[i];
-        double dy = y + ry - m->Ay[i];
-        double D = sqrt(dx * dx + dy * dy);
-        double ca = (l1sq_m_l2sq + D * D) / (2.0 * l1 * D);
-        if (!(-1.0 < ca && ca < 1.0))
+        Leg L;
+        if (leg_at(m, i, p[0], p[1], cs, sn, &L) < 0)
             return -1;
-        double q = atan2(dy, dx) + m->mode[i] * acos(ca);
-        double cq = cos(q), sq = sin(q);
-        double wx = dx - l1 * cq;
-        double wy = dy - l1 * sq;
-        double den = l1 * (wy * cq - wx * sq);
-        if (fabs(den) <= m->den_min)
-            return -1;
-        qs[i] = q;
-        J[i][0] = wx / den;
-        J[i][1] = wy / den;
-        J[i][2] = (wy * rx - wx * ry) / den;
+        qs[i] = L.q;
+        J[i][0] = L.wx / L.den;
+        J[i][1] = L.wy / L.den;
+        J[i][2] = (L.wy * L.rx - L.wx * L.ry) / L.den;
     }
     return 0;
 }

@@ -56,9 +56,14 @@ def test_prepare_gives_the_same_estimate_with_one_evaluation_fewer():
 
     prepare() computes the first iteration's kinematics ahead: bit for bit the same
     estimates, and the update after it evaluates the inverse kinematics once less.
+    The evaluations are counted on the Python path (the C path's fit runs the same
+    iterations in C, test_dynamics_c.py); the C path gives the same estimates.
     """
     noisy = run(SimConfig(strategy='idc', noise=1e-7, seed=3))
+    accelerated = RobotModel.default()
+    c_plain, c_ahead = EncoderStateEstimator(accelerated), EncoderStateEstimator(accelerated)
     model = RobotModel.default()             # its own: _fast_kin counted on the instance
+    model._c = None                          # the Python path, whose calls can be counted
     calls = []
     real = model._fast_kin
 
@@ -77,6 +82,9 @@ def test_prepare_gives_the_same_estimate_with_one_evaluation_fewer():
         on_path['ahead'] += len(calls) - n
         np.testing.assert_array_equal(a, b, err_msg=f'sample {k}')
         assert ahead.prepare()
+        np.testing.assert_array_equal(c_plain.update(q, qd), a, err_msg=f'C, sample {k}')
+        np.testing.assert_array_equal(c_ahead.update(q, qd), a, err_msg=f'C, sample {k}')
+        assert c_ahead.prepare()
     n = len(noisy.q)
     assert on_path['plain'] >= 2 * n                       # ~2-3 iterations an update
     assert on_path['ahead'] == on_path['plain'] - (n - 1), on_path

@@ -100,8 +100,8 @@ not bit for bit (numpy's products go through BLAS, which sums in its own
 order; test/test_gpc_c.py compares both paths and each with an independent
 reference). Measured on the default trajectory, offline, min_energy
 (``redpar-bench --only controllers`` and the sections timed one by one;
-numpy / C, median us): the discretisation 17 -> 8, G, f and H 27 -> 5, the
-preparation 100 -> 60, the prepared step 27 -> 12.
+numpy / C, median us): the discretisation 17 -> 8, G, f and H 26 -> 5, the
+whole step 93 -> 59, the preparation 99 -> 56, the prepared step 27 -> 9.
 """
 
 from __future__ import annotations
