@@ -928,8 +928,106 @@ dyn_lstsq3(PyObject *module, PyObject *const *args, Py_ssize_t nargs)
     return tuple3(x);
 }
 
+PyDoc_STRVAR(min_norm_null_doc,
+"min_norm_null(A, b) -> (u0, n) or None\n\n"
+"controllers.redundancy.min_norm_and_null_floats: the minimum-norm u0 of A u = b\n"
+"and the unit null vector n of A (3 rows of 4 floats; b 3 floats) by Householder\n"
+"reflections, lists of 4 floats. None where the Python raises (A rank deficient).");
+
+static PyObject *
+dyn_min_norm_null(PyObject *module, PyObject *const *args, Py_ssize_t nargs)
+{
+    if (nargs != 2) {
+        PyErr_SetString(PyExc_TypeError, "min_norm_null(A, b)");
+        return NULL;
+    }
+    PyObject *rows = PySequence_Fast(args[0], "A");
+    if (rows == NULL)
+        return NULL;
+    double c0[4], c1[4], c2[4], b[3];
+    if (PySequence_Fast_GET_SIZE(rows) != 3) {
+        Py_DECREF(rows);
+        PyErr_SetString(PyExc_ValueError, "A must have 3 rows");
+        return NULL;
+    }
+    if (read_floats(PySequence_Fast_GET_ITEM(rows, 0), c0, 4, "A row") < 0
+        || read_floats(PySequence_Fast_GET_ITEM(rows, 1), c1, 4, "A row") < 0
+        || read_floats(PySequence_Fast_GET_ITEM(rows, 2), c2, 4, "A row") < 0) {
+        Py_DECREF(rows);
+        return NULL;
+    }
+    Py_DECREF(rows);
+    if (read_floats(args[1], b, 3, "b") < 0)
+        return NULL;
+    /* the Python, line by line: reflection 0 on rows 0..3 */
+    double x0 = c0[0], x1 = c0[1], x2 = c0[2], x3 = c0[3];
+    double nrm = sqrt(x0 * x0 + x1 * x1 + x2 * x2 + x3 * x3);
+    double r00 = x0 >= 0.0 ? -nrm : nrm;
+    double v0[4] = {x0 - r00, x1, x2, x3};
+    double vv = v0[0] * v0[0] + x1 * x1 + x2 * x2 + x3 * x3;
+    double t0 = vv > 0.0 ? 2.0 / vv : 0.0;
+    double s = t0 * (v0[0] * c1[0] + x1 * c1[1] + x2 * c1[2] + x3 * c1[3]);
+    double n1[4] = {c1[0] - s * v0[0], c1[1] - s * x1, c1[2] - s * x2, c1[3] - s * x3};
+    s = t0 * (v0[0] * c2[0] + x1 * c2[1] + x2 * c2[2] + x3 * c2[3]);
+    double n2[4] = {c2[0] - s * v0[0], c2[1] - s * x1, c2[2] - s * x2, c2[3] - s * x3};
+    double r01 = n1[0], r02 = n2[0];
+    /* reflection 1 on rows 1..3 */
+    x1 = n1[1]; x2 = n1[2]; x3 = n1[3];
+    nrm = sqrt(x1 * x1 + x2 * x2 + x3 * x3);
+    double r11 = x1 >= 0.0 ? -nrm : nrm;
+    double w1 = x1 - r11;
+    vv = w1 * w1 + x2 * x2 + x3 * x3;
+    double t1 = vv > 0.0 ? 2.0 / vv : 0.0;
+    double v1[3] = {w1, x2, x3};
+    s = t1 * (w1 * n2[1] + x2 * n2[2] + x3 * n2[3]);
+    double m2[4] = {n2[0], n2[1] - s * w1, n2[2] - s * x2, n2[3] - s * x3};
+    double r12 = m2[1];
+    /* reflection 2 on rows 2..3 */
+    x2 = m2[2]; x3 = m2[3];
+    nrm = sqrt(x2 * x2 + x3 * x3);
+    double r22 = x2 >= 0.0 ? -nrm : nrm;
+    double w2 = x2 - r22;
+    vv = w2 * w2 + x3 * x3;
+    double t2 = vv > 0.0 ? 2.0 / vv : 0.0;
+    double d0 = fabs(r00), d1 = fabs(r11), d2 = fabs(r22);
+    double dmax = d0, dmin = d0;           /* Python's max() and min(): the first unless ... */
+    if (d1 > dmax)
+        dmax = d1;
+    if (d2 > dmax)
+        dmax = d2;
+    if (d1 < dmin)
+        dmin = d1;
+    if (d2 < dmin)
+        dmin = d2;
+    if (!(dmin > 1e-12 * dmax) || !isfinite(dmax))
+        Py_RETURN_NONE;                    /* rank deficient: the Python raises */
+    double z0 = b[0] / r00;
+    double z1 = (b[1] - r01 * z0) / r11;
+    double z2 = (b[2] - r02 * z0 - r12 * z1) / r22;
+    double u[4] = {z0, z1, z2, 0.0}, n[4] = {0.0, 0.0, 0.0, 1.0};
+    double *vecs[2] = {u, n};
+    for (int k = 0; k < 2; k++) {
+        double *vec = vecs[k];
+        s = t2 * (w2 * vec[2] + x3 * vec[3]);
+        vec[2] -= s * w2;
+        vec[3] -= s * x3;
+        s = t1 * (v1[0] * vec[1] + v1[1] * vec[2] + v1[2] * vec[3]);
+        vec[1] -= s * v1[0];
+        vec[2] -= s * v1[1];
+        vec[3] -= s * v1[2];
+        s = t0 * (v0[0] * vec[0] + v0[1] * vec[1] + v0[2] * vec[2] + v0[3] * vec[3]);
+        vec[0] -= s * v0[0];
+        vec[1] -= s * v0[1];
+        vec[2] -= s * v0[2];
+        vec[3] -= s * v0[3];
+    }
+    return Py_BuildValue("([dddd][dddd])", u[0], u[1], u[2], u[3], n[0], n[1], n[2], n[3]);
+}
+
 static PyMethodDef dynamics_functions[] = {
     {"lstsq3", (PyCFunction)(void (*)(void))dyn_lstsq3, METH_FASTCALL, lstsq3_doc},
+    {"min_norm_null", (PyCFunction)(void (*)(void))dyn_min_norm_null, METH_FASTCALL,
+     min_norm_null_doc},
     {NULL, NULL, 0, NULL}
 };
 

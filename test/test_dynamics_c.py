@@ -177,6 +177,44 @@ def test_a_rank_deficient_least_squares_is_left_to_the_python_error():
     assert model_module._dynamics.lstsq3(J, r) == model_module._lstsq3(J, r)
 
 
+@needs_c
+def test_the_minimum_norm_torque_and_null_vector_are_the_same_floats(models):
+    """
+    Check IDC's and SMC's redundancy split (``min_norm_and_null_floats``), C against Python.
+
+    At the input matrices of the seeded states and at random ones, bit for bit; a rank-
+    deficient matrix gives the Python path's LinAlgError; the laws take the C path on an
+    accelerated model only.
+    """
+    from redpar_ros.controllers import make_controller, redundancy
+    c, py = models
+    rng = np.random.default_rng(SEED)
+    compared = 0
+    for pose, vel, _ in states(2000):
+        try:
+            Jq = py._py_fast_terms(pose, vel)[0]
+        except ModelError:
+            continue
+        A, b = [list(r) for r in zip(*Jq)], rng.normal(0.0, 5.0, 3).tolist()
+        assert model_module._dynamics.min_norm_null(A, b) == \
+            redundancy.min_norm_and_null_floats(A, b)
+        compared += 1
+    for _ in range(2000):
+        A, b = rng.normal(0.0, 1.0, (3, 4)).tolist(), rng.normal(0.0, 1.0, 3).tolist()
+        assert model_module._dynamics.min_norm_null(A, b) == \
+            redundancy.min_norm_and_null_floats(A, b)
+    assert compared > 500
+    A = [[1.0, 2.0, 3.0, 4.0], [2.0, 4.0, 6.0, 8.0], [0.0, 1.0, 0.0, 1.0]]
+    assert model_module._dynamics.min_norm_null(A, [1.0, 2.0, 3.0]) is None
+    with pytest.raises(np.linalg.LinAlgError, match='rank deficient'):
+        redundancy._min_norm_and_null_c(A, [1.0, 2.0, 3.0])
+    with pytest.raises(ValueError, match='A must have 3 rows'):
+        model_module._dynamics.min_norm_null(A[:2], [1.0, 2.0, 3.0])
+    for law in ('idc', 'smc'):
+        assert make_controller(law, c, 0.001)._min_norm is redundancy._min_norm_and_null_c
+        assert make_controller(law, py, 0.001)._min_norm is redundancy.min_norm_and_null_floats
+
+
 def _reach(model, pose):
     try:
         model._py_fast_kin(pose)

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from redpar_ros.controllers.base import Controller, ParamSpec
-from redpar_ros.controllers.redundancy import min_norm_and_null_floats
+from redpar_ros.controllers.redundancy import min_norm_and_null_for
 
 __all__ = ['IDC']
 
@@ -51,6 +51,7 @@ class IDC(Controller):
         self._kp = tuple(float(v) for v in self.params['kp'])
         self._kd = tuple(float(v) for v in self.params['kd'])
         self._zoh = self.params['feedforward'] == 'zoh'
+        self._min_norm = min_norm_and_null_for(self.model)   # in C where the model is
 
     def step(self, state, reference):
         """
@@ -104,6 +105,6 @@ class IDC(Controller):
         b = (m00 * q0 + m01 * q1 + m02 * q2 + h[0] - G[0],
              m01 * q0 + m11 * q1 + m12 * q2 + h[1] - G[1],
              m02 * q0 + m12 * q1 + m22 * q2 + h[2] - G[2])
-        u0, n = min_norm_and_null_floats(list(zip(*Jq)), b)    # R^T T = Jq^T (3, 4)
+        u0, n = self._min_norm(list(zip(*Jq)), b)    # R^T T = Jq^T (3, 4)
         u, info = self.resolver.resolve_floats(u0, n)
         return self._finish(u, info)

@@ -26,7 +26,13 @@ from math import inf, isfinite, sqrt
 
 import numpy as np
 
-__all__ = ['RedundancyResolver', 'min_norm_and_null', 'min_norm_and_null_floats']
+try:  # the model's C twin, which also holds min_norm_and_null_floats' (optional)
+    from redpar_ros import _dynamics
+except ImportError:  # pragma: no cover - built without a C compiler
+    _dynamics = None
+
+__all__ = ['RedundancyResolver', 'min_norm_and_null', 'min_norm_and_null_floats',
+           'min_norm_and_null_for']
 
 
 def min_norm_and_null(A, b):
@@ -143,6 +149,23 @@ def min_norm_and_null_floats(A, b):
         vec[2] -= s * v0[2]
         vec[3] -= s * v0[3]
     return u, n
+
+
+def _min_norm_and_null_c(A, b):
+    """:func:`min_norm_and_null_floats` in C (the same floats); its error where C cannot."""
+    r = _dynamics.min_norm_null(A, b)
+    return r if r is not None else min_norm_and_null_floats(A, b)
+
+
+def min_norm_and_null_for(model):
+    """
+    Return :func:`min_norm_and_null_floats` for a controller of ``model``.
+
+    Its C twin (``redpar_ros._dynamics.min_norm_null``: the same expressions,
+    the same floats, ~10 times faster) where the model runs its hot path in C
+    (``model.accelerated``), else the Python.
+    """
+    return _min_norm_and_null_c if model.accelerated else min_norm_and_null_floats
 
 
 def _interval(coef, rhs, lo=-inf, hi=inf):

@@ -6,7 +6,7 @@ from math import exp
 
 import numpy as np
 from redpar_ros.controllers.base import Controller, ParamSpec
-from redpar_ros.controllers.redundancy import min_norm_and_null_floats
+from redpar_ros.controllers.redundancy import min_norm_and_null_for
 from redpar_ros.model import _chol3, _chol_solve3
 
 __all__ = ['SMC']
@@ -72,6 +72,7 @@ class SMC(Controller):
         self._psi_est = [0.0] * 6
         self._pred = None
         self._prev = None
+        self._min_norm = min_norm_and_null_for(self.model)   # in C where the model is
 
     def reset(self, state, u_prev=None):
         """Start from ``state`` (6,); Psi is estimated from the next step on."""
@@ -167,7 +168,7 @@ class SMC(Controller):
         m00, m01, m02, m11, m12, m22 = Mv
         Mb = (m00 * b[0] + m01 * b[1] + m02 * b[2], m01 * b[0] + m11 * b[1] + m12 * b[2],
               m02 * b[0] + m12 * b[1] + m22 * b[2])
-        u0, n = min_norm_and_null_floats(list(zip(*Jq)), Mb)
+        u0, n = self._min_norm(list(zip(*Jq)), Mb)
         u, info = self.resolver.resolve_floats(u0, n)
         u = self._finish(u, info)
         self._prev = (A, Jq, chol)      # for the prediction that Psi(k) compares with
