@@ -496,6 +496,35 @@ read_floats(PyObject *seq, double *out, Py_ssize_t n, const char *name)
     return 0;
 }
 
+/* Read seq, min_rows to max_rows rows of cols floats each, into out (row-major);
+ * the number of rows, or -1 with the error set. */
+static Py_ssize_t
+read_rows(PyObject *seq, double *out, Py_ssize_t min_rows, Py_ssize_t max_rows,
+          Py_ssize_t cols, const char *name)
+{
+    PyObject *rows = PySequence_Fast(seq, name);
+    if (rows == NULL)
+        return -1;
+    Py_ssize_t n = PySequence_Fast_GET_SIZE(rows);
+    if (n < min_rows || n > max_rows) {
+        Py_DECREF(rows);
+        if (min_rows == max_rows)
+            PyErr_Format(PyExc_ValueError, "%s must have %zd rows, got %zd", name, min_rows, n);
+        else
+            PyErr_Format(PyExc_ValueError, "%s must have %zd to %zd rows, got %zd", name,
+                         min_rows, max_rows, n);
+        return -1;
+    }
+    for (Py_ssize_t i = 0; i < n; i++) {
+        if (read_floats(PySequence_Fast_GET_ITEM(rows, i), out + i * cols, cols, "row") < 0) {
+            Py_DECREF(rows);
+            return -1;
+        }
+    }
+    Py_DECREF(rows);
+    return n;
+}
+
 static PyObject *
 tuple3(const double *x)
 {
@@ -772,21 +801,8 @@ Model_pose_fit(ModelObject *self, PyObject *const *args, Py_ssize_t nargs)
         }
         if (read_floats(PyTuple_GET_ITEM(k, 0), q, 4, "kin q") < 0)
             return NULL;
-        PyObject *rows = PySequence_Fast(PyTuple_GET_ITEM(k, 1), "kin Jq");
-        if (rows == NULL)
+        if (read_rows(PyTuple_GET_ITEM(k, 1), &J[0][0], 4, 4, 3, "kin Jq") < 0)
             return NULL;
-        if (PySequence_Fast_GET_SIZE(rows) != 4) {
-            Py_DECREF(rows);
-            PyErr_SetString(PyExc_ValueError, "kin Jq must have 4 rows");
-            return NULL;
-        }
-        for (int i = 0; i < 4; i++) {
-            if (read_floats(PySequence_Fast_GET_ITEM(rows, i), J[i], 3, "kin Jq row") < 0) {
-                Py_DECREF(rows);
-                return NULL;
-            }
-        }
-        Py_DECREF(rows);
     }
     const double pi = 3.141592653589793, two_pi = 2.0 * pi;   /* np.pi, 2.0 * np.pi */
     double step_max = INFINITY;
@@ -904,23 +920,10 @@ dyn_lstsq3(PyObject *module, PyObject *const *args, Py_ssize_t nargs)
         PyErr_SetString(PyExc_TypeError, "lstsq3(J, r)");
         return NULL;
     }
-    PyObject *rows = PySequence_Fast(args[0], "J");
-    if (rows == NULL)
-        return NULL;
-    Py_ssize_t n = PySequence_Fast_GET_SIZE(rows);
     double J[16][3], r[16], x[3];
-    if (n < 1 || n > 16) {
-        Py_DECREF(rows);
-        PyErr_Format(PyExc_ValueError, "J must have 1 to 16 rows, got %zd", n);
+    Py_ssize_t n = read_rows(args[0], &J[0][0], 1, 16, 3, "J");
+    if (n < 0)
         return NULL;
-    }
-    for (Py_ssize_t i = 0; i < n; i++) {
-        if (read_floats(PySequence_Fast_GET_ITEM(rows, i), J[i], 3, "J row") < 0) {
-            Py_DECREF(rows);
-            return NULL;
-        }
-    }
-    Py_DECREF(rows);
     if (read_floats(args[1], r, n, "r") < 0)
         return NULL;
     if (lstsq3((const double (*)[3])J, r, n, x) < 0)
@@ -941,24 +944,10 @@ dyn_min_norm_null(PyObject *module, PyObject *const *args, Py_ssize_t nargs)
         PyErr_SetString(PyExc_TypeError, "min_norm_null(A, b)");
         return NULL;
     }
-    PyObject *rows = PySequence_Fast(args[0], "A");
-    if (rows == NULL)
+    double A[3][4], b[3];
+    if (read_rows(args[0], &A[0][0], 3, 3, 4, "A") < 0 || read_floats(args[1], b, 3, "b") < 0)
         return NULL;
-    double c0[4], c1[4], c2[4], b[3];
-    if (PySequence_Fast_GET_SIZE(rows) != 3) {
-        Py_DECREF(rows);
-        PyErr_SetString(PyExc_ValueError, "A must have 3 rows");
-        return NULL;
-    }
-    if (read_floats(PySequence_Fast_GET_ITEM(rows, 0), c0, 4, "A row") < 0
-        || read_floats(PySequence_Fast_GET_ITEM(rows, 1), c1, 4, "A row") < 0
-        || read_floats(PySequence_Fast_GET_ITEM(rows, 2), c2, 4, "A row") < 0) {
-        Py_DECREF(rows);
-        return NULL;
-    }
-    Py_DECREF(rows);
-    if (read_floats(args[1], b, 3, "b") < 0)
-        return NULL;
+    const double *c0 = A[0], *c1 = A[1], *c2 = A[2];
     /* the Python, line by line: reflection 0 on rows 0..3 */
     double x0 = c0[0], x1 = c0[1], x2 = c0[2], x3 = c0[3];
     double nrm = sqrt(x0 * x0 + x1 * x1 + x2 * x2 + x3 * x3);
