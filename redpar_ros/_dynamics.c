@@ -531,6 +531,15 @@ tuple3(const double *x)
     return Py_BuildValue("(ddd)", x[0], x[1], x[2]);
 }
 
+/* The rows dq/dy Jq as Python gives them: a list of 4 tuples of 3 floats. */
+static PyObject *
+jq_value(const double J[4][3])
+{
+    return Py_BuildValue("[(ddd)(ddd)(ddd)(ddd)]", J[0][0], J[0][1], J[0][2], J[1][0],
+                         J[1][1], J[1][2], J[2][0], J[2][1], J[2][2], J[3][0], J[3][1],
+                         J[3][2]);
+}
+
 /* -------------------------------------------------------------------- methods */
 static int
 Model_init(ModelObject *self, PyObject *args, PyObject *kwds)
@@ -588,17 +597,9 @@ Model_terms(ModelObject *self, PyObject *const *args, Py_ssize_t nargs)
             Py_DECREF(item);
         }
     }
-    PyObject *J = PyList_New(4);
+    PyObject *J = jq_value((const double (*)[3])t.J);
     if (J == NULL)
         return NULL;
-    for (int i = 0; i < 4; i++) {
-        PyObject *row = tuple3(t.J[i]);
-        if (row == NULL) {
-            Py_DECREF(J);
-            return NULL;
-        }
-        PyList_SET_ITEM(J, i, row);
-    }
     return Py_BuildValue("(N(dddddd)(ddd)(ddd))", J, t.M[0], t.M[1], t.M[2], t.M[3], t.M[4],
                          t.M[5], t.h[0], t.h[1], t.h[2], t.G[0], t.G[1], t.G[2]);
 }
@@ -739,14 +740,6 @@ py_mod(double v, double w)
     return mod;
 }
 
-static PyObject *
-kin_value(const double *qs, const double J[4][3])
-{
-    return Py_BuildValue("([dddd][(ddd)(ddd)(ddd)(ddd)])", qs[0], qs[1], qs[2], qs[3],
-                         J[0][0], J[0][1], J[0][2], J[1][0], J[1][1], J[1][2],
-                         J[2][0], J[2][1], J[2][2], J[3][0], J[3][1], J[3][2]);
-}
-
 PyDoc_STRVAR(kin_doc,
 "kin(pose) -> (q, Jq) or None\n\n"
 "RobotModel._fast_kin: the drive angles q (a list of 4 floats) and the rows of\n"
@@ -765,7 +758,7 @@ Model_kin(ModelObject *self, PyObject *const *args, Py_ssize_t nargs)
         return NULL;
     if (kin(self, p, qs, J) < 0)
         Py_RETURN_NONE;
-    return kin_value(qs, J);
+    return Py_BuildValue("([dddd]N)", qs[0], qs[1], qs[2], qs[3], jq_value(J));
 }
 
 PyDoc_STRVAR(pose_fit_doc,
@@ -841,9 +834,7 @@ Model_pose_fit(ModelObject *self, PyObject *const *args, Py_ssize_t nargs)
         return NULL;
     PyObject *Jq;
     if (step_max < tol) {
-        Jq = Py_BuildValue("[(ddd)(ddd)(ddd)(ddd)]", J[0][0], J[0][1], J[0][2], J[1][0],
-                           J[1][1], J[1][2], J[2][0], J[2][1], J[2][2], J[3][0], J[3][1],
-                           J[3][2]);
+        Jq = jq_value((const double (*)[3])J);
         if (Jq == NULL) {
             Py_DECREF(pose);
             return NULL;

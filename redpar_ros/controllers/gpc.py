@@ -94,7 +94,7 @@ model that runs it, this module's small dense linear algebra
 by Horner), the prediction G, f and the free response H (:class:`_Predictor`),
 the dual closed form (7) (:meth:`GPC._closed_form`, :meth:`GPC.prepare`:
 K = G G^T + lambda I, its Cholesky factor and the right-hand sides) and the
-prepared step's arithmetic (:meth:`GPC._c_prepared_step`), one call each
+prepared step's arithmetic (:meth:`GPC._c_prepared`), one call each
 instead of ~5-15 numpy calls. These agree with the numpy path to round-off,
 not bit for bit (numpy's products go through BLAS, which sums in its own
 order; test/test_gpc_c.py compares both paths and each with an independent
@@ -381,10 +381,7 @@ class _Predictor:
     def from_block(self, Phi, W):
         """G, f for W = [Gamma, c] (n, m + 1) in one block (X0 = 0)."""
         if self.c is not None:
-            N, m, n_out = self.N, self.m, self.n_out
-            G, f = np.empty((n_out * N, m * N)), np.empty(n_out * N)
-            self.c.predict(Phi, W, G, f)
-            return G, f
+            return self._c_predict(Phi, W, free=False)
         T = self.T[self.m + 1]
         T[0] = W
         return self._run(Phi, T, self.m + 1)
@@ -394,10 +391,16 @@ class _Predictor:
         if self.c is None:
             G, f = self.from_block(Phi, W)
             return G, f, self.free_response(Phi)
+        return self._c_predict(Phi, W, free=True)
+
+    def _c_predict(self, Phi, W, free):
+        """G, f (and H with ``free``) in one ``_gpc.predict`` call, into fresh arrays."""
         N, m, n_out = self.N, self.m, self.n_out
-        G, f, H = np.empty((n_out * N, m * N)), np.empty(n_out * N), np.empty((n_out * N, self.n))
-        self.c.predict(Phi, W, G, f, H)
-        return G, f, H
+        out = [np.empty((n_out * N, m * N)), np.empty(n_out * N)]
+        if free:
+            out.append(np.empty((n_out * N, self.n)))
+        self.c.predict(Phi, W, *out)
+        return tuple(out)
 
     def _run(self, Phi, T, cols):
         N, m, n_out = self.N, self.m, self.n_out
@@ -1509,8 +1512,19 @@ class GPC(Controller):
         X = np.asarray(state, float)
         if X.shape != (6,) or self.last_u.tolist() != p.u:
             return None
-        if self._c is not None:
-            return self._c_prepared_step(p, X)
+        out = self._c_prepared(p, X) if self._c is not None else self._py_prepared(p, X)
+        if out is None:
+            return None
+        u, saturated, z0 = out
+        if self._qp is not None:
+            self._qp.prev = None
+        self._lin = (p.X, p.Phi, p.W, z0)   # X_hat(k+1) + Phi z0 (+ Gamma u + c next)
+        info = {'saturated': saturated, 'preload_ok': True, 'solver': 'closed_form',
+                'qp_status': None, 'qp_iter': 0, 'prepared': True}
+        return self._finish(u, info)
+
+    def _py_prepared(self, p, X):
+        """Return the prepared step's (u, saturated, z0) in numpy; None if it does not apply."""
         z0 = X - p.X
         dp, dv = self.PREPARED_MAX_DEVIATION
         # not (a <= b) is also True for NaN: a non-finite state takes the full step (and its error)
@@ -1523,28 +1537,14 @@ class GPC(Controller):
         u = _box(U_cf[:4], lb[:4], ub[:4])
         if not np.isfinite(u).all():
             return None
-        if self._qp is not None:
-            self._qp.prev = None
-        self._lin = (p.X, p.Phi, p.W, z0)   # X_hat(k+1) + Phi z0 (+ Gamma u + c next)
-        info = {'saturated': bool((np.abs(u) >= self._lim_tol).any()), 'preload_ok': True,
-                'solver': 'closed_form', 'qp_status': None, 'qp_iter': 0, 'prepared': True}
-        return self._finish(u, info)
+        return u, bool((np.abs(u) >= self._lim_tol).any()), z0
 
-    def _c_prepared_step(self, p, X):
-        """Run :meth:`_prepared_step`'s arithmetic in one C call (``_gpc.prepared``)."""
+    def _c_prepared(self, p, X):
+        """Run :meth:`_py_prepared` in one C call (``_gpc.prepared``; the same to round-off)."""
         lb, ub = self._bounds()
         dp, dv = self.PREPARED_MAX_DEVIATION
-        out = self._c.prepared(X, p.X, dp, dv, p.U0, p.M, self._lb_tol, self._ub_tol, lb, ub,
-                               self._lim_tol)
-        if out is None:
-            return None
-        u, saturated, z0 = out
-        if self._qp is not None:
-            self._qp.prev = None
-        self._lin = (p.X, p.Phi, p.W, z0)
-        info = {'saturated': saturated, 'preload_ok': True, 'solver': 'closed_form',
-                'qp_status': None, 'qp_iter': 0, 'prepared': True}
-        return self._finish(u, info)
+        return self._c.prepared(X, p.X, dp, dv, p.U0, p.M, self._lb_tol, self._ub_tol, lb, ub,
+                                self._lim_tol)
 
     # ------------------------------------------------------------ the law
     def step(self, state, reference):

@@ -26,10 +26,7 @@ from math import inf, isfinite, sqrt
 
 import numpy as np
 
-try:  # the model's C twin, which also holds min_norm_and_null_floats' (optional)
-    from redpar_ros import _dynamics
-except ImportError:  # pragma: no cover - built without a C compiler
-    _dynamics = None
+from redpar_ros.model import _dynamics  # the model's C twin (or None), also holding this one's
 
 __all__ = ['RedundancyResolver', 'min_norm_and_null', 'min_norm_and_null_floats',
            'min_norm_and_null_for']
