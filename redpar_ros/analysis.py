@@ -334,8 +334,8 @@ def _applied_torque(run: Run, stamps: np.ndarray, dt_ns: int, metadata: Mapping[
     return torque, lag
 
 
-def find_junctions(t: np.ndarray, ydot: np.ndarray, yddot: np.ndarray,
-                   min_speed_fraction: float = 0.02, max_junctions: int = 50) -> np.ndarray:
+def find_junctions(ydot: np.ndarray, yddot: np.ndarray, min_speed_fraction: float = 0.02,
+                   max_junctions: int = 50) -> np.ndarray:
     """
     Return the indices of the samples where a new path segment begins.
 
@@ -346,8 +346,6 @@ def find_junctions(t: np.ndarray, ydot: np.ndarray, yddot: np.ndarray,
 
     Parameters
     ----------
-    t : (n,) array_like [s]
-        Sample times.
     ydot, yddot : (n, 3) array_like
         Desired velocity and acceleration [m/s], [m/s^2] (columns x_E, y_E, psi).
     min_speed_fraction : float
@@ -601,7 +599,7 @@ def load_run(path: str | Path, name: str | None = None) -> AnalyzedRun:
         metrics['step_time_us'] = dict(step_summary)
     t = (common - ref_t[0]) / 1e9  # from the first reference sample
     ref_vel, ref_acc = ref_v_i, ref_a_i
-    junctions = find_junctions(t, ref_vel, ref_acc)
+    junctions = find_junctions(ref_vel, ref_acc)
     if name is None:
         name = Path(path).name
         if name.endswith('.mcap'):
