@@ -16,7 +16,8 @@ The plant may differ from the controller's model:
 * ``payload_fraction``: extra payload on the platform, as a fraction of the
   platform's mass and inertia (0.2 is a +20 % payload);
 * ``joint_friction``: viscous friction at the four drive joints [N m s/rad],
-  a torque ``-joint_friction * qdot_i`` at each drive.
+  a torque ``-joint_friction * qdot_i`` at each drive (with backlash, on the
+  motor side: ``-joint_friction * thetadot_i``).
 
 * ``backlash``: gear backlash [rad], a dead band between the motor side
   (rotor and gearbox, inertia ``rotor_inertia``, angle theta_i) and the arm
@@ -25,7 +26,13 @@ The plant may differ from the controller's model:
   closed (``dz`` is the dead zone of width ``backlash``), so torque is not
   transmitted while it is open. The rotor inertia then moves from the arm to
   the motor side; the state grows by theta and thetadot (4 each), and the
-  stiff gear is integrated with ``backlash_substeps`` RK4 sub-steps.
+  stiff gear is integrated with ``backlash_substeps`` RK4 sub-steps, each cut
+  at the instants a gap closes or opens (located to 1e-10 s), so that no
+  step integrates across the dead band's kinks. At the default 8 sub-steps
+  the energy balance holds to ~1e-3 and the default trajectory's tracking
+  error is within 1.5 % of its converged value (16 sub-steps and more agree
+  to 1e-4). The encoders read the arm side (q_i): they sit after the gear,
+  so a controller sees the arm, not the motor's travel across the gap.
 
 It saturates torques at the drive limits and reports which drives saturated,
 rejects non-finite or wrongly sized torques without applying anything, and
@@ -39,6 +46,12 @@ from dataclasses import dataclass
 
 import numpy as np
 from redpar_ros.model import _solve_sym3, ModelError, RobotModel
+
+#: [s] how far past a gear's dead-band crossing the backlash plant's cut step ends.
+BACKLASH_EVENT_TOL = 1e-10
+#: Crossings located per period at most; past them (a gap that chatters) the
+#: sub-steps run to their end, as without location.
+BACKLASH_MAX_EVENTS = 64
 
 __all__ = ['Plant', 'StepResult', 'PlantError']
 
@@ -316,20 +329,41 @@ class Plant:
                 from exc
         return y, yd
 
-    def _backlash_rates(self, x, u):
-        """Time derivative of (y, ydot, theta, thetadot) (20,) with the gear dead band."""
+    def _gaps(self, x):
+        """Motor minus arm angle (4 floats) [rad] of each drive in the state x (14,)."""
+        q, _ = self.arm_model._fast_kin(x[0:3])
+        return [th - qi for th, qi in zip(x[6:10], q)]
+
+    def _regions(self, gaps):
+        """
+        Each drive's side of its dead band (4 of -1, 0, +1) for its gap (4,) [rad].
+
+        +1: the gap closed with the motor ahead (gap > backlash / 2), -1: closed
+        the other way, 0: open.
+        """
+        half = 0.5 * self.backlash
+        return [1 if g > half else -1 if g < -half else 0 for g in gaps]
+
+    def _backlash_rates(self, x, u, regions):
+        """
+        Time derivative of (y, ydot, theta, thetadot) (14,) with the gear dead band.
+
+        ``regions`` (4 of -1, 0, +1, :meth:`_regions`) says which law each gear
+        follows: its spring and damper (+1, -1) or no torque (0). They are held
+        over an RK4 step (each law extended past its boundary), so that a step
+        never integrates across a kink: :meth:`_step_backlash` stops at each
+        boundary crossing instead.
+        """
         y, yd, th, thd = x[0:3], x[3:6], x[6:10], x[10:14]
         q, J = self.arm_model._fast_kin(y)
         half = 0.5 * self.backlash
         k, c = self.gear_stiffness, self.gear_damping
         tau = [0.0, 0.0, 0.0, 0.0]
         for i in range(4):
-            qd = J[i][0] * yd[0] + J[i][1] * yd[1] + J[i][2] * yd[2]
-            gap = th[i] - q[i]
-            if gap > half:
-                tau[i] = k * (gap - half) + c * (thd[i] - qd)
-            elif gap < -half:
-                tau[i] = k * (gap + half) + c * (thd[i] - qd)
+            r = regions[i]
+            if r:
+                qd = J[i][0] * yd[0] + J[i][1] * yd[1] + J[i][2] * yd[2]
+                tau[i] = k * (th[i] - q[i] - r * half) + c * (thd[i] - qd)
         acc = self._accel_model(self.arm_model, y, yd, tau)
         Jm = self.motor_inertia
         b = self.joint_friction
@@ -340,24 +374,92 @@ class Plant:
         """Arm-side acceleration of ``model`` under gear torques u (no drive friction)."""
         return model._fast_accel(y, yd, u)
 
-    def _step_backlash(self, u):
-        """One period of the two-inertia drives with backlash, RK4 sub-steps."""
-        x = self._y + self._yd + self._th + self._thd
-        n = self.backlash_substeps
-        h = self.dt / n
+    def _rk4_backlash(self, x, u, h, regions):
+        """One classical RK4 step of length h [s] from x (14,), the gears' laws held."""
         f = self._backlash_rates
+        k1 = f(x, u, regions)
+        k2 = f([a + 0.5 * h * b for a, b in zip(x, k1)], u, regions)
+        k3 = f([a + 0.5 * h * b for a, b in zip(x, k2)], u, regions)
+        k4 = f([a + h * b for a, b in zip(x, k3)], u, regions)
+        return [a + h / 6.0 * (b1 + 2.0 * b2 + 2.0 * b3 + b4)
+                for a, b1, b2, b3, b4 in zip(x, k1, k2, k3, k4)]
+
+    def _step_backlash(self, u):
+        """
+        One period of the two-inertia drives with backlash: RK4 sub-steps, events located.
+
+        ``backlash_substeps`` RK4 steps of ``dt / backlash_substeps``, each with the
+        gears' laws of its start held (:meth:`_backlash_rates`). A step at whose end
+        a gear is on another side of its dead band (a gap closed or opened) is cut
+        back to that crossing (:meth:`_crossing`), and the period goes on from
+        there under the new law: a fixed step across the kink (the damper's torque
+        jumps when a gap closes) made the energy balance err by ~1 % at 8
+        sub-steps, and the tracking error converge erratically with the step.
+        """
+        x = self._y + self._yd + self._th + self._thd
+        h_nom = self.dt / self.backlash_substeps
+        left = self.dt
+        step, gaps, regions = self._rk4_backlash, self._gaps, self._regions
+        events = 0
         try:
-            for _ in range(n):
-                k1 = f(x, u)
-                k2 = f([a + 0.5 * h * b for a, b in zip(x, k1)], u)
-                k3 = f([a + 0.5 * h * b for a, b in zip(x, k2)], u)
-                k4 = f([a + h * b for a, b in zip(x, k3)], u)
-                x = [a + h / 6.0 * (b1 + 2.0 * b2 + 2.0 * b3 + b4)
-                     for a, b1, b2, b3, b4 in zip(x, k1, k2, k3, k4)]
+            g0 = gaps(x)
+            while left > 1e-9 * h_nom:
+                h = min(h_nom, left)
+                r0 = regions(g0)
+                x1 = step(x, u, h, r0)
+                g1 = gaps(x1)
+                if events < BACKLASH_MAX_EVENTS and regions(g1) != r0:
+                    events += 1
+                    h, x1, g1 = self._crossing(x, u, r0, g0, h, x1, g1)
+                x, g0, left = x1, g1, left - h
         except ModelError as exc:
             raise PlantError(f'the plant left the workspace at t = {self.time:.4f} s: {exc}') \
                 from exc
         self._y, self._yd, self._th, self._thd = x[0:3], x[3:6], x[6:10], x[10:14]
+
+    def _crossing(self, x, u, r0, g0, h, x1, g1):
+        """
+        Cut an RK4 step from x that ends with a gear on another side of its dead band.
+
+        Returns (tau [s], x(tau), its gaps): the step of length tau that ends at most
+        :data:`BACKLASH_EVENT_TOL` past the first crossing, found by the Illinois
+        method on the crossing drive's gap (x(tau) is an RK4 step of length tau under
+        the laws ``r0``; its gaps are g0 at 0, g1 at h).
+        """
+        half, tol = 0.5 * self.backlash, BACKLASH_EVENT_TOL
+        step, gaps, regions = self._rk4_backlash, self._gaps, self._regions
+        lo, g_lo = 0.0, g0  # r0 holds at lo; at h a gear has crossed
+        i = b = None
+        f_lo = f_hi = 0.0
+        kept = 0
+        for _ in range(100):  # (~5 steps a crossing; the bound only guards a chatter)
+            if h - lo <= tol:
+                break
+            if i is None:  # the drive whose crossing [lo, h] brackets, and its boundary
+                r1 = regions(g1)
+                i = next(j for j in range(4) if r1[j] != r0[j])
+                b = (r0[i] or r1[i]) * half
+                f_lo, f_hi, kept = g_lo[i] - b, g1[i] - b, 0
+            tau = (lo * f_hi - h * f_lo) / (f_hi - f_lo) if f_hi != f_lo else 0.5 * (lo + h)
+            tau = min(max(tau, lo + 0.5 * tol), h - 0.5 * tol)
+            xt = step(x, u, tau, r0)
+            gt = gaps(xt)
+            rt = regions(gt)
+            if rt == r0:
+                lo, g_lo, f_lo = tau, gt, gt[i] - b
+                if kept == -1:
+                    f_hi *= 0.5  # Illinois: the same end kept twice
+                kept = -1
+            else:
+                h, x1, g1 = tau, xt, gt
+                if rt[i] == r0[i]:
+                    i = None  # another gear crossed first: bracket its crossing instead
+                    continue
+                f_hi = gt[i] - b
+                if kept == 1:
+                    f_lo *= 0.5
+                kept = 1
+        return h, x1, g1
 
     def gear_gap(self):
         """Motor minus arm angle (4,) [rad] of each drive (zero without backlash)."""

@@ -36,6 +36,45 @@ def test_closed_gap_behaves_like_the_rigid_drive(model):
     assert np.max(np.abs(rigid.pose[:2] - geared.pose[:2])) < 2e-6
 
 
+def _backlash_energy(plant):
+    """Kinetic (arm and motor side), gravity and gear spring energy [J] of a backlash plant."""
+    half = 0.5 * plant.backlash
+    gap = plant.gear_gap()
+    dz = np.where(gap > half, gap - half, np.where(gap < -half, gap + half, 0.0))
+    thd = np.array(plant._thd)
+    arm = plant.arm_model
+    return (arm.kinetic_energy(plant.pose, plant.velocity) + arm.potential_energy(plant.pose)
+            + 0.5 * plant.motor_inertia * thd @ thd + 0.5 * plant.gear_stiffness * dz @ dz)
+
+
+@pytest.mark.parametrize('substeps,bound', [(8, 2e-3), (32, 1e-5)])
+def test_the_geared_plant_balances_energy_and_work_across_the_gap(model, traj, substeps, bound):
+    """
+    Without gear damping or friction, the energy gained is the drives' work.
+
+    u is held over each period, so the work is u . (theta(k+1) - theta(k)),
+    exactly. 0.3 s of the default motion under the rigid model's torques, the
+    gaps closing and opening (the dead band's kinks are located: a fixed RK4
+    step across them erred by 1.25 % at 8 sub-steps and 0.1 % at 32).
+    """
+    plant = Plant(model, backlash=5e-4, gear_damping=0.0, backlash_substeps=substeps)
+    k0 = 600
+    plant.reset(traj.positions[k0], traj.velocities[k0])
+    e0, work, crossings = _backlash_energy(plant), 0.0, 0
+    closed = np.abs(plant.gear_gap()) > 2.5e-4
+    for k in range(k0, k0 + 300):
+        u = model.inverse_dynamics(traj.positions[k], traj.velocities[k],
+                                   traj.accelerations[k])
+        th0 = np.array(plant._th)
+        plant.step(u)
+        work += u @ (np.array(plant._th) - th0)
+        now = np.abs(plant.gear_gap()) > 2.5e-4
+        crossings += int(np.sum(now != closed))
+        closed = now
+    assert crossings >= 4  # the gaps did open and close
+    assert abs(_backlash_energy(plant) - e0 - work) <= bound * abs(work)
+
+
 def test_backlash_parameters_are_validated(model):
     with pytest.raises(PlantError, match='backlash must be >= 0'):
         Plant(model, backlash=-1e-3)

@@ -101,6 +101,7 @@ def test_anti_backlash_keeps_signs_and_preload_at_least_energy():
         np.testing.assert_allclose(A @ u, b, atol=1e-10)
         assert np.all(res.signs * u >= 0.5 - 1e-9)
         # Brute force over the null-space family: no feasible u has less energy.
+        n = info['null']  # (the null vector as used: alpha is its coefficient)
         alphas = info['alpha'] + np.linspace(-5.0, 5.0, 200001)
         fam = u0[None] + alphas[:, None] * n[None]
         ok = np.all(res.signs * fam >= 0.5, axis=1)
@@ -134,6 +135,58 @@ def test_preload_beyond_limits_is_reported():
     res = RedundancyResolver('anti_backlash', 5.0, np.full(4, 3.0), signs=[1, 1, -1, -1])
     u, info = res.resolve(A, b)
     assert not info['preload_ok']
+
+
+def test_preload_out_of_reach_keeps_the_weakest_drive_highest_within_the_limits():
+    """Limits met, preload not: alpha maximises min_i sigma_i u_i (brute force)."""
+    A = np.array([[1.0, 1.0, 1.0, 1.0], [1.0, -1.0, 0.0, 0.0], [0.0, 0.0, 1.0, -1.0]])
+    b = np.array([0.0, 0.0, 5.5])  # u0 = (0, 0, 2.75, -2.75), n = (1, 1, -1, -1) / 2
+    signs = np.array([1.0, 1.0, -1.0, -1.0])
+    res = RedundancyResolver('anti_backlash', 1.0, np.full(4, 3.0), signs=signs)
+    u, info = res.resolve(A, b)
+    assert not info['preload_ok'] and not info['saturated']
+    np.testing.assert_allclose(u, [0.25, 0.25, 2.5, -3.0], atol=1e-12)
+    np.testing.assert_allclose(A @ u, b, atol=1e-12)
+    u0, n = min_norm_and_null(A, b)
+    fam = u0[None] + np.linspace(-20.0, 20.0, 400001)[:, None] * n[None]
+    fam = fam[np.all(np.abs(fam) <= 3.0 + 1e-12, axis=1)]
+    assert np.min(signs * u) >= np.max(np.min(signs * fam, axis=1)) - 1e-9
+    rng = np.random.default_rng(5)  # random systems, preload out of reach
+    for _ in range(200):
+        A, b = _random_system(rng)
+        sg = rng.choice([-1.0, 1.0], 4)
+        res = RedundancyResolver('anti_backlash', 2.0, np.full(4, 2.5), signs=sg)
+        u, info = res.resolve(A, b)
+        u0, n = min_norm_and_null(A, b)
+        fam = u0[None] + np.linspace(-30.0, 30.0, 60001)[:, None] * n[None]
+        fam = fam[np.all(np.abs(fam) <= 2.5, axis=1)]
+        if info['saturated'] or info['preload_ok'] or not len(fam):
+            continue
+        assert np.all(np.abs(u) <= 2.5 + 1e-12)
+        np.testing.assert_allclose(A @ u, b, atol=1e-9)
+        assert np.min(sg * u) >= np.max(np.min(sg * fam, axis=1)) - 1e-9
+
+
+def test_the_sign_pattern_does_not_depend_on_the_null_vectors_sign(model, traj):
+    """fix_signs(n) = fix_signs(-n); a law stepped without reset() takes the same pattern."""
+    n = model.null_space(traj.positions[0])
+    for orientation in (1, -1):
+        a = RedundancyResolver('anti_backlash', 1.0, np.full(4, 20.0), orientation=orientation)
+        b = RedundancyResolver('anti_backlash', 1.0, np.full(4, 20.0), orientation=orientation)
+        a.fix_signs(n)
+        b.fix_signs(-n)
+        np.testing.assert_array_equal(a.signs, b.signs)
+        np.testing.assert_array_equal(a.signs, orientation * np.sign(n))
+    for name in ('idc', 'smc'):
+        for pattern in ('null_space', 'opposite'):
+            X, w = _state_on_reference(traj, 0)
+            stepped, reset = (make_controller(name, model, redundancy='anti_backlash',
+                                              preload_pattern=pattern) for _ in range(2))
+            reset.reset(X)
+            stepped.step(X, w)
+            reset.step(X, w)
+            np.testing.assert_array_equal(stepped.resolver.signs, reset.resolver.signs)
+            assert stepped.resolver.signs[0] == (1.0 if pattern == 'null_space' else -1.0)
 
 
 # ------------------------------------------------------------------- laws

@@ -16,8 +16,11 @@ the minimum-norm solution and ``n`` the unit null vector of A.
   to ``n``).
 
 Torque limits ``|u_i| <= limit_i`` restrict alpha too. When no alpha meets all
-constraints the torques are clipped to the limits, and the result says so
-(``saturated``, ``preload_ok``): never silently.
+constraints the result says so, never silently: when the limits cannot be met
+(``saturated``: ``A u = b`` no longer holds) alpha is the one that exceeds them
+least and the torques are clipped to them; when the limits can be met but not
+the preload with them (``preload_ok`` False) alpha is the one within the limits
+that keeps the weakest drive's signed torque ``sigma_i u_i`` highest.
 """
 
 from __future__ import annotations
@@ -165,6 +168,27 @@ def min_norm_and_null_for(model):
     return _min_norm_and_null_c if model.accelerated else min_norm_and_null_floats
 
 
+def _max_min_alpha(slopes, margins, lo, hi):
+    """
+    Return the alpha in [lo, hi] that maximises min_i (margins_i + alpha slopes_i).
+
+    The least of four lines is concave and piecewise linear, so its maximum is
+    at an end of the interval or where two lines cross; of several maxima the
+    one nearest 0 (the least energy). ``lo``, ``hi`` finite, ``lo <= hi``.
+    """
+    cand = [lo, hi, min(max(0.0, lo), hi)]
+    for i in range(4):
+        for j in range(i + 1, 4):
+            ds = slopes[i] - slopes[j]
+            if abs(ds) > 1e-15:
+                x = (margins[j] - margins[i]) / ds
+                if lo <= x <= hi:
+                    cand.append(x)
+    values = [min(m + x * c for m, c in zip(margins, slopes)) for x in cand]
+    best = max(values)
+    return min((x for x, v in zip(cand, values) if v >= best - 1e-12), key=abs)
+
+
 def _interval(coef, rhs, lo=-inf, hi=inf):
     """
     Return the interval of alpha with coef_i * alpha >= rhs_i for all i.
@@ -211,11 +235,19 @@ class RedundancyResolver:
         self.orientation = 1.0 if orientation >= 0 else -1.0
 
     def fix_signs(self, null_vector):
-        """Fix each drive's anti-backlash sign from a null vector (4,)."""
+        """
+        Fix each drive's anti-backlash sign from a null vector (4,) of either sign.
+
+        The pattern is that of the null vector with drive_1 positive
+        (:meth:`RobotModel.null_space`'s), or its opposite for ``orientation`` -1.
+        """
         n = np.asarray(null_vector, float)
         if np.any(np.abs(n) < 1e-9):
             raise ValueError(f'null vector {n} has a zero entry: a drive cannot be preloaded')
-        self.signs = self.orientation * np.sign(n)
+        signs = np.sign(n)
+        if signs[0] < 0.0:  # the null vector's own sign is arbitrary (a QR's, say)
+            signs = -signs  # the pattern is that of drive_1 positive (orientation 1)
+        self.signs = self.orientation * signs
 
     def resolve(self, A, b):
         """
@@ -282,12 +314,15 @@ class RedundancyResolver:
                 n = [-v for v in n]
                 lo, hi = -hi, -lo
             pre = self.preload
-            plo, phi_ = _interval([g * v for g, v in zip(sg, n)],
-                                  [pre - g * a for g, a in zip(sg, u0)], lo, hi)
+            slopes = [g * v for g, v in zip(sg, n)]
+            margins = [g * a for g, a in zip(sg, u0)]  # sigma_i u_i at alpha = 0
+            plo, phi_ = _interval(slopes, [pre - m for m in margins], lo, hi)
             if plo <= phi_:
                 lo, hi = plo, phi_
             else:
                 preload_ok = False
+                if lo <= hi:  # within the limits: the weakest drive's preload at its best
+                    lo = hi = _max_min_alpha(slopes, margins, lo, hi)
         if lo <= hi:
             alpha = min(max(0.0, lo), hi)
             # Round-off can leave u a hair beyond a bound it sits on: clip.
