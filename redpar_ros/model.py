@@ -745,7 +745,13 @@ class RobotModel:
         return np.concatenate([legs.ravel(), pose])
 
     def R(self, pose):
-        """R = ds/dy (27, 3) at ``pose``."""
+        """
+        R = ds/dy (27, 3) at ``pose`` (3,) [m, m, rad].
+
+        Rows as :meth:`s` (positions [m], angles [rad]), columns x_E, y_E [m] and
+        psi [rad]: each entry in the row's unit per the column's (m/m, rad/m,
+        m/rad or rad/rad).
+        """
         geo = self.geometry(_as_vector(pose, 3, 'pose'))
         (sd,) = self._body_derivatives(geo, self._eye3, order=1)
         return np.vstack([sd.reshape(3, 24).T, self._eye3])
@@ -1051,7 +1057,12 @@ class RobotModel:
         return self._terms(_as_vector(pose, 3, 'pose'), np.zeros(3))[1]
 
     def input_matrix(self, pose):
-        """Return the input matrix R^T T = (dq/dy)^T (3, 4) at ``pose``."""
+        """
+        Return the input matrix R^T T = (dq/dy)^T (3, 4) at ``pose`` (3,) [m, m, rad].
+
+        Generalised force per drive torque: rows x_E, y_E [N per N m = 1/m], psi
+        [N m per N m].
+        """
         return self.drive_jacobian(pose).T
 
     def forward_dynamics(self, pose, velocity, torque):
@@ -1100,23 +1111,38 @@ class RobotModel:
         return -n if n[0] < 0 else n
 
     def B(self, pose):
-        """Return B = (R^T M R)^{-1} R^T T (3, 4) at the pose y, eq. (8)."""
+        """
+        Return B = (R^T M R)^{-1} R^T T (3, 4) at the pose y (3,) [m, m, rad], eq. (8).
+
+        Acceleration per drive torque: rows x_E, y_E [m/s^2 per N m], psi
+        [rad/s^2 per N m].
+        """
         Jq, Mbar, _, _ = self._terms(_as_vector(pose, 3, 'pose'), np.zeros(3))
         return np.linalg.solve(Mbar, Jq.T)
 
     def f(self, pose, velocity):
-        """Return f = (R^T M R)^{-1} (R^T g - R^T M Rdot ydot) (3,) at y, ydot, eq. (8)."""
+        """
+        Return f = (R^T M R)^{-1} (R^T g - R^T M Rdot ydot) (3,), eq. (8).
+
+        The platform acceleration without torque [m/s^2, m/s^2, rad/s^2] at the
+        pose y (3,) [m, m, rad] and velocity ydot (3,) [m/s, m/s, rad/s].
+        """
         Jq, Mbar, h, G = self._terms(_as_vector(pose, 3, 'pose'),
                                      _as_vector(velocity, 3, 'velocity'))
         return np.linalg.solve(Mbar, G - h)
 
     def f_X(self, X):
-        """f(X) (6,) of eq. (2): (ydot, f(y, ydot))."""
+        """
+        f(X) (6,) of eq. (2): (ydot, f(y, ydot)).
+
+        X = (y, ydot) (6,) [m, m, rad, m/s, m/s, rad/s]; f(X) in [m/s, m/s,
+        rad/s, m/s^2, m/s^2, rad/s^2].
+        """
         X = _as_vector(X, 6, 'X')
         return np.concatenate([X[3:], self.f(X[:3], X[3:])])
 
     def g_X(self, X):
-        """g(X) (6, 4) of eq. (2): (0, B(y))."""
+        """g(X) (6, 4) of eq. (2): (0, B(y)), [m/s^2 or rad/s^2 per N m], X (6,) as f_X's."""
         X = _as_vector(X, 6, 'X')
         return np.vstack([np.zeros((3, 4)), self.B(X[:3])])
 
@@ -1131,9 +1157,9 @@ class RobotModel:
         Returns
         -------
         A_c : (6, 6) ndarray
-            d(f(X) + g(X) u)/dX.
+            d(f(X) + g(X) u)/dX [1/s, 1/s^2 blocks, in the units of X and xdot].
         B_c : (6, 4) ndarray
-            g(X).
+            g(X) [m/s^2 or rad/s^2 per N m in its lower rows; zeros above].
         xdot : (6,) ndarray
             f(X) + g(X) u, so that
             ``Xdot ~= xdot + A_c (X' - X) + B_c (u' - u)``.
@@ -1490,12 +1516,17 @@ class RobotModel:
         return self.linearize(X, u)[0] - self.df_dX(X)
 
     def kinetic_energy(self, pose, velocity):
-        """Kinetic energy [J] of all bodies, 1/2 ydot^T R^T M R ydot."""
+        """Kinetic energy [J] of all bodies, 1/2 ydot^T R^T M R ydot; pose, velocity (3,) SI."""
         v = _as_vector(velocity, 3, 'velocity')
         return 0.5 * v @ self.mass_matrix(pose) @ v
 
     def potential_energy(self, pose):
-        """Gravitational potential energy [J], -g . sum(m_i * r_i) (zero at origin)."""
+        """
+        Gravitational potential energy [J] at ``pose`` (3,) [m, m, rad]: -g . sum(m_i r_i).
+
+        r_i the bodies' CoM positions [m] in the base frame, so the energy is zero
+        with every CoM at the base frame's origin (and always zero without gravity).
+        """
         s = self.s(pose)
         legs = s[:24].reshape(4, 6)
         mr = (self.m_p * legs[:, 0:2].sum(0) + self.m_d * legs[:, 3:5].sum(0)
