@@ -7,7 +7,7 @@ plant's /clock, so the runs are deterministic), runs the default trajectory,
 then analyses the recordings (``redpar-analyze``), prints the comparison table
 and says where the figures are.
 
-``python -m redpar_ros.demo [--out DIR] [--strategies gpc idc smc] [--mode lockstep]``
+``python -m redpar_ros.demo [--out DIR] [--mode lockstep|realtime] [--quick]``
 """
 
 from __future__ import annotations

@@ -534,8 +534,8 @@ def build_parser():
                         'long after its stamp (median [ms], and its 99th percentile: '
                         'log-normal, seeded), the plant applies the newest command that '
                         'arrived before each tick, states that come while the controller '
-                        'is busy are skipped; a law not given answers at once (repeatable; '
-                        'e.g. gpc=0.9:2 idc=0.3:0.6)')
+                        'is busy are skipped; a law not given answers at once (repeatable, '
+                        'once per law: --answer-time gpc=0.9:2 --answer-time idc=0.3:0.6)')
     p.add_argument('--no-gap-fallback', action='store_true',
                    help='the active law answers every state, also after missed ones (by '
                         'default IDC with its gains scaled to the gap does)')
