@@ -42,12 +42,13 @@ from redpar_ros.controllers import (
     ParameterError,
     ParamSpec,
 )
+from redpar_ros.controllers.base import check_floats, check_reference, check_torque, torque_bounds
 from redpar_ros.estimation import EncoderStateEstimator
 from redpar_ros.trajectory import ReferenceWindow
 
 __all__ = ['ControlLoop', 'CommandHold', 'CycleStats', 'PlantLoop', 'StepSchedule',
            'SwitchRecord', 'Takeover', 'Watchdog', 'WindowShifter', 'check_takeover_time',
-           'reference_window', 'shift_window']
+           'check_timeout', 'reference_window', 'shift_window']
 
 #: Cycles after a switch before the new law counts as tracking steadily.
 SWITCH_SETTLE = 50
@@ -88,6 +89,10 @@ TAKEOVER_SPEC = ParamSpec(TAKEOVER_TIME, 'longest blend time of a take-over [s] 
 #: skipped periods (the drives held the last torque over them): the gap fallback
 #: of :class:`ControlLoop` answers it.
 GAP_PERIODS = 1.5
+#: Arguments of the plant's side (:class:`StepSchedule`, :class:`PlantLoop`).
+PERIOD_SPEC = ParamSpec(None, 'sampling period [s]', lo=0.0, lo_open=True)
+MAX_CATCH_UP_SPEC = ParamSpec(None, 'most periods one late tick takes', lo=1, integer=True)
+STEPS_SPEC = ParamSpec(0, 'steps after which the plant stops (0: never)', lo=0, integer=True)
 
 
 # --------------------------------------------------------------------------- reference
@@ -283,6 +288,18 @@ def check_takeover_time(value):
     return TAKEOVER_SPEC.validate('takeover_time', value)
 
 
+def check_timeout(name, value):
+    """
+    Return ``value`` as a timeout [s]: a number > 0, ``inf`` for none.
+
+    ParameterError naming ``name`` otherwise (not a number, a bool, NaN, 0 or negative).
+    """
+    if (isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating))
+            or not value > 0):   # (NaN fails the comparison)
+        raise ParameterError(f'{name} must be a time > 0 s (inf: none), got {value!r}')
+    return float(value)
+
+
 class Takeover:
     """
     The reference of a law that takes over a robot off the reference: a blend onto it.
@@ -356,12 +373,15 @@ class Takeover:
         Return the take-over of state X (6,) at ``t`` [s] against ``window``'s row 0, or None.
 
         None when ``duration`` is 0 or X is within :data:`TAKEOVER_DEVIATION` of
-        the reference in every coordinate.
+        the reference in every coordinate. ValueError for an X or a row 0 that
+        is not finite (a blend from it would never end).
         """
         if not duration > 0.0:
             return None
-        e_p = np.asarray(X[:3], float) - window.y[0]
-        e_v = np.asarray(X[3:6], float) - window.ydot[0]
+        x = check_floats(X, 6, 'X')                  # (ValueError naming what is wrong)
+        (y0,), (v0,), _ = check_reference(window, 1)
+        e_p = np.array(x[:3]) - y0
+        e_v = np.array(x[3:]) - v0
         if (float(np.max(np.abs(e_p))) <= TAKEOVER_DEVIATION[0]
                 and float(np.max(np.abs(e_v))) <= TAKEOVER_DEVIATION[1]):
             return None
@@ -427,11 +447,26 @@ class Takeover:
 
 # --------------------------------------------------------------------------- timing
 class Watchdog:
-    """Age of the last event on a monotonic clock, against a timeout [s]."""
+    """
+    Age of the last event on a monotonic clock, against a timeout [s].
 
-    def __init__(self, timeout):
-        self.timeout = float(timeout)
+    ``timeout``: > 0, ``inf`` for none (:func:`check_timeout`; ParameterError
+    naming ``name`` otherwise, also when set later).
+    """
+
+    def __init__(self, timeout, name='timeout'):
+        self.name = name
+        self.timeout = timeout
         self.last = None
+
+    @property
+    def timeout(self):
+        """Timeout [s] (> 0; inf: none)."""
+        return self._timeout
+
+    @timeout.setter
+    def timeout(self, value):
+        self._timeout = check_timeout(self.name, value)
 
     def feed(self, now):
         """Record that an event happened at ``now`` [s]."""
@@ -443,7 +478,7 @@ class Watchdog:
 
     def expired(self, now):
         """Return True when no event came within the timeout (or none ever)."""
-        return self.age(now) > self.timeout
+        return self.age(now) > self._timeout
 
 
 class CycleStats:
@@ -594,15 +629,21 @@ class StepSchedule:
     Parameters
     ----------
     dt : float [s]
+        > 0.
     max_catch_up : int or None
-        Periods; None: :data:`MAX_CATCH_UP` seconds' worth.
+        Periods, >= 1; None: :data:`MAX_CATCH_UP` seconds' worth.
+
+    Raises
+    ------
+    ParameterError
+        Naming the argument out of its range.
 
     """
 
     def __init__(self, dt, max_catch_up=None):
-        self.dt = float(dt)
+        self.dt = PERIOD_SPEC.validate('dt', dt)
         self.max_catch_up = (max(round(MAX_CATCH_UP / self.dt), 1) if max_catch_up is None
-                             else int(max_catch_up))
+                             else MAX_CATCH_UP_SPEC.validate('max_catch_up', max_catch_up))
         self.start = None
         self.steps = 0
         self.skipped = 0
@@ -638,14 +679,14 @@ class CommandHold:
     Parameters
     ----------
     timeout : float [s]
-        A command older than this is no longer applied: zero torque.
+        A command older than this is no longer applied: zero torque (> 0; inf: none).
     size : int
         Number of drives.
 
     """
 
     def __init__(self, timeout, size=4):
-        self.watchdog = Watchdog(timeout)
+        self.watchdog = Watchdog(timeout, 'timeout')
         self.size = int(size)
         self.u = np.zeros(self.size)
         self.timeouts = 0
@@ -658,7 +699,7 @@ class CommandHold:
 
     @timeout.setter
     def timeout(self, value):
-        self.watchdog.timeout = float(value)
+        self.watchdog.timeout = value  # (validated: ParameterError)
 
     def accept(self, torque, now):
         """Hold ``torque`` (4,) [N m], valid from ``now`` [s]."""
@@ -693,11 +734,16 @@ class PlantLoop:
     plant : redpar_ros.plant.Plant
         Reset to its initial state.
     timeout : float [s]
-        Command timeout (:class:`CommandHold`).
+        Command timeout (:class:`CommandHold`), > 0 (inf: none).
     steps : int
-        Stop after this many steps (0: never).
+        Stop after this many steps (0: never), >= 0.
     max_catch_up : int or None
         See :class:`StepSchedule` (None: :data:`MAX_CATCH_UP` seconds' worth).
+
+    Raises
+    ------
+    ParameterError
+        Naming the argument out of its range (before anything is set up).
 
     Attributes
     ----------
@@ -713,10 +759,11 @@ class PlantLoop:
     """
 
     def __init__(self, plant, timeout, steps=0, max_catch_up=None):
-        self.plant = plant
+        steps = STEPS_SPEC.validate('steps', steps)
         self.hold = CommandHold(timeout)
         self.schedule = StepSchedule(plant.dt, max_catch_up)
-        self.steps = int(steps)
+        self.plant = plant
+        self.steps = steps
         self.k = 0
         self.applied = np.zeros(4)
         self.saturated = 0
@@ -934,7 +981,8 @@ class ControlLoop:
         First guess of the estimator's forward kinematics; by default the
         ``guess`` given to the first :meth:`estimate`.
     feedback_timeout : float [s]
-        Feedback older than this is stale (:meth:`feedback_stale`).
+        Feedback older than this is stale (:meth:`feedback_stale`); > 0, inf
+        (default) for never. Settable as ``feedback.timeout`` (validated).
     takeover_time : float [s]
         Blend time of a take-over (:class:`Takeover`), in [0, 60]; 0: none, the
         law closes the gap at once. Settable (:attr:`takeover_time`) between
@@ -959,8 +1007,10 @@ class ControlLoop:
         if unknown:
             raise ParameterError(f'unknown parameter(s) {unknown}; known: '
                                  f"{', '.join(sorted(COMMON_PARAMS))} and the strategy's")
+        feedback = Watchdog(feedback_timeout, 'feedback_timeout')  # (ParameterError first)
         self.model = model
         self.dt = float(dt)
+        self._torque_bounds = torque_bounds(model.torque_limit)
         self._common = {'redundancy': redundancy, 'preload': preload, **common}
         self._gains = {name: {} for name in CONTROLLERS}
         if strategy in self._gains:
@@ -971,7 +1021,7 @@ class ControlLoop:
         self.ctrl = self.controller(strategy)
         self.estimator = EncoderStateEstimator(model, initial_pose=initial_pose)
         self._has_guess = initial_pose is not None
-        self.feedback = Watchdog(feedback_timeout)
+        self.feedback = feedback
         self.max_horizon = None
         self.cycles = 0
         self.last_u = None
@@ -1096,9 +1146,12 @@ class ControlLoop:
         Raises
         ------
         ParameterError
-            Naming the parameter, its range and the value.
+            Naming the parameter, its range and the value; or the key that is
+            none of the above (an unknown name, a strategy that does not exist).
 
         """
+        for key in changes:
+            self._check_key(key)
         merged = {**self._pending, **changes}
         out = {}
         strategy = merged.get('strategy', self.strategy)
@@ -1130,6 +1183,19 @@ class ControlLoop:
                 raise ParameterError(f'{name}: horizon {horizon} needs {horizon + 1} reference '
                                      f'points, the reference carries {self.max_horizon + 1}')
         return out
+
+    @staticmethod
+    def _check_key(key):
+        """Raise ParameterError unless ``key`` is a key of :meth:`validate`'s ``changes``."""
+        if key == 'strategy' or key in COMMON_PARAMS:
+            return
+        if isinstance(key, tuple) and len(key) == 2 and isinstance(key[1], str):
+            if key[0] in CONTROLLERS:
+                return                 # (the gain's name: checked by the strategy's own)
+            raise ParameterError(f'unknown strategy {key[0]!r} in the change {key!r}; known: '
+                                 f"{', '.join(sorted(CONTROLLERS))}")
+        raise ParameterError(f'unknown change {key!r}; known: strategy, '
+                             f"{', '.join(COMMON_PARAMS)} and (strategy, gain) pairs")
 
     def request(self, changes):
         """Validate ``changes`` (see :meth:`validate`) and stage them for the next cycle."""
@@ -1267,7 +1333,24 @@ class ControlLoop:
             so the drives hold the last torque over it and apply this one a
             period late): with ``gap_fallback`` the gap fallback answers it.
 
+        Raises
+        ------
+        ValueError
+            Before anything changes, for an ``X`` that is not 6 finite numbers,
+            a ``u_applied`` that is not 4 finite numbers within the torque limit
+            (:func:`~redpar_ros.controllers.base.check_torque`: the drives
+            saturate, so a report beyond it is corrupt) and, in a cycle that
+            applies staged changes or (re)starts the law, a window with a value
+            that is not finite in the rows needed; otherwise the law's step
+            refuses a bad X or window (``Controller.step``) before it changes.
+
         """
+        if u_applied is not None:  # (a copy: the controller keeps it)
+            u_applied = check_torque(u_applied, 'u_applied', self._torque_bounds)
+        if self._pending or not self._started or self._restart:
+            # the loop acts on X and the window before the law's step checks them
+            check_floats(X, 6, 'X')
+            check_reference(window, self.rows_needed)
         if t is None:
             t = self.cycles * self.dt
         gap = None if self._last_t is None else t - self._last_t
@@ -1282,16 +1365,17 @@ class ControlLoop:
                                                       t))
             self._apply_pending(X, u_prev)
         if not self._started or self._restart:
+            takeover = Takeover.needed(X, window, t, self._takeover_time)
             self.ctrl.reset(X)
             self._started = True
             self._restart = self._resume = False
             self._fallback_info = None
-            self.takeover = Takeover.needed(X, window, t, self._takeover_time)
+            self.takeover = takeover
             self.takeovers += self.takeover is not None
         elif u_applied is not None:
             # The torque the drives really applied (saturated, or recorded in a
             # what-if replay): SMC's Psi (26) and GPC's linearisation use it.
-            self.ctrl.applied(u_applied)
+            self.ctrl.take_applied(u_applied)  # (checked above: Controller.applied's checks)
             if self.takeover is not None and self._drives_idle(u_applied):
                 # The drives applied no torque while the law commanded some (a plant
                 # before its first command, e.g. one restarted whose command reader the

@@ -255,3 +255,254 @@ def test_controllers_never_return_non_finite(model, traj, name):
     ctrl.reset(X)
     with pytest.raises((ValueError, FloatingPointError)):
         ctrl.step(np.full(6, np.nan), w)
+
+
+# ------------------------------------------------------------- bad input
+NAN, INF = float('nan'), float('inf')
+STRATEGIES_ALL = sorted(CONTROLLERS)
+
+
+@pytest.mark.parametrize('name,params,match', [
+    ('idc', {'kp': 'abc'}, r"kp must be a list of 3 numbers, got 'abc'"),
+    ('idc', {'kp': ['a', 'b', 'c']}, r"kp must be a list of 3 numbers, got \['a', 'b', 'c'\]"),
+    ('idc', {'kp': [b'a', b'b', b'c']}, r'kp must be a list of 3 numbers'),  # a ROS byte array
+    ('idc', {'kp': {'a': 1}}, r"kp must be a list of 3 numbers, got \{'a': 1\}"),
+    ('idc', {'kp': None}, r'kp must be a list of 3 numbers, got None'),
+    ('idc', {'kp': True}, r'kp must be a list of 3 numbers, got True'),
+    ('idc', {'kd': [True, False, True]}, r'kd must be a list of 3 numbers, got \[True'),
+    ('idc', {'kd': np.array([True, False, True])}, r'kd must be a list of 3 numbers'),
+    ('idc', {'kp': [[1.0, 2.0, 3.0]]}, r'kp must be a list of 3 numbers'),
+    ('idc', {'kp': [1.0, 2.0, 3.0, 4.0]}, r'kp must have 3 values, got 4'),
+    ('smc', {'jury': 110.0}, r'jury must be a list of 2 numbers, got 110.0'),  # no broadcast
+    ('smc', {'eta': True}, r'eta must be a number in \[0, 100\], got True'),
+    ('smc', {'P': None}, r'P must be a number'),
+    ('smc', {'P': [8.0]}, r'P must be a number'),
+    ('gpc', {'horizon': NAN}, r'horizon must be finite, got nan'),
+    ('gpc', {'horizon': INF}, r'horizon must be finite, got inf'),
+    ('gpc', {'horizon': -INF}, r'horizon must be finite, got -inf'),
+    ('gpc', {'horizon': 10 ** 400}, r'horizon must be in \[1, 200\]'),
+    ('gpc', {'horizon': np.float64(NAN)}, r'horizon must be finite'),
+    ('gpc', {'horizon': True}, r'horizon must be a number'),
+    ('gpc', {'horizon': '10'}, r"horizon must be a number in \[1, 200\], got '10'"),
+    ('gpc', {'max_iter': INF}, r'max_iter must be finite, got inf'),
+    ('gpc', {'max_iter': NAN}, r'max_iter must be finite, got nan'),
+    ('gpc', {'lambda_': b'1'}, r'lambda_ must be a number'),
+])
+def test_parameters_of_a_wrong_type_are_refused_by_name(model, name, params, match):
+    """Strings, bytes, dicts, None, bools, nested lists and non-finite integers: ParameterError."""
+    ctrl = make_controller(name, model)
+    before = dict(ctrl.params)
+    with pytest.raises(ParameterError, match=match):
+        ctrl.set_params(**params)
+    assert ctrl.params == before
+    with pytest.raises(ParameterError, match=match):
+        make_controller(name, model, **params)
+
+
+@pytest.mark.parametrize('value', [
+    [1e3, 2e3, 3e3], (1e3, 2e3, 3e3), np.array([1e3, 2e3, 3e3]), [1000, 2000, 3000],
+    np.array([1000, 2000, 3000]), [np.float32(1e3), np.int64(2000), 3e3]])
+def test_vector_parameters_take_any_sequence_of_numbers(model, value):
+    ctrl = make_controller('idc', model)
+    ctrl.set_params(kp=value)
+    assert ctrl.params['kp'] == (1e3, 2e3, 3e3)
+    assert all(type(v) is float for v in ctrl.params['kp'])
+    ctrl.set_params(kp=np.int64(500))                  # a numpy scalar broadcasts too
+    assert ctrl.params['kp'] == (500.0,) * 3
+
+
+def test_integer_parameters_are_ints(model):
+    ctrl = make_controller('gpc', model)
+    ctrl.set_params(horizon=12.0, max_iter=np.int64(100))
+    assert ctrl.params['horizon'] == 12 and type(ctrl.params['horizon']) is int
+    assert ctrl.params['max_iter'] == 100 and type(ctrl.params['max_iter']) is int
+
+
+def _warmed(name, model, traj, k0=1000, n=5, **params):
+    """Return a controller reset on the reference, stepped n times off it, the torque applied."""
+    ctrl = make_controller(name, model, **params)
+    w = traj.window(k0, 10)
+    ctrl.reset(np.concatenate([w.y[0], w.ydot[0]]))
+    for k in range(n):
+        w = traj.window(k0 + k, 10)
+        ctrl.step(np.concatenate([w.y[0] + 1e-5, w.ydot[0]]), w)
+        ctrl.applied(ctrl.last_u)
+    w = traj.window(k0 + n, 10)
+    return ctrl, np.concatenate([w.y[0] + 1e-5, w.ydot[0]]), w
+
+
+def _with(window, field, row, col, value):
+    """Return a copy of ``window`` with one value of ``field`` replaced."""
+    from redpar_ros.trajectory import ReferenceWindow
+    arrays = {f: getattr(window, f).copy() for f in ('y', 'ydot', 'yddot')}
+    arrays[field][row, col] = value
+    return ReferenceWindow(window.t, arrays['y'], arrays['ydot'], arrays['yddot'])
+
+
+def _the_same_after(name, model, traj, bad, match, error=ValueError, **params):
+    """
+    Check that a step refused for ``bad`` (a function of (ctrl, X, w)) changes nothing.
+
+    The controller's next two steps are bit for bit those of one that never saw it.
+    """
+    clean, X, w = _warmed(name, model, traj, **params)
+    dirty, _, _ = _warmed(name, model, traj, **params)
+    with pytest.raises(error, match=match):
+        bad(dirty, X, w)
+    for k in range(2):
+        u_clean, u_dirty = clean.step(X, w), dirty.step(X, w)
+        assert np.array_equal(u_clean, u_dirty), (u_clean, u_dirty)
+        assert clean.last_info.keys() == dirty.last_info.keys()
+        clean.applied(u_clean)
+        dirty.applied(u_dirty)
+        w = traj.window(1006 + k, 10)
+        X = np.concatenate([w.y[0] + 1e-5, w.ydot[0]])
+
+
+# (strategy, what is wrong, the message): every law refuses its state, and the rows of
+# the reference it uses (IDC zoh: rows 0-1 of yddot, 0 of y and ydot; SMC: rows 0-1 of y
+# and ydot; GPC: rows 0..N of all three), naming the field and row.
+BAD_STEPS = [
+    (s, 'state nan', lambda c, X, w: c.step(np.r_[NAN, X[1:]], w), r'state must be finite')
+    for s in STRATEGIES_ALL] + [
+    (s, 'state inf', lambda c, X, w: c.step(np.r_[X[:5], INF], w), r'state must be finite')
+    for s in STRATEGIES_ALL] + [
+    (s, 'state (5,)', lambda c, X, w: c.step(X[:5], w),
+     r'state must have shape \(6,\), got \(5,\)') for s in STRATEGIES_ALL] + [
+    (s, 'state str', lambda c, X, w: c.step('abcdef', w), r"state must be 6 numbers, got 'abcdef'")
+    for s in STRATEGIES_ALL] + [
+    (s, 'y[0] nan', lambda c, X, w: c.step(X, _with(w, 'y', 0, 0, NAN)),
+     r'reference y\[0\] must be finite, got \[nan') for s in STRATEGIES_ALL] + [
+    (s, 'ydot[0] inf', lambda c, X, w: c.step(X, _with(w, 'ydot', 0, 2, -INF)),
+     r'reference ydot\[0\] must be finite') for s in STRATEGIES_ALL] + [
+    (s, 'y (11, 2)', lambda c, X, w: c.step(X, type(w)(w.t, w.y[:, :2], w.ydot, w.yddot)),
+     r'reference y must have shape \(n, 3\)') for s in STRATEGIES_ALL] + [
+    (s, 'no rows', lambda c, X, w: c.step(X, type(w)(w.t[:0], w.y[:0], w.ydot[:0], w.yddot[:0])),
+     r'reference y must have shape \(n, 3\) with n >= 1 rows, .*got \(0, 3\)')
+    for s in STRATEGIES_ALL] + [
+    ('idc', 'yddot[0] nan', lambda c, X, w: c.step(X, _with(w, 'yddot', 0, 1, NAN)),
+     r'reference yddot\[0\] must be finite'),
+    ('idc', 'yddot[1] nan', lambda c, X, w: c.step(X, _with(w, 'yddot', 1, 1, NAN)),
+     r'reference yddot\[1\] must be finite'),
+    ('idc', 'held yddot[1] nan',
+     lambda c, X, w: c.held_step(X, _with(w, 'yddot', 1, 1, NAN), 0.01),
+     r'reference yddot\[1\] must be finite'),
+    ('smc', 'y[1] nan', lambda c, X, w: c.step(X, _with(w, 'y', 1, 2, NAN)),
+     r'reference y\[1\] must be finite'),
+    ('smc', 'ydot[1] nan', lambda c, X, w: c.step(X, _with(w, 'ydot', 1, 1, NAN)),
+     r'reference ydot\[1\] must be finite'),
+    ('gpc', 'ydot[1] nan', lambda c, X, w: c.step(X, _with(w, 'ydot', 1, 1, NAN)),
+     r'reference ydot\[1\] must be finite'),
+    ('gpc', 'y[5] nan', lambda c, X, w: c.step(X, _with(w, 'y', 5, 1, NAN)),
+     r'reference y\[5\] must be finite'),
+    ('gpc', 'yddot[10] inf', lambda c, X, w: c.step(X, _with(w, 'yddot', 10, 2, INF)),
+     r'reference yddot\[10\] must be finite'),
+]
+
+
+@pytest.mark.parametrize('name,what,bad,match', BAD_STEPS,
+                         ids=[f'{s}-{what}' for s, what, _, _ in BAD_STEPS])
+def test_a_refused_step_names_its_input_and_changes_nothing(model, traj, name, what, bad,
+                                                            match):
+    _the_same_after(name, model, traj, bad, match)
+
+
+@pytest.mark.parametrize('name', STRATEGIES_ALL)
+def test_a_step_without_a_window_is_a_type_error(model, traj, name):
+    _the_same_after(name, model, traj, lambda c, X, w: c.step(X, None),
+                    'reference must be a ReferenceWindow, got NoneType', error=TypeError)
+
+
+@pytest.mark.parametrize('redundancy', ['min_energy', 'anti_backlash'])
+def test_gpc_refuses_a_bad_reference_in_every_formulation(model, traj, redundancy):
+    """The QP's paths, the absolute penalty (no feedforward) and a short preview too."""
+    for params in ({'solver': 'qp'}, {'input_penalty': 'absolute'}, {'horizon': 30}):
+        _the_same_after('gpc', model, traj,
+                        lambda c, X, w: c.step(X, _with(w, 'ydot', 7, 0, NAN)),
+                        r'reference ydot\[7\] must be finite', redundancy=redundancy, **params)
+
+
+def test_gpc_nan_state_keeps_its_linearisation_and_prepared_step(model, traj):
+    """A NaN state neither drops GPC's linearisation (for prepare) nor its prepared step."""
+    clean, X, w = _warmed('gpc', model, traj)
+    dirty, _, _ = _warmed('gpc', model, traj)
+    lin = dirty._lin
+    with pytest.raises(ValueError, match='state must be finite'):
+        dirty.step(np.r_[X[:2], NAN, X[3:]], w)
+    assert dirty._lin is lin
+    assert clean.prepare(w) and dirty.prepare(w)
+    prep = dirty._prep
+    with pytest.raises(ValueError, match='state must be finite'):
+        dirty.step(np.full(6, NAN), w)      # (not the prepared path: not finite)
+    assert dirty._prep is prep and dirty._lin is lin
+    u_clean, u_dirty = clean.step(X, w), dirty.step(X, w)
+    assert dirty.last_info['prepared'] and np.array_equal(u_clean, u_dirty)
+
+
+def test_gpc_nan_reference_is_about_the_reference_not_the_pose(model, traj):
+    from redpar_ros.model import SingularPoseError
+    ctrl, X, w = _warmed('gpc', model, traj)
+    with pytest.raises(ValueError, match=r'reference y\[0\] must be finite') as err:
+        ctrl.step(X, _with(w, 'y', 0, 0, NAN))
+    assert not isinstance(err.value, SingularPoseError)
+    with pytest.raises(ValueError, match=r'reference yddot\[3\] must be finite'):
+        ctrl.prepare(_with(w, 'yddot', 3, 0, NAN))
+
+
+def test_gpc_reference_pose_out_of_reach_changes_nothing(model, traj):
+    """A reachable state, a reference the model cannot compute: its error, nothing changed."""
+    from redpar_ros.model import SingularPoseError
+    from redpar_ros.trajectory import ReferenceWindow
+    _the_same_after('gpc', model, traj,
+                    lambda c, X, w: c.step(X, ReferenceWindow(w.t, w.y + 10.0, w.ydot, w.yddot)),
+                    'outside the reachable set', error=SingularPoseError)
+
+
+_X = object()  # (the good state, in BAD_RESETS)
+BAD_RESETS = [
+    ((np.full(6, NAN),), {}, r'state must be finite'),
+    ((np.zeros(5),), {}, r'state must have shape \(6,\), got \(5,\)'),
+    (('abc',), {}, r"state must be 6 numbers, got 'abc'"),
+    ((None,), {}, r'state must be 6 numbers, got None'),
+    ((_X,), {'u_prev': [NAN, 0.0, 0.0, 0.0]}, r'u_prev must be finite, got \[nan'),
+    ((_X,), {'u_prev': [0.0, 0.0, 0.0]}, r'u_prev must have shape \(4,\), got \(3,\)'),
+    ((_X,), {'u_prev': 'abcd'}, r"u_prev must be 4 numbers, got 'abcd'"),
+]
+
+
+@pytest.mark.parametrize('name', STRATEGIES_ALL)
+@pytest.mark.parametrize('args,kwargs,match', BAD_RESETS,
+                         ids=['state-nan', 'state-5', 'state-str', 'state-none', 'u-nan', 'u-3',
+                              'u-str'])
+def test_a_refused_reset_names_its_input_and_changes_nothing(model, traj, name, args, kwargs,
+                                                             match):
+    def bad(c, X, w):
+        c.reset(*(X if a is _X else a for a in args), **kwargs)
+    _the_same_after(name, model, traj, bad, match)
+    _the_same_after(name, model, traj, lambda c, X, w: c.resume(*(
+        X if a is _X else a for a in args), kwargs.get('u_prev', np.zeros(4))), match)
+
+
+@pytest.mark.parametrize('name', STRATEGIES_ALL)
+@pytest.mark.parametrize('torque,match', [
+    ([NAN, 0.0, 0.0, 0.0], r'torque must be finite, got \[nan'),
+    ([0.0, 0.0, 0.0], r'torque must have shape \(4,\), got \(3,\)'),
+    ([1e6, 0.0, 0.0, -1e300], r"torque of \['drive_1', 'drive_4'\] is beyond the torque limit "
+                              r'20 N m: got \[1000000.0'),
+    ([0.0, 20.001, 0.0, 0.0], r"torque of \['drive_2'\] is beyond the torque limit 20 N m"),
+], ids=['nan', 'short', 'huge', 'just-beyond'])
+def test_an_applied_torque_that_cannot_be_is_refused(model, traj, name, torque, match):
+    _the_same_after(name, model, traj, lambda c, X, w: c.applied(torque), match)
+
+
+def test_an_applied_torque_at_the_limit_is_taken(model):
+    """The plant's saturated torques, exactly at the limit (and a hair beyond by round-off)."""
+    from redpar_ros.plant import Plant
+    ctrl = make_controller('smc', model)
+    plant = Plant(model)
+    applied = plant.saturate([1e3, -1e3, 20.0, -5.0]).applied
+    assert applied.tolist() == [20.0, -20.0, 20.0, -5.0]
+    ctrl.applied(applied)
+    assert ctrl.last_u.tolist() == [20.0, -20.0, 20.0, -5.0]
+    ctrl.applied([20.0 * (1 + 1e-10), -20.0, 0.0, 0.0])    # round-off: within 1e-9 relative
+    assert ctrl.last_u[0] == 20.0 * (1 + 1e-10)

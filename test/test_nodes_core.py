@@ -460,3 +460,130 @@ def test_a_controller_started_mid_motion_catches_the_reference(model, traj, stra
     err = np.array(err)
     assert err[0] > 0.1                                   # it did start far away
     assert err[1500:].max() < 10e-6, err[1500:].max()     # [m]
+
+
+# --------------------------------------------------------------- bad arguments
+NAN = float('nan')
+
+
+@pytest.mark.parametrize('value', [NAN, -1.0, 0.0, -math.inf, 'fast', True, None])
+def test_a_bad_feedback_timeout_is_refused_by_name(model, value):
+    with pytest.raises(ParameterError, match=r'feedback_timeout must be a time > 0 s \(inf: '
+                                             r'none\), got ' + repr(value).replace('(', r'\(')):
+        ControlLoop(model, DT, 'idc', feedback_timeout=value)
+    loop = ControlLoop(model, DT, 'idc', feedback_timeout=0.01)
+    assert ControlLoop(model, DT, 'idc').feedback.timeout == math.inf   # (the default: none)
+    with pytest.raises(ParameterError, match='feedback_timeout must be a time > 0 s'):
+        loop.feedback.timeout = value
+    assert loop.feedback.timeout == 0.01
+
+
+@pytest.mark.parametrize('kwargs, match', [
+    ({'timeout': NAN}, r'timeout must be a time > 0 s \(inf: none\), got nan'),
+    ({'timeout': -1.0}, r'timeout must be a time > 0 s \(inf: none\), got -1.0'),
+    ({'timeout': 0.01, 'steps': -5}, r'steps must be in \[0, inf\], got -5'),
+    ({'timeout': 0.01, 'steps': 2.5}, r'steps must be an integer, got 2.5'),
+    ({'timeout': 0.01, 'steps': math.inf}, r'steps must be finite, got inf'),
+    ({'timeout': 0.01, 'max_catch_up': -1}, r'max_catch_up must be in \[1, inf\], got -1'),
+    ({'timeout': 0.01, 'max_catch_up': 0}, r'max_catch_up must be in \[1, inf\], got 0'),
+    ({'timeout': 0.01, 'max_catch_up': NAN}, r'max_catch_up must be finite, got nan'),
+    ({'timeout': 0.01, 'max_catch_up': 'ten'}, r"max_catch_up must be a number .*got 'ten'"),
+])
+def test_bad_plant_loop_arguments_are_refused_by_name(model, kwargs, match):
+    from redpar_ros.loop import PlantLoop
+    plant = Plant(model, dt=DT)
+    with pytest.raises(ParameterError, match=match):
+        PlantLoop(plant, **kwargs)
+    loop = PlantLoop(plant, timeout=0.01)
+    with pytest.raises(ParameterError, match='timeout must be a time > 0 s'):
+        loop.hold.timeout = NAN
+    assert loop.hold.timeout == 0.01
+    with pytest.raises(ParameterError, match=r'dt must be in \(0, inf\], got 0'):
+        StepSchedule(0.0)
+    with pytest.raises(ParameterError, match='timeout must be a time > 0 s'):
+        Watchdog(-1.0)
+
+
+@pytest.mark.parametrize('changes, match', [
+    ({'bogus': 1}, r"unknown change 'bogus'; known: strategy, redundancy, preload, "
+                   r'preload_pattern and \(strategy, gain\) pairs'),
+    ({('pid', 'kp'): 1.0}, r"unknown strategy 'pid' in the change \('pid', 'kp'\); known: "),
+    ({('idc', 'bogus'): 1.0}, r"idc: idc has no parameter 'bogus'"),
+    ({('idc',): 1.0}, r"unknown change \('idc',\)"),
+    ({'strategy': 'smc', 'kp': 1.0}, r"unknown change 'kp'"),
+    ({('gpc', 'horizon'): NAN}, r'gpc: horizon must be finite, got nan'),
+    ({('gpc', 'horizon'): math.inf}, r'gpc: horizon must be finite, got inf'),
+    ({('idc', 'kp'): 'abc'}, r"idc: kp must be a list of 3 numbers, got 'abc'"),
+    ({('idc', 'kp'): {'a': 1}}, r"idc: kp must be a list of 3 numbers, got \{'a': 1\}"),
+])
+def test_unknown_or_bad_changes_are_refused_by_name(model, changes, match):
+    loop = ControlLoop(model, DT, 'idc')
+    loop.request({('smc', 'eta'): 1.0})
+    before = {name: loop.params(name) for name in STRATEGIES}
+    with pytest.raises(ParameterError, match=match):
+        loop.request(changes)
+    assert loop.pending == {('smc', 'eta'): 1.0}
+    assert {name: loop.params(name) for name in STRATEGIES} == before
+    assert loop.strategy == 'idc'
+
+
+def _loop_pair(model, traj, strategy, n=5):
+    """Two loops stepped alike n times on a plant's states (torque applied reported)."""
+    loops = [ControlLoop(model, DT, strategy, initial_pose=traj.initial_pose) for _ in range(2)]
+    plant = Plant(model, dt=DT)
+    plant.reset(traj.initial_pose)
+    applied = None
+    for k in range(n):
+        X = plant.state
+        for loop in loops:
+            u = loop.step(X, traj.window(k, 10), u_applied=applied)
+        applied = plant.step(u).applied
+    return loops, plant, applied
+
+
+@pytest.mark.parametrize('strategy', STRATEGIES)
+@pytest.mark.parametrize('bad, match', [
+    ({'u_applied': [1e6, 0.0, 0.0, 0.0]},
+     r"u_applied of \['drive_1'\] is beyond the torque limit 20 N m: got \[1000000.0, 0.0"),
+    ({'u_applied': [NAN, 0.0, 0.0, 0.0]}, r'u_applied must be finite, got \[nan'),
+    ({'u_applied': [0.0, 0.0, 0.0]}, r'u_applied must have shape \(4,\), got \(3,\)'),
+    ({'X': np.full(6, NAN)}, r'must be finite, got \[nan'),
+], ids=['effort-huge', 'effort-nan', 'effort-short', 'state-nan'])
+def test_a_refused_loop_step_changes_nothing(model, traj, strategy, bad, match):
+    """The next steps of a loop that refused a bad state or torque report equal a clean one's."""
+    (clean, dirty), plant, applied = _loop_pair(model, traj, strategy)
+    X = plant.state
+    args = {'X': X, 'u_applied': applied, **bad}
+    with pytest.raises(ValueError, match=match):
+        dirty.step(args['X'], traj.window(5, 10), u_applied=args['u_applied'])
+    assert dirty.cycles == clean.cycles and dirty.late_steps == clean.late_steps
+    for k in range(5, 8):
+        u = clean.step(X, traj.window(k, 10), u_applied=applied)
+        assert np.array_equal(dirty.step(X, traj.window(k, 10), u_applied=applied), u)
+        applied = plant.step(u).applied
+        X = plant.state
+
+
+def test_a_first_step_on_a_bad_reference_starts_nothing(model, traj):
+    """A NaN reference at the first step: no take-over from it (it would never end)."""
+    from redpar_ros.trajectory import ReferenceWindow
+    clean, dirty = (ControlLoop(model, DT, 'idc', initial_pose=traj.initial_pose)
+                    for _ in range(2))
+    w = traj.window(1500, 10)              # moving: the robot at rest is off it
+    X = np.concatenate([traj.initial_pose, np.zeros(3)])
+    y = w.y.copy()
+    y[0, 1] = NAN
+    with pytest.raises(ValueError, match=r'reference y\[0\] must be finite'):
+        dirty.step(X, ReferenceWindow(w.t, y, w.ydot, w.yddot))
+    assert dirty.takeover is None and dirty.cycles == 0 and dirty.takeovers == 0
+    assert np.array_equal(dirty.step(X, w), clean.step(X, w))
+    assert dirty.takeovers == clean.takeovers == 1
+
+
+def test_the_plants_saturated_torque_is_a_valid_report(model, traj):
+    """Efforts exactly at the limit (the plant's clipping) pass the loop's check."""
+    (loop, _), plant, _ = _loop_pair(model, traj, 'smc')
+    applied = plant.saturate([1e3, -1e3, 1e3, -1e3]).applied
+    loop.step(plant.state, traj.window(5, 10), u_applied=applied)
+    assert loop.ctrl.last_u.tolist() != [20.0, -20.0, 20.0, -20.0]   # (its own command now)
+    assert loop.cycles == 6

@@ -915,3 +915,73 @@ def test_the_plant_stamps_on_the_system_clock_when_it_runs_at_another_rate(ctx, 
         assert real.clock_resyncs > 100 and stamps[0][0] == real.origin
     finally:
         real.destroy_node()
+
+
+def test_a_parameter_set_of_a_wrong_type_is_refused_not_fatal(ctx):
+    """
+    Check that gains of a wrong type are refused by name and the node goes on.
+
+    ``idc.kp`` and ``idc.kd`` are dynamically typed (a number or three): a string, a
+    byte array, bools, strings or an unset value reach the node's callback, which
+    refuses them naming the gain (until 2026-12-16 a string or a byte array raised a
+    plain ValueError there: rclpy's FATAL "Exception in 'services' callback"), and
+    nothing changes; a good set is taken after.
+    """
+    from redpar_ros.nodes.controller import ControllerNode
+    ctrl = ControllerNode(context=ctx)
+    try:
+        for name, bad, says in (
+                ('idc.kp', 'abc', "idc: kp must be a list of 3 numbers, got 'abc'"),
+                ('idc.kp', [b'a', b'b', b'c'], 'idc: kp must be a list of 3 numbers'),
+                ('idc.kp', ['a', 'b', 'c'], "idc: kp must be a list of 3 numbers, got ['a'"),
+                ('idc.kd', True, 'idc: kd must be a list of 3 numbers, got True'),
+                ('idc.kd', [True, False, True], 'idc: kd must be a list of 3 numbers'),
+                ('idc.kp', [1.0, 2.0], 'idc: kp must have 3 values, got 2')):
+            res = ctrl.set_parameters([Parameter(name, value=bad)])[0]
+            assert not res.successful and says in res.reason, (bad, res.reason)
+            assert list(ctrl.get_parameter(name).value) == [18000.0 if name == 'idc.kp'
+                                                            else 400.0] * 3
+            assert ctrl.loop.pending == {}
+        # an unexpected error of a check is a refusal too, never an exception into rclpy
+
+        def boom(changes):
+            raise RuntimeError('injected')
+        request, ctrl.loop.request = ctrl.loop.request, boom
+        res = ctrl.set_parameters([Parameter('idc.kp', value=1.0)])[0]
+        assert not res.successful and "['idc.kp']: RuntimeError: injected" in res.reason
+        ctrl.loop.request = request
+        assert ctrl.set_parameters([Parameter('idc.kp', value=17000.0)])[0].successful
+        assert ctrl.loop.pending == {('idc', 'kp'): (17000.0,) * 3}
+    finally:
+        ctrl.destroy_node()
+
+
+def test_feedback_with_an_effort_beyond_the_torque_limit_is_rejected(ctx):
+    """
+    Check that an effort the drives cannot have applied is rejected and changes nothing.
+
+    The plant saturates its torques at the limit (20 N m): an effort beyond it (by more
+    than round-off) is corrupt, and the message is rejected with the reason before the
+    loop sees it (its watchdog not fed). Efforts at the limit are the plant's own.
+    """
+    from redpar_ros.nodes.controller import ControllerNode
+    ctrl = ControllerNode(context=ctx, parameter_overrides=[
+        Parameter('feedback_timeout', value=5.0)])
+    q = RobotModel.default().drive_angles(Trajectory.default().initial_pose).tolist()
+    try:
+        for effort, drives in (([1e6] * 4, DRIVE_NAMES),
+                               ([0.0, 20.001, 0.0, -1e300], ['drive_2', 'drive_4'])):
+            before = ctrl.rejected.total
+            ctrl._on_feedback(serialize_message(joint_state(time.time_ns(), DRIVE_NAMES, q,
+                                                            [0.0] * 4, effort)))
+            assert ctrl.rejected.total == before + 1
+            assert (f'/redpar/joint_states: effort of {list(drives)} is beyond the torque '
+                    'limit 20 N m' in ctrl.rejected.last_reason), ctrl.rejected.last_reason
+            assert ctrl.loop.feedback.last is None and ctrl.fb is None   # nothing used
+        limit = [20.0, -20.0, 20.0 * (1 + 1e-10), -20.0]   # saturated (and round-off)
+        ctrl._on_feedback(serialize_message(joint_state(time.time_ns(), DRIVE_NAMES, q,
+                                                        [0.0] * 4, limit)))
+        assert ctrl.rejected.total == 2 and ctrl.loop.feedback.last is not None
+        assert ctrl.fb[1][2].tolist() == limit   # (kept for the cycle: no reference yet)
+    finally:
+        ctrl.destroy_node()

@@ -17,6 +17,7 @@ from diagnostic_msgs.msg import DiagnosticArray
 import numpy as np
 import pytest
 from rclpy.qos import QoSProfile
+from redpar_ros.model import RobotModel
 from redpar_ros.nodes.bringup import _stop
 from redpar_ros.nodes.common import DRIVE_NAMES, ERROR, joint_state, reference_msg, stamp_ns
 from redpar_ros.trajectory import Trajectory
@@ -93,6 +94,7 @@ def test_bad_messages_and_parameters_are_rejected(ros):  # noqa: F811
     pub = probe.publisher(JointState, '/redpar/joint_states')
     wait_matched(pub)
     q = [0.1] * 4
+    home = RobotModel.default().drive_angles(Trajectory.default().initial_pose).tolist()
     now = clock.now().nanoseconds
     for msg, reason in ((joint_state(now, DRIVE_NAMES, [NAN] + q[1:], q, q),
                          "position of ['drive_1'] is not finite"),
@@ -107,7 +109,10 @@ def test_bad_messages_and_parameters_are_rejected(ros):  # noqa: F811
                                              [0.1, 2.0, -1.0, 0.5], q, q),  # fit no pose
                          'drive angles [0.1, 2.0, -1.0, 0.5]'),
                         (lambda: joint_state(clock.now().nanoseconds + 10**9, DRIVE_NAMES,
-                                             q, q, q), 'in the future')):
+                                             q, q, q), 'in the future'),
+                        (lambda: joint_state(clock.now().nanoseconds, DRIVE_NAMES, home,
+                                             [0.0] * 4, [1e6, 0.0, 0.0, 0.0]),  # (saturates)
+                         "effort of ['drive_1'] is beyond the torque limit 20 N m")):
         print('controller:', rejected(diag, 'controller', '/redpar/joint_states', pub, msg,
                                       reason))
     assert wait_for(lambda: diagnostics_values(diag, 'plant_simulator')[0]['command'] == 'ok',
@@ -118,7 +123,11 @@ def test_bad_messages_and_parameters_are_rejected(ros):  # noqa: F811
                            ({'strategy': 'pid'}, "unknown strategy 'pid'"),
                            ({'preload': 100.0}, 'preload must be below the torque limit 20'),
                            ({'rate_hz': 500.0}, 'read-only'),
-                           ({'smc.jury': [110.0, 0.0]}, r'jury[1]')):
+                           ({'smc.jury': [110.0, 0.0]}, r'jury[1]'),
+                           # dynamically typed (a number or three): any type reaches the node
+                           ({'idc.kp': 'abc'}, "idc: kp must be a list of 3 numbers, got 'abc'"),
+                           ({'idc.kp': [b'a', b'b', b'c']}, 'idc: kp must be a list of 3'),
+                           ({'idc.kd': [True, False, True]}, 'idc: kd must be a list of 3')):
         result, = probe.set_parameters('controller', values)
         assert not result.successful and reason in result.reason, result.reason
         print(f'{values}: rejected, {result.reason!r}')
@@ -381,9 +390,10 @@ def test_a_hung_teardown_ends_the_node_with_its_stacks():
 @pytest.mark.parametrize('node, override, says', [
     ('controller', 'takeover_time:=-1.0', 'takeover_time out of range'),
     ('controller', 'feedback_timeout:=fast', "expecting type 'DOUBLE'"),
+    ('controller', "idc.kp:=['a','b','c']", "idc: kp must be a list of 3 numbers, got ['a'"),
     ('plant_simulator', "initial_pose:=['a','b','c']", "expecting type 'DOUBLE_ARRAY'"),
     ('trajectory_publisher', 'preview:=2.5', "expecting type 'INTEGER'"),
-], ids=['out-of-range', 'controller-type', 'plant-type', 'trajectory-type'])
+], ids=['out-of-range', 'controller-type', 'gain-type', 'plant-type', 'trajectory-type'])
 def test_a_bad_parameter_at_start_is_one_line_and_exit_1(tmp_path, node, override, says):
     """
     Check that a bad parameter at start gives one FATAL line and exit code 1.

@@ -12,13 +12,16 @@ validates all of them before it changes any.
 
 from __future__ import annotations
 
+import array
 from dataclasses import dataclass
 from math import isfinite
 
 import numpy as np
 from redpar_ros.controllers.redundancy import RedundancyResolver
 
-__all__ = ['Controller', 'ParamSpec', 'ParameterError', 'COMMON_PARAMS']
+__all__ = ['Controller', 'ParamSpec', 'ParameterError', 'COMMON_PARAMS',
+           'TORQUE_LIMIT_TOLERANCE', 'check_floats', 'check_reference', 'check_reference_row',
+           'check_torque', 'torque_bounds']
 
 
 class ParameterError(ValueError):
@@ -67,44 +70,245 @@ class ParamSpec:
         return text
 
     def validate(self, name, value):
-        """Return ``value`` converted to its type, or raise ParameterError."""
+        """
+        Return ``value`` converted to its type, or raise ParameterError naming ``name``.
+
+        A number is an int or a float (Python or numpy), never a bool; a vector
+        is a list, tuple or 1-D array of numbers (a single number when
+        ``broadcast``). Anything else (a string, bytes, a dict, None, nested
+        lists) is refused with the value given, never converted.
+        """
         if self.choices:
             if not isinstance(value, str) or value not in self.choices:
                 raise ParameterError(
                     f'{name} must be {self.range_text()}, got {value!r}')
             return value
         if self.length:
-            arr = np.asarray(value, dtype=float) if not isinstance(value, str) else None
-            if arr is None or arr.ndim > 1:
-                raise ParameterError(f'{name} must be a list of {self.length} numbers, '
-                                     f'got {value!r}')
-            if arr.ndim == 0 and self.broadcast:
-                arr = np.full(self.length, float(arr))
-            if arr.shape != (self.length,):
-                raise ParameterError(f'{name} must have {self.length} values, got {value!r}')
-            for v in arr:
+            items = self._vector(name, value)
+            for v in items:
                 self._check_number(name, v)
-            return tuple(float(v) for v in arr)
-        if isinstance(value, bool) or not isinstance(value, (int, float, np.integer,
-                                                             np.floating)):
+            return tuple(items)
+        if not _is_number(value):
             raise ParameterError(f'{name} must be a number in {self.range_text()}, '
                                  f'got {value!r}')
+        try:
+            f = float(value)
+        except OverflowError:  # an int beyond the floats: out of any range here
+            raise ParameterError(f'{name} must be in {self.range_text()}, got {value}') \
+                from None
+        self._check_number(name, f)    # finite and in range, before int() (inf, nan)
         if self.integer:
-            if float(value) != int(value):
+            if f != int(f):
                 raise ParameterError(f'{name} must be an integer, got {value!r}')
-            value = int(value)
+            return int(f)
+        return f
+
+    def _vector(self, name, value):
+        """Return the ``length`` floats of a vector parameter (see :meth:`validate`)."""
+        if isinstance(value, np.ndarray) and value.ndim == 0:
+            value = value.item()
+        if _is_number(value):
+            if not self.broadcast:
+                raise ParameterError(f'{name} must be a list of {self.length} numbers, '
+                                     f'got {value!r}')
+            items = [value] * self.length
+        elif isinstance(value, (str, bytes, bytearray, dict)) or not hasattr(value, '__len__'):
+            raise ParameterError(f'{name} must be a list of {self.length} numbers, '
+                                 f'got {value!r}')
         else:
-            value = float(value)
-        self._check_number(name, value)
-        return value
+            items = list(value)
+            if not all(map(_is_number, items)):
+                raise ParameterError(f'{name} must be a list of {self.length} numbers, '
+                                     f'got {_shown(value)}')
+            if len(items) != self.length:
+                raise ParameterError(f'{name} must have {self.length} values, '
+                                     f'got {len(items)}: {_shown(value)}')
+        try:
+            return [float(v) for v in items]
+        except OverflowError:
+            raise ParameterError(f'{name} must be {self.range_text()}, got {_shown(value)}') \
+                from None
 
     def _check_number(self, name, v):
-        if not np.isfinite(v):
+        if not isfinite(v):
             raise ParameterError(f'{name} must be finite, got {v}')
         if self.lo is not None and (v < self.lo or (self.lo_open and v <= self.lo)):
             raise ParameterError(f'{name} must be in {self.range_text()}, got {v:g}')
         if self.hi is not None and v > self.hi:
             raise ParameterError(f'{name} must be in {self.range_text()}, got {v:g}')
+
+
+def _is_number(value):
+    """Return True for an int or float (Python or numpy), False for a bool and all else."""
+    return (isinstance(value, (int, float, np.integer, np.floating))
+            and not isinstance(value, bool))
+
+
+def _shown(value):
+    """``repr`` of a parameter value for a message; array-likes as a list."""
+    if isinstance(value, (np.ndarray, array.array)):
+        return repr(value.tolist())
+    return repr(value)
+
+
+#: How far a reported torque may exceed the drive's limit (round-off): relative,
+#: absolute [N m]. The drives saturate, so a torque applied beyond is corrupt.
+TORQUE_LIMIT_TOLERANCE = (1e-9, 1e-12)
+
+_NUMERIC_KINDS = frozenset('fiu')  # ndarray dtype kinds of numbers (not bool, str, object)
+_FLOAT64 = np.dtype(float)         # (the hot paths' dtype: one identity test)
+
+
+def check_floats(value, n, name):
+    """
+    Return ``value`` as a list of ``n`` finite floats, or raise ValueError naming ``name``.
+
+    ``value``: a 1-D array of numbers (not bools) or a list / tuple of ints and
+    floats. The message says what was expected and what came (the shape, or
+    the values when one is not finite).
+    """
+    if type(value) is np.ndarray and value.dtype is _FLOAT64 and value.shape == (n,):
+        x = value.tolist()                       # the hot path: a float array
+        if isfinite(sum(x)):                     # (finite unless a value is not, or overflow)
+            return x
+    x = _number_list(value, n, name)
+    if not all(map(isfinite, x)):
+        raise ValueError(f'{name} must be finite, got {x}')
+    return x
+
+
+def _number_list(value, n, name):
+    """:func:`check_floats` without the finiteness check."""
+    if isinstance(value, np.ndarray):
+        kind = value.dtype.kind
+        if kind not in _NUMERIC_KINDS:
+            raise ValueError(f'{name} must be {n} numbers, got {_shown(value)}')
+        if value.shape != (n,):
+            raise ValueError(f'{name} must have shape ({n},), got {value.shape}')
+        return value.tolist() if kind == 'f' else [float(v) for v in value.tolist()]
+    if isinstance(value, (list, tuple, array.array)) and all(map(_is_number, value)):
+        if len(value) != n:
+            raise ValueError(f'{name} must have shape ({n},), got ({len(value)},)')
+        try:
+            return [float(v) for v in value]
+        except OverflowError:  # an int beyond the floats
+            raise ValueError(f'{name} must be finite, got {_shown(value)}') from None
+    raise ValueError(f'{name} must be {n} numbers, got {_shown(value)}')
+
+
+def torque_bounds(limit):
+    """Return the largest |torque| [N m] a drive can report: ``limit`` (4,) plus round-off."""
+    rtol, atol = TORQUE_LIMIT_TOLERANCE
+    return [float(v) * (1.0 + rtol) + atol for v in limit]
+
+
+def check_torque(value, name, bounds=None, drives=None):
+    """
+    Return a torque (4,) [N m] as a new float array, or raise ValueError naming ``name``.
+
+    :func:`check_floats`, and with ``bounds`` (:func:`torque_bounds` of the
+    torque limits) every |value| within them: a torque the drives applied or
+    report never exceeds their limit (they saturate). The message names the
+    drives beyond it by ``drives`` (4 names; default drive_1..drive_4).
+    """
+    if bounds is None:
+        return np.array(check_floats(value, 4, name))
+    if type(value) is np.ndarray and value.dtype is _FLOAT64 and value.shape == (4,):
+        u = value.copy()                         # the hot path: a float array
+        x0, x1, x2, x3 = x = u.tolist()
+    else:
+        x0, x1, x2, x3 = x = _number_list(value, 4, name)
+        u = np.array(x)
+    b0, b1, b2, b3 = bounds
+    # (NaN and inf fail the comparisons too: one test for both)
+    if -b0 <= x0 <= b0 and -b1 <= x1 <= b1 and -b2 <= x2 <= b2 and -b3 <= x3 <= b3:
+        return u
+    check_floats(x, 4, name)                     # raises for a value that is not finite
+    rtol, atol = TORQUE_LIMIT_TOLERANCE
+    limit = [(b - atol) / (1.0 + rtol) for b in bounds]
+    names = drives or [f'drive_{i + 1}' for i in range(4)]
+    beyond = [names[i] for i, (v, b) in enumerate(zip(x, bounds)) if not abs(v) <= b]
+    raise ValueError(f'{name} of {beyond} is beyond the torque limit '
+                     f'{_limit_text(limit)} N m: got {x}')
+
+
+def _limit_text(limit):
+    """Return one limit ``'20'`` when the drives share it, else the list."""
+    first = f'{limit[0]:.9g}'
+    return first if all(f'{v:.9g}' == first for v in limit) else str(
+        [float(f'{v:.9g}') for v in limit])
+
+
+_REFERENCE_FIELDS = ('y', 'ydot', 'yddot')
+
+
+def check_reference(reference, rows):
+    """
+    Return rows 0..``rows``-1 of a reference window's y, ydot and yddot, validated.
+
+    Parameters
+    ----------
+    reference : ReferenceWindow
+        ``y``, ``ydot``, ``yddot`` arrays (n, 3), n >= 1.
+    rows : int
+        Rows the law uses (fewer when the window has fewer).
+
+    Returns
+    -------
+    y, ydot, yddot : lists of rows, each a list of 3 floats
+
+    Raises
+    ------
+    TypeError
+        For an object without the three fields.
+    ValueError
+        Naming the field, and the row of a value that is not finite (nothing
+        is computed from it).
+
+    """
+    try:
+        fields = (reference.y, reference.ydot, reference.yddot)
+    except AttributeError:
+        raise TypeError(f'reference must be a ReferenceWindow, got '
+                        f'{type(reference).__name__}') from None
+    out = []
+    n = None
+    for name, arr in zip(_REFERENCE_FIELDS, fields):
+        if not (isinstance(arr, np.ndarray) and arr.dtype.kind in _NUMERIC_KINDS):
+            raise ValueError(f'reference {name} must be an array of numbers (n, 3), '
+                             f'got {_shown(arr)}')
+        shape = arr.shape
+        if len(shape) != 2 or shape[1] != 3 or shape[0] == 0 or (n is not None
+                                                                 and shape[0] != n):
+            raise ValueError(f'reference {name} must have shape (n, 3) with n >= 1 rows, '
+                             f'as many as y, got {shape}')
+        n = shape[0]
+        out.append(arr[:rows].tolist())
+    y, yd, ydd = out
+    # one sum: finite unless a value is not (or the sum overflows: then the rows are looked at)
+    if not isfinite(sum(map(sum, y)) + sum(map(sum, yd)) + sum(map(sum, ydd))):
+        _check_rows(out)
+    return y, yd, ydd
+
+
+def _check_rows(fields):
+    """Raise ValueError naming the first field and row with a value that is not finite."""
+    for name, values in zip(_REFERENCE_FIELDS, fields):
+        for i, row in enumerate(values):
+            if not all(map(isfinite, row)):
+                raise ValueError(f'reference {name}[{i}] must be finite, got {row}')
+
+
+def check_reference_row(i, row):
+    """
+    Check row ``i`` of a window given as 9 floats (y, ydot, yddot), as :func:`check_reference`.
+
+    Raises ValueError naming the field and the row when a value is not finite.
+    """
+    if not all(map(isfinite, row)):
+        for name, part in zip(_REFERENCE_FIELDS, (row[0:3], row[3:6], row[6:9])):
+            if not all(map(isfinite, part)):
+                raise ValueError(f'reference {name}[{i}] must be finite, got {part}')
 
 
 COMMON_PARAMS = {
@@ -155,6 +359,7 @@ class Controller:
         if not (np.isfinite(self.dt) and self.dt > 0):
             raise ParameterError(f'dt must be a positive period in s, got {dt}')
         self.specs = {**COMMON_PARAMS, **self.PARAMS}
+        self._torque_bounds = torque_bounds(model.torque_limit)
         defaults = {k: s.default for k, s in self.specs.items()}
         defaults.update(self._model_defaults(model))
         self.params = {}
@@ -222,11 +427,18 @@ class Controller:
 
         Fixes the anti-backlash sign of each drive from the null space at the
         current pose (if not fixed yet) so that it holds for the whole motion.
+        Raises ValueError naming ``state`` or ``u_prev`` (wrong size, not
+        numbers, not finite) before anything changes.
         """
-        X = np.asarray(state, float)
+        x, u = self._reset_inputs(state, u_prev)
         if self.resolver.signs is None:
-            self.resolver.fix_signs(self.model.null_space(X[:3]))
-        self.last_u = np.zeros(4) if u_prev is None else np.asarray(u_prev, float).copy()
+            self.resolver.fix_signs(self.model.null_space(x[:3]))
+        self.last_u = np.zeros(4) if u is None else np.array(u)
+
+    def _reset_inputs(self, state, u_prev):
+        """Return the state (6 floats) and ``u_prev`` (4 floats or None), validated."""
+        x = check_floats(state, 6, 'state')
+        return x, None if u_prev is None else check_floats(u_prev, 4, 'u_prev')
 
     def resume(self, state, u):
         """
@@ -261,37 +473,19 @@ class Controller:
         the controller runs on recorded data (what-if replay). Strategies whose
         next step depends on the last input (SMC's perturbation estimate, GPC's
         linearisation point) use it instead of their own command.
+
+        Raises ValueError, changing nothing, for a torque that is not 4 finite
+        numbers or beyond the drives' torque limit (:func:`check_torque`: the
+        drives saturate, so such a report is corrupt). Then
+        :meth:`take_applied`, which a strategy extends to act on it.
         """
-        u = np.array(torque, dtype=float)        # a copy
-        if u.shape == (4,) and all(map(isfinite, u.tolist())):
-            self.last_u = u
+        self.take_applied(check_torque(torque, 'torque', self._torque_bounds))  # (a copy)
+
+    def take_applied(self, torque):
+        """:meth:`applied` of a torque checked already: a (4,) float array [N m], kept."""
+        self.last_u = torque
 
     # -------------------------------------------------------------- helpers
-    @staticmethod
-    def _check_state(state):
-        """Return the state as a float array (6,); ValueError for a wrong size or non-finite."""
-        X = np.asarray(state, dtype=float)
-        if X.shape != (6,):
-            raise ValueError(f'state must have shape (6,), got {X.shape}')
-        if not np.isfinite(X).all():
-            raise ValueError(f'state must be finite, got {X.tolist()}')
-        return X
-
-    @staticmethod
-    def _state_floats(state):
-        """
-        Return the state (6,) as a list of 6 floats.
-
-        ValueError for a wrong size or non-finite.
-        """
-        X = np.asarray(state, dtype=float)
-        if X.shape != (6,):
-            raise ValueError(f'state must have shape (6,), got {X.shape}')
-        x = X.tolist()
-        if not all(map(isfinite, x)):
-            raise ValueError(f'state must be finite, got {x}')
-        return x
-
     def _finish(self, u, info):
         """
         Guard: a non-finite torque is never returned.

@@ -113,7 +113,14 @@ import threading
 
 import numpy as np
 import osqp
-from redpar_ros.controllers.base import Controller, ParameterError, ParamSpec
+from redpar_ros.controllers.base import (
+    check_floats,
+    check_reference,
+    check_reference_row,
+    Controller,
+    ParameterError,
+    ParamSpec,
+)
 from redpar_ros.controllers.redundancy import RedundancyResolver
 from redpar_ros.model import _floats, _solve_sym3, ModelError
 import scipy.linalg
@@ -1267,7 +1274,7 @@ class GPC(Controller):
             self._ff_signs = signs
         return self._ff_resolver.resolve_family(u0, n)[0]
 
-    def _feedforward(self, ry, rv, ra, n_real=None):
+    def _feedforward(self, ry, rv, ra, n_real=None, rows=None):
         """
         U_ref (4N,) [N m]: the mean feedforward torque over each held period.
 
@@ -1284,11 +1291,15 @@ class GPC(Controller):
         from the last one's extrapolated end: then two or three, not N + 1,
         new samples.
         Rows from ``n_real`` on are extrapolated (:meth:`_window`); they get the
-        tau of the last given sample.
+        tau of the last given sample. ``rows``: the given rows as lists of 9
+        floats, when :meth:`_checked_window` made them. A row computed from
+        with a value that is not finite raises ValueError naming its field and
+        row (before the cache changes).
         """
         N = self._N
         m = N + 1 if n_real is None else n_real
-        rows = np.concatenate((ry[:m], rv[:m], ra[:m]), axis=1).tolist()   # m rows of 9
+        if rows is None:
+            rows = np.concatenate((ry[:m], rv[:m], ra[:m]), axis=1).tolist()   # m rows of 9
         old = self._ff_rows
         keep = shift = 0
         if old is not None:
@@ -1309,8 +1320,11 @@ class GPC(Controller):
             tau = np.empty((m, 4))
             if keep:
                 tau[:keep] = self._ff_tau[shift:shift + keep]
-            for j in range(keep, m):
-                tau[j] = self._tau(rows[j])
+            for j in range(keep, m):  # (the rows kept equal rows checked before)
+                row = rows[j]
+                if not isfinite(sum(row)):      # finite unless a value is not (or overflow)
+                    check_reference_row(j, row)  # raises, naming the field and row
+                tau[j] = self._tau(row)
         self._ff_rows, self._ff_tau = rows, tau
         if m < N + 1:
             tau = np.concatenate([tau, np.repeat(tau[-1:], N + 1 - m, axis=0)])
@@ -1322,21 +1336,48 @@ class GPC(Controller):
 
         A window with fewer than N + 1 rows (a shorter preview than the horizon)
         is extended from its last row at constant acceleration; at the end of a
-        trajectory (at rest) that holds the final pose.
+        trajectory (at rest) that holds the final pose. The rows given are
+        validated (:meth:`_checked_window`).
+        """
+        return self._checked_window(reference)[:4]
+
+    def _checked_window(self, reference, full=True):
+        """
+        :meth:`_window`, and the given rows as lists of 9 floats (y, ydot, yddot).
+
+        Raises ValueError (TypeError for an object that is no window) naming the
+        field and the row of a value that is not finite, or the wrong shape, in
+        any row the horizon uses: before anything is computed from them.
+        Without ``full`` the values are left to :meth:`_feedforward`, which
+        checks each row it computes from (the others equal rows it checked).
         """
         N = self._N
-        ry = np.asarray(reference.y, float)
-        rv = np.asarray(reference.ydot, float)
-        ra = np.asarray(reference.yddot, float)
-        m = ry.shape[0]
+        try:
+            ry = np.asarray(reference.y, float)
+            rv = np.asarray(reference.ydot, float)
+            ra = np.asarray(reference.yddot, float)
+            m = ry.shape[0]
+            k = m if m < N + 1 else N + 1
+            given = np.concatenate((ry[:k], rv[:k], ra[:k]), axis=1)   # k rows of 9
+            ok = m > 0 and ry.shape == rv.shape == ra.shape and given.shape == (k, 9)
+        except (AttributeError, TypeError, ValueError, IndexError):
+            ok = False
+        if not ok:
+            check_reference(reference, N + 1)        # raises, naming what is wrong
+            raise ValueError('reference must have y, ydot, yddot of one shape (n, 3)')
+        rows = given.tolist()
+        # one sum: finite unless a value is not (or the sum overflows: then the rows are looked at)
+        if full and not isfinite(sum(map(sum, rows))):
+            for i, row in enumerate(rows):
+                check_reference_row(i, row)       # raises, naming the field and row
         if m >= N + 1:
-            return ry[:N + 1], rv[:N + 1], ra[:N + 1], N + 1
+            return ry[:N + 1], rv[:N + 1], ra[:N + 1], N + 1, rows
         tau = (np.arange(1, N + 2 - m) * self.dt)[:, None]
         y1, v1, a1 = ry[-1], rv[-1], ra[-1]
         ry = np.vstack([ry, y1 + v1 * tau + 0.5 * a1 * tau ** 2])
         rv = np.vstack([rv, v1 + a1 * tau])
         ra = np.vstack([ra, np.repeat(a1[None], N + 1 - m, axis=0)])
-        return ry, rv, ra, m
+        return ry, rv, ra, m, rows
 
     def _discretize(self, Xl, dA, dV, Bl, acc, u):
         """
@@ -1463,11 +1504,21 @@ class GPC(Controller):
         bool
             True when a step was prepared.
 
+        Raises
+        ------
+        ValueError
+            For a window with a value that is not finite in the rows the
+            horizon uses (as :meth:`step`), before anything changes (when it
+            would prepare: the cases above that do not look at the window return
+            False).
+
         """
-        self._prep = None
         lin = self._lin
         if lin is None or self._solver == 'qp' or not self._lam > 0.0:
+            self._prep = None
             return False
+        ry, rv, ra, n_real, rows = self._checked_window(reference)   # (raises first)
+        self._prep = None
         Xb, Phi0, W0, z0 = lin
         if z0 is not None:                           # after a prepared step: X_hat(k) + Phi z0
             Xb = Xb + Phi0 @ np.asarray(z0, float)
@@ -1482,8 +1533,8 @@ class GPC(Controller):
             return False
         Phi, W = self._discretize(Xl, dA, dV, Bl, acc, ul)
         G, f, H = self._predict.with_free_response(Phi, W)
-        ry, rv, ra, n_real = self._window(reference)
-        U_ref = self._feedforward(ry, rv, ra, n_real) if self._ff else np.zeros(4 * self._N)
+        U_ref = (self._feedforward(ry, rv, ra, n_real, rows) if self._ff
+                 else np.zeros(4 * self._N))
         rhs = np.empty((G.shape[0], 7))
         rhs[:, 0] = (ry[1:] - Xn[:3]).reshape(-1)
         rhs[:, 0] -= f
@@ -1509,7 +1560,10 @@ class GPC(Controller):
 
     def _prepared_step(self, p, state):
         """Return the step from a _Prepared one, or None when it does not apply (see prepare)."""
-        X = np.asarray(state, float)
+        try:
+            X = np.asarray(state, float)
+        except (TypeError, ValueError):
+            return None                      # (the full step says why)
         if X.shape != (6,) or self.last_u.tolist() != p.u:
             return None
         out = self._c_prepared(p, X) if self._c is not None else self._py_prepared(p, X)
@@ -1553,24 +1607,35 @@ class GPC(Controller):
 
         After :meth:`prepare` with this ``reference`` object: the prepared
         path where it applies (``last_info["prepared"]``), else the full step.
+
+        Raises ValueError, before anything changes, for a state that is not 6
+        finite numbers or a reference window with a value that is not finite
+        in rows 0..N (the rows the horizon uses; the message names the field
+        and row), and the model's ModelError for a pose it cannot compute.
         """
-        p, self._prep = self._prep, None
-        if p is not None and reference is p.ref:
+        p = self._prep
+        if p is not None and reference is p.ref:   # (its window validated by prepare)
+            # None, changing nothing, where it does not apply: also for a state that
+            # is not finite (outside PREPARED_MAX_DEVIATION), which the full step refuses
             u = self._prepared_step(p, state)
             if u is not None:
+                self._prep = None
                 return u
-        self._lin = None
+        # The full step's inputs are validated before anything changes (ValueError
+        # naming them): the state, the window's shape and (by _feedforward when it
+        # runs, on the rows it computes from) its values.
+        Xl = check_floats(state, 6, 'state')
+        ry, rv, ra, n_real, rows = self._checked_window(reference, full=not self._ff)
         X = np.asarray(state, float)
         N = self._N
         lam = self._lam
-        if self._anti and self.resolver.signs is None:
-            self.resolver.fix_signs(self.model.null_space(X[:3]))
         u_lin = self.last_u
         # Eq. (2) linearised at X(k), u(k-1): Xdot ~ xdot + A_c (X - X(k)) + B_c (u - u(k-1)),
         # on Python floats (model._linearize_terms: the lower blocks of A_c and B_c, a).
-        Xl = _floats(X, 6, 'state')
         u0, u1, u2, u3 = _floats(u_lin, 4, 'u(k-1)')
         dA, dV, Bl, acc = self.model._linearize_terms(Xl, [u0, u1, u2, u3])
+        if self._anti and self.resolver.signs is None:
+            self.resolver.fix_signs(self.model.null_space(X[:3]))
         # Eq. (3), exact at dt, in the deviation z = X - X(k) (z(0) = 0):
         # z(j+1) = Phi z(j) + Gamma u(j) + c,  c = Psi (xdot - B_c u(k-1)), from
         # Y = [A_c, B_c, xdot - B_c u(k-1)] dt (6, 11); xdot - B_c u(k-1) = (ydot, f(y, ydot)).
@@ -1578,10 +1643,11 @@ class GPC(Controller):
         Gamma, c = W[:, :4], W[:, 4]
         # Eq. (4)-(5): y_hat - C X(k) = G U + f over k+1..k+N.
         G, f = self._predict.from_block(Phi, W)
-        ry, rv, ra, n_real = self._window(reference)
         res = (ry[1:] - X[:3]).reshape(-1)               # w - C X(k) ...
         res -= f                                         # ... - f: w - y_hat(U = 0)
-        U_ref = self._feedforward(ry, rv, ra, n_real) if self._ff else np.zeros(4 * N)
+        U_ref = self._feedforward(ry, rv, ra, n_real, rows) if self._ff else np.zeros(4 * N)
+        # (a state or reference pose the model cannot compute raised by now: nothing changed)
+        self._prep = self._lin = None
         lb, ub = self._bounds()
         # Eq. (6)-(7): (G^T G + lambda I) U = G^T (w - f) + lambda U_ref.
         U_cf = self._closed_form(G, res, U_ref)

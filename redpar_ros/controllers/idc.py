@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
-from redpar_ros.controllers.base import Controller, ParamSpec
+from math import isfinite
+
+from redpar_ros.controllers.base import check_floats, check_reference, Controller, ParamSpec
 from redpar_ros.controllers.redundancy import min_norm_and_null_for
 
 __all__ = ['IDC']
@@ -62,7 +64,14 @@ class IDC(Controller):
         state : (6,) array_like
             X = (y, ydot) [m, m, rad, m/s, m/s, rad/s]
         reference : ReferenceWindow
-            y, ydot, yddot (n, 3), sample 0 = now
+            y, ydot, yddot (n, 3), sample 0 = now; rows 0 and (``zoh``) 1 must
+            be finite
+
+        Raises
+        ------
+        ValueError
+            Naming the state or the reference's field and row (wrong shape, not
+            finite), before anything is computed.
 
         """
         return self._law(state, reference, self._kp, self._kd)
@@ -88,14 +97,25 @@ class IDC(Controller):
                          tuple(v * s for v in self._kd))
 
     def _law(self, state, reference, kp, kd):
-        y0, y1, y2, v0, v1, v2 = self._state_floats(state)
-        ry, rv, ra = reference.y[0], reference.ydot[0], reference.yddot[0]
-        a0, a1, a2 = ra.tolist()
-        if self._zoh and len(reference.yddot) > 1:
-            n0, n1, n2 = reference.yddot[1].tolist()
-            a0, a1, a2 = 0.5 * (a0 + n0), 0.5 * (a1 + n1), 0.5 * (a2 + n2)
-        p0, p1, p2 = ry.tolist()
-        w0, w1, w2 = rv.tolist()
+        # The inputs are validated before anything is computed from them: the state,
+        # and the reference's rows used (one sum: finite unless a value is not;
+        # check_reference names the field and row, cheaper than checking each value)
+        y0, y1, y2, v0, v1, v2 = check_floats(state, 6, 'state')
+        rows = 2 if self._zoh else 1
+        try:
+            p0, p1, p2 = reference.y[0].tolist()
+            w0, w1, w2 = reference.ydot[0].tolist()
+            a0, a1, a2 = reference.yddot[0].tolist()
+            total = p0 + p1 + p2 + w0 + w1 + w2 + a0 + a1 + a2
+            if rows > 1 and len(reference.yddot) > 1:
+                n0, n1, n2 = reference.yddot[1].tolist()
+                total += n0 + n1 + n2
+                a0, a1, a2 = 0.5 * (a0 + n0), 0.5 * (a1 + n1), 0.5 * (a2 + n2)
+        except (AttributeError, IndexError, TypeError, ValueError):
+            check_reference(reference, rows)  # raises, naming what is wrong
+            raise
+        if not isfinite(total):
+            check_reference(reference, rows)  # raises (unless the sum overflowed)
         q0 = a0 + kd[0] * (w0 - v0) + kp[0] * (p0 - y0)                 # eq. (11), (13)
         q1 = a1 + kd[1] * (w1 - v1) + kp[1] * (p1 - y1)
         q2 = a2 + kd[2] * (w2 - v2) + kp[2] * (p2 - y2)

@@ -2,10 +2,10 @@
 
 from __future__ import annotations
 
-from math import exp
+from math import exp, isfinite
 
 import numpy as np
-from redpar_ros.controllers.base import Controller, ParamSpec
+from redpar_ros.controllers.base import check_floats, check_reference, Controller, ParamSpec
 from redpar_ros.controllers.redundancy import min_norm_and_null_for
 from redpar_ros.model import _chol3, _chol_solve3
 
@@ -75,16 +75,23 @@ class SMC(Controller):
         self._min_norm = min_norm_and_null_for(self.model)   # in C where the model is
 
     def reset(self, state, u_prev=None):
-        """Start from ``state`` (6,); Psi is estimated from the next step on."""
-        super().reset(state, u_prev)
-        self._psi_est = [0.0] * 6
-        self._pred = None
-        self._prev = None
-        if u_prev is not None:
+        """
+        Start from ``state`` (6,); Psi is estimated from the next step on.
+
+        ValueError for a bad ``state`` or ``u_prev`` (see the base class), and
+        the model's error for a pose it cannot compute, before anything changes.
+        """
+        x, u = self._reset_inputs(state, u_prev)
+        pred = None
+        if u is not None:
             # Predict the next state under the torque being applied, so that
             # Psi(k-1) is available at the first step (bumpless switching).
-            A, Jq, chol, _ = self._discrete(self._state_floats(state))
-            self._pred = self._predict(A, Jq, chol, np.asarray(u_prev, float).tolist())
+            A, Jq, chol, _ = self._discrete(x)
+            pred = self._predict(A, Jq, chol, u)
+        super().reset(state, u_prev)
+        self._psi_est = [0.0] * 6
+        self._pred = pred
+        self._prev = None
 
     def applied(self, torque):
         """
@@ -133,25 +140,42 @@ class SMC(Controller):
         state : (6,) array_like
             X = (y, ydot) [m, m, rad, m/s, m/s, rad/s]
         reference : ReferenceWindow
-            y, ydot (n, 3); samples 0 (now) and 1 (next)
+            y, ydot (n, 3); samples 0 (now) and 1 (next), which must be finite
+
+        Raises
+        ------
+        ValueError
+            Naming the state or the reference's field and row, before anything
+            changes (a step that raises keeps no estimate).
 
         """
-        x = self._state_floats(state)
+        # The inputs are validated before anything changes: the state, and the
+        # reference's rows used (one sum: finite unless a value is not;
+        # check_reference names the field and row, cheaper than checking each value)
+        x = check_floats(state, 6, 'state')
+        try:
+            yd0, vd0 = reference.y[0].tolist(), reference.ydot[0].tolist()
+            if len(reference.y) > 1:
+                yd1, vd1 = reference.y[1].tolist(), reference.ydot[1].tolist()
+            else:
+                yd1, vd1 = yd0, vd0
+            total = sum(yd0 + vd0 + yd1 + vd1)
+            if len(yd0) != 3 or len(vd0) != 3:  # (rows 0 and 1 of an array: one length)
+                raise ValueError('reference rows of 3 values expected')
+        except (AttributeError, IndexError, TypeError, ValueError):
+            check_reference(reference, 2)  # raises, naming what is wrong
+            raise
+        if not isfinite(total):
+            check_reference(reference, 2)  # raises (unless the sum overflowed)
         c1, c2 = self._c1, self._c2
         A, Jq, chol, Mv = self._discrete(x)
-        psi = self._psi_est
+        psi, pred = self._psi_est, self._pred
         if self._prev is not None:  # X(k) predicted at k-1 with the torque applied since
-            self._pred = self._predict(*self._prev, self.last_u.tolist())
-        if self._pred is not None:
-            raw = [a - b for a, b in zip(x, self._pred)]         # eq. (26): Psi(k-1)
+            pred = self._predict(*self._prev, self.last_u.tolist())
+        if pred is not None:
+            raw = [a - b for a, b in zip(x, pred)]               # eq. (26): Psi(k-1)
             beta = self._beta
             psi = [beta * p + (1.0 - beta) * r for p, r in zip(psi, raw)] if beta else raw
-            self._psi_est = psi
-        yd0, vd0 = reference.y[0].tolist(), reference.ydot[0].tolist()
-        if len(reference.y) > 1:
-            yd1, vd1 = reference.y[1].tolist(), reference.ydot[1].tolist()
-        else:
-            yd1, vd1 = yd0, vd0
         decay, eta = self._decay, self._eta
         kappa = 0.5 * c1 * self.dt * self.dt + c2 * self.dt    # C B = kappa g
         sl, b = [], []
@@ -170,7 +194,8 @@ class SMC(Controller):
               m02 * b[0] + m12 * b[1] + m22 * b[2])
         u0, n = self._min_norm(list(zip(*Jq)), Mb)
         u, info = self.resolver.resolve_floats(u0, n)
-        u = self._finish(u, info)
+        u = self._finish(u, info)       # (raises for a non-finite torque: nothing kept)
+        self._psi_est, self._pred = psi, pred
         self._prev = (A, Jq, chol)      # for the prediction that Psi(k) compares with
         info['sliding'] = np.array(sl)
         return u

@@ -156,7 +156,7 @@ SPIN_TIMEOUT = 0.1
 """[s] longest time :func:`spin` stays in the executor: how soon a signal is seen."""
 
 
-def init(args=None):
+def init(args=None, name='rclpy'):
     """
     ``rclpy.init`` for a ``main()``; returns the stop list (SIGINT/SIGTERM append to it).
 
@@ -167,13 +167,29 @@ def init(args=None):
     Task whose ``__del__`` printed ``Exception ignored in: Future.__del__ ...
     'Task' object has no attribute '_exception'`` at exit. Here a signal
     only sets a flag, and :func:`spin` returns at its next check.
+
+    Arguments rcl refuses (``--params-file`` of a missing or malformed file, a bad
+    ``--ros-args`` rule, a non-numeric ``ROS_DOMAIN_ID``): one FATAL log line
+    ``cannot start: ...`` from the logger ``name``, then ``SystemExit(1)``
+    (rcl logs its own ERROR line before it).
     """
+    import re
+
     import rclpy
+    from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
     from rclpy.signals import SignalHandlerOptions
     stop = []
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda signum, _frame: stop.append(signum))
-    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+    try:
+        rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+    except _rclpy.RCLError as exc:
+        # (without rcl's source locations, ", at /project/src/parser.c:271")
+        text = ' '.join(re.sub(r',? at \S+:\d+', '', str(exc)).split())
+        rclpy.logging.get_logger(name).fatal(f'cannot start: {text}')
+        for sig in (signal.SIGINT, signal.SIGTERM):  # exit 1, also when a signal comes
+            signal.signal(sig, signal.SIG_IGN)       # while the interpreter shuts down
+        raise SystemExit(1) from None
     return stop
 
 
@@ -371,13 +387,17 @@ def run_node(cls, name, args=None, until=None, linger=0.25):
     The heap is frozen (:func:`freeze_heap`) before spinning; with
     ``$REDPAR_RT_PRIORITY`` set, the process first gets that real-time
     priority (:func:`priority_from_env`). Returns the exit
-    code: 0, or 1 for a bad parameter or file. SIGINT and SIGTERM end it
-    without a traceback.
+    code: 0, or 1 for a bad parameter or file (ROS arguments rcl refuses, a
+    missing or malformed ``--params-file`` among them: one FATAL line, :func:`init`).
+    SIGINT and SIGTERM end it without a traceback.
     """
     import rclpy
     from rclpy.executors import ExternalShutdownException
     priority = priority_from_env()  # before rclpy starts its threads
-    stop = init(args)
+    try:
+        stop = init(args, name)
+    except SystemExit as exc:  # (init logged why)
+        return exc.code
     node, code = create(cls, name)
     if node is None:
         return code
@@ -1384,13 +1404,19 @@ def declare_strategy_parameters(node, loop):
 
     Defaults are the live controllers' values (robot file, then ``PARAMS``);
     values from a params file that differ are staged on ``loop`` (validated:
-    ParameterError for a bad one). Returns the ROS name -> (strategy, key) map.
+    ParameterError for a bad one, naming it, also for a value of the wrong type,
+    which a vector's dynamic typing lets through: ``idc.kp:=['a','b','c']``).
+    Returns the ROS name -> (strategy, key) map.
     """
     names, changed = {}, {}
     for name, (strategy, key, spec) in strategy_parameters().items():
         default = to_ros(loop.params(strategy)[key])
         value = node.declare_parameter(name, default, spec_descriptor(spec)).value
-        if to_ros(value) != default:
+        try:
+            same = to_ros(value) == default
+        except (TypeError, ValueError):  # not numbers: loop.request says why, by name
+            same = False
+        if not same:
             changed[(strategy, key)] = value
         names[name] = (strategy, key)
     loop.request(changed)

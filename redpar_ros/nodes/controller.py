@@ -18,7 +18,14 @@ import numpy as np
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.node import Node
 from redpar_ros.controllers import COMMON_PARAMS, ParameterError
-from redpar_ros.loop import check_takeover_time, ControlLoop, CycleStats, LawTimes
+from redpar_ros.controllers.base import check_torque, torque_bounds
+from redpar_ros.loop import (
+    check_takeover_time,
+    check_timeout,
+    ControlLoop,
+    CycleStats,
+    LawTimes,
+)
 from redpar_ros.model import model_path, ModelError, RobotModel
 from redpar_ros.nodes.common import (
     CallbackErrors,
@@ -37,7 +44,6 @@ from redpar_ros.nodes.common import (
     LogThrottle,
     loop_publisher,
     loop_subscription,
-    MessageError,
     PolledInput,
     PROBE_REPEAT,
     ReadersGate,
@@ -76,6 +82,7 @@ class ControllerNode(Node):
                                 feedback_timeout=p.feedback_timeout,
                                 takeover_time=p.takeover_time, gap_fallback=p.gap_fallback)
         self.gains = declare_strategy_parameters(self, self.loop)  # idc.kp, gpc.lambda, ...
+        self.effort_bounds = torque_bounds(self.loop.model.torque_limit)  # (round-off added)
         self.add_on_set_parameters_callback(self._on_set)
         self.strict = bool(self.get_parameter('use_sim_time').value)
         self.loop.realtime = not self.strict  # bounded steps (gpc.qp_time_limit) in real time
@@ -125,17 +132,23 @@ class ControllerNode(Node):
                 changes[self.gains[p.name]] = named[p.name] = p.value
             elif p.name == 'strategy' or p.name in COMMON_PARAMS:
                 changes[p.name] = named[p.name] = p.value
-        try:
+        try:  # everything validated before anything is applied
             takeover = [check_takeover_time(p.value) for p in params
                         if p.name == 'takeover_time']
+            timeout = [check_timeout('feedback_timeout', p.value) for p in params
+                       if p.name == 'feedback_timeout']
             self.loop.request(changes)
         except ParameterError as exc:
             return SetParametersResult(successful=False, reason=str(exc))
+        except Exception as exc:  # noqa: BLE001 - no parameter set may stop the node
+            return SetParametersResult(successful=False, reason=(
+                f'invalid value for {sorted(p.name for p in params)}: '
+                f'{type(exc).__name__}: {exc}'))
         for p in params:
-            if p.name == 'feedback_timeout':
-                self.loop.feedback.timeout = p.value
-            elif p.name == 'gap_fallback':  # (a bool: rclpy rejects another type)
+            if p.name == 'gap_fallback':  # (a bool: rclpy rejects another type)
                 self.loop.gap_fallback = bool(p.value)
+        if timeout:
+            self.loop.feedback.timeout = timeout[-1]
         if takeover:
             self.loop.takeover_time = takeover[-1]  # (the next take-over's)
         if changes:  # throttled: rclpy's logger costs ~0.3-0.7 ms a call, in the loop's
@@ -178,7 +191,9 @@ class ControllerNode(Node):
         topic = STATE_TOPIC[self.source]
         try:
             stamp, data = feedback_from_raw(raw, self.source, self.decode)
-        except MessageError as exc:
+            if data[2] is not None:  # the drives saturate: an effort beyond is corrupt
+                check_torque(data[2], 'effort', self.effort_bounds, DRIVE_NAMES)
+        except ValueError as exc:  # MessageError, or the effort (nothing of it is used)
             return self.rejected(topic, str(exc))
         if not self.strict:  # real time: ROS time is the system clock (no rclpy Time, ~10 us)
             age = (time.time_ns() - stamp) * 1e-9
