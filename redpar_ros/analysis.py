@@ -526,6 +526,16 @@ def _reference_at(run: Run, ref_t: np.ndarray, ref_i: np.ndarray, st_t: np.ndarr
     return inside, y, v, a
 
 
+def _require_values(path: str, topic: str, field: str, stamps: np.ndarray,
+                    values: np.ndarray) -> None:
+    """Raise a RecordingError naming the first message whose ``field`` is empty (NaN rows)."""
+    bad = ~np.isfinite(values).all(axis=1)
+    if bad.any():
+        t_ns = int(stamps[int(np.argmax(bad))])
+        raise RecordingError(f'{path}: {topic}: message at stamp {t_ns} ns has no {field}; '
+                             'the analysis needs them')
+
+
 def load_run(path: str | Path, name: str | None = None) -> AnalyzedRun:
     """
     Read a recording, align it and compute its metrics.
@@ -544,9 +554,12 @@ def load_run(path: str | Path, name: str | None = None) -> AnalyzedRun:
     Raises
     ------
     RecordingError
-        Not an MCAP file, truncated or corrupt, a required topic missing, or no
-        sample stamped alike in the reference, the platform state and the joint
-        states.
+        Not an MCAP file, truncated or corrupt, a required topic missing, a
+        non-finite value in the reference, the platform state or a command
+        (:func:`~redpar_ros.recording.read_run`), a used reference or platform
+        state without positions, or no sample stamped alike in the reference,
+        the platform state and the joint states. A joint state with a
+        non-finite value is kept out (its effort unused) with a note.
 
     """
     path = str(path)
@@ -555,6 +568,14 @@ def load_run(path: str | Path, name: str | None = None) -> AnalyzedRun:
     if not md.get('strategy'):  # a recorder node's file: ask the recording itself
         md = {**_controller_description(path), **{k: v for k, v in md.items() if v}}
     notes: list[str] = []
+    if len(run.js_nonfinite_ns):
+        # feedback the controller node rejects (a driver's NaN): its effort is not
+        # used, the sample takes its saturated command like one without an effort
+        bad = np.isin(run.t_js_ns, run.js_nonfinite_ns)
+        run.effort_applied = np.where(bad[:, None], np.nan, run.effort_applied)
+        notes.append(f'{len(run.js_nonfinite_ns)} {TOPIC_JOINT_STATES} message(s) with a '
+                     f'non-finite value (the first at stamp {int(run.js_nonfinite_ns[0])} ns; '
+                     'the controller node rejects them): their efforts are not used')
     ref_t, ref_i = _first_unique(run.t_ref_ns)
     st_t, st_i = _first_unique(run.t_state_ns)
     common, ri, si = np.intersect1d(ref_t, st_t, assume_unique=True, return_indices=True)
@@ -578,6 +599,13 @@ def load_run(path: str | Path, name: str | None = None) -> AnalyzedRun:
         ref_rows, st_rows = ref_i[ri], st_i[si]
         ref_y_i, ref_v_i, ref_a_i = (run.ref_y[ref_rows], run.ref_ydot[ref_rows],
                                      run.ref_yddot[ref_rows])
+        _require_values(path, TOPIC_REFERENCE, 'positions', run.t_ref_ns[ref_rows], ref_y_i)
+    else:  # every reference is interpolated from: positions and velocities needed
+        _require_values(path, TOPIC_REFERENCE, 'positions', run.t_ref_ns, run.ref_y)
+        _require_values(path, TOPIC_REFERENCE, 'velocities (the interpolation needs them)',
+                        run.t_ref_ns, run.ref_ydot)
+    _require_values(path, TOPIC_PLATFORM_STATE, 'position', run.t_state_ns[st_rows],
+                    run.pose[st_rows])
     torque, lag = _applied_torque(run, common, dt_ns, md, notes)
     keep = np.isfinite(torque).all(axis=1)
     if keep.sum() < 2:

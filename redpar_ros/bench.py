@@ -31,7 +31,9 @@ region, next to the 1 ms sampling period and the targets:
   costs of one cycle's pieces (``ros_costs``). Needs rclpy; skipped without.
 
 The results are merged into ``bench-results.json`` (``--out``): keys of an
-existing file that this run does not produce are kept.
+existing file that this run does not produce are kept. An ``--out`` that is not
+a JSON object (corrupt, a list, a folder) is refused before anything runs
+(one line, exit 2): the file is never replaced by a merge that lost its keys.
 
 Options: ``--quick`` (fewer calls, model and plant only), ``--only
 model|controllers|horizon|ros``, ``--calls N``, ``--horizon-steps K`` (periods
@@ -46,6 +48,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 from pathlib import Path
 import platform
@@ -54,7 +57,8 @@ import time
 
 import numpy as np
 
-__all__ = ['main', 'time_calls', 'bench_model', 'bench_controllers', 'bench_horizon']
+__all__ = ['main', 'time_calls', 'bench_model', 'bench_controllers', 'bench_horizon',
+           'ResultsError', 'read_results', 'write_results', 'check_options']
 # ``ros`` (the real-time ROS loop) is in redpar_ros.nodes.bench_loop: rclpy only there.
 
 PERIOD_US = 1000.0
@@ -269,22 +273,85 @@ def merge(old, new):
     return out
 
 
-def write_results(path, results):
-    """Merge ``results`` into the JSON file ``path`` (created when missing)."""
+class ResultsError(ValueError):
+    """A results file that cannot be merged into (the text says why; nothing was written)."""
+
+
+def read_results(path):
+    """
+    Return the results already in ``path`` (``{}`` when it does not exist).
+
+    Raises
+    ------
+    ResultsError
+        ``path`` is a folder, its folder does not exist, or it is not a readable
+        JSON object (corrupt, truncated, a list): merging would lose its keys.
+
+    """
     path = Path(path)
-    old = {}
-    if path.is_file():
-        try:
-            old = json.loads(path.read_text())
-        except (OSError, ValueError):
-            old = {}
-        if not isinstance(old, dict):
-            old = {}
-    merged = merge(old, results)
+    if path.is_dir():
+        raise ResultsError(f'{path}: is a directory, not a results file')
+    if not path.parent.is_dir():
+        raise ResultsError(f'{path}: cannot write the results: {path.parent} is not a '
+                           'directory')
+    if not path.exists():
+        return {}
+    try:
+        old = json.loads(path.read_text(encoding='utf-8'))
+    except OSError as exc:
+        raise ResultsError(f'{path}: cannot read the results file ({exc.strerror})') from exc
+    except ValueError as exc:  # JSONDecodeError, UnicodeDecodeError
+        raise ResultsError(f'{path}: not a JSON results file ({exc}); give another --out or '
+                           'move it away') from exc
+    if not isinstance(old, dict):
+        raise ResultsError(f'{path}: holds a JSON {type(old).__name__}, not an object of '
+                           'results; give another --out or move it away')
+    return old
+
+
+def write_results(path, results):
+    """
+    Merge ``results`` into the JSON file ``path`` (created when missing).
+
+    Written to ``path.tmp`` and renamed: ``path`` is whole, the old or the new one.
+
+    Raises
+    ------
+    ResultsError
+        See :func:`read_results`, or the file cannot be written; ``path`` is left
+        as it was, no ``.tmp`` file stays.
+
+    """
+    path = Path(path)
+    merged = merge(read_results(path), results)
     tmp = path.with_name(path.name + '.tmp')
-    tmp.write_text(json.dumps(merged, indent=2, sort_keys=True) + '\n')
-    tmp.replace(path)
+    try:
+        tmp.write_text(json.dumps(merged, indent=2, sort_keys=True) + '\n', encoding='utf-8')
+        tmp.replace(path)
+    except OSError as exc:
+        tmp.unlink(missing_ok=True)
+        raise ResultsError(f'{path}: cannot write the results ({exc.strerror or exc})') from exc
     return merged
+
+
+def check_options(args):
+    """Return the error text of the first invalid option of ``args`` (None if all are valid)."""
+    if args.calls is not None and args.calls < 1:
+        return '--calls must be >= 1'
+    if args.horizon_steps < 0:
+        return (f'--horizon-steps must be >= 0 (0: the whole trajectory), '
+                f'got {args.horizon_steps}')
+    if not (math.isfinite(args.ros_duration) and args.ros_duration > 0):
+        return f'--ros-duration must be a number of seconds > 0, got {args.ros_duration}'
+    if args.ros_quiet is not None and not (math.isfinite(args.ros_quiet)
+                                           and 0 < args.ros_quiet <= 100):
+        return f'--ros-quiet must be a percentage in (0, 100], got {args.ros_quiet}'
+    if args.rt_priority != 0 and not 2 <= args.rt_priority <= 99:
+        return ('--rt-priority must be 0 (normal scheduling) or a SCHED_FIFO priority '
+                f'2-99, got {args.rt_priority}')
+    if args.soak is not None and not (math.isfinite(args.soak) and args.soak > 0):
+        return f'--soak must be a number of seconds > 0, got {args.soak}'
+    return None
 
 
 def _row(name, st, target=None, target_p99=None):
@@ -344,10 +411,16 @@ def build_parser():
 def main(argv=None):
     """Entry point of ``redpar-bench``."""
     args = build_parser().parse_args(argv)
-    n_calls = args.calls if args.calls is not None else (2000 if args.quick else 10000)
-    if n_calls < 1:
-        print('redpar-bench: error: --calls must be >= 1', file=sys.stderr)
+    error = check_options(args)
+    if error is None:
+        try:
+            read_results(args.out)  # before the runs, not after them
+        except ResultsError as exc:
+            error = str(exc)
+    if error is not None:
+        print(f'redpar-bench: error: {error}', file=sys.stderr)
         return 2
+    n_calls = args.calls if args.calls is not None else (2000 if args.quick else 10000)
     parts = {args.only} if args.only else (
         {'model'} if args.quick else {'model', 'controllers', 'horizon', 'ros'})
     if args.soak is not None:
@@ -439,8 +512,17 @@ def main(argv=None):
 
     for what, why in skipped.items():
         print(f'  skipped {what}: {why}')
-    write_results(args.out, results)
-    print(f'\nresults merged into {args.out.resolve()}')
+    return _write(args.out, results)
+
+
+def _write(path, results):
+    """Merge into ``path``; exit code 0, or 2 with one line when it cannot be."""
+    try:
+        write_results(path, results)
+    except ResultsError as exc:
+        print(f'redpar-bench: error: {exc}', file=sys.stderr)
+        return 2
+    print(f'\nresults merged into {Path(path).resolve()}')
     return 0
 
 
@@ -455,9 +537,7 @@ def _soak(args):
     signal.signal(signal.SIGTERM, bench_loop._terminate)  # children stopped on exit
     out = bench_loop.soak(args.soak, log=lambda m: print(m, flush=True),
                           rt_priority=args.rt_priority)
-    write_results(args.out, {'ros_soak': out})
-    print(f'\nresults merged into {args.out.resolve()}')
-    return 0
+    return _write(args.out, {'ros_soak': out})
 
 
 if __name__ == '__main__':  # pragma: no cover

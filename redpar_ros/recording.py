@@ -1140,7 +1140,8 @@ class McapRecorder:
     Parameters
     ----------
     path : str or os.PathLike
-        Output file (conventionally ``*.mcap``); created or truncated.
+        Output file (conventionally ``*.mcap``); created or truncated (see
+        ``overwrite``).
     chunk_size : int, optional
         A chunk is ended and written once it holds this many bytes of
         (uncompressed) records [bytes].
@@ -1157,6 +1158,10 @@ class McapRecorder:
         convert``).
     ros_distro : str, optional
         ``ros_distro`` written in the rosbag2 metadata.
+    overwrite : bool, optional
+        False: an existing ``path`` is refused (RecordingError, the file is left
+        as it is; the file is created exclusively, so two recorders cannot both
+        write it). True (default): it is truncated.
 
     Notes
     -----
@@ -1183,6 +1188,7 @@ class McapRecorder:
         fsync: bool = False,
         custom_data: Mapping[str, str] | None = None,
         ros_distro: str = ROS_DISTRO,
+        overwrite: bool = True,
         _initial_rosbag2_metadata: bool = True,
     ) -> None:
         self._chunk_size = operator.index(chunk_size)
@@ -1208,7 +1214,11 @@ class McapRecorder:
         self._start_ns: int | None = None
         self._end_ns: int | None = None
         self._closed = False
-        self._file = open(self._path, 'wb')
+        try:
+            self._file = open(self._path, 'wb' if overwrite else 'xb')
+        except FileExistsError:
+            what = 'is a directory' if self._path.is_dir() else 'the file exists'
+            raise RecordingError(f'{self._path}: {what} (not overwritten)') from None
         try:
             # The mcap writer's own size criterion is disabled: this class decides when
             # a chunk ends, so that it can flush the file right after writing it.
@@ -1573,10 +1583,18 @@ class McapRecorder:
 # --------------------------------------------------------------------------------------
 
 
+_RECOVER_HINT = ('redpar-replay --recover IN OUT (redpar_ros.recording.recover()) salvages '
+                 'its complete chunks')
+
+
 def _open_checked(path: str | os.PathLike) -> io.BufferedReader:
     """Open an MCAP file for reading after checking its start and end magic."""
     p = Path(path)
     if not p.is_file():
+        if p.is_dir():
+            raise RecordingError(f'{p}: is a directory, not a recording (MCAP file)')
+        if p.exists():
+            raise RecordingError(f'{p}: not a regular file')
         raise RecordingError(f'{p}: no such file')
     size = p.stat().st_size
     f = open(p, 'rb')
@@ -1585,16 +1603,14 @@ def _open_checked(path: str | os.PathLike) -> io.BufferedReader:
             raise RecordingError(f'{p}: not an MCAP file (bad magic bytes at the start)')
         if size < 8 + _FOOTER_AND_MAGIC:
             raise RecordingError(
-                f'{p}: truncated MCAP file ({size} bytes, no footer); '
-                'use redpar_ros.recording.recover() to salvage its complete chunks'
+                f'{p}: truncated MCAP file ({size} bytes, no footer); {_RECOVER_HINT}'
             )
         f.seek(-_FOOTER_AND_MAGIC, io.SEEK_END)
         tail = f.read(_FOOTER_AND_MAGIC)
         if tail[-8:] != _MAGIC or tail[0] != Opcode.FOOTER or tail[1:9] != struct.pack('<Q', 20):
             raise RecordingError(
                 f'{p}: truncated or corrupt MCAP file (no footer at the end; the recording '
-                'was probably interrupted); use redpar_ros.recording.recover() to salvage '
-                'its complete chunks'
+                f'was probably interrupted); {_RECOVER_HINT}'
             )
         f.seek(0)
         return f
@@ -1604,10 +1620,8 @@ def _open_checked(path: str | os.PathLike) -> io.BufferedReader:
 
 
 def _read_error(path: Any, exc: BaseException) -> RecordingError:
-    return RecordingError(
-        f'{path}: corrupt MCAP data ({type(exc).__name__}: {exc}); '
-        'use redpar_ros.recording.recover() to salvage its complete chunks'
-    )
+    return RecordingError(f'{path}: corrupt MCAP data ({type(exc).__name__}: {exc}); '
+                          f'{_RECOVER_HINT}')
 
 
 def iter_messages(
@@ -1714,7 +1728,10 @@ class Run:
     as integer nanoseconds; rows are in log-time order. Columns follow
     :data:`COORDINATE_NAMES` (``x_E, y_E, psi``) or :data:`DRIVE_NAMES`
     (``drive_1..drive_4``) whatever the order in the messages. Values a message
-    left empty (e.g. no velocities) are NaN.
+    left empty (e.g. no velocities) are NaN. Every recorded value of the
+    reference, the platform state and the commands is finite (:func:`read_run`
+    refuses others); a joint state may hold a non-finite value (a driver's, which
+    the controller node rejects): its stamp is in ``js_nonfinite_ns``.
     """
 
     t_ref: np.ndarray  # (n,) [s]
@@ -1736,6 +1753,17 @@ class Run:
     effort_applied: np.ndarray  # (j, 4) applied torque [N m]
     metadata: dict[str, str]  # merged "redpar" metadata records
     path: str = ''
+    # stamps of the joint states with a non-finite value (kept as recorded) [ns]
+    js_nonfinite_ns: np.ndarray = dataclasses.field(
+        default_factory=lambda: np.zeros(0, np.int64))
+
+
+def _nonfinite_text(names: Sequence[str], arr: np.ndarray) -> str | None:
+    """Return ``"x_E = nan, psi = inf"`` for the non-finite entries of ``arr``, else None."""
+    bad = np.flatnonzero(~np.isfinite(arr))
+    if not len(bad):
+        return None
+    return ', '.join(f'{names[i]} = {arr[i]}' for i in bad)
 
 
 class _NameMatcher:
@@ -1770,7 +1798,9 @@ class _NameMatcher:
             self._perms[key] = perm
         return perm
 
-    def values(self, perm: np.ndarray, values: Any, field: str, t_ns: int) -> np.ndarray:
+    def values(self, perm: np.ndarray, values: Any, field: str, t_ns: int,
+               finite: bool = True) -> np.ndarray:
+        """Values in the canonical order; RecordingError for a non-finite one if ``finite``."""
         arr = np.asarray(values, dtype=float)
         if arr.size == 0:
             return np.full(len(self.canonical), np.nan)
@@ -1779,7 +1809,14 @@ class _NameMatcher:
                 f'{self.path}: {self.topic}: message at stamp {t_ns} ns has {arr.size} '
                 f'{field} values for {len(perm)} names'
             )
-        return arr[perm]
+        arr = arr[perm]
+        bad = _nonfinite_text(self.canonical, arr) if finite else None
+        if bad:
+            raise RecordingError(
+                f'{self.path}: {self.topic}: message at stamp {t_ns} ns has non-finite '
+                f"{field} ({bad}); a recording of the package's nodes holds none"
+            )
+        return arr
 
 
 def _stack(rows: list, width: int) -> np.ndarray:
@@ -1815,8 +1852,11 @@ def read_run(
     ------
     RecordingError
         Not an MCAP file, truncated or corrupt (see :func:`recover`), a required
-        topic missing or empty, a topic with an unexpected type, or joint names
-        that are unknown, missing or duplicated.
+        topic missing or empty, a topic with an unexpected type, joint names
+        that are unknown, missing or duplicated, or a non-finite value in the
+        reference (``points[0]``), the platform state or a command (named with
+        its topic and stamp). A joint state's non-finite values are kept (see
+        :attr:`Run.js_nonfinite_ns`).
 
     """
     required = list(require)
@@ -1833,6 +1873,7 @@ def read_run(
     t_state, pose, vel = [], [], []
     t_cmd, torque = [], []
     t_js, q, qdot, eff = [], [], [], []
+    js_nonfinite = []
     counts = dict.fromkeys(RUN_TOPICS, 0)
 
     for topic, type_name, _log_ns, msg in iter_messages(path, topics=RUN_TOPICS):
@@ -1864,9 +1905,14 @@ def read_run(
         else:  # TOPIC_JOINT_STATES
             p = js_m.perm(msg.name, t_ns)
             t_js.append(t_ns)
-            q.append(js_m.values(p, msg.position, 'position', t_ns))
-            qdot.append(js_m.values(p, msg.velocity, 'velocity', t_ns))
-            eff.append(js_m.values(p, msg.effort, 'effort', t_ns))
+            row = [js_m.values(p, getattr(msg, f), f, t_ns, finite=False)
+                   for f in ('position', 'velocity', 'effort')]
+            if any(len(getattr(msg, f)) and not np.isfinite(v).all()
+                   for f, v in zip(('position', 'velocity', 'effort'), row)):
+                js_nonfinite.append(t_ns)
+            q.append(row[0])
+            qdot.append(row[1])
+            eff.append(row[2])
 
     missing = [t for t in required if counts.get(t, 0) == 0]
     if missing:
@@ -1903,6 +1949,7 @@ def read_run(
         effort_applied=_stack(eff, 4),
         metadata=metadata,
         path=str(path),
+        js_nonfinite_ns=np.asarray(js_nonfinite, dtype=np.int64),
     )
 
 

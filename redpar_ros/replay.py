@@ -28,7 +28,11 @@ Three modes:
     :func:`redpar_ros.recording.recover`.
 
 A file that is not an MCAP file, is truncated or lacks the topics gives a
-one-line error on stderr and exit code 2.
+one-line error on stderr and exit code 2; so does, for the what-if, a
+non-finite value in the reference, a command or the platform state (named by
+topic and stamp), bad ``redpar`` metadata (``dt``, ``preload``, ``params``) or
+an output that cannot be written. A joint state with a non-finite value gets
+no command, as the controller node rejects it (counted as skipped).
 """
 
 from __future__ import annotations
@@ -39,6 +43,7 @@ from collections.abc import Iterable, Iterator, Mapping, Sequence
 import dataclasses
 import json
 import math
+import os
 from pathlib import Path
 import sys
 from typing import Any
@@ -304,13 +309,17 @@ class WhatIfResult:
     commands : int
         Commands computed (one per usable joint state).
     skipped : int
-        Joint states without a reference or whose angles fit no pose.
+        Joint states without a reference, whose angles fit no pose, or with a
+        non-finite value (``rejected``).
     compared : int
         Commands with a recorded command of the same stamp.
     rms_difference, max_difference : float [N m]
         Over all drives, against the recorded commands (NaN if none compared).
     rms_per_drive : (4,) ndarray [N m]
     recorded_strategy : str
+    rejected : int
+        Of ``skipped``: joint states with a non-finite value, which the controller
+        node rejects (no command).
 
     """
 
@@ -324,6 +333,7 @@ class WhatIfResult:
     max_difference: float
     rms_per_drive: np.ndarray
     recorded_strategy: str
+    rejected: int = 0
 
 
 class _Matcher:
@@ -333,7 +343,9 @@ class _Matcher:
         self.canonical, self.topic, self.path = tuple(canonical), topic, path
         self.cache: dict[tuple, list[int]] = {}
 
-    def __call__(self, names: Sequence[str], values: Any, field: str) -> np.ndarray:
+    def __call__(self, names: Sequence[str], values: Any, field: str, stamp: int,
+                 finite: bool = True, point: int | None = None) -> np.ndarray:
+        """Values in the canonical order; RecordingError for a non-finite one if ``finite``."""
         key = tuple(names)
         perm = self.cache.get(key)
         if perm is None:
@@ -341,17 +353,25 @@ class _Matcher:
                 raise RecordingError(f'{self.path}: {self.topic}: joint names {list(key)}, '
                                      f'expected {list(self.canonical)}')
             perm = self.cache[key] = [key.index(n) for n in self.canonical]
+        where = '' if point is None else f' of point {point}'
         arr = np.asarray(values, dtype=float)
         if arr.shape != (len(perm),):
-            raise RecordingError(f'{self.path}: {self.topic}: {arr.size} {field} values for '
-                                 f'{len(perm)} joints')
-        return arr[perm]
+            raise RecordingError(f'{self.path}: {self.topic}: message at stamp {stamp} ns has '
+                                 f'{arr.size} {field} values{where} for {len(perm)} joints')
+        arr = arr[perm]
+        bad = R._nonfinite_text(self.canonical, arr) if finite else None
+        if bad:
+            raise RecordingError(f'{self.path}: {self.topic}: message at stamp {stamp} ns has '
+                                 f'non-finite {field}{where} ({bad}); a recording of the '
+                                 "package's nodes holds none")
+        return arr
 
 
 @dataclasses.dataclass
 class _Recorded:
     meta: dict
     js: list  # (stamp, log time, q (4,), qdot (4,), effort (4,) or None), log-time order
+    # (with a non-finite value: q None; the controller node rejects such a state)
     refs: dict  # stamp -> (y (m,3), ydot, yddot), the points of the message
     ref_log: list  # (log time, stamp) of the references, log-time order
     cmd: dict  # stamp -> recorded command (4,), the first one of a stamp
@@ -384,21 +404,30 @@ def _load(path: Path, summary: Any) -> _Recorded:
                                  f'expected {TOPIC_TYPES[topic]}')
         stamp = R.stamp_to_ns(msg.header.stamp)
         if topic == TOPIC_JOINT_STATES:
-            effort = js_m(msg.name, msg.effort, 'effort') if len(msg.effort) else None
-            rec.js.append((stamp, log, js_m(msg.name, msg.position, 'position'),
-                           js_m(msg.name, msg.velocity, 'velocity'), effort))
+            effort = (js_m(msg.name, msg.effort, 'effort', stamp, False) if len(msg.effort)
+                      else None)
+            q = js_m(msg.name, msg.position, 'position', stamp, False)
+            qd = js_m(msg.name, msg.velocity, 'velocity', stamp, False)
+            if not (np.isfinite(q).all() and np.isfinite(qd).all()
+                    and (effort is None or np.isfinite(effort).all())):
+                q = None  # the controller node rejects it: no command
+            rec.js.append((stamp, log, q, qd, effort))
         elif topic == TOPIC_REFERENCE:
             if not msg.points:
                 continue
             rec.refs[stamp] = tuple(
-                np.array([ref_m(msg.joint_names, getattr(p, f), f) for p in msg.points])
+                np.array([ref_m(msg.joint_names, getattr(p, f), f, stamp, point=i)
+                          for i, p in enumerate(msg.points)])
                 for f in ('positions', 'velocities', 'accelerations'))
             rec.ref_log.append((log, stamp))
         elif topic == TOPIC_COMMAND:
-            rec.cmd.setdefault(stamp, cmd_m(msg.name, msg.effort, 'effort'))
-        elif ground_truth:
-            rec.truth[stamp] = np.concatenate([ps_m(msg.name, msg.position, 'position'),
-                                               ps_m(msg.name, msg.velocity, 'velocity')])
+            u = cmd_m(msg.name, msg.effort, 'effort', stamp)
+            rec.cmd.setdefault(stamp, u)
+        else:  # TOPIC_PLATFORM_STATE: its values checked, used with ground_truth only
+            X = [ps_m(msg.name, getattr(msg, f), f, stamp) for f in ('position', 'velocity')
+                 if ground_truth or len(getattr(msg, f))]
+            if ground_truth:
+                rec.truth[stamp] = np.concatenate(X)
     if not rec.js or not rec.refs:
         raise RecordingError(f'{path}: no messages on {TOPIC_JOINT_STATES} or {TOPIC_REFERENCE}')
     return rec
@@ -450,13 +479,49 @@ def _robot(path: Path, meta: Mapping[str, str], robot: str | Path | None) -> Rob
     return RobotModel.default()
 
 
-def _dt(rec: _Recorded, model: RobotModel) -> float:
+def _meta_number(path: Path, meta: Mapping[str, str], key: str, positive: bool = False) -> float:
+    """Return the metadata ``key`` as a finite float (> 0 if ``positive``); else RecordingError."""
+    text = meta[key]
+    try:
+        value = float(text)
+    except (TypeError, ValueError):
+        value = math.nan
+    if not math.isfinite(value) or (positive and value <= 0):
+        kind = 'positive number' if positive else 'finite number'
+        raise RecordingError(f'{path}: the {METADATA_NAME!r} metadata has {key} = {text!r}, '
+                             f'not a {kind}')
+    return value
+
+
+def _dt(path: Path, rec: _Recorded, model: RobotModel) -> float:
+    """Return the recorded period: the metadata ``dt``, else the median feedback stamp step."""
     if 'dt' in rec.meta:
-        return float(rec.meta['dt'])
-    stamps = np.array([s for s, _, _ in rec.js])
+        return _meta_number(path, rec.meta, 'dt', positive=True)
+    # a recorder node's file ({'source': 'redpar-recorder'}, no dt)
+    stamps = np.array([js[0] for js in rec.js], dtype=np.int64)
     steps = np.diff(stamps)
     steps = steps[steps > 0]
     return float(np.median(steps)) * 1e-9 if len(steps) else float(model.dt_default)
+
+
+def _recorded_params(path: Path, meta: Mapping[str, str], strategy: str) -> dict[str, Any]:
+    """Return the recorded ``redundancy``, ``preload`` and (same strategy) ``params``."""
+    chosen: dict[str, Any] = {}
+    if meta.get('strategy') == strategy and meta.get('params'):
+        try:
+            params = json.loads(meta['params'])
+        except ValueError:
+            params = None
+        if not isinstance(params, dict):
+            raise RecordingError(f'{path}: the {METADATA_NAME!r} metadata has params = '
+                                 f"{meta['params']!r}, not a JSON object (give --param "
+                                 'NAME=VALUE, or run another strategy)')
+        chosen.update(params)
+    if 'redundancy' in meta:
+        chosen['redundancy'] = meta['redundancy']
+    if 'preload' in meta:
+        chosen['preload'] = _meta_number(path, meta, 'preload')
+    return chosen
 
 
 def what_if(path: str | Path, strategy: str, out: str | Path, *,
@@ -504,6 +569,11 @@ def what_if(path: str | Path, strategy: str, out: str | Path, *,
     src, dst = Path(path), Path(out)
     if dst.exists() and dst.resolve() == src.resolve():
         raise RecordingError('what-if: the output file must differ from the input file')
+    if dst.is_dir():
+        raise RecordingError(f'{dst}: cannot write the what-if output: is a directory')
+    if not dst.parent.is_dir():
+        raise RecordingError(f'{dst}: cannot write the what-if output: {dst.parent} is not '
+                             'a directory')
     if strategy not in CONTROLLERS:
         raise ParameterError(f'unknown strategy {strategy!r}; known: '
                              f"{', '.join(sorted(CONTROLLERS))}")
@@ -511,23 +581,22 @@ def what_if(path: str | Path, strategy: str, out: str | Path, *,
     rec = _load(src, summary)
     meta = rec.meta
     model = _robot(src, meta, robot)
-    dt = _dt(rec, model)
-    chosen: dict[str, Any] = {}
-    if meta.get('strategy') == strategy and meta.get('params'):
-        chosen.update(json.loads(meta['params']))
-    for key in ('redundancy', 'preload'):
-        if key in meta:
-            chosen[key] = meta[key] if key == 'redundancy' else float(meta[key])
+    dt = _dt(src, rec, model)
+    chosen = _recorded_params(src, meta, strategy)
     chosen.update(params or {})
     gains = {k: v for k, v in chosen.items() if k not in COMMON_PARAMS}
     common = {k: v for k, v in chosen.items() if k in COMMON_PARAMS}
     loop = ControlLoop(model, dt, strategy, gains, **common)
 
     commands: dict[int, tuple[int, np.ndarray]] = {}  # joint-state index -> (stamp, u)
-    skipped = 0
+    skipped = rejected = 0
     answered = last = None
     t0 = rec.js[0][0] if rec.js else 0  # the time axis of take-overs, as the node's
     for i, (stamp, log, q, qd, effort) in enumerate(rec.js):
+        if q is None:  # a non-finite value: the node rejects the message
+            skipped += 1
+            rejected += 1
+            continue
         if stamp == answered:  # a state the plant re-sent: answered with the same command
             commands[i] = (stamp, last)
             continue
@@ -571,19 +640,32 @@ def what_if(path: str | Path, strategy: str, out: str | Path, *,
         rms = worst = float('nan')
         per_drive = np.full(len(DRIVE_NAMES), np.nan)
     return WhatIfResult(dst, strategy, chosen, len(commands), skipped, len(diffs), rms, worst,
-                        per_drive, meta.get('strategy', ''))
+                        per_drive, meta.get('strategy', ''), rejected)
 
 
 def _write_what_if(src: Path, dst: Path, summary: Any, rec: _Recorded,
                    commands: Mapping[int, tuple[int, np.ndarray]],
                    whatif_meta: Mapping[str, str]) -> None:
-    """Copy the recording to ``dst`` with ``commands`` on /redpar/command."""
+    """
+    Copy the recording to ``dst`` with ``commands`` on /redpar/command.
+
+    Written to a temporary file next to ``dst``, renamed to ``dst`` once complete: on
+    an error ``dst`` is left as it was.
+    """
     topics = {ch.topic for ch in summary.channels.values()}
     enc = JointStateEncoder(DRIVE_NAMES)
-    f = R._open_checked(src)
+    tmp = dst.with_name(f'.{dst.name}.tmp')
     try:
+        out = McapRecorder(tmp)
+    except OSError as exc:
+        raise RecordingError(f'{dst}: cannot write the what-if output '
+                             f'({exc.strerror or exc})') from exc
+    done = False
+    f = None
+    try:
+        f = R._open_checked(src)
         reader = make_reader(f)
-        with McapRecorder(dst) as out:
+        with out:
             for record in R._read_metadata_records(src):
                 if record.name != R.ROSBAG2_METADATA_NAME:
                     out.add_metadata(record.name, record.metadata)
@@ -617,12 +699,24 @@ def _write_what_if(src: Path, dst: Path, summary: Any, rec: _Recorded,
                     if entry is not None:
                         stamp, u = entry
                         out.write(cmd_cid, enc.encode(stamp, (), (), u), msg.log_time, stamp)
+        os.replace(tmp, dst)
+        done = True
     except RecordingError:
         raise
+    except OSError as exc:  # writing (the input was read once already)
+        raise RecordingError(f'{dst}: writing the what-if output failed '
+                             f'({exc.strerror or exc})') from exc
     except Exception as exc:
         raise _corrupt(src, exc) from exc
     finally:
-        f.close()
+        if f is not None:
+            f.close()
+        if not done:
+            try:
+                out.close()
+            except Exception:  # noqa: BLE001 - the error being raised says more
+                pass
+            tmp.unlink(missing_ok=True)
 
 
 # --------------------------------------------------------------------------------------
@@ -679,10 +773,15 @@ def _parse_params(items: Sequence[str]) -> dict[str, Any]:
 
 
 def _one_line(exc: BaseException) -> str:
-    text = ' '.join(str(exc).split())
-    if 'recover()' in text:
-        text += ' (redpar-replay --recover IN OUT does it)'
-    return text
+    return ' '.join(str(exc).split())
+
+
+def _check_waits(delay: float, wait: float | None) -> None:
+    if not (math.isfinite(delay) and delay >= 0):
+        raise RecordingError(f'--delay must be a number of seconds >= 0, got {delay}')
+    if wait is not None and not (math.isfinite(wait) and wait >= 0):
+        raise RecordingError(f'--wait-for-subscribers must be a number of seconds >= 0, '
+                             f'got {wait}')
 
 
 def _run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
@@ -695,6 +794,10 @@ def _run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
               f'in {res.chunks} chunks, {res.channels} channels')
         return 0
     if args.file is None:
+        if args.topics:  # nargs='+' took the file too
+            parser.error('a recording FILE is required: --topics takes every argument after '
+                         f'it (here {" ".join(args.topics)}); put FILE before --topics or '
+                         'end the topics with --')
         parser.error('a recording FILE is required (or --recover IN OUT)')
     if args.controller:
         if args.out is None:
@@ -702,8 +805,10 @@ def _run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
         res = what_if(args.file, args.controller, args.out,
                       params=_parse_params(args.param), robot=args.robot)
         vs = res.recorded_strategy or 'recorded'
+        rejected = (f', {res.rejected} of them with a non-finite value, which the controller '
+                    'node rejects' if res.rejected else '')
         print(f'what-if {res.strategy} on {args.file}: {res.commands} commands '
-              f'({res.skipped} skipped) -> {res.out}')
+              f'({res.skipped} skipped{rejected}) -> {res.out}')
         if res.compared:
             drives = ', '.join(f'{v:.3g}' for v in res.rms_per_drive)
             print(f'vs the {vs} commands ({res.compared} compared): RMS difference '
@@ -714,9 +819,10 @@ def _run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
         return 0
     if args.param or args.out or args.robot:
         parser.error('--param, --out and --robot belong to --controller')
+    _check_timing(args.rate, args.clock)
+    _check_waits(args.delay, args.wait_for_subscribers)
     channels = play_channels(args.file, args.topics)
     topics = [c.topic for c in channels]
-    _check_timing(args.rate, args.clock)
 
     def events() -> Iterator[tuple[float, str, bytes]]:
         return playback_events(args.file, topics, rate=args.rate, clock_hz=args.clock)

@@ -229,12 +229,16 @@ def test_redpar_sim_recording_gives_its_metrics(tmp_path):
 
 
 def write_synthetic(path: Path, n: int = 50, *, t0_ns: int = 1_700_000_000 * 10**9,
-                    skip_effort_at=(), diagnostics=None, metadata=True, parameter_events=()):
+                    skip_effort_at=(), diagnostics=None, metadata=True, parameter_events=(),
+                    nan_at=None):
     """
     Write a short hand-made recording with epoch stamps to ``path``.
 
     The platform lags a straight reference by 1 um in x; torques u_i = i + k / n
-    (joint states at t_k carry the torque from t_k on). Returns the arrays written.
+    (joint states at t_k carry the torque from t_k on). ``nan_at=(topic, k)`` writes
+    a NaN in the first value of that topic's message ``k`` (the reference's
+    position, the platform's pose, the command's or the joint state's effort).
+    Returns the arrays written.
     """
     k = np.arange(n)
     ref = np.stack([1e-3 * k, np.zeros(n), np.zeros(n)], 1)
@@ -248,15 +252,26 @@ def write_synthetic(path: Path, n: int = 50, *, t0_ns: int = 1_700_000_000 * 10*
         def put(topic, msg, t):
             rec.write(ids[topic], R.encode(R.TOPIC_TYPES[topic], msg), t)
 
+        def value(topic, i, row):
+            if nan_at != (topic, i):
+                return row
+            row = np.array(row, float)
+            row[0] = np.nan
+            return row
+
         for i in k:
             t = t0_ns + int(i) * MS
-            put(R.TOPIC_REFERENCE, R.reference_msg(t, ref[i], [1.0, 0, 0], [0, 0, 0]), t)
-            put(R.TOPIC_PLATFORM_STATE, R.joint_state_msg(t, R.COORDINATE_NAMES, pose[i],
-                                                          [1.0, 0, 0]), t)
-            put(R.TOPIC_COMMAND, R.joint_state_msg(t, R.DRIVE_NAMES, effort=u[i]), t)
+            put(R.TOPIC_REFERENCE, R.reference_msg(t, value(R.TOPIC_REFERENCE, i, ref[i]),
+                                                   [1.0, 0, 0], [0, 0, 0]), t)
+            put(R.TOPIC_PLATFORM_STATE, R.joint_state_msg(
+                t, R.COORDINATE_NAMES, value(R.TOPIC_PLATFORM_STATE, i, pose[i]),
+                [1.0, 0, 0]), t)
+            put(R.TOPIC_COMMAND, R.joint_state_msg(
+                t, R.DRIVE_NAMES, effort=value(R.TOPIC_COMMAND, i, u[i])), t)
             if i not in skip_effort_at:
-                put(R.TOPIC_JOINT_STATES, R.joint_state_msg(t, R.DRIVE_NAMES, np.zeros(4),
-                                                            np.zeros(4), u[i]), t)
+                put(R.TOPIC_JOINT_STATES, R.joint_state_msg(
+                    t, R.DRIVE_NAMES, np.zeros(4), np.zeros(4),
+                    value(R.TOPIC_JOINT_STATES, i, u[i])), t)
         if diagnostics:
             ch = rec.add_channel(R.TOPIC_DIAGNOSTICS, DIAG)
             for j, values in enumerate(diagnostics):
@@ -439,7 +454,58 @@ def test_truncated_file_is_rejected(recorded, tmp_path, capsys):
     data = src.read_bytes()
     p = tmp_path / 'half.mcap'
     p.write_bytes(data[: len(data) // 2])
-    _fails(capsys, [str(p), '--out', str(tmp_path / 'o')], 'truncated')
+    line = _fails(capsys, [str(p), '--out', str(tmp_path / 'o')], 'truncated')
+    assert 'redpar-replay --recover IN OUT' in line  # the command that salvages it
+
+
+def test_a_directory_is_rejected_as_one(tmp_path, capsys):
+    folder = tmp_path / 'runs'
+    folder.mkdir()
+    _fails(capsys, [str(folder), '--out', str(tmp_path / 'o')],
+           f'{folder}: is a directory, not a recording (MCAP file)')
+
+
+@pytest.mark.parametrize('topic, what', [
+    (R.TOPIC_REFERENCE, 'non-finite positions (x_E = nan)'),
+    (R.TOPIC_PLATFORM_STATE, 'non-finite position (x_E = nan)'),
+    (R.TOPIC_COMMAND, 'non-finite effort (drive_1 = nan)'),
+])
+def test_a_non_finite_value_is_rejected_by_topic_and_stamp(tmp_path, capsys, topic, what):
+    """No "RMS nan": the message is named, nothing is written."""
+    p = tmp_path / 'poisoned.mcap'
+    t0 = 1_700_000_000 * 10**9
+    write_synthetic(p, nan_at=(topic, 7))
+    line = _fails(capsys, [str(p), '--out', str(tmp_path / 'o')], 'non-finite')
+    assert f'{topic}: message at stamp {t0 + 7 * MS} ns has {what}' in line, line
+    assert not (tmp_path / 'o').exists()
+
+
+def test_a_non_finite_joint_state_is_reported_and_left_out(tmp_path):
+    """A feedback with a NaN (the controller node rejects it): its sample takes its command."""
+    p = tmp_path / 'glitch.mcap'
+    t0 = 1_700_000_000 * 10**9
+    ref, pose, u = write_synthetic(p, nan_at=(R.TOPIC_JOINT_STATES, 7))
+    r = analysis.load_run(p)
+    assert any(f'1 {R.TOPIC_JOINT_STATES} message(s) with a non-finite value (the first at '
+               f'stamp {t0 + 7 * MS} ns' in note for note in r.notes), r.notes
+    np.testing.assert_array_equal(r.torque, u)  # sample 7: its (unsaturated) command
+    assert r.metrics['rms_position_error_m'] == pytest.approx(1e-6, rel=1e-9)
+
+
+def test_a_platform_state_without_positions_is_rejected(tmp_path, capsys):
+    p = tmp_path / 'no_pose.mcap'
+    with R.McapRecorder(p) as rec:
+        ids = {t: rec.add_channel(t, R.TOPIC_TYPES[t]) for t in R.RUN_TOPICS}
+        for k in range(10):
+            t = k * MS
+            for topic, msg in (
+                    (R.TOPIC_REFERENCE, R.reference_msg(t, [0, 0, 0], [0, 0, 0], [0, 0, 0])),
+                    (R.TOPIC_PLATFORM_STATE, R.joint_state_msg(t, R.COORDINATE_NAMES)),
+                    (R.TOPIC_JOINT_STATES, R.joint_state_msg(t, R.DRIVE_NAMES, np.zeros(4),
+                                                             np.zeros(4), np.ones(4)))):
+                rec.write(ids[topic], R.encode(R.TOPIC_TYPES[topic], msg), t)
+    _fails(capsys, [str(p), '--out', str(tmp_path / 'o')],
+           f'{R.TOPIC_PLATFORM_STATE}: message at stamp 0 ns has no position')
 
 
 def test_missing_topics_are_rejected(tmp_path, capsys):

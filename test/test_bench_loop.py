@@ -6,6 +6,7 @@ cycle-by-cycle count written out independently, and the machine's busy time
 against the sum over every process.
 """
 
+import json
 import os
 import time
 
@@ -201,3 +202,97 @@ def test_the_floors_report_what_they_measured():
     assert 0.0 <= work['slow_fraction'] <= 0.5  # above 1.5x the median: not half of them
     text = floor_text(work)
     assert f"{w['median']:.2f} ms of fixed Python work" in text and 'cannot be on time' in text
+
+
+# ------------------------------------------------------------------------ the commands' options
+def _one_error_line(capsys, prog):
+    err = capsys.readouterr().err
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith(f'{prog}: error: '), err
+    assert 'Traceback' not in err
+    return lines[0]
+
+
+@pytest.mark.parametrize('argv, match', [
+    (['--rt-priority', '500'], '--rt-priority must be 0 (normal scheduling) or a SCHED_FIFO '
+                               'priority 2-99, got 500'),
+    (['--rt-priority', '-3'], '--rt-priority'),
+    (['--ros-quiet', '500'], '--ros-quiet must be a percentage in (0, 100], got 500'),
+    (['--ros-quiet', 'nan'], '--ros-quiet'),
+    (['--horizon-steps', '-1'], '--horizon-steps must be >= 0'),
+    (['--ros-duration', '0'], '--ros-duration'),
+    (['--ros-duration', 'inf'], '--ros-duration'),
+    (['--soak', 'nan'], '--soak'),
+    (['--calls', '0'], '--calls must be >= 1'),
+])
+def test_redpar_bench_refuses_bad_options_before_running(tmp_path, capsys, argv, match):
+    from redpar_ros import bench
+    out = tmp_path / 'results.json'
+    assert bench.main(argv + ['--only', 'model', '--out', str(out)]) == 2
+    assert match in _one_error_line(capsys, 'redpar-bench')
+    assert capsys.readouterr().out == '' and not out.exists()  # nothing ran
+
+
+@pytest.mark.parametrize('content, match', [
+    ('{"model_us": {"forward', 'not a JSON results file'),
+    ('[1, 2]', 'holds a JSON list, not an object of results'),
+    (b'\xff\xfe', 'not a JSON results file'),
+])
+def test_a_results_file_that_is_not_an_object_is_refused(tmp_path, capsys, content, match):
+    """Not replaced: a merge into it would lose its keys."""
+    from redpar_ros import bench
+    out = tmp_path / 'results.json'
+    if isinstance(content, bytes):
+        out.write_bytes(content)
+    else:
+        out.write_text(content)
+    before = out.read_bytes()
+    assert bench.main(['--quick', '--calls', '1', '--out', str(out)]) == 2
+    assert match in _one_error_line(capsys, 'redpar-bench')
+    with pytest.raises(bench.ResultsError, match=match):
+        bench.write_results(out, {'x': 1})
+    assert out.read_bytes() == before and not (tmp_path / 'results.json.tmp').exists()
+
+
+def test_a_results_folder_is_refused_without_a_stray_file(tmp_path, capsys):
+    from redpar_ros import bench
+    folder = tmp_path / 'results'
+    folder.mkdir()
+    for out, match in ((folder, 'is a directory, not a results file'),
+                       (tmp_path / 'missing' / 'r.json', 'is not a directory')):
+        assert bench.main(['--quick', '--calls', '1', '--out', str(out)]) == 2
+        assert match in _one_error_line(capsys, 'redpar-bench')
+        with pytest.raises(bench.ResultsError, match=match):
+            bench.write_results(out, {'x': 1})
+    assert sorted(p.name for p in tmp_path.iterdir()) == ['results']
+    assert not any(folder.iterdir())
+
+
+def test_results_are_merged_into_an_object(tmp_path):
+    from redpar_ros import bench
+    out = tmp_path / 'results.json'
+    bench.write_results(out, {'a': {'x': 1}, 'b': 2})
+    merged = bench.write_results(out, {'a': {'y': 3}})
+    assert merged == {'a': {'x': 1, 'y': 3}, 'b': 2}
+    assert json.loads(out.read_text()) == merged
+    assert sorted(p.name for p in tmp_path.iterdir()) == ['results.json']
+
+
+@pytest.mark.parametrize('argv, match', [
+    (['--rt-priority', '500'], '--rt-priority'),
+    (['--quiet', '500'], '--quiet must be a percentage'),
+    (['--duration', 'nan'], '--duration'),
+    (['--warmup', '-1'], '--warmup'),
+    (['--soak', '-5'], '--soak'),
+    (['--floor', '0'], '--floor'),
+])
+def test_bench_loop_refuses_bad_options_before_running(tmp_path, capsys, argv, match):
+    from redpar_ros.nodes import bench_loop
+    out = tmp_path / 'results.json'
+    assert bench_loop.main(argv + ['--out', str(out)]) == 2
+    assert match in _one_error_line(capsys, bench_loop.PROG)
+    assert not out.exists()
+    out.write_text('[]')
+    assert bench_loop.main(['--costs', '--out', str(out)]) == 2
+    assert 'not an object of results' in _one_error_line(capsys, bench_loop.PROG)
+    assert out.read_text() == '[]'

@@ -398,6 +398,57 @@ def test_a_starved_recorder_reports_exactly_what_it_lost(ros, tmp_path):
     assert lost or window[1] - window[0] < 150, window
 
 
+def recorder_refuses(*params, timeout=60):
+    """Run the recorder with ``params``; return its (exit code, stderr) once it exits."""
+    args = DIE_WITH_PARENT + ['-m', 'redpar_ros.nodes.recorder', '--ros-args']
+    for p in params:
+        args += ['-p', p]
+    proc = subprocess.run(args, env=ros_env(), capture_output=True, text=True, timeout=timeout)
+    return proc.returncode, proc.stderr
+
+
+def test_an_existing_output_file_is_refused(tmp_path):
+    """
+    Check that the recorder refuses an existing output, as ros2 bag record does.
+
+    One line naming the file, exit 1, the file unchanged; ``overwrite:=true``
+    replaces it with a complete recording.
+    """
+    path = tmp_path / 'precious.mcap'
+    path.write_bytes(b'an earlier run')
+    code, err = recorder_refuses(f'output:={path}')
+    assert code == 1 and 'Traceback' not in err, err
+    assert err.strip().splitlines() == [
+        f'recorder: cannot record: {path}: the output file exists, not overwritten '
+        '(-p overwrite:=true replaces it)'], err
+    assert path.read_bytes() == b'an earlier run'
+    code, err = recorder_refuses(f'output:={tmp_path}')
+    assert code == 1 and err.strip().splitlines() == [
+        f'recorder: cannot record: {tmp_path}: is a directory, not a file'], err
+    recorder = Recorder(path, 'overwrite:=true')
+    try:
+        recorder.wait_for(['recording'])
+        code, out = recorder.stop(signal.SIGINT)
+    finally:
+        recorder.kill()
+    assert code == 0, out
+    assert R.read_run(path, require=()).metadata == {'source': 'redpar-recorder'}
+
+
+@pytest.mark.parametrize('param, name', [('chunk_size:=1.5', 'chunk_size'),
+                                         ('topics:=[1,2]', 'topics'),
+                                         ('overwrite:=3', 'overwrite'),
+                                         ('flush_interval:=abc', 'flush_interval')])
+def test_a_parameter_of_the_wrong_type_is_one_line(tmp_path, param, name):
+    path = tmp_path / 'run.mcap'
+    code, err = recorder_refuses(f'output:={path}', param)
+    assert code == 1 and 'Traceback' not in err, err
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith('recorder: cannot record: '), err
+    assert name in lines[0], err
+    assert not path.exists()
+
+
 @pytest.mark.skipif(not hasattr(signal, 'SIGKILL'), reason='needs SIGKILL')
 def test_sigkill_then_recover_keeps_the_complete_chunks(ros, tmp_path):
     from mcap.records import Message

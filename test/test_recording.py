@@ -746,7 +746,8 @@ def test_joint_names_matched_by_name(tmp_path):
     np.testing.assert_array_equal(run.torque_cmd, e['torque_cmd'])
 
 
-def _write_run_topics(path, *, js_names=R.DRIVE_NAMES, js_pos=(1, 2, 3, 4), skip=(), extra=None):
+def _write_run_topics(path, *, js_names=R.DRIVE_NAMES, js_pos=(1, 2, 3, 4), skip=(), extra=None,
+                      ref_vel=(0, 0, 0), pose=(3, 1, 2), cmd=(1, 2, 3, 4)):
     with R.McapRecorder(path) as rec:
         for topic in R.RUN_TOPICS:
             if topic in skip:
@@ -754,13 +755,13 @@ def _write_run_topics(path, *, js_names=R.DRIVE_NAMES, js_pos=(1, 2, 3, 4), skip
             typ = R.TOPIC_TYPES[topic]
             cid = rec.add_channel(topic, typ)
             if topic == R.TOPIC_REFERENCE:
-                msg = R.reference_msg(0, [1, 2, 3], [0, 0, 0], [0, 0, 0])
+                msg = R.reference_msg(0, [1, 2, 3], ref_vel, [0, 0, 0])
             elif topic == R.TOPIC_JOINT_STATES:
                 msg = R.joint_state_msg(0, js_names, js_pos)
             elif topic == R.TOPIC_COMMAND:
-                msg = R.joint_state_msg(0, R.DRIVE_NAMES, effort=[1, 2, 3, 4])
+                msg = R.joint_state_msg(0, R.DRIVE_NAMES, effort=cmd)
             else:
-                msg = R.joint_state_msg(0, ['psi', 'x_E', 'y_E'], [3, 1, 2])
+                msg = R.joint_state_msg(0, ['psi', 'x_E', 'y_E'], pose)
             rec.write(cid, R.encode(typ, msg), 0)
         if extra:
             topic, typ, msg = extra
@@ -796,6 +797,45 @@ def test_joint_name_errors(tmp_path):
         R.read_run(length)
 
 
+def test_non_finite_values(tmp_path):
+    """Refused in the reference, the platform state and the commands; kept in the feedback."""
+    inf, nan = float('inf'), float('nan')
+    for name, kw, match in (
+            ('ref', {'ref_vel': [0, inf, 0]},
+             r'/redpar/reference: message at stamp 0 ns has non-finite velocities \(y_E = inf\)'),
+            ('pose', {'pose': [nan, 1, 2]},
+             r'/redpar/platform_state: .* non-finite position \(psi = nan\)'),
+            ('cmd', {'cmd': [1, 2, 3, -inf]},
+             r'/redpar/command: .* non-finite effort \(drive_4 = -inf\)')):
+        p = tmp_path / f'{name}.mcap'
+        _write_run_topics(p, **kw)
+        with pytest.raises(RecordingError, match=match):
+            R.read_run(p)
+    p = tmp_path / 'js.mcap'
+    _write_run_topics(p, js_pos=[1, nan, 3, 4])
+    run = R.read_run(p)
+    assert run.js_nonfinite_ns.tolist() == [0] and np.isnan(run.q[0, 1])
+    ok = tmp_path / 'ok.mcap'
+    _write_run_topics(ok)
+    assert R.read_run(ok).js_nonfinite_ns.size == 0
+
+
+def test_recorder_can_refuse_an_existing_file(tmp_path):
+    p = tmp_path / 'precious.mcap'
+    p.write_bytes(b'precious')
+    with pytest.raises(RecordingError, match='precious.mcap: the file exists'):
+        R.McapRecorder(p, overwrite=False)
+    assert p.read_bytes() == b'precious'
+    with pytest.raises(RecordingError, match='is a directory'):
+        R.McapRecorder(tmp_path, overwrite=False)
+    new = tmp_path / 'new.mcap'
+    with R.McapRecorder(new, overwrite=False) as rec:
+        rec.add_channel(R.TOPIC_CLOCK, R.TOPIC_TYPES[R.TOPIC_CLOCK])
+    assert new.stat().st_size > 0
+    R.McapRecorder(p).close()  # the default: truncated
+    assert p.read_bytes()[:8] == b'\x89MCAP0\r\n'
+
+
 def test_required_topics_and_types(tmp_path):
     p = tmp_path / 'nocmd.mcap'
     _write_run_topics(p, skip=(R.TOPIC_COMMAND,))
@@ -829,6 +869,8 @@ def test_not_an_mcap_file(tmp_path):
         R.read_run(empty)
     with pytest.raises(RecordingError, match='no such file'):
         R.read_run(tmp_path / 'missing.mcap')
+    with pytest.raises(RecordingError, match='is a directory, not a recording'):
+        R.read_run(tmp_path)
     assert issubclass(RecordingError, ValueError)
 
 

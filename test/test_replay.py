@@ -10,6 +10,7 @@ never wall-clock times.
 from __future__ import annotations
 
 import os
+from pathlib import Path
 import subprocess
 import sys
 import time
@@ -241,6 +242,157 @@ def test_recover_option(short, tmp_path, capsys):
     assert 'truncated' in capsys.readouterr().out
     assert topic_counts(out) == topic_counts(path)
     np.testing.assert_array_equal(R.read_run(out).torque_cmd, res.command)
+
+
+def rewrite(src, dst, metadata, change=None):
+    """
+    Copy the recording ``src`` to ``dst`` with ``metadata`` as its only ``redpar`` record.
+
+    ``change(topic, k, msg)`` may alter the ``k``-th message of a topic (a dict, as
+    :func:`redpar_ros.recording.message_to_dict` gives it) in place. Returns ``dst``.
+    """
+    from mcap.reader import make_reader
+
+    with open(src, 'rb') as f, R.McapRecorder(dst) as out:
+        if metadata is not None:
+            out.add_metadata(R.METADATA_NAME, metadata)
+        ids, counts = {}, {}
+        for schema, ch, msg in make_reader(f).iter_messages(log_time_order=True):
+            if ch.topic not in ids:
+                ids[ch.topic] = out.add_channel(ch.topic, schema.name,
+                                                ch.metadata.get('offered_qos_profiles'))
+            k = counts[ch.topic] = counts.get(ch.topic, -1) + 1
+            data = msg.data
+            if change is not None:
+                m = R.message_to_dict(R.decode(schema.name, data))
+                if change(ch.topic, k, m):
+                    data = R.encode(schema.name, m)
+            out.write(ids[ch.topic], data, msg.log_time, msg.publish_time)
+    return dst
+
+
+RECORDER_METADATA = {'source': 'redpar-recorder'}  # what the recorder node writes: no dt
+
+
+def test_what_if_of_a_recorder_node_file(short, tmp_path, capsys):
+    """
+    Check that a what-if runs on a recording of the recorder node (metadata without dt).
+
+    The period comes from the feedback's stamps; the same law reproduces the
+    recorded commands; another law runs too.
+    """
+    path, res = short
+    rec = rewrite(path, tmp_path / 'recorder.mcap', RECORDER_METADATA)
+    r = what_if(rec, 'idc', tmp_path / 'idc.mcap')
+    assert r.commands == r.compared == len(res.t) and r.skipped == 0
+    assert r.max_difference <= COMMAND_TOL
+    assert R.read_run(tmp_path / 'idc.mcap').metadata['dt'] == repr(res.dt)
+    assert main([str(rec), '--controller', 'smc', '--out', str(tmp_path / 'smc.mcap')]) == 0
+    assert f'{len(res.t)} commands (0 skipped)' in capsys.readouterr().out
+    assert not list(tmp_path.glob('.*.tmp'))
+
+
+@pytest.mark.parametrize('meta, match', [
+    ({'dt': 'abc'}, "dt = 'abc', not a positive number"),
+    ({'dt': 'nan'}, "dt = 'nan', not a positive number"),
+    ({'dt': '-0.001'}, "dt = '-0.001', not a positive number"),
+    ({'dt': '0.001', 'preload': 'much'}, "preload = 'much', not a finite number"),
+    ({'dt': '0.001', 'strategy': 'idc', 'params': '{not json'}, "params = '{not json'"),
+    ({'dt': '0.001', 'strategy': 'idc', 'params': '[1, 2]'}, 'not a JSON object'),
+])
+def test_bad_metadata_is_one_error_line(short, tmp_path, capsys, meta, match):
+    path, _ = short
+    bad = rewrite(path, tmp_path / 'bad.mcap', meta)
+    out = tmp_path / 'o.mcap'
+    assert main([str(bad), '--controller', 'idc', '--out', str(out)]) == 2
+    line = one_error_line(capsys)
+    assert str(bad) in line and match in line, line
+    assert not out.exists()
+
+
+def _poison(topic, k_bad, field, point=0, value=float('nan')):
+    def change(t, k, m):
+        if t != topic or k != k_bad:
+            return False
+        target = m['points'][point] if t == R.TOPIC_REFERENCE else m
+        target[field][0] = value
+        return True
+    return change
+
+
+@pytest.mark.parametrize('topic, field, point, match', [
+    (R.TOPIC_REFERENCE, 'positions', 0, 'non-finite positions of point 0 (x_E = nan)'),
+    (R.TOPIC_REFERENCE, 'velocities', 3, 'non-finite velocities of point 3 (x_E = nan)'),
+    (R.TOPIC_COMMAND, 'effort', 0, 'non-finite effort (drive_1 = nan)'),
+    (R.TOPIC_PLATFORM_STATE, 'position', 0, 'non-finite position (x_E = nan)'),
+])
+def test_non_finite_recorded_values_are_refused(short, tmp_path, capsys, topic, field, point,
+                                                match):
+    """A NaN in the reference, a command or the platform state: an error naming it."""
+    path, res = short
+    bad = rewrite(path, tmp_path / 'nan.mcap', RECORDER_METADATA,
+                  _poison(topic, 57, field, point))
+    out = tmp_path / 'o.mcap'
+    assert main([str(bad), '--controller', 'idc', '--out', str(out)]) == 2
+    line = one_error_line(capsys)
+    assert f'{topic}: message at stamp {stamp_ns(57, res.dt)} ns has {match}' in line, line
+    assert 'nan N m' not in line and not out.exists()
+
+
+@pytest.mark.parametrize('field', ['position', 'velocity', 'effort'])
+def test_a_non_finite_joint_state_gets_no_command(short, tmp_path, capsys, field):
+    """As the controller node does: a feedback with a NaN is rejected, the others answered."""
+    path, res = short
+    bad = rewrite(path, tmp_path / 'glitch.mcap', RECORDER_METADATA,
+                  _poison(R.TOPIC_JOINT_STATES, 57, field))
+    out = tmp_path / 'o.mcap'
+    assert main([str(bad), '--controller', 'idc', '--out', str(out)]) == 0
+    text = capsys.readouterr().out
+    assert (f'{len(res.t) - 1} commands (1 skipped, 1 of them with a non-finite value, which '
+            'the controller node rejects)' in text), text
+    assert 'nan' not in text.replace(str(tmp_path), '')
+    assert stamp_ns(57, res.dt) not in R.read_run(out).t_cmd_ns
+
+
+def test_what_if_output_errors_name_the_output(short, tmp_path, capsys):
+    path, _ = short
+    blocker = tmp_path / 'file'
+    blocker.write_text('')
+    for out, match in ((blocker / 'x.mcap', 'is not a directory'),
+                       (tmp_path, 'is a directory'),
+                       (Path('/dev/null/x.mcap'), 'is not a directory')):
+        assert main([str(path), '--controller', 'idc', '--out', str(out)]) == 2
+        line = one_error_line(capsys)
+        assert line.startswith(f'redpar-replay: error: {out}: cannot write the what-if output')
+        assert match in line and 'corrupt' not in line, line
+    kept = tmp_path / 'kept.mcap'
+    kept.write_bytes(b'old')
+    bad = rewrite(path, tmp_path / 'nan.mcap', None, _poison(R.TOPIC_COMMAND, 3, 'effort'))
+    assert main([str(bad), '--controller', 'idc', '--out', str(kept)]) == 2
+    one_error_line(capsys)
+    assert kept.read_bytes() == b'old'  # an error changes nothing
+    assert not list(tmp_path.glob('.*.tmp'))
+
+
+def test_playback_option_errors(short, capsys):
+    path, _ = short
+    for argv, match in (([str(path), '--delay', 'nan'], '--delay'),
+                        ([str(path), '--delay', '-1'], '--delay'),
+                        ([str(path), '--delay', 'inf'], '--delay'),
+                        ([str(path), '--wait-for-subscribers', 'nan'], '--wait-for-subscribers'),
+                        ([str(path), '--wait-for-subscribers', '-2'], '--wait-for-subscribers')):
+        assert main(argv) == 2, argv
+        assert match in one_error_line(capsys)
+
+
+def test_topics_before_the_file_is_explained(short, capsys):
+    path, _ = short
+    with pytest.raises(SystemExit) as exc:
+        main(['--topics', R.TOPIC_COMMAND, str(path)])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    assert 'put FILE before --topics or end the topics with --' in err, err
+    assert str(path) in err and 'Traceback' not in err
 
 
 # --------------------------------------------------------------------------------------

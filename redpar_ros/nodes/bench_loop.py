@@ -51,6 +51,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 from pathlib import Path
 import platform
@@ -920,6 +921,8 @@ class LoopRun:
         params = workdir / 'bench_params.yaml'
         params.write_text(text)
         self.record = workdir / f'{tag}.mcap'
+        if record:  # a kept one of an earlier run in this workdir: the recorder refuses it
+            self.record.unlink(missing_ok=True)
         self.composed, self.executor, self.env = composed, executor, ros_env(domain)
         self.stats = {}
         self.log = open(workdir / f'{tag}.log', 'w')
@@ -1380,8 +1383,11 @@ def soak_table(out):
 
 
 # ------------------------------------------------------------------------ command
+PROG = 'python -m redpar_ros.nodes.bench_loop'
+
+
 def build_parser():
-    p = argparse.ArgumentParser(prog='python -m redpar_ros.nodes.bench_loop',
+    p = argparse.ArgumentParser(prog=PROG,
                                 description=__doc__.strip().split('\n')[0])
     p.add_argument('--strategies', nargs='+', default=list(STRATEGIES), choices=STRATEGIES)
     p.add_argument('--layouts', nargs='+', default=list(LAYOUTS), choices=LAYOUTS)
@@ -1434,6 +1440,26 @@ def _terminate(signum, _frame):
     raise SystemExit(128 + signum)  # unwinds: the runs' children are stopped on the way
 
 
+def check_options(args):
+    """Return the error text of the first invalid option of ``args`` (None if all are valid)."""
+    def seconds(name, value, zero=False):
+        if value is None or (math.isfinite(value) and (value >= 0 if zero else value > 0)):
+            return None
+        return f"{name} must be a number of seconds {'>=' if zero else '>'} 0, got {value}"
+
+    for error in (seconds('--duration', args.duration), seconds('--warmup', args.warmup, True),
+                  seconds('--floor', args.floor), seconds('--soak', args.soak),
+                  seconds('--max-wait', args.max_wait, True)):
+        if error:
+            return error
+    if args.quiet is not None and not (math.isfinite(args.quiet) and 0 < args.quiet <= 100):
+        return f'--quiet must be a percentage in (0, 100], got {args.quiet}'
+    if args.rt_priority != 0 and not 2 <= args.rt_priority <= 99:
+        return ('--rt-priority must be 0 (normal scheduling) or a SCHED_FIFO priority '
+                f'2-99, got {args.rt_priority}')
+    return None
+
+
 def main(argv=None):
     """Entry point: the bench (default), ``--soak S``, or the runner ``--run-nodes``."""
     args = build_parser().parse_args(argv)
@@ -1441,6 +1467,24 @@ def main(argv=None):
         ex = args.executor[0]
         return run_nodes(args.run_nodes, ex if ex != 'stock' else 'single',
                          args.strategy, args.params_file, args.stats)
+    from redpar_ros.bench import read_results, ResultsError
+    error = check_options(args)
+    if error is None:
+        try:
+            read_results(args.out)  # before the runs, not after them
+        except ResultsError as exc:
+            error = str(exc)
+    if error is not None:
+        print(f'{PROG}: error: {error}', file=sys.stderr)
+        return 2
+    try:
+        return _main(args)
+    except ResultsError as exc:  # the results file changed meanwhile
+        print(f'{PROG}: error: {exc}', file=sys.stderr)
+        return 2
+
+
+def _main(args):
     from redpar_ros.bench import write_results
     signal.signal(signal.SIGTERM, _terminate)
     if args.floor is not None:

@@ -38,6 +38,11 @@ came for 0.3 s) and finishes the file; chunks are written every
 ``flush_interval`` seconds, so after SIGKILL everything up to the last one is
 recoverable (``redpar-replay --recover IN OUT``).
 
+An existing output file is refused (one line naming it, exit 1, the file left
+as it is), as ``ros2 bag record`` refuses an existing bag, unless
+``overwrite`` is true. A parameter of the wrong type (``-p chunk_size:=1.5``)
+or out of range is refused the same way.
+
 ``ros2 run redpar_ros recorder --ros-args -p output:=run.mcap``
 """
 
@@ -55,6 +60,7 @@ from rcl_interfaces.msg import ParameterDescriptor
 import rclpy
 from rclpy.clock import Clock, ClockType
 from rclpy.event_handler import QoSSubscriptionEventType
+from rclpy.exceptions import ParameterException
 from rclpy.executors import ExternalShutdownException
 from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.node import Node
@@ -135,7 +141,11 @@ class Recorder(Node):
         super().__init__('recorder')
         ro = {'read_only': True}
         out = self.declare_parameter('output', '', ParameterDescriptor(
-            description='output file; default runs/redpar_<date>.mcap', **ro)).value
+            description='output file; default runs/redpar_<date>.mcap; an existing file is '
+            'refused unless overwrite is true', **ro)).value
+        overwrite = self.declare_parameter('overwrite', False, ParameterDescriptor(
+            description='replace an existing output file (default false: refused)',
+            **ro)).value
         topics = self.declare_parameter('topics', list(TOPIC_TYPES), ParameterDescriptor(
             description='topics to record (absolute names)', **ro)).value
         chunk = self.declare_parameter('chunk_size', DEFAULT_CHUNK_SIZE, ParameterDescriptor(
@@ -151,9 +161,15 @@ class Recorder(Node):
         if not 0.001 <= drain <= 0.5:
             raise ValueError(f'drain_period must be in [0.001, 0.5] s, got {drain}')
         self.path = Path(out or time.strftime('runs/redpar_%Y%m%d_%H%M%S.mcap'))
+        if self.path.is_dir():
+            raise RecordingError(f'{self.path}: is a directory, not a file')
+        if not overwrite and (self.path.exists() or self.path.is_symlink()):
+            raise RecordingError(f'{self.path}: the output file exists, not overwritten '
+                                 '(-p overwrite:=true replaces it)')
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.wanted = list(dict.fromkeys('/' + t.lstrip('/') for t in topics or TOPIC_TYPES))
-        self.rec = McapRecorder(self.path, chunk_size=chunk, flush_interval_ns=None)
+        self.rec = McapRecorder(self.path, chunk_size=chunk, flush_interval_ns=None,
+                                overwrite=overwrite)
         self.rec.add_metadata('redpar', {'source': 'redpar-recorder'})
         self.subs, self.types, self.cids, self.last_seq = {}, {}, {}, {}
         self.stamped, self.events = {}, {}
@@ -383,8 +399,10 @@ def main(args=None):
     try:
         try:
             node = Recorder()
-        except (OSError, ValueError, RecordingError) as exc:  # a bad output or parameter
-            print(f'recorder: cannot record: {exc}', file=sys.stderr)
+        except (OSError, ValueError, RecordingError, ParameterException) as exc:
+            # a bad output (an existing file, a folder that cannot be made) or parameter
+            # (ParameterException: -p chunk_size:=1.5, the wrong type)
+            print(f"recorder: cannot record: {' '.join(str(exc).split())}", file=sys.stderr)
             return 1
         executor = make_executor()
         executor.add_node(node)
