@@ -95,6 +95,104 @@ def model_path(model):
     return f'model in Python ({why})'
 
 
+#: [s] the longest sampling period a robot may have (``sampling_period``): 10 Hz.
+MAX_SAMPLING_PERIOD = 0.1
+
+#: The keys of a robot file (``config/robot.yaml``), per section ('' the top level).
+ROBOT_KEYS = {
+    '': ('name', 'drive_names', 'coordinate_names', 'geometry', 'inertia', 'torque_limit',
+         'gravity', 'home_pose', 'working_region', 'sampling_period', 'controllers'),
+    'geometry': ('drive_axes', 'platform_joint_radius', 'platform_joint_angles_deg',
+                 'proximal_length', 'distal_length', 'assembly_mode'),
+    'inertia': ('proximal_mass', 'proximal_inertia', 'distal_mass', 'distal_inertia',
+                'platform_mass', 'platform_inertia', 'rotor_inertia'),
+    'working_region': ('max_radius', 'max_abs_psi'),
+}
+
+
+def _names_problem(value, n):
+    """Return why ``value`` is not a list of n distinct non-empty strings, or None."""
+    if isinstance(value, str) or not isinstance(value, (list, tuple)):
+        return f'a list of {n} names, got {value!r}'
+    if len(value) != n:
+        return f'{n} names, got {len(value)}: {list(value)!r}'
+    for v in value:
+        if not isinstance(v, str) or not v.strip():
+            return f'{n} non-empty strings, got {v!r} in {list(value)!r}'
+    for v in value:
+        if value.count(v) > 1:
+            return f'{n} distinct names, got {v!r} {value.count(v)} times in {list(value)!r}'
+    return None
+
+
+def _positive_real(value, name, allow_zero=False):
+    """Return ``value`` as a finite float > 0 (>= 0 with ``allow_zero``), or raise ModelError."""
+    bound = '>= 0' if allow_zero else '> 0'
+    try:
+        if isinstance(value, (bool, np.bool_, str, bytes)):
+            raise TypeError
+        v = float(value)
+    except (TypeError, ValueError):
+        raise ModelError(f'{name} must be a finite number {bound}, got {value!r}') from None
+    if not isfinite(v) or v < 0.0 or (v == 0.0 and not allow_zero):
+        raise ModelError(f'{name} must be a finite number {bound}, got {value!r}')
+    return v
+
+
+def _has_bool(value):
+    """Return True when ``value`` (a number or nested lists of them) holds a bool."""
+    if isinstance(value, (bool, np.bool_)):
+        return True
+    if isinstance(value, (list, tuple)):
+        return any(_has_bool(v) for v in value)
+    return isinstance(value, np.ndarray) and value.dtype == bool
+
+
+def _controller_sections(value):
+    """
+    Check a robot file's ``controllers`` section; return it as {strategy: {parameter: value}}.
+
+    Every strategy must be one of :data:`redpar_ros.controllers.CONTROLLERS` and every
+    key a parameter of it (its ``PARAMS`` and the common ones), with a value its
+    :class:`~redpar_ros.controllers.ParamSpec` accepts; GPC's section is not
+    checked where its module cannot be imported (no osqp). Raises ModelError naming
+    ``controllers.<strategy>.<key>``.
+    """
+    if value is None:
+        return {}
+    if not isinstance(value, dict):
+        raise ModelError(f'controllers must be a mapping of strategy -> parameters, '
+                         f'got {value!r}')
+    # (imported here: the controllers import this module)
+    from redpar_ros.controllers import COMMON_PARAMS, CONTROLLERS, ParameterError
+    known = sorted({*CONTROLLERS, 'gpc'})
+    out = {}
+    for strategy, params in value.items():
+        where = f'controllers.{strategy}'
+        if strategy not in known:
+            raise ModelError(f'controllers: unknown strategy {strategy!r}; known: '
+                             f"{', '.join(known)}")
+        params = {} if params is None else params
+        if not isinstance(params, dict):
+            raise ModelError(f'{where} must be a mapping of parameter -> value, '
+                             f'got {params!r}')
+        cls = CONTROLLERS.get(strategy)
+        specs = {**COMMON_PARAMS, **cls.PARAMS} if cls is not None else None
+        for key, v in params.items() if specs is not None else ():
+            if key not in specs:
+                raise ModelError(f'{where} has no parameter {key!r}; known: '
+                                 f"{', '.join(sorted(specs))}")
+            try:
+                specs[key].validate(f'{where}.{key}', v)
+            except ParameterError as exc:
+                raise ModelError(str(exc)) from None
+            except (TypeError, ValueError):  # (a value numpy cannot convert)
+                raise ModelError(f'{where}.{key} must be {specs[key].range_text()}, '
+                                 f'got {v!r}') from None
+        out[strategy] = dict(params)
+    return out
+
+
 def _as_vector(value, n, name):
     """Return ``value`` as a finite float array of shape (n,), or raise."""
     arr = np.asarray(value, dtype=float)
@@ -196,24 +294,15 @@ class RobotModel:
                  controller_defaults=None, name='robot'):
         self.A = np.array(drive_axes, dtype=float).reshape(4, 2)
         self.c = np.array(platform_joints, dtype=float).reshape(4, 2)
-        self.l1 = float(proximal_length)
-        self.l2 = float(distal_length)
-        scalars = {'proximal_length': self.l1, 'distal_length': self.l2,
-                   'proximal_mass': proximal_mass, 'distal_mass': distal_mass,
-                   'platform_mass': platform_mass, 'platform_inertia': platform_inertia,
-                   'proximal_inertia': proximal_inertia, 'distal_inertia': distal_inertia}
-        for key, val in scalars.items():
-            if not np.isfinite(val) or val <= 0.0:
-                raise ModelError(f'{key} must be a positive finite number, got {val}')
-        if not np.isfinite(rotor_inertia) or rotor_inertia < 0.0:
-            raise ModelError(f'rotor_inertia must be >= 0, got {rotor_inertia}')
-        self.m_p = float(proximal_mass)
-        self.I_p = float(proximal_inertia)
-        self.m_d = float(distal_mass)
-        self.I_d = float(distal_inertia)
-        self.m_E = float(platform_mass)
-        self.I_E = float(platform_inertia)
-        self.J_r = float(rotor_inertia)
+        self.l1 = _positive_real(proximal_length, 'proximal_length')
+        self.l2 = _positive_real(distal_length, 'distal_length')
+        self.m_p = _positive_real(proximal_mass, 'proximal_mass')
+        self.I_p = _positive_real(proximal_inertia, 'proximal_inertia')
+        self.m_d = _positive_real(distal_mass, 'distal_mass')
+        self.I_d = _positive_real(distal_inertia, 'distal_inertia')
+        self.m_E = _positive_real(platform_mass, 'platform_mass')
+        self.I_E = _positive_real(platform_inertia, 'platform_inertia')
+        self.J_r = _positive_real(rotor_inertia, 'rotor_inertia', allow_zero=True)
         self.torque_limit = np.broadcast_to(np.asarray(torque_limit, float), (4,)).copy()
         if np.any(~np.isfinite(self.torque_limit)) or np.any(self.torque_limit <= 0):
             raise ModelError(f'torque_limit must be positive, got {self.torque_limit}')
@@ -221,12 +310,20 @@ class RobotModel:
         self.mode = np.asarray(assembly_mode, dtype=float).reshape(4)
         if not np.all(np.abs(self.mode) == 1.0):
             raise ModelError(f'assembly_mode entries must be +1 or -1, got {self.mode}')
+        for key, names, n in (('drive_names', drive_names, 4),
+                              ('coordinate_names', coordinate_names, 3)):
+            problem = _names_problem(names, n)
+            if problem:
+                raise ModelError(f'{key} must be {problem}')
         self.drive_names = tuple(drive_names)
         self.coordinate_names = tuple(coordinate_names)
         self.home_pose = _as_vector(home_pose, 3, 'home_pose')
-        self.max_radius = float(max_radius)
-        self.max_abs_psi = float(max_abs_psi)
-        self.dt_default = float(sampling_period)
+        self.max_radius = _positive_real(max_radius, 'max_radius')
+        self.max_abs_psi = _positive_real(max_abs_psi, 'max_abs_psi')
+        self.dt_default = _positive_real(sampling_period, 'sampling_period')
+        if self.dt_default > MAX_SAMPLING_PERIOD:
+            raise ModelError(f'sampling_period must be in (0, {MAX_SAMPLING_PERIOD:g}] s, '
+                             f'got {sampling_period!r}')
         self.controller_defaults = dict(controller_defaults or {})
         self.name = name
         # Body weights, per leg [P_x, P_y, q, D_x, D_y, phi] and platform [x, y, psi].
@@ -247,6 +344,10 @@ class RobotModel:
         self._den_min = self.l1 * self.l2 * _LEG_SINGULAR_SIN
         self._c = self._c_model()
         self._init_linearize_buffers()
+        try:  # the plant starts there, and the kinematics start their searches there
+            self.drive_angles(self.home_pose)
+        except ModelError as exc:
+            raise ModelError(f'home_pose must be a regular pose of the robot: {exc}') from None
 
     def _c_model(self):
         """Return the C twin of the scalar hot path for this model's constants, or None."""
@@ -301,8 +402,10 @@ class RobotModel:
         """
         path = Path(path)
         try:
-            data = yaml.safe_load(path.read_text())
-        except (OSError, yaml.YAMLError) as exc:
+            data = yaml.safe_load(path.read_text(encoding='utf-8'))
+        except UnicodeDecodeError as exc:
+            raise ModelError(f'cannot read robot file {path}: not UTF-8 text ({exc})') from exc
+        except (OSError, ValueError, yaml.YAMLError) as exc:  # (ValueError: a bad date)
             raise ModelError(f'cannot read robot file {path}: {exc}') from exc
         if not isinstance(data, dict):
             raise ModelError(f'robot file {path} must hold a mapping')
@@ -310,11 +413,33 @@ class RobotModel:
 
     @classmethod
     def from_dict(cls, data, source='<dict>'):
-        """Build a robot from a mapping in the format of ``config/robot.yaml``."""
+        """
+        Build a robot from a mapping in the format of ``config/robot.yaml``.
+
+        Raises
+        ------
+        ModelError
+            Naming ``source`` and the key, for a missing key or section, an unknown
+            key (a typo would otherwise leave a default in place), or an invalid
+            value; see ``README.md`` (The robot model) for what each key takes.
+
+        """
+        if not isinstance(data, dict):
+            raise ModelError(f'robot description {source} must be a mapping, '
+                             f'got {type(data).__name__}')
+
+        def check_keys(sec, where):
+            unknown = sorted(str(k) for k in sec if k not in ROBOT_KEYS[where])
+            if unknown:
+                raise ModelError(f"robot description {source}: {where or 'top level'}: "
+                                 f"unknown key(s) {', '.join(map(repr, unknown))} "
+                                 f"(allowed: {', '.join(ROBOT_KEYS[where])})")
+
         def section(name):
             sec = data.get(name)
             if not isinstance(sec, dict):
                 raise ModelError(f"robot description {source} lacks the mapping '{name}'")
+            check_keys(sec, name)
             return sec
 
         def number(sec, where, key, default=None, minimum=0.0, strict=True):
@@ -322,6 +447,9 @@ class RobotModel:
             name = f'{where}.{key}' if where else key
             if value is None:
                 raise ModelError(f"robot description {source} lacks key '{name}'")
+            if isinstance(value, bool):
+                raise ModelError(f'robot description {source}: {name} must be a number, '
+                                 f'got {value!r}')
             try:
                 v = float(value)
             except (TypeError, ValueError):
@@ -339,6 +467,8 @@ class RobotModel:
             if value is None:
                 raise ModelError(f"robot description {source} lacks key '{name}'")
             try:
+                if _has_bool(value):
+                    raise TypeError('a bool is not a number')
                 arr = np.asarray(value, dtype=float)
             except (TypeError, ValueError):
                 raise ModelError(f'robot description {source}: {name} must be numbers, '
@@ -351,9 +481,24 @@ class RobotModel:
                                  f'got {value!r}')
             return arr
 
+        check_keys(data, '')
         geo = section('geometry')
         ine = section('inertia')
-        region = data.get('working_region') or {}
+        region = data.get('working_region')
+        if region is None:
+            region = {}
+        elif not isinstance(region, dict):
+            raise ModelError(f'robot description {source}: working_region must be a mapping '
+                             f'with max_radius [m] and max_abs_psi [rad], got {region!r}')
+        check_keys(region, 'working_region')
+        name = data.get('name', 'robot')
+        if not isinstance(name, str) or not name:
+            raise ModelError(f'robot description {source}: name must be a non-empty string, '
+                             f'got {name!r}')
+        try:
+            controllers = _controller_sections(data.get('controllers'))
+        except ModelError as exc:
+            raise ModelError(f'robot description {source}: {exc}') from None
         angles = np.deg2rad(array(geo, 'geometry', 'platform_joint_angles_deg', (4,)))
         radius = number(geo, 'geometry', 'platform_joint_radius')
         joints = radius * np.stack([np.cos(angles), np.sin(angles)], axis=1)
@@ -364,30 +509,33 @@ class RobotModel:
         limit = data.get('torque_limit', 20.0)
         limit = (array(data, '', 'torque_limit', (4,)) if isinstance(limit, (list, tuple))
                  else number(data, '', 'torque_limit', 20.0))
-        return cls(
-            drive_axes=array(geo, 'geometry', 'drive_axes', (4, 2)), platform_joints=joints,
-            proximal_length=number(geo, 'geometry', 'proximal_length'),
-            distal_length=number(geo, 'geometry', 'distal_length'),
-            proximal_mass=number(ine, 'inertia', 'proximal_mass'),
-            proximal_inertia=number(ine, 'inertia', 'proximal_inertia'),
-            distal_mass=number(ine, 'inertia', 'distal_mass'),
-            distal_inertia=number(ine, 'inertia', 'distal_inertia'),
-            platform_mass=number(ine, 'inertia', 'platform_mass'),
-            platform_inertia=number(ine, 'inertia', 'platform_inertia'),
-            rotor_inertia=number(ine, 'inertia', 'rotor_inertia', 0.0, strict=False),
-            torque_limit=limit,
-            gravity=array(data, '', 'gravity', (2,), [0.0, 0.0]),
-            assembly_mode=mode,
-            drive_names=tuple(data.get('drive_names', ('drive_1', 'drive_2', 'drive_3',
-                                                       'drive_4'))),
-            coordinate_names=tuple(data.get('coordinate_names', ('x_E', 'y_E', 'psi'))),
-            home_pose=array(data, '', 'home_pose', (3,), [0.0, 0.0, 0.0]),
-            max_radius=number(region, 'working_region', 'max_radius', 0.10),
-            max_abs_psi=number(region, 'working_region', 'max_abs_psi', 0.20),
-            sampling_period=number(data, '', 'sampling_period', 0.001),
-            controller_defaults=data.get('controllers') or {},
-            name=str(data.get('name', 'robot')),
-        )
+        kwargs = {
+            'drive_axes': array(geo, 'geometry', 'drive_axes', (4, 2)), 'platform_joints': joints,
+            'proximal_length': number(geo, 'geometry', 'proximal_length'),
+            'distal_length': number(geo, 'geometry', 'distal_length'),
+            'proximal_mass': number(ine, 'inertia', 'proximal_mass'),
+            'proximal_inertia': number(ine, 'inertia', 'proximal_inertia'),
+            'distal_mass': number(ine, 'inertia', 'distal_mass'),
+            'distal_inertia': number(ine, 'inertia', 'distal_inertia'),
+            'platform_mass': number(ine, 'inertia', 'platform_mass'),
+            'platform_inertia': number(ine, 'inertia', 'platform_inertia'),
+            'rotor_inertia': number(ine, 'inertia', 'rotor_inertia', 0.0, strict=False),
+            'torque_limit': limit,
+            'gravity': array(data, '', 'gravity', (2,), [0.0, 0.0]),
+            'assembly_mode': mode,
+            'drive_names': data.get('drive_names', ['drive_1', 'drive_2', 'drive_3', 'drive_4']),
+            'coordinate_names': data.get('coordinate_names', ['x_E', 'y_E', 'psi']),
+            'home_pose': array(data, '', 'home_pose', (3,), [0.0, 0.0, 0.0]),
+            'max_radius': number(region, 'working_region', 'max_radius', 0.10),
+            'max_abs_psi': number(region, 'working_region', 'max_abs_psi', 0.20),
+            'sampling_period': number(data, '', 'sampling_period', 0.001),
+            'controller_defaults': controllers,
+            'name': name,
+        }
+        try:  # (the names, the sampling period's range, the home pose)
+            return cls(**kwargs)
+        except ModelError as exc:
+            raise ModelError(f'robot description {source}: {exc}') from None
 
     @classmethod
     def default(cls):
@@ -423,10 +571,18 @@ class RobotModel:
                           self.name)
 
     def in_working_region(self, pose):
-        """Return True when ``pose`` (3,) lies in the working region."""
-        pose = np.asarray(pose, float)
-        return bool(np.hypot(pose[0], pose[1]) <= self.max_radius + 1e-12
-                    and abs(pose[2]) <= self.max_abs_psi + 1e-12)
+        """
+        Return True when ``pose`` (3,) [m, m, rad] lies in the working region.
+
+        Raises
+        ------
+        ModelError
+            For a pose that is not 3 finite numbers.
+
+        """
+        x, y, psi = _floats(pose, 3, 'pose')
+        return bool(np.hypot(x, y) <= self.max_radius + 1e-12
+                    and abs(psi) <= self.max_abs_psi + 1e-12)
 
     # ------------------------------------------------------------ kinematics
     def geometry(self, pose, check=True):

@@ -60,6 +60,28 @@ class PlantError(ValueError):
     """An input the plant refuses (nothing is applied)."""
 
 
+def _real(value, name):
+    """Return ``value`` as a finite float, or raise PlantError naming ``name``."""
+    try:
+        if isinstance(value, (bool, np.bool_, str, bytes)):
+            raise TypeError
+        v = float(value)
+    except (TypeError, ValueError):
+        raise PlantError(f'{name} must be a finite number, got {value!r}') from None
+    if not np.isfinite(v):
+        raise PlantError(f'{name} must be a finite number, got {value!r}')
+    return v
+
+
+def _count(value, name):
+    """Return ``value`` as an int >= 1 (an integral float too), or raise PlantError."""
+    if isinstance(value, (bool, np.bool_)) or not isinstance(
+            value, (int, float, np.integer, np.floating)) or not (
+            np.isfinite(value) and value >= 1 and value == int(value)):
+        raise PlantError(f'{name} must be an integer >= 1, got {value!r}')
+    return int(value)
+
+
 @dataclass
 class StepResult:
     """
@@ -122,26 +144,28 @@ class Plant:
                  noise_std_rad_s=None, seed=0, payload_fraction=0.0, joint_friction=0.0,
                  substeps=1, backlash=0.0, gear_stiffness=20000.0, gear_damping=5.0,
                  backlash_substeps=8):
-        if not (np.isfinite(dt) and dt > 0):
-            raise PlantError(f'dt must be a positive period in s, got {dt}')
-        if not (np.isfinite(payload_fraction) and payload_fraction > -1.0):
-            raise PlantError(f'payload_fraction must be > -1, got {payload_fraction}')
-        if not (np.isfinite(joint_friction) and joint_friction >= 0.0):
-            raise PlantError(f'joint_friction must be >= 0 N m s/rad, got {joint_friction}')
-        if int(substeps) < 1:
-            raise PlantError(f'substeps must be >= 1, got {substeps}')
+        dt = _real(dt, 'dt')
+        if not dt > 0.0:
+            raise PlantError(f'dt must be a positive period in s, got {dt!r}')
+        payload_fraction = _real(payload_fraction, 'payload_fraction')
+        if not payload_fraction > -1.0:
+            raise PlantError(f'payload_fraction must be > -1, got {payload_fraction!r}')
+        joint_friction = _real(joint_friction, 'joint_friction')
+        if not joint_friction >= 0.0:
+            raise PlantError(f'joint_friction must be >= 0 N m s/rad, got {joint_friction!r}')
+        substeps = _count(substeps, 'substeps')
         for name, val in (('noise_std_m', noise_std_m), ('noise_std_rad', noise_std_rad),
                           ('noise_std_rad_s', noise_std_rad_s)):
-            if val is not None and not (np.isfinite(val) and val >= 0.0):
-                raise PlantError(f'{name} must be >= 0, got {val}')
+            if val is not None and not _real(val, name) >= 0.0:
+                raise PlantError(f'{name} must be >= 0, got {val!r}')
         for name, val in (('backlash', backlash), ('gear_stiffness', gear_stiffness),
                           ('gear_damping', gear_damping)):
-            if not (np.isfinite(val) and val >= 0.0):
-                raise PlantError(f'{name} must be >= 0, got {val}')
+            if not _real(val, name) >= 0.0:
+                raise PlantError(f'{name} must be >= 0, got {val!r}')
         self.backlash = float(backlash)
         self.gear_stiffness = float(gear_stiffness)
         self.gear_damping = float(gear_damping)
-        self.backlash_substeps = int(backlash_substeps)
+        self.backlash_substeps = _count(backlash_substeps, 'backlash_substeps')
         self.nominal = model
         self.model = model.with_payload(payload_fraction * model.m_E,
                                         payload_fraction * model.I_E)
@@ -160,39 +184,56 @@ class Plant:
                               else float(noise_std_m) / model.l1)
         self.noise_std_rad_s = None if noise_std_rad_s is None else float(noise_std_rad_s)
         self.seed = seed
-        self._rng = np.random.default_rng(seed)
+        try:
+            self._rng = np.random.default_rng(seed)
+        except (TypeError, ValueError):
+            raise PlantError(f'seed must be an integer >= 0 (or None), got {seed!r}') from None
         self._last_noise = None
         self._t0 = 0.0
         self.time = 0.0
         self.steps = 0
         self._y = list(model.home_pose)
         self._yd = [0.0, 0.0, 0.0]
+        if self.backlash > 0.0:  # at rest at the home pose, as reset() puts it
+            self._th, self._thd = self._motor_side(self._y, self._yd)
         self.last_applied = np.zeros(4)
 
     # ----------------------------------------------------------------- state
     def reset(self, pose, velocity=(0.0, 0.0, 0.0), time=0.0):
-        """Put the platform at ``pose`` (3,) [m, m, rad] with ``velocity`` (3,)."""
+        """
+        Put the platform at ``pose`` (3,) [m, m, rad] with ``velocity`` (3,), at ``time`` [s].
+
+        Raises
+        ------
+        PlantError, ModelError
+            For a pose, velocity or time that is not finite or of the wrong shape
+            (PlantError), or a pose the robot cannot take (SingularPoseError); the
+            plant is not changed.
+
+        """
         pose = np.asarray(pose, float)
         velocity = np.asarray(velocity, float)
         if pose.shape != (3,) or velocity.shape != (3,):
             raise PlantError('pose and velocity must have shape (3,)')
         if not (np.all(np.isfinite(pose)) and np.all(np.isfinite(velocity))):
             raise PlantError('pose and velocity must be finite')
+        time = _real(time, 'time')
         self.model.drive_angles(pose)  # raises for an unreachable pose
-        self._y = [float(v) for v in pose]
-        self._yd = [float(v) for v in velocity]
+        y, yd = [float(v) for v in pose], [float(v) for v in velocity]
         if self.backlash > 0.0:
-            # Motors centred in the gap, turning with the arms.
-            q, J = self.model._fast_kin(self._y)
-            self._th = list(q)
-            self._thd = [j[0] * velocity[0] + j[1] * velocity[1] + j[2] * velocity[2]
-                         for j in J]
-        self._t0 = float(time)
+            self._th, self._thd = self._motor_side(y, yd)
+        self._y, self._yd = y, yd
+        self._t0 = time
         self.time = self._t0
         self.steps = 0
         self._rng = np.random.default_rng(self.seed)
         self._last_noise = None
         self.last_applied = np.zeros(4)
+
+    def _motor_side(self, y, yd):
+        """Motor angles and velocities (4 floats each) at the arms': centred in the gap."""
+        q, J = self.model._fast_kin(y)
+        return list(q), [j[0] * yd[0] + j[1] * yd[1] + j[2] * yd[2] for j in J]
 
     def snapshot(self):
         """

@@ -403,11 +403,19 @@ class Trajectory:
         dt : float, optional
             Sampling period [s]; default the file's ``sampling_period`` or 0.001.
 
+        Raises
+        ------
+        TrajectoryError
+            Naming the file: not UTF-8 text, not valid YAML, or a malformed
+            description. A file that cannot be opened raises its OSError.
+
         """
         path = Path(path)
         try:
-            data = yaml.safe_load(path.read_text())
-        except yaml.YAMLError as exc:
+            data = yaml.safe_load(path.read_text(encoding='utf-8'))
+        except UnicodeDecodeError as exc:
+            raise TrajectoryError(f'{path}: not UTF-8 text ({exc})') from exc
+        except (yaml.YAMLError, ValueError) as exc:  # (ValueError: a bad date)
             raise TrajectoryError(f'{path}: not valid YAML: {exc}') from exc
         try:
             return cls.from_dict(data, dt)

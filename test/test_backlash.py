@@ -127,3 +127,23 @@ def test_unmodelled_friction_is_rejected_best_by_smc():
     idc = run(SimConfig(strategy='idc', friction=0.05)).metrics
     smc = run(SimConfig(strategy='smc', friction=0.05)).metrics
     assert smc['rms_position_error_m'] < idc['rms_position_error_m']
+
+
+@pytest.mark.parametrize('substeps', [0, -3, 2.5, float('nan')])
+def test_backlash_substeps_must_be_a_positive_integer(model, substeps):
+    """0 divided by zero in the step, -3 integrated nothing while the time advanced."""
+    with pytest.raises(PlantError, match=r'backlash_substeps must be an integer >= 1, got'):
+        Plant(model, backlash=1e-3, backlash_substeps=substeps)
+
+
+def test_a_backlash_plant_steps_before_reset_from_the_home_pose(model):
+    """Without reset() the plant starts at rest at the home pose, as after reset(home)."""
+    fresh = Plant(model, backlash=1e-3)
+    reset = Plant(model, backlash=1e-3)
+    reset.reset(model.home_pose)
+    np.testing.assert_array_equal(fresh.gear_gap(), np.zeros(4))
+    for _ in range(20):
+        fresh.step([2.0, -1.0, 0.5, 0.0])
+        reset.step([2.0, -1.0, 0.5, 0.0])
+    np.testing.assert_array_equal(fresh.state, reset.state)
+    np.testing.assert_array_equal(fresh.gear_gap(), reset.gear_gap())

@@ -709,3 +709,98 @@ def test_from_yaml_invalid_value_names_the_key(tmp_path, robot_yaml_path, where,
     path = _broken(tmp_path, robot_yaml_path, edit)
     with pytest.raises(ValueError, match=key):
         RobotModel.from_yaml(path)
+
+
+# Values the loader used to take, or refuse with a raw TypeError/AttributeError
+# (audit 2026-12-16, item 7): each is a ModelError naming the file and the key, with
+# what was expected and what was given.
+@pytest.mark.parametrize('edit,match', [
+    (lambda d: d.update(working_region='big'),
+     r'robot\.yaml: working_region must be a mapping with max_radius .* got \'big\''),
+    (lambda d: d.update(controllers=[1, 2]),
+     r'robot\.yaml: controllers must be a mapping of strategy -> parameters, got \[1, 2\]'),
+    (lambda d: d['controllers'].update(idc='fast'),
+     r'robot\.yaml: controllers\.idc must be a mapping of parameter -> value, got \'fast\''),
+    (lambda d: d['controllers'].update(idc={'kpp': 1.0}),
+     r"robot\.yaml: controllers\.idc has no parameter 'kpp'; known: .*\bkp\b"),
+    (lambda d: d['controllers'].update(icd={'kp': 1.0}),
+     r"robot\.yaml: controllers: unknown strategy 'icd'; known: gpc, idc, smc"),
+    (lambda d: d['controllers']['idc'].update(kp=-5.0),      # (ParamSpec's words)
+     r'robot\.yaml: controllers\.idc\.kp\b.*-5'),
+    (lambda d: d['controllers']['smc'].update(eta={'a': 1}),
+     r"robot\.yaml: controllers\.smc\.eta\b.*\{'a': 1\}"),
+    (lambda d: d.update(drive_names=5), r'robot\.yaml: drive_names must be a list of 4 names, '
+                                        r'got 5'),
+    (lambda d: d.update(drive_names='drive'),
+     r"robot\.yaml: drive_names must be a list of 4 names, got 'drive'"),
+    (lambda d: d.update(drive_names=['a', 'b', 'c']),
+     r"robot\.yaml: drive_names must be 4 names, got 3: \['a', 'b', 'c'\]"),
+    (lambda d: d.update(drive_names=['d', 'd', 'd', 'd']),
+     r"robot\.yaml: drive_names must be 4 distinct names, got 'd' 4 times"),
+    (lambda d: d.update(drive_names=[1, 2, 3, 4]),
+     r'robot\.yaml: drive_names must be 4 non-empty strings, got 1'),
+    (lambda d: d.update(coordinate_names=['x', 'y']),
+     r'robot\.yaml: coordinate_names must be 3 names, got 2'),
+    (lambda d: d['inertia'].update(platform_mass=True),
+     r'robot\.yaml: inertia\.platform_mass must be a number, got True'),
+    (lambda d: d.update(home_pose=[True, 0.0, 0.0]), r'robot\.yaml: home_pose must be numbers'),
+    (lambda d: d.update(sampling_period=1e6),
+     r'robot\.yaml: sampling_period must be in \(0, 0\.1\] s, got 1000000\.0'),
+    (lambda d: d.update(sampling_perid=0.002),
+     r"robot\.yaml: top level: unknown key\(s\) 'sampling_perid' \(allowed: .*sampling_period"),
+    (lambda d: d['inertia'].update(rotor_inertai=0.01),
+     r"robot\.yaml: inertia: unknown key\(s\) 'rotor_inertai'"),
+    (lambda d: d.update(home_pose=[5.0, 0.0, 0.0]),
+     r'robot\.yaml: home_pose must be a regular pose of the robot: pose \[5\.0, 0\.0, 0\.0\] '
+     r'is outside the reachable set'),
+    (lambda d: d.update(name=[1]), r'robot\.yaml: name must be a non-empty string, got \[1\]'),
+], ids=['region-string', 'controllers-list', 'section-string', 'parameter-typo',
+        'strategy-typo', 'kp-negative', 'eta-mapping', 'names-int', 'names-string', 'names-3',
+        'names-repeated', 'names-ints', 'coordinates-2', 'mass-bool', 'home-bool', 'dt-huge',
+        'top-key-typo', 'inertia-key-typo', 'home-unreachable', 'name-list'])
+def test_from_yaml_rejects_bad_values_naming_file_and_key(tmp_path, robot_yaml_path, edit,
+                                                          match):
+    path = _broken(tmp_path, robot_yaml_path, edit)
+    with pytest.raises(ModelError, match=match):
+        RobotModel.from_yaml(path)
+
+
+def test_from_yaml_keeps_the_checked_controller_sections(tmp_path, robot_yaml_path):
+    def edit(d):
+        d['controllers']['idc'] = None               # an empty section: no defaults
+        d['sampling_period'] = 0.1                    # the longest period allowed
+    m = RobotModel.from_yaml(_broken(tmp_path, robot_yaml_path, edit))
+    assert m.controller_defaults['idc'] == {}
+    assert m.controller_defaults['smc'] == {'P': 8.0, 'eta': 1.25, 'jury': [110.0, 10.0]}
+    assert m.dt_default == 0.1
+
+
+def test_from_yaml_names_a_file_that_is_not_utf8(tmp_path):
+    path = tmp_path / 'robot.yaml'
+    path.write_bytes(b'\xff\xfe\x00\x01garbage')
+    with pytest.raises(ModelError, match=r'cannot read robot file .*robot\.yaml: not UTF-8 '
+                                         r'text'):
+        RobotModel.from_yaml(path)
+
+
+def test_constructor_checks_names_and_period(reference_model):
+    m = reference_model
+    args = (m.A, m.c, m.l1, m.l2, m.m_p, m.I_p, m.m_d, m.I_d, m.m_E, m.I_E)
+    with pytest.raises(ModelError, match=r'drive_names must be 4 names, got 3'):
+        RobotModel(*args, drive_names=('a', 'b', 'c'))
+    with pytest.raises(ModelError, match=r'sampling_period must be in \(0, 0\.1\] s, got 0\.5'):
+        RobotModel(*args, sampling_period=0.5)
+    with pytest.raises(ModelError, match=r'platform_mass must be a finite number > 0, '
+                                         r'got True'):
+        RobotModel(*args[:8], True, m.I_E)
+
+
+@pytest.mark.parametrize('pose,match', [
+    ([0.0, 0.0], r'pose must have shape \(3,\), got \(2,\)'),
+    ([np.nan, 0.0, 0.0], 'pose must be finite'),
+])
+def test_in_working_region_rejects_a_bad_pose(reference_model, pose, match):
+    with pytest.raises(ModelError, match=match):
+        reference_model.in_working_region(pose)
+    assert reference_model.in_working_region([0.05, 0.0, 0.1])
+    assert not reference_model.in_working_region([0.2, 0.0, 0.0])

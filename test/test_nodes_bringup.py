@@ -6,6 +6,7 @@ sessions, so only bringup sees the terminal's Ctrl-C and passes it on).
 """
 
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -640,3 +641,73 @@ def test_a_stalled_composed_process_recovers_within_half_a_second(domain, tmp_pa
     for worst, settled in after:
         assert worst < 5e-3 and settled < 50e-6, figures
     assert int(ctrl['take-overs']) >= 1, figures  # (a stall off the reference: stale, taken over)
+
+
+@pytest.mark.parametrize('argv,match', [
+    (['--rt-priority', '500'], r'argument --rt-priority: expected a SCHED_FIFO priority 2-99 '
+                               r'\(or 0: normal scheduling\), got 500'),
+    (['--rt-priority', '1'], r'argument --rt-priority: .* got 1'),
+    (['--rt-priority', 'high'], r"argument --rt-priority: expected an integer, got 'high'"),
+    (['--params-file', 'missing.yaml'], r'argument --params-file: missing\.yaml: no such file'),
+], ids=['priority-500', 'priority-1', 'priority-text', 'params-missing'])
+def test_bad_options_are_refused_before_anything_starts(capsys, argv, match):
+    from redpar_ros.nodes import bringup
+    with pytest.raises(SystemExit) as exc:
+        bringup.build_parser().parse_args(argv)
+    assert exc.value.code == 2
+    assert re.search(match, capsys.readouterr().err)
+    assert bringup.build_parser().parse_args(['--rt-priority', '99']).rt_priority == 99
+
+
+def test_an_existing_recording_is_refused_before_anything_starts(capsys, tmp_path, monkeypatch):
+    """--record onto an existing file: one usage line, exit 2, no node started, file kept."""
+    from redpar_ros.nodes import bringup
+    old = tmp_path / 'run.mcap'
+    old.write_bytes(b'precious')
+    started = []
+    monkeypatch.setattr(bringup, 'run_processes', lambda args: started.append(args) or 0)
+    with pytest.raises(SystemExit) as exc:
+        bringup.main(['--record', str(old), '--duration', '1'])
+    assert exc.value.code == 2 and not started
+    assert re.search(r'--record .*run\.mcap: the file exists .*--overwrite',
+                     capsys.readouterr().err)
+    assert old.read_bytes() == b'precious'
+    assert bringup.main(['--record', str(old), '--overwrite']) == 0 and started
+    commands = []
+    monkeypatch.setattr(bringup.subprocess, 'Popen', lambda cmd, **kw: commands.append(cmd))
+    bringup._recorder(started[0])  # the recorder is told to replace the file
+    assert commands and commands[0][-2:] == ['-p', 'overwrite:=true']
+
+
+@pytest.mark.parametrize('composed', [False, True], ids=['processes', 'composed'])
+def test_a_malformed_params_file_is_one_fatal_line_per_node(domain, tmp_path, composed):
+    """Check that a file rcl refuses is one line per node, no traceback, exit code 1."""
+    bad = tmp_path / 'bad.yaml'
+    bad.write_text('garbage: [\n')
+    proc = bringup(domain, tmp_path, '--mode', 'lockstep', '--duration', '0.1',
+                   '--params-file', str(bad), *(['--composed'] if composed else []))
+    code, text = finish(proc, tmp_path, timeout=60)   # (no 'Traceback' in it)
+    assert code == 1, text
+    why = rf"Couldn't parse params file: '--params-file {re.escape(str(bad))}'"
+    if composed:
+        assert re.search(rf'redpar-bringup: cannot start: .*{why}', text), text
+    else:  # (the first node to fail ends the run: the others may be stopped before init)
+        failed = re.findall(rf'\[FATAL\] \[[\d.]+\] \[(\w+)\]: cannot start: .*{why}', text)
+        assert failed, text
+        for name in failed:
+            assert f'redpar-bringup: {name} exited with 1' in text, text
+    assert ', at /' not in text, text               # (rcl's source locations dropped)
+
+
+def test_a_node_with_a_missing_params_file_says_so_in_one_line(domain, tmp_path):
+    missing = tmp_path / 'missing.yaml'
+    out = subprocess.run([sys.executable, '-m', 'redpar_ros.nodes.trajectory_publisher',
+                          '--ros-args', '--params-file', str(missing)], env=ros_env(domain),
+                         capture_output=True, text=True, timeout=60)
+    assert out.returncode == 1, out.stderr
+    assert 'Traceback' not in out.stderr, out.stderr
+    fatal = [line for line in out.stderr.splitlines() if '[FATAL]' in line]
+    assert len(fatal) == 1, out.stderr
+    assert re.search(rf"\[trajectory_publisher\]: cannot start: .*Couldn't parse params file: "
+                     rf"'--params-file {re.escape(str(missing))}'\. Error: Error opening YAML "
+                     rf'file$', fatal[0]), fatal

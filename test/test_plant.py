@@ -327,3 +327,38 @@ def test_friction_dissipates_energy(reference_model):
     rates = np.append(rates, -b * np.sum(model.drive_velocities(plant.pose, plant.velocity) ** 2))
     predicted = 0.5 * (rates[1:] + rates[:-1]) * DT
     np.testing.assert_allclose(np.diff(ke), predicted, rtol=1e-3)
+
+
+# Options the plant used to refuse with a raw TypeError/ValueError, or to take
+# (audit 2026-12-16, item 11): a PlantError naming the option and the value.
+@pytest.mark.parametrize('kwargs,match', [
+    ({'dt': 'x'}, r"dt must be a finite number, got 'x'"),
+    ({'dt': None}, r'dt must be a finite number, got None'),
+    ({'dt': -0.001}, r'dt must be a positive period in s, got -0\.001'),
+    ({'substeps': np.nan}, r'substeps must be an integer >= 1, got nan'),
+    ({'substeps': 2.5}, r'substeps must be an integer >= 1, got 2\.5'),
+    ({'substeps': -3}, r'substeps must be an integer >= 1, got -3'),
+    ({'substeps': '2'}, r"substeps must be an integer >= 1, got '2'"),
+    ({'noise_std_m': 'a'}, r"noise_std_m must be a finite number, got 'a'"),
+    ({'seed': -1}, r'seed must be an integer >= 0 \(or None\), got -1'),
+    ({'seed': 'abc'}, r"seed must be an integer >= 0 \(or None\), got 'abc'"),
+], ids=['dt-string', 'dt-none', 'dt-negative', 'substeps-nan', 'substeps-fraction',
+        'substeps-negative', 'substeps-string', 'noise-string', 'seed-negative', 'seed-string'])
+def test_bad_plant_options_are_named(reference_model, kwargs, match):
+    with pytest.raises(PlantError, match=match):
+        Plant(reference_model, **kwargs)
+
+
+def test_integral_float_substeps_are_taken(reference_model):
+    assert Plant(reference_model, substeps=2.0).substeps == 2
+
+
+@pytest.mark.parametrize('time', [np.nan, np.inf, 'soon'])
+def test_reset_checks_the_time_and_changes_nothing(reference_model, time):
+    plant = Plant(reference_model, dt=DT)
+    plant.reset([0.01, 0.0, 0.0], time=1.0)
+    plant.step([0.1, 0.0, 0.0, 0.0])
+    before = plant.snapshot()
+    with pytest.raises(PlantError, match=r'time must be a finite number, got'):
+        plant.reset([0.0, 0.0, 0.0], time=time)
+    assert plant.snapshot()[:6] == before[:6]

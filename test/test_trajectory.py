@@ -465,6 +465,16 @@ def test_bad_yaml_files_are_rejected(tmp_path):
         Trajectory.from_dict(simple(), dt=-0.001)
 
 
+def test_a_file_that_is_not_utf8_is_named(tmp_path):
+    bad = tmp_path / 'bad.yaml'
+    bad.write_bytes(b'\xff\xfe\x00\x01garbage')
+    with pytest.raises(TrajectoryError, match=r'bad\.yaml: not UTF-8 text \(.*byte 0xff'):
+        Trajectory.from_yaml(bad)
+    bad.write_text('start: 2020-13-45\n')              # (yaml's own ValueError: a bad date)
+    with pytest.raises(TrajectoryError, match=r'bad\.yaml: not valid YAML: month must be'):
+        Trajectory.from_yaml(bad)
+
+
 # ------------------------------------------------------------------ module rules
 def test_module_imports_no_ros():
     src = (ROOT / 'redpar_ros' / 'trajectory.py').read_text()

@@ -23,11 +23,17 @@ run, exit code 1. Every
 node spins rclpy's ``EventsExecutor`` (``REDPAR_EXECUTOR=single`` for the
 ``SingleThreadedExecutor``).
 
-``--rt-priority N`` protects the loop from other processes: the plant and the
+``--rt-priority N`` (2-99) protects the loop from other processes: the plant and the
 controller (or the composed process) run with ``SCHED_FIFO`` priority N, the
 trajectory publisher with N - 1 (nice -10 and -5 where SCHED_FIFO is not
 permitted; nothing, with a warning in the node's log, where neither is); the
 recorder keeps the normal policy, below them.
+
+Options are checked before anything starts (a usage error, exit code 2): an
+``--rt-priority`` outside 2-99 (0, the default, is normal scheduling), a
+``--params-file`` that does not exist. A params file rcl cannot parse is one
+FATAL line from each node (composed: ``redpar-bringup: cannot start: ...``), exit
+code 1.
 
 Examples::
 
@@ -38,6 +44,7 @@ Examples::
 import argparse
 import importlib.util
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -50,6 +57,33 @@ PRIORITY_ENV = 'REDPAR_RT_PRIORITY'  # common.PRIORITY_ENV (not imported: no rcl
 PUBLICATION_MODE_ENV = 'RMW_FASTRTPS_PUBLICATION_MODE'  # common.PUBLICATION_MODE_ENV (idem)
 
 
+def _rt_priority(text):
+    """``--rt-priority``: 0 (normal scheduling) or a SCHED_FIFO priority 2-99."""
+    try:
+        n = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f'expected an integer, got {text!r}') from None
+    if n != 0 and not 2 <= n <= 99:
+        raise argparse.ArgumentTypeError(
+            f'expected a SCHED_FIFO priority 2-99 (or 0: normal scheduling), got {n}')
+    return n
+
+
+def _params_file(text):
+    """``--params-file``: a file that exists and can be read (rcl parses it, in each node)."""
+    if not os.path.isfile(text):
+        why = 'is a directory' if os.path.isdir(text) else 'no such file'
+        raise argparse.ArgumentTypeError(f'{text}: {why}')
+    if not os.access(text, os.R_OK):
+        raise argparse.ArgumentTypeError(f'{text}: not readable')
+    return text
+
+
+def _rcl_message(exc):
+    """Return an rcl error's text without rcl's source locations (", at /project/...:271")."""
+    return ' '.join(re.sub(r',? at \S+:\d+', '', str(exc)).split())
+
+
 def build_parser():
     """Build the command-line options of ``redpar-bringup``."""
     p = argparse.ArgumentParser(prog='redpar-bringup', description=__doc__.strip().split('\n')[0])
@@ -59,8 +93,13 @@ def build_parser():
     p.add_argument('--duration', type=float, default=None, metavar='S',
                    help='simulated seconds, then stop (default: until SIGINT)')
     p.add_argument('--params-file', action='append', default=[], metavar='FILE',
+                   type=_params_file,
                    help='extra ROS params file for every node (repeatable)')
-    p.add_argument('--record', default=None, metavar='FILE', help='record to this MCAP file')
+    p.add_argument('--record', default=None, metavar='FILE',
+                   help='record to this MCAP file (an existing one is refused, as by '
+                        'ros2 bag record, unless --overwrite)')
+    p.add_argument('--overwrite', action='store_true',
+                   help="--record: replace an existing file (the recorder's overwrite:=true)")
     p.add_argument('--composed', action='store_true',
                    help='run the nodes in this process on one executor')
     p.add_argument('--no-intra-process', action='store_true',
@@ -74,7 +113,7 @@ def build_parser():
                         'step 0, or 1 composed in real time, where the controller hears its '
                         'plant in-process; else 0); in real time the trajectory publisher '
                         'and the controller wait for their 2 with --record')
-    p.add_argument('--rt-priority', type=int, default=0, metavar='N',
+    p.add_argument('--rt-priority', type=_rt_priority, default=0, metavar='N',
                    help='SCHED_FIFO priority 2-99 of the plant and the controller (the '
                         'trajectory publisher N-1; nice -10/-5 where not permitted; '
                         'default 0: normal scheduling)')
@@ -141,6 +180,8 @@ def _recorder(args):
         args.record = None  # the nodes do not wait for it
         return None
     ros = ['--ros-args', '-p', f'output:={os.path.abspath(args.record)}']
+    if args.overwrite:
+        ros += ['-p', 'overwrite:=true']
     if args.mode == 'lockstep':
         ros += ['-p', 'use_sim_time:=true']
     return subprocess.Popen([sys.executable, '-m', 'redpar_ros.nodes.recorder', *ros],
@@ -271,7 +312,9 @@ def publication_mode(args, environ=os.environ):
 
 def run_composed(args):
     """Run the three nodes in this process, on one executor (the nodes' ``EventsExecutor``)."""
+    from rclpy.exceptions import ParameterException
     from rclpy.executors import ExternalShutdownException
+    from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
     from redpar_ros.nodes.common import (
         drive_ticks,
         freeze_heap,
@@ -292,7 +335,12 @@ def run_composed(args):
     priority = None
     if priorities(args):  # before rclpy starts its threads
         priority = set_priority(*map(int, priorities(args)['plant_simulator'].split(':')))
-    stop = init()
+    try:
+        stop = init(name='redpar-bringup')
+    except SystemExit:  # (init said why)
+        if recorder is not None:
+            _stop([recorder])
+        raise
     nodes, executor = [], None
     try:
         executor = make_executor()
@@ -310,8 +358,9 @@ def run_composed(args):
         spin(executor, stop, nodes[0].finished, ticks=drive_ticks(*nodes))
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
-    except ValueError as exc:
-        print(f'redpar-bringup: cannot start: {exc}', file=sys.stderr)
+    except (ValueError, OSError, ParameterException, _rclpy.RCLError) as exc:
+        # (RCLError: ROS arguments rcl refuses, e.g. a params file it cannot parse)
+        print(f'redpar-bringup: cannot start: {_rcl_message(exc)}', file=sys.stderr)
         return 1
     finally:
         teardown(executor, nodes)
@@ -323,7 +372,11 @@ def run_composed(args):
 
 def main(argv=None):
     """Entry point of ``redpar-bringup``."""
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.record and not args.overwrite and os.path.lexists(args.record):
+        parser.error(f'--record {args.record}: the file exists (not overwritten: remove it, '
+                     'record to another file, or add --overwrite)')
     return run_composed(args) if args.composed else run_processes(args)
 
 
