@@ -303,7 +303,10 @@ class Plant:
             For a non-finite or wrongly sized command.
 
         """
-        u = np.asarray(torque, dtype=float)
+        u = np.asarray(torque)
+        if u.dtype.kind not in 'fiu':  # (a float array passes as it is: the hot path)
+            raise PlantError(f'torque must be 4 numbers [N m], got {torque!r}')
+        u = u.astype(float, copy=False)
         if u.shape != (4,):
             raise PlantError(f'torque must have shape (4,), got {u.shape}')
         if not np.isfinite(u).all():

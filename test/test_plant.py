@@ -362,3 +362,14 @@ def test_reset_checks_the_time_and_changes_nothing(reference_model, time):
     with pytest.raises(PlantError, match=r'time must be a finite number, got'):
         plant.reset([0.0, 0.0, 0.0], time=time)
     assert plant.snapshot()[:6] == before[:6]
+
+
+@pytest.mark.parametrize('torque', [['1', '2', '3', '4'], [True, False, True, True], 'abcd',
+                                    [None, 0.0, 0.0, 0.0]])
+def test_a_torque_that_is_not_numbers_is_refused_and_changes_nothing(model, torque):
+    plant = Plant(model)
+    plant.reset(model.home_pose)
+    before = plant.snapshot()
+    with pytest.raises(PlantError, match='torque must be 4 numbers'):
+        plant.step(torque)
+    assert plant.snapshot()[:6] == before[:6]
