@@ -408,15 +408,25 @@ def build_parser():
     return p
 
 
+def startup_error(args, check):
+    """
+    Return why a bench cannot start, or None: ``check(args)``'s, else ``args.out``'s.
+
+    The results file is read before the runs, not after them (:func:`read_results`).
+    """
+    error = check(args)
+    if error is None:
+        try:
+            read_results(args.out)
+        except ResultsError as exc:
+            error = str(exc)
+    return error
+
+
 def main(argv=None):
     """Entry point of ``redpar-bench``."""
     args = build_parser().parse_args(argv)
-    error = check_options(args)
-    if error is None:
-        try:
-            read_results(args.out)  # before the runs, not after them
-        except ResultsError as exc:
-            error = str(exc)
+    error = startup_error(args, check_options)
     if error is not None:
         print(f'redpar-bench: error: {error}', file=sys.stderr)
         return 2

@@ -1467,13 +1467,8 @@ def main(argv=None):
         ex = args.executor[0]
         return run_nodes(args.run_nodes, ex if ex != 'stock' else 'single',
                          args.strategy, args.params_file, args.stats)
-    from redpar_ros.bench import read_results, ResultsError
-    error = check_options(args)
-    if error is None:
-        try:
-            read_results(args.out)  # before the runs, not after them
-        except ResultsError as exc:
-            error = str(exc)
+    from redpar_ros.bench import ResultsError, startup_error
+    error = startup_error(args, check_options)
     if error is not None:
         print(f'{PROG}: error: {error}', file=sys.stderr)
         return 2
