@@ -156,7 +156,6 @@ def _shown(value):
 TORQUE_LIMIT_TOLERANCE = (1e-9, 1e-12)
 
 _NUMERIC_KINDS = frozenset('fiu')  # ndarray dtype kinds of numbers (not bool, str, object)
-_FLOAT64 = np.dtype(float)         # (the hot paths' dtype: one identity test)
 
 
 def check_floats(value, n, name):
@@ -167,7 +166,7 @@ def check_floats(value, n, name):
     floats. The message says what was expected and what came (the shape, or
     the values when one is not finite).
     """
-    if type(value) is np.ndarray and value.dtype is _FLOAT64 and value.shape == (n,):
+    if type(value) is np.ndarray and value.dtype.kind == 'f' and value.shape == (n,):
         x = value.tolist()                       # the hot path: a float array
         if isfinite(sum(x)):                     # (finite unless a value is not, or overflow)
             return x
@@ -213,8 +212,8 @@ def check_torque(value, name, bounds=None, drives=None):
     """
     if bounds is None:
         return np.array(check_floats(value, 4, name))
-    if type(value) is np.ndarray and value.dtype is _FLOAT64 and value.shape == (4,):
-        u = value.copy()                         # the hot path: a float array
+    if type(value) is np.ndarray and value.dtype.kind == 'f' and value.shape == (4,):
+        u = np.array(value, dtype=float)         # the hot path: a float array (a copy)
         x0, x1, x2, x3 = x = u.tolist()
     else:
         x0, x1, x2, x3 = x = _number_list(value, 4, name)
