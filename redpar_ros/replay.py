@@ -52,6 +52,7 @@ from mcap.reader import make_reader
 import numpy as np
 from redpar_ros import recording as R
 from redpar_ros.controllers import COMMON_PARAMS, CONTROLLERS, ParameterError
+from redpar_ros.controllers.base import check_torque, torque_bounds
 from redpar_ros.loop import ControlLoop, shift_window
 from redpar_ros.model import ModelError, RobotModel
 from redpar_ros.recording import (
@@ -309,8 +310,8 @@ class WhatIfResult:
     commands : int
         Commands computed (one per usable joint state).
     skipped : int
-        Joint states without a reference, whose angles fit no pose, or with a
-        non-finite value (``rejected``).
+        Joint states without a reference, whose angles fit no pose, or that the
+        controller node rejects (``rejected``).
     compared : int
         Commands with a recorded command of the same stamp.
     rms_difference, max_difference : float [N m]
@@ -318,8 +319,8 @@ class WhatIfResult:
     rms_per_drive : (4,) ndarray [N m]
     recorded_strategy : str
     rejected : int
-        Of ``skipped``: joint states with a non-finite value, which the controller
-        node rejects (no command).
+        Of ``skipped``: joint states with a non-finite value or an effort beyond
+        the torque limit, which the controller node rejects (no command).
 
     """
 
@@ -592,11 +593,19 @@ def what_if(path: str | Path, strategy: str, out: str | Path, *,
     skipped = rejected = 0
     answered = last = None
     t0 = rec.js[0][0] if rec.js else 0  # the time axis of take-overs, as the node's
+    bounds = torque_bounds(model.torque_limit)
     for i, (stamp, log, q, qd, effort) in enumerate(rec.js):
         if q is None:  # a non-finite value: the node rejects the message
             skipped += 1
             rejected += 1
             continue
+        if effort is not None:
+            try:  # an effort beyond the drives' limit: the node rejects the message too
+                effort = check_torque(effort, 'effort', bounds)
+            except ValueError:
+                skipped += 1
+                rejected += 1
+                continue
         if stamp == answered:  # a state the plant re-sent: answered with the same command
             commands[i] = (stamp, last)
             continue
@@ -805,8 +814,8 @@ def _run(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
         res = what_if(args.file, args.controller, args.out,
                       params=_parse_params(args.param), robot=args.robot)
         vs = res.recorded_strategy or 'recorded'
-        rejected = (f', {res.rejected} of them with a non-finite value, which the controller '
-                    'node rejects' if res.rejected else '')
+        rejected = (f', {res.rejected} of them with a non-finite value or an effort beyond '
+                    'the torque limit, which the controller node rejects' if res.rejected else '')
         print(f'what-if {res.strategy} on {args.file}: {res.commands} commands '
               f'({res.skipped} skipped{rejected}) -> {res.out}')
         if res.compared:

@@ -339,17 +339,19 @@ def test_non_finite_recorded_values_are_refused(short, tmp_path, capsys, topic, 
     assert 'nan N m' not in line and not out.exists()
 
 
-@pytest.mark.parametrize('field', ['position', 'velocity', 'effort'])
-def test_a_non_finite_joint_state_gets_no_command(short, tmp_path, capsys, field):
-    """As the controller node does: a feedback with a NaN is rejected, the others answered."""
+@pytest.mark.parametrize('field, value', [('position', float('nan')),
+                                          ('velocity', float('nan')),
+                                          ('effort', float('nan')), ('effort', 1e6)])
+def test_a_rejected_joint_state_gets_no_command(short, tmp_path, capsys, field, value):
+    """As the controller node does: a feedback with a NaN, or an effort beyond the limit."""
     path, res = short
     bad = rewrite(path, tmp_path / 'glitch.mcap', RECORDER_METADATA,
-                  _poison(R.TOPIC_JOINT_STATES, 57, field))
+                  _poison(R.TOPIC_JOINT_STATES, 57, field, value=value))
     out = tmp_path / 'o.mcap'
     assert main([str(bad), '--controller', 'idc', '--out', str(out)]) == 0
     text = capsys.readouterr().out
-    assert (f'{len(res.t) - 1} commands (1 skipped, 1 of them with a non-finite value, which '
-            'the controller node rejects)' in text), text
+    assert (f'{len(res.t) - 1} commands (1 skipped, 1 of them with a non-finite value or an '
+            'effort beyond the torque limit, which the controller node rejects)' in text), text
     assert 'nan' not in text.replace(str(tmp_path), '')
     assert stamp_ns(57, res.dt) not in R.read_run(out).t_cmd_ns
 
