@@ -125,17 +125,31 @@ def _names_problem(value, n):
     return None
 
 
-def _positive_real(value, name, allow_zero=False):
-    """Return ``value`` as a finite float > 0 (>= 0 with ``allow_zero``), or raise ModelError."""
-    bound = '>= 0' if allow_zero else '> 0'
+def _finite_number(value, name, error, bound=''):
+    """
+    Return ``value`` as a finite float, or raise ``error`` naming ``name``.
+
+    A bool or text is refused, never converted. ``bound`` is added to the
+    message (``' > 0'``). The plant's options are checked with it too.
+    """
+    message = f'{name} must be a finite number{bound}, got {value!r}'
+    if isinstance(value, (bool, np.bool_, str, bytes)):
+        raise error(message)
     try:
-        if isinstance(value, (bool, np.bool_, str, bytes)):
-            raise TypeError
         v = float(value)
     except (TypeError, ValueError):
-        raise ModelError(f'{name} must be a finite number {bound}, got {value!r}') from None
-    if not isfinite(v) or v < 0.0 or (v == 0.0 and not allow_zero):
-        raise ModelError(f'{name} must be a finite number {bound}, got {value!r}')
+        raise error(message) from None
+    if not isfinite(v):
+        raise error(message)
+    return v
+
+
+def _positive_real(value, name, allow_zero=False):
+    """Return ``value`` as a finite float > 0 (>= 0 with ``allow_zero``), or raise ModelError."""
+    bound = ' >= 0' if allow_zero else ' > 0'
+    v = _finite_number(value, name, ModelError, bound)
+    if v < 0.0 or (v == 0.0 and not allow_zero):
+        raise ModelError(f'{name} must be a finite number{bound}, got {value!r}')
     return v
 
 

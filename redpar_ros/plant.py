@@ -45,7 +45,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from redpar_ros.model import _solve_sym3, ModelError, RobotModel
+from redpar_ros.model import _finite_number, _solve_sym3, ModelError, RobotModel
 
 #: [s] how far past a gear's dead-band crossing the backlash plant's cut step ends.
 BACKLASH_EVENT_TOL = 1e-10
@@ -62,15 +62,7 @@ class PlantError(ValueError):
 
 def _real(value, name):
     """Return ``value`` as a finite float, or raise PlantError naming ``name``."""
-    try:
-        if isinstance(value, (bool, np.bool_, str, bytes)):
-            raise TypeError
-        v = float(value)
-    except (TypeError, ValueError):
-        raise PlantError(f'{name} must be a finite number, got {value!r}') from None
-    if not np.isfinite(v):
-        raise PlantError(f'{name} must be a finite number, got {value!r}')
-    return v
+    return _finite_number(value, name, PlantError)
 
 
 def _count(value, name):
